@@ -1,0 +1,32 @@
+# QuadRace: `make demo` and `make test` set up .venv on first use, then run.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: setup test demo bench lint clean
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --upgrade pip
+	# CPU build of torch first, so stable-baselines3 does not pull a CUDA build.
+	$(PY) -m pip install torch==2.13.0
+	$(PY) -m pip install -e '.[dev]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+demo: $(STAMP)
+	$(PY) -m quadrace_env demo --out outputs/demo
+
+bench: $(STAMP)
+	$(PY) benchmarks/bench_dynamics.py
+
+lint: $(STAMP)
+	$(PY) -m ruff check quadrace_env planners controllers train tests benchmarks
+
+clean:
+	rm -rf $(VENV) outputs .pytest_cache
