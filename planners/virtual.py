@@ -29,8 +29,8 @@ with respect to tau), columns are axes; NaN means free.
 from __future__ import annotations
 
 import time
-from functools import lru_cache
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Literal
 
 import numpy as np
