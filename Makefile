@@ -26,7 +26,7 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_dynamics.py
 
 lint: $(STAMP)
-	$(PY) -m ruff check quadrace_env planners controllers train tests benchmarks
+	$(PY) -m ruff check quadrace_env planners controllers train tests benchmarks studies
 
 clean:
 	rm -rf $(VENV) outputs .pytest_cache
