@@ -141,9 +141,9 @@ class VirtualPath:
         t = np.asarray(tau, dtype=float)
         out = np.empty((max_order + 1,) + t.shape + (3,))
         if self.kind == "piecewise":
-            for a, spl in enumerate(self._splines):
-                for r in range(max_order + 1):
-                    out[r, ..., a] = spl[r](t) if r < len(spl) else 0.0
+            spl = self._splines[0]  # one vector-valued BSpline, coefficients (n, 3)
+            for r in range(max_order + 1):
+                out[r] = spl(t, nu=r) if r <= spl.k else 0.0
             return out
         ops = _BASES[self.basis]
         x = _map(t, self.basis)
@@ -337,18 +337,23 @@ def _spline_knots(tau: np.ndarray) -> np.ndarray:
     return np.concatenate([np.zeros(k + 1), inner, np.ones(k + 1)])
 
 
-def _gram(knots: np.ndarray, order: int) -> np.ndarray:
-    """Exact ``int_0^1 B_i^(order) B_j^(order)`` by Gauss-Legendre per knot interval."""
+def _grams(knots: np.ndarray, orders: tuple[int, ...]) -> list[np.ndarray]:
+    """Exact ``int_0^1 B_i^(r) B_j^(r)`` for each ``r`` in ``orders`` (Gauss-Legendre per knot
+    interval with ``k + 1`` nodes: exact for the degree ``2k`` products).
+    """
     k = _SPLINE_DEGREE
     n_basis = len(knots) - k - 1
-    nodes, weights = np.polynomial.legendre.leggauss(k + 1)  # exact to degree 2k+1
+    nodes, weights = np.polynomial.legendre.leggauss(k + 1)
     breaks = np.unique(knots)
     a, b = breaks[:-1, None], breaks[1:, None]
     x = (0.5 * (b - a) * nodes + 0.5 * (a + b)).ravel()
     w = (0.5 * (b - a) * weights).ravel()
-    basis = BSpline(knots, np.eye(n_basis), k).derivative(order)(x) if order else BSpline(
-        knots, np.eye(n_basis), k)(x)
-    return basis.T @ (w[:, None] * basis)
+    basis = BSpline(knots, np.eye(n_basis), k)
+    out = []
+    for r in orders:
+        d = basis(x, nu=r)
+        out.append(d.T @ (w[:, None] * d))
+    return out
 
 
 def _solve_piecewise(wp, tau, start, end, max_condition, check) -> VirtualPath:
@@ -357,16 +362,16 @@ def _solve_piecewise(wp, tau, start, end, max_condition, check) -> VirtualPath:
     n_basis = len(knots) - k - 1
     eye = np.eye(n_basis)
     basis = BSpline(knots, eye, k)
-    ders = [basis] + [basis.derivative(r) for r in range(1, MAX_ORDER + 1)]
-    h_snap = _gram(knots, MAX_ORDER)
-    h_vel = _gram(knots, 1)
+    h_snap, h_vel = _grams(knots, (MAX_ORDER, 1))
     # a tiny velocity-energy term keeps the reduced Hessian definite where snap alone is flat
     h = h_snap / np.abs(h_snap).max() + 1e-9 * h_vel / np.abs(h_vel).max()
     pos_rows = basis(tau)
-    splines, conds, cost = [], [], 0.0
+    boundary_rows = {(t, o): basis(np.array([t]), nu=o)[0]
+                     for t in (0.0, 1.0) for o in range(1, MAX_ORDER + 1)}
+    coefs, conds, cost = [], [], 0.0
     for a in range(3):
         extra = _condition_rows(tau, start, end, a)
-        rows = [pos_rows] + [ders[o](np.array([t]))[0][None] for t, o, _ in extra]
+        rows = [pos_rows] + [boundary_rows[(t, o)][None] for t, o, _ in extra]
         amat = np.vstack(rows)
         rhs = np.concatenate([wp[:, a], [v for _, _, v in extra]])
         # Null-space method (well conditioned, unlike the raw KKT matrix): c = c_p + N z with
@@ -387,13 +392,13 @@ def _solve_piecewise(wp, tau, start, end, max_condition, check) -> VirtualPath:
             c = c_p + null @ z
         else:
             c = c_p
-        spl = BSpline(knots, c, k)
-        splines.append(tuple([spl] + [spl.derivative(r) for r in range(1, MAX_ORDER + 1)]))
+        coefs.append(c)
         conds.append(cond)
         cost += float(c @ h_vel @ c)
     return VirtualPath(
         kind="piecewise", tau=tau, waypoints=wp, start=start, end=end, basis="bspline",
-        condition_numbers=np.array(conds), cost=cost, _coefs=(), _splines=tuple(splines),
+        condition_numbers=np.array(conds), cost=cost, _coefs=(),
+        _splines=(BSpline(knots, np.stack(coefs, axis=-1), k),),
     )
 
 
@@ -440,12 +445,14 @@ def optimise_tau(
 
     SLSQP on the interior parameters with the ordering as linear inequality constraints
     ``tau_{i+1} - tau_i >= min_gap`` (the thesis's ``L_w Xi_w <= b_w``, eq. 5.6). The start is
-    ``tau0`` when given (warm start, as the time-mapping loop does) else uniform spacing.
+    ``tau0`` when given (warm start, as the time-mapping loop does); a cold start tries uniform
+    and chord-length spacing and keeps the better optimum.
     """
     t_start = time.perf_counter()
     wp = np.asarray(waypoints, dtype=float)
     w = len(wp)
-    if tau0 is None:
+    cold = tau0 is None
+    if cold:
         tau0 = np.linspace(0.0, 1.0, w)
     tau0 = np.asarray(tau0, dtype=float)
     _validate(tau0, wp)
@@ -480,20 +487,38 @@ def optimise_tau(
     bw = np.full(n + 1, min_gap)
     bw[-1] = min_gap - 1.0
     scale = max(first.cost, 1e-12)
-    res = minimize(
-        lambda x: cost(x) / scale,
-        tau0[1:-1],
-        method="SLSQP",
-        constraints=[{"type": "ineq", "fun": lambda x: lw @ x - bw, "jac": lambda x: lw}],
-        bounds=[(min_gap, 1.0 - min_gap)] * n,
-        options={"ftol": tol, "maxiter": max_iter},
-    )
-    tau = full(np.clip(res.x, min_gap, 1 - min_gap))
-    if np.any(np.diff(tau) <= 0):
-        tau = tau0
-    path = solve_path(wp, tau, start, end, kind=kind, basis=basis)
-    if path.cost > first.cost:
+    starts = [tau0]
+    if cold:
+        # the cost has local minima (the thesis saw gradient methods stick): a cold start also
+        # tries chord-length spacing and keeps the better optimum
+        chord = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(wp, axis=0), axis=1))])
+        if chord[-1] > 0:
+            tc = chord / chord[-1]
+            if np.all(np.diff(tc) > min_gap):
+                starts.append(tc)
+    best = None
+    for s0 in starts:
+        res = minimize(
+            lambda x: cost(x) / scale,
+            s0[1:-1],
+            method="SLSQP",
+            constraints=[{"type": "ineq", "fun": lambda x: lw @ x - bw, "jac": lambda x: lw}],
+            bounds=[(min_gap, 1.0 - min_gap)] * n,
+            options={"ftol": tol, "maxiter": max_iter},
+        )
+        tau = full(np.clip(res.x, min_gap, 1 - min_gap))
+        if np.any(np.diff(tau) <= 0):
+            continue
+        try:
+            cand = solve_path(wp, tau, start, end, kind=kind, basis=basis)
+        except PlannerError:
+            continue
+        if best is None or cand.cost < best[0].cost:
+            best = (cand, tau, res)
+    if best is None or best[0].cost > first.cost:
         path, tau = first, tau0
+    else:
+        path, tau, res = best
     return TauResult(
         path=path, tau=tau, cost=path.cost, initial_cost=first.cost, iterations=int(res.nit),
         evaluations=evals, success=bool(res.success), message=str(res.message),

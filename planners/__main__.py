@@ -1,0 +1,91 @@
+"""Command line of the planners.
+
+``python -m planners plan --course NAME_OR_FILE --layout standard|cross|h-shape
+--heading fixed|velocity|optimised [--heading-tol-deg 15] [--method bspline|polynomial|heuristic]
+[--max-speed V] [--max-accel A] --out traj.npz``
+
+writes the trajectory ``.npz`` (see :mod:`planners.trajectory`) atomically and prints one JSON
+line: lap time, planning wall time, min/max rotor thrust, gates passed, stage times. A failed
+plan exits with status 1 and a message naming the gate or constraint, and writes no file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+from planners.errors import PlannerError
+from planners.planner import PlanOptions, plan
+from quadrace_env.course import CourseError, load_course
+from quadrace_env.vehicle import LAYOUT_NAMES
+
+
+def _plan_command(args: argparse.Namespace) -> int:
+    try:
+        course = load_course(args.course)
+        kw = dict(layout=args.layout, heading=args.heading,
+                  heading_tol=float(np.deg2rad(args.heading_tol_deg)), method=args.method,
+                  max_speed=args.max_speed, max_accel=args.max_accel,
+                  thrust_max=args.thrust_limit)
+        if args.solver:
+            kw["solver"] = args.solver
+        if args.n_values:
+            kw["n_values"] = args.n_values
+        options = PlanOptions.thesis(**kw) if args.thesis else PlanOptions(**kw)
+        result = plan(course, options)
+    except (CourseError, PlannerError, ValueError) as exc:
+        print(f"plan failed: {exc}", file=sys.stderr)
+        return 1
+    traj = result.trajectory
+    thr = result.check.thrusts
+    pts = traj.evaluate(np.linspace(0.0, traj.duration, int(traj.duration * 1000) + 2)).pos
+    gates = course.passages(pts).count
+    meta = {"course": course.name, "layout": args.layout, "heading": args.heading,
+            "method": args.method, "lap_time": result.lap_time}
+    traj.save(args.out, meta=meta)
+    line = {
+        "lap_time_s": round(result.lap_time, 4),
+        "planning_wall_time_s": round(result.wall_time, 3),
+        "min_rotor_thrust_N": round(float(np.nanmin(thr)), 4),
+        "max_rotor_thrust_N": round(float(np.nanmax(thr)), 4),
+        "gates_passed": gates,
+        "gates_total": len(course.gates),
+        "stage_times_s": {f"{i + 1}:{s.name}": round(s.lap_time, 4)
+                          for i, s in enumerate(result.stages)},
+        "out": str(args.out),
+    }
+    print(json.dumps(line))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point."""
+    ap = argparse.ArgumentParser(prog="python -m planners", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("plan", help="plan a minimum-time trajectory through a course")
+    p.add_argument("--course", required=True, help="shipped course name or TOML file")
+    p.add_argument("--layout", default="standard", choices=LAYOUT_NAMES)
+    p.add_argument("--heading", default="fixed", choices=["fixed", "velocity", "optimised"])
+    p.add_argument("--heading-tol-deg", type=float, default=15.0)
+    p.add_argument("--method", default="bspline", choices=["bspline", "polynomial", "heuristic"])
+    p.add_argument("--solver", choices=["slsqp", "penalty"], default=None)
+    p.add_argument("--n-values", type=int, default=None, help="number of mapping values")
+    p.add_argument("--max-speed", type=float, default=None, help="m/s")
+    p.add_argument("--max-accel", type=float, default=None, help="m/s^2")
+    p.add_argument("--thrust-limit", type=float, default=None,
+                   help="plan with a rotor limit below the vehicle's (N)")
+    p.add_argument("--thesis", action="store_true",
+                   help="the thesis's pipeline (penalty cost, 12 values, no path stage)")
+    p.add_argument("--out", required=True, help="output .npz")
+    args = ap.parse_args(argv)
+    if args.command == "plan":
+        return _plan_command(args)
+    return 2  # pragma: no cover
+
+
+if __name__ == "__main__":
+    sys.exit(main())

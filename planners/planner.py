@@ -1,0 +1,637 @@
+"""Minimum-time feasible trajectories through a course (thesis ch. 6 and 8.1-8.3).
+
+Pipeline (:func:`plan`):
+
+1. Waypoints by the WSA (:mod:`planners.wsa`) and the virtual path with the course's boundary
+   conditions scaled by the boundary mapping values (eq. 6.9); the heading profile on tau.
+2. **Stage 1** — boundary mapping values by the doubling-and-refinement algorithm of 6.2.2
+   (Figure 6.2) on the two halves of the trajectory; the virtual path is re-solved (warm-started
+   waypoint parameters) whenever the virtual boundary conditions depend on them.
+3. **Stage 2** — interior mapping values with the boundary values fixed.
+4. **Stage 3** — all mapping values.
+5. Collision re-check of the final path (Figure 5.3 loop) and a feasibility re-check of the
+   rotor thrusts at ``check_hz`` (1 kHz); points that violate are added to the constraint grid
+   and the last stage re-run (cutting planes) so that the returned trajectory passes the re-check.
+
+Methods for stages 2-3, all available by name (``method``):
+
+* ``"heuristic"`` — 6.2.3.1: polynomial mapping, each node reduced in turn (alternating from the
+  ends inwards, then sweeps) while the trajectory stays feasible.
+* ``"polynomial"`` — 6.2.3.2: polynomial mapping through the node values.
+* ``"bspline"`` — 6.2.3.3: clamped B-spline mapping (the thesis's choice).
+
+and, for the last two, the optimiser (``solver``):
+
+* ``"penalty"`` — the thesis's scalarised cost ``J_m = j_T T + j_f J_f^2`` (eq. 6.10) minimised
+  by a derivative-free search (Powell, standing in for ``patternsearch``).
+* ``"slsqp"`` (default) — minimise ``T`` subject to every rotor thrust (and speed/acceleration
+  bound) on the grid as a hard inequality constraint.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import numpy as np
+from scipy.optimize import minimize
+
+from planners.errors import PlannerError
+from planners.feasibility import Feasibility, Limits, evaluate
+from planners.heading import HeadingProfile, fixed_heading, optimise_heading, velocity_heading
+from planners.mapping import Mapping, boundary_mapping, make_mapping
+from planners.trajectory import MappedTrajectory
+from planners.virtual import VirtualPath, optimise_tau, virtual_conditions
+from planners.wsa import WaypointSet, path_collisions, select_waypoints
+from quadrace_env.course import Course
+from quadrace_env.vehicle import Vehicle, load_vehicle
+
+__all__ = ["PlanOptions", "PlanResult", "StageResult", "plan"]
+
+_FEAS_TOL = 1e-6  # N (or m/s, m/s^2): solver tolerance on the constraints
+_MARGIN = 5e-3  # N kept inside the thrust limits while optimising
+
+
+@dataclass(frozen=True)
+class PlanOptions:
+    """Planner options (defaults: the toolkit's best; ``thesis()`` gives the thesis's settings).
+
+    Attributes:
+        layout: rotor layout name.
+        heading: ``"fixed"``, ``"velocity"`` or ``"optimised"``.
+        heading_tol: optimised-heading tolerance, rad.
+        heading_knots: unique knots of the heading spline.
+        yaw: fixed heading angle, rad.
+        method: ``"bspline"``, ``"polynomial"`` or ``"heuristic"``.
+        solver: ``"slsqp"`` or ``"penalty"``.
+        n_values: unique mapping values (thesis: 12 in ch. 6, 15 recommended in 6.2.4).
+        samples: tau samples of the feasibility grid.
+        path_kind: virtual path kind (``"polynomial"`` or ``"piecewise"``).
+        max_speed: speed bound, m/s (8.3) or None.
+        max_accel: acceleration bound, m/s^2 or None.
+        limit_interval: tau interval of the speed/acceleration bounds.
+        thrust_max: plan with a lower rotor limit than the vehicle's (N) or None.
+        margin: thrust margin kept inside the limits while optimising (N); the final 1 kHz
+            re-check uses the limits themselves.
+        j_time: ``j_T`` of eq. 6.10 (penalty solver).
+        j_feasibility: ``j_f`` of eq. 6.10 (penalty solver).
+        stage3: run stage 3.
+        optimise_path: beyond the thesis, a last stage that optimises the mapping values and
+            the waypoint parameters tau_i together for lap time (the path shape follows), kept
+            only when the new path stays collision free and passes every gate.
+        path_rounds: repetitions of that stage (each restarts SLSQP from the last optimum).
+        boundary_step_tol: relative bisection step ending stage 1.
+        boundary_thrust_tol: stage 1 also ends when the peak thrust is this close to the limit, N.
+        heuristic_step: smallest reduction of the heuristic method (thesis: 0.1).
+        max_iter: optimiser iteration limit per stage.
+        check_hz: rate of the final feasibility re-check.
+    """
+
+    layout: str = "standard"
+    heading: Literal["fixed", "velocity", "optimised"] = "fixed"
+    heading_tol: float = float(np.deg2rad(15.0))
+    heading_knots: int = 15
+    yaw: float = 0.0
+    method: Literal["bspline", "polynomial", "heuristic"] = "bspline"
+    solver: Literal["slsqp", "penalty"] = "slsqp"
+    n_values: int = 25
+    samples: int = 400
+    path_kind: Literal["polynomial", "piecewise"] = "piecewise"
+    max_speed: float | None = None
+    max_accel: float | None = None
+    limit_interval: tuple[float, float] = (0.0, 1.0)
+    thrust_max: float | None = None
+    margin: float = _MARGIN
+    j_time: float = 0.1
+    j_feasibility: float = 20.0
+    stage3: bool = True
+    optimise_path: bool = True
+    path_rounds: int = 2
+    boundary_step_tol: float = 0.01
+    boundary_thrust_tol: float = 0.05
+    heuristic_step: float = 0.1
+    max_iter: int = 200
+    check_hz: float = 1000.0
+
+    def __post_init__(self) -> None:
+        choices = {
+            "heading": ("fixed", "velocity", "optimised"),
+            "method": ("bspline", "polynomial", "heuristic"),
+            "solver": ("slsqp", "penalty"),
+            "path_kind": ("polynomial", "piecewise"),
+        }
+        for key, allowed in choices.items():
+            if getattr(self, key) not in allowed:
+                raise ValueError(f"{key} must be one of {allowed} (got {getattr(self, key)!r})")
+        if self.n_values < 2:
+            raise ValueError(f"n_values must be >= 2 (got {self.n_values})")
+        if not 0 < self.heading_tol <= np.pi:
+            raise ValueError(f"heading_tol must be in (0, pi] rad (got {self.heading_tol})")
+        if self.samples < 50:
+            raise ValueError(f"samples must be >= 50 (got {self.samples})")
+
+    @classmethod
+    def thesis(cls, **kw) -> PlanOptions:
+        """The thesis's settings: penalty cost, 12 values (chapter 6)."""
+        base = {"solver": "penalty", "n_values": 12, "optimise_path": False,
+                "path_kind": "polynomial"}
+        base.update(kw)
+        return cls(**base)
+
+
+@dataclass(frozen=True)
+class StageResult:
+    """One stage: lap time ``T`` (s), planning wall time (s), cost evaluations, message."""
+
+    name: str
+    lap_time: float
+    wall_time: float
+    evaluations: int
+    message: str = ""
+
+
+@dataclass(frozen=True, eq=False)
+class PlanResult:
+    """A planned trajectory and how it was found.
+
+    Attributes:
+        trajectory: the :class:`~planners.trajectory.MappedTrajectory`.
+        waypoints: the final :class:`~planners.wsa.WaypointSet`.
+        mapping: the final mapping function.
+        stages: per-stage results.
+        options: the options used.
+        wall_time: total planning time, s.
+        check: feasibility at ``check_hz`` of the returned trajectory.
+    """
+
+    trajectory: MappedTrajectory
+    waypoints: WaypointSet
+    mapping: Mapping
+    stages: list[StageResult]
+    options: PlanOptions
+    wall_time: float
+    check: Feasibility
+
+    @property
+    def lap_time(self) -> float:
+        """Lap time T, s."""
+        return self.mapping.duration
+
+
+def _accept_tol(opt: PlanOptions) -> float:
+    """Violation of the margin-tightened limits still inside the true limits."""
+    return max(_FEAS_TOL, 0.9 * opt.margin)
+
+
+@dataclass(eq=False)
+class _Context:
+    """The path, heading and their derivatives on the grid, rebuilt when boundary values move."""
+
+    course: Course
+    options: PlanOptions
+    vehicle: Vehicle
+    limits: Limits
+    waypoints: WaypointSet
+    tau: np.ndarray
+    lam: tuple[float, float] = (1.0, 1.0)
+    path: VirtualPath | None = None
+    heading: HeadingProfile | None = None
+    ders: tuple[np.ndarray, np.ndarray] | None = None
+    depends_on_lambda: bool = False
+    evaluations: int = 0
+    cache: dict = field(default_factory=dict)
+
+    def conditions(self, lam0: float, lam1: float):
+        return (virtual_conditions(self.course.start.derivatives, lam0),
+                virtual_conditions(self.course.finish.derivatives, lam1))
+
+    def set_boundary(self, lam0: float, lam1: float, *, reoptimise: bool = True) -> None:
+        """Re-solve the virtual path for new boundary mapping values (eq. 6.9) if needed."""
+        if self.path is not None and (not self.depends_on_lambda or (lam0, lam1) == self.lam):
+            return
+        start, end = self.conditions(lam0, lam1)
+        wp = self.waypoints
+        if reoptimise or self.path is None:
+            res = optimise_tau(wp.positions, start, end, tau0=wp.path.tau,
+                               kind=self.options.path_kind)
+            path = res.path
+        else:
+            from planners.virtual import solve_path
+
+            path = solve_path(wp.positions, self.path.tau, start, end,
+                              kind=self.options.path_kind, check_condition=False)
+        self.path = path
+        self.lam = (lam0, lam1)
+        self.heading = _heading(path, self.options)
+        self.ders = (path.derivatives(self.tau, 4), self.heading.derivatives(self.tau, 2))
+
+    def set_path(self, path: VirtualPath, *, heading: HeadingProfile | None = None) -> None:
+        """Use ``path`` (and recompute the heading unless one is given)."""
+        self.path = path
+        self.heading = heading if heading is not None else _heading(path, self.options)
+        self.ders = (path.derivatives(self.tau, 4), self.heading.derivatives(self.tau, 2))
+
+    def feasibility(self, mapping: Mapping, tau: np.ndarray | None = None) -> Feasibility:
+        self.evaluations += 1
+        if tau is None:
+            return evaluate(*self.ders, mapping, self.tau, vehicle=self.vehicle,
+                            limits=self.limits)
+        return evaluate(self.path.derivatives(tau, 4), self.heading.derivatives(tau, 2), mapping,
+                        tau, vehicle=self.vehicle, limits=self.limits)
+
+
+def _heading(path: VirtualPath, options: PlanOptions) -> HeadingProfile:
+    if options.heading == "fixed":
+        return fixed_heading(options.yaw)
+    if options.heading == "velocity":
+        return velocity_heading(path)
+    return optimise_heading(path, tol=options.heading_tol, n_knots=options.heading_knots,
+                            clamp_start=True, clamp_end=False).profile
+
+
+def _stage1(ctx: _Context) -> tuple[float, float, StageResult]:
+    """Boundary mapping values: doubling, then bisection on each half (Figure 6.2)."""
+    t0 = time.perf_counter()
+    opt = ctx.options
+    n_eval0 = ctx.evaluations
+    lam = [1.0, 1.0]
+    bad = [0.0, 0.0]  # largest value known infeasible on that half (0: none)
+    good: list[float | None] = [None, None]
+    kind = "polynomial" if opt.method in ("polynomial", "heuristic") else "bspline"
+    for _ in range(80):
+        ctx.set_boundary(lam[0], lam[1])
+        m = boundary_mapping(lam[0], lam[1], kind=kind, n_values=2)
+        feas = ctx.feasibility(m)
+        halves = feas.half_costs()
+        for s in (0, 1):
+            if halves[s] > 0:
+                bad[s] = lam[s]
+            else:
+                good[s] = lam[s] if good[s] is None else min(good[s], lam[s])
+        if any(g is None for g in good):
+            for s in (0, 1):
+                if good[s] is None:
+                    lam[s] *= 2.0
+            if max(lam) > 1e6:
+                break
+            continue
+        # refinement: bisect each side between its infeasible and feasible values
+        peak = np.nanmax(feas.thrusts) if np.isfinite(feas.thrusts).any() else np.inf
+        done = []
+        for s in (0, 1):
+            step_small = (good[s] - bad[s]) <= opt.boundary_step_tol * good[s]
+            done.append(step_small)
+        near_limit = feas.cost == 0 and peak >= ctx.limits.thrust_max - opt.boundary_thrust_tol
+        if all(done) or (near_limit and lam == [good[0], good[1]]):
+            break
+        lam = [0.5 * (bad[s] + good[s]) if not done[s] else good[s] for s in (0, 1)]
+    else:
+        pass
+    if any(g is None for g in good):
+        raise PlannerError(
+            "stage 1 found no feasible boundary mapping values (lambda grew past 1e6): the "
+            "course's boundary conditions or gates cannot be flown within the thrust limits; "
+            "relax the start/finish derivatives or the speed/acceleration bounds",
+            status="infeasible",
+        )
+    lam = [good[0], good[1]]
+    # the halves interact: make sure the pair is feasible as a whole
+    for _ in range(30):
+        ctx.set_boundary(lam[0], lam[1])
+        m = boundary_mapping(lam[0], lam[1], kind=kind, n_values=2)
+        feas = ctx.feasibility(m)
+        if feas.cost == 0:
+            break
+        h = feas.half_costs()
+        lam = [lam[s] * (1.1 if h[s] > 0 else 1.0) for s in (0, 1)]
+    else:
+        raise PlannerError("stage 1 could not make both halves feasible together",
+                           status="infeasible")
+    res = StageResult("boundary", m.duration, time.perf_counter() - t0, ctx.evaluations - n_eval0,
+                      f"lambda(0)={lam[0]:.4g}, lambda(1)={lam[1]:.4g}")
+    return lam[0], lam[1], res
+
+
+def _constraints(feas: Feasibility, mapping: Mapping, limits: Limits) -> np.ndarray:
+    """Inequality vector ``g >= 0``: rotor thrusts, speed/acceleration, lambda > 0."""
+    f = feas.thrusts
+    g = [((limits.thrust_max - limits.margin) - f).ravel(),
+         (f - (limits.thrust_min + limits.margin)).ravel()]
+    if limits.max_speed is not None:
+        g.append(-feas.speed_violation[np.isfinite(feas.speed_violation)])
+    if limits.max_accel is not None:
+        g.append(-feas.accel_violation[np.isfinite(feas.accel_violation)])
+    g.append(mapping.spline(feas.states.tau) - 1e-3)
+    out = np.concatenate(g)
+    return np.where(np.isfinite(out), out, -1e6)
+
+
+def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, name: str,
+              tau_extra: np.ndarray | None = None, start_any: bool = False
+              ) -> tuple[np.ndarray, StageResult]:
+    """Stage 2/3 optimisation of the mapping values marked ``free``.
+
+    The result replaces ``values`` only when it is feasible and (unless ``start_any``, for an
+    infeasible start) not slower.
+    """
+    t0 = time.perf_counter()
+    opt = ctx.options
+    n_eval0 = ctx.evaluations
+    values = np.array(values, dtype=float)
+    moves_boundary = bool(free[0] or free[-1]) and ctx.depends_on_lambda
+    if moves_boundary and opt.heading == "optimised":
+        # re-optimising the heading spline inside every cost evaluation is too slow: keep the
+        # boundary values (and so the path and its heading) fixed in that case
+        free = free.copy()
+        free[0] = free[-1] = False
+    tau = ctx.tau if tau_extra is None else np.union1d(ctx.tau, tau_extra)
+
+    def build(x):
+        v = values.copy()
+        v[free] = x
+        return v
+
+    def feas_of(x):
+        v = build(x)
+        if v[0] <= 0 or v[-1] <= 0:
+            return None, None
+        if moves_boundary:
+            ctx.set_boundary(v[0], v[-1], reoptimise=False)
+        m = make_mapping(kind, v)
+        return m, ctx.feasibility(m, None if tau_extra is None else tau)
+
+    x0 = values[free]
+    if opt.solver == "slsqp":
+        def fun(x):
+            m = make_mapping(kind, build(x)) if min(build(x)[[0, -1]]) > 0 else None
+            return m.duration if m is not None else 1e9
+
+        def cons(x):
+            m, feas = feas_of(x)
+            if m is None:
+                return -np.ones(8 * len(tau))
+            return _constraints(feas, m, ctx.limits)
+
+        res = minimize(fun, x0, method="SLSQP",
+                       bounds=[(1e-3, None)] * int(free.sum()),
+                       constraints=[{"type": "ineq", "fun": cons}],
+                       options={"maxiter": opt.max_iter, "ftol": 1e-9})
+        x = res.x
+        msg = str(res.message)
+    else:
+        def jm(x):
+            m, feas = feas_of(x)
+            if m is None:
+                return 1e12
+            jf = feas.cost
+            return opt.j_time * m.duration + opt.j_feasibility * (jf**2 if np.isfinite(jf)
+                                                                   else 1e10)
+
+        res = minimize(jm, x0, method="Powell", bounds=[(1e-3, None)] * int(free.sum()),
+                       options={"maxiter": opt.max_iter, "xtol": 1e-4, "ftol": 1e-9})
+        x = res.x
+        msg = str(res.message)
+    # accept the optimum unless it is worse than the start (violations within the solver's
+    # tolerance are covered by the optimisation margin and the final re-check)
+    m_c, f_c = feas_of(x)
+    m_0, f_0 = feas_of(x0)
+    ok_c = m_c is not None and f_c.cost <= _accept_tol(opt)
+    ok_0 = m_0 is not None and f_0.cost <= _accept_tol(opt)
+    if ok_c and (start_any or not ok_0 or m_c.duration <= m_0.duration):
+        final = build(x)
+    else:
+        final = values
+        msg += " (kept the start: the optimum was not better)"
+    if moves_boundary:
+        ctx.set_boundary(final[0], final[-1], reoptimise=False)
+    m = make_mapping(kind, final)
+    return final, StageResult(name, m.duration, time.perf_counter() - t0,
+                              ctx.evaluations - n_eval0, msg)
+
+
+def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
+                   ) -> tuple[np.ndarray, StageResult]:
+    """Mapping values and interior waypoint parameters together, minimising T (SLSQP)."""
+    from planners.virtual import solve_path
+
+    t0 = time.perf_counter()
+    n_eval0 = ctx.evaluations
+    opt = ctx.options
+    base_path, base_heading = ctx.path, ctx.heading
+    positions = ctx.waypoints.positions
+    nv, tau0 = len(values), base_path.tau.copy()
+    nt = len(tau0) - 2
+    keep_heading = base_heading if opt.heading == "optimised" else None
+    gap = 1e-3
+    memo: dict = {}
+
+    def use(x):
+        v, ti = x[:nv], x[nv:]
+        key = (tuple(ti), v[0], v[-1])
+        if memo.get("key") != key:
+            start, end = ctx.conditions(v[0], v[-1])
+            path = solve_path(positions, np.concatenate([[0.0], ti, [1.0]]), start, end,
+                              kind=opt.path_kind, check_condition=False)
+            ctx.set_path(path, heading=keep_heading)
+            memo["key"] = key
+        return v
+
+    def fun(x):
+        return make_mapping(kind, x[:nv]).duration
+
+    def cons(x):
+        ti = x[nv:]
+        order = np.diff(np.concatenate([[0.0], ti, [1.0]])) - gap
+        if np.any(order <= 0) or x[0] <= 0 or x[nv - 1] <= 0:
+            return np.concatenate([-np.ones(8 * len(ctx.tau)), order])
+        try:
+            v = use(x)
+        except (PlannerError, ValueError):
+            return np.concatenate([-np.ones(8 * len(ctx.tau)), order])
+        m = make_mapping(kind, v)
+        return np.concatenate([_constraints(ctx.feasibility(m), m, ctx.limits), order])
+
+    x0 = np.concatenate([values, tau0[1:-1]])
+    res = minimize(fun, x0, method="SLSQP",
+                   bounds=[(1e-3, None)] * nv + [(gap, 1.0 - gap)] * nt,
+                   constraints=[{"type": "ineq", "fun": cons}],
+                   options={"maxiter": opt.max_iter, "ftol": 1e-9})
+    msg = str(res.message)
+    accepted = False
+    try:
+        v = use(res.x)
+        if keep_heading is not None:  # re-fit the heading band to the new path
+            ctx.set_path(ctx.path)
+        pts = ctx.path(np.linspace(0.0, 1.0, 4001))
+        collision_free = not ctx.course.gate_collisions(pts).any()
+        passes = ctx.course.passages(pts).count == len(ctx.course.gates)
+        if collision_free and passes:
+            # SLSQP may stop marginally infeasible: restore feasibility on the new path with a
+            # values-only solve, then compare lap times
+            ctx.lam = (v[0], v[-1])
+            v, _ = _optimise(ctx, v, np.ones(nv, dtype=bool), kind, "restore", start_any=True)
+            m = make_mapping(kind, v)
+            feasible = ctx.feasibility(m).cost <= _accept_tol(opt)
+            accepted = feasible and m.duration < fun(x0)
+            msg += f" [feasible={feasible} T={m.duration:.3f}]"
+        else:
+            msg += f" [collision_free={collision_free} gates_passed={passes}]"
+    except (PlannerError, ValueError) as exc:
+        msg += f" [{exc}]"
+    if accepted:
+        values = v
+    else:
+        ctx.set_path(base_path, heading=base_heading)
+        msg += " (rejected: kept the previous path)"
+    return values, StageResult("path", make_mapping(kind, values).duration,
+                               time.perf_counter() - t0, ctx.evaluations - n_eval0, msg)
+
+
+def _heuristic(ctx: _Context, values: np.ndarray, name: str, first: bool
+               ) -> tuple[np.ndarray, StageResult]:
+    """6.2.3.1: reduce each node value as far as feasibility allows."""
+    t0 = time.perf_counter()
+    n_eval0 = ctx.evaluations
+    v = np.array(values, dtype=float)
+    n = len(v)
+    interior = list(range(1, n - 1))
+    if first:  # alternate from the ends inwards
+        order = []
+        lo, hi = 0, len(interior) - 1
+        while lo <= hi:
+            order.append(interior[lo])
+            if hi != lo:
+                order.append(interior[hi])
+            lo, hi = lo + 1, hi - 1
+        sweeps = [order]
+    else:
+        sweeps = [interior] * 20
+
+    def feasible(vals):
+        if np.any(vals <= 0):
+            return False
+        try:
+            return ctx.feasibility(make_mapping("polynomial", vals)).cost == 0
+        except PlannerError:
+            return False
+
+    for sweep in sweeps:
+        improved = False
+        for i in sweep:
+            step = 0.5 * v[i]
+            while step >= ctx.options.heuristic_step:
+                trial = v.copy()
+                trial[i] -= step
+                if feasible(trial):
+                    v = trial
+                    improved = True
+                else:
+                    step *= 0.5
+        if not first and not improved:
+            break
+    m = make_mapping("polynomial", v)
+    return v, StageResult(name, m.duration, time.perf_counter() - t0, ctx.evaluations - n_eval0)
+
+
+def _check(ctx: _Context, mapping: Mapping) -> tuple[Feasibility, np.ndarray]:
+    """Feasibility at ``check_hz`` in time; returns it and the tau of violating samples."""
+    t = np.arange(0.0, mapping.duration, 1.0 / ctx.options.check_hz)
+    t = np.append(t, mapping.duration)
+    tau = mapping.tau_at(t)
+    ctx.evaluations += 1
+    feas = evaluate(ctx.path.derivatives(tau, 4), ctx.heading.derivatives(tau, 2), mapping, tau,
+                    vehicle=ctx.vehicle, limits=replace(ctx.limits, margin=0.0))
+    viol = np.maximum.reduce([feas.thrust_violation, feas.speed_violation, feas.accel_violation])
+    return feas, tau[viol > 0]
+
+
+def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle | None = None
+         ) -> PlanResult:
+    """Plan a minimum-time feasible trajectory through ``course``.
+
+    Raises:
+        PlannerError: no feasible trajectory (``status`` says which step; the message says what
+            to change).
+    """
+    t_start = time.perf_counter()
+    opt = options or PlanOptions()
+    veh = vehicle or load_vehicle(opt.layout)
+    limits = Limits.for_vehicle(veh, thrust_max=opt.thrust_max, max_speed=opt.max_speed,
+                                max_accel=opt.max_accel, interval=opt.limit_interval,
+                                margin=opt.margin)
+    depends = bool(np.any(np.nan_to_num(course.start.derivatives) != 0)
+                   or np.any(np.nan_to_num(course.finish.derivatives) != 0))
+    start, end = virtual_conditions(course.start.derivatives), virtual_conditions(
+        course.finish.derivatives)
+    ws = select_waypoints(course, start=start, end=end, kind=opt.path_kind)
+    tau_grid = np.linspace(0.0, 1.0, opt.samples)
+    ctx = _Context(course, opt, veh, limits, ws, tau_grid, depends_on_lambda=depends)
+    kind = "polynomial" if opt.method in ("polynomial", "heuristic") else "bspline"
+    stages: list[StageResult] = []
+    for attempt in range(3):
+        lam0, lam1, s1 = _stage1(ctx)
+        stages.append(s1)
+        values = boundary_mapping(lam0, lam1, kind=kind, n_values=opt.n_values).values.copy()
+        free = np.ones(len(values), dtype=bool)
+        free[[0, -1]] = False
+        if opt.method == "heuristic":
+            values, s2 = _heuristic(ctx, values, "interior", first=True)
+        else:
+            values, s2 = _optimise(ctx, values, free, kind, "interior")
+        stages.append(s2)
+        if opt.stage3:
+            if opt.method == "heuristic":
+                values, s3 = _heuristic(ctx, values, "all", first=False)
+            else:
+                values, s3 = _optimise(ctx, values, np.ones(len(values), dtype=bool), kind, "all")
+            stages.append(s3)
+        for _ in range(opt.path_rounds if opt.optimise_path and opt.method != "heuristic" else 0):
+            values, s4 = _optimise_path(ctx, values, kind)
+            stages.append(s4)
+            if "rejected" in s4.message:
+                break
+            if opt.heading == "optimised" and "rejected" not in s4.message:
+                values, s5 = _optimise(ctx, values, np.ones(len(values), dtype=bool), kind,
+                                       "heading-refit")
+                stages.append(s5)
+        # Figure 5.3: the path moved with the boundary values; re-check the gates
+        if not path_collisions(ctx.path, course).any():
+            break
+        s_cond, e_cond = ctx.conditions(values[0], values[-1])
+        ctx.waypoints = select_waypoints(course, start=s_cond, end=e_cond, kind=opt.path_kind)
+        ctx.path = None
+        ctx.set_boundary(values[0], values[-1])
+    else:
+        raise PlannerError("the mapped path keeps entering a gate's collision region after "
+                           "re-running the WSA; loosen the boundary conditions or move the gate",
+                           status="collision")
+    mapping = make_mapping(kind, values)
+    # 1 kHz re-check with cutting planes
+    extra = np.zeros(0)
+    for _ in range(4):
+        feas, bad = _check(ctx, mapping)
+        if bad.size == 0:
+            break
+        extra = np.union1d(extra, bad)
+        free = np.ones(len(values), dtype=bool)
+        if opt.method == "heuristic":
+            values = values * 1.01
+        else:
+            values, _ = _optimise(ctx, values, free, kind, "recheck", tau_extra=extra)
+        mapping = make_mapping(kind, values)
+    else:
+        feas, bad = _check(ctx, mapping)
+        scale = 1.0
+        while bad.size and scale < 1.5:
+            scale *= 1.005
+            ctx.set_boundary(values[0] * scale, values[-1] * scale)
+            mapping = make_mapping(kind, values * scale)
+            feas, bad = _check(ctx, mapping)
+        if bad.size:
+            raise PlannerError("the 1 kHz feasibility re-check keeps failing", status="infeasible")
+        values = values * scale
+    final_ws = replace(ctx.waypoints, path=ctx.path)
+    traj = MappedTrajectory(path=ctx.path, heading=ctx.heading, mapping=mapping, vehicle=veh,
+                            course=course)
+    return PlanResult(traj, final_ws, mapping, stages, opt, time.perf_counter() - t_start, feas)

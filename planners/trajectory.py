@@ -1,0 +1,216 @@
+"""Time-domain reference trajectories: the protocol, the mapped trajectory and ``.npz`` I/O.
+
+A trajectory gives, at any times ``t`` (s, vectorised), position ... snap (NED, SI) and yaw, yaw
+rate, yaw acceleration (rad, rad/s, rad/s^2) as a :class:`TrajectoryPoint`. Two
+implementations:
+
+* :class:`MappedTrajectory` — exact: the virtual path, heading and mapping of the planner.
+* :class:`SampledTrajectory` — from a saved ``.npz``: each quantity is interpolated by a cubic
+  Hermite spline that uses the next derivative as its slope (snap and yaw acceleration linearly).
+
+``.npz`` fields (written by :meth:`MappedTrajectory.save`, read by :func:`load_trajectory`):
+``t`` (N,) s from 0 with steps <= 0.01 s (1 ms by default); ``pos``, ``vel``, ``acc``, ``jerk``,
+``snap`` (N, 3); ``yaw``, ``yaw_rate``, ``yaw_acc`` (N,); ``thrusts`` (N, 4) N; ``gate_times``
+(G,) s; ``meta`` a JSON string (course, layout, lap time, options).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import NamedTuple, Protocol, runtime_checkable
+
+import numpy as np
+from scipy.interpolate import CubicHermiteSpline
+
+from planners.heading import HeadingProfile
+from planners.mapping import Mapping, time_derivatives
+from planners.virtual import VirtualPath
+from quadrace_env.course import Course
+from quadrace_env.flatness import inverse_dynamics
+from quadrace_env.io import atomic_write_bytes
+from quadrace_env.vehicle import Vehicle
+
+__all__ = [
+    "TrajectoryPoint",
+    "Trajectory",
+    "MappedTrajectory",
+    "SampledTrajectory",
+    "load_trajectory",
+    "NPZ_FIELDS",
+]
+
+NPZ_FIELDS = ("t", "pos", "vel", "acc", "jerk", "snap", "yaw", "yaw_rate", "yaw_acc", "thrusts")
+
+
+class TrajectoryPoint(NamedTuple):
+    """Reference states at times ``t``: ``(N, 3)`` vectors and ``(N,)`` yaw terms."""
+
+    pos: np.ndarray
+    vel: np.ndarray
+    acc: np.ndarray
+    jerk: np.ndarray
+    snap: np.ndarray
+    yaw: np.ndarray
+    yaw_rate: np.ndarray
+    yaw_acc: np.ndarray
+
+
+@runtime_checkable
+class Trajectory(Protocol):
+    """What controllers and environments need from a reference."""
+
+    @property
+    def duration(self) -> float:
+        """Lap time, s."""
+
+    def evaluate(self, t: np.ndarray) -> TrajectoryPoint:
+        """States at times ``t`` (clipped to ``[0, duration]``)."""
+
+
+def _gate_times(course: Course | None, t: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    if course is None or not course.gates:
+        return np.zeros(0)
+    res = course.passages(pos)
+    times = []
+    for k, g in zip(res.segments, course.gates, strict=False):
+        a0 = g.local(pos[k])[0]
+        a1 = g.local(pos[k + 1])[0]
+        s = -a0 / (a1 - a0) if a1 != a0 else 0.0
+        times.append(t[k] + s * (t[k + 1] - t[k]))
+    return np.array(times)
+
+
+@dataclass(frozen=True, eq=False)
+class MappedTrajectory:
+    """The planner's exact trajectory: ``x(t) = P(tau(t))`` with ``dt/dtau = lambda(tau)``."""
+
+    path: VirtualPath
+    heading: HeadingProfile
+    mapping: Mapping
+    vehicle: Vehicle
+    course: Course | None = None
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def duration(self) -> float:
+        """Lap time T, s."""
+        return self.mapping.duration
+
+    def evaluate(self, t: np.ndarray) -> TrajectoryPoint:
+        """States at ``t`` (s), exact through the chain rule (eqs. 6.3-6.7)."""
+        t = np.clip(np.atleast_1d(np.asarray(t, dtype=float)), 0.0, self.duration)
+        tau = self.mapping.tau_at(t)
+        lam = self.mapping.derivatives(tau, 3)
+        x = time_derivatives(self.path.derivatives(tau, 4), lam)
+        y = time_derivatives(self.heading.derivatives(tau, 2), lam)
+        return TrajectoryPoint(*x, *y)
+
+    def thrusts(self, t: np.ndarray) -> np.ndarray:
+        """``(N, 4)`` rotor thrusts (N) from the inverse dynamics of this layout."""
+        p = self.evaluate(t)
+        return inverse_dynamics(p.acc, p.jerk, p.snap, p.yaw, p.yaw_rate, p.yaw_acc,
+                                vehicle=self.vehicle, on_singular="nan").thrusts
+
+    def sample(self, dt: float = 1e-3) -> dict[str, np.ndarray]:
+        """Arrays of the ``.npz`` contract at steps of ``dt`` (<= 0.01 s) plus the last instant."""
+        if not 0 < dt <= 0.01:
+            raise ValueError(f"dt must be in (0, 0.01] s (got {dt})")
+        t = np.arange(0.0, self.duration, dt)
+        if self.duration - t[-1] > 1e-12:
+            t = np.append(t, self.duration)
+        p = self.evaluate(t)
+        thr = inverse_dynamics(p.acc, p.jerk, p.snap, p.yaw, p.yaw_rate, p.yaw_acc,
+                               vehicle=self.vehicle, on_singular="nan").thrusts
+        out = dict(zip(NPZ_FIELDS[1:9], p, strict=True))
+        out["t"] = t
+        out["thrusts"] = thr
+        out["gate_times"] = _gate_times(self.course, t, p.pos)
+        return out
+
+    @property
+    def gate_times(self) -> np.ndarray:
+        """Times at which the centre of mass crosses each gate plane, s."""
+        t = np.linspace(0.0, self.duration, int(self.duration * 1000) + 2)
+        return _gate_times(self.course, t, self.evaluate(t).pos)
+
+    def save(self, path: str | Path, *, dt: float = 1e-3, meta: dict | None = None) -> None:
+        """Write the ``.npz`` atomically (never a partial file under ``path``)."""
+        arrays = self.sample(dt)
+        info = dict(self.meta)
+        info.update(meta or {})
+        info.setdefault("lap_time", self.duration)
+        info.setdefault("layout", self.vehicle.layout.name)
+        if self.course is not None:
+            info.setdefault("course", self.course.name)
+        buf = io.BytesIO()
+        np.savez_compressed(buf, meta=np.array(json.dumps(info)), **arrays)
+        atomic_write_bytes(path, buf.getvalue())
+
+
+@dataclass(frozen=True, eq=False)
+class SampledTrajectory:
+    """A trajectory from samples (e.g. a loaded ``.npz``)."""
+
+    t: np.ndarray
+    arrays: dict
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def duration(self) -> float:
+        """Last sample time, s."""
+        return float(self.t[-1])
+
+    def __post_init__(self) -> None:
+        chain = ["pos", "vel", "acc", "jerk", "snap"]
+        splines = {}
+        for a, b in zip(chain[:-1], chain[1:], strict=True):
+            splines[a] = CubicHermiteSpline(self.t, self.arrays[a], self.arrays[b], axis=0)
+        yaw_chain = ["yaw", "yaw_rate", "yaw_acc"]
+        for a, b in zip(yaw_chain[:-1], yaw_chain[1:], strict=True):
+            splines[a] = CubicHermiteSpline(self.t, self.arrays[a], self.arrays[b], axis=0)
+        object.__setattr__(self, "_splines", splines)
+
+    def evaluate(self, t: np.ndarray) -> TrajectoryPoint:
+        """Interpolated states at ``t`` (s)."""
+        t = np.clip(np.atleast_1d(np.asarray(t, dtype=float)), 0.0, self.duration)
+        sp = self._splines  # type: ignore[attr-defined]
+
+        def lin(name):
+            a = self.arrays[name]
+            if a.ndim == 1:
+                return np.interp(t, self.t, a)
+            return np.stack([np.interp(t, self.t, a[:, i]) for i in range(a.shape[1])], axis=-1)
+
+        return TrajectoryPoint(sp["pos"](t), sp["vel"](t), sp["acc"](t), sp["jerk"](t),
+                               lin("snap"), sp["yaw"](t), sp["yaw_rate"](t), lin("yaw_acc"))
+
+    @property
+    def gate_times(self) -> np.ndarray:
+        """Gate passage times saved with the trajectory, s."""
+        return np.asarray(self.arrays.get("gate_times", np.zeros(0)))
+
+
+def load_trajectory(path: str | Path) -> SampledTrajectory:
+    """Load a planner ``.npz``; a missing field or bad shape raises ``ValueError`` naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"trajectory file {path} does not exist")
+    try:
+        data = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{path}: not a readable .npz ({exc})") from exc
+    missing = [k for k in NPZ_FIELDS if k not in data.files]
+    if missing:
+        raise ValueError(f"{path}: missing field(s) {missing}; expected {list(NPZ_FIELDS)}")
+    arrays = {k: np.asarray(data[k], dtype=float) for k in data.files if k != "meta"}
+    n = len(arrays["t"])
+    for k in ("pos", "vel", "acc", "jerk", "snap"):
+        if arrays[k].shape != (n, 3):
+            raise ValueError(f"{path}: field {k!r} must have shape ({n}, 3), got {arrays[k].shape}")
+    if np.any(np.diff(arrays["t"]) <= 0):
+        raise ValueError(f"{path}: field 't' must strictly increase")
+    meta = json.loads(str(data["meta"])) if "meta" in data.files else {}
+    return SampledTrajectory(arrays["t"], arrays, meta)

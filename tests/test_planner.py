@@ -1,0 +1,113 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from planners.errors import PlannerError
+from planners.planner import PlanOptions, plan
+from planners.trajectory import load_trajectory
+from quadrace_env.course import course_from_dict, load_course
+from quadrace_env.flatness import inverse_dynamics
+from quadrace_env.vehicle import load_vehicle
+
+FAST = dict(n_values=8, samples=200, path_rounds=1, max_iter=60)
+
+
+@pytest.fixture(scope="module")
+def single_gate_plan():
+    return plan(load_course("thesis-5.2-single-gate"), PlanOptions(**FAST))
+
+
+def recheck(traj, vehicle, course):
+    t = np.arange(0.0, traj.duration, 1e-3)
+    p = traj.evaluate(t)
+    f = inverse_dynamics(p.acc, p.jerk, p.snap, p.yaw, p.yaw_rate, p.yaw_acc,
+                         vehicle=vehicle).thrusts
+    return f, p
+
+
+def test_plan_is_feasible_collision_free_and_passes(single_gate_plan):
+    r = single_gate_plan
+    course = load_course("thesis-5.2-single-gate")
+    f, p = recheck(r.trajectory, load_vehicle("standard"), course)
+    assert f.min() >= 0.0 and f.max() <= 12.0 + 1e-9
+    assert not course.gate_collisions(p.pos).any()
+    assert course.passages(p.pos).count == 1
+    # start at rest (course), boundary conditions in the time domain
+    np.testing.assert_allclose(p.vel[0], 0.0, atol=1e-9)
+    np.testing.assert_allclose(p.pos[0], 0.0, atol=1e-9)
+    np.testing.assert_allclose(r.trajectory.evaluate(r.lap_time).pos[0], [8, 0, 0], atol=1e-8)
+    # the stages never make the lap slower
+    times = [s.lap_time for s in r.stages]
+    assert all(b <= a + 1e-9 for a, b in zip(times, times[1:], strict=False))
+    assert r.lap_time == pytest.approx(r.mapping.duration)
+
+
+def test_time_domain_boundary_conditions_thesis_6_2():
+    course = load_course("thesis-6.2")
+    r = plan(course, PlanOptions(**FAST, stage3=False, optimise_path=False))
+    p = r.trajectory.evaluate(np.array([0.0, r.lap_time]))
+    np.testing.assert_allclose(p.vel[0], [4.0, -0.8, 0.0], atol=1e-7)  # Table 6.3
+    np.testing.assert_allclose(p.acc[0], 0.0, atol=1e-7)
+    np.testing.assert_allclose(p.jerk[0], 0.0, atol=1e-6)
+    np.testing.assert_allclose(p.vel[1][:2], 0.0, atol=1e-7)
+    np.testing.assert_allclose(p.pos[1], [14, -2, 0], atol=1e-7)
+
+
+def test_save_load_round_trip(single_gate_plan, tmp_path):
+    out = tmp_path / "t.npz"
+    single_gate_plan.trajectory.save(out)
+    tr = load_trajectory(out)
+    assert np.diff(tr.arrays["t"]).max() <= 0.01 + 1e-12
+    t = np.linspace(0.0, tr.duration, 137)
+    a, b = tr.evaluate(t), single_gate_plan.trajectory.evaluate(t)
+    np.testing.assert_allclose(a.pos, b.pos, atol=1e-6)
+    np.testing.assert_allclose(a.vel, b.vel, atol=1e-5)
+    assert tr.meta["layout"] == "standard"
+    assert len(tr.gate_times) == 1 and 0 < tr.gate_times[0] < tr.duration
+
+
+def test_load_rejects_bad_files(tmp_path):
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, t=np.arange(3.0))
+    with pytest.raises(ValueError, match="missing field"):
+        load_trajectory(bad)
+    with pytest.raises(ValueError, match="does not exist"):
+        load_trajectory(tmp_path / "nope.npz")
+
+
+def test_options_validated():
+    with pytest.raises(ValueError, match="heading"):
+        PlanOptions(heading="sideways")
+    with pytest.raises(ValueError, match="method"):
+        PlanOptions(method="magic")
+
+
+def test_infeasible_course_fails_clearly():
+    # a start speed the vehicle cannot turn from before the gate right next to it
+    data = {
+        "name": "bad",
+        "start": {"position": [0.0, 0.0, 0.0], "velocity": [0.0, 0.0, -40.0]},
+        "finish": {"position": [2.0, 0.0, 0.0], "velocity": [0.0, 0.0, 0.0]},
+    }
+    with pytest.raises(PlannerError) as info:
+        plan(course_from_dict(data), PlanOptions(**FAST, max_speed=1.0))
+    assert info.value.status in ("infeasible", "collision")
+
+
+def test_cli_plan_and_failure(tmp_path):
+    out = tmp_path / "sg.npz"
+    cmd = [sys.executable, "-m", "planners", "plan", "--course", "thesis-5.2-single-gate",
+           "--layout", "cross", "--heading", "fixed", "--n-values", "8", "--out", str(out)]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    line = json.loads(res.stdout.strip().splitlines()[-1])
+    assert line["gates_passed"] == 1 and line["max_rotor_thrust_N"] <= 12.0
+    assert out.exists()
+    bad = tmp_path / "none.npz"
+    res = subprocess.run(cmd[:5] + ["no-such-course", "--out", str(bad)], capture_output=True,
+                         text=True, timeout=60)
+    assert res.returncode == 1 and "unknown course" in res.stderr
+    assert not bad.exists()
