@@ -111,8 +111,9 @@ def _finish(kind: str, values: np.ndarray, spline: BSpline) -> Mapping:
 
 
 def bspline_knots(n_values: int) -> np.ndarray:
-    """Clamped uniform knots for ``n_values`` unique values (``n_values + 2 (N_CLAMP - 1)``
-    coefficients).
+    """Clamped uniform knots for ``n_values`` unique values.
+
+    There are ``n_values + 2 (N_CLAMP - 1)`` coefficients.
     """
     n_coef = n_values + 2 * (N_CLAMP - 1)
     n_inner = n_coef - DEGREE - 1
@@ -135,8 +136,9 @@ def bspline_mapping(values: np.ndarray) -> Mapping:
 
 
 def polynomial_mapping(values: np.ndarray) -> Mapping:
-    """Polynomial through ``values`` at uniform nodes, ``lambda', lambda'', lambda''' = 0`` at
-    both ends (eq. 6.8).
+    """Polynomial through ``values`` at uniform nodes.
+
+    Its first three derivatives vanish at both ends (eq. 6.8).
     """
     v = np.asarray(values, dtype=float)
     if v.ndim != 1 or len(v) < 2 or not np.all(np.isfinite(v)):

@@ -569,7 +569,7 @@ def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle
     ctx = _Context(course, opt, veh, limits, ws, tau_grid, depends_on_lambda=depends)
     kind = "polynomial" if opt.method in ("polynomial", "heuristic") else "bspline"
     stages: list[StageResult] = []
-    for attempt in range(3):
+    for _attempt in range(3):
         lam0, lam1, s1 = _stage1(ctx)
         stages.append(s1)
         values = boundary_mapping(lam0, lam1, kind=kind, n_values=opt.n_values).values.copy()

@@ -338,8 +338,9 @@ def _spline_knots(tau: np.ndarray) -> np.ndarray:
 
 
 def _grams(knots: np.ndarray, orders: tuple[int, ...]) -> list[np.ndarray]:
-    """Exact ``int_0^1 B_i^(r) B_j^(r)`` for each ``r`` in ``orders`` (Gauss-Legendre per knot
-    interval with ``k + 1`` nodes: exact for the degree ``2k`` products).
+    """Exact ``int_0^1 B_i^(r) B_j^(r)`` for each ``r`` in ``orders``.
+
+    Gauss-Legendre with ``k + 1`` nodes per knot interval is exact for the degree-2k products.
     """
     k = _SPLINE_DEGREE
     n_basis = len(knots) - k - 1
