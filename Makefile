@@ -21,6 +21,7 @@ test: $(STAMP)
 
 demo: $(STAMP)
 	$(PY) -m quadrace_env demo --out outputs/demo
+	$(PY) -m planners demo --out outputs/demo
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_dynamics.py

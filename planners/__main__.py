@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -61,6 +62,30 @@ def _plan_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def _demo_command(args: argparse.Namespace) -> int:
+    from planners.plotting import plot_plan
+
+    course = load_course(args.course)
+    result = plan(course, PlanOptions(layout=args.layout))
+    traj = result.trajectory
+    s = traj.sample(1e-3)
+    gates = course.passages(s["pos"]).count
+    print(f"planned {course.name} ({args.layout} layout, fixed heading): lap time "
+          f"{result.lap_time:.2f} s (thesis Table 8.2: 15.18 / 15.00 / 15.08 s) in "
+          f"{result.wall_time:.1f} s of planning")
+    print("stages: " + ", ".join(f"{st.name} {st.lap_time:.2f} s" for st in result.stages))
+    print(f"1 kHz re-check: rotor thrusts {np.nanmin(s['thrusts']):.2f}..."
+          f"{np.nanmax(s['thrusts']):.3f} N (limits 0..12 N), gates passed {gates}/"
+          f"{len(course.gates)}, collision free: {not course.gate_collisions(s['pos']).any()}")
+    out = Path(args.out)
+    traj.save(out / "plan.npz", meta={"course": course.name})
+    pic = plot_plan(course, s["t"], s["pos"], s["thrusts"], out / "plan.png",
+                    title=f"{course.name}: T = {result.lap_time:.2f} s",
+                    waypoints=result.waypoints.positions)
+    print(f"saved {out / 'plan.npz'} and {pic}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
     ap = argparse.ArgumentParser(prog="python -m planners", description=__doc__,
@@ -81,9 +106,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--thesis", action="store_true",
                    help="the thesis's pipeline (penalty cost, 12 values, no path stage)")
     p.add_argument("--out", required=True, help="output .npz")
+    d = sub.add_parser("demo", help="plan a thesis course, re-check it, save a picture")
+    d.add_argument("--course", default="thesis-8.1")
+    d.add_argument("--layout", default="standard", choices=LAYOUT_NAMES)
+    d.add_argument("--out", default="outputs/demo")
+    r = sub.add_parser("reproduce", help="Table 8.2, Figure 8.10, 8.3 and the chapter-6 stages")
+    r.add_argument("--quick", action="store_true", help="one case per table")
+    r.add_argument("--out", default="outputs/reproduce")
     args = ap.parse_args(argv)
+    if args.command == "reproduce":
+        from planners.reproduce import main as reproduce_main
+
+        return reproduce_main(args)
     if args.command == "plan":
         return _plan_command(args)
+    if args.command == "demo":
+        return _demo_command(args)
     return 2  # pragma: no cover
 
 

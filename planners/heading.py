@@ -94,9 +94,21 @@ def velocity_angle(path: VirtualPath, tau: np.ndarray, *, rel_eps: float = 1e-6)
     v = path(tau, 1)
     speed = np.hypot(v[..., 0], v[..., 1])
     ang = np.arctan2(v[..., 1], v[..., 0])
-    moving = speed > rel_eps * max(float(speed.max()), 1e-300)
+    thresh = rel_eps * max(float(speed.max()), 1e-300)
+    moving = speed > thresh
     if not moving.any():
         return np.zeros_like(tau)
+    # At rest (typically tau = 0 or 1) the direction of motion is still defined as a limit:
+    # take it just inside the domain. This keeps theta smooth where holding the neighbouring
+    # sample (5.3.1's rule, the fallback below) would leave a kink.
+    for i in np.flatnonzero(~moving):
+        step = 1e-4 if tau[i] < 0.5 else -1e-4
+        for k in range(1, 4):
+            vk = path(np.array([tau[i] + k * step]), 1)[0]
+            if np.hypot(vk[0], vk[1]) > thresh:
+                ang[i] = np.arctan2(vk[1], vk[0])
+                moving[i] = True
+                break
     idx = np.where(moving, np.arange(len(tau)), -1)
     idx = np.maximum.accumulate(idx)  # previous moving sample
     first = int(np.argmax(moving))

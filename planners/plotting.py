@@ -1,0 +1,80 @@
+"""Figures shared by the planners' CLIs and studies (matplotlib, imported lazily).
+
+One place knows how to draw a gate, a course, a path and a thrust panel. NED data are drawn
+with altitude ``-x3`` up.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from quadrace_env.course import Course, Gate
+
+__all__ = ["pyplot", "draw_gate", "draw_course", "plot_plan"]
+
+
+def pyplot():
+    """``matplotlib.pyplot`` on the Agg backend, or a clear error naming the package."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as exc:  # pragma: no cover - matplotlib is a runtime dependency
+        raise RuntimeError("plotting needs matplotlib: pip install matplotlib") from exc
+    return plt
+
+
+def _ned_to_plot(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    p = np.asarray(p)
+    return p[..., 0], p[..., 1], -p[..., 2]
+
+
+def draw_gate(ax, gate: Gate, *, color: str = "tab:green", samples: int = 60) -> None:
+    """Inner and outer rims of a gate's collision cylinder at both faces (3-D axes)."""
+    ang = np.linspace(0.0, 2.0 * np.pi, samples)
+    ring = np.stack([np.zeros_like(ang), np.cos(ang), np.sin(ang)], axis=-1)
+    for radius, lw in ((gate.inner_radius, 1.5), (gate.outer_radius, 0.8)):
+        for face in (-0.5, 0.5):
+            local = ring * radius + np.array([face * gate.length, 0.0, 0.0])
+            pts = local @ gate.rotation.T + gate.position
+            ax.plot(*_ned_to_plot(pts), color=color, lw=lw, alpha=0.8)
+
+
+def draw_course(ax, course: Course) -> None:
+    """Every gate, the start and the finish."""
+    for g in course.gates:
+        draw_gate(ax, g)
+    ax.scatter(*_ned_to_plot(course.start.position[None]), color="k", marker="o", label="start")
+    ax.scatter(*_ned_to_plot(course.finish.position[None]), color="k", marker="x", label="finish")
+
+
+def plot_plan(course: Course, t: np.ndarray, pos: np.ndarray, thrusts: np.ndarray,
+              path: str | Path, *, title: str = "", limits: tuple[float, float] = (0.0, 12.0),
+              waypoints: np.ndarray | None = None) -> Path:
+    """Course + path in 3-D beside the rotor thrusts against time; saved as ``path``."""
+    plt = pyplot()
+    fig = plt.figure(figsize=(13, 5))
+    ax = fig.add_subplot(1, 2, 1, projection="3d")
+    draw_course(ax, course)
+    ax.plot(*_ned_to_plot(pos), color="tab:blue", lw=1.5, label="trajectory")
+    if waypoints is not None:
+        ax.scatter(*_ned_to_plot(waypoints), color="tab:orange", s=12, label="waypoints")
+    ax.set(xlabel="x1 north [m]", ylabel="x2 east [m]", zlabel="altitude -x3 [m]", title=title)
+    ax.legend(fontsize=8)
+    ax2 = fig.add_subplot(1, 2, 2)
+    for i in range(thrusts.shape[1]):
+        ax2.plot(t, thrusts[:, i], lw=1, label=f"rotor {i + 1}")
+    for lim in limits:
+        ax2.axhline(lim, color="k", ls="--", lw=0.8)
+    ax2.set(xlabel="t [s]", ylabel="rotor thrust [N]", title="rotor thrusts (inverse dynamics)")
+    ax2.grid(alpha=0.3)
+    ax2.legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
