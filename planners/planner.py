@@ -211,6 +211,10 @@ class _Context:
         if self.path is not None and (not self.depends_on_lambda or (lam0, lam1) == self.lam):
             return
         start, end = self.conditions(lam0, lam1)
+        if self.path is not None and np.array_equal(start, self.path.start, equal_nan=True) \
+                and np.array_equal(end, self.path.end, equal_nan=True):
+            self.lam = (lam0, lam1)  # e.g. only lambda(1) moved and the finish is at rest
+            return
         wp = self.waypoints
         if reoptimise or self.path is None:
             res = optimise_tau(wp.positions, start, end, tau0=wp.path.tau,
@@ -328,12 +332,13 @@ def _constraints(feas: Feasibility, mapping: Mapping, limits: Limits) -> np.ndar
 
 
 def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, name: str,
-              tau_extra: np.ndarray | None = None, start_any: bool = False
-              ) -> tuple[np.ndarray, StageResult]:
+              tau_extra: np.ndarray | None = None, start_any: bool = False,
+              history: list | None = None) -> tuple[np.ndarray, StageResult]:
     """Stage 2/3 optimisation of the mapping values marked ``free``.
 
     The result replaces ``values`` only when it is feasible and (unless ``start_any``, for an
-    infeasible start) not slower.
+    infeasible start) not slower. ``history``, when given, receives the lap time of every
+    optimiser iterate (the 6.2.4 convergence study).
     """
     t0 = time.perf_counter()
     opt = ctx.options
@@ -362,6 +367,11 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
         return m, ctx.feasibility(m, None if tau_extra is None else tau)
 
     x0 = values[free]
+
+    def record(xk, *_):
+        if history is not None:
+            history.append(make_mapping(kind, build(np.asarray(xk))).duration)
+
     if opt.solver == "slsqp":
         def fun(x):
             m = make_mapping(kind, build(x)) if min(build(x)[[0, -1]]) > 0 else None
@@ -376,7 +386,7 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
         res = minimize(fun, x0, method="SLSQP",
                        bounds=[(1e-3, None)] * int(free.sum()),
                        constraints=[{"type": "ineq", "fun": cons}],
-                       options={"maxiter": opt.max_iter, "ftol": 1e-9})
+                       options={"maxiter": opt.max_iter, "ftol": 1e-9}, callback=record)
         x = res.x
         msg = str(res.message)
     else:
@@ -389,7 +399,8 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
                                                                    else 1e10)
 
         res = minimize(jm, x0, method="Powell", bounds=[(1e-3, None)] * int(free.sum()),
-                       options={"maxiter": opt.max_iter, "xtol": 1e-4, "ftol": 1e-9})
+                       options={"maxiter": opt.max_iter, "xtol": 1e-4, "ftol": 1e-9},
+                       callback=record)
         x = res.x
         msg = str(res.message)
     # accept the optimum unless it is worse than the start (violations within the solver's

@@ -1,0 +1,94 @@
+"""Boundary mapping values: the algorithm of 6.2.2 against an exhaustive search (Figure 6.4).
+
+For a boundary-only mapping (stage 1), every ``lambda(0), lambda(1)`` on an integer grid
+``1..N`` is tried; infeasible pairs are dropped and the fastest feasible pair is reported next
+to what the doubling-and-refinement algorithm finds. Thesis (thesis-6.2, B-spline): algorithm
+lambda(0) = 9.50, lambda(1) = 39.75, T = 24.63 s; exhaustive 10, 37, T = 23.50 s.
+
+    python studies/boundary_search.py [--course thesis-6.2] [--max-lambda 100] [--plot FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from planners.feasibility import Limits
+from planners.mapping import boundary_mapping
+from planners.planner import PlanOptions, _Context, _stage1
+from planners.virtual import virtual_conditions
+from planners.wsa import select_waypoints
+from quadrace_env.course import load_course
+from quadrace_env.vehicle import load_vehicle
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--course", default="thesis-6.2")
+    ap.add_argument("--layout", default="standard")
+    ap.add_argument("--max-lambda", type=int, default=60, help="grid 1..N (thesis: 100)")
+    ap.add_argument("--path-kind", default="polynomial", choices=["polynomial", "piecewise"])
+    ap.add_argument("--plot", type=Path, default=Path("outputs/studies/boundary_search.png"))
+    args = ap.parse_args(argv)
+    course = load_course(args.course)
+    opt = PlanOptions.thesis(layout=args.layout, path_kind=args.path_kind)
+    veh = load_vehicle(args.layout)
+    limits = Limits.for_vehicle(veh)
+    ws = select_waypoints(course, start=virtual_conditions(course.start.derivatives),
+                          end=virtual_conditions(course.finish.derivatives), kind=opt.path_kind)
+    depends = bool(np.any(np.nan_to_num(course.start.derivatives) != 0)
+                   or np.any(np.nan_to_num(course.finish.derivatives) != 0))
+
+    def context():
+        return _Context(course, opt, veh, limits, ws, np.linspace(0, 1, opt.samples),
+                        depends_on_lambda=depends)
+
+    t0 = time.perf_counter()
+    l0, l1, stage = _stage1(context())
+    t_alg = time.perf_counter() - t0
+    alg = {"lambda0": l0, "lambda1": l1, "lap_time_s": stage.lap_time, "wall_time_s": t_alg,
+           "evaluations": stage.evaluations}
+    grid = np.arange(1, args.max_lambda + 1, dtype=float)
+    times = np.full((len(grid), len(grid)), np.nan)
+    ctx = context()
+    t0 = time.perf_counter()
+    for i, a in enumerate(tqdm(grid, desc="lambda(0)")):
+        ctx.set_boundary(a, 1.0)
+        for j, b in enumerate(grid):
+            ctx.set_boundary(a, b)
+            m = boundary_mapping(a, b, kind="bspline", n_values=2)
+            if ctx.feasibility(m).cost == 0:
+                times[i, j] = m.duration
+    t_grid = time.perf_counter() - t0
+    if np.all(np.isnan(times)):
+        print(json.dumps({"algorithm": alg, "exhaustive": None, "note": "no feasible grid pair"}))
+        return 1
+    i, j = np.unravel_index(np.nanargmin(times), times.shape)
+    best = {"lambda0": grid[i], "lambda1": grid[j], "lap_time_s": float(times[i, j]),
+            "wall_time_s": t_grid, "evaluations": int(times.size)}
+    print(json.dumps({"course": args.course, "algorithm": alg, "exhaustive": best,
+                      "thesis_algorithm": {"lambda0": 9.5, "lambda1": 39.75, "lap_time_s": 24.63},
+                      "thesis_exhaustive": {"lambda0": 10, "lambda1": 37, "lap_time_s": 23.50}}))
+    from planners.plotting import pyplot
+
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(6, 5))
+    cs = ax.contourf(grid, grid, times.T, levels=30)
+    fig.colorbar(cs, label="lap time T [s]")
+    ax.plot(l0, l1, "r*", ms=12, label="algorithm (6.2.2)")
+    ax.plot(grid[i], grid[j], "wo", label="exhaustive optimum")
+    ax.set(xlabel="lambda(0)", ylabel="lambda(1)", title=f"{args.course}: feasible boundary values")
+    ax.legend()
+    args.plot.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.plot, dpi=110)
+    print(f"saved {args.plot}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
