@@ -1,0 +1,206 @@
+"""External disturbances: one protocol, batched, seeded (thesis 7.3).
+
+A disturbance gives the inertial force ``D`` (N) and optionally a body moment (N m) at time
+``t`` for the current state; ``reset(rng, batch_shape)`` re-draws any randomness from the
+``np.random.Generator`` passed in (no global RNG).
+
+* :class:`NoDisturbance`.
+* :class:`SquareWave` — per axis ``A_a sign(sin(2 pi (t - t0_a) / P_a))`` (value ``+A`` on the
+  first half period after the offset); defaults are 7.3.1's 2 N / 6 s / 0 s, 0.6 N / 0.7 s /
+  2.2 s, 0.8 N / 1.259 s / 3.3 s.
+* :class:`Sinusoid` — eq. 7.40: ``[2 sin(0.4330 t), 1 sin(0.2165 t), 0.5 sin(1.7321 t)]`` N.
+* :class:`StepGust` — a constant force switched on at ``t0`` (and off at ``t1``).
+* :class:`Wind` — drag (eq. 7.41) in a wind from :class:`~quadrace_env.wind.TurbulentWindField`
+  (``model="field"``, 7.3.3) or :class:`~quadrace_env.wind.DrydenGust` (``model="dryden"``).
+* :class:`MomentStep` — a body moment disturbance (for the rotational observer).
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from quadrace_env.dynamics import QuadState
+from quadrace_env.wind import DragParameters, DrydenGust, TurbulentWindField, drag_force
+
+__all__ = [
+    "Disturbance",
+    "NoDisturbance",
+    "SquareWave",
+    "Sinusoid",
+    "StepGust",
+    "Wind",
+    "MomentStep",
+    "make_disturbance",
+    "DISTURBANCE_NAMES",
+]
+
+DISTURBANCE_NAMES = ("none", "square", "sine", "wind", "dryden", "gust")
+
+
+@runtime_checkable
+class Disturbance(Protocol):
+    """Force (inertial, N) and moment (body, N m) disturbances."""
+
+    def reset(self, rng: np.random.Generator, batch_shape: tuple[int, ...]) -> None:
+        """Re-draw randomness for a new episode."""
+
+    def force(self, t: float, state: QuadState) -> np.ndarray:
+        """``B + (3,)`` force at ``t``."""
+
+    def moment(self, t: float, state: QuadState) -> np.ndarray | None:
+        """``B + (3,)`` body moment at ``t`` or None."""
+
+
+class _Base:
+    def reset(self, rng: np.random.Generator, batch_shape: tuple[int, ...]) -> None:
+        self.batch_shape = batch_shape
+
+    def moment(self, t: float, state: QuadState) -> np.ndarray | None:
+        return None
+
+
+class NoDisturbance(_Base):
+    """Still air."""
+
+    def force(self, t: float, state: QuadState) -> np.ndarray:
+        """Zero."""
+        return np.zeros(state.pos.shape)
+
+
+class SquareWave(_Base):
+    """Per-axis square waves (7.3.1)."""
+
+    def __init__(self, amplitude=(2.0, 0.6, 0.8), period=(6.0, 0.7, 1.259),
+                 offset=(0.0, 2.2, 3.3)):
+        self.amplitude = np.asarray(amplitude, dtype=float)
+        self.period = np.asarray(period, dtype=float)
+        self.offset = np.asarray(offset, dtype=float)
+        if np.any(self.period <= 0):
+            raise ValueError(f"square-wave periods must be > 0 s (got {self.period})")
+
+    def value(self, t: float) -> np.ndarray:
+        """``(3,)`` force at time ``t``."""
+        phase = np.mod(t - self.offset, self.period) / self.period
+        return np.where(phase < 0.5, self.amplitude, -self.amplitude)
+
+    def force(self, t: float, state: QuadState) -> np.ndarray:
+        """Same force for every batch member."""
+        return np.broadcast_to(self.value(t), state.pos.shape).copy()
+
+
+class Sinusoid(_Base):
+    """Eq. 7.40 (amplitudes in N, angular frequencies in rad/s)."""
+
+    def __init__(self, amplitude=(2.0, 1.0, 0.5), omega=(0.4330, 0.2165, 1.7321)):
+        self.amplitude = np.asarray(amplitude, dtype=float)
+        self.omega = np.asarray(omega, dtype=float)
+
+    def value(self, t: float) -> np.ndarray:
+        """``(3,)`` force at time ``t``."""
+        return self.amplitude * np.sin(self.omega * t)
+
+    def force(self, t: float, state: QuadState) -> np.ndarray:
+        """Same force for every batch member."""
+        return np.broadcast_to(self.value(t), state.pos.shape).copy()
+
+
+class StepGust(_Base):
+    """Constant force ``value`` (N) on ``[t0, t1)``."""
+
+    def __init__(self, value=(3.0, 0.0, 0.0), t0: float = 1.0, t1: float = np.inf):
+        self.value = np.asarray(value, dtype=float)
+        self.t0, self.t1 = t0, t1
+
+    def force(self, t: float, state: QuadState) -> np.ndarray:
+        """The step."""
+        on = self.t0 <= t < self.t1
+        return np.broadcast_to(self.value * on, state.pos.shape).copy()
+
+
+class MomentStep(_Base):
+    """Constant body moment ``value`` (N m) from ``t0``; no force."""
+
+    def __init__(self, value=(0.02, -0.02, 0.0), t0: float = 1.0):
+        self.value = np.asarray(value, dtype=float)
+        self.t0 = t0
+
+    def force(self, t: float, state: QuadState) -> np.ndarray:
+        """Zero."""
+        return np.zeros(state.pos.shape)
+
+    def moment(self, t: float, state: QuadState) -> np.ndarray:
+        """The step."""
+        return np.broadcast_to(self.value * (t >= self.t0), state.pos.shape).copy()
+
+
+class Wind(_Base):
+    """Quadratic drag in wind: a turbulent field (7.3.3) or Dryden gusts.
+
+    Each batch member gets its own realisation, drawn in :meth:`reset` (field: one field per
+    member, so keep batches of fields small; Dryden: independent filter states).
+    """
+
+    def __init__(self, mean_speed: float = 5.0, *, model: str = "field",
+                 direction=(1.0, 0.0, 0.0), drag: DragParameters = DragParameters(),
+                 dt: float = 0.002, **field_kw):
+        if model not in ("field", "dryden"):
+            raise ValueError(f"wind model must be 'field' or 'dryden' (got {model!r})")
+        if not mean_speed > 0:
+            raise ValueError(f"mean wind speed must be > 0 m/s (got {mean_speed})")
+        self.mean_speed, self.model, self.drag = mean_speed, model, drag
+        self.direction = np.asarray(direction, dtype=float)
+        self.dt = dt
+        self.field_kw = field_kw
+        self.fields: list[TurbulentWindField] = []
+        self.gust: DrydenGust | None = None
+        self._t_last = -np.inf
+
+    def reset(self, rng: np.random.Generator, batch_shape: tuple[int, ...]) -> None:
+        """Draw the wind realisations."""
+        self.batch_shape = batch_shape
+        n = int(np.prod(batch_shape)) if batch_shape else 1
+        if self.model == "field":
+            self.fields = [TurbulentWindField(self.mean_speed, rng=rng, direction=self.direction,
+                                              **self.field_kw) for _ in range(n)]
+        else:
+            self.gust = DrydenGust(self.mean_speed, rng=rng, batch_shape=batch_shape,
+                                   direction=self.direction)
+            self._t_last = -np.inf
+
+    def wind_velocity(self, t: float, pos: np.ndarray) -> np.ndarray:
+        """``B + (3,)`` wind at the vehicle, m/s."""
+        if self.model == "field":
+            if not self.fields:
+                raise RuntimeError("call reset(rng, batch_shape) before using the wind")
+            flat = pos.reshape(-1, 3)
+            out = np.stack([f.velocity(t, p) for f, p in zip(self.fields, flat, strict=True)])
+            return out.reshape(pos.shape)
+        if self.gust is None:
+            raise RuntimeError("call reset(rng, batch_shape) before using the wind")
+        while self._t_last + self.dt <= t + 1e-12:
+            self.gust.step(self.dt)
+            self._t_last = t if not np.isfinite(self._t_last) else self._t_last + self.dt
+        return np.broadcast_to(self.gust.velocity(), pos.shape)
+
+    def force(self, t: float, state: QuadState) -> np.ndarray:
+        """Drag of eq. 7.41 from the relative air velocity."""
+        return drag_force(state.vel, self.wind_velocity(t, state.pos), self.drag)
+
+
+def make_disturbance(name: str, *, wind_speed: float = 5.0, **kw) -> Disturbance:
+    """Disturbance by name: ``none``, ``square``, ``sine``, ``wind`` (field), ``dryden``, ``gust``."""
+    if name == "none":
+        return NoDisturbance()
+    if name == "square":
+        return SquareWave(**kw)
+    if name == "sine":
+        return Sinusoid(**kw)
+    if name == "wind":
+        return Wind(wind_speed, model="field", **kw)
+    if name == "dryden":
+        return Wind(wind_speed, model="dryden", **kw)
+    if name == "gust":
+        return StepGust(**kw)
+    raise ValueError(f"unknown disturbance {name!r}; choose one of {DISTURBANCE_NAMES}")

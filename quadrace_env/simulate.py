@@ -1,0 +1,189 @@
+"""Closed-loop simulation: reference -> controller -> dynamics, batched over seeds.
+
+The controller runs at ``control_hz`` and its rotor commands are held over the simulation steps
+(``sim_hz``, RK4 from :mod:`quadrace_env.dynamics`). The controller sees a measurement: the
+state ``latency`` seconds ago plus Gaussian position/velocity noise from the generator passed
+in. Disturbance forces and moments are evaluated at every simulation step. A member that
+diverges (non-finite or runaway state) is marked crashed and frozen; one that enters a gate's
+collision region is marked crashed too (and keeps flying, so the log stays rectangular).
+
+Anything with ``evaluate(t) -> point`` (pos ... snap, yaw, yaw rate, yaw acc) and ``duration``
+is a reference; anything with ``reset(state)`` and ``command(state, point, dt)`` returning an
+object with ``thrusts``, ``saturated`` and ``d_hat`` is a controller.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from quadrace_env.course import Course
+from quadrace_env.dynamics import QuadState, divergence_mask, step
+from quadrace_env.flatness import inverse_dynamics
+from quadrace_env.vehicle import Vehicle
+
+__all__ = ["SimLog", "simulate", "tracking_metrics", "initial_state"]
+
+
+@dataclass(frozen=True, eq=False)
+class SimLog:
+    """Logs at the control instants ``t`` (K,), leading axes ``(K,) + B``.
+
+    Attributes:
+        t: ``(K,)`` s.
+        pos, vel, omega: ``(K,) + B + (3,)`` true states.
+        rot: ``(K,) + B + (3, 3)``.
+        ref_pos, ref_vel: ``(K, 3)`` reference.
+        thrusts: ``(K,) + B + (4,)`` commanded rotor thrusts, N.
+        saturated: ``(K,) + B`` mixer saturation flags.
+        d_hat: ``(K,) + B + (3,)`` disturbance estimate (NaN for controllers without one).
+        force: ``(K,) + B + (3,)`` true disturbance force, N.
+        crashed: ``B`` diverged or entered a gate collision region.
+        diverged: ``B``.
+    """
+
+    t: np.ndarray
+    pos: np.ndarray
+    vel: np.ndarray
+    rot: np.ndarray
+    omega: np.ndarray
+    ref_pos: np.ndarray
+    ref_vel: np.ndarray
+    thrusts: np.ndarray
+    saturated: np.ndarray
+    d_hat: np.ndarray
+    force: np.ndarray
+    crashed: np.ndarray
+    diverged: np.ndarray
+
+
+def initial_state(reference, *, vehicle: Vehicle, batch_shape: tuple[int, ...] = ()) -> QuadState:
+    """The reference's state at ``t = 0`` (attitude and rates from the inverse dynamics)."""
+    p = reference.evaluate(np.array([0.0]))
+    flat = inverse_dynamics(p.acc, p.jerk, p.snap, p.yaw, p.yaw_rate, p.yaw_acc,
+                            vehicle=vehicle, on_singular="nan")
+    thr = np.clip(np.nan_to_num(flat.thrusts[0], nan=vehicle.hover_thrust), vehicle.thrust_min,
+                  vehicle.thrust_max)
+
+    def b(a):
+        return np.broadcast_to(a, batch_shape + a.shape).copy()
+
+    return QuadState(b(p.pos[0]), b(p.vel[0]), b(np.nan_to_num(flat.rot[0])),
+                     b(np.nan_to_num(flat.omega[0])), b(thr))
+
+
+def simulate(
+    reference,
+    controller,
+    *,
+    vehicle: Vehicle,
+    disturbance=None,
+    rng: np.random.Generator | None = None,
+    batch_shape: tuple[int, ...] = (),
+    sim_hz: float = 500.0,
+    control_hz: float = 100.0,
+    duration: float | None = None,
+    position_noise: float = 0.0,
+    velocity_noise: float = 0.0,
+    latency: float = 0.0,
+    course: Course | None = None,
+    state: QuadState | None = None,
+) -> SimLog:
+    """Fly ``reference`` with ``controller`` (see module docstring)."""
+    if sim_hz <= 0 or control_hz <= 0:
+        raise ValueError("sim_hz and control_hz must be > 0")
+    n_sub = int(round(sim_hz / control_hz))
+    if n_sub < 1 or abs(n_sub * control_hz - sim_hz) > 1e-6 * sim_hz:
+        raise ValueError(f"sim_hz ({sim_hz}) must be an integer multiple of control_hz "
+                         f"({control_hz})")
+    if latency < 0 or position_noise < 0 or velocity_noise < 0:
+        raise ValueError("latency and noise levels must be >= 0")
+    if (position_noise or velocity_noise) and rng is None:
+        raise ValueError("sensor noise needs an rng (np.random.Generator)")
+    dt_sim, dt_ctrl = 1.0 / sim_hz, 1.0 / control_hz
+    total = reference.duration if duration is None else duration
+    n_ctrl = int(np.floor(total * control_hz + 1e-9))
+    s = state if state is not None else initial_state(reference, vehicle=vehicle,
+                                                      batch_shape=batch_shape)
+    if disturbance is not None:
+        disturbance.reset(rng if rng is not None else np.random.default_rng(0), batch_shape)
+    controller.reset(s)
+    delay = int(round(latency / dt_sim))
+    history = [s] * (delay + 1)
+    crashed = np.zeros(batch_shape, dtype=bool)
+    diverged = np.zeros(batch_shape, dtype=bool)
+    t_ctrl = np.arange(n_ctrl) * dt_ctrl
+    points = reference.evaluate(t_ctrl)
+    logs = {k: [] for k in ("pos", "vel", "rot", "omega", "thrusts", "saturated", "d_hat",
+                            "force")}
+    for k in range(n_ctrl):
+        t = k * dt_ctrl
+        meas = history[0]
+        if position_noise or velocity_noise:
+            meas = meas._replace(
+                pos=meas.pos + position_noise * rng.standard_normal(meas.pos.shape),
+                vel=meas.vel + velocity_noise * rng.standard_normal(meas.vel.shape))
+        point = type(points)(*(np.broadcast_to(a[k], batch_shape + a[k].shape) for a in points))
+        out = controller.command(meas, point, dt_ctrl)
+        force_log = np.zeros(s.pos.shape)
+        for j in range(n_sub):
+            ts = t + j * dt_sim
+            force = None if disturbance is None else disturbance.force(ts, s)
+            moment = None if disturbance is None else disturbance.moment(ts, s)
+            if j == 0 and force is not None:
+                force_log = force
+            new = step(s, out.thrusts, dt_sim, vehicle=vehicle, force=force, moment=moment)
+            bad = divergence_mask(new)
+            if np.any(bad):
+                diverged |= bad
+                new = QuadState(*(np.where(_expand(bad, a), b, a) for a, b in zip(new, s,
+                                                                                  strict=True)))
+            s = new
+            history = history[1:] + [s]
+        if course is not None and course.gates:
+            crashed |= course.gate_collisions(s.pos).any(axis=-1)
+        for key, val in (("pos", s.pos), ("vel", s.vel), ("rot", s.rot), ("omega", s.omega),
+                         ("thrusts", out.thrusts), ("saturated", out.saturated),
+                         ("force", force_log)):
+            logs[key].append(np.array(val, copy=True))
+        d_hat = out.d_hat if out.d_hat is not None else np.full(s.pos.shape, np.nan)
+        logs["d_hat"].append(np.array(d_hat, copy=True))
+    crashed |= diverged
+    arr = {k: np.stack(v) if v else np.zeros((0,)) for k, v in logs.items()}
+    return SimLog(t_ctrl, arr["pos"], arr["vel"], arr["rot"], arr["omega"], points.pos,
+                  points.vel, arr["thrusts"], arr["saturated"], arr["d_hat"], arr["force"],
+                  crashed, diverged)
+
+
+def _expand(mask: np.ndarray, like: np.ndarray) -> np.ndarray:
+    return mask.reshape(mask.shape + (1,) * (like.ndim - mask.ndim))
+
+
+def tracking_metrics(log: SimLog, course: Course | None = None) -> dict:
+    """Scalar metrics per batch member (arrays ``B``) and overall.
+
+    Keys: ``rms_pos_error``, ``max_pos_error`` (m), ``rms_pos_error_axes``,
+    ``max_pos_error_axes`` (per axis), ``max_vel_error`` (m/s), ``rms_estimate_error`` (N, NaN
+    without an observer), ``saturation_fraction``, ``gates_passed``, ``crashed``.
+    """
+    ref_p = log.ref_pos.reshape(log.ref_pos.shape[:1] + (1,) * (log.pos.ndim - 2) + (3,))
+    ref_v = log.ref_vel.reshape(ref_p.shape)
+    err = log.pos - ref_p
+    dist = np.linalg.norm(err, axis=-1)
+    out = {
+        "rms_pos_error": np.sqrt(np.mean(dist**2, axis=0)),
+        "max_pos_error": dist.max(axis=0),
+        "rms_pos_error_axes": np.sqrt(np.mean(err**2, axis=0)),
+        "max_pos_error_axes": np.abs(err).max(axis=0),
+        "max_vel_error": np.linalg.norm(log.vel - ref_v, axis=-1).max(axis=0),
+        "saturation_fraction": log.saturated.mean(axis=0),
+        "crashed": log.crashed,
+    }
+    est = np.linalg.norm(log.d_hat - log.force, axis=-1)
+    out["rms_estimate_error"] = np.sqrt(np.mean(est**2, axis=0))
+    if course is not None:
+        flat = log.pos.reshape(log.pos.shape[0], -1, 3)
+        passed = np.array([course.passages(flat[:, i]).count for i in range(flat.shape[1])])
+        out["gates_passed"] = passed.reshape(log.pos.shape[1:-1])
+    return out

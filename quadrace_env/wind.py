@@ -1,0 +1,226 @@
+"""Wind: a spatially correlated turbulent wind field, a Dryden gust model and aerodynamic drag.
+
+Frames and units: inertial NED, m, s, m/s. The mean wind blows horizontally along the unit
+direction ``direction`` (default north, ``+e1``) at ``mean_speed`` m/s.
+
+:class:`TurbulentWindField` (thesis 7.3.3, after Cheynet's windSim)
+    The spectral representation method: turbulence components ``u`` (along-wind), ``v``
+    (cross-wind, horizontal) and ``w`` (vertical) on a grid of nodes in the plane normal to the
+    mean wind, each with a Kaimal one-sided spectrum
+
+        f S_u / u*^2 = 102 n / (1 + 33 n)^(5/3),  f S_v / u*^2 = 17 n / (1 + 9.5 n)^(5/3),
+        f S_w / u*^2 = 2.1 n / (1 + 5.3 n)^(5/3),  n = f z / U,
+
+    friction velocity ``u* = kappa U / ln(z / z0)``, and Davenport coherence
+    ``coh_jk(f) = exp(-C |r_j - r_k| f / U)`` between nodes. For every frequency the
+    cross-spectral matrix is factorised (Cholesky) and random phases from the
+    ``np.random.Generator`` give correlated time series by inverse FFT. The field is frozen
+    turbulence advected with the mean wind: at time ``t`` and position ``p`` the sample is taken
+    at series time ``t - s / U`` (``s`` the along-wind coordinate) and interpolated bilinearly
+    across the grid.
+:class:`DrydenGust`
+    MIL-HDBK-1797 low-altitude Dryden intensities and length scales (``sigma_w = 0.1 W20``,
+    ``sigma_u = sigma_v = sigma_w / (0.177 + 0.000823 h)^0.4``, ``L_u = L_v = h / (0.177 +
+    0.000823 h)^1.2``, ``L_w = h``, h in ft) with first-order shaping filters (exact for the
+    Dryden ``u`` spectrum; the second-order ``v, w`` spectra are approximated by their
+    first-order Gauss-Markov form of the same variance and time constant): a cheap,
+    position-independent alternative to the field.
+:func:`drag_force`
+    Eq. 7.41 per axis: ``D_a = -1/2 rho C_d A (v_a - v_w,a)|v_a - v_w,a|`` (rho = 1.225 kg/m^3,
+    C_d = 0.5, A = 0.202 m^2 by default).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "drag_force",
+    "kaimal_spectrum",
+    "TurbulentWindField",
+    "DrydenGust",
+    "DragParameters",
+]
+
+KAPPA = 0.4  # von Karman constant
+_KAIMAL = {"u": (102.0, 33.0), "v": (17.0, 9.5), "w": (2.1, 5.3)}
+
+
+@dataclass(frozen=True)
+class DragParameters:
+    """Quadratic drag of eq. 7.41: air density (kg/m^3), drag coefficient, area (m^2)."""
+
+    rho: float = 1.225
+    cd: float = 0.5
+    area: float = 0.202
+
+
+def drag_force(vel: np.ndarray, wind: np.ndarray, params: DragParameters = DragParameters()
+               ) -> np.ndarray:
+    """Per-axis quadratic drag (eq. 7.41) on a vehicle at ``vel`` in wind ``wind`` (N)."""
+    rel = np.asarray(vel) - np.asarray(wind)
+    return -0.5 * params.rho * params.cd * params.area * rel * np.abs(rel)
+
+
+def kaimal_spectrum(f: np.ndarray, component: str, *, mean_speed: float, height: float,
+                    u_star: float) -> np.ndarray:
+    """One-sided Kaimal spectrum ``S(f)`` (m^2/s^2/Hz) of ``component`` in ``u, v, w``."""
+    a, b = _KAIMAL[component]
+    n = f * height / mean_speed
+    return u_star**2 * a * n / (1.0 + b * n) ** (5.0 / 3.0) / np.maximum(f, 1e-12)
+
+
+class TurbulentWindField:
+    """Frozen, spatially correlated turbulence around a mean wind (see module docstring).
+
+    Args:
+        mean_speed: U, m/s (> 0).
+        rng: the generator all randomness comes from.
+        direction: mean-wind direction (horizontal, NED), normalised.
+        height: reference height above ground for the spectra, m.
+        roughness: surface roughness z0, m.
+        extent: half-size of the node grid across the wind (m); positions beyond are clamped.
+        nodes: nodes per grid side.
+        duration: length of the generated series, s (the series repeats beyond it).
+        dt: series time step, s.
+        coherence_decay: Davenport ``C`` (per component, u v w).
+    """
+
+    def __init__(self, mean_speed: float, *, rng: np.random.Generator,
+                 direction: np.ndarray = np.array([1.0, 0.0, 0.0]), height: float = 10.0,
+                 roughness: float = 0.03, extent: float = 15.0, nodes: int = 7,
+                 duration: float = 120.0, dt: float = 0.05,
+                 coherence_decay: tuple[float, float, float] = (10.0, 6.5, 3.0)):
+        if not mean_speed > 0:
+            raise ValueError(f"mean_speed must be > 0 m/s (got {mean_speed})")
+        if nodes < 2 or extent <= 0 or duration <= 0 or dt <= 0:
+            raise ValueError("nodes >= 2 and extent, duration, dt > 0 are required")
+        d = np.asarray(direction, dtype=float).copy()
+        d[2] = 0.0
+        if np.linalg.norm(d) == 0:
+            raise ValueError("direction must have a horizontal component")
+        self.mean_speed = float(mean_speed)
+        self.e_u = d / np.linalg.norm(d)
+        self.e_v = np.array([-self.e_u[1], self.e_u[0], 0.0])
+        self.e_w = np.array([0.0, 0.0, -1.0])  # up
+        self.height = height
+        self.u_star = KAPPA * mean_speed / np.log(height / roughness)
+        self.dt = dt
+        self.n_t = int(2 ** np.ceil(np.log2(duration / dt)))
+        self.grid = np.linspace(-extent, extent, nodes)
+        gy, gz = np.meshgrid(self.grid, self.grid, indexing="ij")
+        pts = np.stack([gy.ravel(), gz.ravel()], axis=-1)
+        dist = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=-1)
+        freqs = np.fft.rfftfreq(self.n_t, dt)[1:]
+        self.freqs = freqs
+        series = []
+        for comp, c_decay in zip("uvw", coherence_decay, strict=True):
+            s = kaimal_spectrum(freqs, comp, mean_speed=mean_speed, height=height,
+                                u_star=self.u_star)
+            coh = np.exp(-c_decay * dist[None] * freqs[:, None, None] / mean_speed)
+            chol = np.linalg.cholesky(coh + 1e-10 * np.eye(len(pts))[None])
+            phases = np.exp(2j * np.pi * rng.random((len(freqs), len(pts))))
+            # amplitude so that the one-sided PSD of the series is S(f): |X_k| = sqrt(S df / 2) N
+            df = freqs[1] - freqs[0] if len(freqs) > 1 else 1.0 / (self.n_t * dt)
+            amp = np.sqrt(s * df / 2.0)[:, None] * (chol @ phases[..., None])[..., 0]
+            spec = np.zeros((self.n_t // 2 + 1, len(pts)), dtype=complex)
+            spec[1:] = amp * self.n_t
+            x = np.fft.irfft(spec, n=self.n_t, axis=0)
+            series.append(x.reshape(self.n_t, nodes, nodes))
+        self.series = np.stack(series, axis=-1)  # (T, ny, nz, 3) turbulence u, v, w
+
+    def target_std(self) -> np.ndarray:
+        """Standard deviations implied by the spectra over the resolved band (m/s)."""
+        df = self.freqs[1] - self.freqs[0]
+        return np.array([np.sqrt(np.sum(kaimal_spectrum(self.freqs, c, mean_speed=self.mean_speed,
+                                                        height=self.height,
+                                                        u_star=self.u_star)) * df)
+                         for c in "uvw"])
+
+    def turbulence(self, t: float, pos: np.ndarray) -> np.ndarray:
+        """``(..., 3)`` turbulence ``[u, v, w]`` at time ``t`` and positions ``pos`` (NED)."""
+        pos = np.asarray(pos, dtype=float)
+        along = pos @ self.e_u
+        cross_y = pos @ self.e_v
+        up = pos @ self.e_w
+        tt = (t - along / self.mean_speed) / self.dt
+        i0 = np.floor(tt).astype(int)
+        ft = tt - i0
+        i0 %= self.n_t
+        i1 = (i0 + 1) % self.n_t
+
+        def idx(c):
+            g = self.grid
+            x = np.clip(c, g[0], g[-1])
+            j = np.clip(np.searchsorted(g, x) - 1, 0, len(g) - 2)
+            return j, (x - g[j]) / (g[j + 1] - g[j])
+
+        jy, fy = idx(cross_y)
+        jz, fz = idx(up)
+        out = 0.0
+        for it, wt in ((i0, 1 - ft), (i1, ft)):
+            for dy, wy in ((0, 1 - fy), (1, fy)):
+                for dz, wz in ((0, 1 - fz), (1, fz)):
+                    w = (wt * wy * wz)[..., None]
+                    out = out + w * self.series[it, jy + dy, jz + dz]
+        return out
+
+    def velocity(self, t: float, pos: np.ndarray) -> np.ndarray:
+        """Total wind velocity (mean + turbulence) in NED, m/s, ``(..., 3)``."""
+        turb = self.turbulence(t, pos)
+        return ((self.mean_speed + turb[..., 0:1]) * self.e_u + turb[..., 1:2] * self.e_v
+                + turb[..., 2:3] * self.e_w)
+
+
+class DrydenGust:
+    """MIL-HDBK-1797 low-altitude Dryden gusts (u, v, w along-wind, cross, vertical), batched.
+
+    Args:
+        mean_speed: wind speed at 20 ft (W20), m/s.
+        altitude: height above ground, m (10 ft ... 1000 ft model range, clamped).
+        airspeed: vehicle airspeed used by the filters, m/s (> 0).
+        batch_shape: leading shape of the gust state.
+        rng: the generator all randomness comes from.
+        direction: mean-wind direction (horizontal, NED).
+    """
+
+    def __init__(self, mean_speed: float, *, rng: np.random.Generator, altitude: float = 5.0,
+                 airspeed: float = 5.0, batch_shape: tuple[int, ...] = (),
+                 direction: np.ndarray = np.array([1.0, 0.0, 0.0])):
+        if not mean_speed >= 0 or not airspeed > 0:
+            raise ValueError("mean_speed must be >= 0 and airspeed > 0 (m/s)")
+        ft = 3.28084
+        h = np.clip(altitude * ft, 10.0, 1000.0)
+        self.sigma_w = 0.1 * mean_speed
+        self.sigma_u = self.sigma_v = self.sigma_w / (0.177 + 0.000823 * h) ** 0.4
+        self.length_u = self.length_v = h / (0.177 + 0.000823 * h) ** 1.2 / ft  # m
+        self.length_w = h / ft
+        self.airspeed = airspeed
+        self.mean_speed = mean_speed
+        d = np.asarray(direction, dtype=float).copy()
+        d[2] = 0
+        self.e_u = d / np.linalg.norm(d)
+        self.e_v = np.array([-self.e_u[1], self.e_u[0], 0.0])
+        self.rng = rng
+        self.state = np.zeros(batch_shape + (3,))
+
+    def step(self, dt: float) -> np.ndarray:
+        """Advance the shaping filters (first-order, exact discretisation) and return the gust."""
+        out = []
+        for k, (sigma, length) in enumerate(((self.sigma_u, self.length_u),
+                                             (self.sigma_v, self.length_v),
+                                             (self.sigma_w, self.length_w))):
+            tau = length / self.airspeed
+            a = np.exp(-dt / tau)
+            noise = self.rng.standard_normal(self.state.shape[:-1])
+            self.state[..., k] = a * self.state[..., k] + sigma * np.sqrt(1 - a * a) * noise
+            out.append(self.state[..., k])
+        return np.stack(out, axis=-1)
+
+    def velocity(self) -> np.ndarray:
+        """Mean + current gust, NED, m/s."""
+        g = self.state
+        return ((self.mean_speed + g[..., 0:1]) * self.e_u + g[..., 1:2] * self.e_v
+                + g[..., 2:3] * np.array([0.0, 0.0, -1.0]))
