@@ -35,8 +35,11 @@ __all__ = ["ESOState", "eso_gains", "leso_step", "rotational_eso_step", "zoh_mat
 
 
 class ESOState(NamedTuple):
-    """Observer state: ``x_hat`` (estimated velocity or body rate) and ``d_hat`` (estimated
-    disturbance acceleration), both ``B + (3,)``."""
+    """Observer state, both fields ``B + (3,)``.
+
+    ``x_hat`` is the estimated velocity (or body rate), ``d_hat`` the estimated disturbance
+    acceleration.
+    """
 
     x_hat: np.ndarray
     d_hat: np.ndarray

@@ -36,8 +36,11 @@ __all__ = ["SE3Gains", "load_gains", "se3_wrench", "Reference", "reference_feedf
 
 @dataclass(frozen=True)
 class SE3Gains:
-    """Gains of eqs. 7.1-7.2: ``k_x = kx_per_kg m`` (N/m), ``k_v = kv_per_kg m`` (N s/m),
-    ``k_R`` (N m/rad), ``k_Omega`` (N m s/rad)."""
+    """Gains of eqs. 7.1-7.2.
+
+    ``k_x = kx_per_kg m`` (N/m), ``k_v = kv_per_kg m`` (N s/m), ``k_R`` (N m/rad),
+    ``k_Omega`` (N m s/rad).
+    """
 
     kx_per_kg: float = 10.0
     kv_per_kg: float = 5.6

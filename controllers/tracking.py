@@ -15,7 +15,7 @@ the requested wrench, a saturation flag and the disturbance estimate (if any).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -67,8 +67,13 @@ class TrackingController(Protocol):
     def reset(self, state: QuadState) -> None:
         """Clear internal state for a new episode starting at ``state``."""
 
-    def command(self, state: QuadState, point, dt: float) -> ControlOutput:
-        """Rotor commands for the next ``dt`` seconds."""
+    def command(self, state: QuadState, point, dt: float, feedforward=None) -> ControlOutput:
+        """Rotor commands for the next ``dt`` seconds.
+
+        ``point`` is the reference at the measurement time (errors); ``feedforward``, if given,
+        the reference at the middle of the hold interval (acceleration and rate feed-forward),
+        which removes most of the zero-order-hold lag of a slow control rate.
+        """
 
 
 def _gains() -> SE3Gains:
@@ -93,9 +98,16 @@ class SE3Controller:
         thrusts, sat = mix(wrench, vehicle=self.vehicle, policy=self.mixer)
         return ControlOutput(thrusts, wrench, sat, d_hat, m_hat)
 
-    def command(self, state: QuadState, point, dt: float) -> ControlOutput:
+    def _reference(self, point, feedforward):
+        ref = reference_feedforward(point if feedforward is None else feedforward,
+                                    vehicle=self.vehicle)
+        if feedforward is not None:
+            ref = replace(ref, pos=np.asarray(point.pos), vel=np.asarray(point.vel))
+        return ref
+
+    def command(self, state: QuadState, point, dt: float, feedforward=None) -> ControlOutput:
         """SE(3) wrench, mixed."""
-        ref = reference_feedforward(point, vehicle=self.vehicle)
+        ref = self._reference(point, feedforward)
         wrench, _ = se3_wrench(state, ref, vehicle=self.vehicle, gains=self.gains)
         return self._finish(wrench)
 
@@ -131,13 +143,15 @@ class LESOController(SE3Controller):
         self.rot_observer = ESOState(np.array(state.omega, dtype=float),
                                      np.zeros_like(state.omega))
 
-    def command(self, state: QuadState, point, dt: float) -> ControlOutput:
-        """Modified-controller wrench with the current estimates, mixed; then the observers
-        advance over ``dt`` with the thrust actually commanded."""
+    def command(self, state: QuadState, point, dt: float, feedforward=None) -> ControlOutput:
+        """Modified-controller wrench with the current estimates, mixed.
+
+        The observers then advance over ``dt`` with the thrust actually commanded.
+        """
         if self.observer is None:
             self.reset(state)
         d_hat = self.vehicle.mass * self.observer.d_hat
-        ref = reference_feedforward(point, vehicle=self.vehicle)
+        ref = self._reference(point, feedforward)
         wrench, _ = se3_wrench(state, ref, vehicle=self.vehicle, gains=self.gains,
                                disturbance=d_hat)
         m_hat = None
@@ -174,11 +188,11 @@ class IntegralSE3Controller(SE3Controller):
         """Zero the integrator."""
         self.integral = np.zeros_like(state.pos)
 
-    def command(self, state: QuadState, point, dt: float) -> ControlOutput:
+    def command(self, state: QuadState, point, dt: float, feedforward=None) -> ControlOutput:
         """SE(3) with the integral force, then integrate the position error."""
         if self.integral is None:
             self.reset(state)
-        ref = reference_feedforward(point, vehicle=self.vehicle)
+        ref = self._reference(point, feedforward)
         force = np.clip(-self.ki * self.integral, -self.limit, self.limit)
         wrench, _ = se3_wrench(state, ref, vehicle=self.vehicle, gains=self.gains,
                                extra_force=force)

@@ -143,13 +143,14 @@ class Wind(_Base):
     """
 
     def __init__(self, mean_speed: float = 5.0, *, model: str = "field",
-                 direction=(1.0, 0.0, 0.0), drag: DragParameters = DragParameters(),
+                 direction=(1.0, 0.0, 0.0), drag: DragParameters | None = None,
                  dt: float = 0.002, **field_kw):
         if model not in ("field", "dryden"):
             raise ValueError(f"wind model must be 'field' or 'dryden' (got {model!r})")
         if not mean_speed > 0:
             raise ValueError(f"mean wind speed must be > 0 m/s (got {mean_speed})")
-        self.mean_speed, self.model, self.drag = mean_speed, model, drag
+        self.mean_speed, self.model = mean_speed, model
+        self.drag = drag if drag is not None else DragParameters()
         self.direction = np.asarray(direction, dtype=float)
         self.dt = dt
         self.field_kw = field_kw

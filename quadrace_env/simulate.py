@@ -8,8 +8,10 @@ diverges (non-finite or runaway state) is marked crashed and frozen; one that en
 collision region is marked crashed too (and keeps flying, so the log stays rectangular).
 
 Anything with ``evaluate(t) -> point`` (pos ... snap, yaw, yaw rate, yaw acc) and ``duration``
-is a reference; anything with ``reset(state)`` and ``command(state, point, dt)`` returning an
-object with ``thrusts``, ``saturated`` and ``d_hat`` is a controller.
+is a reference; anything with ``reset(state)`` and ``command(state, point, dt, feedforward)``
+returning an object with ``thrusts``, ``saturated`` and ``d_hat`` is a controller. The
+feed-forward point is the reference half a control period ahead (the middle of the interval
+over which the command is held).
 """
 
 from __future__ import annotations
@@ -115,6 +117,7 @@ def simulate(
     diverged = np.zeros(batch_shape, dtype=bool)
     t_ctrl = np.arange(n_ctrl) * dt_ctrl
     points = reference.evaluate(t_ctrl)
+    mids = reference.evaluate(t_ctrl + 0.5 * dt_ctrl)
     logs = {k: [] for k in ("pos", "vel", "rot", "omega", "thrusts", "saturated", "d_hat",
                             "force")}
     for k in range(n_ctrl):
@@ -125,7 +128,8 @@ def simulate(
                 pos=meas.pos + position_noise * rng.standard_normal(meas.pos.shape),
                 vel=meas.vel + velocity_noise * rng.standard_normal(meas.vel.shape))
         point = type(points)(*(np.broadcast_to(a[k], batch_shape + a[k].shape) for a in points))
-        out = controller.command(meas, point, dt_ctrl)
+        mid = type(mids)(*(np.broadcast_to(a[k], batch_shape + a[k].shape) for a in mids))
+        out = controller.command(meas, point, dt_ctrl, feedforward=mid)
         force_log = np.zeros(s.pos.shape)
         for j in range(n_sub):
             ts = t + j * dt_sim

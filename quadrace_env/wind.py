@@ -89,7 +89,7 @@ class TurbulentWindField:
     """
 
     def __init__(self, mean_speed: float, *, rng: np.random.Generator,
-                 direction: np.ndarray = np.array([1.0, 0.0, 0.0]), height: float = 10.0,
+                 direction: tuple[float, float, float] = (1.0, 0.0, 0.0), height: float = 10.0,
                  roughness: float = 0.03, extent: float = 15.0, nodes: int = 7,
                  duration: float = 120.0, dt: float = 0.05,
                  coherence_decay: tuple[float, float, float] = (10.0, 6.5, 3.0)):
@@ -188,7 +188,7 @@ class DrydenGust:
 
     def __init__(self, mean_speed: float, *, rng: np.random.Generator, altitude: float = 5.0,
                  airspeed: float = 5.0, batch_shape: tuple[int, ...] = (),
-                 direction: np.ndarray = np.array([1.0, 0.0, 0.0])):
+                 direction: tuple[float, float, float] = (1.0, 0.0, 0.0)):
         if not mean_speed >= 0 or not airspeed > 0:
             raise ValueError("mean_speed must be >= 0 and airspeed > 0 (m/s)")
         ft = 3.28084

@@ -1,0 +1,147 @@
+"""Command line of the controllers.
+
+``python -m controllers evaluate --course NAME_OR_FILE --controller se3|leso|se3i
+--disturbance none|square|sine|wind|dryden [--wind-speed MEAN_M_S] [--seed N] [--plot FILE.png]
+[--layout L] [--heading H] [--plan-thrust-limit F] [--position-noise M] [--latency S]
+--out result.json``
+
+plans (or loads from the cache) the reference — fixed heading, B-spline mapping, standard
+layout unless told otherwise; ``--plan-thrust-limit F`` plans with rotor limit ``F < 12 N`` so
+the controller keeps authority to reject disturbances — flies it and writes the metrics:
+``rms_pos_error``, ``max_pos_error`` (m), ``rms_pos_error_axes``, ``max_pos_error_axes``,
+``max_vel_error``, ``rms_estimate_error`` (null for se3), ``saturation_fraction``,
+``gates_passed``, ``crashed``, plus the lap time and settings.
+
+``python -m controllers reproduce [--out DIR]`` runs both controllers under the three thesis
+disturbances on thesis-6.2 and prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from controllers.tracking import CONTROLLER_NAMES, make_controller
+from planners.cache import cached_plan
+from planners.errors import PlannerError
+from planners.planner import PlanOptions
+from quadrace_env.course import CourseError, load_course
+from quadrace_env.disturbances import DISTURBANCE_NAMES, make_disturbance
+from quadrace_env.io import atomic_write_json
+from quadrace_env.simulate import simulate, tracking_metrics
+from quadrace_env.vehicle import LAYOUT_NAMES, load_vehicle
+
+
+def _json(v):
+    if isinstance(v, np.ndarray):
+        v = v.tolist()
+    if isinstance(v, float) and not np.isfinite(v):
+        return None
+    if isinstance(v, np.generic):
+        return _json(v.item())
+    return v
+
+
+def evaluate(course_name: str, controller: str, disturbance: str, *, wind_speed: float = 5.0,
+             seed: int = 0, layout: str = "standard", heading: str = "fixed",
+             plan_thrust_limit: float | None = None, position_noise: float = 0.0,
+             latency: float = 0.0, sim_hz: float = 500.0, control_hz: float = 100.0):
+    """Fly one case; returns ``(metrics dict, SimLog, reference)``."""
+    course = load_course(course_name)
+    ref = cached_plan(course, PlanOptions(layout=layout, heading=heading,
+                                          thrust_max=plan_thrust_limit))
+    vehicle = load_vehicle(layout)
+    ctl = make_controller(controller, vehicle)
+    dist = make_disturbance(disturbance, wind_speed=wind_speed)
+    log = simulate(ref, ctl, vehicle=vehicle, disturbance=dist, rng=np.random.default_rng(seed),
+                   sim_hz=sim_hz, control_hz=control_hz, position_noise=position_noise,
+                   latency=latency, course=course)
+    m = tracking_metrics(log, course)
+    out = {k: _json(np.asarray(v).tolist() if np.ndim(v) else np.asarray(v).item())
+           for k, v in m.items()}
+    if controller == "se3" or controller == "se3i":
+        out["rms_estimate_error"] = None
+    out.update({"course": course.name, "controller": controller, "disturbance": disturbance,
+                "wind_speed": wind_speed if disturbance in ("wind", "dryden") else None,
+                "seed": seed, "layout": layout, "heading": heading,
+                "plan_thrust_limit": plan_thrust_limit, "lap_time_s": ref.duration,
+                "position_noise": position_noise, "latency": latency})
+    return out, log, ref
+
+
+def plot_log(log, path: Path, title: str) -> None:
+    """Position error per axis and total, disturbance and estimate."""
+    from planners.plotting import pyplot
+
+    plt = pyplot()
+    fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
+    err = log.pos - log.ref_pos
+    for i, lab in enumerate(("e1", "e2", "e3")):
+        axes[0].plot(log.t, err[:, i], label=lab)
+    axes[0].set(xlabel="t [s]", ylabel="m", title="position error per axis")
+    axes[1].plot(log.t, np.linalg.norm(err, axis=-1), label="|e_x|")
+    axes[1].set(xlabel="t [s]", ylabel="m", title="position error magnitude")
+    for i in range(3):
+        axes[2].plot(log.t, log.force[:, i], label=f"D{i + 1}")
+        if np.isfinite(log.d_hat).any():
+            axes[2].plot(log.t, log.d_hat[:, i], "--", label=f"D{i + 1} estimate")
+    axes[2].set(xlabel="t [s]", ylabel="N", title="disturbance and estimate")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point."""
+    ap = argparse.ArgumentParser(prog="python -m controllers", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="command", required=True)
+    e = sub.add_parser("evaluate", help="fly a planned reference with a controller")
+    e.add_argument("--course", required=True)
+    e.add_argument("--controller", required=True, choices=CONTROLLER_NAMES)
+    e.add_argument("--disturbance", default="none", choices=DISTURBANCE_NAMES)
+    e.add_argument("--wind-speed", type=float, default=5.0, help="mean wind, m/s")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--layout", default="standard", choices=LAYOUT_NAMES)
+    e.add_argument("--heading", default="fixed", choices=["fixed", "velocity", "optimised"])
+    e.add_argument("--plan-thrust-limit", type=float, default=None, help="N per rotor")
+    e.add_argument("--position-noise", type=float, default=0.0, help="m (std)")
+    e.add_argument("--latency", type=float, default=0.0, help="s")
+    e.add_argument("--plot", type=Path, default=None)
+    e.add_argument("--out", type=Path, required=True)
+    r = sub.add_parser("reproduce", help="both controllers x the thesis's three disturbances")
+    r.add_argument("--out", type=Path, default=Path("outputs/controllers"))
+    args = ap.parse_args(argv)
+    if args.command == "reproduce":
+        from controllers.reproduce import reproduce
+
+        reproduce(args.out)
+        return 0
+    try:
+        res, log, _ = evaluate(args.course, args.controller, args.disturbance,
+                               wind_speed=args.wind_speed, seed=args.seed, layout=args.layout,
+                               heading=args.heading, plan_thrust_limit=args.plan_thrust_limit,
+                               position_noise=args.position_noise, latency=args.latency)
+    except (CourseError, PlannerError, ValueError) as exc:
+        print(f"evaluate failed: {exc}", file=sys.stderr)
+        return 1
+    atomic_write_json(args.out, res)
+    if args.plot is not None:
+        plot_log(log, args.plot, f"{args.controller} / {args.disturbance} on {res['course']}")
+    print(json.dumps({k: res[k] for k in ("rms_pos_error", "max_pos_error", "max_vel_error",
+                                          "rms_estimate_error", "saturation_fraction",
+                                          "gates_passed", "crashed")}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,256 @@
+import numpy as np
+import pytest
+from scipy.linalg import expm
+from scipy.signal import welch
+
+from controllers.leso import ESOState, eso_gains, leso_step, zoh_matrices
+from controllers.mixer import mix
+from controllers.se3 import SE3Gains, reference_feedforward, se3_wrench
+from controllers.tracking import (
+    IntegralSE3Controller,
+    LESOController,
+    SE3Controller,
+    TrackingController,
+    make_controller,
+)
+from planners.trajectory import TrajectoryPoint
+from quadrace_env.disturbances import (
+    Disturbance,
+    NoDisturbance,
+    Sinusoid,
+    SquareWave,
+    StepGust,
+    Wind,
+    make_disturbance,
+)
+from quadrace_env.dynamics import hover_state
+from quadrace_env.simulate import simulate, tracking_metrics
+from quadrace_env.vehicle import load_vehicle
+from quadrace_env.wind import TurbulentWindField, drag_force, kaimal_spectrum
+
+V = load_vehicle("standard")
+
+
+class Hover:
+    """A hover reference at the origin (known answer)."""
+
+    duration = 6.0
+
+    def evaluate(self, t):
+        t = np.atleast_1d(t)
+        z = np.zeros((len(t), 3))
+        zz = np.zeros(len(t))
+        return TrajectoryPoint(z, z, z, z, z, zz, zz, zz)
+
+
+class Circle:
+    """A slow horizontal circle with exact derivatives."""
+
+    duration = 8.0
+    r, w = 1.0, 0.5
+
+    def evaluate(self, t):
+        t = np.atleast_1d(np.asarray(t, float))
+        p = []
+        for k in range(5):
+            c = self.r * self.w**k
+            x = c * np.cos(self.w * t + k * np.pi / 2)
+            y = c * np.sin(self.w * t + k * np.pi / 2)
+            p.append(np.stack([x, y, np.zeros_like(t)], axis=-1))
+        p[0] = p[0] - np.array([self.r, 0, 0])
+        zz = np.zeros(len(t))
+        return TrajectoryPoint(*p, zz, zz, zz)
+
+
+def test_controllers_conform_to_protocol():
+    for name in ("se3", "leso", "se3i"):
+        assert isinstance(make_controller(name, V), TrackingController)
+    for d in (NoDisturbance(), SquareWave(), Sinusoid(), StepGust(), Wind(3.0)):
+        assert isinstance(d, Disturbance)
+    with pytest.raises(ValueError, match="unknown controller"):
+        make_controller("pid", V)
+    with pytest.raises(ValueError, match="unknown disturbance"):
+        make_disturbance("storm")
+
+
+def test_se3_at_reference_gives_hover_wrench():
+    s = hover_state(vehicle=V)
+    ref = reference_feedforward(Hover().evaluate(0.0), vehicle=V)
+    ref = type(ref)(*(a[0] for a in (ref.pos, ref.vel, ref.acc, ref.yaw, ref.omega,
+                                      ref.omega_dot)))
+    w, rc = se3_wrench(s, ref, vehicle=V, gains=SE3Gains())
+    np.testing.assert_allclose(w, [V.mass * V.gravity, 0, 0, 0], atol=1e-9)
+    np.testing.assert_allclose(rc, np.eye(3), atol=1e-12)
+
+
+def test_prioritised_mixer_keeps_collective_against_yaw():
+    rng = np.random.default_rng(0)
+    f = rng.uniform(30, 46, 200)
+    m_rp = rng.normal(0, 0.05, (200, 2))
+    m_yaw = rng.normal(0, 0.5, 200)  # far beyond the yaw authority
+    w = np.column_stack([f, m_rp, m_yaw])
+    thr, sat = mix(w, vehicle=V)
+    assert np.all(thr >= 0) and np.all(thr <= 12)
+    no_yaw, _ = mix(np.column_stack([f, m_rp, np.zeros(200)]), vehicle=V)
+    # yaw never costs collective thrust: the same collective as without any yaw request
+    np.testing.assert_allclose(thr.sum(axis=1), no_yaw.sum(axis=1), atol=1e-9)
+    assert sat.mean() > 0.9
+    naive, _ = mix(w, vehicle=V, policy="clip")
+    assert np.mean(np.abs(naive.sum(axis=1) - f) > 0.5) > 0.3  # the naive mixer loses it
+
+
+def test_mixer_unsaturated_is_exact():
+    w = np.array([V.mass * V.gravity, 0.01, -0.02, 0.001])
+    thr, sat = mix(w, vehicle=V)
+    np.testing.assert_allclose(V.wrench(thr), w, atol=1e-12)
+    assert not sat
+    with pytest.raises(ValueError, match="NaN"):
+        mix(np.array([np.nan, 0, 0, 0]), vehicle=V)
+
+
+def test_leso_gains():
+    assert eso_gains(bandwidth=5.0) == (20.0, 75.0)
+    with pytest.raises(ValueError, match="beta1"):
+        eso_gains(beta1=10.0, beta2=30.0)
+
+
+def test_leso_error_dynamics_closed_form_7_36():
+    """Constant disturbance: the estimation error follows e^{A~ t} of eq. 7.36."""
+    wc = 5.0
+    b1, b2 = eso_gains(bandwidth=wc)
+    gamma = np.array([0.3, -0.2, 0.1])  # constant disturbance acceleration (gamma' = 0)
+    dt, n = 1e-3, 600
+    # the true system: v' = gamma + known with known = 0 (thrust cancels gravity)
+    vel0 = np.zeros(3)
+    obs = ESOState(np.array([0.05, 0.0, -0.02]), np.zeros(3))
+    eps0 = np.stack([vel0 - obs.x_hat, (gamma - obs.d_hat) / wc])
+    collective = np.full((), V.mass * V.gravity)
+    rot = np.eye(3)
+    for k in range(n):
+        t = k * dt
+        v = vel0 + gamma * t
+        obs = leso_step(obs, v, collective, rot, dt, vehicle=V, beta1=b1, beta2=b2)
+    t_end = n * dt
+    v_end = vel0 + gamma * t_end
+    eps = np.stack([v_end - obs.x_hat, (gamma - obs.d_hat) / wc])
+    a_t = np.array([[-4 * wc, wc], [-3 * wc, 0.0]])
+    closed = 0.5 * np.exp(-3 * wc * t_end) * np.array(
+        [[3 - np.exp(2 * wc * t_end), -1 + np.exp(2 * wc * t_end)],
+         [3 * (1 - np.exp(2 * wc * t_end)), -1 + 3 * np.exp(2 * wc * t_end)]])
+    np.testing.assert_allclose(closed, expm(a_t * t_end), atol=1e-12)  # eq. 7.36 itself
+    # the ZOH observer sees v as piecewise constant: error O(dt) on the velocity channel
+    np.testing.assert_allclose(eps, closed @ eps0, atol=2e-3)
+
+
+def test_leso_steady_bound_7_39():
+    wc = 4.0
+    b1, b2 = eso_gains(bandwidth=wc)
+    a, om = 2.0, 1.5
+    delta = a * om  # max |gamma'| per axis for gamma = a sin(om t)
+    dt = 1e-3
+    obs = ESOState(np.zeros(3), np.zeros(3))
+    errs = []
+    for k in range(12000):
+        t = k * dt
+        gamma = a * np.sin(om * t) * np.ones(3)
+        v = -a / om * np.cos(om * t) * np.ones(3) + a / om
+        obs = leso_step(obs, v, V.mass * V.gravity, np.eye(3), dt, vehicle=V, beta1=b1, beta2=b2)
+        if t > 6:
+            errs.append(np.linalg.norm(gamma - obs.d_hat))
+    bound = np.sqrt(78) * delta * np.sqrt(3) / 3 / wc  # per-axis delta, 3 axes: ||gamma'|| <= sqrt(3) delta
+    assert max(errs) <= bound
+
+
+def test_zoh_matrices_exact():
+    phi, gam = zoh_matrices(15.0, 50.0, 0.01)
+    np.testing.assert_allclose(phi, expm(np.array([[-15.0, 1], [-50, 0]]) * 0.01))
+
+
+def test_square_and_sine_values():
+    sq = SquareWave()
+    np.testing.assert_allclose(sq.value(0.2), [2.0, 0.6, -0.8])  # e2: 2.2 s, e3: 3.3 s offsets
+    np.testing.assert_allclose(sq.value(3.1), [-2.0, 0.6, -0.8])
+    sn = Sinusoid()
+    np.testing.assert_allclose(sn.value(1.0), [2 * np.sin(0.4330), np.sin(0.2165),
+                                               0.5 * np.sin(1.7321)])
+
+
+def test_drag_eq_7_41():
+    f = drag_force(np.array([0.0, 2.0, 0.0]), np.array([5.0, 2.0, -1.0]))
+    k = 0.5 * 1.225 * 0.5 * 0.202
+    np.testing.assert_allclose(f, [k * 25, 0.0, -k * 1.0])
+
+
+def test_turbulence_std_spectrum_and_coherence():
+    field = TurbulentWindField(8.0, rng=np.random.default_rng(3), duration=400.0, dt=0.1,
+                               nodes=5, extent=20.0)
+    s = field.series  # (T, ny, nz, 3)
+    target = field.target_std()
+    std = s.std(axis=0).mean(axis=(0, 1))
+    np.testing.assert_allclose(std, target, rtol=0.10)
+    f, pxx = welch(s[:, 2, 2, 0], fs=1 / field.dt, nperseg=512)
+    band = (f > 0.02) & (f < 1.0)
+    expect = kaimal_spectrum(f[band], "u", mean_speed=8.0, height=field.height,
+                             u_star=field.u_star)
+    ratio = np.exp(np.mean(np.log(pxx[band] / expect)))  # geometric mean over the band
+    assert 0.9 < ratio < 1.1
+    # coherence decays with separation: correlation of u between neighbours > far apart
+    u = s[..., 0]
+    near = np.corrcoef(u[:, 2, 2], u[:, 3, 2])[0, 1]
+    far = np.corrcoef(u[:, 0, 2], u[:, 4, 2])[0, 1]
+    assert near > far + 0.1
+
+
+def test_wind_seeded_and_reproducible():
+    a, b = Wind(5.0, nodes=3), Wind(5.0, nodes=3)
+    s = hover_state(vehicle=V, batch_shape=(2,))
+    a.reset(np.random.default_rng(7), (2,))
+    b.reset(np.random.default_rng(7), (2,))
+    np.testing.assert_array_equal(a.force(1.0, s), b.force(1.0, s))
+    assert not np.allclose(a.force(1.0, s)[0], a.force(1.0, s)[1])  # members differ
+    d = Wind(5.0, model="dryden")
+    d.reset(np.random.default_rng(1), (3,))
+    assert d.force(0.5, hover_state(vehicle=V, batch_shape=(3,))).shape == (3, 3)
+
+
+def test_closed_loop_hover_rejects_step_gust():
+    """A constant 3 N gust: SE(3) keeps a steady offset F/k_x, the LESO removes it."""
+    gust = StepGust(value=(3.0, 0.0, 0.0), t0=0.5)
+    kx = 10.0 * V.mass
+    logs = {}
+    for name in ("se3", "leso", "se3i"):
+        logs[name] = simulate(Hover(), make_controller(name, V), vehicle=V, disturbance=gust,
+                              rng=np.random.default_rng(0))
+    se3_offset = logs["se3"].pos[-1, 0]
+    assert se3_offset == pytest.approx(3.0 / kx, rel=0.05)
+    assert abs(logs["leso"].pos[-1, 0]) < 0.05 * se3_offset
+    assert abs(logs["se3i"].pos[-1, 0]) < 0.5 * se3_offset
+    np.testing.assert_allclose(logs["leso"].d_hat[-1], [3.0, 0, 0], atol=0.02)
+
+
+def test_batched_simulation_equals_single():
+    d = SquareWave()
+    batched = simulate(Circle(), SE3Controller(V), vehicle=V, disturbance=d,
+                       rng=np.random.default_rng(0), batch_shape=(3,), duration=2.0)
+    single = simulate(Circle(), SE3Controller(V), vehicle=V, disturbance=d,
+                      rng=np.random.default_rng(0), duration=2.0)
+    for i in range(3):
+        np.testing.assert_allclose(batched.pos[:, i], single.pos, atol=1e-12)
+
+
+def test_noise_and_latency_are_seeded():
+    kw = dict(vehicle=V, position_noise=0.005, latency=0.01, duration=2.0)
+    a = simulate(Circle(), LESOController(V), rng=np.random.default_rng(5), **kw)
+    b = simulate(Circle(), LESOController(V), rng=np.random.default_rng(5), **kw)
+    np.testing.assert_array_equal(a.pos, b.pos)
+    with pytest.raises(ValueError, match="rng"):
+        simulate(Circle(), SE3Controller(V), vehicle=V, position_noise=0.01)
+
+
+def test_metrics_keys():
+    log = simulate(Circle(), IntegralSE3Controller(V), vehicle=V, duration=1.0)
+    m = tracking_metrics(log)
+    for k in ("rms_pos_error", "max_pos_error", "rms_pos_error_axes", "max_pos_error_axes",
+              "max_vel_error", "rms_estimate_error", "saturation_fraction", "crashed"):
+        assert k in m
+    assert m["max_pos_error"] < 0.05
