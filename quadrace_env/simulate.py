@@ -32,6 +32,9 @@ __all__ = ["SimLog", "simulate", "tracking_metrics", "initial_state"]
 class SimLog:
     """Logs at the control instants ``t`` (K,), leading axes ``(K,) + B``.
 
+    Row ``k`` holds the true state at ``t[k]`` (beside the reference at ``t[k]``), the command
+    computed there and held until ``t[k + 1]``, and the disturbance at ``t[k]``.
+
     Attributes:
         t: ``(K,)`` s.
         pos, vel, omega: ``(K,) + B + (3,)`` true states.
@@ -130,6 +133,8 @@ def simulate(
         point = type(points)(*(np.broadcast_to(a[k], batch_shape + a[k].shape) for a in points))
         mid = type(mids)(*(np.broadcast_to(a[k], batch_shape + a[k].shape) for a in mids))
         out = controller.command(meas, point, dt_ctrl, feedforward=mid)
+        for key, val in (("pos", s.pos), ("vel", s.vel), ("rot", s.rot), ("omega", s.omega)):
+            logs[key].append(np.array(val, copy=True))  # the state at t, beside ref(t)
         force_log = np.zeros(s.pos.shape)
         for j in range(n_sub):
             ts = t + j * dt_sim
@@ -147,8 +152,7 @@ def simulate(
             history = history[1:] + [s]
         if course is not None and course.gates:
             crashed |= course.gate_collisions(s.pos).any(axis=-1)
-        for key, val in (("pos", s.pos), ("vel", s.vel), ("rot", s.rot), ("omega", s.omega),
-                         ("thrusts", out.thrusts), ("saturated", out.saturated),
+        for key, val in (("thrusts", out.thrusts), ("saturated", out.saturated),
                          ("force", force_log)):
             logs[key].append(np.array(val, copy=True))
         d_hat = out.d_hat if out.d_hat is not None else np.full(s.pos.shape, np.nan)

@@ -1,0 +1,71 @@
+"""Controllers in wind over many seeds (the controllers issue's goals).
+
+For each mean wind speed (default 3, 5, 8 m/s) and ``--seeds`` turbulent-field seeds, flies the
+cached thesis-6.2 reference with SE(3), SE(3)+integral and LESO, plus still air and a noisy,
+delayed case (5 mm position noise, 10 ms latency, 5 m/s wind). Prints the median and
+interquartile range of the rms and max position errors and the LESO/SE(3) ratios.
+
+    python studies/controller_wind.py [--seeds 20] [--speeds 3 5 8] [--out DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from controllers.__main__ import evaluate
+from quadrace_env.io import atomic_write_json
+
+CONTROLLERS = ("se3", "se3i", "leso")
+
+
+def summarise(rows):
+    out = {}
+    for key in ("rms_pos_error", "max_pos_error"):
+        v = np.array([r[key] for r in rows])
+        out[key] = {"median": float(np.median(v)), "q25": float(np.percentile(v, 25)),
+                    "q75": float(np.percentile(v, 75))}
+    out["crashed"] = int(sum(bool(r["crashed"]) for r in rows))
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--speeds", type=float, nargs="+", default=[3.0, 5.0, 8.0])
+    ap.add_argument("--course", default="thesis-6.2")
+    ap.add_argument("--out", type=Path, default=Path("outputs/studies/controller_wind"))
+    args = ap.parse_args(argv)
+    cases = [(f"wind {s:g} m/s", "wind", s, 0.0, 0.0) for s in args.speeds]
+    cases += [("still air", "none", 0.0, 0.0, 0.0),
+              ("wind 5 m/s + 5 mm noise + 10 ms latency", "wind", 5.0, 0.005, 0.01)]
+    table = {}
+    for label, dist, speed, noise, lat in cases:
+        seeds = range(args.seeds) if dist == "wind" else range(1)
+        rows = {c: [] for c in CONTROLLERS}
+        for seed in tqdm(seeds, desc=label, leave=False):
+            for c in CONTROLLERS:
+                res, _, _ = evaluate(args.course, c, dist, wind_speed=max(speed, 1e-3), seed=seed,
+                                     position_noise=noise, latency=lat)
+                rows[c].append(res)
+        table[label] = {c: summarise(r) for c, r in rows.items()}
+        s = table[label]
+        print(f"\n{label} ({len(seeds)} seeds): median [IQR] of rms / max position error, m")
+        for c in CONTROLLERS:
+            r, m = s[c]["rms_pos_error"], s[c]["max_pos_error"]
+            print(f"  {c:<5} rms {r['median']:.4f} [{r['q25']:.4f}, {r['q75']:.4f}]   "
+                  f"max {m['median']:.4f} [{m['q25']:.4f}, {m['q75']:.4f}]   crashed "
+                  f"{s[c]['crashed']}")
+        ratio = s["leso"]["rms_pos_error"]["median"] / s["se3"]["rms_pos_error"]["median"]
+        mratio = s["leso"]["max_pos_error"]["median"] / s["se3"]["max_pos_error"]["median"]
+        print(f"  leso/se3: rms {ratio:.3f}, max {mratio:.3f}")
+        atomic_write_json(args.out / "summary.json", table)
+    print(f"\nsaved {args.out / 'summary.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
