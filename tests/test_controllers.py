@@ -254,3 +254,44 @@ def test_metrics_keys():
               "max_vel_error", "rms_estimate_error", "saturation_fraction", "crashed"):
         assert k in m
     assert m["max_pos_error"] < 0.05
+
+
+def test_rotational_observer_rejects_moment_disturbance():
+    from quadrace_env.disturbances import MomentStep
+
+    d = MomentStep(value=(0.05, -0.04, 0.0), t0=0.5)
+    plain = simulate(Hover(), LESOController(V), vehicle=V, disturbance=d,
+                     rng=np.random.default_rng(0))
+    rot = simulate(Hover(), LESOController(V, rotational=True), vehicle=V, disturbance=d,
+                   rng=np.random.default_rng(0))
+    e_plain = np.linalg.norm(plain.pos[-100:], axis=-1).max()
+    e_rot = np.linalg.norm(rot.pos[-100:], axis=-1).max()
+    assert e_rot < 0.5 * e_plain
+    # the attitude offset kR e_R = M_d of the plain controller is removed
+    tilt_plain = np.abs(plain.rot[-1] - np.eye(3)).max()
+    tilt_rot = np.abs(rot.rot[-1] - np.eye(3)).max()
+    assert tilt_rot < 0.2 * tilt_plain
+
+
+def test_evaluate_cli(tmp_path):
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, QUADRACE_CACHE=str(tmp_path / "cache"))
+    out = tmp_path / "r.json"
+    cmd = [sys.executable, "-m", "controllers", "evaluate", "--course", "thesis-5.2-single-gate",
+           "--controller", "leso", "--disturbance", "sine", "--seed", "1", "--out", str(out)]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    assert res.returncode == 0, res.stderr
+    data = json.loads(out.read_text())
+    for k in ("rms_pos_error", "max_pos_error", "rms_pos_error_axes", "max_pos_error_axes",
+              "max_vel_error", "rms_estimate_error", "saturation_fraction", "gates_passed",
+              "crashed"):
+        assert k in data
+    assert data["gates_passed"] == 1 and data["crashed"] is False
+    assert len(data["rms_pos_error_axes"]) == 3
+    bad = subprocess.run(cmd[:5] + ["nowhere", "--controller", "leso", "--out", str(out)],
+                         capture_output=True, text=True, timeout=60, env=env)
+    assert bad.returncode == 1 and "unknown course" in bad.stderr
