@@ -22,6 +22,7 @@ test: $(STAMP)
 demo: $(STAMP)
 	$(PY) -m quadrace_env demo --out outputs/demo
 	$(PY) -m planners demo --out outputs/demo
+	$(PY) -m controllers demo --plan outputs/demo/plan.npz --out outputs/demo
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_dynamics.py

@@ -100,6 +100,53 @@ def plot_log(log, path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def _demo(args: argparse.Namespace) -> int:
+    from planners.plotting import draw_course, pyplot
+    from planners.trajectory import load_trajectory
+
+    course = load_course(args.course)
+    ref = load_trajectory(args.plan) if args.plan and Path(args.plan).exists() else cached_plan(
+        course, PlanOptions())
+    vehicle = load_vehicle("standard")
+    print(f"flying {course.name} (lap {ref.duration:.2f} s) in {args.wind_speed:g} m/s "
+          "turbulent wind, 100 Hz control, 500 Hz simulation:")
+    logs = {}
+    for name in ("se3", "leso"):
+        log = simulate(ref, make_controller(name, vehicle), vehicle=vehicle,
+                       disturbance=make_disturbance("wind", wind_speed=args.wind_speed),
+                       rng=np.random.default_rng(args.seed), course=course)
+        m = tracking_metrics(log, course)
+        logs[name] = log
+        print(f"  {name:<5} rms position error {float(m['rms_pos_error']) * 100:6.2f} cm, max "
+              f"{float(m['max_pos_error']) * 100:6.2f} cm, gates passed {int(m['gates_passed'])}"
+              f"/{len(course.gates)}, crashed {bool(m['crashed'])}, rotor saturation "
+              f"{float(m['saturation_fraction']) * 100:.0f} % of steps")
+    plt = pyplot()
+    fig = plt.figure(figsize=(13, 5))
+    ax = fig.add_subplot(1, 2, 1, projection="3d")
+    draw_course(ax, course)
+    ax.plot(log.ref_pos[:, 0], log.ref_pos[:, 1], -log.ref_pos[:, 2], "k--", lw=1,
+            label="reference")
+    for name, lg in logs.items():
+        ax.plot(lg.pos[:, 0], lg.pos[:, 1], -lg.pos[:, 2], lw=1.2, label=f"flown ({name})")
+    ax.set(xlabel="x1 [m]", ylabel="x2 [m]", zlabel="altitude [m]", title=course.name)
+    ax.legend(fontsize=8)
+    ax2 = fig.add_subplot(1, 2, 2)
+    for name, lg in logs.items():
+        ax2.plot(lg.t, 100 * np.linalg.norm(lg.pos - lg.ref_pos, axis=-1), label=name)
+    ax2.set(xlabel="t [s]", ylabel="position error [cm]",
+            title=f"tracking error in {args.wind_speed:g} m/s wind")
+    ax2.grid(alpha=0.3)
+    ax2.legend()
+    fig.tight_layout()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out / "flight.png", dpi=110)
+    plt.close(fig)
+    print(f"saved {out / 'flight.png'}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
     ap = argparse.ArgumentParser(prog="python -m controllers", description=__doc__,
@@ -120,7 +167,15 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--out", type=Path, required=True)
     r = sub.add_parser("reproduce", help="both controllers x the thesis's three disturbances")
     r.add_argument("--out", type=Path, default=Path("outputs/controllers"))
+    d = sub.add_parser("demo", help="fly a planned course with SE(3) and LESO in wind")
+    d.add_argument("--course", default="thesis-8.1")
+    d.add_argument("--plan", default=None, help="planner .npz (default: plan and cache)")
+    d.add_argument("--wind-speed", type=float, default=5.0)
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--out", default="outputs/demo")
     args = ap.parse_args(argv)
+    if args.command == "demo":
+        return _demo(args)
     if args.command == "reproduce":
         from controllers.reproduce import reproduce
 
