@@ -30,7 +30,7 @@ from planners.cache import cached_plan
 from planners.errors import PlannerError
 from planners.planner import PlanOptions
 from quadrace_env.course import CourseError, load_course
-from quadrace_env.disturbances import DISTURBANCE_NAMES, make_disturbance
+from quadrace_env.disturbances import DISTURBANCE_NAMES, MomentStep, make_disturbance
 from quadrace_env.io import atomic_write_json
 from quadrace_env.simulate import simulate, tracking_metrics
 from quadrace_env.vehicle import LAYOUT_NAMES, load_vehicle
@@ -49,14 +49,22 @@ def _json(v):
 def evaluate(course_name: str, controller: str, disturbance: str, *, wind_speed: float = 5.0,
              seed: int = 0, layout: str = "standard", heading: str = "fixed",
              plan_thrust_limit: float | None = None, position_noise: float = 0.0,
-             latency: float = 0.0, sim_hz: float = 500.0, control_hz: float = 100.0):
-    """Fly one case; returns ``(metrics dict, SimLog, reference)``."""
+             latency: float = 0.0, sim_hz: float = 500.0, control_hz: float = 100.0,
+             rotational_observer: bool = False, moment_disturbance: tuple | None = None):
+    """Fly one case; returns ``(metrics dict, SimLog, reference)``.
+
+    ``moment_disturbance`` adds a body moment step (N m, from t = 1 s) to the disturbance, for
+    evaluating the rotational observer (``rotational_observer=True``, LESO only).
+    """
     course = load_course(course_name)
     ref = cached_plan(course, PlanOptions(layout=layout, heading=heading,
                                           thrust_max=plan_thrust_limit))
     vehicle = load_vehicle(layout)
-    ctl = make_controller(controller, vehicle)
+    kw = {"rotational": True} if rotational_observer and controller == "leso" else {}
+    ctl = make_controller(controller, vehicle, **kw)
     dist = make_disturbance(disturbance, wind_speed=wind_speed)
+    if moment_disturbance is not None:
+        dist = _WithMoment(dist, MomentStep(value=moment_disturbance, t0=1.0))
     log = simulate(ref, ctl, vehicle=vehicle, disturbance=dist, rng=np.random.default_rng(seed),
                    sim_hz=sim_hz, control_hz=control_hz, position_noise=position_noise,
                    latency=latency, course=course)
@@ -69,8 +77,26 @@ def evaluate(course_name: str, controller: str, disturbance: str, *, wind_speed:
                 "wind_speed": wind_speed if disturbance in ("wind", "dryden") else None,
                 "seed": seed, "layout": layout, "heading": heading,
                 "plan_thrust_limit": plan_thrust_limit, "lap_time_s": ref.duration,
+                "rotational_observer": bool(kw), "moment_disturbance": moment_disturbance,
                 "position_noise": position_noise, "latency": latency})
     return out, log, ref
+
+
+class _WithMoment:
+    """A force disturbance plus a moment step."""
+
+    def __init__(self, force_part, moment_part):
+        self.f, self.m = force_part, moment_part
+
+    def reset(self, rng, batch_shape):
+        self.f.reset(rng, batch_shape)
+        self.m.reset(rng, batch_shape)
+
+    def force(self, t, state):
+        return self.f.force(t, state)
+
+    def moment(self, t, state):
+        return self.m.moment(t, state)
 
 
 def plot_log(log, path: Path, title: str) -> None:
@@ -163,6 +189,10 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--plan-thrust-limit", type=float, default=None, help="N per rotor")
     e.add_argument("--position-noise", type=float, default=0.0, help="m (std)")
     e.add_argument("--latency", type=float, default=0.0, help="s")
+    e.add_argument("--rotational-observer", action="store_true",
+                   help="LESO only: add the rotational ESO (beyond the thesis)")
+    e.add_argument("--moment-disturbance", type=float, nargs=3, default=None,
+                   metavar=("M1", "M2", "M3"), help="body moment step from t = 1 s, N m")
     e.add_argument("--plot", type=Path, default=None)
     e.add_argument("--out", type=Path, required=True)
     r = sub.add_parser("reproduce", help="both controllers x the thesis's three disturbances")
@@ -185,7 +215,10 @@ def main(argv: list[str] | None = None) -> int:
         res, log, _ = evaluate(args.course, args.controller, args.disturbance,
                                wind_speed=args.wind_speed, seed=args.seed, layout=args.layout,
                                heading=args.heading, plan_thrust_limit=args.plan_thrust_limit,
-                               position_noise=args.position_noise, latency=args.latency)
+                               position_noise=args.position_noise, latency=args.latency,
+                               rotational_observer=args.rotational_observer,
+                               moment_disturbance=(tuple(args.moment_disturbance)
+                                                   if args.moment_disturbance else None))
     except (CourseError, PlannerError, ValueError) as exc:
         print(f"evaluate failed: {exc}", file=sys.stderr)
         return 1
