@@ -62,6 +62,47 @@ def _plan_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def _optimal_command(args: argparse.Namespace) -> int:
+    import io
+
+    from planners.optimal import solve_time_optimal
+    from quadrace_env.io import atomic_write_bytes
+
+    try:
+        course = load_course(args.course)
+        warm = None
+        if args.warm_start:
+            from planners.trajectory import load_trajectory
+
+            warm = load_trajectory(args.warm_start)
+        res = solve_time_optimal(course, layout=args.layout, heading=args.heading,
+                                 warm_start=warm, nodes_per_segment=args.nodes,
+                                 ground=args.ground, max_rate=args.max_rate)
+    except (CourseError, PlannerError, ValueError) as exc:
+        print(f"optimal failed: {exc}", file=sys.stderr)
+        return 1
+    line = {"lap_time_s": None if not np.isfinite(res.lap_time) else round(res.lap_time, 4),
+            "point_mass_lap_time_s": round(res.point_mass_lap_time, 4),
+            "status": res.status, "iterations": res.iterations,
+            "wall_time_s": round(res.wall_time, 3),
+            "warm_start_time_s": round(res.warm_start_time, 3),
+            "solve_time_s": round(res.solve_time, 3), "check": res.check}
+    if res.status != "verified":
+        print(json.dumps(line))
+        print(f"optimal failed: solver status {res.status}; no file written", file=sys.stderr)
+        return 1
+    thr = np.vstack([res.thrusts, res.thrusts[-1:]])  # hold the last interval's thrust
+    buf = io.BytesIO()
+    np.savez_compressed(buf, t=res.t, pos=res.pos, vel=res.vel, thrusts=thr, quat=res.quat,
+                        R=res.rotation, omega=res.omega,
+                        meta=np.array(json.dumps({"course": course.name, "layout": args.layout,
+                                                  "heading": args.heading, **line})))
+    atomic_write_bytes(args.out, buf.getvalue())
+    line["out"] = str(args.out)
+    print(json.dumps(line))
+    return 0
+
+
 def _demo_command(args: argparse.Namespace) -> int:
     from planners.plotting import plot_plan
 
@@ -106,6 +147,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--thesis", action="store_true",
                    help="the thesis's pipeline (penalty cost, 12 values, no path stage)")
     p.add_argument("--out", required=True, help="output .npz")
+    o = sub.add_parser("optimal", help="time-optimal lap over the full model (needs casadi)")
+    o.add_argument("--course", required=True)
+    o.add_argument("--layout", default="standard", choices=LAYOUT_NAMES)
+    o.add_argument("--heading", default="free", choices=["free", "fixed"])
+    o.add_argument("--nodes", type=int, default=20, help="shooting intervals between gates")
+    o.add_argument("--warm-start", default=None, help="planner .npz (default: plan one)")
+    o.add_argument("--ground", type=float, default=None, help="x3 <= ground (NED), m")
+    o.add_argument("--max-rate", type=float, default=None, help="body-rate bound, rad/s")
+    o.add_argument("--out", required=True)
     d = sub.add_parser("demo", help="plan a thesis course, re-check it, save a picture")
     d.add_argument("--course", default="thesis-8.1")
     d.add_argument("--layout", default="standard", choices=LAYOUT_NAMES)
@@ -122,6 +172,8 @@ def main(argv: list[str] | None = None) -> int:
         return _plan_command(args)
     if args.command == "demo":
         return _demo_command(args)
+    if args.command == "optimal":
+        return _optimal_command(args)
     return 2  # pragma: no cover
 
 

@@ -1,0 +1,424 @@
+"""Time-optimal reference over the full rigid-body model (needs the optional ``casadi`` extra).
+
+The lap time of any planner is bounded from below by this solve. Formulation (RK4 multiple
+shooting, CasADi + IPOPT):
+
+* state ``x = [p, v, q, Omega]`` (NED position and velocity, unit quaternion ``q = [w, x, y, z]``
+  body -> inertial, body rates), controls the four rotor thrusts in ``[f_min, f_max]``,
+  piecewise constant; the layout's allocation gives ``[f, M]``; the dynamics are eqs. 2.3-2.6;
+* the lap is split into segments with their own durations: start -> entry face of gate 1 ->
+  gate plane -> exit face -> entry face of gate 2 -> ... -> finish. At each of the three nodes
+  per gate (and at every node inside the tube) the centre of mass is inside the inner radius
+  minus ``margin``; the entry/plane/exit nodes sit on the faces and the plane exactly, so the
+  path cannot cut through the tube walls between nodes; the ``approach_nodes`` nodes before an
+  entry face stay in front of the gate and those after an exit face behind it, so the chords
+  near a gate cannot clip its outer wall either;
+* start: the course's start position and velocity, level attitude, zero rates; finish: the
+  course's finish position;
+* heading free (the result bounds every heading policy) or fixed (``b2 . e1 = 0``); optional
+  ground plane (``x3 <= ground``) and body-rate bound.
+
+Warm start: a feasible trajectory of the toolkit's planner (its nodes sampled at the gate-face
+times), or, without one, the point-mass solution. The point-mass relaxation (``||g e3 - a|| <=
+4 f_max / m``, same gate constraints) is solved too and its lap time returned: a looser bound.
+Before a lap time is returned, the thrust sequence is re-simulated at ``check_hz`` through
+:func:`quadrace_env.dynamics.step`; the result is marked verified only if the flown path passes
+every gate in order without entering a collision region and ends at the finish.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from planners.errors import PlannerError
+from quadrace_env.course import Course
+from quadrace_env.dynamics import QuadState, step
+from quadrace_env.vehicle import Vehicle, load_vehicle
+
+__all__ = ["OptimalResult", "solve_time_optimal", "require_casadi"]
+
+
+def require_casadi():
+    """Import CasADi or raise a clear error naming the extra."""
+    try:
+        import casadi
+    except ImportError as exc:
+        raise PlannerError(
+            "the time-optimal solver needs CasADi: pip install 'quadrace[optimal]' "
+            "(or pip install casadi)", status="missing_dependency") from exc
+    return casadi
+
+
+@dataclass(frozen=True, eq=False)
+class OptimalResult:
+    """Time-optimal solve.
+
+    Attributes:
+        status: ``"verified"``, ``"unverified"`` (solved, re-simulation failed) or the IPOPT
+            return status on failure.
+        lap_time: T, s (NaN unless solved).
+        point_mass_lap_time: the point-mass relaxation's T, s.
+        t: ``(K,)`` node times; pos, vel ``(K, 3)``; quat ``(K, 4)``; omega ``(K, 3)``.
+        thrusts: ``(K - 1, 4)`` piecewise-constant rotor thrusts on the node intervals.
+        iterations: IPOPT iterations (full model).
+        wall_time: total seconds; warm_start_time, solve_time: its split.
+        check: re-simulation summary (gates passed, collision, final error).
+    """
+
+    status: str
+    lap_time: float
+    point_mass_lap_time: float
+    t: np.ndarray
+    pos: np.ndarray
+    vel: np.ndarray
+    quat: np.ndarray
+    omega: np.ndarray
+    thrusts: np.ndarray
+    iterations: int
+    wall_time: float
+    warm_start_time: float
+    solve_time: float
+    check: dict = field(default_factory=dict)
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """``(K, 3, 3)`` attitude matrices."""
+        return _quat_to_rot_np(self.quat)
+
+
+def _quat_to_rot_np(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+def _rot_to_quat_np(r: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    xyzw = Rotation.from_matrix(r).as_quat()
+    q = np.concatenate([xyzw[..., 3:], xyzw[..., :3]], axis=-1)
+    # keep a continuous sign along the sequence
+    for k in range(1, len(q)):
+        if q[k] @ q[k - 1] < 0:
+            q[k] = -q[k]
+    return q
+
+
+def _segments(course: Course) -> list[tuple[str, int]]:
+    """(kind, gate index) for each segment end: 'entry', 'plane', 'exit' per gate, then 'finish'."""
+    out = []
+    for g in range(len(course.gates)):
+        out += [("entry", g), ("plane", g), ("exit", g)]
+    out.append(("finish", -1))
+    return out
+
+
+def _warm_from_trajectory(traj, course: Course, vehicle: Vehicle, seg_nodes: list[int]):
+    """Node times, states and thrusts sampled from a planner trajectory."""
+    from quadrace_env.flatness import inverse_dynamics
+
+    t_dense = np.linspace(0.0, traj.duration, int(traj.duration * 2000) + 2)
+    pos = traj.evaluate(t_dense).pos
+    ends = []
+    k0 = 0
+    for kind, g in _segments(course):
+        if kind == "finish":
+            ends.append(traj.duration)
+            continue
+        gate = course.gates[g]
+        axial = gate.local(pos)[:, 0]
+        target = {"entry": -0.5 * gate.length, "plane": 0.0, "exit": 0.5 * gate.length}[kind]
+        idx = np.flatnonzero((axial[k0:-1] < target) & (axial[k0 + 1:] >= target))
+        if idx.size == 0:
+            raise PlannerError(f"warm start does not pass gate {g}", status="warm_start")
+        k = k0 + int(idx[0])
+        ends.append(float(t_dense[k]))
+        k0 = k + 1
+    times = []
+    start = 0.0
+    for end, n in zip(ends, seg_nodes, strict=True):
+        times.append(np.linspace(start, end, n + 1)[:-1])
+        start = end
+    times.append(np.array([traj.duration]))
+    t_nodes = np.concatenate(times)
+    p = traj.evaluate(t_nodes)
+    flat = inverse_dynamics(p.acc, p.jerk, p.snap, p.yaw, p.yaw_rate, p.yaw_acc,
+                            vehicle=vehicle, on_singular="nan")
+    quat = _rot_to_quat_np(np.nan_to_num(flat.rot))
+    thr = np.clip(np.nan_to_num(flat.thrusts, nan=vehicle.hover_thrust), vehicle.thrust_min,
+                  vehicle.thrust_max)
+    mid = 0.5 * (t_nodes[:-1] + t_nodes[1:])
+    pm = traj.evaluate(mid)
+    thr_mid = inverse_dynamics(pm.acc, pm.jerk, pm.snap, pm.yaw, pm.yaw_rate, pm.yaw_acc,
+                               vehicle=vehicle, on_singular="nan").thrusts
+    thr_mid = np.clip(np.nan_to_num(thr_mid, nan=vehicle.hover_thrust), vehicle.thrust_min,
+                      vehicle.thrust_max)
+    del thr
+    return np.diff(np.array([0.0] + ends)), p.pos, p.vel, quat, np.nan_to_num(flat.omega), \
+        thr_mid
+
+
+def solve_time_optimal(
+    course: Course,
+    *,
+    layout: str = "standard",
+    heading: str = "free",
+    warm_start=None,
+    nodes_per_segment: int = 20,
+    tube_nodes: int = 2,
+    margin: float = 0.05,
+    approach_nodes: int = 3,
+    ground: float | None = None,
+    max_rate: float | None = None,
+    check_hz: float = 1000.0,
+    max_iter: int = 1500,
+    vehicle: Vehicle | None = None,
+    verbose: bool = False,
+    refine: int = 2,
+) -> OptimalResult:
+    """Solve the full-model time-optimal lap (see module docstring).
+
+    If the re-simulation check fails (a chord between nodes clipped a tube wall), the grid is
+    doubled and the problem solved again, up to ``refine`` times.
+
+    Args:
+        course: the course.
+        layout: rotor layout name (ignored when ``vehicle`` is given).
+        heading: ``"free"`` or ``"fixed"`` (``b1`` along ``e1``).
+        warm_start: a planner trajectory (``evaluate``/``duration``) to start from; default
+            plans one with :func:`planners.planner.plan`.
+        nodes_per_segment: shooting intervals between gates.
+        tube_nodes: intervals inside each gate tube (entry -> plane, plane -> exit).
+        margin: radial margin inside the inner radius, m.
+        approach_nodes: nodes before each entry face (after each exit face) kept in front of
+            (behind) the gate.
+        ground: optional ground plane ``x3 <= ground`` (NED), m.
+        max_rate: optional body-rate bound, rad/s.
+        check_hz: re-simulation rate.
+        max_iter: IPOPT iteration limit.
+        vehicle: vehicle parameters (default ``load_vehicle(layout)``).
+        verbose: print IPOPT's log.
+        refine: grid doublings allowed when the re-simulation check fails.
+    """
+    ca = require_casadi()
+    if heading not in ("free", "fixed"):
+        raise ValueError(f"heading must be 'free' or 'fixed' (got {heading!r})")
+    t_start = time.perf_counter()
+    veh = vehicle or load_vehicle(layout)
+    segs = _segments(course)
+    seg_nodes = []
+    for kind, _ in segs:
+        seg_nodes.append(tube_nodes if kind in ("plane", "exit") else nodes_per_segment)
+    if warm_start is None:
+        from planners.planner import PlanOptions, plan
+
+        warm_start = plan(course, PlanOptions(layout=veh.layout.name)).trajectory
+    seg_t0, pos0, vel0, quat0, om0, thr0 = _warm_from_trajectory(warm_start, course, veh,
+                                                                 seg_nodes)
+    t_warm = time.perf_counter() - t_start
+
+    m, g = veh.mass, veh.gravity
+    jm = ca.DM(veh.inertia)
+    jinv = ca.DM(veh.inertia_inv)
+    alloc = ca.DM(veh.allocation)
+
+    x = ca.SX.sym("x", 13)
+    u = ca.SX.sym("u", 4)
+    v_, q_, w_ = x[3:6], x[6:10], x[10:13]
+    qn = q_ / ca.norm_2(q_)
+    qw, qx, qy, qz = qn[0], qn[1], qn[2], qn[3]
+    b3 = ca.vertcat(2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx), 1 - 2 * (qx * qx + qy * qy))
+    wrench = ca.mtimes(alloc, u)
+    acc = ca.vertcat(0, 0, g) - wrench[0] / m * b3
+    qdot = 0.5 * ca.vertcat(-qx * w_[0] - qy * w_[1] - qz * w_[2],
+                            qw * w_[0] + qy * w_[2] - qz * w_[1],
+                            qw * w_[1] - qx * w_[2] + qz * w_[0],
+                            qw * w_[2] + qx * w_[1] - qy * w_[0])
+    wdot = ca.mtimes(jinv, wrench[1:] - ca.cross(w_, ca.mtimes(jm, w_)))
+    f = ca.Function("f", [x, u], [ca.vertcat(v_, acc, qdot, wdot)])
+    h = ca.SX.sym("h")
+    k1 = f(x, u)
+    k2 = f(x + h / 2 * k1, u)
+    k3 = f(x + h / 2 * k2, u)
+    k4 = f(x + h * k3, u)
+    rk4 = ca.Function("rk4", [x, u, h], [x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
+
+    opti = ca.Opti()
+    n_total = sum(seg_nodes)
+    xs = opti.variable(13, n_total + 1)
+    us = opti.variable(4, n_total)
+    ts = opti.variable(len(segs))
+    opti.minimize(ca.sum1(ts))
+    opti.subject_to(ts >= 0.02)
+    opti.subject_to(opti.bounded(veh.thrust_min, ca.vec(us), veh.thrust_max))
+    k = 0
+    r_in = {gi: gate.inner_radius - margin for gi, gate in enumerate(course.gates)}
+    for si, ((kind, gi), n) in enumerate(zip(segs, seg_nodes, strict=True)):
+        dt = ts[si] / n
+        for j in range(n):
+            xk = xs[:, k]
+            # two RK4 sub-steps per interval
+            mid = rk4(xk, us[:, k], dt / 2)
+            opti.subject_to(xs[:, k + 1] == rk4(mid, us[:, k], dt / 2))
+            if kind in ("plane", "exit") and j > 0:
+                gate = course.gates[gi]
+                loc = ca.mtimes(ca.DM(gate.rotation.T), xs[0:3, k] - ca.DM(gate.position))
+                opti.subject_to(loc[1] ** 2 + loc[2] ** 2 <= r_in[gi] ** 2)
+            if kind in ("entry", "finish") and j > 0:
+                # approach: the last nodes before a gate's entry face stay in front of it, and
+                # the first nodes after the previous gate's exit face stay behind that one, so
+                # no chord between nodes can cut through a tube wall near the gate
+                if kind == "entry" and j >= n - approach_nodes:
+                    gate = course.gates[gi]
+                    loc = ca.mtimes(ca.DM(gate.rotation.T), xs[0:3, k] - ca.DM(gate.position))
+                    opti.subject_to(loc[0] <= -0.5 * gate.length - margin)
+                prev = gi - 1 if kind == "entry" else len(course.gates) - 1
+                if prev >= 0 and j <= approach_nodes:
+                    gate = course.gates[prev]
+                    loc = ca.mtimes(ca.DM(gate.rotation.T), xs[0:3, k] - ca.DM(gate.position))
+                    opti.subject_to(loc[0] >= 0.5 * gate.length + margin)
+            k += 1
+        if kind != "finish":
+            gate = course.gates[gi]
+            loc = ca.mtimes(ca.DM(gate.rotation.T), xs[0:3, k] - ca.DM(gate.position))
+            target = {"entry": -0.5 * gate.length, "plane": 0.0, "exit": 0.5 * gate.length}[kind]
+            opti.subject_to(loc[0] == target)
+            opti.subject_to(loc[1] ** 2 + loc[2] ** 2 <= r_in[gi] ** 2)
+    opti.subject_to(xs[0:3, 0] == ca.DM(course.start.position))
+    v_start = np.nan_to_num(course.start.velocity, nan=0.0)
+    opti.subject_to(xs[3:6, 0] == ca.DM(v_start))
+    opti.subject_to(xs[6:10, 0] == ca.DM([1.0, 0.0, 0.0, 0.0]))
+    opti.subject_to(xs[10:13, 0] == 0)
+    opti.subject_to(xs[0:3, n_total] == ca.DM(course.finish.position))
+    fin_v = course.finish.velocity
+    for a in range(3):
+        if np.isfinite(fin_v[a]):
+            opti.subject_to(xs[3 + a, n_total] == fin_v[a])
+    if heading == "fixed":
+        for kk in range(n_total + 1):
+            qk = xs[6:10, kk]
+            # b2 . e1 = R[0, 1] = 2 (x y - w z) = 0
+            opti.subject_to(2 * (qk[1] * qk[2] - qk[0] * qk[3]) == 0)
+    if ground is not None:
+        opti.subject_to(xs[2, :] <= ground)
+    if max_rate is not None:
+        opti.subject_to(opti.bounded(-max_rate, ca.vec(xs[10:13, :]), max_rate))
+    opti.set_initial(xs, np.vstack([pos0.T, vel0.T, quat0.T, om0.T]))
+    opti.set_initial(us, thr0.T)
+    opti.set_initial(ts, seg_t0)
+    opti.solver("ipopt", {"print_time": False},
+                {"max_iter": max_iter, "print_level": 5 if verbose else 0, "tol": 1e-6,
+                 "acceptable_tol": 1e-4, "mu_strategy": "adaptive"})
+    t_solve0 = time.perf_counter()
+    try:
+        sol = opti.solve()
+        status = "solved"
+        stats = sol.stats()
+        get = sol.value
+    except RuntimeError:
+        stats = opti.stats()
+        return OptimalResult(str(stats.get("return_status", "failed")), np.nan,
+                             _point_mass(course, veh, pos0, vel0, seg_t0, seg_nodes, margin, ca),
+                             np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4)),
+                             np.zeros((0, 3)), np.zeros((0, 4)), int(stats.get("iter_count", 0)),
+                             time.perf_counter() - t_start, t_warm,
+                             time.perf_counter() - t_solve0)
+    t_solve = time.perf_counter() - t_solve0
+    xv = np.asarray(get(xs))
+    uv = np.asarray(get(us))
+    tv = np.asarray(get(ts)).ravel()
+    times = [np.zeros(1)]
+    acc_t = 0.0
+    for tseg, n in zip(tv, seg_nodes, strict=True):
+        times.append(acc_t + tseg * np.arange(1, n + 1) / n)
+        acc_t += tseg
+    t_nodes = np.concatenate(times)
+    quat = xv[6:10].T / np.linalg.norm(xv[6:10].T, axis=1, keepdims=True)
+    check = _verify(course, veh, t_nodes, xv, uv.T, check_hz)
+    status = "verified" if check["ok"] else "unverified"
+    if not check["ok"] and refine > 0:
+        finer = solve_time_optimal(
+            course, layout=layout, heading=heading, warm_start=warm_start,
+            nodes_per_segment=2 * nodes_per_segment, tube_nodes=tube_nodes, margin=margin,
+            approach_nodes=2 * approach_nodes, ground=ground, max_rate=max_rate,
+            check_hz=check_hz, max_iter=max_iter, vehicle=veh, verbose=verbose,
+            refine=refine - 1)
+        return replace(finer, wall_time=time.perf_counter() - t_start)
+    pm_time = _point_mass(course, veh, pos0, vel0, seg_t0, seg_nodes, margin, ca)
+    return OptimalResult(status, float(tv.sum()), pm_time, t_nodes, xv[0:3].T, xv[3:6].T, quat,
+                         xv[10:13].T, uv.T, int(stats.get("iter_count", 0)),
+                         time.perf_counter() - t_start, t_warm, t_solve, check)
+
+
+def _verify(course: Course, veh: Vehicle, t_nodes, xv, thrusts, check_hz: float) -> dict:
+    """Re-simulate the piecewise-constant thrusts at ``check_hz`` from the start state."""
+    from quadrace_env.rotations import orthonormalize
+
+    s = QuadState(xv[0:3, 0].copy(), xv[3:6, 0].copy(),
+                  orthonormalize(_quat_to_rot_np(xv[6:10, 0] / np.linalg.norm(xv[6:10, 0]))),
+                  xv[10:13, 0].copy(), thrusts[0].copy())
+    pts = [s.pos]
+    for k in range(len(thrusts)):
+        dt_int = t_nodes[k + 1] - t_nodes[k]
+        n = max(1, int(np.ceil(dt_int * check_hz)))
+        for _ in range(n):
+            s = step(s, thrusts[k], dt_int / n, vehicle=veh)
+            pts.append(s.pos)
+    path = np.array(pts)
+    passed = course.passages(path).count
+    collision = bool(course.gate_collisions(path).any())
+    final_error = float(np.linalg.norm(path[-1] - course.finish.position))
+    ok = passed == len(course.gates) and not collision and final_error < 0.25
+    return {"ok": ok, "gates_passed": passed, "collision": collision,
+            "final_position_error_m": final_error, "samples": len(path)}
+
+
+def _point_mass(course, veh, pos0, vel0, seg_t0, seg_nodes, margin, ca) -> float:
+    """Lap time of the point-mass relaxation (``||g e3 - a|| <= 4 f_max / m``)."""
+    opti = ca.Opti()
+    n_total = sum(seg_nodes)
+    p = opti.variable(3, n_total + 1)
+    v = opti.variable(3, n_total + 1)
+    a = opti.variable(3, n_total)
+    ts = opti.variable(len(seg_nodes))
+    opti.minimize(ca.sum1(ts))
+    opti.subject_to(ts >= 0.02)
+    amax = 4 * veh.thrust_max / veh.mass
+    k = 0
+    segs = _segments(course)
+    for si, ((kind, gi), n) in enumerate(zip(segs, seg_nodes, strict=True)):
+        dt = ts[si] / n
+        for _ in range(n):
+            opti.subject_to(p[:, k + 1] == p[:, k] + dt * v[:, k] + 0.5 * dt**2 * a[:, k])
+            opti.subject_to(v[:, k + 1] == v[:, k] + dt * a[:, k])
+            tvec = ca.vertcat(0, 0, veh.gravity) - a[:, k]
+            opti.subject_to(ca.sumsqr(tvec) <= amax**2)
+            k += 1
+        if kind != "finish":
+            gate = course.gates[gi]
+            loc = ca.mtimes(ca.DM(gate.rotation.T), p[:, k] - ca.DM(gate.position))
+            target = {"entry": -0.5 * gate.length, "plane": 0.0, "exit": 0.5 * gate.length}[kind]
+            opti.subject_to(loc[0] == target)
+            opti.subject_to(loc[1] ** 2 + loc[2] ** 2 <= (gate.inner_radius - margin) ** 2)
+    opti.subject_to(p[:, 0] == ca.DM(course.start.position))
+    opti.subject_to(v[:, 0] == ca.DM(np.nan_to_num(course.start.velocity, nan=0.0)))
+    opti.subject_to(p[:, n_total] == ca.DM(course.finish.position))
+    fin_v = course.finish.velocity
+    for ax in range(3):
+        if np.isfinite(fin_v[ax]):
+            opti.subject_to(v[ax, n_total] == fin_v[ax])
+    opti.set_initial(p, pos0.T)
+    opti.set_initial(v, vel0.T)
+    opti.set_initial(ts, seg_t0)
+    opti.solver("ipopt", {"print_time": False}, {"print_level": 0, "max_iter": 1000})
+    try:
+        sol = opti.solve()
+        return float(np.sum(sol.value(ts)))
+    except RuntimeError:
+        return float("nan")

@@ -1,0 +1,66 @@
+import builtins
+
+import numpy as np
+import pytest
+
+from planners.errors import PlannerError
+from planners.optimal import solve_time_optimal
+from planners.planner import PlanOptions, plan
+from quadrace_env.course import load_course
+from quadrace_env.dynamics import QuadState, step
+from quadrace_env.rotations import orthonormalize
+from quadrace_env.vehicle import load_vehicle
+
+FAST = dict(n_values=8, samples=200, path_rounds=1, max_iter=60)
+
+
+@pytest.fixture(scope="module")
+def solved():
+    course = load_course("thesis-5.2-single-gate")
+    warm = plan(course, PlanOptions(**FAST))
+    return course, warm, solve_time_optimal(course, warm_start=warm.trajectory,
+                                            nodes_per_segment=15)
+
+
+def test_time_optimal_bounds_the_planner_and_is_verified(solved):
+    course, warm, res = solved
+    assert res.status == "verified", res.check
+    assert res.lap_time < warm.lap_time
+    # the point-mass relaxation is looser still (a lower bound of the full model)
+    assert res.point_mass_lap_time <= res.lap_time * (1 + 1e-3)
+    assert np.all(res.thrusts >= -1e-6) and np.all(res.thrusts <= 12 + 1e-6)
+    np.testing.assert_allclose(np.linalg.norm(res.quat, axis=1), 1.0, atol=1e-9)
+    assert res.check["gates_passed"] == 1 and not res.check["collision"]
+
+
+def test_independent_resimulation(solved):
+    """Our own 2 kHz re-simulation of the thrusts ends at the finish through the gate."""
+    course, _, res = solved
+    v = load_vehicle("standard")
+    s = QuadState(res.pos[0], res.vel[0], orthonormalize(res.rotation[0]), res.omega[0],
+                  res.thrusts[0])
+    pts = [s.pos]
+    for k in range(len(res.thrusts)):
+        h = res.t[k + 1] - res.t[k]
+        n = int(np.ceil(h * 2000))
+        for _ in range(n):
+            s = step(s, res.thrusts[k], h / n, vehicle=v)
+            pts.append(s.pos)
+    pts = np.array(pts)
+    assert course.passages(pts).count == 1
+    assert not course.gate_collisions(pts).any()
+    assert np.linalg.norm(pts[-1] - course.finish.position) < 0.1
+
+
+def test_missing_casadi_is_a_clear_error(monkeypatch):
+    real = builtins.__import__
+
+    def fake(name, *a, **k):
+        if name == "casadi":
+            raise ImportError("no casadi")
+        return real(name, *a, **k)
+
+    monkeypatch.setattr(builtins, "__import__", fake)
+    with pytest.raises(PlannerError, match="pip install 'quadrace\\[optimal\\]'") as info:
+        solve_time_optimal(load_course("thesis-5.2-single-gate"))
+    assert info.value.status == "missing_dependency"
