@@ -1,7 +1,9 @@
-"""Planning wall time per case, median of repeats, with the lap time.
+"""Planning wall time per case (median of repeats), lap time, and the time-optimal comparison.
 
-Run: ``python benchmarks/bench_planner.py [--repeats 3] [--cases fixed-std ...]``.
-The time-optimal column is filled in once the time-optimal solver exists (its issue).
+Run: ``python benchmarks/bench_planner.py [--repeats 3] [--cases ...] [--no-optimal]``.
+For every fixed-heading case the time-optimal solver (needs ``casadi``) runs in the same
+process, warm-started by the plan; the table prints both lap times and both wall times with
+their ratios (the planner issue's goals: lap <= 1.15 x optimal, planning <= optimal / 10).
 """
 
 from __future__ import annotations
@@ -10,12 +12,14 @@ import argparse
 import statistics
 import time
 
+from planners.errors import PlannerError
 from planners.planner import PlanOptions, plan
 from quadrace_env.course import load_course
 
 CASES = {
     "8.1-standard-fixed": ("thesis-8.1", dict(layout="standard")),
     "8.1-cross-fixed": ("thesis-8.1", dict(layout="cross")),
+    "8.1-h-shape-fixed": ("thesis-8.1", dict(layout="h-shape")),
     "8.1-standard-optimised": ("thesis-8.1", dict(heading="optimised")),
     "6.2-standard-fixed": ("thesis-6.2", dict()),
     "6.2-thesis-bspline": ("thesis-6.2", dict(thesis=True)),
@@ -26,21 +30,37 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
+    ap.add_argument("--no-optimal", action="store_true")
     args = ap.parse_args()
-    print(f"{'case':<26}{'lap s':>8}{'median wall s':>15}{'min':>8}{'max':>8}")
+    print(f"{'case':<26}{'lap s':>8}{'median wall s':>15}{'min':>7}{'max':>7}"
+          f"{'opt lap s':>11}{'lap/opt':>9}{'opt wall s':>12}{'wall/opt':>10}")
     for name in args.cases:
         course_name, kw = CASES[name]
         kw = dict(kw)
         opts = PlanOptions.thesis() if kw.pop("thesis", False) else PlanOptions(**kw)
         course = load_course(course_name)
-        walls, lap = [], None
+        walls, result = [], None
         for _ in range(args.repeats):
             t0 = time.perf_counter()
-            r = plan(course, opts)
+            result = plan(course, opts)
             walls.append(time.perf_counter() - t0)
-            lap = r.lap_time
-        print(f"{name:<26}{lap:>8.2f}{statistics.median(walls):>15.2f}{min(walls):>8.2f}"
-              f"{max(walls):>8.2f}", flush=True)
+        med = statistics.median(walls)
+        opt_cols = f"{'-':>11}{'-':>9}{'-':>12}{'-':>10}"
+        if not args.no_optimal and opts.heading == "fixed":
+            try:
+                from planners.optimal import solve_time_optimal
+
+                t0 = time.perf_counter()
+                r = solve_time_optimal(course, layout=opts.layout,
+                                       warm_start=result.trajectory)
+                w = time.perf_counter() - t0
+                if r.status == "verified":
+                    opt_cols = (f"{r.lap_time:>11.2f}{result.lap_time / r.lap_time:>9.3f}"
+                                f"{w:>12.2f}{med / w:>10.2f}")
+            except PlannerError as exc:
+                opt_cols = f"  ({exc.status})"
+        print(f"{name:<26}{result.lap_time:>8.2f}{med:>15.2f}{min(walls):>7.2f}"
+              f"{max(walls):>7.2f}{opt_cols}", flush=True)
 
 
 if __name__ == "__main__":

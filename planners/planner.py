@@ -399,10 +399,30 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
                                                                    else 1e10)
 
         res = minimize(jm, x0, method="Powell", bounds=[(1e-3, None)] * int(free.sum()),
-                       options={"maxiter": opt.max_iter, "xtol": 1e-4, "ftol": 1e-9},
+                       options={"maxiter": opt.max_iter, "maxfev": 20 * opt.max_iter,
+                                "xtol": 1e-4, "ftol": 1e-9},
                        callback=record)
         x = res.x
         msg = str(res.message)
+        # the penalty optimum may violate the limits slightly (5.3.2, 6.2.1): stretch it in
+        # time, free values only, by the smallest factor that makes it feasible again
+        m_x, f_x = feas_of(x)
+        if m_x is not None and f_x.cost > _accept_tol(opt):
+            lo, hi = 1.0, 1.0
+            while hi < 4.0:
+                hi *= 1.05
+                m_h, f_h = feas_of(x * hi)
+                if m_h is not None and f_h.cost <= _accept_tol(opt):
+                    break
+            for _ in range(20):
+                mid = 0.5 * (lo + hi)
+                m_m, f_m = feas_of(x * mid)
+                if m_m is not None and f_m.cost <= _accept_tol(opt):
+                    hi = mid
+                else:
+                    lo = mid
+            x = x * hi
+            msg += f" (stretched x{hi:.4f} to restore feasibility)"
     # accept the optimum unless it is worse than the start (violations within the solver's
     # tolerance are covered by the optimisation margin and the final re-check)
     m_c, f_c = feas_of(x)

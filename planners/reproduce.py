@@ -6,7 +6,9 @@
 * Figure 8.10 — lap time against the heading tolerance (5 ... 180 deg), standard layout;
 * 8.3 — thesis-8.1 with ``||v|| <= 3 m/s`` and ``||a|| <= 1.5 m/s^2``;
 * chapter 6 — the three interior-mapping methods' stage times on thesis-6.2 with the thesis's
-  settings (12 values, penalty cost), and the toolkit's default pipeline.
+  settings (12 values, penalty cost), and the toolkit's default pipeline;
+* the time-optimal bound (full model, free heading; needs ``casadi``) per layout and for
+  thesis-6.2, with our lap time's ratio to it and both wall times.
 
 Every row has our lap time, our planning wall time and the thesis's lap time; ``--quick`` runs
 a subset (one case per table). Results go to ``DIR/reproduce.json`` and figures to ``DIR``.
@@ -49,16 +51,36 @@ def _run(course_name: str, options: PlanOptions) -> dict:
             "stages": [(st.name, round(st.lap_time, 3)) for st in r.stages], "_result": r}
 
 
-def _row(label: str, ours: dict, thesis: float | None) -> str:
+def _optimal(course_name: str, layout: str, warm) -> dict:
+    """Time-optimal bound (free heading) warm-started by a planner result, or why not."""
+    try:
+        from planners.optimal import solve_time_optimal
+
+        r = solve_time_optimal(load_course(course_name), layout=layout,
+                               warm_start=warm.trajectory)
+    except PlannerError as exc:
+        return {"ok": False, "error": str(exc)}
+    return {"ok": r.status == "verified", "status": r.status, "lap_time_s": round(r.lap_time, 3),
+            "point_mass_lap_time_s": round(r.point_mass_lap_time, 3),
+            "wall_time_s": round(r.solve_time, 2), "iterations": r.iterations}
+
+
+def _row(label: str, ours: dict, thesis: float | None, opt: dict | None = None) -> str:
     if not ours["ok"]:
         return f"{label:<34} FAILED: {ours['error']}"
     th = f"{thesis:>8.2f}" if thesis is not None else f"{'-':>8}"
     ratio = f"{ours['lap_time_s'] / thesis:>7.3f}" if thesis else f"{'-':>7}"
+    if opt and opt.get("ok"):
+        o = (f"{opt['lap_time_s']:>8.2f}{ours['lap_time_s'] / opt['lap_time_s']:>7.3f}"
+             f"{opt['wall_time_s']:>9.1f}")
+    else:
+        o = f"{'-':>8}{'-':>7}{'-':>9}"
     return (f"{label:<34}{ours['lap_time_s']:>8.2f}{th}{ratio}{ours['wall_time_s']:>9.1f}"
-            f"{ours['max_thrust_N']:>9.3f}")
+            f"{ours['max_thrust_N']:>9.3f}{o}")
 
 
-HEADER = f"{'case':<34}{'ours s':>8}{'thesis':>8}{'ratio':>7}{'wall s':>9}{'max f N':>9}"
+HEADER = (f"{'case':<34}{'ours s':>8}{'thesis':>8}{'ratio':>7}{'wall s':>9}{'max f N':>9}"
+          f"{'opt s':>8}{'T/opt':>7}{'opt wall':>9}")
 
 
 def reproduce(out: Path, quick: bool = False) -> dict:
@@ -67,10 +89,15 @@ def reproduce(out: Path, quick: bool = False) -> dict:
     print("Table 8.2: thesis-8.1 lap times (time-optimal bound: see the time-optimal issue)")
     print(HEADER)
     cases = [("standard", "fixed")] if quick else list(TABLE_8_2)
+    optimal: dict = {}
     for layout, heading in cases:
         r = _run("thesis-8.1", PlanOptions(layout=layout, heading=heading))
         results[f"8.2|{layout}|{heading}"] = r
-        print(_row(f"{layout}, {heading}", r, TABLE_8_2[(layout, heading)]), flush=True)
+        if heading == "fixed" and r["ok"]:
+            optimal[layout] = _optimal("thesis-8.1", layout, r["_result"])
+            results[f"8.2|{layout}|optimal"] = optimal[layout]
+        print(_row(f"{layout}, {heading}", r, TABLE_8_2[(layout, heading)],
+                   optimal.get(layout)), flush=True)
 
     print("\nFigure 8.10: lap time against the heading tolerance (standard layout)")
     print(HEADER)
@@ -99,15 +126,17 @@ def reproduce(out: Path, quick: bool = False) -> dict:
             print(f"{method:<34} FAILED: {r['error']}")
     r = _run("thesis-6.2", PlanOptions())
     results["6.2|default"] = r
+    opt62 = _optimal("thesis-6.2", "standard", r["_result"]) if r["ok"] else None
+    results["6.2|optimal"] = opt62
     print(HEADER)
-    print(_row("thesis-6.2, toolkit default", r, 11.61), flush=True)
+    print(_row("thesis-6.2, toolkit default", r, 11.61, opt62), flush=True)
 
     out.mkdir(parents=True, exist_ok=True)
     best = results.get("8.2|standard|fixed")
     if best and best["ok"]:
         _figures(best["_result"], out)
     clean = {k: {kk: vv for kk, vv in v.items() if not kk.startswith("_")}
-             for k, v in results.items()}
+             for k, v in results.items() if v is not None}
     atomic_write_json(out / "reproduce.json", clean)
     print(f"\nsaved {out / 'reproduce.json'} and figures in {out}")
     return clean
