@@ -21,10 +21,9 @@ direction ``direction`` (default north, ``+e1``) at ``mean_speed`` m/s.
 :class:`DrydenGust`
     MIL-HDBK-1797 low-altitude Dryden intensities and length scales (``sigma_w = 0.1 W20``,
     ``sigma_u = sigma_v = sigma_w / (0.177 + 0.000823 h)^0.4``, ``L_u = L_v = h / (0.177 +
-    0.000823 h)^1.2``, ``L_w = h``, h in ft) with first-order shaping filters (exact for the
-    Dryden ``u`` spectrum; the second-order ``v, w`` spectra are approximated by their
-    first-order Gauss-Markov form of the same variance and time constant): a cheap,
-    position-independent alternative to the field.
+    0.000823 h)^1.2``, ``L_w = h``, h in ft) with the Dryden shaping filters (first order for
+    ``u``, second order for ``v, w``), exactly discretised: a cheap, position-independent
+    alternative to the field.
 :func:`drag_force`
     Eq. 7.41 per axis: ``D_a = -1/2 rho C_d A (v_a - v_w,a)|v_a - v_w,a|`` (rho = 1.225 kg/m^3,
     C_d = 0.5, A = 0.202 m^2 by default).
@@ -177,6 +176,12 @@ class TurbulentWindField:
 class DrydenGust:
     """MIL-HDBK-1797 low-altitude Dryden gusts (u, v, w along-wind, cross, vertical), batched.
 
+    Shaping filters (``tau = L / V``): ``H_u(s) ~ 1 / (1 + tau_u s)`` and
+    ``H_{v,w}(s) ~ (1 + sqrt(3) tau s) / (1 + tau s)^2``, each scaled so that its stationary
+    standard deviation is the Dryden intensity. The filters are discretised exactly for the
+    step ``dt`` (Van Loan's method for the noise covariance), so the gust statistics do not
+    depend on the step.
+
     Args:
         mean_speed: wind speed at 20 ft (W20), m/s.
         altitude: height above ground, m (10 ft ... 1000 ft model range, clamped).
@@ -204,23 +209,64 @@ class DrydenGust:
         self.e_u = d / np.linalg.norm(d)
         self.e_v = np.array([-self.e_u[1], self.e_u[0], 0.0])
         self.rng = rng
-        self.state = np.zeros(batch_shape + (3,))
+        self.batch_shape = batch_shape
+        self._filters = [self._filter(self.sigma_u, self.length_u, second_order=False),
+                         self._filter(self.sigma_v, self.length_v, second_order=True),
+                         self._filter(self.sigma_w, self.length_w, second_order=True)]
+        self.states = [np.zeros(batch_shape + (len(f[0]),)) for f in self._filters]
+        self.gust = np.zeros(batch_shape + (3,))
+        self._cache: dict = {}
+
+    def _filter(self, sigma: float, length: float, *, second_order: bool):
+        """Continuous ``(A, B, C)`` with stationary output std ``sigma``."""
+        from scipy.linalg import solve_continuous_lyapunov
+
+        tau = length / self.airspeed
+        if second_order:  # (1 + sqrt3 tau s) / (1 + tau s)^2 in controllable form
+            a = np.array([[0.0, 1.0], [-1.0 / tau**2, -2.0 / tau]])
+            b = np.array([[0.0], [1.0]])
+            c = np.array([[1.0 / tau**2, np.sqrt(3.0) / tau]])
+        else:
+            a = np.array([[-1.0 / tau]])
+            b = np.array([[1.0]])
+            c = np.array([[1.0 / tau]])
+        p = solve_continuous_lyapunov(a, -b @ b.T)
+        var = (c @ p @ c.T).item()
+        scale = sigma / np.sqrt(var) if var > 0 and sigma > 0 else 0.0
+        return a, b, c * scale
+
+    def _discrete(self, k: int, dt: float):
+        key = (k, dt)
+        if key not in self._cache:
+            from scipy.linalg import expm
+
+            a, b, _ = self._filters[k]
+            n = len(a)
+            big = np.zeros((2 * n, 2 * n))
+            big[:n, :n] = -a
+            big[:n, n:] = b @ b.T
+            big[n:, n:] = a.T
+            e = expm(big * dt)
+            phi = e[n:, n:].T
+            q = phi @ e[:n, n:]
+            q = 0.5 * (q + q.T)
+            chol = np.linalg.cholesky(q + 1e-18 * np.eye(n))
+            self._cache[key] = (phi, chol)
+        return self._cache[key]
 
     def step(self, dt: float) -> np.ndarray:
-        """Advance the shaping filters (first-order, exact discretisation) and return the gust."""
+        """Advance the shaping filters by ``dt`` and return the gust ``B + (3,)`` (m/s)."""
         out = []
-        for k, (sigma, length) in enumerate(((self.sigma_u, self.length_u),
-                                             (self.sigma_v, self.length_v),
-                                             (self.sigma_w, self.length_w))):
-            tau = length / self.airspeed
-            a = np.exp(-dt / tau)
-            noise = self.rng.standard_normal(self.state.shape[:-1])
-            self.state[..., k] = a * self.state[..., k] + sigma * np.sqrt(1 - a * a) * noise
-            out.append(self.state[..., k])
-        return np.stack(out, axis=-1)
+        for k, (_, _, c) in enumerate(self._filters):
+            phi, chol = self._discrete(k, dt)
+            noise = self.rng.standard_normal(self.states[k].shape)
+            self.states[k] = self.states[k] @ phi.T + noise @ chol.T
+            out.append(self.states[k] @ c[0])
+        self.gust = np.stack(out, axis=-1)
+        return self.gust
 
     def velocity(self) -> np.ndarray:
         """Mean + current gust, NED, m/s."""
-        g = self.state
+        g = self.gust
         return ((self.mean_speed + g[..., 0:1]) * self.e_u + g[..., 1:2] * self.e_v
                 + g[..., 2:3] * np.array([0.0, 0.0, -1.0]))

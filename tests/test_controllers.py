@@ -295,3 +295,19 @@ def test_evaluate_cli(tmp_path):
     bad = subprocess.run(cmd[:5] + ["nowhere", "--controller", "leso", "--out", str(out)],
                          capture_output=True, text=True, timeout=60, env=env)
     assert bad.returncode == 1 and "unknown course" in bad.stderr
+
+
+def test_dryden_intensities_and_correlation_time():
+    from quadrace_env.wind import DrydenGust
+
+    g = DrydenGust(10.0, rng=np.random.default_rng(2), altitude=10.0, airspeed=5.0,
+                   batch_shape=(64,))
+    xs = np.stack([g.step(0.02) for _ in range(3000)])[500:]
+    std = xs.std(axis=(0, 1))
+    np.testing.assert_allclose(std, [g.sigma_u, g.sigma_v, g.sigma_w], rtol=0.1)
+    # the u component is first-order Gauss-Markov: lag-tau autocorrelation ~ exp(-1)
+    tau = g.length_u / g.airspeed
+    lag = int(round(tau / 0.02))
+    u = xs[:, :, 0]
+    rho = np.mean(u[lag:] * u[:-lag]) / np.mean(u * u)
+    assert abs(rho - np.exp(-1)) < 0.1
