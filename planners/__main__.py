@@ -65,7 +65,7 @@ def _plan_command(args: argparse.Namespace) -> int:
 def _optimal_command(args: argparse.Namespace) -> int:
     import io
 
-    from planners.optimal import solve_time_optimal
+    from planners.optimal import solve_multistart
     from quadrace_env.io import atomic_write_bytes
 
     try:
@@ -75,9 +75,10 @@ def _optimal_command(args: argparse.Namespace) -> int:
             from planners.trajectory import load_trajectory
 
             warm = load_trajectory(args.warm_start)
-        res = solve_time_optimal(course, layout=args.layout, heading=args.heading,
-                                 warm_start=warm, nodes_per_segment=args.nodes,
-                                 ground=args.ground, max_rate=args.max_rate)
+        res = solve_multistart(course, layout=args.layout, heading=args.heading,
+                               warm_start=warm, nodes_per_segment=args.nodes,
+                               ground=args.ground, max_rate=args.max_rate,
+                               initial_yaws_deg=tuple(args.starts))
     except (CourseError, PlannerError, ValueError) as exc:
         print(f"optimal failed: {exc}", file=sys.stderr)
         return 1
@@ -155,6 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     o.add_argument("--warm-start", default=None, help="planner .npz (default: plan one)")
     o.add_argument("--ground", type=float, default=None, help="x3 <= ground (NED), m")
     o.add_argument("--max-rate", type=float, default=None, help="body-rate bound, rad/s")
+    o.add_argument("--starts", type=float, nargs="+", default=[0.0, 90.0, 180.0, 270.0],
+                   help="initial headings (deg) of the multi-start; the best verified wins")
     o.add_argument("--out", required=True)
     d = sub.add_parser("demo", help="plan a thesis course, re-check it, save a picture")
     d.add_argument("--course", default="thesis-8.1")

@@ -38,7 +38,7 @@ from quadrace_env.course import Course
 from quadrace_env.dynamics import QuadState, step
 from quadrace_env.vehicle import Vehicle, load_vehicle
 
-__all__ = ["OptimalResult", "solve_time_optimal", "require_casadi"]
+__all__ = ["OptimalResult", "solve_time_optimal", "solve_multistart", "require_casadi"]
 
 
 def require_casadi():
@@ -181,8 +181,9 @@ def solve_time_optimal(
     vehicle: Vehicle | None = None,
     verbose: bool = False,
     refine: int = 2,
+    initial_yaw_deg: float = 0.0,
 ) -> OptimalResult:
-    """Solve the full-model time-optimal lap (see module docstring).
+    """Solve the full-model time-optimal lap from one warm start (see module docstring).
 
     If the re-simulation check fails (a chord between nodes clipped a tube wall), the grid is
     doubled and the problem solved again, up to ``refine`` times.
@@ -205,6 +206,8 @@ def solve_time_optimal(
         vehicle: vehicle parameters (default ``load_vehicle(layout)``).
         verbose: print IPOPT's log.
         refine: grid doublings allowed when the re-simulation check fails.
+        initial_yaw_deg: the warm start's attitude is turned by this yaw about its body axis
+            (the problem is non-convex; :func:`solve_multistart` tries several).
     """
     ca = require_casadi()
     if heading not in ("free", "fixed"):
@@ -221,6 +224,15 @@ def solve_time_optimal(
         warm_start = plan(course, PlanOptions(layout=veh.layout.name)).trajectory
     seg_t0, pos0, vel0, quat0, om0, thr0 = _warm_from_trajectory(warm_start, course, veh,
                                                                  seg_nodes)
+    if initial_yaw_deg:
+        half = 0.5 * np.deg2rad(initial_yaw_deg)
+        qz = np.array([np.cos(half), 0.0, 0.0, np.sin(half)])
+        w1, x1, y1, z1 = quat0.T
+        w2, x2, y2, z2 = qz
+        quat0 = np.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+                          w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                          w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+                          w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], axis=-1)
     t_warm = time.perf_counter() - t_start
 
     m, g = veh.mass, veh.gravity
@@ -293,7 +305,11 @@ def solve_time_optimal(
     opti.subject_to(xs[0:3, 0] == ca.DM(course.start.position))
     v_start = np.nan_to_num(course.start.velocity, nan=0.0)
     opti.subject_to(xs[3:6, 0] == ca.DM(v_start))
-    opti.subject_to(xs[6:10, 0] == ca.DM([1.0, 0.0, 0.0, 0.0]))
+    if heading == "fixed":
+        opti.subject_to(xs[6:10, 0] == ca.DM([1.0, 0.0, 0.0, 0.0]))
+    else:  # level at the start, yaw free
+        opti.subject_to(xs[7:9, 0] == 0)
+        opti.subject_to(ca.sumsqr(xs[6:10, 0]) == 1)
     opti.subject_to(xs[10:13, 0] == 0)
     opti.subject_to(xs[0:3, n_total] == ca.DM(course.finish.position))
     fin_v = course.finish.velocity
@@ -348,7 +364,7 @@ def solve_time_optimal(
             nodes_per_segment=2 * nodes_per_segment, tube_nodes=tube_nodes, margin=margin,
             approach_nodes=2 * approach_nodes, ground=ground, max_rate=max_rate,
             check_hz=check_hz, max_iter=max_iter, vehicle=veh, verbose=verbose,
-            refine=refine - 1)
+            refine=refine - 1, initial_yaw_deg=initial_yaw_deg)
         return replace(finer, wall_time=time.perf_counter() - t_start)
     pm_time = _point_mass(course, veh, pos0, vel0, seg_t0, seg_nodes, margin, ca)
     return OptimalResult(status, float(tv.sum()), pm_time, t_nodes, xv[0:3].T, xv[3:6].T, quat,
@@ -422,3 +438,34 @@ def _point_mass(course, veh, pos0, vel0, seg_t0, seg_nodes, margin, ca) -> float
         return float(np.sum(sol.value(ts)))
     except RuntimeError:
         return float("nan")
+
+
+def solve_multistart(course: Course, *, initial_yaws_deg: tuple[float, ...] = (0.0, 90.0, 180.0,
+                                                                             270.0),
+                     warm_start=None, layout: str = "standard", **kw) -> OptimalResult:
+    """:func:`solve_time_optimal` from several initial headings; the fastest verified lap wins.
+
+    The result's ``check["starts"]`` lists every start's yaw, status and lap time.
+    """
+    veh = kw.pop("vehicle", None) or load_vehicle(layout)
+    if warm_start is None:
+        from planners.planner import PlanOptions, plan
+
+        warm_start = plan(course, PlanOptions(layout=veh.layout.name)).trajectory
+    t0 = time.perf_counter()
+    best, starts = None, []
+    for yaw in initial_yaws_deg:
+        r = solve_time_optimal(course, warm_start=warm_start, vehicle=veh,
+                               initial_yaw_deg=yaw, **kw)
+        starts.append({"initial_yaw_deg": yaw, "status": r.status,
+                       "lap_time_s": None if not np.isfinite(r.lap_time) else r.lap_time})
+        ok = r.status == "verified"
+        if ok and (best is None or r.lap_time < best.lap_time):
+            best = r
+        elif best is None and not ok and (starts[-1]["lap_time_s"] is not None):
+            fallback = r
+    if best is None:
+        best = locals().get("fallback", r)
+    check = dict(best.check)
+    check["starts"] = starts
+    return replace(best, check=check, wall_time=time.perf_counter() - t0)

@@ -64,3 +64,35 @@ def test_missing_casadi_is_a_clear_error(monkeypatch):
     with pytest.raises(PlannerError, match="pip install 'quadrace\\[optimal\\]'") as info:
         solve_time_optimal(load_course("thesis-5.2-single-gate"))
     assert info.value.status == "missing_dependency"
+
+
+def test_multistart_keeps_best_and_reports_starts(solved):
+    from planners.optimal import solve_multistart
+
+    course, warm, single = solved
+    res = solve_multistart(course, warm_start=warm.trajectory, nodes_per_segment=15,
+                           initial_yaws_deg=(0.0, 180.0))
+    assert [s["initial_yaw_deg"] for s in res.check["starts"]] == [0.0, 180.0]
+    laps = [s["lap_time_s"] for s in res.check["starts"] if s["status"] == "verified"]
+    assert res.status == "verified" and res.lap_time == pytest.approx(min(laps))
+
+
+def test_optimal_cli(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    warm = tmp_path / "w.npz"
+    plan(load_course("thesis-5.2-single-gate"), PlanOptions(**FAST)).trajectory.save(warm)
+    out = tmp_path / "opt.npz"
+    res = subprocess.run([sys.executable, "-m", "planners", "optimal", "--course",
+                          "thesis-5.2-single-gate", "--warm-start", str(warm), "--starts", "0",
+                          "--nodes", "15", "--out", str(out)],
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    line = json.loads(res.stdout.strip().splitlines()[-1])
+    assert line["status"] == "verified" and line["lap_time_s"] > line["point_mass_lap_time_s"] - 1e-3
+    data = np.load(out)
+    for k in ("t", "pos", "vel", "thrusts", "quat", "R", "omega"):
+        assert k in data.files
+    assert data["R"].shape == (len(data["t"]), 3, 3)
