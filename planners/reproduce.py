@@ -86,14 +86,15 @@ HEADER = (f"{'case':<34}{'ours s':>8}{'thesis':>8}{'ratio':>7}{'wall s':>9}{'max
 def reproduce(out: Path, quick: bool = False) -> dict:
     """Run the reproductions, print the tables, save JSON and figures."""
     results: dict = {}
-    print("Table 8.2: thesis-8.1 lap times (time-optimal bound: see the time-optimal issue)")
+    print("Table 8.2: thesis-8.1 lap times; 'opt s' is the full-model time-optimal lap with free "
+          "heading (a bound for every heading policy) of that layout")
     print(HEADER)
     cases = [("standard", "fixed")] if quick else list(TABLE_8_2)
     optimal: dict = {}
     for layout, heading in cases:
         r = _run("thesis-8.1", PlanOptions(layout=layout, heading=heading))
         results[f"8.2|{layout}|{heading}"] = r
-        if heading == "fixed" and r["ok"]:
+        if layout not in optimal and r["ok"]:
             optimal[layout] = _optimal("thesis-8.1", layout, r["_result"])
             results[f"8.2|{layout}|optimal"] = optimal[layout]
         print(_row(f"{layout}, {heading}", r, TABLE_8_2[(layout, heading)],
