@@ -151,15 +151,12 @@ def _warm_from_trajectory(traj, course: Course, vehicle: Vehicle, seg_nodes: lis
     flat = inverse_dynamics(p.acc, p.jerk, p.snap, p.yaw, p.yaw_rate, p.yaw_acc,
                             vehicle=vehicle, on_singular="nan")
     quat = _rot_to_quat_np(np.nan_to_num(flat.rot))
-    thr = np.clip(np.nan_to_num(flat.thrusts, nan=vehicle.hover_thrust), vehicle.thrust_min,
-                  vehicle.thrust_max)
     mid = 0.5 * (t_nodes[:-1] + t_nodes[1:])
     pm = traj.evaluate(mid)
     thr_mid = inverse_dynamics(pm.acc, pm.jerk, pm.snap, pm.yaw, pm.yaw_rate, pm.yaw_acc,
                                vehicle=vehicle, on_singular="nan").thrusts
     thr_mid = np.clip(np.nan_to_num(thr_mid, nan=vehicle.hover_thrust), vehicle.thrust_min,
                       vehicle.thrust_max)
-    del thr
     return np.diff(np.array([0.0] + ends)), p.pos, p.vel, quat, np.nan_to_num(flat.omega), \
         thr_mid
 

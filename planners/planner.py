@@ -42,7 +42,7 @@ from planners.feasibility import Feasibility, Limits, evaluate
 from planners.heading import HeadingProfile, fixed_heading, optimise_heading, velocity_heading
 from planners.mapping import Mapping, boundary_mapping, make_mapping
 from planners.trajectory import MappedTrajectory
-from planners.virtual import VirtualPath, optimise_tau, virtual_conditions
+from planners.virtual import VirtualPath, optimise_tau, solve_path, virtual_conditions
 from planners.wsa import WaypointSet, path_collisions, select_waypoints
 from quadrace_env.course import Course
 from quadrace_env.vehicle import Vehicle, load_vehicle
@@ -221,8 +221,6 @@ class _Context:
                                kind=self.options.path_kind)
             path = res.path
         else:
-            from planners.virtual import solve_path
-
             path = solve_path(wp.positions, self.path.tau, start, end,
                               kind=self.options.path_kind, check_condition=False)
         self.path = path
@@ -444,8 +442,6 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
 def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
                    ) -> tuple[np.ndarray, StageResult]:
     """Mapping values and interior waypoint parameters together, minimising T (SLSQP)."""
-    from planners.virtual import solve_path
-
     t0 = time.perf_counter()
     n_eval0 = ctx.evaluations
     opt = ctx.options

@@ -16,7 +16,6 @@ a subset (one case per table). Results go to ``DIR/reproduce.json`` and figures 
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -176,6 +175,3 @@ def main(args) -> int:
     reproduce(Path(args.out), quick=args.quick)
     return 0
 
-
-if __name__ == "__main__":  # pragma: no cover
-    print(json.dumps({"use": "python -m planners reproduce"}))
