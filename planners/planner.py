@@ -377,9 +377,15 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
 
         def cons(x):
             m, feas = feas_of(x)
-            if m is None:
-                return -np.ones(8 * len(tau))
+            if m is None:  # invalid point: every row violated (same length as a valid one)
+                return -np.ones(n_rows)
             return _constraints(feas, m, ctx.limits)
+
+        m_start, f_start = feas_of(x0)
+        if m_start is None:
+            raise PlannerError("the mapping values to optimise are not positive",
+                               status="infeasible")
+        n_rows = len(_constraints(f_start, m_start, ctx.limits))
 
         res = minimize(fun, x0, method="SLSQP",
                        bounds=[(1e-3, None)] * int(free.sum()),
@@ -471,15 +477,17 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
         ti = x[nv:]
         order = np.diff(np.concatenate([[0.0], ti, [1.0]])) - gap
         if np.any(order <= 0) or x[0] <= 0 or x[nv - 1] <= 0:
-            return np.concatenate([-np.ones(8 * len(ctx.tau)), order])
+            return np.concatenate([-np.ones(n_rows), order])
         try:
             v = use(x)
         except (PlannerError, ValueError):
-            return np.concatenate([-np.ones(8 * len(ctx.tau)), order])
+            return np.concatenate([-np.ones(n_rows), order])
         m = make_mapping(kind, v)
         return np.concatenate([_constraints(ctx.feasibility(m), m, ctx.limits), order])
 
     x0 = np.concatenate([values, tau0[1:-1]])
+    m0 = make_mapping(kind, values)
+    n_rows = len(_constraints(ctx.feasibility(m0), m0, ctx.limits))
     res = minimize(fun, x0, method="SLSQP",
                    bounds=[(1e-3, None)] * nv + [(gap, 1.0 - gap)] * nt,
                    constraints=[{"type": "ineq", "fun": cons}],
