@@ -96,3 +96,12 @@ def test_optimal_cli(tmp_path):
     for k in ("t", "pos", "vel", "thrusts", "quat", "R", "omega"):
         assert k in data.files
     assert data["R"].shape == (len(data["t"]), 3, 3)
+
+
+def test_body_rate_bound_is_respected(solved):
+    course, warm, free = solved
+    res = solve_time_optimal(course, warm_start=warm.trajectory, nodes_per_segment=15,
+                             max_rate=2.0)
+    assert res.status == "verified"
+    assert np.abs(res.omega).max() <= 2.0 + 1e-6
+    assert res.lap_time >= free.lap_time - 1e-3  # a tighter problem is not faster
