@@ -11,9 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planners.heading import HeadingProfile
 from planners.mapping import Mapping, time_derivatives
-from planners.virtual import VirtualPath
 from quadrace_env.flatness import inverse_dynamics
 from quadrace_env.vehicle import Vehicle
 
@@ -145,10 +143,3 @@ def evaluate(
     if limits.max_accel is not None:
         av = np.where(inside, np.linalg.norm(st.x[2], axis=-1) - limits.max_accel, -np.inf)
     return Feasibility(st, f, tv, sv, av, mapping.duration)
-
-
-def path_heading_derivatives(
-    path: VirtualPath, heading: HeadingProfile, tau: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """``(5, N, 3)`` path and ``(3, N)`` heading tau-derivatives at ``tau``."""
-    return path.derivatives(tau, 4), heading.derivatives(tau, 2)

@@ -32,10 +32,12 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from planners.errors import PlannerError
 from quadrace_env.course import Course
 from quadrace_env.dynamics import QuadState, step
+from quadrace_env.rotations import orthonormalize
 from quadrace_env.vehicle import Vehicle, load_vehicle
 
 __all__ = ["OptimalResult", "solve_time_optimal", "solve_multistart", "require_casadi"]
@@ -90,24 +92,28 @@ class OptimalResult:
 
 
 def _quat_to_rot_np(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+    """Rotation matrices from scalar-first unit quaternions ``(..., 4)``."""
+    return Rotation.from_quat(np.asarray(q).reshape(-1, 4), scalar_first=True).as_matrix(
+    ).reshape(np.shape(q)[:-1] + (3, 3))
 
 
 def _rot_to_quat_np(r: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    xyzw = Rotation.from_matrix(r).as_quat()
-    q = np.concatenate([xyzw[..., 3:], xyzw[..., :3]], axis=-1)
-    # keep a continuous sign along the sequence
+    """Scalar-first quaternions of a sequence of rotations, with a continuous sign."""
+    q = Rotation.from_matrix(r).as_quat(scalar_first=True)
     for k in range(1, len(q)):
         if q[k] @ q[k - 1] < 0:
             q[k] = -q[k]
     return q
+
+
+def _face(kind: str, gate) -> float:
+    """Axial coordinate of a gate node: entry face, gate plane or exit face (m)."""
+    return {"entry": -0.5 * gate.length, "plane": 0.0, "exit": 0.5 * gate.length}[kind]
+
+
+def _local(ca, gate, p):
+    """CasADi expression of ``p`` in gate coordinates, ``R_h^T (p - x_h)``."""
+    return ca.mtimes(ca.DM(gate.rotation.T), p - ca.DM(gate.position))
 
 
 def _segments(course: Course) -> list[tuple[str, int]]:
@@ -133,7 +139,7 @@ def _warm_from_trajectory(traj, course: Course, vehicle: Vehicle, seg_nodes: lis
             continue
         gate = course.gates[g]
         axial = gate.local(pos)[:, 0]
-        target = {"entry": -0.5 * gate.length, "plane": 0.0, "exit": 0.5 * gate.length}[kind]
+        target = _face(kind, gate)
         idx = np.flatnonzero((axial[k0:-1] < target) & (axial[k0 + 1:] >= target))
         if idx.size == 0:
             raise PlannerError(f"warm start does not pass gate {g}", status="warm_start")
@@ -221,15 +227,9 @@ def solve_time_optimal(
         warm_start = plan(course, PlanOptions(layout=veh.layout.name)).trajectory
     seg_t0, pos0, vel0, quat0, om0, thr0 = _warm_from_trajectory(warm_start, course, veh,
                                                                  seg_nodes)
-    if initial_yaw_deg:
-        half = 0.5 * np.deg2rad(initial_yaw_deg)
-        qz = np.array([np.cos(half), 0.0, 0.0, np.sin(half)])
-        w1, x1, y1, z1 = quat0.T
-        w2, x2, y2, z2 = qz
-        quat0 = np.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-                          w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                          w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-                          w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], axis=-1)
+    if initial_yaw_deg:  # turn every warm-start attitude about its own b3
+        turn = Rotation.from_euler("z", initial_yaw_deg, degrees=True)
+        quat0 = (Rotation.from_quat(quat0, scalar_first=True) * turn).as_quat(scalar_first=True)
     t_warm = time.perf_counter() - t_start
 
     m, g = veh.mass, veh.gravity
@@ -277,7 +277,7 @@ def solve_time_optimal(
             opti.subject_to(xs[:, k + 1] == rk4(mid, us[:, k], dt / 2))
             if kind in ("plane", "exit") and j > 0:
                 gate = course.gates[gi]
-                loc = ca.mtimes(ca.DM(gate.rotation.T), xs[0:3, k] - ca.DM(gate.position))
+                loc = _local(ca, gate, xs[0:3, k])
                 opti.subject_to(loc[1] ** 2 + loc[2] ** 2 <= r_in[gi] ** 2)
             if kind in ("entry", "finish") and j > 0:
                 # approach: the last nodes before a gate's entry face stay in front of it, and
@@ -285,18 +285,18 @@ def solve_time_optimal(
                 # no chord between nodes can cut through a tube wall near the gate
                 if kind == "entry" and j >= n - approach_nodes:
                     gate = course.gates[gi]
-                    loc = ca.mtimes(ca.DM(gate.rotation.T), xs[0:3, k] - ca.DM(gate.position))
+                    loc = _local(ca, gate, xs[0:3, k])
                     opti.subject_to(loc[0] <= -0.5 * gate.length - margin)
                 prev = gi - 1 if kind == "entry" else len(course.gates) - 1
                 if prev >= 0 and j <= approach_nodes:
                     gate = course.gates[prev]
-                    loc = ca.mtimes(ca.DM(gate.rotation.T), xs[0:3, k] - ca.DM(gate.position))
+                    loc = _local(ca, gate, xs[0:3, k])
                     opti.subject_to(loc[0] >= 0.5 * gate.length + margin)
             k += 1
         if kind != "finish":
             gate = course.gates[gi]
-            loc = ca.mtimes(ca.DM(gate.rotation.T), xs[0:3, k] - ca.DM(gate.position))
-            target = {"entry": -0.5 * gate.length, "plane": 0.0, "exit": 0.5 * gate.length}[kind]
+            loc = _local(ca, gate, xs[0:3, k])
+            target = _face(kind, gate)
             opti.subject_to(loc[0] == target)
             opti.subject_to(loc[1] ** 2 + loc[2] ** 2 <= r_in[gi] ** 2)
     opti.subject_to(xs[0:3, 0] == ca.DM(course.start.position))
@@ -371,8 +371,6 @@ def solve_time_optimal(
 
 def _verify(course: Course, veh: Vehicle, t_nodes, xv, thrusts, check_hz: float) -> dict:
     """Re-simulate the piecewise-constant thrusts at ``check_hz`` from the start state."""
-    from quadrace_env.rotations import orthonormalize
-
     s = QuadState(xv[0:3, 0].copy(), xv[3:6, 0].copy(),
                   orthonormalize(_quat_to_rot_np(xv[6:10, 0] / np.linalg.norm(xv[6:10, 0]))),
                   xv[10:13, 0].copy(), thrusts[0].copy())
@@ -415,8 +413,8 @@ def _point_mass(course, veh, pos0, vel0, seg_t0, seg_nodes, margin, ca) -> float
             k += 1
         if kind != "finish":
             gate = course.gates[gi]
-            loc = ca.mtimes(ca.DM(gate.rotation.T), p[:, k] - ca.DM(gate.position))
-            target = {"entry": -0.5 * gate.length, "plane": 0.0, "exit": 0.5 * gate.length}[kind]
+            loc = _local(ca, gate, p[:, k])
+            target = _face(kind, gate)
             opti.subject_to(loc[0] == target)
             opti.subject_to(loc[1] ** 2 + loc[2] ** 2 <= (gate.inner_radius - margin) ** 2)
     opti.subject_to(p[:, 0] == ca.DM(course.start.position))
@@ -450,19 +448,18 @@ def solve_multistart(course: Course, *, initial_yaws_deg: tuple[float, ...] = (0
 
         warm_start = plan(course, PlanOptions(layout=veh.layout.name)).trajectory
     t0 = time.perf_counter()
-    best, starts = None, []
+    results, starts = [], []
     for yaw in initial_yaws_deg:
         r = solve_time_optimal(course, warm_start=warm_start, vehicle=veh,
                                initial_yaw_deg=yaw, **kw)
+        results.append(r)
         starts.append({"initial_yaw_deg": yaw, "status": r.status,
                        "lap_time_s": None if not np.isfinite(r.lap_time) else r.lap_time})
-        ok = r.status == "verified"
-        if ok and (best is None or r.lap_time < best.lap_time):
-            best = r
-        elif best is None and not ok and (starts[-1]["lap_time_s"] is not None):
-            fallback = r
-    if best is None:
-        best = locals().get("fallback", r)
+    verified = [r for r in results if r.status == "verified"]
+    solved = [r for r in results if np.isfinite(r.lap_time)]
+    # the fastest verified lap; else the fastest unverified one; else the last failure
+    pool = verified or solved or results[-1:]
+    best = min(pool, key=lambda r: r.lap_time if np.isfinite(r.lap_time) else np.inf)
     check = dict(best.check)
     check["starts"] = starts
     return replace(best, check=check, wall_time=time.perf_counter() - t0)

@@ -47,7 +47,7 @@ from planners.wsa import WaypointSet, path_collisions, select_waypoints
 from quadrace_env.course import Course
 from quadrace_env.vehicle import Vehicle, load_vehicle
 
-__all__ = ["PlanOptions", "PlanResult", "StageResult", "plan"]
+__all__ = ["PlanOptions", "PlanResult", "StageResult", "make_context", "plan"]
 
 _FEAS_TOL = 1e-6  # N (or m/s, m/s^2): solver tolerance on the constraints
 _MARGIN = 5e-3  # N kept inside the thrust limits while optimising
@@ -234,13 +234,18 @@ class _Context:
         self.heading = heading if heading is not None else _heading(path, self.options)
         self.ders = (path.derivatives(self.tau, 4), self.heading.derivatives(self.tau, 2))
 
-    def feasibility(self, mapping: Mapping, tau: np.ndarray | None = None) -> Feasibility:
+    def feasibility(self, mapping: Mapping, tau: np.ndarray | None = None, *,
+                    limits: Limits | None = None) -> Feasibility:
+        """Feasibility on the grid (cached derivatives) or on ``tau``.
+
+        ``limits`` default to the margin-tightened ones.
+        """
         self.evaluations += 1
+        lim = self.limits if limits is None else limits
         if tau is None:
-            return evaluate(*self.ders, mapping, self.tau, vehicle=self.vehicle,
-                            limits=self.limits)
+            return evaluate(*self.ders, mapping, self.tau, vehicle=self.vehicle, limits=lim)
         return evaluate(self.path.derivatives(tau, 4), self.heading.derivatives(tau, 2), mapping,
-                        tau, vehicle=self.vehicle, limits=self.limits)
+                        tau, vehicle=self.vehicle, limits=lim)
 
 
 def _heading(path: VirtualPath, options: PlanOptions) -> HeadingProfile:
@@ -574,11 +579,30 @@ def _check(ctx: _Context, mapping: Mapping) -> tuple[Feasibility, np.ndarray]:
     t = np.arange(0.0, mapping.duration, 1.0 / ctx.options.check_hz)
     t = np.append(t, mapping.duration)
     tau = mapping.tau_at(t)
-    ctx.evaluations += 1
-    feas = evaluate(ctx.path.derivatives(tau, 4), ctx.heading.derivatives(tau, 2), mapping, tau,
-                    vehicle=ctx.vehicle, limits=replace(ctx.limits, margin=0.0))
+    feas = ctx.feasibility(mapping, tau, limits=replace(ctx.limits, margin=0.0))
     viol = np.maximum.reduce([feas.thrust_violation, feas.speed_violation, feas.accel_violation])
     return feas, tau[viol > 0]
+
+
+def make_context(course: Course, options: PlanOptions, *, vehicle: Vehicle | None = None,
+                 waypoints: WaypointSet | None = None) -> _Context:
+    """The planner's working state for ``course``.
+
+    Vehicle, limits (with the optimisation margin), waypoints (the WSA's unless given) and the
+    feasibility grid. Used by :func:`plan` and by the studies that run single stages.
+    """
+    veh = vehicle or load_vehicle(options.layout)
+    limits = Limits.for_vehicle(veh, thrust_max=options.thrust_max, max_speed=options.max_speed,
+                                max_accel=options.max_accel, interval=options.limit_interval,
+                                margin=options.margin)
+    start = virtual_conditions(course.start.derivatives)
+    end = virtual_conditions(course.finish.derivatives)
+    # the virtual boundary conditions scale with lambda^r (eq. 6.9) unless they are all 0/free
+    depends = bool(np.any(np.nan_to_num(start) != 0) or np.any(np.nan_to_num(end) != 0))
+    if waypoints is None:
+        waypoints = select_waypoints(course, start=start, end=end, kind=options.path_kind)
+    return _Context(course, options, veh, limits, waypoints,
+                    np.linspace(0.0, 1.0, options.samples), depends_on_lambda=depends)
 
 
 def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle | None = None
@@ -591,17 +615,8 @@ def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle
     """
     t_start = time.perf_counter()
     opt = options or PlanOptions()
-    veh = vehicle or load_vehicle(opt.layout)
-    limits = Limits.for_vehicle(veh, thrust_max=opt.thrust_max, max_speed=opt.max_speed,
-                                max_accel=opt.max_accel, interval=opt.limit_interval,
-                                margin=opt.margin)
-    depends = bool(np.any(np.nan_to_num(course.start.derivatives) != 0)
-                   or np.any(np.nan_to_num(course.finish.derivatives) != 0))
-    start, end = virtual_conditions(course.start.derivatives), virtual_conditions(
-        course.finish.derivatives)
-    ws = select_waypoints(course, start=start, end=end, kind=opt.path_kind)
-    tau_grid = np.linspace(0.0, 1.0, opt.samples)
-    ctx = _Context(course, opt, veh, limits, ws, tau_grid, depends_on_lambda=depends)
+    ctx = make_context(course, opt, vehicle=vehicle)
+    veh = ctx.vehicle
     kind = "polynomial" if opt.method in ("polynomial", "heuristic") else "bspline"
     stages: list[StageResult] = []
     for _attempt in range(3):

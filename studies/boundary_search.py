@@ -18,13 +18,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from planners.feasibility import Limits
 from planners.mapping import boundary_mapping
-from planners.planner import PlanOptions, _Context, _stage1
-from planners.virtual import virtual_conditions
-from planners.wsa import select_waypoints
+from planners.planner import PlanOptions, _stage1, make_context
 from quadrace_env.course import load_course
-from quadrace_env.vehicle import load_vehicle
 
 
 def main(argv=None) -> int:
@@ -37,16 +33,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     course = load_course(args.course)
     opt = PlanOptions.thesis(layout=args.layout, path_kind=args.path_kind)
-    veh = load_vehicle(args.layout)
-    limits = Limits.for_vehicle(veh)
-    ws = select_waypoints(course, start=virtual_conditions(course.start.derivatives),
-                          end=virtual_conditions(course.finish.derivatives), kind=opt.path_kind)
-    depends = bool(np.any(np.nan_to_num(course.start.derivatives) != 0)
-                   or np.any(np.nan_to_num(course.finish.derivatives) != 0))
+    base = make_context(course, opt)
 
     def context():
-        return _Context(course, opt, veh, limits, ws, np.linspace(0, 1, opt.samples),
-                        depends_on_lambda=depends)
+        return make_context(course, opt, vehicle=base.vehicle, waypoints=base.waypoints)
 
     t0 = time.perf_counter()
     l0, l1, stage = _stage1(context())

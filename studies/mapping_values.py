@@ -20,15 +20,13 @@ import numpy as np
 from tqdm import tqdm
 
 from planners.errors import PlannerError
-from planners.feasibility import Limits
 from planners.mapping import boundary_mapping
-from planners.planner import PlanOptions, _Context, _optimise, _stage1
+from planners.planner import PlanOptions, _optimise, _stage1, make_context
 from planners.random_paths import random_planar_waypoints
 from planners.virtual import optimise_tau, virtual_conditions
 from planners.wsa import centre_waypoints
 from quadrace_env.course import course_from_dict
 from quadrace_env.io import atomic_write_json, read_json
-from quadrace_env.vehicle import load_vehicle
 
 COUNTS = [5, 10, 15, 20, 25, 30]
 
@@ -50,16 +48,12 @@ def random_course(rng: np.random.Generator):
 def one(rng, counts, iters):
     course, wp = random_course(rng)
     opt = PlanOptions(max_iter=iters)
-    veh = load_vehicle("standard")
     ws0 = centre_waypoints(course)
     s, e = virtual_conditions(course.start.derivatives), virtual_conditions(course.finish.derivatives)
     path = optimise_tau(wp, s, e).path
     ws = replace(ws0, positions=wp, kinds=("start",) + ("gate",) * (len(wp) - 2) + ("finish",),
                  gate_index=np.full(len(wp), -1), path=path)
-    depends = bool(np.any(np.nan_to_num(course.start.derivatives) != 0)
-                   or np.any(np.nan_to_num(course.finish.derivatives) != 0))
-    ctx = _Context(course, opt, veh, Limits.for_vehicle(veh, margin=opt.margin), ws,
-                   np.linspace(0, 1, opt.samples), depends_on_lambda=depends)
+    ctx = make_context(course, opt, waypoints=ws)
     lam0, lam1, s1 = _stage1(ctx)
     out = {"stage1": s1.lap_time, "stage2": {}, "stage3": None}
     for n in counts:
