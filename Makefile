@@ -23,9 +23,11 @@ demo: $(STAMP)
 	$(PY) -m quadrace_env demo --out outputs/demo
 	$(PY) -m planners demo --out outputs/demo
 	$(PY) -m controllers demo --plan outputs/demo/plan.npz --out outputs/demo
+	$(PY) -m quadrace_env.envs demo --plan outputs/demo/plan.npz --out outputs/demo
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_dynamics.py
+	$(PY) benchmarks/bench_envs.py
 
 lint: $(STAMP)
 	$(PY) -m ruff check quadrace_env planners controllers train tests benchmarks studies

@@ -5,6 +5,12 @@ every control instant, ``command(state, point, dt)`` with a trajectory point (po
 yaw rate, yaw acceleration) returns a :class:`ControlOutput` — rotor thrusts from the mixer,
 the requested wrench, a saturation flag and the disturbance estimate (if any).
 
+``command`` is three steps, also available on their own for callers that change the wrench
+before it is mixed (the residual-policy environment): ``request`` (the wrench and estimates),
+``mix`` (the wrench to rotor thrusts) and ``update`` (advance any internal state — observers,
+integrators — with the thrusts actually applied). ``reset(state, mask)`` re-initialises only the
+batch members where ``mask`` is true (vectorised environments reset members independently).
+
 * :class:`SE3Controller` — Lee's controller (the thesis's standard controller).
 * :class:`LESOController` — the thesis's modified controller: SE(3) plus the translational
   LESO estimate in thrust and ``b3`` (eqs. 7.24-7.28); optionally (beyond the thesis) a
@@ -22,7 +28,7 @@ import numpy as np
 
 from controllers.leso import ESOState, eso_gains, leso_step, rotational_eso_step
 from controllers.mixer import MixPolicy, mix
-from controllers.se3 import SE3Gains, load_gains, reference_feedforward, se3_wrench
+from controllers.se3 import Reference, SE3Gains, load_gains, reference_feedforward, se3_wrench
 from quadrace_env.dynamics import QuadState
 from quadrace_env.vehicle import Vehicle
 
@@ -64,15 +70,17 @@ class TrackingController(Protocol):
 
     name: str
 
-    def reset(self, state: QuadState) -> None:
-        """Clear internal state for a new episode starting at ``state``."""
+    def reset(self, state: QuadState, mask: np.ndarray | None = None) -> None:
+        """Clear internal state for a new episode starting at ``state`` (``mask`` members)."""
 
     def command(self, state: QuadState, point, dt: float, feedforward=None) -> ControlOutput:
         """Rotor commands for the next ``dt`` seconds.
 
         ``point`` is the reference at the measurement time (errors); ``feedforward``, if given,
         the reference at the middle of the hold interval (acceleration and rate feed-forward),
-        which removes most of the zero-order-hold lag of a slow control rate.
+        which removes most of the zero-order-hold lag of a slow control rate. It may be a
+        trajectory point or a precomputed :class:`~controllers.se3.Reference` (its flatness
+        feed-forward already evaluated, as the environments do for a fixed timeline).
         """
 
 
@@ -91,25 +99,38 @@ class SE3Controller:
         self.gains = gains or _gains()
         self.mixer = mixer
 
-    def reset(self, state: QuadState) -> None:
+    def reset(self, state: QuadState, mask: np.ndarray | None = None) -> None:
         """No internal state."""
 
-    def _finish(self, wrench, d_hat=None, m_hat=None) -> ControlOutput:
+    def mix(self, wrench: np.ndarray, d_hat=None, m_hat=None) -> ControlOutput:
+        """Rotor thrusts for ``wrench`` (``B + (4,)``) with this controller's mixer policy."""
         thrusts, sat = mix(wrench, vehicle=self.vehicle, policy=self.mixer)
         return ControlOutput(thrusts, wrench, sat, d_hat, m_hat)
 
+    def request(self, state: QuadState, point, dt: float, feedforward=None) -> ControlOutput:
+        """The wrench (and estimates) before mixing; ``thrusts`` and ``saturated`` are None."""
+        ref = self._reference(point, feedforward)
+        wrench, _ = se3_wrench(state, ref, vehicle=self.vehicle, gains=self.gains)
+        return ControlOutput(None, wrench, None)
+
+    def update(self, state: QuadState, point, thrusts: np.ndarray, dt: float) -> None:
+        """Advance internal state over ``dt`` with the applied ``thrusts`` (none here)."""
+
+    def command(self, state: QuadState, point, dt: float, feedforward=None) -> ControlOutput:
+        """``request``, ``mix``, ``update``: rotor commands for the next ``dt`` seconds."""
+        req = self.request(state, point, dt, feedforward)
+        out = self.mix(req.wrench, req.d_hat, req.m_hat)
+        self.update(state, point, out.thrusts, dt)
+        return out
+
     def _reference(self, point, feedforward):
+        if isinstance(feedforward, Reference):  # precomputed flatness feed-forward
+            return replace(feedforward, pos=np.asarray(point.pos), vel=np.asarray(point.vel))
         ref = reference_feedforward(point if feedforward is None else feedforward,
                                     vehicle=self.vehicle)
         if feedforward is not None:
             ref = replace(ref, pos=np.asarray(point.pos), vel=np.asarray(point.vel))
         return ref
-
-    def command(self, state: QuadState, point, dt: float, feedforward=None) -> ControlOutput:
-        """SE(3) wrench, mixed."""
-        ref = self._reference(point, feedforward)
-        wrench, _ = se3_wrench(state, ref, vehicle=self.vehicle, gains=self.gains)
-        return self._finish(wrench)
 
 
 class LESOController(SE3Controller):
@@ -137,17 +158,24 @@ class LESOController(SE3Controller):
         self.observer: ESOState | None = None
         self.rot_observer: ESOState | None = None
 
-    def reset(self, state: QuadState) -> None:
-        """Start the observers at the measured velocity / rates with zero disturbance."""
-        self.observer = ESOState(np.array(state.vel, dtype=float), np.zeros_like(state.vel))
-        self.rot_observer = ESOState(np.array(state.omega, dtype=float),
-                                     np.zeros_like(state.omega))
+    def reset(self, state: QuadState, mask: np.ndarray | None = None) -> None:
+        """Start the observers at the measured velocity / rates with zero disturbance.
 
-    def command(self, state: QuadState, point, dt: float, feedforward=None) -> ControlOutput:
-        """Modified-controller wrench with the current estimates, mixed.
-
-        The observers then advance over ``dt`` with the thrust actually commanded.
+        With ``mask`` (``B`` booleans) only those members are reset.
         """
+        fresh = ESOState(np.array(state.vel, dtype=float), np.zeros_like(state.vel))
+        rot = ESOState(np.array(state.omega, dtype=float), np.zeros_like(state.omega))
+        if mask is None or self.observer is None:
+            self.observer, self.rot_observer = fresh, rot
+            return
+        m = np.asarray(mask)[..., None]
+        self.observer = ESOState(*(np.where(m, a, b) for a, b in zip(fresh, self.observer,
+                                                                      strict=True)))
+        self.rot_observer = ESOState(*(np.where(m, a, b) for a, b in zip(rot, self.rot_observer,
+                                                                         strict=True)))
+
+    def request(self, state: QuadState, point, dt: float, feedforward=None) -> ControlOutput:
+        """Modified-controller wrench with the current estimates (eqs. 7.24-7.28)."""
         if self.observer is None:
             self.reset(state)
         d_hat = self.vehicle.mass * self.observer.d_hat
@@ -159,15 +187,17 @@ class LESOController(SE3Controller):
             m_hat = self.rot_observer.d_hat @ self.vehicle.inertia.T
             wrench = wrench.copy()
             wrench[..., 1:] -= m_hat
-        out = self._finish(wrench, d_hat, m_hat)
-        applied = out.thrusts @ self.vehicle.allocation.T
+        return ControlOutput(None, wrench, None, d_hat, m_hat)
+
+    def update(self, state: QuadState, point, thrusts: np.ndarray, dt: float) -> None:
+        """Advance the observers over ``dt`` with the thrust actually commanded."""
+        applied = thrusts @ self.vehicle.allocation.T
         self.observer = leso_step(self.observer, state.vel, applied[..., 0], state.rot, dt,
                                   vehicle=self.vehicle, beta1=self.beta1, beta2=self.beta2)
         if self.rotational:
             self.rot_observer = rotational_eso_step(
                 self.rot_observer, state.omega, applied[..., 1:], dt, vehicle=self.vehicle,
                 beta1=self.rot_beta1, beta2=self.rot_beta2)
-        return out
 
 
 class IntegralSE3Controller(SE3Controller):
@@ -184,22 +214,28 @@ class IntegralSE3Controller(SE3Controller):
         self.limit = cfg["limit"] if limit is None else limit
         self.integral: np.ndarray | None = None
 
-    def reset(self, state: QuadState) -> None:
-        """Zero the integrator."""
-        self.integral = np.zeros_like(state.pos)
+    def reset(self, state: QuadState, mask: np.ndarray | None = None) -> None:
+        """Zero the integrator (of the ``mask`` members only, if given)."""
+        if mask is None or self.integral is None:
+            self.integral = np.zeros_like(state.pos)
+        else:
+            self.integral = np.where(np.asarray(mask)[..., None], 0.0, self.integral)
 
-    def command(self, state: QuadState, point, dt: float, feedforward=None) -> ControlOutput:
-        """SE(3) with the integral force, then integrate the position error."""
+    def request(self, state: QuadState, point, dt: float, feedforward=None) -> ControlOutput:
+        """SE(3) with the integral force."""
         if self.integral is None:
             self.reset(state)
         ref = self._reference(point, feedforward)
         force = np.clip(-self.ki * self.integral, -self.limit, self.limit)
         wrench, _ = se3_wrench(state, ref, vehicle=self.vehicle, gains=self.gains,
                                extra_force=force)
-        self.integral = self.integral + (state.pos - ref.pos) * dt
+        return ControlOutput(None, wrench, None)
+
+    def update(self, state: QuadState, point, thrusts: np.ndarray, dt: float) -> None:
+        """Integrate the position error (clamped)."""
+        self.integral = self.integral + (state.pos - np.asarray(point.pos)) * dt
         bound = self.limit / max(self.ki, 1e-12)
         self.integral = np.clip(self.integral, -bound, bound)
-        return self._finish(wrench)
 
 
 def make_controller(name: str, vehicle: Vehicle, **kw) -> TrackingController:

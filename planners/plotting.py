@@ -12,7 +12,13 @@ import numpy as np
 
 from quadrace_env.course import Course, Gate
 
-__all__ = ["pyplot", "draw_gate", "draw_course", "plot_plan"]
+__all__ = ["pyplot", "draw_gate", "draw_course", "draw_vehicle", "plot_plan", "ROTOR_COLORS",
+           "AXIS_COLORS"]
+
+#: rotor ``i`` is drawn (arm and thrust line) in ``ROTOR_COLORS[i]``
+ROTOR_COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
+#: body axes b1, b2, b3
+AXIS_COLORS = ("crimson", "seagreen", "royalblue")
 
 
 def pyplot():
@@ -51,6 +57,38 @@ def draw_course(ax, course: Course) -> None:
     ax.scatter(*_ned_to_plot(course.finish.position[None]), color="k", marker="x", label="finish")
 
 
+def draw_vehicle(ax, pos: np.ndarray, rot: np.ndarray, rotor_positions: np.ndarray, *,
+                 axis_length: float = 0.6, scale: float = 1.0) -> list:
+    """The vehicle as rods from the centre to each rotor (8.4), plus its body axes.
+
+    Each arm is drawn in its rotor's colour (:data:`ROTOR_COLORS`, as in the thrust plots) and
+    the body axes ``b1, b2, b3`` in :data:`AXIS_COLORS`; returns the artists drawn.
+
+    Args:
+        ax: 3-D axes.
+        pos: ``(3,)`` centre of mass, m (NED).
+        rot: ``(3, 3)`` attitude, body (FRD) -> NED.
+        rotor_positions: ``(4, 2)`` or ``(4, 3)`` rotor positions in the body frame, m (the
+            layout's; a missing third coordinate is 0).
+        axis_length: length of the drawn body axes, m (times ``scale``).
+        scale: drawing magnification of the vehicle.
+    """
+    pos = np.asarray(pos, dtype=float)
+    rot = np.asarray(rot, dtype=float)
+    arts = []
+    rp = np.asarray(rotor_positions, dtype=float)
+    if rp.shape[-1] == 2:
+        rp = np.concatenate([rp, np.zeros(rp.shape[:-1] + (1,))], axis=-1)
+    for i, r in enumerate(rp):
+        tip = pos + scale * rot @ r
+        arts += ax.plot(*_ned_to_plot(np.stack([pos, tip])), color=ROTOR_COLORS[i % 4], lw=2.5)
+        arts.append(ax.scatter(*_ned_to_plot(tip[None]), color=ROTOR_COLORS[i % 4], s=14))
+    for k in range(3):
+        end = pos + scale * axis_length * rot[:, k]
+        arts += ax.plot(*_ned_to_plot(np.stack([pos, end])), color=AXIS_COLORS[k], lw=1.2)
+    return arts
+
+
 def plot_plan(course: Course, t: np.ndarray, pos: np.ndarray, thrusts: np.ndarray,
               path: str | Path, *, title: str = "", limits: tuple[float, float] = (0.0, 12.0),
               waypoints: np.ndarray | None = None) -> Path:
@@ -66,7 +104,7 @@ def plot_plan(course: Course, t: np.ndarray, pos: np.ndarray, thrusts: np.ndarra
     ax.legend(fontsize=8)
     ax2 = fig.add_subplot(1, 2, 2)
     for i in range(thrusts.shape[1]):
-        ax2.plot(t, thrusts[:, i], lw=1, label=f"rotor {i + 1}")
+        ax2.plot(t, thrusts[:, i], lw=1, color=ROTOR_COLORS[i % 4], label=f"rotor {i + 1}")
     for lim in limits:
         ax2.axhline(lim, color="k", ls="--", lw=0.8)
     ax2.set(xlabel="t [s]", ylabel="rotor thrust [N]", title="rotor thrusts (inverse dynamics)")

@@ -2,7 +2,11 @@
 
 A disturbance gives the inertial force ``D`` (N) and optionally a body moment (N m) at time
 ``t`` for the current state; ``reset(rng, batch_shape)`` re-draws any randomness from the
-``np.random.Generator`` passed in (no global RNG).
+``np.random.Generator`` passed in (no global RNG). ``t`` may be a scalar or a ``B``-shaped
+array (each member of a vectorised environment has its own episode clock), and
+``reset_members(mask, rngs)`` re-draws only the members where ``mask`` is true, member ``i``
+from its own generator ``rngs[i]``; a member reset that way draws exactly what
+``reset(rngs[i], ())`` would, so a vectorised environment equals its single copies.
 
 * :class:`NoDisturbance`.
 * :class:`SquareWave` — per axis ``A_a sign(sin(2 pi (t - t0_a) / P_a))`` (value ``+A`` on the
@@ -12,6 +16,9 @@ A disturbance gives the inertial force ``D`` (N) and optionally a body moment (N
 * :class:`StepGust` — a constant force switched on at ``t0`` (and off at ``t1``).
 * :class:`Wind` — drag (eq. 7.41) in a wind from :class:`~quadrace_env.wind.TurbulentWindField`
   (``model="field"``, 7.3.3) or :class:`~quadrace_env.wind.DrydenGust` (``model="dryden"``).
+* :class:`BankedWind` — the same drag in turbulent fields from a shared
+  :class:`~quadrace_env.wind.WindFieldBank`: per member a realisation, a time offset and
+  (optionally randomised) mean speed; cheap to reset, for vectorised environments.
 * :class:`MomentStep` — a body moment disturbance (for the rotational observer).
 """
 
@@ -22,7 +29,13 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from quadrace_env.dynamics import QuadState
-from quadrace_env.wind import DragParameters, DrydenGust, TurbulentWindField, drag_force
+from quadrace_env.wind import (
+    DragParameters,
+    DrydenGust,
+    TurbulentWindField,
+    WindFieldBank,
+    drag_force,
+)
 
 __all__ = [
     "Disturbance",
@@ -31,6 +44,7 @@ __all__ = [
     "Sinusoid",
     "StepGust",
     "Wind",
+    "BankedWind",
     "MomentStep",
     "make_disturbance",
     "DISTURBANCE_NAMES",
@@ -53,9 +67,17 @@ class Disturbance(Protocol):
         """``B + (3,)`` body moment at ``t`` or None."""
 
 
+def _times(t) -> np.ndarray:
+    """``t`` with a trailing axis so per-member clocks broadcast against ``(3,)`` parameters."""
+    return np.asarray(t, dtype=float)[..., None]
+
+
 class _Base:
     def reset(self, rng: np.random.Generator, batch_shape: tuple[int, ...]) -> None:
         self.batch_shape = batch_shape
+
+    def reset_members(self, mask: np.ndarray, rngs) -> None:
+        """Nothing to re-draw (deterministic disturbance)."""
 
     def moment(self, t: float, state: QuadState) -> np.ndarray | None:
         return None
@@ -82,7 +104,7 @@ class SquareWave(_Base):
 
     def value(self, t: float) -> np.ndarray:
         """``(3,)`` force at time ``t``."""
-        phase = np.mod(t - self.offset, self.period) / self.period
+        phase = np.mod(_times(t) - self.offset, self.period) / self.period
         return np.where(phase < 0.5, self.amplitude, -self.amplitude)
 
     def force(self, t: float, state: QuadState) -> np.ndarray:
@@ -99,7 +121,7 @@ class Sinusoid(_Base):
 
     def value(self, t: float) -> np.ndarray:
         """``(3,)`` force at time ``t``."""
-        return self.amplitude * np.sin(self.omega * t)
+        return self.amplitude * np.sin(self.omega * _times(t))
 
     def force(self, t: float, state: QuadState) -> np.ndarray:
         """Same force for every batch member."""
@@ -115,7 +137,8 @@ class StepGust(_Base):
 
     def force(self, t: float, state: QuadState) -> np.ndarray:
         """The step."""
-        on = self.t0 <= t < self.t1
+        tt = _times(t)
+        on = (tt >= self.t0) & (tt < self.t1)
         return np.broadcast_to(self.value * on, state.pos.shape).copy()
 
 
@@ -132,7 +155,7 @@ class MomentStep(_Base):
 
     def moment(self, t: float, state: QuadState) -> np.ndarray:
         """The step."""
-        return np.broadcast_to(self.value * (t >= self.t0), state.pos.shape).copy()
+        return np.broadcast_to(self.value * (_times(t) >= self.t0), state.pos.shape).copy()
 
 
 class Wind(_Base):
@@ -170,6 +193,11 @@ class Wind(_Base):
                                    direction=self.direction)
             self._t_last = -np.inf
 
+    def reset_members(self, mask: np.ndarray, rngs) -> None:
+        """Not supported: use :class:`BankedWind` in vectorised environments."""
+        raise NotImplementedError("Wind re-draws whole batches only; use BankedWind (the "
+                                  "environments' 'wind' disturbance) for per-member resets")
+
     def wind_velocity(self, t: float, pos: np.ndarray) -> np.ndarray:
         """``B + (3,)`` wind at the vehicle, m/s."""
         if self.model == "field":
@@ -186,6 +214,73 @@ class Wind(_Base):
         return np.broadcast_to(self.gust.velocity(), pos.shape)
 
     def force(self, t: float, state: QuadState) -> np.ndarray:
+        """Drag of eq. 7.41 from the relative air velocity."""
+        return drag_force(state.vel, self.wind_velocity(t, state.pos), self.drag)
+
+
+class BankedWind(_Base):
+    """Drag (eq. 7.41) in turbulent wind fields drawn once into a :class:`WindFieldBank`.
+
+    Args:
+        mean_speed: nominal mean wind speed, m/s (> 0); the bank is drawn at this speed.
+        speed_range: ``(lo, hi)`` m/s to draw each member's mean speed uniformly from (domain
+            randomisation), or None for ``mean_speed``.
+        bank_size: realisations in the bank.
+        bank_seed: seed of the bank (part of the disturbance's definition, like a map: the
+            same seed gives the same fields in every process).
+        drag: drag parameters.
+        **field_kw: :class:`~quadrace_env.wind.TurbulentWindField` options (direction, ...).
+
+    Per member, :meth:`reset` draws from the episode generator, in this order: the realisation
+    (``integers(bank_size)``), the time offset (``uniform(0, period)``) and, with
+    ``speed_range``, the mean speed.
+    """
+
+    def __init__(self, mean_speed: float = 5.0, *, speed_range: tuple[float, float] | None = None,
+                 bank_size: int = 4, bank_seed: int = 0, drag: DragParameters | None = None,
+                 **field_kw):
+        if not mean_speed > 0:
+            raise ValueError(f"mean wind speed must be > 0 m/s (got {mean_speed})")
+        if speed_range is not None:
+            lo, hi = (float(v) for v in speed_range)
+            if not 0 < lo <= hi:
+                raise ValueError(f"wind speed_range must be 0 < lo <= hi m/s (got {speed_range})")
+            speed_range = (lo, hi)
+        self.mean_speed = float(mean_speed)
+        self.speed_range = speed_range
+        self.drag = drag if drag is not None else DragParameters()
+        self.bank = WindFieldBank(mean_speed, size=bank_size,
+                                  rng=np.random.default_rng(bank_seed), **field_kw)
+        self.index = self.offset = self.scale = None
+
+    def _draw(self, rng: np.random.Generator) -> tuple[int, float, float]:
+        k = int(rng.integers(self.bank.size))
+        off = float(rng.uniform(0.0, self.bank.period))
+        speed = self.mean_speed if self.speed_range is None else float(rng.uniform(*self.speed_range))
+        return k, off, speed / self.mean_speed
+
+    def reset(self, rng: np.random.Generator, batch_shape: tuple[int, ...]) -> None:
+        """Draw every member's realisation, offset and speed from ``rng`` in member order."""
+        self.batch_shape = batch_shape
+        n = int(np.prod(batch_shape)) if batch_shape else 1
+        draws = np.array([self._draw(rng) for _ in range(n)])
+        self.index = draws[:, 0].astype(int).reshape(batch_shape)
+        self.offset = draws[:, 1].reshape(batch_shape)
+        self.scale = draws[:, 2].reshape(batch_shape)
+
+    def reset_members(self, mask: np.ndarray, rngs) -> None:
+        """Re-draw members ``i`` where ``mask`` from ``rngs[i]`` (1-D batches)."""
+        for i in np.flatnonzero(mask):
+            self.index[i], self.offset[i], self.scale[i] = self._draw(rngs[i])
+
+    def wind_velocity(self, t, pos: np.ndarray) -> np.ndarray:
+        """``B + (3,)`` wind at the vehicles, m/s."""
+        if self.index is None:
+            raise RuntimeError("call reset(rng, batch_shape) before using the wind")
+        return self.bank.velocity(t, pos, index=self.index, scale=self.scale,
+                                  offset=self.offset)
+
+    def force(self, t, state: QuadState) -> np.ndarray:
         """Drag of eq. 7.41 from the relative air velocity."""
         return drag_force(state.vel, self.wind_velocity(t, state.pos), self.drag)
 

@@ -26,7 +26,9 @@ commands raise ``ValueError``.
 The integrator is classical RK4 on ``(x, v, R, Omega, f)`` with the attitude projected back to
 SO(3) after each step (:func:`quadrace_env.rotations.orthonormalize`), so ``R`` stays orthonormal
 to machine precision over any number of steps. Inputs (rotor commands, disturbance force and
-moment) are held constant over a step.
+moment) are held constant over a step. :func:`step` runs the compiled kernel of
+:mod:`quadrace_env.integrator`; :func:`reference_step` is the same step in broadcast numpy over
+:func:`derivative`, kept as the kernel's test reference.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from quadrace_env.integrator import MAX_POSITION, MAX_RATE, MAX_SPEED, rk4_step
 from quadrace_env.rotations import cross, orthonormalize
 from quadrace_env.vehicle import Vehicle
 
@@ -46,6 +49,9 @@ __all__ = [
     "derivative",
     "saturate",
     "step",
+    "reference_step",
+    "pack_state",
+    "unpack_state",
     "divergence_mask",
     "rollout",
 ]
@@ -113,8 +119,12 @@ def hover_state(
     )
 
 
-def saturate(thrusts: np.ndarray, *, vehicle: Vehicle) -> np.ndarray:
-    """Clip rotor thrusts to ``[thrust_min, thrust_max]``; non-finite input raises ``ValueError``."""
+def saturate(thrusts: np.ndarray, *, vehicle: Vehicle,
+             thrust_max: np.ndarray | float | None = None) -> np.ndarray:
+    """Clip rotor thrusts to ``[thrust_min, thrust_max]``; non-finite input raises ``ValueError``.
+
+    ``thrust_max`` (broadcastable to the thrusts) overrides the vehicle's upper limit.
+    """
     thrusts = np.asarray(thrusts, dtype=float)
     if thrusts.shape[-1:] != (4,):
         raise ValueError(f"rotor thrusts must have a last dimension of 4 (got {thrusts.shape})")
@@ -124,7 +134,8 @@ def saturate(thrusts: np.ndarray, *, vehicle: Vehicle) -> np.ndarray:
             f"rotor thrust command is NaN or infinite at batch index {bad[:5].tolist()}; "
             "commands must be finite newtons"
         )
-    return np.clip(thrusts, vehicle.thrust_min, vehicle.thrust_max)
+    return np.clip(thrusts, vehicle.thrust_min,
+                   vehicle.thrust_max if thrust_max is None else thrust_max)
 
 
 def derivative(
@@ -177,20 +188,28 @@ def derivative(
     return QuadState(state.vel, acc, rot_dot, omega_dot, rotor_dot)
 
 
-def step(
-    state: QuadState,
-    command: np.ndarray,
-    dt: float,
-    *,
-    vehicle: Vehicle,
-    force: np.ndarray | None = None,
-    moment: np.ndarray | None = None,
-) -> QuadState:
-    """One RK4 step of length ``dt`` seconds under rotor commands ``command`` (N, ``B + (4,)``).
+def pack_state(state: QuadState) -> np.ndarray:
+    """``(N, 22)`` rows of position, velocity, ``R`` (row-major), rates, rotor thrusts."""
+    batch = state.batch_shape
+    n = int(np.prod(batch)) if batch else 1
+    y = np.empty((n, 22))
+    y[:, 0:3] = np.reshape(state.pos, (n, 3))
+    y[:, 3:6] = np.reshape(state.vel, (n, 3))
+    y[:, 6:15] = np.reshape(state.rot, (n, 9))
+    y[:, 15:18] = np.reshape(state.omega, (n, 3))
+    y[:, 18:22] = np.reshape(state.rotor, (n, 4))
+    return y
 
-    Commands are saturated to the vehicle's thrust limits; ``force`` (inertial, N) and ``moment``
-    (body, N m) are held constant over the step. The attitude is re-projected onto SO(3).
-    """
+
+def unpack_state(y: np.ndarray, batch_shape: tuple[int, ...] | None = None) -> QuadState:
+    """The :class:`QuadState` of packed rows ``y`` (views), reshaped to ``batch_shape``."""
+    b = (y.shape[0],) if batch_shape is None else batch_shape
+    return QuadState(y[:, 0:3].reshape(b + (3,)), y[:, 3:6].reshape(b + (3,)),
+                     y[:, 6:15].reshape(b + (3, 3)), y[:, 15:18].reshape(b + (3,)),
+                     y[:, 18:22].reshape(b + (4,)))
+
+
+def _check_dt(dt: float, vehicle: Vehicle) -> None:
     if not dt > 0:
         raise ValueError(f"dt must be > 0 seconds (got {dt})")
     tau = vehicle.motor_time_constant
@@ -199,6 +218,82 @@ def step(
             f"dt={dt} s is too long for the motor time constant {tau} s (RK4 is unstable past "
             "2.78 tau); use dt <= 2.5 * motor_time_constant"
         )
+
+
+def _member_array(value, batch_shape: tuple[int, ...], tail: tuple[int, ...], n: int,
+                  name: str) -> np.ndarray:
+    try:
+        arr = np.broadcast_to(np.asarray(value, dtype=float), batch_shape + tail)
+    except ValueError as exc:
+        raise ValueError(f"{name} of shape {np.shape(value)} does not broadcast to the batch "
+                         f"shape {batch_shape + tail}") from exc
+    return np.ascontiguousarray(arr).reshape((n,) + tail)
+
+
+def step(
+    state: QuadState,
+    command: np.ndarray,
+    dt: float,
+    *,
+    vehicle: Vehicle,
+    force: np.ndarray | None = None,
+    moment: np.ndarray | None = None,
+    mass: np.ndarray | float | None = None,
+    thrust_max: np.ndarray | float | None = None,
+) -> QuadState:
+    """One RK4 step of length ``dt`` seconds under rotor commands ``command`` (N, ``B + (4,)``).
+
+    Commands are saturated to the vehicle's thrust limits; ``force`` (inertial, N) and ``moment``
+    (body, N m) are held constant over the step. The attitude is re-projected onto SO(3). The
+    step runs in the compiled kernel of :mod:`quadrace_env.integrator` (multi-threaded for large
+    batches); :func:`reference_step` is the same step in broadcast numpy.
+
+    Args:
+        state: current state, batch shape ``B``.
+        command: rotor thrust commands, N, broadcastable to ``B + (4,)``.
+        dt: step, s.
+        vehicle: vehicle parameters.
+        force: inertial disturbance force, N, broadcastable to ``B + (3,)``.
+        moment: body disturbance moment, N m, broadcastable to ``B + (3,)``.
+        mass: per-member mass, kg, broadcastable to ``B`` (domain randomisation); default the
+            vehicle's.
+        thrust_max: per-member rotor thrust limit, N, broadcastable to ``B``; default the
+            vehicle's.
+    """
+    _check_dt(dt, vehicle)
+    batch = state.batch_shape
+    n = int(np.prod(batch)) if batch else 1
+    hi = None if thrust_max is None else np.asarray(thrust_max, dtype=float)[..., None]
+    cmd = saturate(command, vehicle=vehicle, thrust_max=hi)
+    zeros = np.zeros((n, 3))
+    out, _ = rk4_step(
+        pack_state(state),
+        _member_array(cmd, batch, (4,), n, "command"),
+        zeros if force is None else _member_array(force, batch, (3,), n, "force"),
+        zeros if moment is None else _member_array(moment, batch, (3,), n, "moment"),
+        np.full(n, 1.0 / vehicle.mass) if mass is None
+        else 1.0 / _member_array(mass, batch, (), n, "mass"),
+        dt,
+        inertia=vehicle.inertia,
+        inertia_inv=vehicle.inertia_inv,
+        allocation=vehicle.allocation,
+        motor_time_constant=vehicle.motor_time_constant,
+        gravity=vehicle.gravity,
+    )
+    return unpack_state(out, batch)
+
+
+def reference_step(
+    state: QuadState,
+    command: np.ndarray,
+    dt: float,
+    *,
+    vehicle: Vehicle,
+    force: np.ndarray | None = None,
+    moment: np.ndarray | None = None,
+) -> QuadState:
+    """:func:`step` written with the broadcast :func:`derivative` (the kernel's test reference)."""
+    _check_dt(dt, vehicle)
     cmd = saturate(command, vehicle=vehicle)
     cmd = np.broadcast_to(cmd, state.batch_shape + (4,))
     if vehicle.motor_time_constant <= 0.0:
@@ -224,7 +319,8 @@ def step(
 
 
 def divergence_mask(
-    state: QuadState, *, max_position: float = 1e4, max_speed: float = 1e3, max_rate: float = 1e3
+    state: QuadState, *, max_position: float = MAX_POSITION, max_speed: float = MAX_SPEED,
+    max_rate: float = MAX_RATE
 ) -> np.ndarray:
     """``B``-shaped boolean: non-finite state or beyond the runaway bounds (m, m/s, rad/s)."""
     finite = np.ones(state.batch_shape, dtype=bool)

@@ -34,11 +34,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit, prange
 
 __all__ = [
     "drag_force",
     "kaimal_spectrum",
     "TurbulentWindField",
+    "WindFieldBank",
     "DrydenGust",
     "DragParameters",
 ]
@@ -129,6 +131,7 @@ class TurbulentWindField:
             x = np.fft.irfft(spec, n=self.n_t, axis=0)
             series.append(x.reshape(self.n_t, nodes, nodes))
         self.series = np.stack(series, axis=-1)  # (T, ny, nz, 3) turbulence u, v, w
+        self._bank = self.series[None]
 
     def target_std(self) -> np.ndarray:
         """Standard deviations implied by the spectra over the resolved band (m/s)."""
@@ -140,37 +143,128 @@ class TurbulentWindField:
 
     def turbulence(self, t: float, pos: np.ndarray) -> np.ndarray:
         """``(..., 3)`` turbulence ``[u, v, w]`` at time ``t`` and positions ``pos`` (NED)."""
-        pos = np.asarray(pos, dtype=float)
-        along = pos @ self.e_u
-        cross_y = pos @ self.e_v
-        up = pos @ self.e_w
-        tt = (t - along / self.mean_speed) / self.dt
-        i0 = np.floor(tt).astype(int)
-        ft = tt - i0
-        i0 %= self.n_t
-        i1 = (i0 + 1) % self.n_t
-
-        def idx(c):
-            g = self.grid
-            x = np.clip(c, g[0], g[-1])
-            j = np.clip(np.searchsorted(g, x) - 1, 0, len(g) - 2)
-            return j, (x - g[j]) / (g[j + 1] - g[j])
-
-        jy, fy = idx(cross_y)
-        jz, fz = idx(up)
-        out = 0.0
-        for it, wt in ((i0, 1 - ft), (i1, ft)):
-            for dy, wy in ((0, 1 - fy), (1, fy)):
-                for dz, wz in ((0, 1 - fz), (1, fz)):
-                    w = (wt * wy * wz)[..., None]
-                    out = out + w * self.series[it, jy + dy, jz + dz]
-        return out
+        return _sample(self._bank, 0, t, np.asarray(pos, dtype=float), self)
 
     def velocity(self, t: float, pos: np.ndarray) -> np.ndarray:
         """Total wind velocity (mean + turbulence) in NED, m/s, ``(..., 3)``."""
         turb = self.turbulence(t, pos)
         return ((self.mean_speed + turb[..., 0:1]) * self.e_u + turb[..., 1:2] * self.e_v
                 + turb[..., 2:3] * self.e_w)
+
+
+@njit(cache=True)
+def _grid_cell(x, g0, dg, n):  # pragma: no cover - compiled
+    """Cell index and fraction of ``x`` on the uniform grid ``g0 + dg * [0, n)`` (clamped)."""
+    u = (min(max(x, g0), g0 + dg * (n - 1)) - g0) / dg
+    j = min(int(np.floor(u)), n - 2)
+    return j, u - j
+
+
+@njit(cache=True, inline="always")
+def _sample_member(b, bank, member, t, pos, e_u, e_v, e_w, speed, dt, n_t, g0, dg, n_g, out
+                   ):  # pragma: no cover - compiled
+    p0, p1, p2 = pos[b, 0], pos[b, 1], pos[b, 2]
+    along = p0 * e_u[0] + p1 * e_u[1] + p2 * e_u[2]
+    cy = p0 * e_v[0] + p1 * e_v[1] + p2 * e_v[2]
+    up = p0 * e_w[0] + p1 * e_w[1] + p2 * e_w[2]
+    tt = (t[b] - along / speed) / dt
+    f0 = np.floor(tt)
+    ft = tt - f0
+    i0 = int(f0) % n_t
+    i1 = (i0 + 1) % n_t
+    jy, fy = _grid_cell(cy, g0, dg, n_g)
+    jz, fz = _grid_cell(up, g0, dg, n_g)
+    k = member[b]
+    for c in range(3):
+        acc = 0.0
+        for it, wt in ((i0, 1.0 - ft), (i1, ft)):
+            acc += wt * ((1.0 - fy) * ((1.0 - fz) * bank[k, it, jy, jz, c]
+                                       + fz * bank[k, it, jy, jz + 1, c])
+                         + fy * ((1.0 - fz) * bank[k, it, jy + 1, jz, c]
+                                 + fz * bank[k, it, jy + 1, jz + 1, c]))
+        out[b, c] = acc
+
+
+@njit(cache=True)
+def _sample_serial(bank, member, t, pos, e_u, e_v, e_w, speed, dt, n_t, g0, dg, n_g
+                   ):  # pragma: no cover - compiled
+    out = np.empty((pos.shape[0], 3))
+    for b in range(pos.shape[0]):
+        _sample_member(b, bank, member, t, pos, e_u, e_v, e_w, speed, dt, n_t, g0, dg, n_g, out)
+    return out
+
+
+@njit(cache=True, parallel=True)
+def _sample_parallel(bank, member, t, pos, e_u, e_v, e_w, speed, dt, n_t, g0, dg, n_g
+                     ):  # pragma: no cover - compiled
+    out = np.empty((pos.shape[0], 3))
+    for b in prange(pos.shape[0]):
+        _sample_member(b, bank, member, t, pos, e_u, e_v, e_w, speed, dt, n_t, g0, dg, n_g, out)
+    return out
+
+
+def _sample(bank: np.ndarray, member, t, pos: np.ndarray, field: TurbulentWindField
+            ) -> np.ndarray:
+    """Trilinear (time, cross-wind, vertical) sample of ``bank[member]`` (``(K, T, ny, nz, 3)``).
+
+    ``member`` and ``t`` broadcast against the leading shape of ``pos`` (``(..., 3)``);
+    compiled, as this is most of a large batch's step time in numpy.
+    """
+    pos = np.asarray(pos, dtype=float)
+    lead = pos.shape[:-1]
+    flat = np.ascontiguousarray(pos.reshape(-1, 3))
+    n = flat.shape[0]
+    tt = np.ascontiguousarray(np.broadcast_to(np.asarray(t, dtype=float), lead).reshape(n))
+    mm = np.ascontiguousarray(np.broadcast_to(np.asarray(member, dtype=np.int64), lead).reshape(n))
+    g = field.grid
+    kernel = _sample_parallel if n >= 1024 else _sample_serial
+    out = kernel(bank, mm, tt, flat, field.e_u, field.e_v, field.e_w,
+                         float(field.mean_speed), float(field.dt), int(field.n_t), float(g[0]),
+                         float(g[1] - g[0]), len(g))
+    return out.reshape(lead + (3,))
+
+
+class WindFieldBank:
+    """``size`` independent :class:`TurbulentWindField` realisations sampled by many vehicles.
+
+    A batch of thousands of vehicles cannot each own a field (megabytes apiece), and drawing a
+    field costs tens of milliseconds, too slow for an environment's ``reset``. The bank draws
+    ``size`` fields once from ``rng``; each vehicle then samples realisation ``index`` from time
+    ``offset`` on, at its own mean speed ``U_i``. A different speed is exact for the Kaimal
+    family by Taylor's frozen-turbulence scaling: with ``s = U_i / U_0``,
+    ``u_i(t) = s u_0(s t)`` has ``f S_i(f) / u*_i^2 = F(f z / U_i)`` and the Davenport
+    coherence at ``f`` for ``U_i`` equals the one at ``f / s`` for ``U_0``. So the member's wind
+    is ``s V_index(s t + offset, p)``.
+
+    Args:
+        mean_speed: reference speed ``U_0`` of the drawn fields, m/s.
+        size: number of realisations (> 0).
+        rng: the generator the fields are drawn from.
+        **field_kw: passed to :class:`TurbulentWindField` (direction, grid, duration, ...).
+    """
+
+    def __init__(self, mean_speed: float, *, size: int, rng: np.random.Generator, **field_kw):
+        if size < 1:
+            raise ValueError(f"wind bank size must be >= 1 (got {size})")
+        fields = [TurbulentWindField(mean_speed, rng=rng, **field_kw) for _ in range(size)]
+        self.field = fields[0]
+        self.series = np.stack([f.series for f in fields])  # (K, T, ny, nz, 3)
+        self.size = size
+        self.mean_speed = float(mean_speed)
+        self.period = self.field.n_t * self.field.dt
+
+    def velocity(self, t, pos: np.ndarray, *, index: np.ndarray, scale: np.ndarray,
+                 offset: np.ndarray) -> np.ndarray:
+        """``B + (3,)`` wind (m/s) for members at ``pos`` (``B + (3,)``) and times ``t`` (``B``).
+
+        ``index`` (int), ``scale`` (``U_i / U_0``) and ``offset`` (s) are ``B``-shaped.
+        """
+        f = self.field
+        s = np.asarray(scale, dtype=float)
+        turb = _sample(self.series, index, s * np.asarray(t, dtype=float) + offset,
+                       np.asarray(pos, dtype=float), f)
+        return s[..., None] * ((f.mean_speed + turb[..., 0:1]) * f.e_u + turb[..., 1:2] * f.e_v
+                               + turb[..., 2:3] * f.e_w)
 
 
 class DrydenGust:

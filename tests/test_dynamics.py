@@ -8,6 +8,7 @@ from quadrace_env.dynamics import (
     derivative,
     divergence_mask,
     hover_state,
+    reference_step,
     rollout,
     step,
 )
@@ -190,3 +191,37 @@ def test_rollout_logs():
                   dt=0.01, steps=20)
     assert out.t.shape == (21,) and out.states.pos.shape == (21, 3)
     assert out.commands.shape == (20, 4)
+
+
+@pytest.mark.parametrize("tau", [0.0, 0.02])
+def test_compiled_kernel_equals_numpy_reference_step(vehicle, tau):
+    """The compiled RK4 (quadrace_env.integrator) against the broadcast numpy derivative."""
+    v = vehicle.replace(motor_time_constant=tau)
+    rng = np.random.default_rng(7)
+    for batch in [(), (5,), (2, 3), (700,)]:  # 700 uses the multi-threaded kernel
+        s = random_state(rng, batch, v)
+        s = s._replace(rotor=rng.uniform(2.0, 11.0, batch + (4,)))
+        cmd = rng.uniform(-1.0, 13.0, batch + (4,))  # includes saturated commands
+        force = rng.normal(size=batch + (3,))
+        moment = 0.1 * rng.normal(size=batch + (3,))
+        a = step(s, cmd, 0.004, vehicle=v, force=force, moment=moment)
+        b = reference_step(s, cmd, 0.004, vehicle=v, force=force, moment=moment)
+        for x, y in zip(a, b, strict=True):
+            assert x.shape == y.shape
+            np.testing.assert_allclose(x, y, rtol=0, atol=1e-12)
+
+
+def test_per_member_mass_and_thrust_limit():
+    v = load_vehicle("standard")
+    s = hover_state(vehicle=v, batch_shape=(3,))
+    masses = np.array([4.0, 4.34, 5.0])
+    limits = np.array([12.0, 11.0, 9.0])
+    cmd = np.full((3, 4), 11.5)
+    out = step(s, cmd, 0.01, vehicle=v, mass=masses, thrust_max=limits)
+    for i in range(3):
+        vi = v.replace(mass=masses[i], thrust_max=limits[i])
+        ref = step(s.index(i), cmd[i], 0.01, vehicle=vi)
+        for x, y in zip(out.index(i), ref, strict=True):
+            np.testing.assert_array_equal(x, y)
+    with pytest.raises(ValueError, match="mass of shape"):
+        step(s, cmd, 0.01, vehicle=v, mass=np.ones(2))

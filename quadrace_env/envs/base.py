@@ -1,0 +1,456 @@
+"""The shared machinery of the environments: batched simulation core and the Gymnasium shells.
+
+Every environment is a *core* — a class that holds ``N`` members' state as arrays and
+implements ``reset(mask, rngs, options)``, ``step(actions)`` and ``observe()`` for all members
+at once — wrapped by one of two thin shells:
+
+* :class:`BatchedEnv` (``gymnasium.Env``): a core with one member, seeded from
+  ``self.np_random``;
+* :class:`BatchedVectorEnv` (``gymnasium.vector.VectorEnv``): a core with ``num_envs`` members,
+  member ``i`` seeded with ``seed + i`` (as :class:`gymnasium.vector.SyncVectorEnv` seeds its
+  copies), same-step autoreset: a member that ends is reset inside ``step``; its last
+  observation is in ``infos["final_obs"]`` and its last info in ``infos["final_info"]``
+  (masks ``_final_obs`` / ``_final_info``).
+
+So the physics exists once (:mod:`quadrace_env.integrator`, the kernel behind
+:func:`quadrace_env.dynamics.step`), and member ``i`` of a vector environment equals a single
+environment seeded ``seed + i``, step by step (``tests/test_envs.py``).
+
+:class:`BatchedSim` is the physical part of a core: packed states ``(N, 22)``, per-member mass
+and thrust limit (domain randomisation), per-member episode clocks and the disturbance, advanced
+``sim_hz / control_hz`` RK4 steps per control step with the disturbance re-evaluated at every
+step (as :func:`quadrace_env.simulate.simulate` does).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from quadrace_env.course import Course, CourseError, load_course
+from quadrace_env.disturbances import BankedWind, NoDisturbance, Sinusoid, SquareWave
+from quadrace_env.dynamics import QuadState, pack_state, saturate, unpack_state
+from quadrace_env.integrator import rk4_step
+from quadrace_env.vehicle import LAYOUT_NAMES, Vehicle, load_vehicle
+
+__all__ = [
+    "ENV_DISTURBANCES",
+    "RANDOMIZABLE",
+    "BatchedSim",
+    "BatchedCore",
+    "BatchedEnv",
+    "BatchedVectorEnv",
+    "check_choice",
+    "make_env_disturbance",
+]
+
+#: the ``disturbance`` kwarg's values
+ENV_DISTURBANCES = ("none", "square", "sine", "wind")
+#: the keys of the ``domain_randomization`` kwarg
+RANDOMIZABLE = ("mass", "thrust_max", "wind_speed")
+
+
+def check_choice(kwarg: str, value: Any, allowed: Sequence[Any]) -> Any:
+    """``value`` if it is one of ``allowed``, else a ``ValueError`` naming the kwarg."""
+    if value not in allowed:
+        raise ValueError(f"{kwarg}={value!r} is not valid; allowed values: "
+                         f"{', '.join(repr(a) for a in allowed)}")
+    return value
+
+
+def check_positive(kwarg: str, value: Any) -> float:
+    """``float(value)`` if finite and > 0, else a ``ValueError`` naming the kwarg."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        v = float("nan")
+    if not (np.isfinite(v) and v > 0):
+        raise ValueError(f"{kwarg} must be a finite number > 0 (got {value!r})")
+    return v
+
+
+def _range(kwarg: str, value: Any) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{kwarg} must be a (low, high) pair of numbers (got {value!r})") from None
+    if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo <= hi):
+        raise ValueError(f"{kwarg} must satisfy 0 < low <= high (got {value!r})")
+    return lo, hi
+
+
+def make_env_disturbance(name: str, *, wind_speed: float, speed_range=None,
+                         params: dict | None = None):
+    """The disturbance of the ``disturbance`` kwarg (``none``, ``square``, ``sine``, ``wind``)."""
+    check_choice("disturbance", name, ENV_DISTURBANCES)
+    params = dict(params or {})
+    try:
+        if name == "none":
+            return NoDisturbance()
+        if name == "square":
+            return SquareWave(**params)
+        if name == "sine":
+            return Sinusoid(**params)
+        return BankedWind(wind_speed, speed_range=speed_range, **params)
+    except TypeError as exc:
+        raise ValueError(f"disturbance_kwargs {params} do not fit disturbance={name!r}: "
+                         f"{exc}") from None
+
+
+def _finite_actions(actions: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    a = np.asarray(actions, dtype=float)
+    if a.shape != shape:
+        raise ValueError(f"action must have shape {shape} (got {a.shape})")
+    if not np.all(np.isfinite(a)):
+        bad = np.flatnonzero(~np.all(np.isfinite(a.reshape(shape[0], -1)), axis=-1))
+        raise ValueError(f"action is NaN or infinite for env index {bad[:5].tolist()}; actions "
+                         "must be finite numbers in [-1, 1]")
+    if np.any(np.abs(a) > 1.0 + 1e-6):
+        raise ValueError(f"action outside [-1, 1] (max |a| = {np.abs(a).max():.3g}); actions are "
+                         "normalised, scale them into the action space")
+    return a
+
+
+class BatchedSim:
+    """Physics of ``N`` members: packed states, randomised parameters, clocks, disturbance.
+
+    Args:
+        num: members.
+        vehicle: nominal vehicle.
+        disturbance: a disturbance (reset per member with ``reset_members``).
+        control_hz: control rate, Hz.
+        sim_hz: physics rate, Hz (an integer multiple of ``control_hz``).
+        randomization: ``{"mass": (lo, hi), "thrust_max": (lo, hi)}`` multiplicative ranges.
+    """
+
+    def __init__(self, num: int, *, vehicle: Vehicle, disturbance, control_hz: float,
+                 sim_hz: float, randomization: dict[str, tuple[float, float]]):
+        self.num = num
+        self.vehicle = vehicle
+        self.disturbance = disturbance
+        self.n_sub = int(round(sim_hz / control_hz))
+        if self.n_sub < 1 or abs(self.n_sub * control_hz - sim_hz) > 1e-6 * sim_hz:
+            raise ValueError(f"sim_hz ({sim_hz}) must be an integer multiple of control_hz "
+                             f"({control_hz})")
+        self.dt_sim = 1.0 / sim_hz
+        self.dt_ctrl = 1.0 / control_hz
+        self.randomization = randomization
+        self.y = np.zeros((num, 22))
+        self.y[:, 6] = self.y[:, 10] = self.y[:, 14] = 1.0
+        self.mass = np.full(num, vehicle.mass)
+        self.thrust_max = np.full(num, vehicle.thrust_max)
+        self.steps = np.zeros(num, dtype=np.int64)
+        self._zeros = np.zeros((num, 3))
+        disturbance.reset(np.random.default_rng(0), (num,))
+
+    @property
+    def state(self) -> QuadState:
+        """The members' state as views into the packed array (``(N, ...)``)."""
+        return unpack_state(self.y)
+
+    @property
+    def time(self) -> np.ndarray:
+        """``(N,)`` episode time of each member, s."""
+        return self.steps * self.dt_ctrl
+
+    def reset(self, mask: np.ndarray, rngs: Sequence[np.random.Generator], state: QuadState
+              ) -> None:
+        """Put members ``mask`` at ``state`` (``(N, ...)`` arrays) and draw their parameters.
+
+        Draw order per member (from ``rngs[i]``): the disturbance's draws, then the mass scale,
+        then the thrust-limit scale (each only when randomised).
+        """
+        idx = np.flatnonzero(mask)
+        self.y[idx] = pack_state(state.index(idx))
+        self.steps[idx] = 0
+        self.disturbance.reset_members(mask, rngs)
+        for i in idx:
+            for key, arr, nominal in (("mass", self.mass, self.vehicle.mass),
+                                      ("thrust_max", self.thrust_max, self.vehicle.thrust_max)):
+                if key in self.randomization:
+                    arr[i] = nominal * rngs[i].uniform(*self.randomization[key])
+
+    def advance(self, thrusts: np.ndarray | Callable[[QuadState], np.ndarray]) -> np.ndarray:
+        """One control period; returns the ``(N,)`` mask of members that diverged (frozen).
+
+        ``thrusts`` is the ``(N, 4)`` rotor command held over the period, or a callable
+        ``state -> (N, 4)`` evaluated at every physics step (an inner rate loop).
+        """
+        v = self.vehicle
+        inv_m = 1.0 / self.mass
+        hi = self.thrust_max[:, None]
+        held = None if callable(thrusts) else np.ascontiguousarray(
+            saturate(thrusts, vehicle=v, thrust_max=hi))
+        diverged = np.zeros(self.num, dtype=bool)
+        t0 = self.time
+        for j in range(self.n_sub):
+            s = self.state
+            t = t0 + j * self.dt_sim
+            force = self.disturbance.force(t, s)
+            moment = self.disturbance.moment(t, s)
+            cmd = held if held is not None else np.ascontiguousarray(
+                saturate(thrusts(s), vehicle=v, thrust_max=hi))
+            new, bad = rk4_step(
+                self.y, cmd, np.ascontiguousarray(force, dtype=float),
+                self._zeros if moment is None else np.ascontiguousarray(moment, dtype=float),
+                inv_m, self.dt_sim, inertia=v.inertia, inertia_inv=v.inertia_inv,
+                allocation=v.allocation, motor_time_constant=v.motor_time_constant,
+                gravity=v.gravity, freeze=True)
+            diverged |= bad
+            self.y = new
+        self.steps += 1
+        return diverged
+
+
+class BatchedCore:
+    """Interface of an environment core (see the module docstring).
+
+    Info dicts hold ``(N, ...)`` arrays (nested dicts allowed); a key ``k`` may come with a
+    boolean mask ``_k`` saying for which members it is defined (``lap_time`` only on success).
+
+    Subclasses set ``observation_space``, ``action_space``, ``control_hz`` and implement
+    :meth:`reset`, :meth:`step`, :meth:`observe`; ``render_state`` feeds the renderer.
+    """
+
+    num: int
+    observation_space: gym.spaces.Box
+    action_space: gym.spaces.Box
+    control_hz: float
+    course: Course
+
+    def reset(self, mask: np.ndarray, rngs: Sequence[np.random.Generator],
+              options: dict | None) -> dict:
+        """Reset members ``mask``; returns their info arrays (``(N, ...)``)."""
+        raise NotImplementedError
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+        """Advance every member: ``reward, terminated, truncated, info`` (``(N, ...)`` arrays)."""
+        raise NotImplementedError
+
+    def observe(self) -> np.ndarray:
+        """``(N, obs_dim)`` float32 observations."""
+        raise NotImplementedError
+
+
+def _member(info: dict, i: int) -> dict:
+    """Member ``i``'s info; a key with its own mask ``_key`` is left out where it is false."""
+    out = {}
+    for k, v in info.items():
+        if k.startswith("_"):
+            continue
+        if ("_" + k) in info and not info["_" + k][i]:
+            continue
+        if isinstance(v, dict):
+            out[k] = _member(v, i)
+        else:
+            x = v[i]
+            out[k] = x.item() if isinstance(x, np.generic) else x
+    return out
+
+
+def _masked(info: dict, mask: np.ndarray) -> dict:
+    """Gymnasium's vector info layout: ``key`` arrays with ``_key`` masks (own masks kept)."""
+    out = {}
+    for k, v in info.items():
+        if k.startswith("_"):
+            continue
+        out[k] = _masked(v, mask) if isinstance(v, dict) else v
+        own = info.get("_" + k)
+        out["_" + k] = mask if own is None else (mask & own)
+    return out
+
+
+def _load_course(course: str | Course) -> Course:
+    if isinstance(course, Course):
+        return course
+    try:
+        return load_course(course)
+    except (FileNotFoundError, CourseError) as exc:
+        raise ValueError(f"course={str(course)!r}: {exc}") from None
+
+
+class _Common:
+    """Validation of the kwargs every environment takes (see the environments' docstrings)."""
+
+    def __init__(self, *, course, layout, disturbance, wind_speed, disturbance_kwargs,
+                 control_hz, sim_hz, domain_randomization, render_mode, render_modes):
+        self.course = _load_course(course)
+        check_choice("layout", layout, LAYOUT_NAMES)
+        self.layout = layout
+        self.vehicle = load_vehicle(layout)
+        self.control_hz = check_positive("control_hz", control_hz)
+        self.sim_hz = check_positive("sim_hz", sim_hz)
+        n_sub = round(self.sim_hz / self.control_hz)
+        if n_sub < 1 or abs(n_sub * self.control_hz - self.sim_hz) > 1e-6 * self.sim_hz:
+            raise ValueError(f"sim_hz ({sim_hz}) must be an integer multiple of control_hz "
+                             f"({control_hz})")
+        rnd = dict(domain_randomization or {})
+        for key in rnd:
+            check_choice("domain_randomization key", key, RANDOMIZABLE)
+        self.randomization = {k: _range(f"domain_randomization[{k!r}]", v)
+                              for k, v in rnd.items()}
+        self.wind_speed = check_positive("wind_speed", wind_speed)
+        if "wind_speed" in self.randomization and disturbance != "wind":
+            raise ValueError("domain_randomization['wind_speed'] needs disturbance='wind'")
+        self.disturbance_name = check_choice("disturbance", disturbance, ENV_DISTURBANCES)
+        self.disturbance_kwargs = dict(disturbance_kwargs or {})
+        if render_mode is not None:
+            check_choice("render_mode", render_mode, render_modes)
+        self.render_mode = render_mode
+
+    def make_sim(self, num: int) -> BatchedSim:
+        dist = make_env_disturbance(self.disturbance_name, wind_speed=self.wind_speed,
+                                    speed_range=self.randomization.get("wind_speed"),
+                                    params=self.disturbance_kwargs)
+        return BatchedSim(num, vehicle=self.vehicle, disturbance=dist,
+                          control_hz=self.control_hz, sim_hz=self.sim_hz,
+                          randomization={k: v for k, v in self.randomization.items()
+                                         if k in ("mass", "thrust_max")})
+
+
+class BatchedEnv(gym.Env):
+    """A single environment: the core with one member (see the module docstring)."""
+
+    core_class: type[BatchedCore]
+    metadata: dict[str, Any] = {"render_modes": ["human", "rgb_array"], "render_fps": 25}
+
+    def __init__(self, render_mode: str | None = None, **kwargs):
+        self.core = self.core_class(1, render_mode=render_mode,
+                                    render_modes=self.metadata["render_modes"], **kwargs)
+        self.observation_space = self.core.observation_space
+        self.action_space = self.core.action_space
+        self.render_mode = render_mode
+        self.metadata = dict(self.metadata, render_fps=int(round(min(self.core.control_hz, 50))))
+        self._renderer = None
+
+    @property
+    def state(self) -> QuadState:
+        """The vehicle's true state (arrays without a batch axis)."""
+        return self.core.sim.state.index(0).copy()
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Start a new episode (see the class docstring's Starting State)."""
+        super().reset(seed=seed)
+        info = self.core.reset(np.ones(1, dtype=bool), [self.np_random], options)
+        if self._renderer is not None:
+            self._renderer.clear()
+        return self.core.observe()[0], _member(info, 0)
+
+    def step(self, action):
+        """Advance one control period."""
+        a = _finite_actions(action, self.action_space.shape)
+        reward, terminated, truncated, info = self.core.step(a[None])
+        if self.render_mode == "human":
+            self.render()
+        return (self.core.observe()[0], float(reward[0]), bool(terminated[0]),
+                bool(truncated[0]), _member(info, 0))
+
+    def render(self):
+        """``rgb_array``: an ``(H, W, 3)`` uint8 frame; ``human``: draw in a window."""
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode="
+                            "'rgb_array' or 'human' to the constructor")
+            return None
+        if self._renderer is None:
+            from quadrace_env.envs.render import EnvRenderer
+
+            self._renderer = EnvRenderer(self.core, mode=self.render_mode)
+        return self._renderer.draw()
+
+    def close(self):
+        """Close the render window, if any."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+class BatchedVectorEnv(VectorEnv):
+    """``num_envs`` members in one core, same-step autoreset (see the module docstring)."""
+
+    core_class: type[BatchedCore]
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 25,
+                                "autoreset_mode": AutoresetMode.SAME_STEP}
+
+    def __init__(self, num_envs: int = 1, *, render_mode: str | None = None,
+                 max_episode_steps: int | None = None, **kwargs):
+        if int(num_envs) != num_envs or num_envs < 1:
+            raise ValueError(f"num_envs must be an integer >= 1 (got {num_envs!r})")
+        self.num_envs = int(num_envs)
+        self.core = self.core_class(self.num_envs, render_mode=render_mode,
+                                    render_modes=self.metadata["render_modes"],
+                                    max_episode_steps=max_episode_steps, **kwargs)
+        self.single_observation_space = self.core.observation_space
+        self.single_action_space = self.core.action_space
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.render_mode = render_mode
+        self.metadata = dict(self.metadata, render_fps=int(round(min(self.core.control_hz, 50))))
+        self._rngs: list[np.random.Generator] | None = None
+        self._renderer = None
+
+    def _member_rngs(self, seed) -> list[np.random.Generator]:
+        if seed is None:
+            if self._rngs is not None:
+                return self._rngs
+            return [seeding.np_random(None)[0] for _ in range(self.num_envs)]
+        if isinstance(seed, int | np.integer):
+            seeds = [int(seed) + i for i in range(self.num_envs)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"seed list has {len(seeds)} entries for {self.num_envs} envs")
+        return [seeding.np_random(s)[0] for s in seeds]
+
+    def reset(self, *, seed: int | Sequence[int] | None = None, options: dict | None = None):
+        """Reset every member; member ``i`` is seeded ``seed + i`` (or ``seed[i]``)."""
+        super().reset(seed=seed if isinstance(seed, int | None) else None)
+        self._rngs = self._member_rngs(seed)
+        mask = np.ones(self.num_envs, dtype=bool)
+        info = self.core.reset(mask, self._rngs, options)
+        return self.core.observe(), _masked(info, mask)
+
+    def step(self, actions):
+        """Advance every member; members that end are reset in the same call."""
+        if self._rngs is None:
+            raise RuntimeError("call reset() before step()")
+        a = _finite_actions(actions, self.action_space.shape)
+        reward, terminated, truncated, info = self.core.step(a)
+        done = terminated | truncated
+        every = np.ones(self.num_envs, dtype=bool)
+        obs = self.core.observe()
+        infos = _masked(info, every)
+        if done.any():
+            infos["final_obs"] = np.where(done[:, None], obs, 0.0).astype(obs.dtype)
+            infos["_final_obs"] = done
+            infos["final_info"] = _masked(info, done)
+            infos["_final_info"] = done
+            reset_info = self.core.reset(done, self._rngs, None)
+            obs = self.core.observe()
+            for k, v in reset_info.items():
+                if not isinstance(v, dict):
+                    infos[k] = np.where(done, v, info[k]) if k in info else v
+        return obs, reward, terminated, truncated, infos
+
+    def render(self):
+        """An ``(H, W, 3)`` frame of member 0."""
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode="
+                            "'rgb_array'")
+            return None
+        if self._renderer is None:
+            from quadrace_env.envs.render import EnvRenderer
+
+            self._renderer = EnvRenderer(self.core, mode=self.render_mode)
+        return self._renderer.draw()
+
+    def close_extras(self, **kwargs):
+        """Close the renderer."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None

@@ -1,0 +1,110 @@
+"""Per-step course events for a batch: gate passages in order, collisions, leaving the box.
+
+:class:`CourseMonitor` keeps each member's next gate and, after every control step, evaluates
+for the segment ``p0 -> p1`` of every member, in one compiled pass:
+
+* passage of the member's next gate, as :meth:`quadrace_env.course.Gate.passage` (crossing the
+  gate plane along ``+b_h1`` inside the inner radius); the member's next gate then advances;
+* collision at ``p1`` with any gate's hollow cylinder or any spherical obstacle, as
+  :meth:`quadrace_env.course.Course.in_collision`;
+* ``p1`` outside the axis-aligned box ``[lo, hi]``.
+
+``tests/test_envs.py`` checks the compiled pass against those :class:`~quadrace_env.course.Course`
+methods on random segments (it is the large-batch form of the same geometry; in numpy the
+``(N, 3, 3)`` gathers and per-gate transforms were a third of a 16k-member step).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+from quadrace_env.course import Course
+
+__all__ = ["CourseMonitor"]
+
+
+@njit(cache=True, parallel=True)
+def _events(p0, p1, next_gate, centres, rotations, inner, outer, length, n_gates, obs_c, obs_r,
+            lo, hi, passed, collision, outside):  # pragma: no cover - compiled
+    for b in prange(p0.shape[0]):
+        g = next_gate[b]
+        passed[b] = False
+        if g < n_gates:
+            r = rotations[g]
+            u0 = p0[b, 0] - centres[g, 0]
+            u1 = p0[b, 1] - centres[g, 1]
+            u2 = p0[b, 2] - centres[g, 2]
+            w0 = p1[b, 0] - centres[g, 0]
+            w1 = p1[b, 1] - centres[g, 1]
+            w2 = p1[b, 2] - centres[g, 2]
+            a0 = u0 * r[0, 0] + u1 * r[1, 0] + u2 * r[2, 0]
+            a1 = w0 * r[0, 0] + w1 * r[1, 0] + w2 * r[2, 0]
+            if a0 < 0.0 and a1 >= 0.0:
+                s = -a0 / (a1 - a0)
+                y0 = u0 * r[0, 1] + u1 * r[1, 1] + u2 * r[2, 1]
+                z0 = u0 * r[0, 2] + u1 * r[1, 2] + u2 * r[2, 2]
+                y1 = w0 * r[0, 1] + w1 * r[1, 1] + w2 * r[2, 1]
+                z1 = w0 * r[0, 2] + w1 * r[1, 2] + w2 * r[2, 2]
+                if np.hypot(y0 + s * (y1 - y0), z0 + s * (z1 - z0)) < inner[g]:
+                    passed[b] = True
+                    next_gate[b] = g + 1
+        hit = False
+        for k in range(n_gates):
+            r = rotations[k]
+            d0 = p1[b, 0] - centres[k, 0]
+            d1 = p1[b, 1] - centres[k, 1]
+            d2 = p1[b, 2] - centres[k, 2]
+            ax = d0 * r[0, 0] + d1 * r[1, 0] + d2 * r[2, 0]
+            y = d0 * r[0, 1] + d1 * r[1, 1] + d2 * r[2, 1]
+            z = d0 * r[0, 2] + d1 * r[1, 2] + d2 * r[2, 2]
+            rad = np.hypot(y, z)
+            if abs(ax) <= 0.5 * length[k] and rad >= inner[k] and rad <= outer[k]:
+                hit = True
+        for k in range(obs_c.shape[0]):
+            d0 = p1[b, 0] - obs_c[k, 0]
+            d1 = p1[b, 1] - obs_c[k, 1]
+            d2 = p1[b, 2] - obs_c[k, 2]
+            if np.sqrt(d0 * d0 + d1 * d1 + d2 * d2) <= obs_r[k]:
+                hit = True
+        collision[b] = hit
+        out = False
+        for j in range(3):
+            if p1[b, j] < lo[j] or p1[b, j] > hi[j]:
+                out = True
+        outside[b] = out
+
+
+class CourseMonitor:
+    """Each member's next gate and the per-step events (see the module docstring).
+
+    Index ``G`` (the number of gates) is the finish, a pseudo-gate with ``R = I`` that is never
+    "passed". Attributes: ``centres`` ``(G + 1, 3)``, ``rotations`` ``(G + 1, 3, 3)``,
+    ``next_gate`` ``(N,)``, ``lo``/``hi`` the box (course bounds plus ``margin`` m).
+    """
+
+    def __init__(self, course: Course, num: int, *, margin: float):
+        gates = course.gates
+        self.n_gates = len(gates)
+        self.centres = np.array([g.position for g in gates] + [course.finish.position])
+        self.rotations = np.array([g.rotation for g in gates] + [np.eye(3)])
+        self.inner = np.array([g.inner_radius for g in gates] + [np.inf])
+        self.outer = np.array([g.outer_radius for g in gates] + [np.inf])
+        self.length = np.array([g.length for g in gates] + [0.0])
+        self.obstacle_centres = np.array([o.centre for o in course.obstacles]).reshape(-1, 3)
+        self.obstacle_radii = np.array([o.radius for o in course.obstacles], dtype=float)
+        self.lo, self.hi = course.bounds(margin)
+        self.next_gate = np.zeros(num, dtype=np.int64)
+
+    def update(self, p0: np.ndarray, p1: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(passed, collision, outside)`` masks for segments ``p0 -> p1`` (``(N, 3)``)."""
+        n = p0.shape[0]
+        passed = np.empty(n, dtype=bool)
+        collision = np.empty(n, dtype=bool)
+        outside = np.empty(n, dtype=bool)
+        _events(np.ascontiguousarray(p0), np.ascontiguousarray(p1), self.next_gate, self.centres,
+                self.rotations, self.inner, self.outer, self.length, self.n_gates,
+                self.obstacle_centres, self.obstacle_radii, self.lo, self.hi, passed, collision,
+                outside)
+        return passed, collision, outside

@@ -1,0 +1,21 @@
+"""Registration of the environment ids with Gymnasium (called on ``import quadrace_env``)."""
+
+from __future__ import annotations
+
+from gymnasium.envs.registration import register, registry
+
+__all__ = ["ENV_IDS", "register_envs"]
+
+#: id -> (entry point, vector entry point)
+ENV_IDS = {
+    "quadrace/Race-v0": ("quadrace_env.envs.race:RaceEnv", "quadrace_env.envs.race:RaceVectorEnv"),
+    "quadrace/Track-v0": ("quadrace_env.envs.track:TrackEnv",
+                          "quadrace_env.envs.track:TrackVectorEnv"),
+}
+
+
+def register_envs() -> None:
+    """Register every id once (idempotent)."""
+    for env_id, (entry, vector_entry) in ENV_IDS.items():
+        if env_id not in registry:
+            register(id=env_id, entry_point=entry, vector_entry_point=vector_entry)

@@ -1,0 +1,410 @@
+"""``quadrace/Track-v0``: follow the planner's reference under a disturbance, base + residual."""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from gymnasium import spaces
+
+from controllers.mixer import mix
+from controllers.se3 import Reference, reference_feedforward
+from controllers.tracking import make_controller
+from quadrace_env.dynamics import QuadState
+from quadrace_env.envs.base import (
+    BatchedCore,
+    BatchedEnv,
+    BatchedVectorEnv,
+    _Common,
+    check_choice,
+    check_positive,
+)
+from quadrace_env.envs.events import CourseMonitor
+from quadrace_env.flatness import inverse_dynamics
+from quadrace_env.rotations import vee
+
+__all__ = ["TrackCore", "TrackEnv", "TrackVectorEnv", "BASE_CONTROLLERS", "TRACK_OBSERVATION",
+           "load_reference"]
+
+BASE_CONTROLLERS = ("se3", "leso", "none")
+HEADINGS = ("fixed", "velocity", "optimised")
+
+TRACK_OBSERVATION = (
+    ("position_error", 3),
+    ("velocity_error", 3),
+    ("attitude_error", 3),
+    ("rate_error", 3),
+    ("reference_acceleration", 3),
+    ("reference_body_rates", 3),
+    ("base_command", 4),
+    ("disturbance_estimate", 3),
+    ("previous_action", 4),
+)
+_OBS_DIM = sum(n for _, n in TRACK_OBSERVATION)
+_BIG = 1e6  # bound of the unbounded entries (the base command is clipped to it in the observation)
+
+
+def load_reference(course, *, layout: str, heading: str, reference=None,
+                   plan_options: dict | None = None):
+    """The reference trajectory: an ``.npz`` file (``reference``) or the cached plan.
+
+    Planning happens once per (course, layout, heading, options) and is cached on disk by
+    :func:`planners.cache.cached_plan`, so constructing and resetting environments stays cheap.
+    """
+    from planners.cache import cached_plan
+    from planners.planner import PlanOptions
+    from planners.trajectory import load_trajectory
+
+    if reference is not None:
+        path = Path(reference)
+        if not path.is_file():
+            raise ValueError(f"reference={str(reference)!r}: no such file (give a planner .npz "
+                             "from `python -m planners plan` or leave it None to plan)")
+        return load_trajectory(path)
+    try:
+        options = PlanOptions(layout=layout, heading=heading, **dict(plan_options or {}))
+    except TypeError as exc:
+        raise ValueError(f"plan_options {plan_options}: {exc}") from None
+    return cached_plan(course, options)
+
+
+class TrackCore(BatchedCore):
+    """Batched reference tracking with a base controller and a residual (see :class:`TrackEnv`)."""
+
+    def __init__(self, num: int, *, course="thesis-8.1", layout: str = "standard",
+                 heading: str = "fixed", reference=None, plan_options: dict | None = None,
+                 base_controller: str = "leso", residual_scale=(2.0, 0.1, 0.1, 0.02),
+                 disturbance: str = "wind", wind_speed: float = 5.0,
+                 disturbance_kwargs: dict | None = None, control_hz: float = 100.0,
+                 sim_hz: float = 500.0, episode_seconds: float | None = None,
+                 max_episode_steps: int | None = None, domain_randomization: dict | None = None,
+                 position_weight: float = 1.0, velocity_weight: float = 0.1,
+                 attitude_weight: float = 0.1, rate_weight: float = 0.01,
+                 effort_weight: float = 0.01, crash_weight: float = 10.0,
+                 max_position_error: float = 2.0, bounds_margin: float = 3.0,
+                 start_noise: float = 0.0, render_mode: str | None = None,
+                 render_modes: Sequence[str] = ()):
+        common = _Common(course=course, layout=layout, disturbance=disturbance,
+                         wind_speed=wind_speed, disturbance_kwargs=disturbance_kwargs,
+                         control_hz=control_hz, sim_hz=sim_hz,
+                         domain_randomization=domain_randomization, render_mode=render_mode,
+                         render_modes=render_modes)
+        self.num = num
+        self.course = common.course
+        self.vehicle = v = common.vehicle
+        self.control_hz = common.control_hz
+        self.base_name = check_choice("base_controller", base_controller, BASE_CONTROLLERS)
+        check_choice("heading", heading, HEADINGS)
+        scale = np.asarray(residual_scale, dtype=float)
+        if scale.shape != (4,) or not np.all(np.isfinite(scale)) or np.any(scale < 0):
+            raise ValueError("residual_scale must be 4 finite numbers >= 0: collective (N) and "
+                             f"moments (N m) (got {residual_scale!r})")
+        self.residual_scale = scale
+        self.reference = load_reference(self.course, layout=layout, heading=heading,
+                                        reference=reference, plan_options=plan_options)
+        self.duration = float(self.reference.duration)
+        self.n_ref = int(np.floor(self.duration * self.control_hz + 1e-9))
+        if self.n_ref < 1:
+            raise ValueError(f"the reference lasts {self.duration} s, shorter than one control "
+                             f"period at control_hz={control_hz}")
+        if max_episode_steps is not None:
+            self.max_steps = int(max_episode_steps)
+        elif episode_seconds is not None:
+            self.max_steps = int(round(check_positive("episode_seconds", episode_seconds)
+                                       * self.control_hz))
+        else:
+            self.max_steps = self.n_ref
+        if self.max_steps < 1:
+            raise ValueError(f"max_episode_steps must be >= 1 (got {max_episode_steps})")
+        dt = 1.0 / self.control_hz
+        t_ctrl = np.arange(self.n_ref + 1) * dt
+        self.points = self.reference.evaluate(t_ctrl)
+        self.mids = reference_feedforward(self.reference.evaluate(t_ctrl + 0.5 * dt), vehicle=v)
+        # one row per control instant, so a batch of members at different instants is one gather
+        self._point_table = np.column_stack(list(self.points))
+        self._mid_table = np.column_stack([self.mids.pos, self.mids.vel, self.mids.acc,
+                                           self.mids.yaw, self.mids.omega, self.mids.omega_dot])
+        flat = inverse_dynamics(self.points.acc, self.points.jerk, self.points.snap,
+                                self.points.yaw, self.points.yaw_rate, self.points.yaw_acc,
+                                vehicle=v, on_singular="nan")
+        self.ref_rot = np.nan_to_num(flat.rot)
+        self.ref_omega = np.nan_to_num(flat.omega)
+        self.ref_thrust = np.clip(np.nan_to_num(flat.thrusts, nan=v.hover_thrust),
+                                  v.thrust_min, v.thrust_max)
+        self.path = self.reference.evaluate(np.linspace(0.0, self.duration, 400)).pos
+        self.weights = {k: float(val) for k, val in (
+            ("position", position_weight), ("velocity", velocity_weight),
+            ("attitude", attitude_weight), ("rate", rate_weight), ("effort", effort_weight),
+            ("crash", crash_weight))}
+        for k, val in self.weights.items():
+            if not (np.isfinite(val) and val >= 0):
+                raise ValueError(f"{k}_weight must be a finite number >= 0 (got {val})")
+        self.max_error = check_positive("max_position_error", max_position_error)
+        self.start_noise = float(start_noise)
+        if not (np.isfinite(self.start_noise) and self.start_noise >= 0):
+            raise ValueError(f"start_noise must be >= 0 m (got {start_noise!r})")
+        self.sim = common.make_sim(num)
+        self.controller = None if self.base_name == "none" else make_controller(self.base_name, v)
+        self.gates = CourseMonitor(self.course, num,
+                                   margin=check_positive("bounds_margin", bounds_margin))
+        self.wrench_scale = np.array([v.mass * v.gravity, 0.5, 0.5, 0.1])
+        self.base_wrench = np.zeros((num, 4))
+        self.base_wrench[:, 0] = v.mass * v.gravity
+        self.d_hat = np.zeros((num, 3))
+        self.prev_action = np.zeros((num, 4))
+        self.last_thrusts = np.full((num, 4), v.hover_thrust)
+        bound = np.concatenate([np.full(3, 1e4), np.full(3, 2e3), np.ones(3), np.full(3, 2e3),
+                                np.full(6, 1e4), np.full(4, _BIG), np.full(3, _BIG),
+                                np.ones(4)]).astype(np.float32)
+        self.observation_space = spaces.Box(-bound, bound, dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, (4,), np.float32)
+        self.trail: deque = deque(maxlen=5000)
+        self._cached_errors = None
+        self._refresh(np.ones(num, dtype=bool))
+
+    def _point(self, k: np.ndarray):
+        """Reference points at instants ``k`` (``(N,)``)."""
+        r = np.take(self._point_table, k, axis=0)
+        return type(self.points)(r[:, 0:3], r[:, 3:6], r[:, 6:9], r[:, 9:12], r[:, 12:15],
+                                 r[:, 15], r[:, 16], r[:, 17])
+
+    def _mid(self, k: np.ndarray) -> Reference:
+        """Precomputed feed-forward half a control period after instants ``k``."""
+        r = np.take(self._mid_table, k, axis=0)
+        return Reference(r[:, 0:3], r[:, 3:6], r[:, 6:9], r[:, 9], r[:, 10:13], r[:, 13:16])
+
+    def _refresh(self, mask: np.ndarray) -> None:
+        """Base command and estimate at the members' current instant (for the observation)."""
+        k = np.minimum(self.sim.steps, self.n_ref)
+        if self.controller is not None:
+            req = self.controller.request(self.sim.state, self._point(k), 1.0 / self.control_hz,
+                                          feedforward=self._mid(k))
+            self._request = req
+            self.base_wrench = np.asarray(req.wrench)
+            self.d_hat = (np.zeros((self.num, 3)) if req.d_hat is None
+                          else np.asarray(req.d_hat) / self.vehicle.mass)
+
+    def reset(self, mask, rngs, options):
+        """Members ``mask`` start on the reference's initial state (see :class:`TrackEnv`)."""
+        idx = np.flatnonzero(mask)
+        n = self.num
+        pos = np.broadcast_to(self.points.pos[0], (n, 3)).copy()
+        if self.start_noise > 0:  # no draw otherwise: the zero-action loop equals simulate()'s
+            for i in idx:
+                pos[i] = pos[i] + rngs[i].uniform(-1.0, 1.0, 3) * self.start_noise
+        state = QuadState(pos, np.broadcast_to(self.points.vel[0], (n, 3)),
+                          np.broadcast_to(self.ref_rot[0], (n, 3, 3)),
+                          np.broadcast_to(self.ref_omega[0], (n, 3)),
+                          np.broadcast_to(self.ref_thrust[0], (n, 4)))
+        self.sim.reset(mask, rngs, state)
+        if self.controller is not None:
+            self.controller.reset(self.sim.state, mask)
+        self.gates.next_gate[idx] = 0
+        self.prev_action[idx] = 0.0
+        self.last_thrusts[idx] = self.ref_thrust[0]
+        self._refresh(mask)
+        self._cached_errors = None
+        if mask[0]:
+            self.trail.clear()
+            self.trail.append(self.sim.y[0, 0:3].copy())
+        return {"gates_passed": self.gates.next_gate.copy()}
+
+    def step(self, actions):
+        """Base wrench + scaled residual, mixed, held over one control period."""
+        v = self.vehicle
+        dt = 1.0 / self.control_hz
+        k = np.minimum(self.sim.steps, self.n_ref)
+        state = QuadState(*(np.array(a) for a in self.sim.state))
+        wrench = self.base_wrench + actions * self.residual_scale
+        if self.controller is not None:
+            out = self.controller.mix(wrench)
+            thrusts = out.thrusts
+            self.controller.update(state, self._point(k), thrusts, dt)
+        else:
+            thrusts, _ = mix(wrench, vehicle=v)
+        self.last_thrusts = thrusts
+        p0 = state.pos
+        diverged = self.sim.advance(thrusts)
+        p1 = self.sim.y[:, 0:3]
+        passed, collision, out_box = self.gates.update(p0, p1)
+        k1 = np.minimum(self.sim.steps, self.n_ref)
+        e = self._errors(k1)
+        self._cached_errors = e
+        pos_err = np.linalg.norm(e["pos"], axis=-1)
+        lost = pos_err > self.max_error
+        finished = self.sim.steps >= self.n_ref
+        crash = collision | out_box | diverged | lost
+        w = self.weights
+        terms = {
+            "position": -w["position"] * pos_err**2,
+            "velocity": -w["velocity"] * np.einsum("ni,ni->n", e["vel"], e["vel"]),
+            "attitude": -w["attitude"] * np.einsum("ni,ni->n", e["rot"], e["rot"]),
+            "rate": -w["rate"] * np.einsum("ni,ni->n", e["omega"], e["omega"]),
+            "effort": -w["effort"] * np.einsum("ni,ni->n", actions, actions),
+            "crash": -w["crash"] * crash,
+        }
+        reward = sum(terms.values())
+        self.prev_action = np.array(actions, dtype=float)
+        terminated = crash | finished
+        truncated = (self.sim.steps >= self.max_steps) & ~terminated
+        self._refresh(np.ones(self.num, dtype=bool))
+        self.trail.append(p1[0].copy())
+        info = {
+            "reward_terms": terms,
+            "position_error": pos_err,
+            "gates_passed": self.gates.next_gate.copy(),
+            "success": finished & ~crash,
+            "collision": collision,
+            "out_of_bounds": out_box,
+            "diverged": diverged,
+            "lost": lost,
+            "time": self.sim.time,
+            "gate_passed": passed,
+        }
+        return reward, terminated, truncated, info
+
+    def _errors(self, k: np.ndarray) -> dict:
+        y = self.sim.y
+        rot = y[:, 6:15].reshape(-1, 3, 3)
+        rd = self.ref_rot[k]
+        rt = np.swapaxes(rot, 1, 2)
+        rdt = np.swapaxes(rd, 1, 2)
+        e_rot = 0.5 * vee(rdt @ rot - rt @ rd)
+        w_d = np.einsum("nij,nj->ni", rt @ rd, self.ref_omega[k])
+        return {"pos": y[:, 0:3] - self.points.pos[k], "vel": y[:, 3:6] - self.points.vel[k],
+                "rot": e_rot, "omega": y[:, 15:18] - w_d}
+
+    def observe(self) -> np.ndarray:
+        """``(N, 29)`` float32 observations (layout in :data:`TRACK_OBSERVATION`)."""
+        k = np.minimum(self.sim.steps, self.n_ref)
+        e = self._cached_errors if self._cached_errors is not None else self._errors(k)
+        obs = np.concatenate([
+            e["pos"], e["vel"], e["rot"], e["omega"], self.points.acc[k], self.ref_omega[k],
+            np.clip(self.base_wrench / self.wrench_scale, -_BIG, _BIG),
+            np.clip(self.d_hat, -_BIG, _BIG), self.prev_action], axis=1)
+        return obs.astype(np.float32)
+
+    def render_state(self) -> dict:
+        """Member 0's pose, thrusts, trails and tracking error for :mod:`.render`."""
+        y = self.sim.y[0]
+        k = min(int(self.sim.steps[0]), self.n_ref)
+        return {"pos": y[0:3], "rot": y[6:15].reshape(3, 3), "vel": y[3:6],
+                "thrusts": self.last_thrusts[0], "trail": np.array(self.trail),
+                "reference": self.path, "time": float(self.sim.time[0]),
+                "error": float(np.linalg.norm(y[0:3] - self.points.pos[k]))}
+
+
+class TrackEnv(BatchedEnv):
+    """Track a planned reference with a base controller and a residual (``quadrace/Track-v0``).
+
+    ## Description
+    Follow the planner's minimum-time reference through a course (default ``thesis-8.1``)
+    under a disturbance, with a base tracking controller — Lee's SE(3) (``se3``), the thesis's
+    LESO-modified controller (``leso``, ch. 7) or none — plus a **residual action** added to the
+    base controller's wrench before the mixer. With a zero action the closed loop is exactly
+    :func:`quadrace_env.simulate.simulate` with that controller (tested). The reference is
+    planned once per (course, layout, heading) and cached on disk (``$QUADRACE_CACHE``); pass
+    ``reference="plan.npz"`` to fly a saved plan. Frames NED / FRD, SI units.
+
+    ## Action Space
+    ``Box(-1, 1, (4,), float32)``: the residual ``[df, dM1, dM2, dM3] = a * residual_scale``
+    (N, N m) added to the base wrench ``[f, M]``; the sum goes through the prioritised mixer
+    to rotor thrusts in ``[0, 12]`` N, held over the control period. With
+    ``base_controller="none"`` the base wrench is hover thrust ``[m g, 0, 0, 0]`` (use a larger
+    ``residual_scale``).
+
+    ## Observation Space
+    ``Box(low, high, (29,), float32)``; errors are state minus reference at the same instant.
+
+    | index | name | min | max | unit |
+    |-------|------|-----|-----|------|
+    | 0-2 | position error ``x - x_d`` (NED) | -1e4 | 1e4 | m |
+    | 3-5 | velocity error ``v - v_d`` (NED) | -2e3 | 2e3 | m/s |
+    | 6-8 | attitude error ``vee(R_d^T R - R^T R_d) / 2`` | -1 | 1 | - |
+    | 9-11 | rate error ``Omega - R^T R_d Omega_d`` | -2e3 | 2e3 | rad/s |
+    | 12-14 | reference acceleration (feed-forward) | -1e4 | 1e4 | m/s^2 |
+    | 15-17 | reference body rates ``Omega_d`` (flatness) | -1e4 | 1e4 | rad/s |
+    | 18-21 | base controller's wrench / ``[m g, 0.5, 0.5, 0.1]`` | -1e6 | 1e6 | - |
+    | 22-24 | LESO disturbance estimate ``D_hat / m`` (0 without LESO) | -1e6 | 1e6 | m/s^2 |
+    | 25-28 | previous action | -1 | 1 | - |
+
+    ## Rewards
+    Named terms in ``info["reward_terms"]``: ``position`` ``-position_weight |e_x|^2``,
+    ``velocity`` ``-velocity_weight |e_v|^2``, ``attitude`` ``-attitude_weight |e_R|^2``,
+    ``rate`` ``-rate_weight |e_Omega|^2``, ``effort`` ``-effort_weight |a|^2``, ``crash``
+    ``-crash_weight`` when the episode ends badly.
+
+    ## Starting State
+    The reference's state at ``t = 0`` (attitude, rates and rotor thrusts from the inverse
+    dynamics), plus a uniform position offset of up to ``start_noise`` m per axis (default 0;
+    drawn only when positive). Then the disturbance's randomness (wind realisation, time
+    offset, speed) and any domain randomisation are drawn from the episode's generator, so a
+    zero-action episode seeded ``s`` equals ``simulate(..., rng=np.random.default_rng(s))``.
+
+    ## Episode End
+    Termination: the end of the reference (``info["success"]``), a gate collision region or
+    obstacle entered, leaving the course box, divergence, or a position error above
+    ``max_position_error`` m (``info["lost"]``). Truncation: ``max_episode_steps`` (default
+    ``episode_seconds * control_hz``; without either, the reference's length, so the
+    reference's end terminates first).
+
+    ## Arguments
+    | kwarg | default | meaning |
+    |-------|---------|---------|
+    | ``course`` | ``"thesis-8.1"`` | shipped course name or TOML file |
+    | ``layout`` | ``"standard"`` | ``standard``, ``cross`` or ``h-shape`` |
+    | ``heading`` | ``"fixed"`` | planner heading: ``fixed``, ``velocity``, ``optimised`` |
+    | ``reference`` | ``None`` | planner ``.npz`` to fly instead of planning |
+    | ``plan_options`` | ``None`` | extra :class:`planners.planner.PlanOptions` fields |
+    | ``base_controller`` | ``"leso"`` | ``se3``, ``leso`` or ``none`` |
+    | ``residual_scale`` | ``(2, 0.1, 0.1, 0.02)`` | N, N m per unit action |
+    | ``disturbance`` | ``"wind"`` | ``none``, ``square``, ``sine``, ``wind`` |
+    | ``wind_speed`` | ``5.0`` | mean wind speed, m/s |
+    | ``control_hz`` / ``sim_hz`` | ``100`` / ``500`` | Hz |
+    | ``domain_randomization`` | ``None`` | ranges: ``mass``, ``thrust_max`` (scales), ``wind_speed`` (m/s) |
+    | ``*_weight`` | see Rewards | reward weights |
+    | ``max_position_error`` | ``2.0`` | m |
+    | ``render_mode`` | ``None`` | ``rgb_array`` or ``human`` |
+
+    ## Version History
+    * v0: initial version.
+
+    Example:
+        >>> import gymnasium as gym
+        >>> import numpy as np
+        >>> import quadrace_env
+        >>> env = gym.make("quadrace/Track-v0", course="thesis-6.2", disturbance="sine")
+        >>> obs, info = env.reset(seed=0)
+        >>> obs.shape
+        (29,)
+        >>> obs, reward, terminated, truncated, info = env.step(np.zeros(4, np.float32))
+        >>> bool(info["position_error"] < 0.05), sorted(info["reward_terms"])[:3]
+        (True, ['attitude', 'crash', 'effort'])
+    """
+
+    core_class = TrackCore
+
+
+class TrackVectorEnv(BatchedVectorEnv):
+    """``num_envs`` copies of ``quadrace/Track-v0`` in one batched core (same-step autoreset).
+
+    Takes the kwargs of :class:`TrackEnv` plus ``num_envs``; member ``i`` is seeded
+    ``seed + i`` and equals a single :class:`TrackEnv` with that seed, step by step.
+
+    Example:
+        >>> import gymnasium as gym
+        >>> import numpy as np
+        >>> import quadrace_env
+        >>> venv = gym.make_vec("quadrace/Track-v0", num_envs=3, course="thesis-6.2",
+        ...                     disturbance="sine")
+        >>> obs, info = venv.reset(seed=0)
+        >>> obs.shape
+        (3, 29)
+        >>> obs, reward, terminated, truncated, info = venv.step(np.zeros((3, 4), np.float32))
+        >>> bool(np.all(info["position_error"] < 0.05))
+        True
+    """
+
+    core_class = TrackCore

@@ -1,0 +1,194 @@
+"""Fused, compiled RK4 step of the rigid-body equations (the integrator behind ``dynamics.step``).
+
+This is :func:`quadrace_env.dynamics.derivative` and the classical RK4 combination written once
+as a scalar loop over batch members and compiled with numba, so one call advances ``N`` vehicles
+without the ~40 temporary numpy arrays per stage of the broadcast form. The equations, frames and
+units are those of :mod:`quadrace_env.dynamics` (NED, FRD body, thrust along ``-b3``):
+
+    x' = v,  v' = g e3 - (f / m) R e3 + D / m,  R' = R hat(Omega),
+    Omega' = J^-1 (M + M_d - Omega x J Omega),  f_i' = (f_cmd,i - f_i) / tau   (tau > 0)
+
+with ``[f, M] = L f_rotor``. With ``tau = 0`` the rotor thrust is the (already saturated)
+command. After the step the attitude gets two Newton iterations of the polar decomposition,
+``R <- R (3 I - R^T R) / 2`` (as :func:`quadrace_env.rotations.orthonormalize`).
+
+``tests/test_dynamics.py`` checks this kernel against an RK4 built from the numpy
+``derivative`` (agreement to round-off), so the two forms cannot drift apart.
+
+Per-member state is packed into a row of 22 numbers: position (0-2), velocity (3-5), ``R``
+row-major (6-14), body rates (15-17), rotor thrusts (18-21).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+__all__ = ["rk4_step", "PARALLEL_THRESHOLD", "MAX_POSITION", "MAX_SPEED", "MAX_RATE"]
+
+#: divergence bounds: a state beyond them (or non-finite) counts as diverged (m, m/s, rad/s)
+MAX_POSITION, MAX_SPEED, MAX_RATE = 1e4, 1e3, 1e3
+
+#: batches at least this large use the multi-threaded kernel
+PARALLEL_THRESHOLD = 512
+
+_NY = 22
+
+
+@njit(cache=True, inline="always")
+def _deriv(y, cmd, frc, mom, inv_m, jm, jinv, alloc, tau, g, dy):  # pragma: no cover - compiled
+    if tau > 0.0:
+        t0, t1, t2, t3 = y[18], y[19], y[20], y[21]
+        dy[18] = (cmd[0] - t0) / tau
+        dy[19] = (cmd[1] - t1) / tau
+        dy[20] = (cmd[2] - t2) / tau
+        dy[21] = (cmd[3] - t3) / tau
+    else:
+        t0, t1, t2, t3 = cmd[0], cmd[1], cmd[2], cmd[3]
+        dy[18] = 0.0
+        dy[19] = 0.0
+        dy[20] = 0.0
+        dy[21] = 0.0
+    f = alloc[0, 0] * t0 + alloc[0, 1] * t1 + alloc[0, 2] * t2 + alloc[0, 3] * t3
+    m0 = alloc[1, 0] * t0 + alloc[1, 1] * t1 + alloc[1, 2] * t2 + alloc[1, 3] * t3 + mom[0]
+    m1 = alloc[2, 0] * t0 + alloc[2, 1] * t1 + alloc[2, 2] * t2 + alloc[2, 3] * t3 + mom[1]
+    m2 = alloc[3, 0] * t0 + alloc[3, 1] * t1 + alloc[3, 2] * t2 + alloc[3, 3] * t3 + mom[2]
+    dy[0] = y[3]
+    dy[1] = y[4]
+    dy[2] = y[5]
+    fm = f * inv_m
+    dy[3] = -fm * y[8] + frc[0] * inv_m
+    dy[4] = -fm * y[11] + frc[1] * inv_m
+    dy[5] = -fm * y[14] + g + frc[2] * inv_m
+    w0, w1, w2 = y[15], y[16], y[17]
+    for i in range(3):
+        r0 = y[6 + 3 * i]
+        r1 = y[7 + 3 * i]
+        r2 = y[8 + 3 * i]
+        dy[6 + 3 * i] = r1 * w2 - r2 * w1
+        dy[7 + 3 * i] = r2 * w0 - r0 * w2
+        dy[8 + 3 * i] = r0 * w1 - r1 * w0
+    j0 = jm[0, 0] * w0 + jm[0, 1] * w1 + jm[0, 2] * w2
+    j1 = jm[1, 0] * w0 + jm[1, 1] * w1 + jm[1, 2] * w2
+    j2 = jm[2, 0] * w0 + jm[2, 1] * w1 + jm[2, 2] * w2
+    q0 = m0 - (w1 * j2 - w2 * j1)
+    q1 = m1 - (w2 * j0 - w0 * j2)
+    q2 = m2 - (w0 * j1 - w1 * j0)
+    dy[15] = jinv[0, 0] * q0 + jinv[0, 1] * q1 + jinv[0, 2] * q2
+    dy[16] = jinv[1, 0] * q0 + jinv[1, 1] * q1 + jinv[1, 2] * q2
+    dy[17] = jinv[2, 0] * q0 + jinv[2, 1] * q1 + jinv[2, 2] * q2
+
+
+@njit(cache=True, inline="always")
+def _project(y, rm, tmp):  # pragma: no cover - compiled
+    for i in range(3):
+        for j in range(3):
+            rm[i, j] = y[6 + 3 * i + j]
+    for _ in range(2):
+        for i in range(3):  # tmp = 3 I - R^T R
+            for j in range(3):
+                s = rm[0, i] * rm[0, j] + rm[1, i] * rm[1, j] + rm[2, i] * rm[2, j]
+                tmp[i, j] = (3.0 if i == j else 0.0) - s
+        for i in range(3):
+            a0, a1, a2 = rm[i, 0], rm[i, 1], rm[i, 2]
+            for j in range(3):
+                rm[i, j] = 0.5 * (a0 * tmp[0, j] + a1 * tmp[1, j] + a2 * tmp[2, j])
+    for i in range(3):
+        for j in range(3):
+            y[6 + 3 * i + j] = rm[i, j]
+
+
+@njit(cache=True, inline="always")
+def _rk4_member(b, y, cmd, frc, mom, inv_m, dt, jm, jinv, alloc, tau, g, out, work,
+                mats, bad, freeze):  # pragma: no cover - compiled
+    k = work[b, :4]
+    z = work[b, 4]
+    rm = mats[b, 0]
+    tmp = mats[b, 1]
+    yb = y[b]
+    _deriv(yb, cmd[b], frc[b], mom[b], inv_m[b], jm, jinv, alloc, tau, g, k[0])
+    for i in range(_NY):
+        z[i] = yb[i] + 0.5 * dt * k[0, i]
+    _deriv(z, cmd[b], frc[b], mom[b], inv_m[b], jm, jinv, alloc, tau, g, k[1])
+    for i in range(_NY):
+        z[i] = yb[i] + 0.5 * dt * k[1, i]
+    _deriv(z, cmd[b], frc[b], mom[b], inv_m[b], jm, jinv, alloc, tau, g, k[2])
+    for i in range(_NY):
+        z[i] = yb[i] + dt * k[2, i]
+    _deriv(z, cmd[b], frc[b], mom[b], inv_m[b], jm, jinv, alloc, tau, g, k[3])
+    ob = out[b]
+    for i in range(_NY):
+        ob[i] = yb[i] + (dt / 6.0) * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
+    if tau <= 0.0:
+        for i in range(4):
+            ob[18 + i] = cmd[b, i]
+    _project(ob, rm, tmp)
+    ok = True
+    for i in range(_NY):
+        if not np.isfinite(ob[i]):
+            ok = False
+    for i in range(3):
+        if abs(ob[i]) > MAX_POSITION or abs(ob[3 + i]) > MAX_SPEED or abs(ob[15 + i]) > MAX_RATE:
+            ok = False
+    if not ok:
+        bad[b] = True
+        if freeze:
+            for i in range(_NY):
+                ob[i] = yb[i]
+
+
+# Two kernels with their own names: numba's on-disk cache is keyed by function name, so one
+# Python function compiled twice (serial and parallel) would share a cache entry.
+@njit(cache=True)
+def _rk4_serial(y, cmd, frc, mom, inv_m, dt, jm, jinv, alloc, tau, g, freeze):  # pragma: no cover
+    n = y.shape[0]
+    out = np.empty_like(y)
+    work = np.empty((n, 5, _NY))
+    mats = np.empty((n, 2, 3, 3))
+    bad = np.zeros(n, dtype=np.bool_)
+    for b in range(n):
+        _rk4_member(b, y, cmd, frc, mom, inv_m, dt, jm, jinv, alloc, tau, g, out, work, mats,
+                    bad, freeze)
+    return out, bad
+
+
+@njit(cache=True, parallel=True)
+def _rk4_parallel(y, cmd, frc, mom, inv_m, dt, jm, jinv, alloc, tau, g, freeze):  # pragma: no cover
+    n = y.shape[0]
+    out = np.empty_like(y)
+    work = np.empty((n, 5, _NY))
+    mats = np.empty((n, 2, 3, 3))
+    bad = np.zeros(n, dtype=np.bool_)
+    for b in prange(n):
+        _rk4_member(b, y, cmd, frc, mom, inv_m, dt, jm, jinv, alloc, tau, g, out, work, mats,
+                    bad, freeze)
+    return out, bad
+
+
+def rk4_step(y: np.ndarray, cmd: np.ndarray, force: np.ndarray, moment: np.ndarray,
+             inv_mass: np.ndarray, dt: float, *, inertia: np.ndarray, inertia_inv: np.ndarray,
+             allocation: np.ndarray, motor_time_constant: float, gravity: float,
+             freeze: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Advance packed states ``y`` (``(N, 22)``) by one RK4 step of ``dt`` seconds.
+
+    Args:
+        y: packed states (see module docstring), float64, C-contiguous.
+        cmd: ``(N, 4)`` saturated rotor thrust commands, N.
+        force: ``(N, 3)`` inertial disturbance force, N.
+        moment: ``(N, 3)`` body disturbance moment, N m.
+        inv_mass: ``(N,)`` inverse masses, 1/kg.
+        dt: step, s.
+        inertia: ``(3, 3)`` inertia matrix, kg m^2.
+        inertia_inv: its inverse.
+        allocation: ``(4, 4)`` rotor thrusts -> ``[f, M]``.
+        motor_time_constant: first-order rotor lag, s (0 for none).
+        gravity: m/s^2.
+        freeze: members whose new state diverges (non-finite, or beyond :data:`MAX_POSITION`,
+            :data:`MAX_SPEED`, :data:`MAX_RATE`) keep their old state.
+
+    Returns:
+        The new ``(N, 22)`` packed states and the ``(N,)`` boolean mask of diverged members.
+    """
+    kernel = _rk4_parallel if y.shape[0] >= PARALLEL_THRESHOLD else _rk4_serial
+    return kernel(y, cmd, force, moment, inv_mass, float(dt), inertia, inertia_inv, allocation,
+                  float(motor_time_constant), float(gravity), bool(freeze))

@@ -1,0 +1,337 @@
+"""The Gymnasium environments: contract, physics, batched == single, SB3 adapter, rendering."""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from gymnasium.vector import AutoresetMode, SyncVectorEnv
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+import quadrace_env  # noqa: F401  (registers the ids)
+from controllers.tracking import LESOController, SE3Controller
+from quadrace_env.disturbances import BankedWind, Sinusoid
+from quadrace_env.envs import ENV_IDS
+from quadrace_env.envs.sb3 import SB3VecEnv
+from quadrace_env.simulate import simulate
+
+TRACK = {"course": "thesis-6.2"}  # the quickest thesis course to plan (cached on disk)
+
+
+def _no_checker_warnings(fn, *args, **kw):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        fn(*args, **kw)
+    relevant = [str(w.message) for w in caught
+                if "gymnasium" in str(w.filename) or "stable_baselines3" in str(w.filename)]
+    assert relevant == []
+
+
+def test_ids_registered_with_string_entry_points():
+    for env_id, (entry, vector_entry) in ENV_IDS.items():
+        spec = gym.spec(env_id)
+        assert spec.entry_point == entry and spec.vector_entry_point == vector_entry
+        assert isinstance(entry, str) and ":" in entry
+
+
+@pytest.mark.parametrize("mode", ["rotor_thrusts", "ctbr"])
+def test_race_passes_both_checkers(mode):
+    _no_checker_warnings(check_env, gym.make("quadrace/Race-v0", action_mode=mode).unwrapped)
+    _no_checker_warnings(sb3_check_env, gym.make("quadrace/Race-v0", action_mode=mode).unwrapped)
+
+
+@pytest.mark.parametrize("base", ["se3", "leso", "none"])
+def test_track_passes_both_checkers(base):
+    _no_checker_warnings(check_env, gym.make("quadrace/Track-v0", base_controller=base,
+                                             **TRACK).unwrapped)
+    _no_checker_warnings(sb3_check_env, gym.make("quadrace/Track-v0", base_controller=base,
+                                                 **TRACK).unwrapped)
+
+
+def test_rgb_array_render_passes_checker_and_draws():
+    env = gym.make("quadrace/Race-v0", render_mode="rgb_array")
+    _no_checker_warnings(check_env, env.unwrapped)
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
+    assert frame.shape[0] > 200 and frame.shape[1] > 300
+    assert len(np.unique(frame.reshape(-1, 3), axis=0)) > 20  # gates, vehicle, bars, text
+    env.close()
+
+
+def test_bad_kwargs_name_the_kwarg_and_choices():
+    with pytest.raises(ValueError, match="layout='quad'.*'standard'"):
+        gym.make("quadrace/Race-v0", layout="quad")
+    with pytest.raises(ValueError, match="action_mode='rpm'.*'ctbr'"):
+        gym.make("quadrace/Race-v0", action_mode="rpm")
+    with pytest.raises(ValueError, match="disturbance='storm'.*'wind'"):
+        gym.make("quadrace/Race-v0", disturbance="storm")
+    with pytest.raises(ValueError, match="base_controller='pid'.*'leso'"):
+        gym.make("quadrace/Track-v0", base_controller="pid", **TRACK)
+    with pytest.raises(ValueError, match="sim_hz .* integer multiple"):
+        gym.make("quadrace/Race-v0", sim_hz=250, control_hz=100)
+    with pytest.raises(ValueError, match="domain_randomization key='drag'"):
+        gym.make("quadrace/Race-v0", domain_randomization={"drag": (0.9, 1.1)})
+    with pytest.raises(ValueError, match="course='nowhere'"):
+        gym.make("quadrace/Race-v0", course="nowhere")
+    with pytest.raises(ValueError, match="reference=.*no such file"):
+        gym.make("quadrace/Track-v0", reference="missing.npz", **TRACK)
+
+
+def test_bad_actions_raise_instead_of_clipping():
+    env = gym.make("quadrace/Race-v0").unwrapped
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        env.step(np.array([0.0, np.nan, 0.0, 0.0], np.float32))
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros(3, np.float32))
+    with pytest.raises(ValueError, match=r"outside \[-1, 1\]"):
+        env.step(np.full(4, 2.0, np.float32))
+
+
+def test_free_fall_and_hover_closed_forms():
+    env = gym.make("quadrace/Race-v0", start_noise=0.0).unwrapped
+    env.reset(seed=0)
+    z0 = env.state.pos[2]
+    for _ in range(50):  # 0.5 s with every rotor off: z = g t^2 / 2 (NED, z down)
+        env.step(np.full(4, -1.0, np.float32))
+    assert env.state.pos[2] - z0 == pytest.approx(0.5 * 9.81 * 0.5**2, rel=1e-9)
+    env.reset(seed=0)
+    hover = env.core.vehicle.hover_thrust / 6.0 - 1.0  # (a + 1) / 2 * 12 N = m g / 4
+    for _ in range(100):
+        env.step(np.full(4, hover, np.float32))
+    assert np.abs(env.state.pos - env.core.course.start.position).max() < 1e-6
+
+
+def test_ctbr_rate_loop_tracks_the_commanded_rate():
+    env = gym.make("quadrace/Race-v0", action_mode="ctbr", start_noise=0.0).unwrapped
+    env.reset(seed=0)
+    collective = 4 * env.core.vehicle.hover_thrust / 24.0 - 1.0
+    for _ in range(30):  # 0.3 s = 6 time constants of the 20 1/s rate loop
+        env.step(np.array([collective, 0.05, 0.0, 0.0], np.float32))
+    assert env.state.omega[0] == pytest.approx(0.05 * 8.0, rel=0.01)
+    assert np.abs(env.state.omega[1:]).max() < 1e-6
+
+
+def _place(env, pos, vel):
+    y = env.core.sim.y
+    y[0, 0:3], y[0, 3:6] = pos, vel
+
+
+def test_gate_pass_bonus_then_collision_terminates():
+    env = gym.make("quadrace/Race-v0", start_noise=0.0).unwrapped
+    env.reset(seed=0)
+    gate = env.core.course.gates[0]
+    _place(env, gate.position - 0.05 * gate.axis, 10.0 * gate.axis)
+    env.core.prev_dist[0] = np.linalg.norm(env.state.pos - gate.position)
+    hover = env.core.vehicle.hover_thrust / 6.0 - 1.0
+    _, reward, terminated, _, info = env.step(np.full(4, hover, np.float32))
+    assert info["gates_passed"] == 1 and info["reward_terms"]["gate"] == 10.0
+    assert not terminated
+    assert reward == pytest.approx(sum(info["reward_terms"].values()))
+    # into the annulus of the second gate's collision cylinder
+    g2 = env.core.course.gates[1]
+    _place(env, g2.position + 0.6 * g2.rotation[:, 1], np.zeros(3))
+    _, _, terminated, _, info = env.step(np.full(4, hover, np.float32))
+    assert terminated and info["collision"] and info["reward_terms"]["crash"] == -10.0
+
+
+def test_leaving_the_course_box_terminates():
+    env = gym.make("quadrace/Race-v0", start_noise=0.0).unwrapped
+    env.reset(seed=0)
+    _place(env, env.core.hi + 0.01, np.zeros(3))
+    _, _, terminated, _, info = env.step(np.zeros(4, np.float32))
+    assert terminated and info["out_of_bounds"] and not info["success"]
+
+
+def test_race_observation_matches_numpy_reference():
+    venv = gym.make_vec("quadrace/Race-v0", num_envs=6)
+    venv.reset(seed=1)
+    rng = np.random.default_rng(0)
+    for _ in range(40):
+        obs, *_ = venv.step(rng.uniform(-0.2, 0.3, (6, 4)).astype(np.float32))
+    c = venv.core
+    y, g = c.sim.y, c.next_gate
+    rgt = np.swapaxes(c.rotations[g], 1, 2)
+    cols = [np.einsum("nij,nj->ni", rgt, y[:, 0:3] - c.centres[g]),
+            np.einsum("nij,nj->ni", rgt, y[:, 3:6]),
+            (rgt @ y[:, 6:15].reshape(-1, 3, 3))[:, :, :2].transpose(0, 2, 1).reshape(-1, 6),
+            y[:, 15:18]]
+    for k in (1, 2):
+        gk = np.minimum(g + k, c.n_gates)
+        cols += [np.einsum("nij,nj->ni", rgt, c.centres[gk] - c.centres[g]),
+                 (rgt @ c.rotations[gk])[:, :, :2].transpose(0, 2, 1).reshape(-1, 6)]
+    cols.append(c.prev_action)
+    np.testing.assert_allclose(obs, np.concatenate(cols, axis=1).astype(np.float32), atol=1e-6)
+
+
+def test_compiled_course_events_match_the_course_geometry():
+    from quadrace_env.course import Sphere
+    from quadrace_env.envs.events import CourseMonitor
+
+    course = quadrace_env.load_course("thesis-8.1")
+    course = type(course)(course.name, course.start, course.finish, course.gates,
+                          (Sphere(np.array([10.0, 1.0, -1.5]), 1.0),))
+    rng = np.random.default_rng(3)
+    n = 20000
+    gate = rng.integers(0, len(course.gates) + 1, n)
+    centres = np.array([g.position for g in course.gates] + [course.finish.position])
+    p0 = centres[gate] + rng.normal(0.0, 0.8, (n, 3))
+    p1 = p0 + rng.normal(0.0, 0.5, (n, 3))
+    mon = CourseMonitor(course, n, margin=1.0)
+    mon.next_gate[:] = gate
+    passed, collision, outside = mon.update(p0, p1)
+    expect = np.zeros(n, dtype=bool)
+    for k, g in enumerate(course.gates):
+        sel = gate == k
+        expect[sel] = g.passage(p0[sel], p1[sel])
+    np.testing.assert_array_equal(passed, expect)
+    assert 50 < passed.sum() < n // 2  # the sample exercises both outcomes
+    np.testing.assert_array_equal(mon.next_gate, gate + expect)
+    np.testing.assert_array_equal(collision, course.in_collision(p1))
+    assert collision.sum() > 50
+    lo, hi = course.bounds(1.0)
+    np.testing.assert_array_equal(outside, np.any((p1 < lo) | (p1 > hi), axis=1))
+
+
+def _rollout_single(env_id, seeds, actions, kwargs):
+    """Per seed: a single env stepped with ``actions[:, i]``, autoreset by hand (same step)."""
+    out = []
+    for i, s in enumerate(seeds):
+        env = gym.make(env_id, **kwargs)  # max_episode_steps -> gymnasium's TimeLimit
+        obs, _ = env.reset(seed=s)
+        rows = []
+        for a in actions[:, i]:
+            o, r, te, tr, info = env.step(a)
+            final = o
+            if te or tr:
+                o, _ = env.reset()
+            rows.append((o, r, te, tr, final))
+        out.append(rows)
+    return out
+
+
+@pytest.mark.parametrize("env_id,kwargs", [
+    ("quadrace/Race-v0", {"disturbance": "wind", "max_episode_steps": 17,
+                          "domain_randomization": {"mass": (0.9, 1.1), "thrust_max": (0.95, 1.0),
+                                                   "wind_speed": (3.0, 8.0)}}),
+    ("quadrace/Race-v0", {"action_mode": "ctbr", "max_episode_steps": 23}),
+    ("quadrace/Track-v0", dict(TRACK, disturbance="wind", max_episode_steps=19,
+                               domain_randomization={"mass": (0.9, 1.1)})),
+])
+def test_batched_equals_single_step_by_step(env_id, kwargs):
+    n, steps, seed = 3, 45, 11
+    rng = np.random.default_rng(5)
+    actions = rng.uniform(-0.2, 0.2, (steps, n, 4)).astype(np.float32)
+    if env_id == "quadrace/Race-v0" and kwargs.get("action_mode") != "ctbr":
+        actions += np.float32(4.34 * 9.81 / 24.0 - 1.0)  # around hover
+    venv = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point", **kwargs)
+    assert venv.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
+    ref = _rollout_single(env_id, [seed + i for i in range(n)], actions, kwargs)
+    venv.reset(seed=seed)
+    ends = 0
+    for k in range(steps):
+        obs, rew, te, tr, info = venv.step(actions[k])
+        for i in range(n):
+            o, r, t_e, t_r, final = ref[i][k]
+            np.testing.assert_array_equal(obs[i], o)
+            assert rew[i] == r and te[i] == t_e and tr[i] == t_r
+            if t_e or t_r:
+                ends += 1
+                np.testing.assert_array_equal(info["final_obs"][i], final)
+                assert info["_final_obs"][i]
+    assert ends >= n  # every member went through an autoreset
+
+
+def test_native_vector_env_matches_gymnasium_sync_vector_env():
+    kwargs = {"max_episode_steps": 9, "disturbance": "sine"}
+    native = gym.make_vec("quadrace/Race-v0", num_envs=2, vectorization_mode="vector_entry_point",
+                          **kwargs)
+    sync = SyncVectorEnv([lambda: gym.make("quadrace/Race-v0", **kwargs) for _ in range(2)],
+                         autoreset_mode=AutoresetMode.SAME_STEP)
+    a_obs, _ = native.reset(seed=3)
+    b_obs, _ = sync.reset(seed=3)
+    np.testing.assert_array_equal(a_obs, b_obs)
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        act = (rng.uniform(-0.2, 0.2, (2, 4)) - 0.29).astype(np.float32)
+        a, b = native.step(act), sync.step(act)
+        for x, y in zip(a[:4], b[:4], strict=True):
+            np.testing.assert_array_equal(x, y)
+        if "final_obs" in b[4]:
+            for i in np.flatnonzero(b[4]["_final_obs"]):
+                np.testing.assert_array_equal(a[4]["final_obs"][i], b[4]["final_obs"][i])
+
+
+def test_sb3_adapter_matches_dummy_vec_env():
+    kwargs = dict(TRACK, disturbance="wind", max_episode_steps=13)
+    adapter = SB3VecEnv(gym.make_vec("quadrace/Track-v0", num_envs=2,
+                                     vectorization_mode="vector_entry_point", **kwargs))
+    dummy = DummyVecEnv([lambda: gym.make("quadrace/Track-v0", **kwargs) for _ in range(2)])
+    adapter.seed(7)
+    dummy.seed(7)
+    np.testing.assert_array_equal(adapter.reset(), dummy.reset())
+    rng = np.random.default_rng(2)
+    for _ in range(30):
+        act = rng.uniform(-1, 1, (2, 4)).astype(np.float32)
+        a, b = adapter.step(act), dummy.step(act)
+        for x, y in zip(a[:3], b[:3], strict=True):
+            np.testing.assert_array_equal(x, y)
+        for ia, ib in zip(a[3], b[3], strict=True):
+            assert ia["TimeLimit.truncated"] == ib["TimeLimit.truncated"]
+            if "terminal_observation" in ib:
+                np.testing.assert_array_equal(ia["terminal_observation"],
+                                              ib["terminal_observation"])
+            assert ia["position_error"] == ib["position_error"]
+
+
+@pytest.mark.parametrize("base,controller", [("leso", LESOController), ("se3", SE3Controller)])
+@pytest.mark.parametrize("dist", ["sine", "wind"])
+def test_zero_residual_reproduces_the_closed_loop_simulation(base, controller, dist):
+    env = gym.make("quadrace/Track-v0", base_controller=base, disturbance=dist, **TRACK).unwrapped
+    env.reset(seed=4)
+    core = env.core
+    disturbance = Sinusoid() if dist == "sine" else BankedWind(5.0)
+    log = simulate(core.reference, controller(core.vehicle), vehicle=core.vehicle,
+                   disturbance=disturbance, rng=np.random.default_rng(4), batch_shape=(1,))
+    for k in range(1, len(log.t)):
+        _, _, terminated, _, info = env.step(np.zeros(4, np.float32))
+        assert not terminated
+        np.testing.assert_array_equal(env.state.pos, log.pos[k, 0])
+        np.testing.assert_array_equal(env.state.rot, log.rot[k, 0])
+    assert info["position_error"] < 0.1
+
+
+def test_track_reward_terms_and_residual_effect():
+    env = gym.make("quadrace/Track-v0", disturbance="none", **TRACK).unwrapped
+    env.reset(seed=0)
+    _, reward, _, _, info = env.step(np.ones(4, np.float32))
+    terms = info["reward_terms"]
+    assert reward == pytest.approx(sum(terms.values()))
+    assert terms["effort"] == pytest.approx(-0.01 * 4)
+    # +1 collective residual (2 N up along -b3) for 50 ms pushes the vehicle up (NED -z)
+    env.reset(seed=0)
+    base = gym.make("quadrace/Track-v0", disturbance="none", **TRACK).unwrapped
+    base.reset(seed=0)
+    for _ in range(5):
+        env.step(np.array([1.0, 0.0, 0.0, 0.0], np.float32))
+        base.step(np.zeros(4, np.float32))
+    assert env.state.pos[2] < base.state.pos[2] - 1e-4
+
+
+def test_same_seed_same_rollout_different_seed_differs():
+    def run(seed):
+        env = gym.make("quadrace/Race-v0", disturbance="wind",
+                       domain_randomization={"mass": (0.8, 1.2)})
+        obs, _ = env.reset(seed=seed)
+        out = [obs]
+        for _ in range(30):
+            out.append(env.step(np.full(4, -0.29, np.float32))[0])
+        return np.array(out)
+
+    np.testing.assert_array_equal(run(1), run(1))
+    assert np.abs(run(1) - run(2)).max() > 1e-3
