@@ -335,3 +335,34 @@ def test_same_seed_same_rollout_different_seed_differs():
 
     np.testing.assert_array_equal(run(1), run(1))
     assert np.abs(run(1) - run(2)).max() > 1e-3
+
+
+@pytest.mark.parametrize("env_id,kwargs", [
+    ("quadrace/Race-v0", {}),
+    ("quadrace/Race-v0", {"action_mode": "ctbr"}),
+    ("quadrace/Track-v0", dict(TRACK, disturbance="wind")),
+])
+def test_sb3_ppo_learns_for_a_few_thousand_steps(env_id, kwargs):
+    from stable_baselines3 import PPO
+
+    from quadrace_env.envs.sb3 import make_sb3_vec_env
+
+    venv = make_sb3_vec_env(env_id, num_envs=4, seed=0, **kwargs)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        model = PPO("MlpPolicy", venv, n_steps=256, batch_size=256, n_epochs=2, seed=0,
+                    device="cpu", verbose=0)
+        model.learn(total_timesteps=2048)
+    assert model.num_timesteps >= 2048
+    assert [str(w.message) for w in caught if "stable_baselines3" in str(w.filename)] == []
+    action, _ = model.predict(venv.reset(), deterministic=True)
+    assert action.shape == (4, 4) and np.all(np.abs(action) <= 1.0)
+
+
+def test_human_render_mode_runs_headless():
+    env = gym.make("quadrace/Race-v0", render_mode="human")
+    env.reset(seed=0)
+    for _ in range(2):
+        env.step(np.zeros(4, np.float32))
+    assert env.render() is None
+    env.close()
