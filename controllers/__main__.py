@@ -2,6 +2,7 @@
 
 ``python -m controllers evaluate --course NAME_OR_FILE --controller se3|leso|se3i
 --disturbance none|square|sine|wind|dryden [--wind-speed MEAN_M_S] [--seed N] [--plot FILE.png]
+[--log FLIGHT.npz]
 [--layout L] [--heading H] [--plan-thrust-limit F] [--position-noise M] [--latency S]
 --out result.json``
 
@@ -101,16 +102,16 @@ class _WithMoment:
 
 def plot_log(log, path: Path, title: str) -> None:
     """Position error per axis and total, disturbance and estimate."""
-    from planners.plotting import pyplot
+    from planners.plotting import plot_state, pyplot
 
     plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
     err = log.pos - log.ref_pos
-    for i, lab in enumerate(("e1", "e2", "e3")):
-        axes[0].plot(log.t, err[:, i], label=lab)
-    axes[0].set(xlabel="t [s]", ylabel="m", title="position error per axis")
-    axes[1].plot(log.t, np.linalg.norm(err, axis=-1), label="|e_x|")
-    axes[1].set(xlabel="t [s]", ylabel="m", title="position error magnitude")
+    plot_state(axes[0], "position_error", log.t, err, ["e1", "e2", "e3"], "m")
+    axes[0].set_title("position error per axis")
+    plot_state(axes[1], "tracking_error", log.t, 100 * np.linalg.norm(err, axis=-1)[:, None],
+               ["|e_x|"], "cm")
+    axes[1].set_title("position error magnitude")
     for i in range(3):
         axes[2].plot(log.t, log.force[:, i], label=f"D{i + 1}")
         if np.isfinite(log.d_hat).any():
@@ -194,6 +195,8 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--moment-disturbance", type=float, nargs=3, default=None,
                    metavar=("M1", "M2", "M3"), help="body moment step from t = 1 s, N m")
     e.add_argument("--plot", type=Path, default=None)
+    e.add_argument("--log", type=Path, default=None,
+                   help="also save the flight as a flight-log .npz (python -m planners animate)")
     e.add_argument("--out", type=Path, required=True)
     r = sub.add_parser("reproduce", help="both controllers x the thesis's three disturbances")
     r.add_argument("--out", type=Path, default=Path("outputs/controllers"))
@@ -223,6 +226,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"evaluate failed: {exc}", file=sys.stderr)
         return 1
     atomic_write_json(args.out, res)
+    if args.log is not None:
+        log.save(args.log, meta={"course": res["course"], "layout": args.layout,
+                                 "controller": args.controller})
     if args.plot is not None:
         plot_log(log, args.plot, f"{args.controller} / {args.disturbance} on {res['course']}")
     print(json.dumps({k: res[k] for k in ("rms_pos_error", "max_pos_error", "max_vel_error",

@@ -7,6 +7,12 @@
 writes the trajectory ``.npz`` (see :mod:`planners.trajectory`) atomically and prints one JSON
 line: lap time, planning wall time, min/max rotor thrust, gates passed, stage times. A failed
 plan exits with status 1 and a message naming the gate or constraint, and writes no file.
+
+``python -m planners animate INPUT [INPUT ...] [--course NAME_OR_FILE] [--states speed,thrusts,...]
+[--camera static|follow] [--speed 1.0] [--fps 10] [--frames N] [--time T] --out FILE.gif|mp4|png``
+
+plays planner trajectories, flight logs and recorded env episodes back in 3-D with synchronised
+state plots (:mod:`planners.analyser`, thesis 8.4).
 """
 
 from __future__ import annotations
@@ -128,6 +134,22 @@ def _demo_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def _animate_command(args: argparse.Namespace) -> int:
+    from planners.analyser import AnalyserError, animate, load_track
+
+    try:
+        tracks = [load_track(p) for p in args.inputs]
+        states = tuple(s for s in args.states.split(",") if s) if args.states else ()
+        summary = animate(tracks, args.out, course=args.course, states=states,
+                          camera=args.camera, speed=args.speed, fps=args.fps,
+                          frames=args.frames, time=args.time, dpi=args.dpi)
+    except (AnalyserError, CourseError, ValueError) as exc:
+        print(f"animate failed: {exc}", file=sys.stderr)
+        return 1
+    print(json.dumps(summary))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
     ap = argparse.ArgumentParser(prog="python -m planners", description=__doc__,
@@ -166,7 +188,24 @@ def main(argv: list[str] | None = None) -> int:
     r = sub.add_parser("reproduce", help="Table 8.2, Figure 8.10, 8.3 and the chapter-6 stages")
     r.add_argument("--quick", action="store_true", help="one case per table")
     r.add_argument("--out", default="outputs/reproduce")
+    a = sub.add_parser("animate", help="Quadrotor Trajectory Analyser (8.4): 3-D playback + "
+                       "state plots to GIF/MP4/PNG")
+    a.add_argument("inputs", nargs="+", help="planner .npz, flight log .npz or positions .npz; "
+                   "several overlay")
+    a.add_argument("--course", default=None, help="course name or TOML (default: the input's)")
+    a.add_argument("--states", default="speed,thrusts,attitude",
+                   help="comma list of thrusts, attitude, position, velocity, acceleration, "
+                   "speed, tracking_error (empty for none)")
+    a.add_argument("--camera", default="static", choices=["static", "follow"])
+    a.add_argument("--speed", type=float, default=1.0, help="playback speed")
+    a.add_argument("--fps", type=float, default=10.0)
+    a.add_argument("--frames", type=int, default=None, help="cap on the number of frames")
+    a.add_argument("--time", type=float, default=None, help="instant of a .png snapshot, s")
+    a.add_argument("--dpi", type=int, default=72)
+    a.add_argument("--out", required=True, help="FILE.gif, FILE.mp4 or FILE.png")
     args = ap.parse_args(argv)
+    if args.command == "animate":
+        return _animate_command(args)
     if args.command == "reproduce":
         from planners.reproduce import main as reproduce_main
 

@@ -12,8 +12,8 @@ import numpy as np
 
 from quadrace_env.course import Course, Gate
 
-__all__ = ["pyplot", "draw_gate", "draw_course", "draw_vehicle", "plot_plan", "ROTOR_COLORS",
-           "AXIS_COLORS"]
+__all__ = ["pyplot", "draw_gate", "draw_course", "draw_vehicle", "plot_state", "plot_plan",
+           "ROTOR_COLORS", "AXIS_COLORS"]
 
 #: rotor ``i`` is drawn (arm and thrust line) in ``ROTOR_COLORS[i]``
 ROTOR_COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
@@ -38,21 +38,24 @@ def _ned_to_plot(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return p[..., 0], p[..., 1], -p[..., 2]
 
 
-def draw_gate(ax, gate: Gate, *, color: str = "tab:green", samples: int = 60) -> None:
-    """Inner and outer rims of a gate's collision cylinder at both faces (3-D axes)."""
+def draw_gate(ax, gate: Gate, *, color: str = "tab:green", samples: int = 60, **line_kw) -> None:
+    """Inner and outer rims of a gate's collision cylinder at both faces (3-D axes).
+
+    ``line_kw`` go to ``ax.plot`` (e.g. ``axlim_clip=True`` for a zoomed camera).
+    """
     ang = np.linspace(0.0, 2.0 * np.pi, samples)
     ring = np.stack([np.zeros_like(ang), np.cos(ang), np.sin(ang)], axis=-1)
     for radius, lw in ((gate.inner_radius, 1.5), (gate.outer_radius, 0.8)):
         for face in (-0.5, 0.5):
             local = ring * radius + np.array([face * gate.length, 0.0, 0.0])
             pts = local @ gate.rotation.T + gate.position
-            ax.plot(*_ned_to_plot(pts), color=color, lw=lw, alpha=0.8)
+            ax.plot(*_ned_to_plot(pts), color=color, lw=lw, alpha=0.8, **line_kw)
 
 
-def draw_course(ax, course: Course) -> None:
-    """Every gate, the start and the finish."""
+def draw_course(ax, course: Course, **line_kw) -> None:
+    """Every gate, the start and the finish (``line_kw`` as in :func:`draw_gate`)."""
     for g in course.gates:
-        draw_gate(ax, g)
+        draw_gate(ax, g, **line_kw)
     ax.scatter(*_ned_to_plot(course.start.position[None]), color="k", marker="o", label="start")
     ax.scatter(*_ned_to_plot(course.finish.position[None]), color="k", marker="x", label="finish")
 
@@ -89,6 +92,27 @@ def draw_vehicle(ax, pos: np.ndarray, rot: np.ndarray, rotor_positions: np.ndarr
     return arts
 
 
+def plot_state(ax, name: str, t: np.ndarray, values: np.ndarray, labels: list[str], unit: str,
+               *, style: str = "-", legend: bool = True,
+               limits: tuple[float, float] | None = (0.0, 12.0)) -> None:
+    """One state panel against time, one line per component.
+
+    Rotor thrusts are drawn in the rotors' colours (:data:`ROTOR_COLORS`) with the limits;
+    other states (attitude, position, velocity, ...) in the default cycle.
+    """
+    values = np.asarray(values)
+    for i in range(values.shape[1]):
+        colour = ROTOR_COLORS[i % 4] if name == "thrusts" else f"C{i}"
+        ax.plot(t, values[:, i], style, color=colour, lw=1, label=labels[i])
+    if name == "thrusts" and limits is not None:
+        for lim in limits:
+            ax.axhline(lim, color="k", ls="--", lw=0.8)
+    ax.set(xlabel="t [s]", ylabel=f"{name.replace('_', ' ')} [{unit}]")
+    ax.grid(alpha=0.3)
+    if legend:
+        ax.legend(fontsize=7, ncol=min(4, values.shape[1]), loc="upper right")
+
+
 def plot_plan(course: Course, t: np.ndarray, pos: np.ndarray, thrusts: np.ndarray,
               path: str | Path, *, title: str = "", limits: tuple[float, float] = (0.0, 12.0),
               waypoints: np.ndarray | None = None) -> Path:
@@ -103,13 +127,9 @@ def plot_plan(course: Course, t: np.ndarray, pos: np.ndarray, thrusts: np.ndarra
     ax.set(xlabel="x1 north [m]", ylabel="x2 east [m]", zlabel="altitude -x3 [m]", title=title)
     ax.legend(fontsize=8)
     ax2 = fig.add_subplot(1, 2, 2)
-    for i in range(thrusts.shape[1]):
-        ax2.plot(t, thrusts[:, i], lw=1, color=ROTOR_COLORS[i % 4], label=f"rotor {i + 1}")
-    for lim in limits:
-        ax2.axhline(lim, color="k", ls="--", lw=0.8)
-    ax2.set(xlabel="t [s]", ylabel="rotor thrust [N]", title="rotor thrusts (inverse dynamics)")
-    ax2.grid(alpha=0.3)
-    ax2.legend(fontsize=8)
+    plot_state(ax2, "thrusts", t, thrusts, [f"rotor {i + 1}" for i in range(thrusts.shape[1])],
+               "N", limits=limits)
+    ax2.set_title("rotor thrusts (inverse dynamics)")
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -62,6 +62,15 @@ class SimLog:
     crashed: np.ndarray
     diverged: np.ndarray
 
+    def save(self, path, *, member: tuple[int, ...] | int = (), meta: dict | None = None) -> None:
+        """Write batch member ``member`` as a flight log ``.npz`` (:mod:`quadrace_env.flightlog`)."""
+        from quadrace_env.flightlog import save_flight_log
+
+        idx = (slice(None),) + (member if isinstance(member, tuple) else (member,))
+        save_flight_log(path, t=self.t, pos=self.pos[idx], vel=self.vel[idx], rot=self.rot[idx],
+                        omega=self.omega[idx], thrusts=self.thrusts[idx], ref_pos=self.ref_pos,
+                        meta=dict(meta or {}, source="simulate"))
+
 
 def initial_state(reference, *, vehicle: Vehicle, batch_shape: tuple[int, ...] = ()) -> QuadState:
     """The reference's state at ``t = 0`` (attitude and rates from the inverse dynamics)."""
