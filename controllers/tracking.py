@@ -107,10 +107,16 @@ class SE3Controller:
         thrusts, sat = mix(wrench, vehicle=self.vehicle, policy=self.mixer)
         return ControlOutput(thrusts, wrench, sat, d_hat, m_hat)
 
-    def request(self, state: QuadState, point, dt: float, feedforward=None) -> ControlOutput:
-        """The wrench (and estimates) before mixing; ``thrusts`` and ``saturated`` are None."""
+    def request(self, state: QuadState, point, dt: float, feedforward=None, *,
+                extra_force: np.ndarray | None = None) -> ControlOutput:
+        """The wrench (and estimates) before mixing; ``thrusts`` and ``saturated`` are None.
+
+        ``extra_force`` (N, inertial) is added to the desired force ``A`` before the attitude
+        is computed (a residual force command).
+        """
         ref = self._reference(point, feedforward)
-        wrench, _ = se3_wrench(state, ref, vehicle=self.vehicle, gains=self.gains)
+        wrench, _ = se3_wrench(state, ref, vehicle=self.vehicle, gains=self.gains,
+                               extra_force=extra_force)
         return ControlOutput(None, wrench, None)
 
     def update(self, state: QuadState, point, thrusts: np.ndarray, dt: float) -> None:
@@ -174,14 +180,15 @@ class LESOController(SE3Controller):
         self.rot_observer = ESOState(*(np.where(m, a, b) for a, b in zip(rot, self.rot_observer,
                                                                          strict=True)))
 
-    def request(self, state: QuadState, point, dt: float, feedforward=None) -> ControlOutput:
+    def request(self, state: QuadState, point, dt: float, feedforward=None, *,
+                extra_force: np.ndarray | None = None) -> ControlOutput:
         """Modified-controller wrench with the current estimates (eqs. 7.24-7.28)."""
         if self.observer is None:
             self.reset(state)
         d_hat = self.vehicle.mass * self.observer.d_hat
         ref = self._reference(point, feedforward)
         wrench, _ = se3_wrench(state, ref, vehicle=self.vehicle, gains=self.gains,
-                               disturbance=d_hat)
+                               disturbance=d_hat, extra_force=extra_force)
         m_hat = None
         if self.rotational:
             m_hat = self.rot_observer.d_hat @ self.vehicle.inertia.T
@@ -221,12 +228,15 @@ class IntegralSE3Controller(SE3Controller):
         else:
             self.integral = np.where(np.asarray(mask)[..., None], 0.0, self.integral)
 
-    def request(self, state: QuadState, point, dt: float, feedforward=None) -> ControlOutput:
+    def request(self, state: QuadState, point, dt: float, feedforward=None, *,
+                extra_force: np.ndarray | None = None) -> ControlOutput:
         """SE(3) with the integral force."""
         if self.integral is None:
             self.reset(state)
         ref = self._reference(point, feedforward)
         force = np.clip(-self.ki * self.integral, -self.limit, self.limit)
+        if extra_force is not None:
+            force = force + extra_force
         wrench, _ = se3_wrench(state, ref, vehicle=self.vehicle, gains=self.gains,
                                extra_force=force)
         return ControlOutput(None, wrench, None)

@@ -29,6 +29,9 @@ __all__ = ["TrackCore", "TrackEnv", "TrackVectorEnv", "BASE_CONTROLLERS", "TRACK
            "load_reference"]
 
 BASE_CONTROLLERS = ("se3", "leso", "none")
+RESIDUAL_MODES = ("wrench", "force")
+#: default residual scale per unit action, by mode
+RESIDUAL_SCALES = {"wrench": (2.0, 0.1, 0.1, 0.02), "force": (4.0, 4.0, 4.0, 0.02)}
 HEADINGS = ("fixed", "velocity", "optimised")
 
 TRACK_OBSERVATION = (
@@ -75,7 +78,8 @@ class TrackCore(BatchedCore):
 
     def __init__(self, num: int, *, course="thesis-8.1", layout: str = "standard",
                  heading: str = "fixed", reference=None, plan_options: dict | None = None,
-                 base_controller: str = "leso", residual_scale=(2.0, 0.1, 0.1, 0.02),
+                 base_controller: str = "leso", residual_mode: str = "wrench",
+                 residual_scale=None,
                  disturbance: str = "wind", wind_speed: float = 5.0,
                  disturbance_kwargs: dict | None = None, control_hz: float = 100.0,
                  sim_hz: float = 500.0, episode_seconds: float | None = None,
@@ -97,10 +101,17 @@ class TrackCore(BatchedCore):
         self.control_hz = common.control_hz
         self.base_name = check_choice("base_controller", base_controller, BASE_CONTROLLERS)
         check_choice("heading", heading, HEADINGS)
+        self.residual_mode = check_choice("residual_mode", residual_mode, RESIDUAL_MODES)
+        if self.residual_mode == "force" and self.base_name == "none":
+            raise ValueError("residual_mode='force' adds to a base controller's desired force; "
+                             "use base_controller='se3' or 'leso' (or residual_mode='wrench')")
+        if residual_scale is None:
+            residual_scale = RESIDUAL_SCALES[self.residual_mode]
         scale = np.asarray(residual_scale, dtype=float)
         if scale.shape != (4,) or not np.all(np.isfinite(scale)) or np.any(scale < 0):
-            raise ValueError("residual_scale must be 4 finite numbers >= 0: collective (N) and "
-                             f"moments (N m) (got {residual_scale!r})")
+            raise ValueError("residual_scale must be 4 finite numbers >= 0 (wrench: collective "
+                             "N and moments N m; force: force N and yaw moment N m) (got "
+                             f"{residual_scale!r})")
         self.residual_scale = scale
         self.reference = load_reference(self.course, layout=layout, heading=heading,
                                         reference=reference, plan_options=plan_options)
@@ -217,7 +228,13 @@ class TrackCore(BatchedCore):
         dt = 1.0 / self.control_hz
         k = np.minimum(self.sim.steps, self.n_ref)
         state = QuadState(*(np.array(a) for a in self.sim.state))
-        wrench = self.base_wrench + actions * self.residual_scale
+        residual = actions * self.residual_scale
+        if self.residual_mode == "force":
+            wrench = self.controller.request(state, self._point(k), dt, feedforward=self._mid(k),
+                                             extra_force=residual[:, :3]).wrench.copy()
+            wrench[:, 3] += residual[:, 3]
+        else:
+            wrench = self.base_wrench + residual
         if self.controller is not None:
             out = self.controller.mix(wrench)
             thrusts = out.thrusts
@@ -309,11 +326,18 @@ class TrackEnv(BatchedEnv):
     ``reference="plan.npz"`` to fly a saved plan. Frames NED / FRD, SI units.
 
     ## Action Space
-    ``Box(-1, 1, (4,), float32)``: the residual ``[df, dM1, dM2, dM3] = a * residual_scale``
-    (N, N m) added to the base wrench ``[f, M]``; the sum goes through the prioritised mixer
-    to rotor thrusts in ``[0, 12]`` N, held over the control period. With
-    ``base_controller="none"`` the base wrench is hover thrust ``[m g, 0, 0, 0]`` (use a larger
-    ``residual_scale``).
+    ``Box(-1, 1, (4,), float32)``, scaled by ``residual_scale``:
+
+    * ``residual_mode="wrench"`` (default): ``[df, dM1, dM2, dM3]`` (N, N m, default scale
+      ``(2, 0.1, 0.1, 0.02)``) added to the base wrench ``[f, M]``;
+    * ``residual_mode="force"``: ``[dA1, dA2, dA3, dM3]`` — a force (N, inertial NED, default
+      scale 4 N) added to the base controller's desired force ``A`` before its attitude
+      command is formed (so the residual moves the vehicle through the attitude loop instead
+      of fighting it), plus a yaw moment (N m).
+
+    The result goes through the prioritised mixer to rotor thrusts in ``[0, 12]`` N, held over
+    the control period. With ``base_controller="none"`` (wrench mode only) the base wrench is
+    hover thrust ``[m g, 0, 0, 0]`` (use a larger ``residual_scale``).
 
     ## Observation Space
     ``Box(low, high, (29,), float32)``; errors are state minus reference at the same instant.
@@ -359,7 +383,8 @@ class TrackEnv(BatchedEnv):
     | ``reference`` | ``None`` | planner ``.npz`` to fly instead of planning |
     | ``plan_options`` | ``None`` | extra :class:`planners.planner.PlanOptions` fields |
     | ``base_controller`` | ``"leso"`` | ``se3``, ``leso`` or ``none`` |
-    | ``residual_scale`` | ``(2, 0.1, 0.1, 0.02)`` | N, N m per unit action |
+    | ``residual_mode`` | ``"wrench"`` | ``wrench`` or ``force`` (see Action Space) |
+    | ``residual_scale`` | by mode | per unit action (see Action Space) |
     | ``disturbance`` | ``"wind"`` | ``none``, ``square``, ``sine``, ``wind`` |
     | ``wind_speed`` | ``5.0`` | mean wind speed, m/s |
     | ``control_hz`` / ``sim_hz`` | ``100`` / ``500`` | Hz |

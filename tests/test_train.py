@@ -1,0 +1,134 @@
+"""The training layer: fit / evaluate / resume on CI-sized runs."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from train.__main__ import main as train_main
+from train.config import ConfigError, TrainConfig, load_config
+from train.episodes import ZeroPolicy, run_episodes
+from train.evaluate import evaluate_run, parse_seeds
+from train.fit import RunError, fit, load_run
+
+
+def _smoke(**kw) -> TrainConfig:
+    return load_config("smoke").with_overrides(**kw)
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    run = tmp_path_factory.mktemp("runs") / "smoke"
+    fit(_smoke(), run, progress_bar=False)
+    return run
+
+
+def test_fit_writes_a_complete_run_folder(smoke_run):
+    for name in ("config.json", "meta.json", "metrics.json", "final/model.zip",
+                 "final/vecnormalize.pkl", "best/model.zip", "checkpoints/latest.json"):
+        assert (smoke_run / name).is_file(), name
+    meta = json.loads((smoke_run / "meta.json").read_text())
+    assert meta["version"] and "git_commit" in meta
+    metrics = json.loads((smoke_run / "metrics.json").read_text())
+    assert metrics["num_timesteps"] == 2048
+    assert [row["timesteps"] for row in metrics["learning_curve"]] == [1024, 2048, 2048]
+    assert (smoke_run / "tb").is_dir()
+    cfg = TrainConfig.from_dict(json.loads((smoke_run / "config.json").read_text()))
+    assert cfg == _smoke()
+
+
+def test_evaluate_compares_se3_leso_and_policy_on_the_same_seeds(smoke_run, tmp_path):
+    out = tmp_path / "eval"
+    payload = evaluate_run(smoke_run, seeds=[1000, 1001, 1002], out=out, plot=True)
+    for name in ("se3", "leso", "policy"):
+        row = payload[name]
+        for key in ("rms_pos_error", "max_pos_error", "crash_rate", "gates_passed_mean"):
+            assert np.isfinite(row[key])
+        assert len(row["rms_pos_error_episodes"]) == 3
+    assert payload["leso"]["rms_pos_error"] < payload["se3"]["rms_pos_error"]  # wind: 7.3.3
+    for f in ("evaluation.json", "evaluation.csv", "evaluation.png"):
+        assert (out / f).is_file()
+    assert json.loads((out / "evaluation.json").read_text())["meta"]["seeds"] == [1000, 1001, 1002]
+
+
+def test_zero_residual_policy_evaluates_exactly_like_leso(smoke_run, tmp_path):
+    import torch
+
+    cfg, model, _ = load_run(smoke_run, which="final")
+    with torch.no_grad():
+        for p in model.policy.action_net.parameters():
+            p.zero_()
+    run = tmp_path / "zero"
+    (run / "best").mkdir(parents=True)
+    (run / "config.json").write_text((smoke_run / "config.json").read_text())
+    model.save(run / "best" / "model.zip")
+    payload = evaluate_run(run, seeds=[1000, 1001], out=tmp_path / "e", plot=False)
+    assert payload["policy"]["rms_pos_error_episodes"] == payload["leso"]["rms_pos_error_episodes"]
+    direct = run_episodes(ZeroPolicy(), "quadrace/Track-v0", dict(cfg.env_kwargs), [1000, 1001])
+    np.testing.assert_array_equal(direct["rms_pos_error"],
+                                  payload["leso"]["rms_pos_error_episodes"])
+
+
+def test_same_seed_twice_gives_identical_runs(tmp_path):
+    cfg = _smoke(timesteps=1024)
+    a = fit(cfg, tmp_path / "a", progress_bar=False)
+    b = fit(cfg, tmp_path / "b", progress_bar=False)
+    assert a["learning_curve"][-1]["episode_reward"] == b["learning_curve"][-1]["episode_reward"]
+    pa = load_run(tmp_path / "a", which="final")[1].policy.state_dict()
+    pb = load_run(tmp_path / "b", which="final")[1].policy.state_dict()
+    for k in pa:
+        assert np.array_equal(pa[k].numpy(), pb[k].numpy()), k
+
+
+def test_resume_continues_steps_and_normaliser(tmp_path):
+    run = tmp_path / "r"
+    fit(_smoke(timesteps=1024), run, progress_bar=False)
+    count = load_run(run, which="latest")[2].obs_rms.count
+    out = fit(_smoke(timesteps=2048), run, resume=True, progress_bar=False)
+    assert out["num_timesteps"] == 2048
+    assert out["learning_curve"][0]["timesteps"] == 1024  # the earlier curve is kept
+    assert load_run(run, which="latest")[2].obs_rms.count > count
+    with pytest.raises(RunError, match="already holds a run"):
+        fit(_smoke(timesteps=2048), run, progress_bar=False)
+
+
+def test_corrupt_or_missing_checkpoint_is_a_clear_error_and_leaves_the_folder(tmp_path):
+    run = tmp_path / "c"
+    fit(_smoke(timesteps=1024), run, progress_bar=False)
+    latest = json.loads((run / "checkpoints" / "latest.json").read_text())["dir"]
+    (run / "checkpoints" / latest / "model.zip").write_bytes(b"not a zip")
+    before = sorted(str(p.relative_to(run)) for p in run.rglob("*"))
+    with pytest.raises(RunError, match="cannot be loaded.*left as it is"):
+        fit(_smoke(timesteps=2048), run, resume=True, progress_bar=False)
+    assert sorted(str(p.relative_to(run)) for p in run.rglob("*")) == before
+    (run / "checkpoints" / "latest.json").unlink()
+    with pytest.raises(RunError, match="no checkpoint to resume"):
+        fit(_smoke(timesteps=2048), run, resume=True, progress_bar=False)
+    assert train_main(["fit", "--config", "smoke", "--run-dir", str(run), "--resume",
+                       "--no-progress"]) == 1
+
+
+def test_config_errors_name_the_field(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('env = "quadrace/Track-v0"\nlearning_rate = 3e-4\n')
+    with pytest.raises(ConfigError, match="unknown field.*learning_rate"):
+        load_config(bad)
+    bad.write_text('env = "quadrace/Track-v0"\nalgo = "dqn"\n')
+    with pytest.raises(ConfigError, match="algo='dqn'.*ppo, sac"):
+        load_config(bad)
+    with pytest.raises(ConfigError, match="shipped"):
+        load_config("nonexistent")
+    assert train_main(["fit", "--config", "nonexistent", "--run-dir", str(tmp_path / "x")]) == 1
+    assert "shipped" in capsys.readouterr().err
+    assert parse_seeds("1000-1002", 5) == [1000, 1001, 1002]
+    assert parse_seeds(None, 3) == [1000, 1001, 1002]
+    with pytest.raises(ValueError, match="--seeds"):
+        parse_seeds("9-1", 3)
+
+
+def test_shipped_configs_load():
+    for name in ("smoke", "track_residual", "race_ppo"):
+        cfg = load_config(name)
+        assert cfg.env in ("quadrace/Track-v0", "quadrace/Race-v0")

@@ -1,0 +1,69 @@
+"""Command line of the training layer.
+
+``python -m train fit --env quadrace/Track-v0 --algo ppo|sac --config NAME_OR_TOML
+[--timesteps N] [--seed S] [--env-kwargs JSON] --run-dir runs/NAME [--resume]``
+
+``python -m train evaluate --run-dir runs/NAME [--episodes 20] [--seeds 1000-1019]
+[--disturbance wind --wind-speed 3 5 8] [--out DIR]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from train.config import ConfigError, load_config
+from train.fit import RunError
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point."""
+    ap = argparse.ArgumentParser(prog="python -m train", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="command", required=True)
+    f = sub.add_parser("fit", help="train a policy (SB3) on a QuadRace environment")
+    f.add_argument("--config", required=True, help="train/configs/NAME.toml name or a TOML file")
+    f.add_argument("--env", default=None, help="environment id (default: the config's)")
+    f.add_argument("--algo", default=None, choices=["ppo", "sac"])
+    f.add_argument("--timesteps", type=int, default=None)
+    f.add_argument("--seed", type=int, default=None)
+    f.add_argument("--num-envs", type=int, default=None)
+    f.add_argument("--env-kwargs", default=None, help="JSON object merged into env_kwargs")
+    f.add_argument("--run-dir", required=True)
+    f.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
+    f.add_argument("--no-progress", action="store_true", help="no progress bar")
+    e = sub.add_parser("evaluate", help="compare a run's policy with SE(3) and LESO")
+    e.add_argument("--run-dir", required=True)
+    e.add_argument("--episodes", type=int, default=20)
+    e.add_argument("--seeds", default=None, help="FIRST-LAST (inclusive) or a comma list")
+    e.add_argument("--disturbance", default=None, choices=["none", "square", "sine", "wind"])
+    e.add_argument("--wind-speed", type=float, nargs="+", default=None)
+    e.add_argument("--model", default="best", choices=["best", "final", "latest"])
+    e.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    try:
+        if args.command == "fit":
+            from train.fit import fit
+
+            cfg = load_config(args.config)
+            extra = json.loads(args.env_kwargs) if args.env_kwargs else None
+            if extra is not None and not isinstance(extra, dict):
+                raise ConfigError("--env-kwargs must be a JSON object")
+            cfg = cfg.with_overrides(env=args.env, algo=args.algo, timesteps=args.timesteps,
+                                     seed=args.seed, num_envs=args.num_envs, env_kwargs=extra)
+            fit(cfg, args.run_dir, resume=args.resume, progress_bar=not args.no_progress)
+            return 0
+        from train.evaluate import evaluate_run, parse_seeds
+
+        evaluate_run(args.run_dir, seeds=parse_seeds(args.seeds, args.episodes),
+                     disturbance=args.disturbance, wind_speeds=args.wind_speed, out=args.out,
+                     which=args.model)
+        return 0
+    except (ConfigError, RunError, ValueError, json.JSONDecodeError) as exc:
+        print(f"{args.command} failed: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

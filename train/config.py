@@ -1,0 +1,127 @@
+"""Experiment configuration: one TOML file per experiment, loaded into a frozen dataclass.
+
+A config names the environment, the algorithm, its hyperparameters and the environment kwargs::
+
+    env = "quadrace/Track-v0"
+    algo = "ppo"                  # ppo | sac
+    timesteps = 2_000_000
+    seed = 0
+    num_envs = 32
+    normalize_obs = true          # VecNormalize observation statistics
+    normalize_reward = true
+    checkpoint_every = 100_000    # env steps between atomic checkpoints
+    eval_every = 100_000          # env steps between held-out evaluations
+    eval_seeds = [1000, 1008]     # held-out episode seeds: range(1000, 1008)
+
+    [env_kwargs]                  # passed to gym.make_vec(env, ...)
+    course = "thesis-8.1"
+
+    [algo_kwargs]                 # passed to the SB3 algorithm
+    n_steps = 256
+    policy_kwargs = { net_arch = [64, 64] }
+
+Unknown keys and bad values raise :class:`ConfigError` naming the file and the field.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+__all__ = ["TrainConfig", "ConfigError", "load_config", "ALGOS", "CONFIG_DIR"]
+
+ALGOS = ("ppo", "sac")
+CONFIG_DIR = Path(__file__).parent / "configs"
+
+
+class ConfigError(ValueError):
+    """A malformed experiment config (the message names the file and field)."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """A resolved experiment (fields as in the module docstring)."""
+
+    env: str
+    algo: str = "ppo"
+    timesteps: int = 100_000
+    seed: int = 0
+    num_envs: int = 8
+    normalize_obs: bool = True
+    normalize_reward: bool = True
+    checkpoint_every: int = 50_000
+    eval_every: int = 50_000
+    eval_seeds: tuple[int, int] = (1000, 1008)
+    env_kwargs: dict = field(default_factory=dict)
+    algo_kwargs: dict = field(default_factory=dict)
+    name: str = "experiment"
+
+    def __post_init__(self) -> None:
+        if self.algo not in ALGOS:
+            raise ConfigError(f"algo={self.algo!r} is not valid; allowed: {', '.join(ALGOS)}")
+        for key in ("timesteps", "num_envs", "checkpoint_every", "eval_every"):
+            v = getattr(self, key)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ConfigError(f"{key} must be an integer >= 1 (got {v!r})")
+        lo, hi = self.eval_seeds
+        if not (isinstance(lo, int) and isinstance(hi, int) and hi > lo):
+            raise ConfigError(f"eval_seeds must be [first, end) with end > first (got "
+                              f"{list(self.eval_seeds)})")
+
+    def with_overrides(self, **kw: Any) -> TrainConfig:
+        """A copy with the given fields replaced (``None`` values are ignored)."""
+        kw = {k: v for k, v in kw.items() if v is not None}
+        if "env_kwargs" in kw:
+            kw["env_kwargs"] = {**self.env_kwargs, **kw["env_kwargs"]}
+        return replace(self, **kw)
+
+    def to_dict(self) -> dict:
+        """Plain-data form (for ``config.json`` in a run folder)."""
+        d = asdict(self)
+        d["eval_seeds"] = list(self.eval_seeds)
+        return d
+
+    @classmethod
+    def from_dict(cls, data: dict, *, source: str = "<dict>") -> TrainConfig:
+        """Validate and build; unknown keys raise :class:`ConfigError`."""
+        known = set(cls.__dataclass_fields__)
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(f"{source}: unknown field(s) {unknown}; allowed: {sorted(known)}")
+        if "env" not in data:
+            raise ConfigError(f"{source}: missing field 'env' (an environment id)")
+        d = dict(data)
+        if "eval_seeds" in d:
+            seeds = d["eval_seeds"]
+            if not (isinstance(seeds, list | tuple) and len(seeds) == 2):
+                raise ConfigError(f"{source}: eval_seeds must be [first, end) (got {seeds!r})")
+            d["eval_seeds"] = (seeds[0], seeds[1])
+        for key in ("env_kwargs", "algo_kwargs"):
+            if key in d and not isinstance(d[key], dict):
+                raise ConfigError(f"{source}: {key} must be a table")
+        try:
+            return cls(**d)
+        except ConfigError as exc:
+            raise ConfigError(f"{source}: {exc}") from None
+        except TypeError as exc:
+            raise ConfigError(f"{source}: {exc}") from None
+
+
+def load_config(name_or_path: str | Path) -> TrainConfig:
+    """A shipped config by name (``train/configs/NAME.toml``) or a TOML file."""
+    path = Path(name_or_path)
+    if not path.is_file():
+        shipped = CONFIG_DIR / f"{name_or_path}.toml"
+        if not shipped.is_file():
+            names = sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))
+            raise ConfigError(f"config {str(name_or_path)!r}: not a file and not a shipped config;"
+                              f" shipped: {names}")
+        path = shipped
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    data.setdefault("name", path.stem)
+    return TrainConfig.from_dict(data, source=str(path))

@@ -1,0 +1,143 @@
+"""Evaluation: ``python -m train evaluate`` (see :func:`evaluate_run`).
+
+On the same episode seeds (hence the same wind realisations and starts) it flies, for each
+disturbance condition:
+
+* ``se3`` — Lee's SE(3) controller alone (``Track-v0``, zero residual),
+* ``leso`` — the thesis's LESO-modified controller alone,
+* ``policy`` — the run's policy (for a ``Track-v0`` run: the residual on top of its base;
+  for a ``Race-v0`` run: the racing policy itself, next to the planner + LESO lap above),
+
+and reports per controller the medians (and interquartile ranges) of the rms and max position
+error, gates passed, crash rate and, for racing, lap time and completion rate, with the
+per-episode values. It prints a table and writes ``evaluation.json``, ``evaluation.csv`` and a
+box plot per metric ``evaluation.png`` into ``--out`` (default ``RUN_DIR/evaluation``).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from pathlib import Path
+
+import numpy as np
+
+from quadrace_env.io import atomic_write_bytes, atomic_write_json
+from train.episodes import SB3Policy, ZeroPolicy, run_episodes, summarise
+from train.fit import load_run
+
+__all__ = ["evaluate_run", "parse_seeds", "TABLE_METRICS"]
+
+TABLE_METRICS = ("rms_pos_error", "max_pos_error", "gates_passed_mean", "crash_rate",
+                 "completion_rate", "lap_time")
+
+
+def parse_seeds(text: str | None, episodes: int, start: int = 1000) -> list[int]:
+    """``"1000-1019"`` (inclusive) or ``"1,5,9"``; default ``start .. start + episodes - 1``."""
+    if not text:
+        return list(range(start, start + episodes))
+    try:
+        if "-" in text:
+            a, b = (int(x) for x in text.split("-", 1))
+            if b < a:
+                raise ValueError
+            return list(range(a, b + 1))
+        return [int(x) for x in text.split(",") if x]
+    except ValueError:
+        raise ValueError(f"--seeds {text!r}: give FIRST-LAST (inclusive) or a comma list") from None
+
+
+def _baseline_kwargs(kw: dict, race: bool) -> dict:
+    """Track-v0 kwargs of the baselines.
+
+    The run's own (same episode length, weights, ...), or for a racing run its course and
+    conditions flown as the planned reference.
+    """
+    if not race:
+        return dict(kw)
+    keep = ("course", "layout", "disturbance", "wind_speed", "disturbance_kwargs", "control_hz",
+            "sim_hz")
+    return {k: v for k, v in kw.items() if k in keep}
+
+
+def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | None = None,
+                 wind_speeds: list[float] | None = None, out: str | Path | None = None,
+                 which: str = "best", plot: bool = True) -> dict:
+    """Evaluate a run against the SE(3) and LESO baselines (see the module docstring)."""
+    cfg, model, vn = load_run(run_dir, which=which)
+    race = cfg.env.startswith("quadrace/Race")
+    out = Path(out) if out is not None else Path(run_dir) / "evaluation"
+    policy = SB3Policy(model, vn)
+    conditions = wind_speeds or [cfg.env_kwargs.get("wind_speed")]
+    results: dict = {}
+    for speed in conditions:
+        kw = dict(cfg.env_kwargs)
+        if disturbance is not None:
+            kw["disturbance"] = disturbance
+        if speed is not None:
+            kw["wind_speed"] = float(speed)
+        kw.pop("domain_randomization", None)  # evaluate at the stated condition
+        base_kw = _baseline_kwargs(kw, race)
+        rows = {}
+        for name in ("se3", "leso"):
+            rows[name] = summarise(run_episodes(ZeroPolicy(), "quadrace/Track-v0",
+                                                dict(base_kw, base_controller=name), seeds))
+            # (a zero action is the base controller alone in either residual mode)
+        rows["policy"] = summarise(run_episodes(policy, cfg.env, kw, seeds))
+        key = "default" if speed is None else f"wind_{float(speed):g}"
+        results[key] = rows
+    if len(results) == 1:
+        payload = dict(next(iter(results.values())))
+    else:
+        payload = {name: {"conditions": {c: r[name] for c, r in results.items()}}
+                   for name in ("se3", "leso", "policy")}
+        for name in ("se3", "leso", "policy"):  # pooled medians over the conditions
+            pooled = {}
+            for m in ("rms_pos_error", "max_pos_error", "gates_passed", "crashed", "success",
+                      "lap_time", "episode_reward"):
+                vals = sum((r[name][f"{m}_episodes"] for r in results.values()), [])
+                pooled[m] = np.array([np.nan if v is None else v for v in vals], dtype=float)
+            payload[name].update(summarise(pooled))
+    payload["meta"] = {"run_dir": str(run_dir), "env": cfg.env, "seeds": seeds,
+                       "disturbance": disturbance or cfg.env_kwargs.get("disturbance"),
+                       "wind_speeds": conditions, "model": which}
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "evaluation.json", payload)
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["condition", "controller"] + [m for m in TABLE_METRICS])
+    lines = [f"{'condition':12s}{'controller':12s}" + "".join(f"{m:>18s}" for m in TABLE_METRICS)]
+    for cond, rows in results.items():
+        for name, r in rows.items():
+            vals = [r.get(m, float("nan")) for m in TABLE_METRICS]
+            w.writerow([cond, name] + vals)
+            lines.append(f"{cond:12s}{name:12s}" + "".join(f"{v:18.4g}" for v in vals))
+    atomic_write_bytes(out / "evaluation.csv", buf.getvalue().encode())
+    print("\n".join(lines))
+    if plot:
+        _boxplot(results, out / "evaluation.png")
+    return payload
+
+
+def _boxplot(results: dict, path: Path) -> None:
+    from planners.plotting import pyplot
+
+    plt = pyplot()
+    metrics = ("rms_pos_error", "max_pos_error", "gates_passed", "lap_time")
+    fig, axes = plt.subplots(1, len(metrics), figsize=(4 * len(metrics), 3.6))
+    for ax, m in zip(axes, metrics, strict=True):
+        data, labels = [], []
+        for cond, rows in results.items():
+            for name, r in rows.items():
+                v = [x for x in r[f"{m}_episodes"] if x is not None]
+                data.append(v if v else [np.nan])
+                labels.append(f"{name}\n{cond}")
+        ax.boxplot(data, tick_labels=labels)
+        ax.set_title(m.replace("_", " "))
+        ax.tick_params(axis="x", labelsize=7)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
