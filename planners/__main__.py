@@ -13,6 +13,9 @@ plan exits with status 1 and a message naming the gate or constraint, and writes
 
 plays planner trajectories, flight logs and recorded env episodes back in 3-D with synchronised
 state plots (:mod:`planners.analyser`, thesis 8.4).
+
+``python -m planners sr-examples [--rrt-seeds 20]`` runs the sub-Riemannian examples of thesis
+3.5.1, 3.6 and ch. 4 (:mod:`planners.sr_examples`) and prints one JSON line each.
 """
 
 from __future__ import annotations
@@ -203,7 +206,14 @@ def main(argv: list[str] | None = None) -> int:
     a.add_argument("--time", type=float, default=None, help="instant of a .png snapshot, s")
     a.add_argument("--dpi", type=int, default=72)
     a.add_argument("--out", required=True, help="FILE.gif, FILE.mp4 or FILE.png")
+    sr = sub.add_parser("sr-examples", help="sub-Riemannian curves and RRT examples (ch. 3, 4)")
+    sr.add_argument("--rrt-seeds", type=int, default=20)
+    sr.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
+    if args.command == "sr-examples":
+        from planners.sr_examples import main as sr_main
+
+        return sr_main(args)
     if args.command == "animate":
         return _animate_command(args)
     if args.command == "reproduce":
