@@ -20,7 +20,6 @@ with a clear message when it is missing) or a PNG snapshot at one instant. Drawi
 
 from __future__ import annotations
 
-import json
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +28,7 @@ import numpy as np
 
 from quadrace_env.course import Course, load_course
 from quadrace_env.flatness import inverse_dynamics
+from quadrace_env.io import npz_meta, read_npz
 from quadrace_env.rotations import matrix_to_euler
 from quadrace_env.vehicle import load_vehicle
 
@@ -86,10 +86,6 @@ class Track:
         raise AnalyserError(f"unknown state {name!r}; choose from {', '.join(STATE_NAMES)}")
 
 
-def _meta(data) -> dict:
-    return json.loads(str(data["meta"])) if "meta" in data.files else {}
-
-
 def _flat_track(label, t, pos, vel, acc, jerk, snap, yaw, yaw_rate, yaw_acc, meta, kind) -> Track:
     layout = meta.get("layout") or meta.get("options", {}).get("layout", "standard")
     vehicle = load_vehicle(layout)
@@ -104,14 +100,12 @@ def load_track(path: str | Path, *, label: str | None = None) -> Track:
     from scipy.interpolate import make_interp_spline
 
     path = Path(path)
-    if not path.is_file():
-        raise AnalyserError(f"input {path} does not exist")
     try:
-        data = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise AnalyserError(f"{path}: not a readable .npz ({exc})") from exc
+        data = read_npz(path, what="analyser input")
+    except ValueError as exc:
+        raise AnalyserError(str(exc)) from None
     label = label or path.stem
-    meta = _meta(data)
+    meta = npz_meta(data)
     if "rot" in data.files:
         from quadrace_env.flightlog import load_flight_log
 

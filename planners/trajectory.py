@@ -30,7 +30,7 @@ from planners.mapping import Mapping, time_derivatives
 from planners.virtual import VirtualPath
 from quadrace_env.course import Course
 from quadrace_env.flatness import inverse_dynamics
-from quadrace_env.io import atomic_write_bytes
+from quadrace_env.io import atomic_write_bytes, npz_meta, read_npz
 from quadrace_env.vehicle import Vehicle
 
 __all__ = [
@@ -196,15 +196,7 @@ class SampledTrajectory:
 def load_trajectory(path: str | Path) -> SampledTrajectory:
     """Load a planner ``.npz``; a missing field or bad shape raises ``ValueError`` naming it."""
     path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"trajectory file {path} does not exist")
-    try:
-        data = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"{path}: not a readable .npz ({exc})") from exc
-    missing = [k for k in NPZ_FIELDS if k not in data.files]
-    if missing:
-        raise ValueError(f"{path}: missing field(s) {missing}; expected {list(NPZ_FIELDS)}")
+    data = read_npz(path, what="trajectory file", required=NPZ_FIELDS)
     arrays = {k: np.asarray(data[k], dtype=float) for k in data.files if k != "meta"}
     n = len(arrays["t"])
     for k in ("pos", "vel", "acc", "jerk", "snap"):
@@ -212,5 +204,5 @@ def load_trajectory(path: str | Path) -> SampledTrajectory:
             raise ValueError(f"{path}: field {k!r} must have shape ({n}, 3), got {arrays[k].shape}")
     if np.any(np.diff(arrays["t"]) <= 0):
         raise ValueError(f"{path}: field 't' must strictly increase")
-    meta = json.loads(str(data["meta"])) if "meta" in data.files else {}
+    meta = npz_meta(data)
     return SampledTrajectory(arrays["t"], arrays, meta)

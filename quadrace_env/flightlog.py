@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from quadrace_env.io import atomic_write_bytes
+from quadrace_env.io import atomic_write_bytes, npz_meta, read_npz
 
 __all__ = ["FlightLog", "save_flight_log", "load_flight_log", "FLIGHT_FIELDS"]
 
@@ -70,18 +70,9 @@ def save_flight_log(path: str | Path, *, t, pos, vel, rot, omega, thrusts, ref_p
 def load_flight_log(path: str | Path) -> FlightLog:
     """Load a flight log; a missing field or bad shape raises ``ValueError`` naming it."""
     path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"flight log {path} does not exist")
-    try:
-        data = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"{path}: not a readable .npz ({exc})") from exc
-    missing = [k for k in FLIGHT_FIELDS if k not in data.files]
-    if missing:
-        raise ValueError(f"{path}: missing field(s) {missing}; a flight log has "
-                         f"{list(FLIGHT_FIELDS)}")
+    data = read_npz(path, what="flight log", required=FLIGHT_FIELDS)
     arrays = {k: np.asarray(data[k], dtype=float) for k in data.files if k != "meta"}
     _check(arrays, str(path))
-    meta = json.loads(str(data["meta"])) if "meta" in data.files else {}
+    meta = npz_meta(data)
     return FlightLog(arrays["t"], arrays["pos"], arrays["vel"], arrays["rot"], arrays["omega"],
                      arrays["thrusts"], arrays.get("ref_pos"), meta)

@@ -8,7 +8,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-__all__ = ["atomic_write_bytes", "atomic_write_json", "read_json"]
+__all__ = ["atomic_write_bytes", "atomic_write_json", "read_json", "read_npz", "npz_meta"]
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
@@ -42,3 +42,29 @@ def read_json(path: str | Path) -> Any:
         return json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path}: corrupt JSON ({exc}); delete it to start afresh") from exc
+
+
+def read_npz(path: str | Path, *, what: str = "file", required: tuple[str, ...] = ()):
+    """Open an ``.npz`` (no pickles).
+
+    A missing file, an unreadable archive or a missing field raises ``ValueError`` naming the
+    file (``what`` says what it should be) and the fields.
+    """
+    import numpy as np
+
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{what} {path} does not exist")
+    try:
+        data = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"{path}: not a readable .npz ({exc})") from exc
+    missing = [k for k in required if k not in data.files]
+    if missing:
+        raise ValueError(f"{path}: missing field(s) {missing}; a {what} has {list(required)}")
+    return data
+
+
+def npz_meta(data) -> dict:
+    """The JSON ``meta`` entry of an opened ``.npz`` (``{}`` when absent)."""
+    return json.loads(str(data["meta"])) if "meta" in data.files else {}
