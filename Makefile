@@ -24,6 +24,8 @@ demo: $(STAMP)
 	$(PY) -m planners demo --out outputs/demo
 	$(PY) -m controllers demo --plan outputs/demo/plan.npz --out outputs/demo
 	$(PY) -m quadrace_env.envs demo --plan outputs/demo/plan.npz --out outputs/demo
+	$(PY) -m train evaluate --run-dir train/pretrained/track_residual --episodes 3 \
+	    --wind-speed 5 --out outputs/demo/pretrained
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_dynamics.py

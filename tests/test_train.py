@@ -132,3 +132,33 @@ def test_shipped_configs_load():
     for name in ("smoke", "track_residual", "race_ppo"):
         cfg = load_config(name)
         assert cfg.env in ("quadrace/Track-v0", "quadrace/Race-v0")
+
+
+def test_shipped_pretrained_residual_loads_and_its_table_is_complete():
+    from pathlib import Path
+
+    run = Path(__file__).resolve().parent.parent / "train" / "pretrained" / "track_residual"
+    cfg, model, vn = load_run(run)
+    assert cfg.name == "track_residual" and vn is not None
+    assert model.num_timesteps >= 100_000  # the best held-out checkpoint
+    assert json.loads((run / "metrics.json").read_text())["num_timesteps"] == 503_808
+    payload = json.loads((run / "evaluation" / "evaluation.json").read_text())
+    for name in ("se3", "leso", "policy"):
+        for key in ("rms_pos_error", "max_pos_error", "crash_rate", "gates_passed_mean"):
+            assert np.isfinite(payload[name][key])
+        assert len(payload[name]["rms_pos_error_episodes"]) == 60  # 20 seeds x 3 winds
+    meta = json.loads((run / "meta.json").read_text())
+    assert len(meta["git_commit"]) == 40
+
+
+def test_race_run_smoke_fit_and_evaluate_against_planner_plus_leso(tmp_path):
+    cfg = load_config("race_ppo").with_overrides(
+        timesteps=1024, num_envs=4, checkpoint_every=1024, eval_every=1024, eval_seeds=(900, 902),
+        env_kwargs={"episode_seconds": 2.0},
+        algo_kwargs={"n_steps": 256, "batch_size": 256, "n_epochs": 1,
+                     "policy_kwargs": {"net_arch": [16]}})
+    fit(cfg, tmp_path / "race", progress_bar=False)
+    payload = evaluate_run(tmp_path / "race", seeds=[1000], out=tmp_path / "e", plot=False)
+    assert payload["leso"]["completion_rate"] == 1.0  # the planned lap, flown by LESO
+    assert payload["leso"]["lap_time"] == pytest.approx(14.96, abs=0.05)
+    assert payload["policy"]["completion_rate"] == 0.0  # 1k steps of PPO cannot race yet

@@ -75,6 +75,8 @@ class TrainConfig:
         kw = {k: v for k, v in kw.items() if v is not None}
         if "env_kwargs" in kw:
             kw["env_kwargs"] = {**self.env_kwargs, **kw["env_kwargs"]}
+        if "algo_kwargs" in kw:
+            kw["algo_kwargs"] = {**self.algo_kwargs, **kw["algo_kwargs"]}
         return replace(self, **kw)
 
     def to_dict(self) -> dict:
