@@ -20,6 +20,11 @@ A config names the environment, the algorithm, its hyperparameters and the envir
     n_steps = 256
     policy_kwargs = { net_arch = [64, 64] }
 
+    [teacher]                     # optional: behaviour-clone a teacher before RL (train.teacher)
+    kind = "headroom_gain"
+    episodes = 2                  # rounds of num_envs teacher episodes
+    epochs = 20
+
 Unknown keys and bad values raise :class:`ConfigError` naming the file and the field.
 """
 
@@ -56,6 +61,7 @@ class TrainConfig:
     eval_seeds: tuple[int, int] = (1000, 1008)
     env_kwargs: dict = field(default_factory=dict)
     algo_kwargs: dict = field(default_factory=dict)
+    teacher: dict = field(default_factory=dict)
     name: str = "experiment"
 
     def __post_init__(self) -> None:
@@ -100,7 +106,7 @@ class TrainConfig:
             if not (isinstance(seeds, list | tuple) and len(seeds) == 2):
                 raise ConfigError(f"{source}: eval_seeds must be [first, end) (got {seeds!r})")
             d["eval_seeds"] = (seeds[0], seeds[1])
-        for key in ("env_kwargs", "algo_kwargs"):
+        for key in ("env_kwargs", "algo_kwargs", "teacher"):
             if key in d and not isinstance(d[key], dict):
                 raise ConfigError(f"{source}: {key} must be a table")
         try:

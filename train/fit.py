@@ -136,9 +136,10 @@ def _callbacks(cfg: TrainConfig, run: Path, venv, history: list, t_start: float,
             row = {k: (None if isinstance(v, float) and not np.isfinite(v) else v)
                    for k, v in row.items()}
             history.append(row)
-            for k, v in row.items():
-                if k != "timesteps" and isinstance(v, float) and np.isfinite(v):
-                    self.logger.record(f"heldout/{k}", v)
+            if getattr(self.model, "_logger", None) is not None:  # set up by learn()
+                for k, v in row.items():
+                    if k != "timesteps" and isinstance(v, float) and np.isfinite(v):
+                        self.logger.record(f"heldout/{k}", v)
             if row["episode_reward"] > self.best:
                 self.best = row["episode_reward"]
                 _save_model_dir(run / "best", self.model, venv, row)
@@ -246,6 +247,17 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False,
             print("tensorboard not installed: no TensorBoard logs", file=sys.stderr)
         model = algo("MlpPolicy", venv, seed=cfg.seed, device="cpu", tensorboard_log=tb,
                      verbose=0, **cfg.algo_kwargs)
+        if cfg.teacher:
+            from train.teacher import distill, make_teacher
+
+            t_bc = time.perf_counter()
+            spec = cfg.teacher
+            bc = distill(model, venv, make_teacher(spec, cfg.env_kwargs), env_id=cfg.env,
+                         env_kwargs=cfg.env_kwargs, num_envs=cfg.num_envs, seed=cfg.seed,
+                         **{k: spec[k] for k in ("episodes", "epochs", "learning_rate", "noise")
+                            if k in spec})
+            wall_offset = time.perf_counter() - t_bc
+            print(json.dumps({"behaviour_cloning": bc, "wall_s": round(wall_offset, 2)}))
     from quadrace_env import __version__
 
     atomic_write_json(run / "config.json", cfg.to_dict())
@@ -255,6 +267,9 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False,
     venv._quadrace_steps = int(model.num_timesteps)
     t_start = time.perf_counter()
     cb = _callbacks(cfg, run, venv, history, t_start, wall_offset)
+    if cfg.teacher and not resume:
+        cb.init_callback(model)
+        cb.evaluate()  # the distilled policy, before any RL step
     remaining = cfg.timesteps - int(model.num_timesteps)
     if remaining > 0:
         model.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=False,
