@@ -141,7 +141,7 @@ def test_shipped_pretrained_residual_loads_and_its_table_is_complete():
     cfg, model, vn = load_run(run)
     assert cfg.name == "track_residual" and vn is not None
     assert model.num_timesteps >= 100_000  # the best held-out checkpoint
-    assert json.loads((run / "metrics.json").read_text())["num_timesteps"] == 503_808
+    assert json.loads((run / "metrics.json").read_text())["num_timesteps"] == 200_704
     payload = json.loads((run / "evaluation" / "evaluation.json").read_text())
     for name in ("se3", "leso", "policy"):
         for key in ("rms_pos_error", "max_pos_error", "crash_rate", "gates_passed_mean"):
@@ -149,6 +149,10 @@ def test_shipped_pretrained_residual_loads_and_its_table_is_complete():
         assert len(payload[name]["rms_pos_error_episodes"]) == 60  # 20 seeds x 3 winds
     meta = json.loads((run / "meta.json").read_text())
     assert len(meta["git_commit"]) == 40
+    # the goal, as measured on the test seeds: >= 20 % better pooled, no wind > 5 % worse
+    assert payload["policy"]["rms_pos_error"] <= 0.8 * payload["leso"]["rms_pos_error"]
+    for cond, row in payload["policy"]["conditions"].items():
+        assert row["rms_pos_error"] <= 1.05 * payload["leso"]["conditions"][cond]["rms_pos_error"]
 
 
 def test_race_run_smoke_fit_and_evaluate_against_planner_plus_leso(tmp_path):
