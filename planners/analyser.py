@@ -235,6 +235,7 @@ def animate(inputs: list[Track], out: str | Path, *, course: Course | str | None
         state_axes.append(sax)
     span = max(float(np.max(hi - lo)), 1e-3)
     scale = max(1.0, span / 15.0) if camera == "static" else 1.0
+    rotors = [load_vehicle(tr.layout).layout.rotor_positions for tr in inputs]
     dynamic: list = []
     images = []
     iterator = tqdm(times, desc=f"rendering {out.name}", unit="frame", disable=not progress)
@@ -245,8 +246,7 @@ def animate(inputs: list[Track], out: str | Path, *, course: Course | str | None
         for i, tr in enumerate(inputs):
             k = tr.at(tt)
             trails[i].set_data_3d(tr.pos[:k + 1, 0], tr.pos[:k + 1, 1], -tr.pos[:k + 1, 2])
-            rotors = load_vehicle(tr.layout).layout.rotor_positions
-            dynamic += draw_vehicle(ax, tr.pos[k], tr.rot[k], rotors, scale=scale)
+            dynamic += draw_vehicle(ax, tr.pos[k], tr.rot[k], rotors[i], scale=scale)
         if camera == "follow":
             c = inputs[0].pos[inputs[0].at(tt)]
             half = 3.0

@@ -194,9 +194,20 @@ class Wind(_Base):
             self._t_last = -np.inf
 
     def reset_members(self, mask: np.ndarray, rngs) -> None:
-        """Not supported: use :class:`BankedWind` in vectorised environments."""
-        raise NotImplementedError("Wind re-draws whole batches only; use BankedWind (the "
-                                  "environments' 'wind' disturbance) for per-member resets")
+        """Draw member ``i``'s field afresh from ``rngs[i]`` (1-D batches, ``model="field"``).
+
+        The Dryden model runs one filter clock and noise stream for the whole batch, so its
+        members cannot restart alone: that raises ``ValueError`` (use :class:`BankedWind`, the
+        environments' ``wind``, which is cheap to re-draw per member).
+        """
+        if self.model != "field":
+            raise ValueError("the Dryden wind restarts whole batches only (reset); use "
+                             "model='field' or BankedWind for per-member resets")
+        if not self.fields:
+            raise RuntimeError("call reset(rng, batch_shape) before reset_members")
+        for i in np.flatnonzero(mask):
+            self.fields[i] = TurbulentWindField(self.mean_speed, rng=rngs[i],
+                                                direction=self.direction, **self.field_kw)
 
     def wind_velocity(self, t: float, pos: np.ndarray) -> np.ndarray:
         """``B + (3,)`` wind at the vehicle, m/s."""

@@ -25,7 +25,7 @@ from quadrace_env.dynamics import QuadState, divergence_mask, step
 from quadrace_env.flatness import inverse_dynamics
 from quadrace_env.vehicle import Vehicle
 
-__all__ = ["SimLog", "simulate", "tracking_metrics", "initial_state"]
+__all__ = ["SimLog", "simulate", "tracking_metrics", "initial_state", "substeps"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -72,6 +72,15 @@ class SimLog:
                         meta=dict(meta or {}, source="simulate"))
 
 
+def substeps(sim_hz: float, control_hz: float) -> int:
+    """Physics steps per control step; ``ValueError`` unless ``sim_hz`` is a multiple of it."""
+    n_sub = int(round(sim_hz / control_hz))
+    if n_sub < 1 or abs(n_sub * control_hz - sim_hz) > 1e-6 * sim_hz:
+        raise ValueError(f"sim_hz ({sim_hz}) must be an integer multiple of control_hz "
+                         f"({control_hz})")
+    return n_sub
+
+
 def initial_state(reference, *, vehicle: Vehicle, batch_shape: tuple[int, ...] = ()) -> QuadState:
     """The reference's state at ``t = 0`` (attitude and rates from the inverse dynamics)."""
     p = reference.evaluate(np.array([0.0]))
@@ -107,10 +116,7 @@ def simulate(
     """Fly ``reference`` with ``controller`` (see module docstring)."""
     if sim_hz <= 0 or control_hz <= 0:
         raise ValueError("sim_hz and control_hz must be > 0")
-    n_sub = int(round(sim_hz / control_hz))
-    if n_sub < 1 or abs(n_sub * control_hz - sim_hz) > 1e-6 * sim_hz:
-        raise ValueError(f"sim_hz ({sim_hz}) must be an integer multiple of control_hz "
-                         f"({control_hz})")
+    n_sub = substeps(sim_hz, control_hz)
     if latency < 0 or position_noise < 0 or velocity_noise < 0:
         raise ValueError("latency and noise levels must be >= 0")
     if (position_noise or velocity_noise) and rng is None:

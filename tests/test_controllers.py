@@ -213,6 +213,21 @@ def test_wind_seeded_and_reproducible():
     assert d.force(0.5, hover_state(vehicle=V, batch_shape=(3,))).shape == (3, 3)
 
 
+def test_wind_member_reset_draws_what_a_single_reset_draws():
+    w = Wind(5.0, nodes=3)
+    w.reset(np.random.default_rng(0), (2,))
+    before = w.fields[0].series.copy()
+    w.reset_members(np.array([False, True]), [None, np.random.default_rng(5)])
+    single = Wind(5.0, nodes=3)
+    single.reset(np.random.default_rng(5), ())
+    np.testing.assert_array_equal(w.fields[1].series, single.fields[0].series)
+    np.testing.assert_array_equal(w.fields[0].series, before)  # untouched member
+    d = Wind(5.0, model="dryden")
+    d.reset(np.random.default_rng(1), (2,))
+    with pytest.raises(ValueError, match="whole batches"):
+        d.reset_members(np.array([True, False]), [np.random.default_rng(2), None])
+
+
 def test_closed_loop_hover_rejects_step_gust():
     """A constant 3 N gust: SE(3) keeps a steady offset F/k_x, the LESO removes it."""
     gust = StepGust(value=(3.0, 0.0, 0.0), t0=0.5)

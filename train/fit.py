@@ -103,7 +103,7 @@ def _checkpoint(run: Path, model, venv, t0_wall: float, keep: int = 2) -> Path:
 
 
 def _callbacks(cfg: TrainConfig, run: Path, venv, history: list, t_start: float,
-               wall_offset: float):
+               wall_offset: float, start_steps: int):
     from stable_baselines3.common.callbacks import BaseCallback
 
     class Periodic(BaseCallback):
@@ -111,8 +111,8 @@ def _callbacks(cfg: TrainConfig, run: Path, venv, history: list, t_start: float,
 
         def __init__(self):
             super().__init__()
-            self.next_ck = (venv_steps() // cfg.checkpoint_every + 1) * cfg.checkpoint_every
-            self.next_ev = (venv_steps() // cfg.eval_every + 1) * cfg.eval_every
+            self.next_ck = (start_steps // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+            self.next_ev = (start_steps // cfg.eval_every + 1) * cfg.eval_every
             self.best = max((h["episode_reward"] for h in history), default=-np.inf)
 
         def _on_step(self) -> bool:
@@ -144,9 +144,6 @@ def _callbacks(cfg: TrainConfig, run: Path, venv, history: list, t_start: float,
                 self.best = row["episode_reward"]
                 _save_model_dir(run / "best", self.model, venv, row)
             atomic_write_json(run / "metrics.json", {"learning_curve": history})
-
-    def venv_steps() -> int:
-        return int(getattr(venv, "_quadrace_steps", 0))
 
     return Periodic()
 
@@ -264,9 +261,8 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False,
     atomic_write_json(run / "meta.json", {"version": __version__, "git_commit": git_commit(),
                                           "command": sys.argv, "started": time.ctime(),
                                           "resumed": resume})
-    venv._quadrace_steps = int(model.num_timesteps)
     t_start = time.perf_counter()
-    cb = _callbacks(cfg, run, venv, history, t_start, wall_offset)
+    cb = _callbacks(cfg, run, venv, history, t_start, wall_offset, int(model.num_timesteps))
     if cfg.teacher and not resume:
         cb.init_callback(model)
         cb.evaluate()  # the distilled policy, before any RL step

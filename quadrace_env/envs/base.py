@@ -24,6 +24,7 @@ step (as :func:`quadrace_env.simulate.simulate` does).
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -37,6 +38,7 @@ from quadrace_env.course import Course, CourseError, load_course
 from quadrace_env.disturbances import BankedWind, NoDisturbance, Sinusoid, SquareWave
 from quadrace_env.dynamics import QuadState, pack_state, saturate, unpack_state
 from quadrace_env.integrator import rk4_step
+from quadrace_env.simulate import substeps
 from quadrace_env.vehicle import LAYOUT_NAMES, Vehicle, load_vehicle
 
 __all__ = [
@@ -134,10 +136,7 @@ class BatchedSim:
         self.num = num
         self.vehicle = vehicle
         self.disturbance = disturbance
-        self.n_sub = int(round(sim_hz / control_hz))
-        if self.n_sub < 1 or abs(self.n_sub * control_hz - sim_hz) > 1e-6 * sim_hz:
-            raise ValueError(f"sim_hz ({sim_hz}) must be an integer multiple of control_hz "
-                             f"({control_hz})")
+        self.n_sub = substeps(sim_hz, control_hz)
         self.dt_sim = 1.0 / sim_hz
         self.dt_ctrl = 1.0 / control_hz
         self.randomization = randomization
@@ -208,7 +207,7 @@ class BatchedSim:
         return diverged
 
 
-class BatchedCore:
+class BatchedCore(ABC):
     """Interface of an environment core (see the module docstring).
 
     Info dicts hold ``(N, ...)`` arrays (nested dicts allowed); a key ``k`` may come with a
@@ -224,18 +223,18 @@ class BatchedCore:
     control_hz: float
     course: Course
 
+    @abstractmethod
     def reset(self, mask: np.ndarray, rngs: Sequence[np.random.Generator],
               options: dict | None) -> dict:
         """Reset members ``mask``; returns their info arrays (``(N, ...)``)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
         """Advance every member: ``reward, terminated, truncated, info`` (``(N, ...)`` arrays)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def observe(self) -> np.ndarray:
         """``(N, obs_dim)`` float32 observations."""
-        raise NotImplementedError
 
 
 def _member(info: dict, i: int) -> dict:
@@ -286,10 +285,7 @@ class _Common:
         self.vehicle = load_vehicle(layout)
         self.control_hz = check_positive("control_hz", control_hz)
         self.sim_hz = check_positive("sim_hz", sim_hz)
-        n_sub = round(self.sim_hz / self.control_hz)
-        if n_sub < 1 or abs(n_sub * self.control_hz - self.sim_hz) > 1e-6 * self.sim_hz:
-            raise ValueError(f"sim_hz ({sim_hz}) must be an integer multiple of control_hz "
-                             f"({control_hz})")
+        substeps(self.sim_hz, self.control_hz)
         rnd = dict(domain_randomization or {})
         for key in rnd:
             check_choice("domain_randomization key", key, RANDOMIZABLE)

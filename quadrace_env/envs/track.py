@@ -192,7 +192,6 @@ class TrackCore(BatchedCore):
         if self.controller is not None:
             req = self.controller.request(self.sim.state, self._point(k), 1.0 / self.control_hz,
                                           feedforward=self._mid(k))
-            self._request = req
             self.base_wrench = np.asarray(req.wrench)
             self.d_hat = (np.zeros((self.num, 3)) if req.d_hat is None
                           else np.asarray(req.d_hat) / self.vehicle.mass)
@@ -228,9 +227,10 @@ class TrackCore(BatchedCore):
         dt = 1.0 / self.control_hz
         k = np.minimum(self.sim.steps, self.n_ref)
         state = QuadState(*(np.array(a) for a in self.sim.state))
+        point = self._point(k)
         residual = actions * self.residual_scale
         if self.residual_mode == "force":
-            wrench = self.controller.request(state, self._point(k), dt, feedforward=self._mid(k),
+            wrench = self.controller.request(state, point, dt, feedforward=self._mid(k),
                                              extra_force=residual[:, :3]).wrench.copy()
             wrench[:, 3] += residual[:, 3]
         else:
@@ -238,7 +238,7 @@ class TrackCore(BatchedCore):
         if self.controller is not None:
             out = self.controller.mix(wrench)
             thrusts = out.thrusts
-            self.controller.update(state, self._point(k), thrusts, dt)
+            self.controller.update(state, point, thrusts, dt)
         else:
             thrusts, _ = mix(wrench, vehicle=v)
         self.last_thrusts = thrusts
