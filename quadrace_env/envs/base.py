@@ -310,6 +310,26 @@ class _Common:
                                          if k in ("mass", "thrust_max")})
 
 
+def _render(env):
+    """Draw member 0 of ``env.core`` with the renderer made on first use (shared by both shells)."""
+    if env.render_mode is None:
+        gym.logger.warn("render() called without a render_mode; pass render_mode="
+                        f"{' or '.join(repr(m) for m in env.metadata['render_modes'])} to the "
+                        "constructor")
+        return None
+    if env._renderer is None:
+        from quadrace_env.envs.render import EnvRenderer
+
+        env._renderer = EnvRenderer(env.core, mode=env.render_mode)
+    return env._renderer.draw()
+
+
+def _close_renderer(env) -> None:
+    if env._renderer is not None:
+        env._renderer.close()
+        env._renderer = None
+
+
 class BatchedEnv(gym.Env):
     """A single environment: the core with one member (see the module docstring)."""
 
@@ -349,21 +369,11 @@ class BatchedEnv(gym.Env):
 
     def render(self):
         """``rgb_array``: an ``(H, W, 3)`` uint8 frame; ``human``: draw in a window."""
-        if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode; pass render_mode="
-                            "'rgb_array' or 'human' to the constructor")
-            return None
-        if self._renderer is None:
-            from quadrace_env.envs.render import EnvRenderer
-
-            self._renderer = EnvRenderer(self.core, mode=self.render_mode)
-        return self._renderer.draw()
+        return _render(self)
 
     def close(self):
         """Close the render window, if any."""
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        _close_renderer(self)
 
 
 class BatchedVectorEnv(VectorEnv):
@@ -435,18 +445,8 @@ class BatchedVectorEnv(VectorEnv):
 
     def render(self):
         """An ``(H, W, 3)`` frame of member 0."""
-        if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode; pass render_mode="
-                            "'rgb_array'")
-            return None
-        if self._renderer is None:
-            from quadrace_env.envs.render import EnvRenderer
-
-            self._renderer = EnvRenderer(self.core, mode=self.render_mode)
-        return self._renderer.draw()
+        return _render(self)
 
     def close_extras(self, **kwargs):
         """Close the renderer."""
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        _close_renderer(self)
