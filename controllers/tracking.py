@@ -39,6 +39,7 @@ __all__ = [
     "LESOController",
     "IntegralSE3Controller",
     "make_controller",
+    "default_gains",
     "CONTROLLER_NAMES",
 ]
 
@@ -84,7 +85,8 @@ class TrackingController(Protocol):
         """
 
 
-def _gains() -> SE3Gains:
+def default_gains() -> SE3Gains:
+    """The SE(3) gains of ``controllers/data/gains.toml`` (thesis 7.3)."""
     return SE3Gains(**load_gains("se3"))
 
 
@@ -96,7 +98,7 @@ class SE3Controller:
     def __init__(self, vehicle: Vehicle, *, gains: SE3Gains | None = None,
                  mixer: MixPolicy = "prioritised"):
         self.vehicle = vehicle
-        self.gains = gains or _gains()
+        self.gains = gains or default_gains()
         self.mixer = mixer
 
     def reset(self, state: QuadState, mask: np.ndarray | None = None) -> None:

@@ -38,7 +38,7 @@ def test_ids_registered_with_string_entry_points():
         assert isinstance(entry, str) and ":" in entry
 
 
-@pytest.mark.parametrize("mode", ["rotor_thrusts", "ctbr"])
+@pytest.mark.parametrize("mode", ["rotor_thrusts", "ctbr", "acceleration"])
 def test_race_passes_both_checkers(mode):
     _no_checker_warnings(check_env, gym.make("quadrace/Race-v0", action_mode=mode).unwrapped)
     _no_checker_warnings(sb3_check_env, gym.make("quadrace/Race-v0", action_mode=mode).unwrapped)
@@ -78,6 +78,12 @@ def test_bad_kwargs_name_the_kwarg_and_choices():
         gym.make("quadrace/Race-v0", domain_randomization={"drag": (0.9, 1.1)})
     with pytest.raises(ValueError, match="course='nowhere'"):
         gym.make("quadrace/Race-v0", course="nowhere")
+    with pytest.raises(ValueError, match=r"random_start must be a probability in \[0, 1\]"):
+        gym.make("quadrace/Race-v0", random_start=1.5)
+    with pytest.raises(ValueError, match="thrust_share must be in"):
+        gym.make("quadrace/Race-v0", thrust_share=0.0)
+    with pytest.raises(ValueError, match="miss_terminates must be True or False"):
+        gym.make("quadrace/Race-v0", miss_terminates="yes")
     with pytest.raises(ValueError, match="reference=.*no such file"):
         gym.make("quadrace/Track-v0", reference="missing.npz", **TRACK)
 
@@ -120,6 +126,86 @@ def test_ctbr_rate_loop_tracks_the_commanded_rate():
 def _place(env, pos, vel):
     y = env.core.sim.y
     y[0, 0:3], y[0, 3:6] = pos, vel
+
+
+def test_acceleration_mode_hovers_at_zero_and_follows_a_command():
+    env = gym.make("quadrace/Race-v0", action_mode="acceleration", start_noise=0.0).unwrapped
+    env.reset(seed=0)
+    for _ in range(100):  # zero command = hover, heading 0 as at the start
+        env.step(np.zeros(4, np.float32))
+    assert np.abs(env.state.pos - env.core.course.start.position).max() < 1e-6
+    cmd = 1.0 / env.core.max_accel  # 1 m/s^2 along north
+    for _ in range(150):
+        env.step(np.array([cmd, 0.0, 0.0, 0.0], np.float32))
+    # v = a t after the attitude loop's lag (~0.1 s): 1.4-1.5 m/s after 1.5 s, no climb or fall
+    assert 1.3 < env.state.vel[0] < 1.5
+    assert abs(env.state.vel[2]) < 0.05 and abs(env.state.vel[1]) < 1e-6
+
+
+def test_feasible_acceleration_keeps_height_and_the_thrust_cap():
+    env = gym.make("quadrace/Race-v0", action_mode="acceleration").unwrapped
+    env.reset(seed=0)
+    core = env.core
+    rng = np.random.default_rng(0)
+    acc = rng.uniform(-1.0, 1.0, (1000, 3)) * 8.0
+    out = core.feasible_acceleration(acc)
+    m, g = core.vehicle.mass, core.vehicle.gravity
+    force = m * (out - np.array([0.0, 0.0, g]))
+    cap = core.thrust_share * 4.0 * core.vehicle.thrust_max
+    assert np.linalg.norm(force, axis=1).max() <= cap * (1 + 1e-12)
+    fz = np.clip(m * (acc[:, 2] - g), -cap, 0.0)
+    np.testing.assert_allclose(force[:, 2], fz, rtol=0, atol=1e-9)  # vertical part kept
+    horiz = np.linalg.norm(acc[:, :2], axis=1)
+    scale = np.linalg.norm(out[:, :2], axis=1) / horiz
+    assert np.all(scale <= 1 + 1e-12)
+    cross = out[:, 0] * acc[:, 1] - out[:, 1] * acc[:, 0]
+    np.testing.assert_allclose(cross, 0.0, atol=1e-9)  # direction kept
+    fits = m * np.hypot(horiz, acc[:, 2] - g) <= cap  # already reachable: unchanged
+    np.testing.assert_allclose(out[fits], acc[fits], atol=1e-12)
+    assert 100 < fits.sum() < 900
+
+
+def test_random_start_places_members_behind_a_gate():
+    env = gym.make("quadrace/Race-v0", random_start=1.0, start_speed=2.0, start_noise=0.0,
+                   target_offset=1.5).unwrapped
+    core = env.core
+    seen = set()
+    for seed in range(40):
+        obs, info = env.reset(seed=seed)
+        k = info["gates_passed"]
+        assert 1 <= k <= core.n_gates
+        seen.add(k)
+        axis = core.rotations[k - 1][:, 0]
+        rel = env.state.pos - core.centres[k - 1]
+        along = rel @ axis
+        assert 0.6 <= along <= 2.0 and np.linalg.norm(rel - along * axis) < 1e-12
+        speed = env.state.vel @ axis
+        assert 0.0 <= speed <= 2.0 and np.allclose(env.state.vel, speed * axis)
+        d = core.centres[k] - env.state.pos
+        assert env.state.rot[:, 0] @ np.array([d[0], d[1], 0.0]) / np.hypot(d[0], d[1]) \
+            == pytest.approx(1.0)
+        target = core.centres[k] + (1.5 * core.rotations[k][:, 0] if k < core.n_gates else 0.0)
+        assert core.prev_dist[0] == pytest.approx(np.linalg.norm(env.state.pos - target))
+        np.testing.assert_allclose(obs[0:3], core.rotations[k].T @ (env.state.pos
+                                                                   - core.centres[k]), atol=1e-5)
+    assert seen == set(range(1, core.n_gates + 1))
+    env0 = gym.make("quadrace/Race-v0").unwrapped  # the default draws nothing more
+    env1 = gym.make("quadrace/Race-v0", random_start=0.0).unwrapped
+    np.testing.assert_array_equal(env0.reset(seed=3)[0], env1.reset(seed=3)[0])
+
+
+def test_a_missed_gate_ends_the_episode_only_when_asked():
+    for terminates in (False, True):
+        env = gym.make("quadrace/Race-v0", start_noise=0.0, miss_terminates=terminates).unwrapped
+        env.reset(seed=0)
+        gate = env.core.course.gates[0]
+        side = np.cross(gate.axis, [0.0, 0.0, 1.0])
+        _place(env, gate.position - 0.05 * gate.axis + 1.5 * side, 10.0 * gate.axis)
+        hover = env.core.vehicle.hover_thrust / 6.0 - 1.0
+        _, reward, terminated, _, info = env.step(np.full(4, hover, np.float32))
+        assert info["missed_gate"] and info["gates_passed"] == 0
+        assert terminated == terminates
+        assert info["reward_terms"]["crash"] == (-10.0 if terminates else 0.0)
 
 
 def test_gate_pass_bonus_then_collision_terminates():
@@ -191,8 +277,23 @@ def test_compiled_course_events_match_the_course_geometry():
         expect[sel] = g.passage(p0[sel], p1[sel])
     np.testing.assert_array_equal(passed, expect)
     assert 50 < passed.sum() < n // 2  # the sample exercises both outcomes
+    # a miss: the plane crossed along the passing direction, outside the opening
+    miss = np.zeros(n, dtype=bool)
+    for k, g in enumerate(course.gates):
+        sel = gate == k
+        a0, a1 = g.local(p0[sel])[:, 0], g.local(p1[sel])[:, 0]
+        miss[sel] = (a0 < 0.0) & (a1 >= 0.0) & ~expect[sel]
+    np.testing.assert_array_equal(mon.missed, miss)
+    assert miss.sum() > 50
     np.testing.assert_array_equal(mon.next_gate, gate + expect)
-    np.testing.assert_array_equal(collision, course.in_collision(p1))
+    from quadrace_env.envs.events import CHORD_STEP
+
+    n_sub = np.maximum(1, np.ceil(np.linalg.norm(p1 - p0, axis=1) / CHORD_STEP)).astype(int)
+    expect_hit = np.array([course.in_collision(p0[i] + np.outer(np.arange(1, n_sub[i] + 1)
+                                                                / n_sub[i], p1[i] - p0[i])).any()
+                           for i in range(n)])
+    np.testing.assert_array_equal(collision, expect_hit)
+    assert (collision & ~course.in_collision(p1)).sum() > 50  # chords through a wall, ends clear
     assert collision.sum() > 50
     lo, hi = course.bounds(1.0)
     np.testing.assert_array_equal(outside, np.any((p1 < lo) | (p1 > hi), axis=1))
@@ -220,6 +321,8 @@ def _rollout_single(env_id, seeds, actions, kwargs):
                           "domain_randomization": {"mass": (0.9, 1.1), "thrust_max": (0.95, 1.0),
                                                    "wind_speed": (3.0, 8.0)}}),
     ("quadrace/Race-v0", {"action_mode": "ctbr", "max_episode_steps": 23}),
+    ("quadrace/Race-v0", {"action_mode": "acceleration", "max_episode_steps": 21,
+                          "random_start": 0.5, "miss_terminates": True, "target_offset": 1.0}),
     ("quadrace/Track-v0", dict(TRACK, disturbance="wind", max_episode_steps=19,
                                domain_randomization={"mass": (0.9, 1.1)})),
 ])

@@ -128,6 +128,22 @@ def test_config_errors_name_the_field(tmp_path, capsys):
         parse_seeds("9-1", 3)
 
 
+def test_eval_env_kwargs_override_the_training_kwargs_for_evaluation(tmp_path):
+    cfg = load_config("race_ppo")
+    assert cfg.env_kwargs["random_start"] == 0.5 and cfg.evaluation_kwargs["random_start"] == 0.0
+    assert cfg.evaluation_kwargs["action_mode"] == cfg.env_kwargs["action_mode"]
+    moved = cfg.with_overrides(env_kwargs={"episode_seconds": 2.0})
+    assert moved.evaluation_kwargs["random_start"] == 0.0  # the override survives
+    assert moved.evaluation_kwargs["episode_seconds"] == 2.0
+    asked = cfg.with_overrides(env_kwargs={"random_start": 0.2})  # an explicit override wins
+    assert asked.evaluation_kwargs["random_start"] == 0.2
+    assert TrainConfig.from_dict(cfg.to_dict()) == cfg  # round trip through config.json
+    bad = tmp_path / "bad.toml"
+    bad.write_text('env = "quadrace/Race-v0"\neval_env_kwargs = 3\n')
+    with pytest.raises(ConfigError, match="eval_env_kwargs must be a table"):
+        load_config(bad)
+
+
 def test_shipped_configs_load():
     for name in ("smoke", "track_residual", "race_ppo"):
         cfg = load_config(name)

@@ -16,6 +16,9 @@ A config names the environment, the algorithm, its hyperparameters and the envir
     [env_kwargs]                  # passed to gym.make_vec(env, ...)
     course = "thesis-8.1"
 
+    [eval_env_kwargs]             # merged over env_kwargs for held-out evaluation and
+    random_start = 0.0            # `train evaluate` (e.g. drop a training-only reset aid)
+
     [algo_kwargs]                 # passed to the SB3 algorithm
     n_steps = 256
     policy_kwargs = { net_arch = [64, 64] }
@@ -60,6 +63,7 @@ class TrainConfig:
     eval_every: int = 50_000
     eval_seeds: tuple[int, int] = (1000, 1008)
     env_kwargs: dict = field(default_factory=dict)
+    eval_env_kwargs: dict = field(default_factory=dict)
     algo_kwargs: dict = field(default_factory=dict)
     teacher: dict = field(default_factory=dict)
     name: str = "experiment"
@@ -76,10 +80,18 @@ class TrainConfig:
             raise ConfigError(f"eval_seeds must be [first, end) with end > first (got "
                               f"{list(self.eval_seeds)})")
 
+    @property
+    def evaluation_kwargs(self) -> dict:
+        """The env kwargs of evaluations: ``env_kwargs`` updated by ``eval_env_kwargs``."""
+        return {**self.env_kwargs, **self.eval_env_kwargs}
+
     def with_overrides(self, **kw: Any) -> TrainConfig:
         """A copy with the given fields replaced (``None`` values are ignored)."""
         kw = {k: v for k, v in kw.items() if v is not None}
         if "env_kwargs" in kw:
+            # an explicit override applies to evaluation as well
+            kw.setdefault("eval_env_kwargs", {k: v for k, v in self.eval_env_kwargs.items()
+                                              if k not in kw["env_kwargs"]})
             kw["env_kwargs"] = {**self.env_kwargs, **kw["env_kwargs"]}
         if "algo_kwargs" in kw:
             kw["algo_kwargs"] = {**self.algo_kwargs, **kw["algo_kwargs"]}
@@ -106,7 +118,7 @@ class TrainConfig:
             if not (isinstance(seeds, list | tuple) and len(seeds) == 2):
                 raise ConfigError(f"{source}: eval_seeds must be [first, end) (got {seeds!r})")
             d["eval_seeds"] = (seeds[0], seeds[1])
-        for key in ("env_kwargs", "algo_kwargs", "teacher"):
+        for key in ("env_kwargs", "eval_env_kwargs", "algo_kwargs", "teacher"):
             if key in d and not isinstance(d[key], dict):
                 raise ConfigError(f"{source}: {key} must be a table")
         try:

@@ -51,12 +51,12 @@ def _baseline_kwargs(kw: dict, race: bool) -> dict:
     """Track-v0 kwargs of the baselines.
 
     The run's own (same episode length, weights, ...), or for a racing run its course and
-    conditions flown as the planned reference.
+    conditions flown as the planned reference (at Track-v0's own control and physics rates:
+    the baseline is the planner + LESO lap, whatever rate the racing policy acts at).
     """
     if not race:
         return dict(kw)
-    keep = ("course", "layout", "disturbance", "wind_speed", "disturbance_kwargs", "control_hz",
-            "sim_hz")
+    keep = ("course", "layout", "disturbance", "wind_speed", "disturbance_kwargs")
     return {k: v for k, v in kw.items() if k in keep}
 
 
@@ -71,7 +71,7 @@ def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | No
     conditions = wind_speeds or [cfg.env_kwargs.get("wind_speed")]
     results: dict = {}
     for speed in conditions:
-        kw = dict(cfg.env_kwargs)
+        kw = dict(cfg.evaluation_kwargs)
         if disturbance is not None:
             kw["disturbance"] = disturbance
         if speed is not None:

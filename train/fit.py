@@ -127,7 +127,7 @@ def _callbacks(cfg: TrainConfig, run: Path, venv, history: list, t_start: float,
 
         def evaluate(self) -> None:
             m = summarise(run_episodes(SB3Policy(self.model, _vecnormalize(venv)), cfg.env,
-                                       cfg.env_kwargs, range(*cfg.eval_seeds)))
+                                       cfg.evaluation_kwargs, range(*cfg.eval_seeds)))
             row = {"timesteps": int(self.model.num_timesteps),
                    "wall_s": round(time.perf_counter() - t_start + wall_offset, 2),
                    **{k: m[k] for k in ("episode_reward", "rms_pos_error", "max_pos_error",

@@ -5,8 +5,10 @@ for the segment ``p0 -> p1`` of every member, in one compiled pass:
 
 * passage of the member's next gate, as :meth:`quadrace_env.course.Gate.passage` (crossing the
   gate plane along ``+b_h1`` inside the inner radius); the member's next gate then advances;
-* collision at ``p1`` with any gate's hollow cylinder or any spherical obstacle, as
-  :meth:`quadrace_env.course.Course.in_collision`;
+* a miss of the member's next gate (its plane crossed along ``+b_h1`` outside the opening);
+* collision with any gate's hollow cylinder or any spherical obstacle, as
+  :meth:`quadrace_env.course.Course.in_collision`, at points every ``CHORD_STEP`` m along the
+  chord ``p0 -> p1`` (so a slow control rate cannot step over a gate wall) and at ``p1``;
 * ``p1`` outside the axis-aligned box ``[lo, hi]``.
 
 ``tests/test_envs.py`` checks the compiled pass against those :class:`~quadrace_env.course.Course`
@@ -21,15 +23,19 @@ from numba import njit, prange
 
 from quadrace_env.course import Course
 
-__all__ = ["CourseMonitor"]
+__all__ = ["CourseMonitor", "CHORD_STEP"]
+
+#: spacing (m) of the collision samples along each control step's chord
+CHORD_STEP = 0.05
 
 
 @njit(cache=True, parallel=True)
 def _events(p0, p1, next_gate, centres, rotations, inner, outer, length, n_gates, obs_c, obs_r,
-            lo, hi, passed, collision, outside):  # pragma: no cover - compiled
+            lo, hi, chord_step, passed, collision, outside, missed):  # pragma: no cover
     for b in prange(p0.shape[0]):
         g = next_gate[b]
         passed[b] = False
+        missed[b] = False
         if g < n_gates:
             r = rotations[g]
             u0 = p0[b, 0] - centres[g, 0]
@@ -49,24 +55,36 @@ def _events(p0, p1, next_gate, centres, rotations, inner, outer, length, n_gates
                 if np.hypot(y0 + s * (y1 - y0), z0 + s * (z1 - z0)) < inner[g]:
                     passed[b] = True
                     next_gate[b] = g + 1
+                else:
+                    missed[b] = True
+        # collision regions along the chord p0 -> p1, sampled every <= CHORD_STEP m (a slow
+        # control rate at speed would otherwise step over a 0.5 m gate wall)
+        seg = np.sqrt((p1[b, 0] - p0[b, 0]) ** 2 + (p1[b, 1] - p0[b, 1]) ** 2
+                      + (p1[b, 2] - p0[b, 2]) ** 2)
+        n_sub = max(1, int(np.ceil(seg / chord_step)))
         hit = False
-        for k in range(n_gates):
-            r = rotations[k]
-            d0 = p1[b, 0] - centres[k, 0]
-            d1 = p1[b, 1] - centres[k, 1]
-            d2 = p1[b, 2] - centres[k, 2]
-            ax = d0 * r[0, 0] + d1 * r[1, 0] + d2 * r[2, 0]
-            y = d0 * r[0, 1] + d1 * r[1, 1] + d2 * r[2, 1]
-            z = d0 * r[0, 2] + d1 * r[1, 2] + d2 * r[2, 2]
-            rad = np.hypot(y, z)
-            if abs(ax) <= 0.5 * length[k] and rad >= inner[k] and rad <= outer[k]:
-                hit = True
-        for k in range(obs_c.shape[0]):
-            d0 = p1[b, 0] - obs_c[k, 0]
-            d1 = p1[b, 1] - obs_c[k, 1]
-            d2 = p1[b, 2] - obs_c[k, 2]
-            if np.sqrt(d0 * d0 + d1 * d1 + d2 * d2) <= obs_r[k]:
-                hit = True
+        for j in range(1, n_sub + 1):
+            f = j / n_sub
+            q0 = p0[b, 0] + f * (p1[b, 0] - p0[b, 0])
+            q1 = p0[b, 1] + f * (p1[b, 1] - p0[b, 1])
+            q2 = p0[b, 2] + f * (p1[b, 2] - p0[b, 2])
+            for k in range(n_gates):
+                r = rotations[k]
+                d0 = q0 - centres[k, 0]
+                d1 = q1 - centres[k, 1]
+                d2 = q2 - centres[k, 2]
+                ax = d0 * r[0, 0] + d1 * r[1, 0] + d2 * r[2, 0]
+                y = d0 * r[0, 1] + d1 * r[1, 1] + d2 * r[2, 1]
+                z = d0 * r[0, 2] + d1 * r[1, 2] + d2 * r[2, 2]
+                rad = np.hypot(y, z)
+                if abs(ax) <= 0.5 * length[k] and rad >= inner[k] and rad <= outer[k]:
+                    hit = True
+            for k in range(obs_c.shape[0]):
+                d0 = q0 - obs_c[k, 0]
+                d1 = q1 - obs_c[k, 1]
+                d2 = q2 - obs_c[k, 2]
+                if np.sqrt(d0 * d0 + d1 * d1 + d2 * d2) <= obs_r[k]:
+                    hit = True
         collision[b] = hit
         out = False
         for j in range(3):
@@ -95,16 +113,21 @@ class CourseMonitor:
         self.obstacle_radii = np.array([o.radius for o in course.obstacles], dtype=float)
         self.lo, self.hi = course.bounds(margin)
         self.next_gate = np.zeros(num, dtype=np.int64)
+        self.missed = np.zeros(num, dtype=bool)
 
     def update(self, p0: np.ndarray, p1: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(passed, collision, outside)`` masks for segments ``p0 -> p1`` (``(N, 3)``)."""
+        """``(passed, collision, outside)`` masks for segments ``p0 -> p1`` (``(N, 3)``).
+
+        Also sets :attr:`missed`: the segment crossed the next gate's plane, in its passing
+        direction, outside the opening (around the gate or through its wall).
+        """
         n = p0.shape[0]
         passed = np.empty(n, dtype=bool)
         collision = np.empty(n, dtype=bool)
         outside = np.empty(n, dtype=bool)
         _events(np.ascontiguousarray(p0), np.ascontiguousarray(p1), self.next_gate, self.centres,
                 self.rotations, self.inner, self.outer, self.length, self.n_gates,
-                self.obstacle_centres, self.obstacle_radii, self.lo, self.hi, passed, collision,
-                outside)
+                self.obstacle_centres, self.obstacle_radii, self.lo, self.hi, CHORD_STEP, passed,
+                collision, outside, self.missed)
         return passed, collision, outside

@@ -10,6 +10,8 @@ from gymnasium import spaces
 from numba import njit, prange
 
 from controllers.mixer import mix
+from controllers.se3 import Reference, se3_wrench
+from controllers.tracking import default_gains
 from quadrace_env.dynamics import QuadState
 from quadrace_env.envs.base import (
     BatchedCore,
@@ -24,7 +26,7 @@ from quadrace_env.rotations import euler_to_matrix
 
 __all__ = ["RaceCore", "RaceEnv", "RaceVectorEnv", "ACTION_MODES", "RACE_OBSERVATION"]
 
-ACTION_MODES = ("rotor_thrusts", "ctbr")
+ACTION_MODES = ("rotor_thrusts", "ctbr", "acceleration")
 
 #: observation layout: (name, size); see the RaceEnv docstring for frames and units
 RACE_OBSERVATION = (
@@ -92,8 +94,11 @@ class RaceCore(BatchedCore):
                  max_episode_steps: int | None = None, domain_randomization: dict | None = None,
                  progress_weight: float = 1.0, gate_weight: float = 10.0,
                  crash_weight: float = 10.0, rate_weight: float = 1e-3, finish_radius: float = 1.0,
-                 start_noise: float = 0.1, bounds_margin: float = 3.0,
-                 max_body_rate: float = 8.0, rate_gain: float = 20.0,
+                 start_noise: float = 0.1, random_start: float = 0.0,
+                 start_speed: float = 2.0, bounds_margin: float = 3.0,
+                 max_body_rate: float = 8.0, rate_gain: float = 20.0, max_accel: float = 6.0,
+                 thrust_share: float = 0.95, target_offset: float = 0.0,
+                 miss_terminates: bool = False,
                  render_mode: str | None = None, render_modes: Sequence[str] = ()):
         common = _Common(course=course, layout=layout, disturbance=disturbance,
                          wind_speed=wind_speed, disturbance_kwargs=disturbance_kwargs,
@@ -120,8 +125,19 @@ class RaceCore(BatchedCore):
         self.start_noise = float(start_noise)
         if not (np.isfinite(self.start_noise) and self.start_noise >= 0):
             raise ValueError(f"start_noise must be >= 0 m (got {start_noise!r})")
+        self.random_start = float(random_start)
+        if not (np.isfinite(self.random_start) and 0.0 <= self.random_start <= 1.0):
+            raise ValueError(f"random_start must be a probability in [0, 1] (got {random_start!r})")
+        self.start_speed = float(start_speed)
+        if not (np.isfinite(self.start_speed) and self.start_speed >= 0):
+            raise ValueError(f"start_speed must be >= 0 m/s (got {start_speed!r})")
         self.max_body_rate = check_positive("max_body_rate", max_body_rate)
         self.rate_gain = check_positive("rate_gain", rate_gain)
+        self.max_accel = check_positive("max_accel", max_accel)
+        self.thrust_share = float(thrust_share)
+        if not (np.isfinite(self.thrust_share) and 0.0 < self.thrust_share <= 1.0):
+            raise ValueError(f"thrust_share must be in (0, 1] (got {thrust_share!r})")
+        self.attitude_gains = default_gains()
         self.sim = common.make_sim(num)
         if not self.course.gates:
             raise ValueError(f"course {self.course.name!r} has no gates; Race-v0 needs at least one")
@@ -130,6 +146,15 @@ class RaceCore(BatchedCore):
         self.n_gates = self.gates.n_gates
         self.centres, self.rotations = self.gates.centres, self.gates.rotations
         self.lo, self.hi = self.gates.lo, self.gates.hi
+        if not isinstance(miss_terminates, (bool, np.bool_)):
+            raise ValueError(f"miss_terminates must be True or False (got {miss_terminates!r})")
+        self.miss_terminates = bool(miss_terminates)
+        offset = float(target_offset)
+        if not np.isfinite(offset):
+            raise ValueError(f"target_offset must be a finite distance in m (got {target_offset!r})")
+        # progress targets: each gate's centre moved `offset` m along its passing direction
+        self.targets = self.centres.copy()
+        self.targets[:-1] += offset * self.rotations[:-1, :, 0]
         d0 = self.centres[0] - self.course.start.position
         self.start_yaw = float(np.arctan2(d0[1], d0[0]))
         self.prev_dist = np.zeros(num)
@@ -146,21 +171,35 @@ class RaceCore(BatchedCore):
 
     # --- episode bookkeeping -------------------------------------------------------------
     def reset(self, mask, rngs, options):
-        """Members ``mask`` start at rest at the course start, level, facing the first gate.
+        """Members ``mask`` start at the course start, level, facing the first gate, at rest.
 
         Draws per member (from ``rngs[i]``): the start offset (uniform in a cube of half-side
-        ``start_noise``), then the disturbance and domain-randomisation draws.
+        ``start_noise``); then, only when ``random_start > 0``, whether this episode starts
+        behind a random gate instead (see :class:`RaceEnv`'s Starting State); then the
+        disturbance and domain-randomisation draws.
         """
         idx = np.flatnonzero(mask)
         n = self.num
         pos = np.zeros((n, 3))
+        vel = np.zeros((n, 3))
+        yaw = np.full(n, self.start_yaw)
+        first = np.zeros(n, dtype=np.int64)
         for i in idx:
             pos[i] = self.course.start.position + rngs[i].uniform(-1.0, 1.0, 3) * self.start_noise
-        rot = np.broadcast_to(euler_to_matrix(np.array([0.0, 0.0, self.start_yaw])), (n, 3, 3))
+            if self.random_start > 0 and rngs[i].random() < self.random_start:
+                k = int(rngs[i].integers(1, self.n_gates + 1))  # the gate (or finish) to fly to
+                axis = self.rotations[k - 1][:, 0]  # passing direction of the gate just passed
+                pos[i] += self.centres[k - 1] + axis * rngs[i].uniform(0.6, 2.0) \
+                    - self.course.start.position
+                vel[i] = axis * rngs[i].uniform(0.0, self.start_speed)
+                d = self.centres[k] - pos[i]
+                yaw[i] = np.arctan2(d[1], d[0])
+                first[i] = k
+        rot = np.stack([euler_to_matrix(np.array([0.0, 0.0, a])) for a in yaw])
         hover = np.full((n, 4), self.vehicle.hover_thrust)
-        self.sim.reset(mask, rngs, QuadState(pos, np.zeros((n, 3)), rot, np.zeros((n, 3)), hover))
-        self.gates.next_gate[idx] = 0
-        self.prev_dist[idx] = np.linalg.norm(pos[idx] - self.centres[0], axis=-1)
+        self.sim.reset(mask, rngs, QuadState(pos, vel, rot, np.zeros((n, 3)), hover))
+        self.gates.next_gate[idx] = first[idx]
+        self.prev_dist[idx] = np.linalg.norm(pos[idx] - self.targets[first[idx]], axis=-1)
         self.prev_action[idx] = 0.0
         self.last_thrusts[idx] = self.vehicle.hover_thrust
         if mask[0]:
@@ -183,23 +222,63 @@ class RaceCore(BatchedCore):
 
         return thrusts
 
+    def _attitude_loop(self, actions: np.ndarray):
+        v = self.vehicle
+        acc = self.feasible_acceleration(actions[:, :3] * self.max_accel)
+        yaw = actions[:, 3] * np.pi
+        zeros = np.zeros_like(acc)
+
+        def thrusts(state: QuadState) -> np.ndarray:
+            # zero position/velocity error: Lee's law reduces to the acceleration command
+            ref = Reference(state.pos, state.vel, acc, yaw, zeros, zeros)
+            wrench, _ = se3_wrench(state, ref, vehicle=v, gains=self.attitude_gains)
+            out, _ = mix(wrench, vehicle=v)
+            self.last_thrusts = out
+            return out
+
+        return thrusts
+
+    def feasible_acceleration(self, acc: np.ndarray) -> np.ndarray:
+        """``acc`` (``(N, 3)``, NED) with its thrust ``m (a - g e3)`` inside ``thrust_share``.
+
+        Vertical first: the vertical force is clipped to ``[0, F]`` (``F = thrust_share x`` the
+        nominal vehicle's four-rotor limit: like the attitude loop, it knows only the nominal
+        model under domain randomisation), then the horizontal part scaled to fit ``|f| <= F``, so that
+        a lateral command never costs height it cannot pay for (the vehicle hovers at 89 % of
+        its thrust: a saturated tilt would fall).
+        """
+        m = self.vehicle.mass
+        cap = self.thrust_share * 4.0 * self.vehicle.thrust_max
+        fz = np.clip(m * (acc[:, 2] - self.vehicle.gravity), -cap, 0.0)
+        fh = m * acc[:, :2]
+        room = np.sqrt(np.maximum(cap ** 2 - fz ** 2, 0.0))
+        norm = np.linalg.norm(fh, axis=-1)
+        scale = np.where(norm > room, room / np.maximum(norm, 1e-12), 1.0)
+        out = np.empty_like(acc)
+        out[:, :2] = fh * scale[:, None] / m
+        out[:, 2] = fz / m + self.vehicle.gravity
+        return out
+
     def step(self, actions):
         """Advance one control period for every member (see :class:`RaceEnv`)."""
         a = actions
         if self.action_mode == "rotor_thrusts":
             cmd = 0.5 * (a + 1.0) * self.vehicle.thrust_max
             self.last_thrusts = np.minimum(cmd, self.sim.thrust_max[:, None])
-        else:
+        elif self.action_mode == "ctbr":
             cmd = self._rate_loop(a)
+        else:
+            cmd = self._attitude_loop(a)
         p0 = self.sim.y[:, 0:3].copy()
         diverged = self.sim.advance(cmd)
         p1 = self.sim.y[:, 0:3]
         g = self.next_gate.copy()
         passed, collision, out = self.gates.update(p0, p1)
-        dist_old = np.linalg.norm(p1 - self.centres[g], axis=-1)
-        dist_new = np.linalg.norm(p1 - self.centres[self.next_gate], axis=-1)
+        dist_old = np.linalg.norm(p1 - self.targets[g], axis=-1)
+        dist_new = np.linalg.norm(p1 - self.targets[self.next_gate], axis=-1)
         success = (self.next_gate == self.n_gates) & (dist_new < self.finish_radius)
-        crash = (collision | out | diverged) & ~success
+        missed = self.gates.missed.copy()
+        crash = (collision | out | diverged | (missed & self.miss_terminates)) & ~success
         w = self.weights
         omega = self.sim.y[:, 15:18]
         terms = {
@@ -223,6 +302,7 @@ class RaceCore(BatchedCore):
             "_lap_time": success,
             "collision": collision,
             "out_of_bounds": out,
+            "missed_gate": missed,
             "diverged": diverged,
             "time": t,
         }
@@ -263,6 +343,15 @@ class RaceEnv(BatchedEnv):
       ``a_1..a_3`` body-rate commands ``a * max_body_rate`` (rad/s), tracked by an inner rate
       loop at ``sim_hz``: ``M = J k (w_cmd - w) + w x J w`` (``k = rate_gain``), mixed with the
       prioritised mixer.
+    * ``action_mode="acceleration"``: ``a_0..a_2`` the desired inertial (NED) acceleration
+      ``a * max_accel`` (m/s^2; zero is hover) and ``a_3`` the heading ``a_3 * pi`` (rad),
+      flown by the attitude loop of Lee's SE(3) controller at ``sim_hz`` (the force
+      ``m (a_d - g e3)``, its attitude and the ``k_R``, ``k_Omega`` moment of
+      :mod:`controllers.se3` with zero position and velocity error), mixed with the
+      prioritised mixer. The command is first made reachable, vertical first: its force
+      ``m (a_d - g e3)`` keeps its vertical part (clipped to ``thrust_share`` of the four
+      rotors' limit) and its horizontal part is shortened to fit that limit
+      (:meth:`RaceCore.feasible_acceleration`).
 
     ## Observation Space
     ``Box(low, high, (37,), float32)``; ``R_g`` is the next gate's rotation (column 0 its
@@ -284,27 +373,37 @@ class RaceEnv(BatchedEnv):
     ## Rewards
     A sum of named terms, each returned in ``info["reward_terms"]``:
     ``progress`` = ``progress_weight`` x (decrease of the distance to the target gate's centre,
-    m); ``gate`` = ``gate_weight`` per gate passed (and on finishing); ``crash`` =
-    ``-crash_weight`` on a collision, leaving the course volume or divergence; ``rate`` =
-    ``-rate_weight`` x ``|Omega|^2``.
+    m; with ``target_offset`` the point that far beyond the centre along the passing
+    direction, so that flying on through the opening keeps paying); ``gate`` =
+    ``gate_weight`` per gate passed (and on finishing); ``crash`` = ``-crash_weight`` on a
+    collision, leaving the course volume, divergence or (with ``miss_terminates``) a missed
+    gate; ``rate`` = ``-rate_weight`` x ``|Omega|^2``.
 
     ## Starting State
     At rest at the course start plus a uniform offset of up to ``start_noise`` m per axis
     (from the episode's generator), level, facing the first gate, rotors at hover thrust.
+    A training aid: with probability ``random_start`` an episode starts instead just behind a
+    random gate ``k - 1`` (0.6-2 m along its passing direction, moving along it at a speed
+    uniform in ``[0, start_speed]`` m/s, level, facing gate ``k``), with gate ``k`` (or the
+    finish) as its next gate and ``gates_passed = k``; its ``lap_time`` is then the time from
+    that start. Evaluate from the course start (``random_start=0``, the default).
 
     ## Episode End
     Termination: entering a gate's collision region (the hollow cylinder of 2.2.2) or an
-    obstacle, leaving the course's bounding box (``bounds_margin`` m around it), divergence, or
-    finishing (all gates passed in order and within ``finish_radius`` m of the finish;
-    ``info["success"]``; ``info["lap_time"]`` in s, present only then). Truncation: after
-    ``max_episode_steps`` steps (default ``episode_seconds * control_hz``).
+    obstacle, leaving the course's bounding box (``bounds_margin`` m around it), divergence,
+    with ``miss_terminates`` crossing the next gate's plane outside its opening
+    (``info["missed_gate"]`` reports it either way), or finishing (all gates passed in order
+    and within ``finish_radius`` m of the finish; ``info["success"]``; ``info["lap_time"]``
+    in s, present only then). Truncation: after ``max_episode_steps`` steps (default
+    ``episode_seconds * control_hz``). Gate passages, misses and collisions are tested on the
+    chord between consecutive control instants (collisions every 5 cm along it).
 
     ## Arguments
     | kwarg | default | meaning |
     |-------|---------|---------|
     | ``course`` | ``"thesis-8.1"`` | shipped course name or TOML file |
     | ``layout`` | ``"standard"`` | ``standard``, ``cross`` or ``h-shape`` |
-    | ``action_mode`` | ``"rotor_thrusts"`` | ``rotor_thrusts`` or ``ctbr`` |
+    | ``action_mode`` | ``"rotor_thrusts"`` | ``rotor_thrusts``, ``ctbr`` or ``acceleration`` |
     | ``disturbance`` | ``"none"`` | ``none``, ``square`` (7.3.1), ``sine`` (7.40), ``wind`` (7.3.3) |
     | ``wind_speed`` | ``5.0`` | mean wind speed, m/s |
     | ``disturbance_kwargs`` | ``None`` | parameters of the disturbance class |
@@ -314,7 +413,12 @@ class RaceEnv(BatchedEnv):
     | ``progress_weight``, ``gate_weight`` | 1, 10 | reward weights |
     | ``crash_weight``, ``rate_weight`` | 10, 1e-3 | reward weights |
     | ``finish_radius`` | ``1.0`` | m |
+    | ``target_offset`` | ``0`` | progress target beyond each gate centre, m |
+    | ``miss_terminates`` | ``False`` | a missed gate ends the episode as a crash |
     | ``start_noise`` | ``0.1`` | m |
+    | ``max_body_rate``, ``rate_gain`` | ``8``, ``20`` | ctbr: rate scale (rad/s), loop gain (1/s) |
+    | ``max_accel``, ``thrust_share`` | ``6``, ``0.95`` | acceleration: scale (m/s^2), thrust cap |
+    | ``random_start``, ``start_speed`` | ``0``, ``2.0`` | P(start behind a random gate), top speed m/s |
     | ``render_mode`` | ``None`` | ``rgb_array`` or ``human`` |
 
     ## Version History
