@@ -140,6 +140,13 @@ def test_acceleration_mode_hovers_at_zero_and_follows_a_command():
     # v = a t after the attitude loop's lag (~0.1 s): 1.4-1.5 m/s after 1.5 s, no climb or fall
     assert 1.3 < env.state.vel[0] < 1.5
     assert abs(env.state.vel[2]) < 0.05 and abs(env.state.vel[1]) < 1e-6
+    assert env.core.weights["time"] == 0.0
+    env = gym.make("quadrace/Race-v0", action_mode="acceleration", control_hz=25.0,
+                   time_weight=0.5).unwrapped
+    env.reset(seed=0)
+    _, reward, _, _, info = env.step(np.zeros(4, np.float32))
+    assert info["reward_terms"]["time"] == -0.5 / 25.0
+    assert reward == pytest.approx(sum(info["reward_terms"].values()))
 
 
 def test_feasible_acceleration_keeps_height_and_the_thrust_cap():

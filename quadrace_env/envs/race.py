@@ -93,7 +93,8 @@ class RaceCore(BatchedCore):
                  control_hz: float = 100.0, sim_hz: float = 500.0, episode_seconds: float = 30.0,
                  max_episode_steps: int | None = None, domain_randomization: dict | None = None,
                  progress_weight: float = 1.0, gate_weight: float = 10.0,
-                 crash_weight: float = 10.0, rate_weight: float = 1e-3, finish_radius: float = 1.0,
+                 crash_weight: float = 10.0, rate_weight: float = 1e-3, time_weight: float = 0.0,
+                 finish_radius: float = 1.0,
                  start_noise: float = 0.1, random_start: float = 0.0,
                  start_speed: float = 2.0, bounds_margin: float = 3.0,
                  max_body_rate: float = 8.0, rate_gain: float = 20.0, max_accel: float = 6.0,
@@ -117,7 +118,7 @@ class RaceCore(BatchedCore):
             raise ValueError(f"max_episode_steps must be >= 1 (got {max_episode_steps})")
         self.weights = {k: float(v) for k, v in (("progress", progress_weight),
                                                  ("gate", gate_weight), ("crash", crash_weight),
-                                                 ("rate", rate_weight))}
+                                                 ("rate", rate_weight), ("time", time_weight))}
         for k, v in self.weights.items():
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"{k}_weight must be a finite number >= 0 (got {v})")
@@ -286,8 +287,9 @@ class RaceCore(BatchedCore):
             "gate": w["gate"] * (passed.astype(float) + success),
             "crash": -w["crash"] * crash,
             "rate": -w["rate"] * np.einsum("ni,ni->n", omega, omega),
+            "time": np.full(self.num, -w["time"] / self.control_hz),
         }
-        reward = terms["progress"] + terms["gate"] + terms["crash"] + terms["rate"]
+        reward = terms["progress"] + terms["gate"] + terms["crash"] + terms["rate"] + terms["time"]
         self.prev_dist = dist_new
         self.prev_action = np.array(a, dtype=float)
         terminated = crash | success
@@ -377,7 +379,8 @@ class RaceEnv(BatchedEnv):
     direction, so that flying on through the opening keeps paying); ``gate`` =
     ``gate_weight`` per gate passed (and on finishing); ``crash`` = ``-crash_weight`` on a
     collision, leaving the course volume, divergence or (with ``miss_terminates``) a missed
-    gate; ``rate`` = ``-rate_weight`` x ``|Omega|^2``.
+    gate; ``rate`` = ``-rate_weight`` x ``|Omega|^2``; ``time`` = ``-time_weight`` per second
+    of flight (``-time_weight / control_hz`` a step).
 
     ## Starting State
     At rest at the course start plus a uniform offset of up to ``start_noise`` m per axis
@@ -412,6 +415,7 @@ class RaceEnv(BatchedEnv):
     | ``domain_randomization`` | ``None`` | ranges: ``mass``, ``thrust_max`` (scales), ``wind_speed`` (m/s) |
     | ``progress_weight``, ``gate_weight`` | 1, 10 | reward weights |
     | ``crash_weight``, ``rate_weight`` | 10, 1e-3 | reward weights |
+    | ``time_weight`` | 0 | reward per second of flight (negative) |
     | ``finish_radius`` | ``1.0`` | m |
     | ``target_offset`` | ``0`` | progress target beyond each gate centre, m |
     | ``miss_terminates`` | ``False`` | a missed gate ends the episode as a crash |
@@ -433,7 +437,7 @@ class RaceEnv(BatchedEnv):
         ((37,), 0)
         >>> obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
         >>> sorted(info["reward_terms"])
-        ['crash', 'gate', 'progress', 'rate']
+        ['crash', 'gate', 'progress', 'rate', 'time']
     """
 
     core_class = RaceCore
