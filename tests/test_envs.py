@@ -215,6 +215,28 @@ def test_a_missed_gate_ends_the_episode_only_when_asked():
         assert info["reward_terms"]["crash"] == (-10.0 if terminates else 0.0)
 
 
+def test_set_opening_widens_the_pass_test_and_the_tube_then_restores():
+    venv = gym.make_vec("quadrace/Race-v0", num_envs=2, vectorization_mode="vector_entry_point",
+                        start_noise=0.0)
+    core = venv.unwrapped.core if hasattr(venv.unwrapped, "core") else venv.core
+    gate = core.course.gates[0]
+    side = np.cross(gate.axis, [0.0, 0.0, 1.0])
+    p0 = np.array([gate.position - 0.1 * gate.axis + 0.6 * side] * 2)
+    p1 = p0 + 0.2 * gate.axis  # crosses the plane 0.6 m off-centre, through the tube wall
+    venv.set_opening(0.8)
+    core.gates.next_gate[:] = 0
+    passed, collision, _ = core.gates.update(p0, p1)
+    assert passed.all() and not collision.any()
+    venv.set_opening(None)
+    core.gates.next_gate[:] = 0
+    passed, collision, _ = core.gates.update(p0, p1)
+    assert not passed.any() and collision.all() and core.gates.missed.all()
+    np.testing.assert_array_equal(core.gates.inner[:-1], [g.inner_radius
+                                                          for g in core.course.gates])
+    with pytest.raises(ValueError, match="opening radius must be a positive"):
+        venv.set_opening(-1.0)
+
+
 def test_gate_pass_bonus_then_collision_terminates():
     env = gym.make("quadrace/Race-v0", start_noise=0.0).unwrapped
     env.reset(seed=0)

@@ -144,6 +144,24 @@ def test_eval_env_kwargs_override_the_training_kwargs_for_evaluation(tmp_path):
         load_config(bad)
 
 
+def test_curriculum_schedule_and_validation(tmp_path):
+    cfg = load_config("race_ppo")
+    c = cfg.curriculum
+    assert cfg.opening(0) == c["opening_from"]
+    mid = cfg.opening(c["until_step"] // 2)
+    assert mid == pytest.approx(0.5 * (c["opening_from"] + c["opening_to"]), rel=1e-6)
+    assert cfg.opening(c["until_step"]) is None  # the gates' own from then on
+    assert load_config("smoke").opening(0) is None
+    bad = tmp_path / "bad.toml"
+    bad.write_text('env = "quadrace/Race-v0"\n[curriculum]\nopening_from = 1.0\n')
+    with pytest.raises(ConfigError, match="curriculum needs exactly"):
+        load_config(bad)
+    bad.write_text('env = "quadrace/Race-v0"\n[curriculum]\nopening_from = -1.0\n'
+                   'opening_to = 0.35\nuntil_step = 10\n')
+    with pytest.raises(ConfigError, match="opening_from > 0"):
+        load_config(bad)
+
+
 def test_shipped_configs_load():
     for name in ("smoke", "track_residual", "race_ppo"):
         cfg = load_config(name)
@@ -171,13 +189,29 @@ def test_shipped_pretrained_residual_loads_and_its_table_is_complete():
         assert row["rms_pos_error"] <= 1.05 * payload["leso"]["conditions"][cond]["rms_pos_error"]
 
 
-def test_race_run_smoke_fit_and_evaluate_against_planner_plus_leso(tmp_path):
+def test_race_run_smoke_fit_and_evaluate_against_planner_plus_leso(tmp_path, monkeypatch):
+    from quadrace_env.envs.race import RaceCore
+
+    calls = []
+    original = RaceCore.set_opening
+
+    def record(core, radius):
+        calls.append((core.num, radius))
+        original(core, radius)
+
+    monkeypatch.setattr(RaceCore, "set_opening", record)
     cfg = load_config("race_ppo").with_overrides(
         timesteps=1024, num_envs=4, checkpoint_every=1024, eval_every=1024, eval_seeds=(900, 902),
+        curriculum={"opening_from": 1.0, "opening_to": 0.35, "until_step": 2048},
         env_kwargs={"episode_seconds": 2.0},
         algo_kwargs={"n_steps": 256, "batch_size": 256, "n_epochs": 1,
                      "policy_kwargs": {"net_arch": [16]}})
     fit(cfg, tmp_path / "race", progress_bar=False)
+    # the training envs (4 members) went from 1.0 m down in 5 mm steps; evaluation untouched
+    radii = [r for n, r in calls if n == 4]
+    assert radii[0] == pytest.approx(1.0) and all(n == 4 for n, _ in calls)
+    assert np.all(np.diff(radii) < 0) and radii[-1] == pytest.approx(1.0 - 0.65 * 1024 / 2048,
+                                                                   abs=0.006)
     payload = evaluate_run(tmp_path / "race", seeds=[1000], out=tmp_path / "e", plot=False)
     assert payload["leso"]["completion_rate"] == 1.0  # the planned lap, flown by LESO
     assert payload["leso"]["lap_time"] == pytest.approx(14.96, abs=0.05)

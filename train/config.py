@@ -23,6 +23,11 @@ A config names the environment, the algorithm, its hyperparameters and the envir
     n_steps = 256
     policy_kwargs = { net_arch = [64, 64] }
 
+    [curriculum]                  # optional (Race-v0): gate openings widened to opening_from m,
+    opening_from = 1.0            # narrowed linearly to opening_to m (0: the gates' own) by
+    opening_to = 0.35             # env step until_step, then the gates' own
+    until_step = 7_000_000
+
     [teacher]                     # optional: behaviour-clone a teacher before RL (train.teacher)
     kind = "headroom_gain"
     episodes = 2                  # rounds of num_envs teacher episodes
@@ -66,6 +71,7 @@ class TrainConfig:
     eval_env_kwargs: dict = field(default_factory=dict)
     algo_kwargs: dict = field(default_factory=dict)
     teacher: dict = field(default_factory=dict)
+    curriculum: dict = field(default_factory=dict)
     name: str = "experiment"
 
     def __post_init__(self) -> None:
@@ -75,10 +81,27 @@ class TrainConfig:
             v = getattr(self, key)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise ConfigError(f"{key} must be an integer >= 1 (got {v!r})")
+        if self.curriculum:
+            keys = {"opening_from", "opening_to", "until_step"}
+            if set(self.curriculum) != keys:
+                raise ConfigError(f"curriculum needs exactly {sorted(keys)} (got "
+                                  f"{sorted(self.curriculum)})")
+            a, b, n = (self.curriculum[k] for k in ("opening_from", "opening_to", "until_step"))
+            if not (a > 0 and b >= 0 and isinstance(n, int) and n >= 1):
+                raise ConfigError("curriculum: opening_from > 0 m, opening_to >= 0 m and "
+                                  f"until_step an integer >= 1 (got {dict(self.curriculum)})")
         lo, hi = self.eval_seeds
         if not (isinstance(lo, int) and isinstance(hi, int) and hi > lo):
             raise ConfigError(f"eval_seeds must be [first, end) with end > first (got "
                               f"{list(self.eval_seeds)})")
+
+    def opening(self, step: int) -> float | None:
+        """The curriculum's gate-opening radius at env step ``step`` (``None``: the gates' own)."""
+        if not self.curriculum or step >= self.curriculum["until_step"]:
+            return None
+        c = self.curriculum
+        frac = step / c["until_step"]
+        return c["opening_from"] + (c["opening_to"] - c["opening_from"]) * frac
 
     @property
     def evaluation_kwargs(self) -> dict:
@@ -118,7 +141,7 @@ class TrainConfig:
             if not (isinstance(seeds, list | tuple) and len(seeds) == 2):
                 raise ConfigError(f"{source}: eval_seeds must be [first, end) (got {seeds!r})")
             d["eval_seeds"] = (seeds[0], seeds[1])
-        for key in ("env_kwargs", "eval_env_kwargs", "algo_kwargs", "teacher"):
+        for key in ("env_kwargs", "eval_env_kwargs", "algo_kwargs", "teacher", "curriculum"):
             if key in d and not isinstance(d[key], dict):
                 raise ConfigError(f"{source}: {key} must be a table")
         try:

@@ -114,9 +114,16 @@ def _callbacks(cfg: TrainConfig, run: Path, venv, history: list, t_start: float,
             self.next_ck = (start_steps // cfg.checkpoint_every + 1) * cfg.checkpoint_every
             self.next_ev = (start_steps // cfg.eval_every + 1) * cfg.eval_every
             self.best = max((h["episode_reward"] for h in history), default=-np.inf)
+            self.opening: float | None = -1.0  # the curriculum's radius in the envs (-1: unset)
 
         def _on_step(self) -> bool:
             n = self.model.num_timesteps
+            if cfg.curriculum:  # the gate-opening curriculum, in 5 mm steps
+                r = cfg.opening(n)
+                r = None if r is None else round(r / 0.005) * 0.005
+                if r != self.opening:
+                    venv.env_method("set_opening", r)
+                    self.opening = r
             if n >= self.next_ck:
                 _checkpoint(run, self.model, venv, t_start - wall_offset)
                 self.next_ck += cfg.checkpoint_every

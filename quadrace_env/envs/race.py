@@ -208,6 +208,21 @@ class RaceCore(BatchedCore):
             self.trail.append(self.sim.y[0, 0:3].copy())
         return {"gates_passed": self.next_gate.copy()}
 
+    def set_opening(self, radius: float | None) -> None:
+        """A training curriculum: every gate's opening widened to at least ``radius`` m.
+
+        The pass test and the collision tube's inner wall use ``max(own, radius)`` (the tube
+        vanishes where that reaches the outer radius); ``None`` restores the course's gates.
+        """
+        own = np.array([g.inner_radius for g in self.course.gates])
+        if radius is None:
+            self.gates.inner[:-1] = own
+            return
+        r = float(radius)
+        if not (np.isfinite(r) and r > 0):
+            raise ValueError(f"opening radius must be a positive number of m (got {radius!r})")
+        self.gates.inner[:-1] = np.maximum(own, r)
+
     def _rate_loop(self, actions: np.ndarray):
         v = self.vehicle
         collective = (actions[:, 0] + 1.0) * 2.0 * v.thrust_max
@@ -327,6 +342,11 @@ class RaceCore(BatchedCore):
                 "target_gate": int(self.next_gate[0])}
 
 
+def _set_opening(self, radius: float | None) -> None:
+    """Widen every gate's opening to at least ``radius`` m (see :meth:`RaceCore.set_opening`)."""
+    self.core.set_opening(radius)
+
+
 class RaceEnv(BatchedEnv):
     """Race a gate course (``quadrace/Race-v0``).
 
@@ -442,6 +462,8 @@ class RaceEnv(BatchedEnv):
 
     core_class = RaceCore
 
+    set_opening = _set_opening
+
 
 class RaceVectorEnv(BatchedVectorEnv):
     """``num_envs`` copies of ``quadrace/Race-v0`` in one batched core (same-step autoreset).
@@ -460,3 +482,5 @@ class RaceVectorEnv(BatchedVectorEnv):
     """
 
     core_class = RaceCore
+
+    set_opening = _set_opening
