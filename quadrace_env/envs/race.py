@@ -196,7 +196,7 @@ class RaceCore(BatchedCore):
                 d = self.centres[k] - pos[i]
                 yaw[i] = np.arctan2(d[1], d[0])
                 first[i] = k
-        rot = np.stack([euler_to_matrix(np.array([0.0, 0.0, a])) for a in yaw])
+        rot = euler_to_matrix(np.stack([np.zeros(n), np.zeros(n), yaw], axis=-1))  # one call
         hover = np.full((n, 4), self.vehicle.hover_thrust)
         self.sim.reset(mask, rngs, QuadState(pos, vel, rot, np.zeros((n, 3)), hover))
         self.gates.next_gate[idx] = first[idx]
