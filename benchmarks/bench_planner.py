@@ -1,8 +1,9 @@
 """Planning wall time per case (median of repeats), lap time, and the time-optimal comparison.
 
 Run: ``python benchmarks/bench_planner.py [--repeats 3] [--cases ...] [--no-optimal]``.
-For every fixed-heading case the time-optimal solver (needs ``casadi``) runs in the same
-process, warm-started by the plan; the table prints both lap times and both wall times with
+For every fixed-heading case the time-optimal solver (needs ``casadi``; free heading unless
+``--optimal-heading fixed``) runs in the same process, warm-started by the plan; the table
+prints both lap times and both wall times with
 their ratios (the planner issue's goals: lap <= 1.15 x optimal, planning <= optimal / 10).
 """
 
@@ -23,6 +24,10 @@ CASES = {
     "8.1-standard-optimised": ("thesis-8.1", dict(heading="optimised")),
     "6.2-standard-fixed": ("thesis-6.2", dict()),
     "6.2-thesis-bspline": ("thesis-6.2", dict(thesis=True)),
+    "8.1-standard-direct": ("thesis-8.1", dict(method="direct")),
+    "8.1-cross-direct": ("thesis-8.1", dict(layout="cross", method="direct")),
+    "8.1-h-shape-direct": ("thesis-8.1", dict(layout="h-shape", method="direct")),
+    "6.2-standard-direct": ("thesis-6.2", dict(method="direct")),
 }
 
 
@@ -30,6 +35,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
+    ap.add_argument("--optimal-heading", choices=("free", "fixed"), default="free",
+                    help="heading of the time-optimal comparison (fixed: b1 along e1, as the "
+                         "fixed-heading plans)")
     ap.add_argument("--no-optimal", action="store_true")
     args = ap.parse_args()
     print(f"{'case':<26}{'lap s':>8}{'median wall s':>15}{'min':>7}{'max':>7}"
@@ -51,7 +59,7 @@ def main() -> None:
                 from planners.optimal import solve_time_optimal
 
                 t0 = time.perf_counter()
-                r = solve_time_optimal(course, layout=opts.layout,
+                r = solve_time_optimal(course, layout=opts.layout, heading=args.optimal_heading,
                                        warm_start=result.trajectory)
                 w = time.perf_counter() - t0
                 if r.status == "verified":

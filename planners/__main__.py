@@ -1,7 +1,7 @@
 """Command line of the planners.
 
 ``python -m planners plan --course NAME_OR_FILE --layout standard|cross|h-shape
---heading fixed|velocity|optimised [--heading-tol-deg 15] [--method bspline|polynomial|heuristic]
+--heading fixed|velocity|optimised [--heading-tol-deg 15] [--method bspline|polynomial|heuristic|direct]
 [--max-speed V] [--max-accel A] --out traj.npz``
 
 writes the trajectory ``.npz`` (see :mod:`planners.trajectory`) atomically and prints one JSON
@@ -163,7 +163,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--layout", default="standard", choices=LAYOUT_NAMES)
     p.add_argument("--heading", default="fixed", choices=["fixed", "velocity", "optimised"])
     p.add_argument("--heading-tol-deg", type=float, default=15.0)
-    p.add_argument("--method", default="bspline", choices=["bspline", "polynomial", "heuristic"])
+    p.add_argument("--method", default="bspline",
+                   choices=["bspline", "polynomial", "heuristic", "direct"])
     p.add_argument("--solver", choices=["slsqp", "penalty"], default=None)
     p.add_argument("--n-values", type=int, default=None, help="number of mapping values")
     p.add_argument("--max-speed", type=float, default=None, help="m/s")

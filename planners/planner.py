@@ -37,8 +37,9 @@ from typing import Literal
 import numpy as np
 from scipy.optimize import minimize
 
+from planners.direct import SplineTrajectory, refine_min_time
 from planners.errors import PlannerError
-from planners.feasibility import Feasibility, Limits, evaluate
+from planners.feasibility import Feasibility, Limits, States, evaluate
 from planners.heading import HeadingProfile, fixed_heading, optimise_heading, velocity_heading
 from planners.mapping import Mapping, boundary_mapping, make_mapping
 from planners.trajectory import MappedTrajectory
@@ -63,7 +64,10 @@ class PlanOptions:
         heading_tol: optimised-heading tolerance, rad.
         heading_knots: unique knots of the heading spline.
         yaw: fixed heading angle, rad.
-        method: ``"bspline"``, ``"polynomial"`` or ``"heuristic"``.
+        method: ``"bspline"``, ``"polynomial"`` or ``"heuristic"`` (the thesis's mapping
+            methods), or ``"direct"``: beyond the thesis, the stage-1 trajectory refined by
+            optimising path and timing together (:mod:`planners.direct`; fixed heading,
+            needs CasADi).
         solver: ``"slsqp"`` or ``"penalty"``.
         n_values: unique mapping values (thesis: 12 in ch. 6, 15 recommended in 6.2.4).
         samples: tau samples of the feasibility grid.
@@ -93,7 +97,7 @@ class PlanOptions:
     heading_tol: float = float(np.deg2rad(15.0))
     heading_knots: int = 15
     yaw: float = 0.0
-    method: Literal["bspline", "polynomial", "heuristic"] = "bspline"
+    method: Literal["bspline", "polynomial", "heuristic", "direct"] = "bspline"
     solver: Literal["slsqp", "penalty"] = "slsqp"
     n_values: int = 25
     samples: int = 400
@@ -117,7 +121,7 @@ class PlanOptions:
     def __post_init__(self) -> None:
         choices = {
             "heading": ("fixed", "velocity", "optimised"),
-            "method": ("bspline", "polynomial", "heuristic"),
+            "method": ("bspline", "polynomial", "heuristic", "direct"),
             "solver": ("slsqp", "penalty"),
             "path_kind": ("polynomial", "piecewise"),
         }
@@ -130,6 +134,13 @@ class PlanOptions:
             raise ValueError(f"heading_tol must be in (0, pi] rad (got {self.heading_tol})")
         if self.samples < 50:
             raise ValueError(f"samples must be >= 50 (got {self.samples})")
+        if self.method == "direct":
+            if self.heading != "fixed":
+                raise ValueError(f"method 'direct' plans a fixed heading (got heading "
+                                 f"{self.heading!r}); use method 'bspline' for it")
+            if tuple(self.limit_interval) != (0.0, 1.0):
+                raise ValueError("method 'direct' applies max_speed/max_accel to the whole lap; "
+                                 "leave limit_interval at (0, 1) or use method 'bspline'")
 
     @classmethod
     def thesis(cls, **kw) -> PlanOptions:
@@ -156,16 +167,17 @@ class PlanResult:
     """A planned trajectory and how it was found.
 
     Attributes:
-        trajectory: the :class:`~planners.trajectory.MappedTrajectory`.
+        trajectory: the :class:`~planners.trajectory.MappedTrajectory` (method ``direct``:
+            a :class:`~planners.direct.SplineTrajectory`).
         waypoints: the final :class:`~planners.wsa.WaypointSet`.
-        mapping: the final mapping function.
+        mapping: the final mapping function (method ``direct``: the start trajectory's).
         stages: per-stage results.
         options: the options used.
         wall_time: total planning time, s.
         check: feasibility at ``check_hz`` of the returned trajectory.
     """
 
-    trajectory: MappedTrajectory
+    trajectory: MappedTrajectory | SplineTrajectory
     waypoints: WaypointSet
     mapping: Mapping
     stages: list[StageResult]
@@ -176,7 +188,7 @@ class PlanResult:
     @property
     def lap_time(self) -> float:
         """Lap time T, s."""
-        return self.mapping.duration
+        return self.trajectory.duration
 
 
 def _accept_tol(opt: PlanOptions) -> float:
@@ -619,6 +631,8 @@ def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle
     veh = ctx.vehicle
     kind = "polynomial" if opt.method in ("polynomial", "heuristic") else "bspline"
     stages: list[StageResult] = []
+    if opt.method == "direct":
+        return _plan_direct(ctx, kind, t_start)
     for _attempt in range(3):
         lam0, lam1, s1 = _stage1(ctx)
         stages.append(s1)
@@ -685,3 +699,32 @@ def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle
     traj = MappedTrajectory(path=ctx.path, heading=ctx.heading, mapping=mapping, vehicle=veh,
                             course=course)
     return PlanResult(traj, final_ws, mapping, stages, opt, time.perf_counter() - t_start, feas)
+
+
+def _plan_direct(ctx: _Context, kind: str, t_start: float) -> PlanResult:
+    """Stage 1 (boundary mapping values), then :func:`planners.direct.refine_min_time`."""
+    opt, veh, course = ctx.options, ctx.vehicle, ctx.course
+    lam0, lam1, s1 = _stage1(ctx)
+    mapping = boundary_mapping(lam0, lam1, kind=kind, n_values=opt.n_values)
+    start = MappedTrajectory(path=ctx.path, heading=ctx.heading, mapping=mapping, vehicle=veh,
+                             course=course)
+    if opt.thrust_max is not None:
+        veh = replace(veh, thrust_max=float(opt.thrust_max))
+    t0 = time.perf_counter()
+    res = refine_min_time(course, start, vehicle=veh, yaw=opt.yaw, max_speed=opt.max_speed,
+                          max_accel=opt.max_accel, check_hz=opt.check_hz)
+    s2 = StageResult("direct", res.trajectory.duration, time.perf_counter() - t0, res.iterations,
+                     f"{res.status}, {res.solves} solves")
+    t = np.linspace(0.0, res.trajectory.duration,
+                    int(res.trajectory.duration * opt.check_hz) + 2)
+    p = res.trajectory.evaluate(t)
+    states = States(t / res.trajectory.duration, t, np.stack(p[:5]), np.stack(p[5:]))
+    thr = res.trajectory.thrusts(t)
+    with np.errstate(invalid="ignore"):
+        tv = np.maximum(veh.thrust_min - thr.min(axis=1), thr.max(axis=1) - veh.thrust_max)
+    none = np.full(len(t), -np.inf)
+    sv = none if opt.max_speed is None else np.linalg.norm(p.vel, axis=1) - opt.max_speed
+    av = none if opt.max_accel is None else np.linalg.norm(p.acc, axis=1) - opt.max_accel
+    check = Feasibility(states, thr, tv, sv, av, res.trajectory.duration)
+    return PlanResult(res.trajectory, replace(ctx.waypoints, path=ctx.path), mapping, [s1, s2],
+                      opt, time.perf_counter() - t_start, check)

@@ -8,7 +8,9 @@
 * chapter 6 — the three interior-mapping methods' stage times on thesis-6.2 with the thesis's
   settings (12 values, penalty cost), and the toolkit's default pipeline;
 * the time-optimal bound (full model, free heading; needs ``casadi``) per layout and for
-  thesis-6.2, with our lap time's ratio to it and both wall times.
+  thesis-6.2, with our lap time's ratio to it and both wall times;
+* beyond the thesis, ``method="direct"`` (:mod:`planners.direct`) for the fixed-heading rows,
+  8.3 and thesis-6.2.
 
 Every row has our lap time, our planning wall time and the thesis's lap time; ``--quick`` runs
 a subset (one case per table). Results go to ``DIR/reproduce.json`` and figures to ``DIR``.
@@ -98,6 +100,12 @@ def reproduce(out: Path, quick: bool = False) -> dict:
             results[f"8.2|{layout}|optimal"] = optimal[layout]
         print(_row(f"{layout}, {heading}", r, TABLE_8_2[(layout, heading)],
                    optimal.get(layout)), flush=True)
+    # beyond the thesis: path and timing optimised together (fixed heading)
+    for layout in (["standard"] if quick else ["standard", "cross", "h-shape"]):
+        r = _run("thesis-8.1", PlanOptions(layout=layout, method="direct"))
+        results[f"8.2|{layout}|fixed|direct"] = r
+        print(_row(f"{layout}, fixed, method direct", r, TABLE_8_2[(layout, "fixed")],
+                   optimal.get(layout)), flush=True)
 
     print("\nFigure 8.10: lap time against the heading tolerance (standard layout)")
     print(HEADER)
@@ -111,6 +119,9 @@ def reproduce(out: Path, quick: bool = False) -> dict:
     r = _run("thesis-8.1", PlanOptions(max_speed=3.0, max_accel=1.5))
     results["8.3"] = r
     print(_row("speed/acceleration limited", r, None), flush=True)
+    r = _run("thesis-8.1", PlanOptions(max_speed=3.0, max_accel=1.5, method="direct"))
+    results["8.3|direct"] = r
+    print(_row("speed/acceleration limited, direct", r, None), flush=True)
 
     print("\nChapter 6: stage lap times on thesis-6.2 (thesis settings: 12 values, penalty cost)")
     print(f"{'method':<34}{'stage 1':>9}{'stage 2':>9}{'stage 3':>9}   thesis         {'wall s':>7}")
@@ -130,6 +141,9 @@ def reproduce(out: Path, quick: bool = False) -> dict:
     results["6.2|optimal"] = opt62
     print(HEADER)
     print(_row("thesis-6.2, toolkit default", r, 11.61, opt62), flush=True)
+    r = _run("thesis-6.2", PlanOptions(method="direct"))
+    results["6.2|direct"] = r
+    print(_row("thesis-6.2, method direct", r, 11.61, opt62), flush=True)
 
     out.mkdir(parents=True, exist_ok=True)
     best = results.get("8.2|standard|fixed")

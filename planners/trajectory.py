@@ -36,6 +36,7 @@ from quadrace_env.vehicle import Vehicle
 __all__ = [
     "TrajectoryPoint",
     "Trajectory",
+    "TrajectoryBase",
     "MappedTrajectory",
     "SampledTrajectory",
     "load_trajectory",
@@ -83,30 +84,12 @@ def _gate_times(course: Course | None, t: np.ndarray, pos: np.ndarray) -> np.nda
     return np.array(times)
 
 
-@dataclass(frozen=True, eq=False)
-class MappedTrajectory:
-    """The planner's exact trajectory: ``x(t) = P(tau(t))`` with ``dt/dtau = lambda(tau)``."""
+class TrajectoryBase:
+    """Sampling, rotor thrusts, gate times and ``.npz`` saving on top of ``evaluate``.
 
-    path: VirtualPath
-    heading: HeadingProfile
-    mapping: Mapping
-    vehicle: Vehicle
-    course: Course | None = None
-    meta: dict = field(default_factory=dict)
-
-    @property
-    def duration(self) -> float:
-        """Lap time T, s."""
-        return self.mapping.duration
-
-    def evaluate(self, t: np.ndarray) -> TrajectoryPoint:
-        """States at ``t`` (s), exact through the chain rule (eqs. 6.3-6.7)."""
-        t = np.clip(np.atleast_1d(np.asarray(t, dtype=float)), 0.0, self.duration)
-        tau = self.mapping.tau_at(t)
-        lam = self.mapping.derivatives(tau, 3)
-        x = time_derivatives(self.path.derivatives(tau, 4), lam)
-        y = time_derivatives(self.heading.derivatives(tau, 2), lam)
-        return TrajectoryPoint(*x, *y)
+    Subclasses provide ``duration``, ``evaluate(t)`` and the attributes ``vehicle``, ``course``
+    (or None) and ``meta`` (a dict).
+    """
 
     def thrusts(self, t: np.ndarray) -> np.ndarray:
         """``(N, 4)`` rotor thrusts (N) from the inverse dynamics of this layout."""
@@ -148,6 +131,32 @@ class MappedTrajectory:
         buf = io.BytesIO()
         np.savez_compressed(buf, meta=np.array(json.dumps(info)), **arrays)
         atomic_write_bytes(path, buf.getvalue())
+
+
+@dataclass(frozen=True, eq=False)
+class MappedTrajectory(TrajectoryBase):
+    """The planner's exact trajectory: ``x(t) = P(tau(t))`` with ``dt/dtau = lambda(tau)``."""
+
+    path: VirtualPath
+    heading: HeadingProfile
+    mapping: Mapping
+    vehicle: Vehicle
+    course: Course | None = None
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def duration(self) -> float:
+        """Lap time T, s."""
+        return self.mapping.duration
+
+    def evaluate(self, t: np.ndarray) -> TrajectoryPoint:
+        """States at ``t`` (s), exact through the chain rule (eqs. 6.3-6.7)."""
+        t = np.clip(np.atleast_1d(np.asarray(t, dtype=float)), 0.0, self.duration)
+        tau = self.mapping.tau_at(t)
+        lam = self.mapping.derivatives(tau, 3)
+        x = time_derivatives(self.path.derivatives(tau, 4), lam)
+        y = time_derivatives(self.heading.derivatives(tau, 2), lam)
+        return TrajectoryPoint(*x, *y)
 
 
 @dataclass(frozen=True, eq=False)

@@ -201,6 +201,51 @@ def test_random_start_places_members_behind_a_gate():
     np.testing.assert_array_equal(env0.reset(seed=3)[0], env1.reset(seed=3)[0])
 
 
+def test_approach_funnel_potential():
+    """Distance to go through the approach funnel (and plain distance without one)."""
+    plain = gym.make("quadrace/Race-v0", target_offset=1.5).unwrapped.core
+    core = gym.make("quadrace/Race-v0", target_offset=1.5, approach_distance=3.0,
+                    approach_radius=1.5).unwrapped.core
+    gate = core.course.gates[1]
+    c, axis = gate.position, gate.axis
+    side = np.cross(axis, [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    target, pre = c + 1.5 * axis, c - 3.0 * axis
+    pts = np.array([c - 1.5 * axis,                # on the axis, inside: straight to the target
+                    c - 1.5 * axis + 0.9 * side,   # cone radius there 0.35 + 1.15 / 2 = 0.925
+                    c - 1.5 * axis + 0.95 * side,  # just outside: round by the approach point
+                    c - 3.5 * axis,                # before the approach point
+                    c + 0.3 * axis + 0.1 * side])  # past the plane, not passed: outside
+    g = np.ones(len(pts), dtype=np.int64)
+    via = np.linalg.norm(pts - pre, axis=1) + 4.5
+    direct = np.linalg.norm(pts - target, axis=1)
+    np.testing.assert_allclose(core.potential(pts, g), [direct[0], direct[1], via[2], via[3],
+                                                         via[4]])
+    np.testing.assert_allclose(plain.potential(pts, g), direct)
+    # continuous along the axis through the approach point; the finish has no funnel
+    eps = np.array([pre - 1e-9 * axis, pre + 1e-9 * axis])
+    np.testing.assert_allclose(*core.potential(eps, np.ones(2, dtype=np.int64)), atol=1e-8)
+    fin = np.array([[3.0, 4.0, -1.0]])
+    last = np.array([core.n_gates])
+    np.testing.assert_allclose(core.potential(fin, last), plain.potential(fin, last))
+    with pytest.raises(ValueError, match="approach_distance"):
+        gym.make("quadrace/Race-v0", approach_distance=-1.0)
+
+
+def test_progress_reward_is_the_potential_decrease():
+    env = gym.make("quadrace/Race-v0", action_mode="acceleration", start_noise=0.0,
+                   approach_distance=2.0, target_offset=1.0).unwrapped
+    env.reset(seed=0)
+    core = env.core
+    total, phi0 = 0.0, core.potential(core.sim.y[:, 0:3].copy(), core.next_gate.copy())[0]
+    for _ in range(80):
+        _, _, term, _, info = env.step(np.array([0.5, 0.0, 0.0, 0.0], np.float32))
+        total += info["reward_terms"]["progress"]
+        assert not term and info["gates_passed"] == 0
+    phi1 = core.potential(core.sim.y[:, 0:3].copy(), core.next_gate.copy())[0]
+    assert total == pytest.approx(phi0 - phi1, abs=1e-9) and total > 0.3
+
+
 def test_a_missed_gate_ends_the_episode_only_when_asked():
     for terminates in (False, True):
         env = gym.make("quadrace/Race-v0", start_noise=0.0, miss_terminates=terminates).unwrapped
@@ -351,7 +396,8 @@ def _rollout_single(env_id, seeds, actions, kwargs):
                                                    "wind_speed": (3.0, 8.0)}}),
     ("quadrace/Race-v0", {"action_mode": "ctbr", "max_episode_steps": 23}),
     ("quadrace/Race-v0", {"action_mode": "acceleration", "max_episode_steps": 21,
-                          "random_start": 0.5, "miss_terminates": True, "target_offset": 1.0}),
+                          "random_start": 0.5, "miss_terminates": True, "target_offset": 1.0,
+                          "approach_distance": 2.0}),
     ("quadrace/Track-v0", dict(TRACK, disturbance="wind", max_episode_steps=19,
                                domain_randomization={"mass": (0.9, 1.1)})),
 ])

@@ -99,6 +99,7 @@ class RaceCore(BatchedCore):
                  start_speed: float = 2.0, bounds_margin: float = 3.0,
                  max_body_rate: float = 8.0, rate_gain: float = 20.0, max_accel: float = 6.0,
                  thrust_share: float = 0.95, target_offset: float = 0.0,
+                 approach_distance: float = 0.0, approach_radius: float = 1.0,
                  miss_terminates: bool = False,
                  render_mode: str | None = None, render_modes: Sequence[str] = ()):
         common = _Common(course=course, layout=layout, disturbance=disturbance,
@@ -156,6 +157,15 @@ class RaceCore(BatchedCore):
         # progress targets: each gate's centre moved `offset` m along its passing direction
         self.targets = self.centres.copy()
         self.targets[:-1] += offset * self.rotations[:-1, :, 0]
+        self.approach_distance = float(approach_distance)
+        if not (np.isfinite(self.approach_distance) and self.approach_distance >= 0):
+            raise ValueError("approach_distance must be a distance >= 0 m (0: no approach "
+                             f"funnel; got {approach_distance!r})")
+        self.approach_radius = check_positive("approach_radius", approach_radius)
+        # approach points, approach_distance m before each gate centre (the finish: itself)
+        self.approach_points = self.targets.copy()
+        self.approach_points[:-1] = (self.centres[:-1]
+                                     - self.approach_distance * self.rotations[:-1, :, 0])
         d0 = self.centres[0] - self.course.start.position
         self.start_yaw = float(np.arctan2(d0[1], d0[0]))
         self.prev_dist = np.zeros(num)
@@ -200,13 +210,40 @@ class RaceCore(BatchedCore):
         hover = np.full((n, 4), self.vehicle.hover_thrust)
         self.sim.reset(mask, rngs, QuadState(pos, vel, rot, np.zeros((n, 3)), hover))
         self.gates.next_gate[idx] = first[idx]
-        self.prev_dist[idx] = np.linalg.norm(pos[idx] - self.targets[first[idx]], axis=-1)
+        self.prev_dist[idx] = self.potential(pos[idx], first[idx])
         self.prev_action[idx] = 0.0
         self.last_thrusts[idx] = self.vehicle.hover_thrust
         if mask[0]:
             self.trail.clear()
             self.trail.append(self.sim.y[0, 0:3].copy())
         return {"gates_passed": self.next_gate.copy()}
+
+    def potential(self, p: np.ndarray, gate: np.ndarray) -> np.ndarray:
+        """``(N,)`` distance to go, m: the progress reward is its decrease over a step.
+
+        Without an approach funnel (``approach_distance = 0``) the distance from ``p`` to the
+        gate's progress target. With one, the funnel is the cone on the gate's axis from the
+        approach point (``approach_distance`` m before the centre, radius ``approach_radius``)
+        to the opening; inside it the distance to the target, outside it the distance to the
+        approach point plus the approach point's distance to the target. The same function
+        of position is used before and after each step, so flying in and out of the funnel
+        earns nothing.
+        """
+        to_target = np.linalg.norm(p - self.targets[gate], axis=-1)
+        a = self.approach_distance
+        if a == 0.0:
+            return to_target
+        d = p - self.centres[gate]
+        axis = self.rotations[gate][:, :, 0]
+        ax = np.einsum("ni,ni->n", d, axis)
+        lat = np.linalg.norm(d - ax[:, None] * axis, axis=-1)
+        inner = np.minimum(self.gates.inner[gate], self.approach_radius)
+        inside = ((ax >= -a) & (ax <= 0.0)
+                  & (lat <= inner + (self.approach_radius - inner) * (-ax / a)))
+        pre = self.approach_points[gate]
+        around = (np.linalg.norm(p - pre, axis=-1)
+                  + np.linalg.norm(pre - self.targets[gate], axis=-1))
+        return np.where(inside | (gate == self.n_gates), to_target, around)
 
     def set_opening(self, radius: float | None) -> None:
         """A training curriculum: every gate's opening widened to at least ``radius`` m.
@@ -290,9 +327,10 @@ class RaceCore(BatchedCore):
         p1 = self.sim.y[:, 0:3]
         g = self.next_gate.copy()
         passed, collision, out = self.gates.update(p0, p1)
-        dist_old = np.linalg.norm(p1 - self.targets[g], axis=-1)
-        dist_new = np.linalg.norm(p1 - self.targets[self.next_gate], axis=-1)
-        success = (self.next_gate == self.n_gates) & (dist_new < self.finish_radius)
+        dist_old = self.potential(p1, g)
+        dist_new = self.potential(p1, self.next_gate)
+        success = ((self.next_gate == self.n_gates)
+                   & (np.linalg.norm(p1 - self.targets[-1], axis=-1) < self.finish_radius))
         missed = self.gates.missed.copy()
         crash = (collision | out | diverged | (missed & self.miss_terminates)) & ~success
         w = self.weights
@@ -396,7 +434,10 @@ class RaceEnv(BatchedEnv):
     A sum of named terms, each returned in ``info["reward_terms"]``:
     ``progress`` = ``progress_weight`` x (decrease of the distance to the target gate's centre,
     m; with ``target_offset`` the point that far beyond the centre along the passing
-    direction, so that flying on through the opening keeps paying); ``gate`` =
+    direction, so that flying on through the opening keeps paying; with
+    ``approach_distance`` the distance to go through an approach funnel on the gate's axis,
+    see :meth:`RaceCore.potential`, so that a gate turned away from the last one is not
+    approached side-on); ``gate`` =
     ``gate_weight`` per gate passed (and on finishing); ``crash`` = ``-crash_weight`` on a
     collision, leaving the course volume, divergence or (with ``miss_terminates``) a missed
     gate; ``rate`` = ``-rate_weight`` x ``|Omega|^2``; ``time`` = ``-time_weight`` per second
@@ -438,6 +479,7 @@ class RaceEnv(BatchedEnv):
     | ``time_weight`` | 0 | reward per second of flight (negative) |
     | ``finish_radius`` | ``1.0`` | m |
     | ``target_offset`` | ``0`` | progress target beyond each gate centre, m |
+    | ``approach_distance``, ``approach_radius`` | ``0``, ``1`` | approach funnel: length, mouth radius, m |
     | ``miss_terminates`` | ``False`` | a missed gate ends the episode as a crash |
     | ``start_noise`` | ``0.1`` | m |
     | ``max_body_rate``, ``rate_gain`` | ``8``, ``20`` | ctbr: rate scale (rad/s), loop gain (1/s) |

@@ -1,0 +1,535 @@
+"""Direct minimum-time refinement: path and timing optimised together (beyond the thesis).
+
+The thesis's planner keeps the path it found first and only re-times it through the mapping
+function lambda(tau). This method (``PlanOptions(method="direct")``) optimises the path and
+its timing together. The trajectory is split at the gate planes into legs; each leg is a
+clamped B-spline of degree 5 in its normalised time ``s = (t - t_i) / T_i`` and the legs join
+at the gate planes with position ... snap continuous, so the whole lap is smooth to snap. The
+unknowns are every leg's control points ``C_i`` and rate ``u_i = 1 / T_i``; the time
+derivatives ``x^(r)(t) = u_i^r C_i^T B^(r)(s)`` are linear in ``C_i`` at fixed samples, and
+every rotor thrust is a closed-form function of them through the differential-flatness map
+(thesis 7.1.2, written once more in CasADi symbols so that IPOPT gets exact gradients; a test
+holds it equal to :func:`quadrace_env.flatness.inverse_dynamics`). The problem
+
+    minimise sum_i T_i
+    subject to  f_min + margin <= f_k(t_m) <= f_max - margin   every rotor k, every sample m
+                the start's position and derivatives, the finish position (and velocity)
+                snap-continuous joints on each gate plane, inside its opening (less a margin),
+                the leg's end and the next leg's start, followed exactly (they are single
+                polynomial pieces) up to twice the time to the tube's faces, inside it too
+                optional |v| <= v_max and |a| <= a_max at the samples (8.3)
+
+is solved by IPOPT (quasi-Newton Hessian) from a least-squares fit of a start trajectory that
+passes every gate (the planner uses its stage-1 trajectory, which need not be feasible). Then
+an independent re-check at ``check_hz`` (numpy inverse dynamics) adds the worst instant of
+every violating run as a new sample and re-solves from the last optimum (cutting planes),
+until nothing is violated; gates passed in order and collisions are re-checked on that grid.
+
+Heading: fixed (``b1d`` at a constant yaw). Needs CasADi (``pip install 'quadrace[optimal]'``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy.interpolate import BSpline, make_lsq_spline
+
+from planners.errors import PlannerError
+from planners.trajectory import TrajectoryBase, TrajectoryPoint
+from quadrace_env.course import Course
+from quadrace_env.vehicle import Vehicle
+
+__all__ = ["SplineTrajectory", "DirectResult", "refine_min_time"]
+
+DEGREE = 5
+SLOTS = 16  # re-check samples per leg added between rebuilds of the NLP
+WALLS = 10  # collision half-space cuts per leg
+NEAR_JOINT = 0.2  # s: a collision this close to a leg's own gate passage is the tube's wall
+
+
+@dataclass(frozen=True, eq=False)
+class SplineTrajectory(TrajectoryBase):
+    """Legs ``x(t) = C_i^T B_i((t - t_i) / T_i)``, clamped B-splines, fixed heading ``yaw``.
+
+    Attributes:
+        splines: one :class:`scipy.interpolate.BSpline` per leg, in the leg's normalised time.
+        durations: ``(L,)`` leg durations ``T_i``, s.
+        vehicle: vehicle parameters (for the rotor thrusts).
+        yaw_angle: the fixed heading, rad.
+        course: the course, if any (gate times).
+        meta: free-form metadata saved with the ``.npz``.
+    """
+
+    splines: tuple
+    durations: np.ndarray
+    vehicle: Vehicle
+    yaw_angle: float = 0.0
+    course: Course | None = None
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def duration(self) -> float:
+        """Lap time T, s."""
+        return float(np.sum(self.durations))
+
+    @property
+    def edges(self) -> np.ndarray:
+        """``(L + 1,)`` leg start times and the end, s."""
+        return np.concatenate([[0.0], np.cumsum(self.durations)])
+
+    def evaluate(self, t: np.ndarray) -> TrajectoryPoint:
+        """States at ``t`` (s, clipped to ``[0, T]``); yaw rate and acceleration are zero."""
+        t = np.clip(np.atleast_1d(np.asarray(t, dtype=float)), 0.0, self.duration)
+        edges, leg = self.edges, self.leg_at(t)
+        d = [np.empty((t.shape[0], 3)) for _ in range(5)]
+        for i, (spl, dur) in enumerate(zip(self.splines, self.durations, strict=True)):
+            m = leg == i
+            if m.any():
+                s = np.clip((t[m] - edges[i]) / dur, 0.0, 1.0)
+                for r in range(5):
+                    d[r][m] = spl(s, nu=r) / dur**r
+        n = t.shape[0]
+        return TrajectoryPoint(*d, np.full(n, self.yaw_angle), np.zeros(n), np.zeros(n))
+
+    def leg_at(self, t: np.ndarray) -> np.ndarray:
+        """Index of the leg flown at each time ``t`` (s)."""
+        return np.clip(np.searchsorted(self.edges, t, side="right") - 1, 0,
+                       len(self.splines) - 1)
+
+    def stretched(self, factor: float) -> SplineTrajectory:
+        """The same path flown ``factor`` times slower."""
+        return replace(self, durations=self.durations * factor, meta=dict(self.meta))
+
+
+@dataclass(frozen=True)
+class DirectResult:
+    """Refinement outcome.
+
+    Attributes:
+        trajectory: the refined :class:`SplineTrajectory`.
+        status: IPOPT's return status of the last solve.
+        iterations: IPOPT iterations over all solves.
+        solves: solves (1 + the re-check rounds that added samples).
+        wall_time: total, s.
+        solve_time: inside IPOPT, s.
+        min_thrust: smallest rotor thrust of the re-check, N.
+        max_thrust: largest rotor thrust of the re-check, N.
+    """
+
+    trajectory: SplineTrajectory
+    status: str
+    iterations: int
+    solves: int
+    wall_time: float
+    solve_time: float
+    min_thrust: float
+    max_thrust: float
+
+
+def _basis(knots: np.ndarray, s: np.ndarray, order: int) -> np.ndarray:
+    """``(len(s), n)`` values of the ``order``-th derivative of every basis function."""
+    n = len(knots) - DEGREE - 1
+    spl = BSpline(knots, np.eye(n), DEGREE, extrapolate=False)
+    return np.nan_to_num(spl.derivative(order)(s) if order else spl(s))
+
+
+def _thrust_function(ca, vehicle: Vehicle, yaw: float):
+    """CasADi ``(a, j, s) -> rotor thrusts`` for one sample (3-vectors in, 4 out), fixed yaw.
+
+    The same map as :func:`quadrace_env.flatness.inverse_dynamics` with ``psi' = psi'' = 0``:
+    ``b3`` the unit of ``g e3 - a``, ``b2`` the unit of ``b3 x b1d``, ``b1 = b2 x b3``,
+    ``Omega = vee(R^T R')``, ``Omega' = vee(R^T R'')``, ``M = J Omega' + Omega x J Omega``.
+    """
+    a, j, sn = ca.SX.sym("a", 3), ca.SX.sym("j", 3), ca.SX.sym("s", 3)
+
+    def unit(u, du, ddu):
+        n = ca.norm_2(u)
+        e = u / n
+        dn = ca.dot(e, du)
+        de = (du - e * dn) / n
+        ddn = ca.dot(de, du) + ca.dot(e, ddu)
+        dde = (ddu - 2 * de * dn - e * ddn) / n
+        return e, de, dde, n
+
+    g = ca.DM([0.0, 0.0, vehicle.gravity])
+    b3, db3, ddb3, norm = unit(g - a, -j, -sn)
+    h = ca.DM([np.cos(yaw), np.sin(yaw), 0.0])
+    b2, db2, ddb2, _ = unit(ca.cross(b3, h), ca.cross(db3, h), ca.cross(ddb3, h))
+    b1 = ca.cross(b2, b3)
+    db1 = ca.cross(db2, b3) + ca.cross(b2, db3)
+    ddb1 = ca.cross(ddb2, b3) + 2 * ca.cross(db2, db3) + ca.cross(b2, ddb3)
+    rot = ca.horzcat(b1, b2, b3)
+    w_hat = rot.T @ ca.horzcat(db1, db2, db3)
+    wd_hat = rot.T @ ca.horzcat(ddb1, ddb2, ddb3)
+    def vee(m):  # the skew part (R^T R'' = hat(Omega') + hat(Omega)^2, the square symmetric)
+        return 0.5 * ca.vertcat(m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1])
+
+    omega, omega_dot = vee(w_hat), vee(wd_hat)
+    jm = ca.DM(vehicle.inertia)
+    moment = jm @ omega_dot + ca.cross(omega, jm @ omega)
+    wrench = ca.vertcat(vehicle.mass * norm, moment)
+    return ca.Function("thrusts", [a, j, sn], [ca.DM(vehicle.allocation_inv) @ wrench])
+
+
+def _legs(course: Course, start, tt: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    """Leg boundaries: 0, the start trajectory's gate-plane crossing times, its duration."""
+    res = course.passages(pos)
+    if res.count < len(course.gates):
+        raise PlannerError(f"the start trajectory misses gate {res.count + 1}; plan it with "
+                           "another method first", status="gates")
+    times = [0.0]
+    for k, gate in zip(res.segments, course.gates, strict=True):
+        a0, a1 = gate.local(pos[k : k + 2])[:, 0]
+        times.append(float(tt[k] + (tt[k + 1] - tt[k]) * (-a0) / (a1 - a0)))
+    times.append(float(start.duration))
+    return np.array(times)
+
+
+def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0,
+                    intervals: int = 48, samples_per_knot: int = 3,
+                    thrust_margin: float = 0.05, gate_margin: float = 0.05,
+                    min_gate_speed: float = 0.5, max_speed: float | None = None,
+                    max_accel: float | None = None, cuts: int = 6,
+                    max_iter: int = 500, check_hz: float = 1000.0,
+                    verbose: bool = False) -> DirectResult:
+    """Minimise the lap time of a fixed-heading piecewise B-spline (see module docstring).
+
+    Args:
+        course: the course (start/finish conditions, gates).
+        start: a trajectory (``duration``, ``evaluate``) to start from; it must pass every gate.
+        vehicle: vehicle parameters (mass, inertia, allocation, rotor limits).
+        yaw: the fixed heading, rad.
+        intervals: knot intervals in all, shared among the legs by their durations (at
+            least 3 each).
+        samples_per_knot: thrust-constraint samples per knot interval.
+        thrust_margin: margin kept inside the rotor limits at the samples, N.
+        gate_margin: radial margin kept inside each opening, m.
+        min_gate_speed: least speed along each gate's axis at its plane, m/s.
+        max_speed: optional speed bound over the whole lap, m/s (8.3).
+        max_accel: optional acceleration-magnitude bound, m/s^2.
+        cuts: re-solves with the re-check's violating instants added as samples.
+        max_iter: IPOPT iteration limit per solve.
+        check_hz: rate of the independent re-check.
+        verbose: print a line per solve (build and IPOPT times, iterations, lap).
+
+    Raises:
+        PlannerError: CasADi missing, the start misses a gate, or no feasible refinement.
+    """
+    from planners.optimal import require_casadi
+
+    ca = require_casadi()
+    t_start = time.perf_counter()
+    t0 = float(start.duration)
+    tt = np.linspace(0.0, t0, max(4000, int(t0 * 400)))
+    pos0 = start.evaluate(tt).pos
+    bounds = _legs(course, start, tt, pos0)
+    legs = []
+    for ta, tb in zip(bounds[:-1], bounds[1:], strict=True):
+        n_int = max(3, int(np.ceil(intervals * (tb - ta) / t0)))
+        knots = np.concatenate([np.zeros(DEGREE + 1), np.linspace(0, 1, n_int + 1)[1:-1],
+                                np.ones(DEGREE + 1)])
+        ts = np.linspace(ta, tb, max(200, 20 * n_int))
+        fit = make_lsq_spline((ts - ta) / (tb - ta), start.evaluate(ts).pos, knots, k=DEGREE)
+        legs.append({"knots": knots, "c0": fit.c, "T0": tb - ta,
+                     "s": np.linspace(0.0, 1.0, n_int * samples_per_knot + 1)})
+    thr_fn = _thrust_function(ca, vehicle, yaw)
+    x0 = np.concatenate([np.concatenate([leg["c0"].T.ravel() for leg in legs]),
+                         [1.0 / leg["T0"] for leg in legs]])
+    status, iters, t_solve, built, t_build = "", 0, 0.0, None, 0.0
+    warm: dict = {}
+    for _round in range(cuts + 1):
+        if built is None or any(len(leg["cuts"]) > SLOTS for leg in legs):
+            for leg in legs:  # (re)build: the cuts so far become fixed samples
+                leg["s"] = np.union1d(leg["s"], leg.pop("cuts", []))
+                leg["cuts"] = []
+                leg.setdefault("walls", [])
+            t_b = time.perf_counter()
+            built = _build(ca, course, vehicle, legs, thr_fn, thrust_margin, gate_margin,
+                           min_gate_speed, max_speed, max_accel, max_iter)
+            t_build += time.perf_counter() - t_b
+            warm = {}
+        solver, lbx, lbg, ubg, unpack, slot_rows, wall_rows = built
+        lbg, ubg = lbg.copy(), ubg.copy()
+        p = []
+        for leg, rows, wrows in zip(legs, slot_rows, wall_rows, strict=True):
+            used = len(leg["cuts"])
+            s_slot = np.r_[leg["cuts"], np.full(SLOTS - used, 0.5)]
+            p += [_basis(leg["knots"], s_slot, r).ravel() for r in (1, 2, 3, 4)]
+            off = rows.reshape(-1, SLOTS)[:, used:].ravel()  # unused slots: unconstrained
+            lbg[off], ubg[off] = -np.inf, np.inf
+            walls = leg["walls"]
+            w_s = np.r_[[w[0] for w in walls], np.full(WALLS - len(walls), 0.5)]
+            w_n = np.vstack([np.reshape([w[1] for w in walls], (-1, 3)),
+                             np.zeros((WALLS - len(walls), 3))])
+            w_d = np.r_[[w[2] for w in walls], np.zeros(WALLS - len(walls))]
+            p += [_basis(leg["knots"], w_s, 0).ravel(), w_n.ravel(), w_d]
+            lbg[wrows[len(walls):]], ubg[wrows[len(walls):]] = -np.inf, np.inf
+        t1 = time.perf_counter()
+        sol = solver(x0=x0, p=np.concatenate(p), lbx=lbx, lbg=lbg, ubg=ubg, **warm)
+        t_solve += time.perf_counter() - t1
+        st = solver.stats()
+        status, iters = str(st.get("return_status", "")), iters + int(st.get("iter_count", 0))
+        x0 = np.asarray(sol["x"]).ravel()
+        warm = {"lam_x0": sol["lam_x"], "lam_g0": sol["lam_g"]}
+        traj = _piecewise(legs, unpack(x0), vehicle, yaw, course)
+        added = _cut(traj, legs, vehicle, check_hz, max_speed, max_accel)
+        added += _wall_cuts(traj, legs, course, check_hz, gate_margin)
+        if verbose:
+            print(f"direct round {_round}: builds so far {t_build:.2f} s, IPOPT "
+                  f"{st.get('iter_count')} iterations {time.perf_counter() - t1:.2f} s, {status}, "
+                  f"lap {traj.duration:.3f} s, {added} re-check samples added")
+        if not added:
+            break
+    lo, hi = _verify(traj, course, vehicle, check_hz, max_speed, max_accel)
+    return DirectResult(traj, status, iters, _round + 1, time.perf_counter() - t_start, t_solve,
+                        lo, hi)
+
+
+def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrust_margin: float,
+           gate_margin: float, min_gate_speed: float, max_speed: float | None,
+           max_accel: float | None, max_iter: int):
+    """The NLP over every leg's control points and rate ``u_i = 1 / T_i``.
+
+    Besides each leg's fixed samples it has ``SLOTS`` more per leg whose basis rows are
+    parameters, so the re-check's cuts are added without building the NLP again (an unused
+    slot gets infinite bounds). Returns the solver, the bounds, an unpacker and the
+    constraint rows of every leg's slots (``(k, SLOTS)`` blocks flattened, k the rows per slot).
+    """
+    cs, us, g, lb, ub, params, slot_rows, wall_rows = [], [], [], [], [], [], [], []
+    n_rows = [0]
+
+    def add(expr, lo, hi):
+        g.append(ca.vec(expr))
+        k = expr.numel()
+        n_rows[0] += k
+        lb.append(np.broadcast_to(np.asarray(lo, float), (k,)))
+        ub.append(np.broadcast_to(np.asarray(hi, float), (k,)))
+
+    for i, leg in enumerate(legs):
+        n = len(leg["knots"]) - DEGREE - 1
+        c, u = ca.SX.sym(f"c{i}", n, 3), ca.SX.sym(f"u{i}")
+        cs.append(c)
+        us.append(u)
+        acc, jerk, snap = ((_sparse(ca, _basis(leg["knots"], leg["s"], r)) @ c).T * u**r
+                           for r in (2, 3, 4))
+        add(thr_fn.map(len(leg["s"]))(acc, jerk, snap), vehicle.thrust_min + thrust_margin,
+            vehicle.thrust_max - thrust_margin)
+        if max_speed is not None:
+            vel = (_sparse(ca, _basis(leg["knots"], leg["s"], 1)) @ c).T * u
+            add(ca.sum1(vel**2), 0.0, max_speed**2)
+        if max_accel is not None:
+            add(ca.sum1(acc**2), 0.0, max_accel**2)
+        slot = [ca.SX.sym(f"p{i}_{r}", n, SLOTS) for r in (1, 2, 3, 4)]
+        params += slot
+        vel, acc, jerk, snap = ((b.T @ c).T * u**r
+                                for b, r in zip(slot, (1, 2, 3, 4), strict=True))
+        first = n_rows[0]
+        add(thr_fn.map(SLOTS)(acc, jerk, snap), vehicle.thrust_min + thrust_margin,
+            vehicle.thrust_max - thrust_margin)
+        rows = [np.arange(first, n_rows[0]).reshape(SLOTS, 4).T]  # (4, SLOTS)
+        for bound, val in ((max_speed, vel), (max_accel, acc)):
+            if bound is not None:
+                first = n_rows[0]
+                add(ca.sum1(val**2), 0.0, bound**2)
+                rows.append(np.arange(first, n_rows[0])[None, :])
+        slot_rows.append(np.vstack(rows).ravel())
+        # WALLS half-space cuts n . x(s) >= d (basis rows, normals, offsets as parameters)
+        w_b, w_n, w_d = (ca.SX.sym(f"w{i}_b", n, WALLS), ca.SX.sym(f"w{i}_n", 3, WALLS),
+                         ca.SX.sym(f"w{i}_d", 1, WALLS))
+        params += [w_b, w_n, w_d]
+        first = n_rows[0]
+        add(ca.sum1(w_n * (w_b.T @ c).T) - w_d, 0.0, np.inf)
+        wall_rows.append(np.arange(first, n_rows[0]))
+
+    def deriv(i: int, s: float, r: int):
+        return (ca.DM(_basis(legs[i]["knots"], np.array([s]), r)) @ cs[i]).T * us[i] ** r
+
+    for r, val in enumerate(np.asarray(course.start.conditions(), float)[:5]):  # x, v, a, j, s
+        keep = np.flatnonzero(np.isfinite(val))
+        if keep.size:
+            add(deriv(0, 0.0, r)[keep.tolist()] - ca.DM(val[keep]), 0.0, 0.0)
+    last = len(legs) - 1
+    for r, val in enumerate((np.asarray(course.finish.position, float),
+                             np.asarray(course.finish.velocity, float))):
+        keep = np.flatnonzero(np.isfinite(val))
+        if keep.size:
+            add(deriv(last, 1.0, r)[keep.tolist()] - ca.DM(val[keep]), 0.0, 0.0)
+    for k, gate in enumerate(course.gates):
+        for r in range(5):  # snap-continuous joint at the gate plane
+            add(deriv(k, 1.0, r) - deriv(k + 1, 0.0, r), 0.0, 0.0)
+        rg = ca.DM(gate.rotation)
+        loc = rg.T @ (deriv(k, 1.0, 0) - ca.DM(gate.position))
+        vl = rg.T @ deriv(k, 1.0, 1)
+        r_in = gate.inner_radius - gate_margin
+        add(loc[0], 0.0, 0.0)
+        add(ca.sumsqr(loc[1:]), 0.0, r_in**2)
+        add(vl[0], min_gate_speed, np.inf)
+        # inside the tube: the last (first) polynomial piece of the leg before (after) the
+        # plane, exactly its Taylor series at the joint, at times up to 2 x the time to
+        # the faces at the plane's axial speed, stays within the opening
+        tau_face = 0.5 * gate.length / vl[0]
+        for leg, s_end, sign in ((k, 1.0, -1.0), (k + 1, 0.0, 1.0)):
+            d = [deriv(leg, s_end, r) for r in range(DEGREE + 1)]
+            for frac in (0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0):
+                tau = sign * frac * tau_face
+                pt = sum(d[r] * tau**r / math.factorial(r) for r in range(DEGREE + 1))
+                lat = (rg.T @ (pt - ca.DM(gate.position)))[1:]
+                add(ca.sumsqr(lat), 0.0, r_in**2)
+    x = ca.vertcat(*[ca.vec(c) for c in cs], *us)
+    nlp = {"x": x, "p": ca.vertcat(*[ca.vec(q) for q in params]),
+           "f": sum(1.0 / u for u in us), "g": ca.vertcat(*g)}
+    opts = {"print_time": False,
+            "ipopt": {"max_iter": max_iter, "print_level": 0, "tol": 1e-6,
+                      "acceptable_tol": 1e-4, "mu_strategy": "adaptive",
+                      "hessian_approximation": "limited-memory",
+                      "warm_start_init_point": "yes"}}
+    solver = ca.nlpsol("direct", "ipopt", nlp, opts)
+    sizes = [c.numel() for c in cs]
+    lbx = np.full(x.numel(), -np.inf)
+    lbx[sum(sizes):] = 1e-3  # u_i > 0
+
+    def unpack(xv: np.ndarray) -> list[tuple[np.ndarray, float]]:
+        out, off = [], 0
+        for c, size in zip(cs, sizes, strict=True):
+            out.append(xv[off:off + size].reshape(3, c.shape[0]).T)
+            off += size
+        return [(ctrl, 1.0 / xv[off + i]) for i, ctrl in enumerate(out)]
+
+    return solver, lbx, np.concatenate(lb), np.concatenate(ub), unpack, slot_rows, wall_rows
+
+
+def _sparse(ca, a: np.ndarray):
+    """A dense numpy matrix as a CasADi sparse constant (B-spline bases are banded)."""
+    from scipy.sparse import csc_matrix
+
+    return ca.DM(csc_matrix(np.where(np.abs(a) > 0, a, 0.0)))
+
+
+def _piecewise(legs: list[dict], parts, vehicle: Vehicle, yaw: float, course: Course
+               ) -> SplineTrajectory:
+    splines = tuple(BSpline(leg["knots"], ctrl, DEGREE)
+                    for leg, (ctrl, _) in zip(legs, parts, strict=True))
+    return SplineTrajectory(splines, np.array([dur for _, dur in parts]), vehicle, float(yaw),
+                            course)
+
+
+def _violation(traj: SplineTrajectory, t: np.ndarray, vehicle: Vehicle,
+               max_speed: float | None, max_accel: float | None) -> np.ndarray:
+    """``(N,)`` worst violation at ``t``: rotor limits (N), speed (m/s), acceleration (m/s^2)."""
+    p = traj.evaluate(t)
+    thr = traj.thrusts(t)
+    viol = np.nan_to_num(np.maximum(vehicle.thrust_min - thr, thr - vehicle.thrust_max).max(1),
+                         nan=np.inf)
+    if max_speed is not None:
+        viol = np.maximum(viol, np.linalg.norm(p.vel, axis=1) - max_speed)
+    if max_accel is not None:
+        viol = np.maximum(viol, np.linalg.norm(p.acc, axis=1) - max_accel)
+    return viol
+
+
+def _runs(bad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """First and last index of every run of ``True`` in ``bad``."""
+    return (np.flatnonzero(bad & ~np.r_[False, bad[:-1]]),
+            np.flatnonzero(bad & ~np.r_[bad[1:], False]))
+
+
+def _cut(traj: SplineTrajectory, legs: list[dict], vehicle: Vehicle, check_hz: float,
+         max_speed: float | None, max_accel: float | None) -> int:
+    """Add the worst re-check violation of each violating run as a sample; how many."""
+    t = np.linspace(0.0, traj.duration, int(traj.duration * check_hz) + 2)
+    viol = _violation(traj, t, vehicle, max_speed, max_accel)
+    bad = viol > 0
+    if not bad.any():
+        return 0
+    edges, leg = traj.edges, traj.leg_at(t)
+    starts, ends = _runs(bad)
+    for a, b in zip(starts, ends, strict=True):
+        j = a + int(np.argmax(viol[a:b + 1]))
+        i = leg[j]
+        legs[i]["cuts"].append((t[j] - edges[i]) / traj.durations[i])
+    return len(starts)
+
+
+def _wall_cuts(traj: SplineTrajectory, legs: list[dict], course: Course, check_hz: float,
+               margin: float) -> int:
+    """Half-space cuts ``n . x >= d`` that push the deepest point of each colliding run out.
+
+    For a gate's ring: out through the nearer of its faces or its outer rim, or, within
+    ``NEAR_JOINT`` s of the plane crossing of the gate a leg ends or starts in (the tube being
+    passed), in towards its axis; for a sphere: out along the radius. Returns how many cuts
+    were added.
+    """
+    t = np.linspace(0.0, traj.duration, int(traj.duration * check_hz) + 2)
+    pos = traj.evaluate(t).pos
+    hits = np.concatenate([course.gate_collisions(pos), course.obstacle_collisions(pos)], axis=1)
+    bad = hits.any(axis=1)
+    if not bad.any():
+        return 0
+    edges, leg_of = traj.edges, traj.leg_at(t)
+    starts, ends = _runs(bad)
+    n_gates = len(course.gates)
+    for a, b in zip(starts, ends, strict=True):
+        best = None
+        for j in range(a, b + 1):
+            i, q = int(leg_of[j]), pos[j]
+            for k in np.flatnonzero(hits[j]):
+                if k < n_gates:
+                    gate = course.gates[k]
+                    ax, y, z = gate.local(q)
+                    rad = float(np.hypot(y, z))
+                    radial = gate.rotation @ np.array([0.0, y, z]) / max(rad, 1e-9)
+                    near = ((k == i - 1 and t[j] - edges[i] < NEAR_JOINT)
+                            or (k == i and edges[i + 1] - t[j] < NEAR_JOINT))
+                    if near:  # in the tube being passed: towards the axis
+                        cands = [(rad - (gate.inner_radius - margin), -radial,
+                                  float(-radial @ gate.position) - gate.inner_radius + margin)]
+                    else:
+                        face = np.sign(ax) if ax != 0 else 1.0
+                        nrm = face * gate.axis
+                        cands = [(0.5 * gate.length + margin - abs(ax), nrm,
+                                  float(nrm @ gate.position) + 0.5 * gate.length + margin),
+                                 (gate.outer_radius + margin - rad, radial,
+                                  float(radial @ gate.position) + gate.outer_radius + margin)]
+                else:
+                    sph = course.obstacles[k - n_gates]
+                    d = q - sph.centre
+                    nrm = d / max(float(np.linalg.norm(d)), 1e-9)
+                    cands = [(sph.radius + margin - float(np.linalg.norm(d)), nrm,
+                              float(nrm @ sph.centre) + sph.radius + margin)]
+                depth, nrm, off = min(cands, key=lambda c: c[0])
+                if best is None or depth > best[0]:
+                    best = (depth, i, (t[j] - edges[i]) / traj.durations[i], nrm, off)
+        _, i, s_cut, nrm, off = best
+        if len(legs[i]["walls"]) >= WALLS:
+            raise PlannerError(f"the direct refinement keeps entering a collision region near "
+                               f"t = {t[a]:.2f} s; raise gate_margin or plan with method "
+                               "'bspline'", status="collision")
+        legs[i]["walls"].append((float(s_cut), np.asarray(nrm, float), float(off)))
+    return len(starts)
+
+
+def _verify(traj: SplineTrajectory, course: Course, vehicle: Vehicle, check_hz: float,
+            max_speed: float | None, max_accel: float | None) -> tuple[float, float]:
+    """The independent re-check at ``check_hz``: ``(min, max)`` rotor thrust, or raise."""
+    t = np.linspace(0.0, traj.duration, int(traj.duration * check_hz) + 2)
+    viol = _violation(traj, t, vehicle, max_speed, max_accel)
+    if np.any(viol > 0):
+        k = int(np.argmax(viol))
+        raise PlannerError(f"the direct refinement still violates a limit at t = {t[k]:.3f} s "
+                           f"(by {viol[k]:.3g}) after its re-solves; allow more cuts or a larger "
+                           "thrust_margin, or plan with method 'bspline'", status="infeasible")
+    pos = traj.evaluate(t).pos
+    passed = course.passages(pos).count
+    if passed < len(course.gates):
+        raise PlannerError(f"the direct refinement misses gate {passed + 1}; raise gate_margin or "
+                           "plan with method 'bspline'", status="gates")
+    hit = course.in_collision(pos)
+    if hit.any():
+        raise PlannerError(f"the direct refinement enters a collision region at t = "
+                           f"{t[np.argmax(hit)]:.3f} s; raise gate_margin or plan with method "
+                           "'bspline'", status="collision")
+    thr = traj.thrusts(t)
+    return float(np.min(thr)), float(np.max(thr))
