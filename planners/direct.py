@@ -22,8 +22,12 @@ holds it equal to :func:`quadrace_env.flatness.inverse_dynamics`). The problem
 is solved by IPOPT (quasi-Newton Hessian) from a least-squares fit of a start trajectory that
 passes every gate (the planner uses its stage-1 trajectory, which need not be feasible). Then
 an independent re-check at ``check_hz`` (numpy inverse dynamics) adds the worst instant of
-every violating run as a new sample and re-solves from the last optimum (cutting planes),
-until nothing is violated; gates passed in order and collisions are re-checked on that grid.
+every violating run as a new sample and re-solves from the last optimum (cutting planes);
+where that grid enters a gate's ring or an obstacle, a half-space cut at the deepest point of
+the run pushes it out (through the nearer face or past the outer rim; into the opening for
+the tube being passed). The cuts are NLP parameters, so no re-solve rebuilds the problem
+until a leg has used ``SLOTS`` of them. The result passes the 1 kHz re-check (rotor limits,
+gates in order, no collision) or :class:`~planners.errors.PlannerError` says what failed.
 
 Heading: fixed (``b1d`` at a constant yaw). Needs CasADi (``pip install 'quadrace[optimal]'``).
 """
@@ -189,7 +193,7 @@ def _legs(course: Course, start, tt: np.ndarray, pos: np.ndarray) -> np.ndarray:
 
 
 def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0,
-                    intervals: int = 48, samples_per_knot: int = 3,
+                    intervals: int = 56, samples_per_knot: int = 3,
                     thrust_margin: float = 0.05, gate_margin: float = 0.05,
                     min_gate_speed: float = 0.5, max_speed: float | None = None,
                     max_accel: float | None = None, cuts: int = 6,
