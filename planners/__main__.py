@@ -134,6 +134,16 @@ def _demo_command(args: argparse.Namespace) -> int:
                     title=f"{course.name}: T = {result.lap_time:.2f} s",
                     waypoints=result.waypoints.positions)
     print(f"saved {out / 'plan.npz'} and {pic}")
+    try:  # beyond the thesis: path and timing optimised together (needs CasADi)
+        fast = plan(course, PlanOptions(layout=args.layout, method="direct"))
+    except PlannerError as exc:
+        print(f"method direct: {exc}")
+        return 0
+    fast.trajectory.save(out / "plan_direct.npz", meta={"course": course.name,
+                                                        "method": "direct"})
+    print(f"method direct (path and timing optimised together): lap time {fast.lap_time:.2f} s "
+          f"in {fast.wall_time:.1f} s of planning, rotor thrusts {np.nanmin(fast.check.thrusts):.2f}"
+          f"...{np.nanmax(fast.check.thrusts):.3f} N at 1 kHz; saved {out / 'plan_direct.npz'}")
     return 0
 
 
