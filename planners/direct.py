@@ -52,6 +52,7 @@ DEGREE = 5
 SLOTS = 16  # re-check samples per leg added between rebuilds of the NLP
 WALLS = 10  # collision half-space cuts per leg
 NEAR_JOINT = 0.2  # s: a collision this close to a leg's own gate passage is the tube's wall
+LIMIT_MARGIN = 2e-3  # relative margin kept inside the speed and acceleration bounds at the samples
 
 
 @dataclass(frozen=True, eq=False)
@@ -306,7 +307,7 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
     n_rows = [0]
 
     def add(expr, lo, hi):
-        g.append(ca.vec(expr))
+        g.append(ca.densify(ca.vec(expr)))  # a structural zero row must stay a row
         k = expr.numel()
         n_rows[0] += k
         lb.append(np.broadcast_to(np.asarray(lo, float), (k,)))
@@ -323,9 +324,9 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
             vehicle.thrust_max - thrust_margin)
         if max_speed is not None:
             vel = (_sparse(ca, _basis(leg["knots"], leg["s"], 1)) @ c).T * u
-            add(ca.sum1(vel**2), 0.0, max_speed**2)
+            add(ca.sum1(vel**2), 0.0, (max_speed * (1 - LIMIT_MARGIN)) ** 2)
         if max_accel is not None:
-            add(ca.sum1(acc**2), 0.0, max_accel**2)
+            add(ca.sum1(acc**2), 0.0, (max_accel * (1 - LIMIT_MARGIN)) ** 2)
         slot = [ca.SX.sym(f"p{i}_{r}", n, SLOTS) for r in (1, 2, 3, 4)]
         params += slot
         vel, acc, jerk, snap = ((b.T @ c).T * u**r
@@ -337,7 +338,7 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
         for bound, val in ((max_speed, vel), (max_accel, acc)):
             if bound is not None:
                 first = n_rows[0]
-                add(ca.sum1(val**2), 0.0, bound**2)
+                add(ca.sum1(val**2), 0.0, (bound * (1 - LIMIT_MARGIN)) ** 2)
                 rows.append(np.arange(first, n_rows[0])[None, :])
         slot_rows.append(np.vstack(rows).ravel())
         # WALLS half-space cuts n . x(s) >= d (basis rows, normals, offsets as parameters)

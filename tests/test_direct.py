@@ -128,3 +128,14 @@ def test_direct_start_must_pass_every_gate():
     with pytest.raises(PlannerError, match="misses gate 1") as err:
         refine_min_time(course, straight, vehicle=veh)
     assert err.value.status == "gates"
+
+
+def test_speed_and_acceleration_bounds_build_and_report(direct_81):
+    """The 8.3 bounds enter the NLP (a structurally zero row once broke its construction);
+    one IPOPT iteration without re-solves cannot satisfy them and says so, naming the fix."""
+    course, res = direct_81
+    veh = load_vehicle("standard")
+    with pytest.raises(PlannerError, match="still violates a limit") as err:
+        refine_min_time(course, res.trajectory, vehicle=veh, max_speed=3.0, max_accel=1.5,
+                        max_iter=1, cuts=0)
+    assert err.value.status == "infeasible"
