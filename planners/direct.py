@@ -42,6 +42,7 @@ import numpy as np
 from scipy.interpolate import BSpline, make_lsq_spline
 
 from planners.errors import PlannerError
+from planners.feasibility import Feasibility, Limits, States, check_states
 from planners.trajectory import TrajectoryBase, TrajectoryPoint
 from quadrace_env.course import Course
 from quadrace_env.vehicle import Vehicle
@@ -103,6 +104,13 @@ class SplineTrajectory(TrajectoryBase):
         """Index of the leg flown at each time ``t`` (s)."""
         return np.clip(np.searchsorted(self.edges, t, side="right") - 1, 0,
                        len(self.splines) - 1)
+
+    def feasibility(self, *, limits: Limits, check_hz: float = 1000.0) -> Feasibility:
+        """Rotor thrusts and limit violations on a ``check_hz`` grid over the lap."""
+        t = np.linspace(0.0, self.duration, int(self.duration * check_hz) + 2)
+        p = self.evaluate(t)
+        st = States(t / self.duration, t, np.stack(p[:5]), np.stack(p[5:]))
+        return check_states(st, self.duration, vehicle=self.vehicle, limits=limits)
 
     def stretched(self, factor: float) -> SplineTrajectory:
         """The same path flown ``factor`` times slower."""
@@ -425,14 +433,10 @@ def _violation(traj: SplineTrajectory, t: np.ndarray, vehicle: Vehicle,
                max_speed: float | None, max_accel: float | None) -> np.ndarray:
     """``(N,)`` worst violation at ``t``: rotor limits (N), speed (m/s), acceleration (m/s^2)."""
     p = traj.evaluate(t)
-    thr = traj.thrusts(t)
-    viol = np.nan_to_num(np.maximum(vehicle.thrust_min - thr, thr - vehicle.thrust_max).max(1),
-                         nan=np.inf)
-    if max_speed is not None:
-        viol = np.maximum(viol, np.linalg.norm(p.vel, axis=1) - max_speed)
-    if max_accel is not None:
-        viol = np.maximum(viol, np.linalg.norm(p.acc, axis=1) - max_accel)
-    return viol
+    st = States(t / traj.duration, t, np.stack(p[:5]), np.stack(p[5:]))
+    f = check_states(st, traj.duration, vehicle=vehicle,
+                     limits=Limits.for_vehicle(vehicle, max_speed=max_speed, max_accel=max_accel))
+    return np.maximum.reduce([f.thrust_violation, f.speed_violation, f.accel_violation])
 
 
 def _runs(bad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

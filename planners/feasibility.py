@@ -127,7 +127,14 @@ def evaluate(
     limits: Limits,
 ) -> Feasibility:
     """Rotor thrusts and violations on ``tau`` for precomputed path/heading derivatives."""
-    st = time_states(path_ders, heading_ders, mapping, tau)
+    return check_states(time_states(path_ders, heading_ders, mapping, tau), mapping.duration,
+                        vehicle=vehicle, limits=limits)
+
+
+def check_states(st: States, duration: float, *, vehicle: Vehicle, limits: Limits
+                 ) -> Feasibility:
+    """Rotor thrusts (inverse dynamics) and every limit's violation at time-domain states."""
+    tau = st.tau
     flat = inverse_dynamics(st.x[2], st.x[3], st.x[4], st.yaw[0], st.yaw[1], st.yaw[2],
                             vehicle=vehicle, on_singular="nan")
     f = flat.thrusts
@@ -142,4 +149,4 @@ def evaluate(
         sv = np.where(inside, np.linalg.norm(st.x[1], axis=-1) - limits.max_speed, -np.inf)
     if limits.max_accel is not None:
         av = np.where(inside, np.linalg.norm(st.x[2], axis=-1) - limits.max_accel, -np.inf)
-    return Feasibility(st, f, tv, sv, av, mapping.duration)
+    return Feasibility(st, f, tv, sv, av, duration)

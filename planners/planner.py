@@ -39,7 +39,7 @@ from scipy.optimize import minimize
 
 from planners.direct import SplineTrajectory, refine_min_time
 from planners.errors import PlannerError
-from planners.feasibility import Feasibility, Limits, States, evaluate
+from planners.feasibility import Feasibility, Limits, evaluate
 from planners.heading import HeadingProfile, fixed_heading, optimise_heading, velocity_heading
 from planners.mapping import Mapping, boundary_mapping, make_mapping
 from planners.trajectory import MappedTrajectory
@@ -708,23 +708,14 @@ def _plan_direct(ctx: _Context, kind: str, t_start: float) -> PlanResult:
     mapping = boundary_mapping(lam0, lam1, kind=kind, n_values=opt.n_values)
     start = MappedTrajectory(path=ctx.path, heading=ctx.heading, mapping=mapping, vehicle=veh,
                              course=course)
-    if opt.thrust_max is not None:
+    if opt.thrust_max is not None:  # ctx.limits has it already
         veh = replace(veh, thrust_max=float(opt.thrust_max))
     t0 = time.perf_counter()
     res = refine_min_time(course, start, vehicle=veh, yaw=opt.yaw, max_speed=opt.max_speed,
                           max_accel=opt.max_accel, check_hz=opt.check_hz)
     s2 = StageResult("direct", res.trajectory.duration, time.perf_counter() - t0, res.iterations,
                      f"{res.status}, {res.solves} solves")
-    t = np.linspace(0.0, res.trajectory.duration,
-                    int(res.trajectory.duration * opt.check_hz) + 2)
-    p = res.trajectory.evaluate(t)
-    states = States(t / res.trajectory.duration, t, np.stack(p[:5]), np.stack(p[5:]))
-    thr = res.trajectory.thrusts(t)
-    with np.errstate(invalid="ignore"):
-        tv = np.maximum(veh.thrust_min - thr.min(axis=1), thr.max(axis=1) - veh.thrust_max)
-    none = np.full(len(t), -np.inf)
-    sv = none if opt.max_speed is None else np.linalg.norm(p.vel, axis=1) - opt.max_speed
-    av = none if opt.max_accel is None else np.linalg.norm(p.acc, axis=1) - opt.max_accel
-    check = Feasibility(states, thr, tv, sv, av, res.trajectory.duration)
+    check = res.trajectory.feasibility(limits=replace(ctx.limits, margin=0.0),
+                                       check_hz=opt.check_hz)
     return PlanResult(res.trajectory, replace(ctx.waypoints, path=ctx.path), mapping, [s1, s2],
                       opt, time.perf_counter() - t_start, check)

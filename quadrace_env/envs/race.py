@@ -328,7 +328,10 @@ class RaceCore(BatchedCore):
         g = self.next_gate.copy()
         passed, collision, out = self.gates.update(p0, p1)
         dist_old = self.potential(p1, g)
-        dist_new = self.potential(p1, self.next_gate)
+        dist_new = dist_old.copy()  # differs only where a gate was passed this step
+        moved = np.flatnonzero(self.next_gate != g)
+        if moved.size:
+            dist_new[moved] = self.potential(p1[moved], self.next_gate[moved])
         success = ((self.next_gate == self.n_gates)
                    & (np.linalg.norm(p1 - self.targets[-1], axis=-1) < self.finish_radius))
         missed = self.gates.missed.copy()
@@ -342,7 +345,7 @@ class RaceCore(BatchedCore):
             "rate": -w["rate"] * np.einsum("ni,ni->n", omega, omega),
             "time": np.full(self.num, -w["time"] / self.control_hz),
         }
-        reward = terms["progress"] + terms["gate"] + terms["crash"] + terms["rate"] + terms["time"]
+        reward = sum(terms.values())
         self.prev_dist = dist_new
         self.prev_action = np.array(a, dtype=float)
         terminated = crash | success
