@@ -202,7 +202,7 @@ def _legs(course: Course, start, tt: np.ndarray, pos: np.ndarray) -> np.ndarray:
 
 
 def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0,
-                    intervals: int = 56, samples_per_knot: int = 3,
+                    intervals: int = 56, samples_per_knot: int = 3, start_knots: int = 4,
                     thrust_margin: float = 0.05, gate_margin: float = 0.05,
                     min_gate_speed: float = 0.5, max_speed: float | None = None,
                     max_accel: float | None = None, cuts: int = 6,
@@ -218,6 +218,8 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
         intervals: knot intervals in all, shared among the legs by their durations (at
             least 3 each).
         samples_per_knot: thrust-constraint samples per knot interval.
+        start_knots: extra knots at 1/2, 1/4, ... of the first interval when the start is
+            moving and fixes the acceleration, so the thrust ramp from it can be short.
         thrust_margin: margin kept inside the rotor limits at the samples, N.
         gate_margin: radial margin kept inside each opening, m.
         min_gate_speed: least speed along each gate's axis at its plane, m/s.
@@ -240,14 +242,23 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
     pos0 = start.evaluate(tt).pos
     bounds = _legs(course, start, tt, pos0)
     legs = []
-    for ta, tb in zip(bounds[:-1], bounds[1:], strict=True):
+    # a flying start with a fixed acceleration (jerk, snap) must ramp the thrust from there:
+    # knots graded towards t = 0 let that ramp be short instead of one knot interval long
+    # (thesis-6.2: 9.60 -> 8.86 s). Not at rest: there (thesis-8.1) IPOPT diverged with them
+    # for two of the three layouts and the third got slower.
+    cond = course.start.conditions()
+    flying = np.any(np.abs(np.nan_to_num(cond[1])) > 0) and np.isfinite(cond[2]).any()
+    grade = start_knots if flying else 0
+    for i, (ta, tb) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
         n_int = max(3, int(np.ceil(intervals * (tb - ta) / t0)))
-        knots = np.concatenate([np.zeros(DEGREE + 1), np.linspace(0, 1, n_int + 1)[1:-1],
-                                np.ones(DEGREE + 1)])
+        inner = np.linspace(0, 1, n_int + 1)
+        if i == 0 and grade:
+            inner = np.union1d(inner, inner[1] * 0.5 ** np.arange(1, grade + 1))
+        knots = np.concatenate([np.zeros(DEGREE + 1), inner[1:-1], np.ones(DEGREE + 1)])
         ts = np.linspace(ta, tb, max(200, 20 * n_int))
         fit = make_lsq_spline((ts - ta) / (tb - ta), start.evaluate(ts).pos, knots, k=DEGREE)
-        legs.append({"knots": knots, "c0": fit.c, "T0": tb - ta,
-                     "s": np.linspace(0.0, 1.0, n_int * samples_per_knot + 1)})
+        spans = np.linspace(inner[:-1], inner[1:], samples_per_knot + 1, axis=-1)
+        legs.append({"knots": knots, "c0": fit.c, "T0": tb - ta, "s": np.unique(spans)})
     thr_fn = _thrust_function(ca, vehicle, yaw)
     x0 = np.concatenate([np.concatenate([leg["c0"].T.ravel() for leg in legs]),
                          [1.0 / leg["T0"] for leg in legs]])

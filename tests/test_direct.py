@@ -98,10 +98,31 @@ def test_direct_plan_within_15_percent_of_the_time_optimal_lap(direct_81, tmp_pa
 
 
 @pytest.mark.slow
+def test_flying_start_gets_graded_knots_and_a_short_thrust_ramp():
+    """thesis-6.2 starts at 4 m/s with acceleration, jerk and snap 0: knots at 1/2 ... 1/16
+    of the first interval (9.60 s without them, 8.86 s with); a start at rest keeps uniform
+    knots (thesis-8.1, where they made IPOPT diverge)."""
+    course = load_course("thesis-6.2")
+    res = plan(course, PlanOptions(method="direct"))
+    first = np.unique(res.trajectory.splines[0].t)
+    h = np.diff(first)
+    np.testing.assert_allclose(h[:5] / h[5], [1 / 16, 1 / 16, 1 / 8, 1 / 4, 1 / 2], rtol=1e-9)
+    np.testing.assert_allclose(h[5:], h[5], rtol=1e-9)
+    assert res.lap_time < 9.2
+    assert res.check.cost == 0.0 and res.check.thrusts.max() <= 12.0
+    p0 = res.trajectory.evaluate(np.array([0.0]))
+    np.testing.assert_allclose(p0.vel[0], course.start.velocity, atol=1e-6)
+    for name in ("acc", "jerk", "snap"):
+        np.testing.assert_allclose(getattr(p0, name)[0], 0.0, atol=1e-4)
+
+
+@pytest.mark.slow
 def test_direct_plan_is_smooth_to_snap_across_the_gate_joints(direct_81):
     course, res = direct_81
     tr = res.trajectory
     assert len(tr.splines) == len(course.gates) + 1
+    h = np.diff(np.unique(tr.splines[0].t))  # a start at rest: uniform knots
+    np.testing.assert_allclose(h, h[0], rtol=1e-9)
     for e in tr.edges[1:-1]:
         a, b = tr.evaluate(np.array([e - 1e-9])), tr.evaluate(np.array([e + 1e-9]))
         for name in ("pos", "vel", "acc", "jerk", "snap"):
