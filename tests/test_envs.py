@@ -230,16 +230,6 @@ def test_approach_funnel_potential():
     np.testing.assert_allclose(core.potential(fin, last), plain.potential(fin, last))
     with pytest.raises(ValueError, match="approach_distance"):
         gym.make("quadrace/Race-v0", approach_distance=-1.0)
-    # the course volume holds every funnel mouth with the margin (8.1: gate 5's mouth is at
-    # y = 9.93 + 1.5, the gates' box ends at y = 9 + 3) and is the course's box by default
-    lo, hi = plain.course.bounds(3.0)
-    default = gym.make("quadrace/Race-v0").unwrapped.core
-    np.testing.assert_array_equal(default.lo, lo)
-    np.testing.assert_array_equal(default.hi, hi)
-    for k in range(core.n_gates):
-        np.testing.assert_array_less(core.approach_points[k] + 1.5 + 3.0, core.hi + 1e-12)
-        np.testing.assert_array_less(core.lo - 1e-12, core.approach_points[k] - 1.5 - 3.0)
-    assert core.hi[1] == pytest.approx(core.approach_points[4, 1] + 4.5) and core.hi[1] > hi[1]
 
 
 def test_progress_reward_is_the_potential_decrease():

@@ -166,14 +166,6 @@ class RaceCore(BatchedCore):
         self.approach_points = self.targets.copy()
         self.approach_points[:-1] = (self.centres[:-1]
                                      - self.approach_distance * self.rotations[:-1, :, 0])
-        # the course volume holds every funnel's mouth and progress target too (with the same
-        # margin): a box edge inside a funnel would end episodes that follow the reward
-        reach = self.approach_radius if self.approach_distance > 0 else 0.0
-        pts = np.concatenate([self.approach_points - reach, self.approach_points + reach,
-                              self.targets])
-        self.gates.lo = np.minimum(self.gates.lo, pts.min(axis=0) - bounds_margin)
-        self.gates.hi = np.maximum(self.gates.hi, pts.max(axis=0) + bounds_margin)
-        self.lo, self.hi = self.gates.lo, self.gates.hi
         d0 = self.centres[0] - self.course.start.position
         self.start_yaw = float(np.arctan2(d0[1], d0[0]))
         self.prev_dist = np.zeros(num)
@@ -465,8 +457,7 @@ class RaceEnv(BatchedEnv):
 
     ## Episode End
     Termination: entering a gate's collision region (the hollow cylinder of 2.2.2) or an
-    obstacle, leaving the course's bounding box (``bounds_margin`` m around it and around the
-    approach funnels' mouths), divergence,
+    obstacle, leaving the course's bounding box (``bounds_margin`` m around it), divergence,
     with ``miss_terminates`` crossing the next gate's plane outside its opening
     (``info["missed_gate"]`` reports it either way), or finishing (all gates passed in order
     and within ``finish_radius`` m of the finish; ``info["success"]``; ``info["lap_time"]``
