@@ -20,7 +20,9 @@ holds it equal to :func:`quadrace_env.flatness.inverse_dynamics`). The problem
                 optional |v| <= v_max and |a| <= a_max at the samples (8.3)
 
 is solved by IPOPT (quasi-Newton Hessian) from a least-squares fit of a start trajectory that
-passes every gate (the planner uses its stage-1 trajectory, which need not be feasible). Then
+passes every gate (the planner uses its stage-1 trajectory, which need not be feasible). Knots
+are uniform per leg; on a moving start with a fixed acceleration leg 0's first interval is
+graded by halves towards t = 0, so the thrust can leave the start's state quickly. Then
 an independent re-check at ``check_hz`` (numpy inverse dynamics) adds the worst instant of
 every violating run as a new sample and re-solves from the last optimum (cutting planes);
 where that grid enters a gate's ring or an obstacle, a half-space cut at the deepest point of
@@ -236,6 +238,8 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
     from planners.optimal import require_casadi
 
     ca = require_casadi()
+    if not (isinstance(start_knots, (int, np.integer)) and start_knots >= 0):
+        raise ValueError(f"start_knots must be an integer >= 0 (got {start_knots!r})")
     t_start = time.perf_counter()
     t0 = float(start.duration)
     tt = np.linspace(0.0, t0, max(4000, int(t0 * 400)))

@@ -149,6 +149,8 @@ def test_direct_start_must_pass_every_gate():
     with pytest.raises(PlannerError, match="misses gate 1") as err:
         refine_min_time(course, straight, vehicle=veh)
     assert err.value.status == "gates"
+    with pytest.raises(ValueError, match="start_knots"):
+        refine_min_time(course, straight, vehicle=veh, start_knots=-1)
 
 
 def test_speed_and_acceleration_bounds_build_and_report(direct_81):
