@@ -261,8 +261,12 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
         knots = np.concatenate([np.zeros(DEGREE + 1), inner[1:-1], np.ones(DEGREE + 1)])
         ts = np.linspace(ta, tb, max(200, 20 * n_int))
         fit = make_lsq_spline((ts - ta) / (tb - ta), start.evaluate(ts).pos, knots, k=DEGREE)
-        spans = np.linspace(inner[:-1], inner[1:], samples_per_knot + 1, axis=-1)
-        legs.append({"knots": knots, "c0": fit.c, "T0": tb - ta, "s": np.unique(spans)})
+        samples = np.linspace(0.0, 1.0, n_int * samples_per_knot + 1)
+        if i == 0 and grade:  # the first interval: samples_per_knot in each graded span
+            fine = inner[: grade + 2]
+            samples = np.r_[np.linspace(fine[:-1], fine[1:], samples_per_knot + 1,
+                                        axis=-1)[:, :-1].ravel(), samples[samples_per_knot:]]
+        legs.append({"knots": knots, "c0": fit.c, "T0": tb - ta, "s": samples})
     thr_fn = _thrust_function(ca, vehicle, yaw)
     x0 = np.concatenate([np.concatenate([leg["c0"].T.ravel() for leg in legs]),
                          [1.0 / leg["T0"] for leg in legs]])
