@@ -39,6 +39,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field, replace
+from typing import NamedTuple
 
 import numpy as np
 from scipy.interpolate import BSpline, make_lsq_spline
@@ -130,8 +131,7 @@ class DirectResult:
         solves: solves (1 + the re-check rounds that added samples).
         wall_time: total, s.
         solve_time: inside IPOPT, s.
-        min_thrust: smallest rotor thrust of the re-check, N.
-        max_thrust: largest rotor thrust of the re-check, N.
+        check: the final re-check at ``check_hz`` (rotor thrusts, limit violations).
     """
 
     trajectory: SplineTrajectory
@@ -140,8 +140,17 @@ class DirectResult:
     solves: int
     wall_time: float
     solve_time: float
-    min_thrust: float
-    max_thrust: float
+    check: Feasibility
+
+    @property
+    def min_thrust(self) -> float:
+        """Smallest rotor thrust of the re-check, N."""
+        return float(np.nanmin(self.check.thrusts))
+
+    @property
+    def max_thrust(self) -> float:
+        """Largest rotor thrust of the re-check, N."""
+        return float(np.nanmax(self.check.thrusts))
 
 
 def _basis(knots: np.ndarray, s: np.ndarray, order: int) -> np.ndarray:
@@ -268,6 +277,7 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
                                         axis=-1)[:, :-1].ravel(), samples[samples_per_knot:]]
         legs.append({"knots": knots, "c0": fit.c, "T0": tb - ta, "s": samples})
     thr_fn = _thrust_function(ca, vehicle, yaw)
+    limits = Limits.for_vehicle(vehicle, max_speed=max_speed, max_accel=max_accel)
     x0 = np.concatenate([np.concatenate([leg["c0"].T.ravel() for leg in legs]),
                          [1.0 / leg["T0"] for leg in legs]])
     status, iters, t_solve, built, t_build = "", 0, 0.0, None, 0.0
@@ -307,17 +317,17 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
         x0 = np.asarray(sol["x"]).ravel()
         warm = {"lam_x0": sol["lam_x"], "lam_g0": sol["lam_g"]}
         traj = _piecewise(legs, unpack(x0), vehicle, yaw, course)
-        added = _cut(traj, legs, vehicle, check_hz, max_speed, max_accel)
-        added += _wall_cuts(traj, legs, course, check_hz, gate_margin)
+        check = _recheck(traj, course, limits, check_hz)
+        added = _cut(traj, legs, check) + _wall_cuts(traj, legs, course, check, gate_margin)
         if verbose:
             print(f"direct round {_round}: builds so far {t_build:.2f} s, IPOPT "
                   f"{st.get('iter_count')} iterations {time.perf_counter() - t1:.2f} s, {status}, "
                   f"lap {traj.duration:.3f} s, {added} re-check samples added")
         if not added:
             break
-    lo, hi = _verify(traj, course, vehicle, check_hz, max_speed, max_accel)
+    _verify(course, check)
     return DirectResult(traj, status, iters, _round + 1, time.perf_counter() - t_start, t_solve,
-                        lo, hi)
+                        check.feasibility)
 
 
 def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrust_margin: float,
@@ -448,14 +458,33 @@ def _piecewise(legs: list[dict], parts, vehicle: Vehicle, yaw: float, course: Co
                             course)
 
 
-def _violation(traj: SplineTrajectory, t: np.ndarray, vehicle: Vehicle,
-               max_speed: float | None, max_accel: float | None) -> np.ndarray:
-    """``(N,)`` worst violation at ``t``: rotor limits (N), speed (m/s), acceleration (m/s^2)."""
-    p = traj.evaluate(t)
-    st = States(t / traj.duration, t, np.stack(p[:5]), np.stack(p[5:]))
-    f = check_states(st, traj.duration, vehicle=vehicle,
-                     limits=Limits.for_vehicle(vehicle, max_speed=max_speed, max_accel=max_accel))
-    return np.maximum.reduce([f.thrust_violation, f.speed_violation, f.accel_violation])
+class _Recheck(NamedTuple):
+    """One independent re-check of a round's trajectory at ``check_hz``.
+
+    Computed once per round and shared by the thrust cuts, the collision cuts and the final
+    verification (and returned as the plan's check).
+    """
+
+    feasibility: Feasibility
+    violation: np.ndarray  # (N,) worst of rotor limits (N), speed, acceleration; inf if singular
+    hits: np.ndarray  # (N, gates + obstacles) collision flags
+
+    @property
+    def t(self) -> np.ndarray:
+        return self.feasibility.states.t
+
+    @property
+    def pos(self) -> np.ndarray:
+        return self.feasibility.states.x[0]
+
+
+def _recheck(traj: SplineTrajectory, course: Course, limits: Limits, check_hz: float
+             ) -> _Recheck:
+    f = traj.feasibility(limits=limits, check_hz=check_hz)
+    pos = f.states.x[0]
+    hits = np.concatenate([course.gate_collisions(pos), course.obstacle_collisions(pos)], axis=1)
+    viol = np.maximum.reduce([f.thrust_violation, f.speed_violation, f.accel_violation])
+    return _Recheck(f, np.where(np.isnan(viol), np.inf, viol), hits)  # singular: infeasible
 
 
 def _runs(bad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -464,11 +493,9 @@ def _runs(bad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             np.flatnonzero(bad & ~np.r_[bad[1:], False]))
 
 
-def _cut(traj: SplineTrajectory, legs: list[dict], vehicle: Vehicle, check_hz: float,
-         max_speed: float | None, max_accel: float | None) -> int:
+def _cut(traj: SplineTrajectory, legs: list[dict], check: _Recheck) -> int:
     """Add the worst re-check violation of each violating run as a sample; how many."""
-    t = np.linspace(0.0, traj.duration, int(traj.duration * check_hz) + 2)
-    viol = _violation(traj, t, vehicle, max_speed, max_accel)
+    t, viol = check.t, check.violation
     bad = viol > 0
     if not bad.any():
         return 0
@@ -481,7 +508,7 @@ def _cut(traj: SplineTrajectory, legs: list[dict], vehicle: Vehicle, check_hz: f
     return len(starts)
 
 
-def _wall_cuts(traj: SplineTrajectory, legs: list[dict], course: Course, check_hz: float,
+def _wall_cuts(traj: SplineTrajectory, legs: list[dict], course: Course, check: _Recheck,
                margin: float) -> int:
     """Half-space cuts ``n . x >= d`` that push the deepest point of each colliding run out.
 
@@ -490,9 +517,7 @@ def _wall_cuts(traj: SplineTrajectory, legs: list[dict], course: Course, check_h
     passed), in towards its axis; for a sphere: out along the radius. Returns how many cuts
     were added.
     """
-    t = np.linspace(0.0, traj.duration, int(traj.duration * check_hz) + 2)
-    pos = traj.evaluate(t).pos
-    hits = np.concatenate([course.gate_collisions(pos), course.obstacle_collisions(pos)], axis=1)
+    t, pos, hits = check.t, check.pos, check.hits
     bad = hits.any(axis=1)
     if not bad.any():
         return 0
@@ -539,25 +564,20 @@ def _wall_cuts(traj: SplineTrajectory, legs: list[dict], course: Course, check_h
     return len(starts)
 
 
-def _verify(traj: SplineTrajectory, course: Course, vehicle: Vehicle, check_hz: float,
-            max_speed: float | None, max_accel: float | None) -> tuple[float, float]:
-    """The independent re-check at ``check_hz``: ``(min, max)`` rotor thrust, or raise."""
-    t = np.linspace(0.0, traj.duration, int(traj.duration * check_hz) + 2)
-    viol = _violation(traj, t, vehicle, max_speed, max_accel)
+def _verify(course: Course, check: _Recheck) -> None:
+    """Raise unless the last re-check is within every limit, in gate order, collision free."""
+    t, viol = check.t, check.violation
     if np.any(viol > 0):
         k = int(np.argmax(viol))
         raise PlannerError(f"the direct refinement still violates a limit at t = {t[k]:.3f} s "
                            f"(by {viol[k]:.3g}) after its re-solves; allow more cuts or a larger "
                            "thrust_margin, or plan with method 'bspline'", status="infeasible")
-    pos = traj.evaluate(t).pos
-    passed = course.passages(pos).count
+    passed = course.passages(check.pos).count
     if passed < len(course.gates):
         raise PlannerError(f"the direct refinement misses gate {passed + 1}; raise gate_margin or "
                            "plan with method 'bspline'", status="gates")
-    hit = course.in_collision(pos)
+    hit = check.hits.any(axis=1)
     if hit.any():
         raise PlannerError(f"the direct refinement enters a collision region at t = "
                            f"{t[np.argmax(hit)]:.3f} s; raise gate_margin or plan with method "
                            "'bspline'", status="collision")
-    thr = traj.thrusts(t)
-    return float(np.min(thr)), float(np.max(thr))

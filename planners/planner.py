@@ -715,7 +715,5 @@ def _plan_direct(ctx: _Context, kind: str, t_start: float) -> PlanResult:
                           max_accel=opt.max_accel, check_hz=opt.check_hz)
     s2 = StageResult("direct", res.trajectory.duration, time.perf_counter() - t0, res.iterations,
                      f"{res.status}, {res.solves} solves")
-    check = res.trajectory.feasibility(limits=replace(ctx.limits, margin=0.0),
-                                       check_hz=opt.check_hz)
     return PlanResult(res.trajectory, replace(ctx.waypoints, path=ctx.path), mapping, [s1, s2],
-                      opt, time.perf_counter() - t_start, check)
+                      opt, time.perf_counter() - t_start, res.check)  # its 1 kHz re-check
