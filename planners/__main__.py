@@ -87,7 +87,11 @@ def _optimal_command(args: argparse.Namespace) -> int:
         res = solve_multistart(course, layout=args.layout, heading=args.heading,
                                warm_start=warm, nodes_per_segment=args.nodes,
                                ground=args.ground, max_rate=args.max_rate,
-                               initial_yaws_deg=tuple(args.starts))
+                               heading_tol_deg=args.heading_tol_deg,
+                               warm_stretch=args.warm_stretch,
+                               initial_yaws_deg=tuple(args.starts or (
+                                   (0.0,) if args.heading == "velocity"
+                                   else (0.0, 90.0, 180.0, 270.0))))
     except (CourseError, PlannerError, ValueError) as exc:
         print(f"optimal failed: {exc}", file=sys.stderr)
         return 1
@@ -187,13 +191,19 @@ def main(argv: list[str] | None = None) -> int:
     o = sub.add_parser("optimal", help="time-optimal lap over the full model (needs casadi)")
     o.add_argument("--course", required=True)
     o.add_argument("--layout", default="standard", choices=LAYOUT_NAMES)
-    o.add_argument("--heading", default="free", choices=["free", "fixed"])
+    o.add_argument("--heading", default="free", choices=["free", "fixed", "velocity"],
+                   help="velocity: within --heading-tol-deg of the planar velocity's direction")
+    o.add_argument("--heading-tol-deg", type=float, default=0.0,
+                   help="velocity heading's tolerance, deg (0 = exactly along the velocity)")
+    o.add_argument("--warm-stretch", type=float, default=None,
+                   help="fly the warm start this many times slower (default 1.6 for velocity)")
     o.add_argument("--nodes", type=int, default=20, help="shooting intervals between gates")
     o.add_argument("--warm-start", default=None, help="planner .npz (default: plan one)")
     o.add_argument("--ground", type=float, default=None, help="x3 <= ground (NED), m")
     o.add_argument("--max-rate", type=float, default=None, help="body-rate bound, rad/s")
-    o.add_argument("--starts", type=float, nargs="+", default=[0.0, 90.0, 180.0, 270.0],
-                   help="initial headings (deg) of the multi-start; the best verified wins")
+    o.add_argument("--starts", type=float, nargs="+", default=None,
+                   help="initial headings (deg) of the multi-start; the best verified wins "
+                        "(default 0 90 180 270; 0 for the velocity heading)")
     o.add_argument("--out", required=True)
     d = sub.add_parser("demo", help="plan a thesis course, re-check it, save a picture")
     d.add_argument("--course", default="thesis-8.1")

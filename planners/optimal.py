@@ -15,8 +15,10 @@ shooting, CasADi + IPOPT):
   near a gate cannot clip its outer wall either;
 * start: the course's start position and velocity, level attitude, zero rates; finish: the
   course's finish position;
-* heading free (the result bounds every heading policy) or fixed (``b2 . e1 = 0``); optional
-  ground plane (``x3 <= ground``) and body-rate bound.
+* heading free (the result bounds every heading policy), fixed (``b2 . e1 = 0``) or velocity:
+  within a tolerance cone (0 = exactly along) of the planar velocity at every node, with the
+  planar speed along the heading kept above a floor (the bound of the thesis's velocity and
+  optimised headings, Table 8.2); optional ground plane (``x3 <= ground``) and body-rate bound.
 
 Warm start: a feasible trajectory of the toolkit's planner (its nodes sampled at the gate-face
 times), or, without one, the point-mass solution. The point-mass relaxation (``||g e3 - a|| <=
@@ -28,6 +30,7 @@ every gate in order without entering a collision region and ends at the finish.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field, replace
 
@@ -41,6 +44,8 @@ from quadrace_env.rotations import orthonormalize
 from quadrace_env.vehicle import Vehicle, load_vehicle
 
 __all__ = ["OptimalResult", "solve_time_optimal", "solve_multistart", "require_casadi"]
+
+SPEED_RAMP = 1.0  # s: the velocity heading's least planar speed is ramped up over this time
 
 
 def require_casadi():
@@ -125,9 +130,78 @@ def _segments(course: Course) -> list[tuple[str, int]]:
     return out
 
 
-def _warm_from_trajectory(traj, course: Course, vehicle: Vehicle, seg_nodes: list[int]):
-    """Node times, states and thrusts sampled from a planner trajectory."""
+def _heading_rows(q, v, tol_deg: float, min_fwd: float = 0.0) -> list:
+    """Constraints holding the heading within ``tol_deg`` of the planar velocity's direction.
+
+    With ``b2`` the attitude's second column, the heading vector (Lee's ``b1d`` direction, which
+    ``b2`` is normal to) is ``h = (b2_y, -b2_x)``; the planar velocity's components along ``h``
+    and along ``(b2_x, b2_y)`` are ``fwd`` and ``side``. Within the tolerance cone:
+    ``|side| <= tan(tol) fwd`` (exactly along it at 0: ``side = 0``, ``fwd >= 0``). Both rows
+    vanish at zero planar speed, where the thesis's velocity angle (eq. 5.17) is undefined too.
+    """
+    qw, qx, qy, qz = q[0], q[1], q[2], q[3]
+    # homogeneous in q, divided by |q|^2: exact for the integrator's slightly non-unit q
+    n2 = qw * qw + qx * qx + qy * qy + qz * qz
+    b2x, b2y = 2 * (qx * qy - qw * qz) / n2, (qw * qw - qx * qx + qy * qy - qz * qz) / n2
+    side = b2x * v[0] + b2y * v[1]
+    fwd = b2y * v[0] - b2x * v[1]
+    if tol_deg == 0.0:
+        return [side == 0, fwd >= min_fwd]
+    t = math.tan(math.radians(tol_deg))
+    return [side <= t * fwd, -side <= t * fwd, fwd >= min_fwd]
+
+
+def _velocity_yaw(vel: np.ndarray, acc: np.ndarray, jerk: np.ndarray, *, eps: float = 1e-3):
+    """Planar-velocity angle (unwrapped, held across zero speed) and its two time derivatives."""
+    sp2 = vel[:, 0] ** 2 + vel[:, 1] ** 2
+    moving = sp2 > eps**2
+    if not moving.any():
+        z = np.zeros(len(vel))
+        return z, z, z
+    ang = np.arctan2(vel[:, 1], vel[:, 0])
+    idx = np.flatnonzero(moving)
+    # the previous moving sample's angle, else the next one's (thesis, after eq. 5.17)
+    fill = np.maximum.accumulate(np.where(moving, np.arange(len(vel)), -1))
+    fill = np.where(fill < 0, idx[0], fill)
+    ang = np.unwrap(ang[fill])
+    cr = vel[:, 0] * acc[:, 1] - vel[:, 1] * acc[:, 0]
+    dt = vel[:, 0] * acc[:, 0] + vel[:, 1] * acc[:, 1]
+    den = np.where(moving, sp2, 1.0)
+    rate = np.where(moving, cr / den, 0.0)
+    crd = vel[:, 0] * jerk[:, 1] - vel[:, 1] * jerk[:, 0]
+    accel = np.where(moving, crd / den - 2 * cr * dt / den**2, 0.0)
+    return ang, rate, accel
+
+
+class _Stretched:
+    """A trajectory flown ``k`` times slower: ``x_k(t) = x(t / k)``."""
+
+    def __init__(self, traj, k: float):
+        self.traj, self.k = traj, float(k)
+        self.duration = traj.duration * self.k
+
+    def evaluate(self, t):
+        p = self.traj.evaluate(np.asarray(t) / self.k)
+        return type(p)(*(x / self.k**r for r, x in
+                         enumerate(p[:5])), p.yaw, p.yaw_rate / self.k, p.yaw_acc / self.k**2)
+
+
+def _warm_from_trajectory(traj, course: Course, vehicle: Vehicle, seg_nodes: list[int], *,
+                          heading: str = "free", stretch: float = 1.0):
+    """Node times, states and thrusts sampled from a planner trajectory.
+
+    ``heading="velocity"`` replaces the trajectory's heading by its planar-velocity angle;
+    ``stretch > 1`` flies it that many times slower.
+    """
     from quadrace_env.flatness import inverse_dynamics
+
+    if stretch != 1.0:
+        traj = _Stretched(traj, stretch)
+
+    def yaw_of(p):
+        if heading == "velocity":
+            return _velocity_yaw(p.vel, p.acc, p.jerk)
+        return p.yaw, p.yaw_rate, p.yaw_acc
 
     t_dense = np.linspace(0.0, traj.duration, int(traj.duration * 2000) + 2)
     pos = traj.evaluate(t_dense).pos
@@ -154,13 +228,13 @@ def _warm_from_trajectory(traj, course: Course, vehicle: Vehicle, seg_nodes: lis
     times.append(np.array([traj.duration]))
     t_nodes = np.concatenate(times)
     p = traj.evaluate(t_nodes)
-    flat = inverse_dynamics(p.acc, p.jerk, p.snap, p.yaw, p.yaw_rate, p.yaw_acc,
-                            vehicle=vehicle, on_singular="nan")
+    flat = inverse_dynamics(p.acc, p.jerk, p.snap, *yaw_of(p), vehicle=vehicle,
+                            on_singular="nan")
     quat = _rot_to_quat_np(np.nan_to_num(flat.rot))
     mid = 0.5 * (t_nodes[:-1] + t_nodes[1:])
     pm = traj.evaluate(mid)
-    thr_mid = inverse_dynamics(pm.acc, pm.jerk, pm.snap, pm.yaw, pm.yaw_rate, pm.yaw_acc,
-                               vehicle=vehicle, on_singular="nan").thrusts
+    thr_mid = inverse_dynamics(pm.acc, pm.jerk, pm.snap, *yaw_of(pm), vehicle=vehicle,
+                               on_singular="nan").thrusts
     thr_mid = np.clip(np.nan_to_num(thr_mid, nan=vehicle.hover_thrust), vehicle.thrust_min,
                       vehicle.thrust_max)
     return np.diff(np.array([0.0] + ends)), p.pos, p.vel, quat, np.nan_to_num(flat.omega), \
@@ -185,6 +259,9 @@ def solve_time_optimal(
     verbose: bool = False,
     refine: int = 2,
     initial_yaw_deg: float = 0.0,
+    heading_tol_deg: float = 0.0,
+    warm_stretch: float | None = None,
+    min_planar_speed: float = 1.0,
 ) -> OptimalResult:
     """Solve the full-model time-optimal lap from one warm start (see module docstring).
 
@@ -194,7 +271,9 @@ def solve_time_optimal(
     Args:
         course: the course.
         layout: rotor layout name (ignored when ``vehicle`` is given).
-        heading: ``"free"`` or ``"fixed"`` (``b1`` along ``e1``).
+        heading: ``"free"``, ``"fixed"`` (``b1`` along ``e1``) or ``"velocity"`` (the heading
+            within ``heading_tol_deg`` of the planar velocity's direction at every node, 0 =
+            exactly along it; see :func:`_heading_rows`).
         warm_start: a planner trajectory (``evaluate``/``duration``) to start from; default
             plans one with :func:`planners.planner.plan`.
         nodes_per_segment: shooting intervals between gates.
@@ -211,10 +290,22 @@ def solve_time_optimal(
         refine: grid doublings allowed when the re-simulation check fails.
         initial_yaw_deg: the warm start's attitude is turned by this yaw about its body axis
             (the problem is non-convex; :func:`solve_multistart` tries several).
+        heading_tol_deg: tolerance of the ``"velocity"`` heading, degrees in ``[0, 90)``.
+        min_planar_speed: ``"velocity"``: least planar speed along the heading, m/s, reached
+            by a linear ramp over the first ``SPEED_RAMP`` s.
+        warm_stretch: the warm start is flown this many times slower; default 1.6 for the
+            ``"velocity"`` heading (its lap is much longer than the fixed-heading plan the warm
+            start is), else 1.
     """
     ca = require_casadi()
-    if heading not in ("free", "fixed"):
-        raise ValueError(f"heading must be 'free' or 'fixed' (got {heading!r})")
+    if heading not in ("free", "fixed", "velocity"):
+        raise ValueError(f"heading must be 'free', 'fixed' or 'velocity' (got {heading!r})")
+    if not 0.0 <= heading_tol_deg < 90.0:
+        raise ValueError(f"heading_tol_deg must be in [0, 90) (got {heading_tol_deg})")
+    if warm_stretch is None:
+        warm_stretch = 1.6 if heading == "velocity" else 1.0
+    if not warm_stretch >= 1.0:
+        raise ValueError(f"warm_stretch must be >= 1 (got {warm_stretch})")
     t_start = time.perf_counter()
     veh = vehicle or load_vehicle(layout)
     segs = _segments(course)
@@ -225,8 +316,8 @@ def solve_time_optimal(
         from planners.planner import PlanOptions, plan
 
         warm_start = plan(course, PlanOptions(layout=veh.layout.name)).trajectory
-    seg_t0, pos0, vel0, quat0, om0, thr0 = _warm_from_trajectory(warm_start, course, veh,
-                                                                 seg_nodes)
+    seg_t0, pos0, vel0, quat0, om0, thr0 = _warm_from_trajectory(
+        warm_start, course, veh, seg_nodes, heading=heading, stretch=warm_stretch)
     if initial_yaw_deg:  # turn every warm-start attitude about its own b3
         turn = Rotation.from_euler("z", initial_yaw_deg, degrees=True)
         quat0 = (Rotation.from_quat(quat0, scalar_first=True) * turn).as_quat(scalar_first=True)
@@ -313,6 +404,16 @@ def solve_time_optimal(
     for a in range(3):
         if np.isfinite(fin_v[a]):
             opti.subject_to(xs[3 + a, n_total] == fin_v[a])
+    if heading == "velocity":
+        for kk in range(1, n_total + 1):
+            # the planar speed along the heading stays >= min_planar_speed (ramped up over the
+            # first SPEED_RAMP seconds from the start): at v_h = 0 the velocity's direction is
+            # undefined and the rows below would let the vehicle stop and turn on the spot,
+            # which the thesis's heading (eq. 5.17, continuous in time) cannot do
+            t_k = ts[0] * kk / seg_nodes[0]
+            lo = min_planar_speed * (ca.fmin(1.0, t_k / SPEED_RAMP) if kk < seg_nodes[0] else 1.0)
+            for row in _heading_rows(xs[6:10, kk], xs[3:6, kk], heading_tol_deg, lo):
+                opti.subject_to(row)
     if heading == "fixed":
         for kk in range(n_total + 1):
             qk = xs[6:10, kk]
@@ -361,7 +462,9 @@ def solve_time_optimal(
             nodes_per_segment=2 * nodes_per_segment, tube_nodes=tube_nodes, margin=margin,
             approach_nodes=2 * approach_nodes, ground=ground, max_rate=max_rate,
             check_hz=check_hz, max_iter=max_iter, vehicle=veh, verbose=verbose,
-            refine=refine - 1, initial_yaw_deg=initial_yaw_deg)
+            refine=refine - 1, initial_yaw_deg=initial_yaw_deg,
+            heading_tol_deg=heading_tol_deg, warm_stretch=warm_stretch,
+            min_planar_speed=min_planar_speed)
         return replace(finer, wall_time=time.perf_counter() - t_start)
     pm_time = _point_mass(course, veh, pos0, vel0, seg_t0, seg_nodes, margin, ca)
     return OptimalResult(status, float(tv.sum()), pm_time, t_nodes, xv[0:3].T, xv[3:6].T, quat,

@@ -105,3 +105,65 @@ def test_body_rate_bound_is_respected(solved):
     assert res.status == "verified"
     assert np.abs(res.omega).max() <= 2.0 + 1e-6
     assert res.lap_time >= free.lap_time - 1e-3  # a tighter problem is not faster
+
+
+def _heading_vs_velocity(res):
+    """Per node: the planar speed and the signed angle of the heading off the planar velocity."""
+    b2 = res.rotation[:, :, 1]
+    side = b2[:, 0] * res.vel[:, 0] + b2[:, 1] * res.vel[:, 1]
+    fwd = b2[:, 1] * res.vel[:, 0] - b2[:, 0] * res.vel[:, 1]
+    return np.hypot(res.vel[:, 0], res.vel[:, 1]), np.arctan2(side, fwd), fwd
+
+
+@pytest.mark.parametrize("tol_deg", [0.0, 15.0])
+def test_velocity_heading_bound(solved, tol_deg):
+    """The heading follows the planar velocity (within the tolerance) at every node; the bound
+    sits above the free-heading one, and exact following is slower than the 15-degree cone."""
+    course, warm, free = solved
+    res = solve_time_optimal(course, warm_start=warm.trajectory, nodes_per_segment=15,
+                             heading="velocity", heading_tol_deg=tol_deg, warm_stretch=1.0,
+                             min_planar_speed=0.5)
+    assert res.status == "verified", res.check
+    speed, angle, fwd = _heading_vs_velocity(res)
+    moving = speed > 1e-3
+    assert moving[1:].all()
+    assert np.abs(angle[moving]).max() <= np.radians(tol_deg) + 1e-5
+    late = res.t >= 1.0  # min_planar_speed, ramped up over the first second
+    assert fwd[late].min() >= 0.5 - 1e-6
+    assert np.all(fwd[~late][1:] >= 0.5 * res.t[~late][1:] - 1e-6)
+    assert res.lap_time >= free.lap_time - 1e-3
+    if tol_deg == 0.0:
+        cone = solve_time_optimal(course, warm_start=warm.trajectory, nodes_per_segment=15,
+                                  heading="velocity", heading_tol_deg=15.0, warm_stretch=1.0,
+                                  min_planar_speed=0.5)
+        assert cone.lap_time <= res.lap_time + 1e-3
+
+
+def test_velocity_yaw_closed_form():
+    """Warm-start heading: a circle flown at 2 rad/s has psi = 2 t + pi/2, psi' = 2, psi'' = 0;
+    a straight line from rest keeps the first moving sample's direction."""
+    from planners.optimal import _velocity_yaw
+
+    t = np.linspace(0.0, 1.0, 11)
+    w = 2.0
+    vel = np.stack([-w * np.sin(w * t), w * np.cos(w * t), 0 * t], axis=1)
+    acc = np.stack([-w**2 * np.cos(w * t), -w**2 * np.sin(w * t), 0 * t], axis=1)
+    jerk = np.stack([w**3 * np.sin(w * t), -w**3 * np.cos(w * t), 0 * t], axis=1)
+    yaw, rate, yacc = _velocity_yaw(vel, acc, jerk)
+    np.testing.assert_allclose(yaw, w * t + np.pi / 2, atol=1e-12)
+    np.testing.assert_allclose(rate, w, atol=1e-12)
+    np.testing.assert_allclose(yacc, 0.0, atol=1e-12)
+    line = np.outer(t**2, [1.0, -1.0, 0.0])
+    yaw, rate, _ = _velocity_yaw(line, line, line)
+    np.testing.assert_allclose(yaw, -np.pi / 4, atol=1e-12)
+    np.testing.assert_allclose(rate, 0.0, atol=1e-12)
+
+
+def test_velocity_heading_arguments_are_checked():
+    course = load_course("thesis-5.2-single-gate")
+    with pytest.raises(ValueError, match="heading_tol_deg"):
+        solve_time_optimal(course, heading="velocity", heading_tol_deg=90.0)
+    with pytest.raises(ValueError, match="warm_stretch"):
+        solve_time_optimal(course, heading="velocity", warm_stretch=0.5)
+    with pytest.raises(ValueError, match="'free', 'fixed' or 'velocity'"):
+        solve_time_optimal(course, heading="camera")
