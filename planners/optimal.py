@@ -136,8 +136,9 @@ def _heading_rows(q, v, tol_deg: float, min_fwd: float = 0.0) -> list:
     With ``b2`` the attitude's second column, the heading vector (Lee's ``b1d`` direction, which
     ``b2`` is normal to) is ``h = (b2_y, -b2_x)``; the planar velocity's components along ``h``
     and along ``(b2_x, b2_y)`` are ``fwd`` and ``side``. Within the tolerance cone:
-    ``|side| <= tan(tol) fwd`` (exactly along it at 0: ``side = 0``, ``fwd >= 0``). Both rows
-    vanish at zero planar speed, where the thesis's velocity angle (eq. 5.17) is undefined too.
+    ``|side| <= tan(tol) fwd`` (exactly along it at 0: ``side = 0``), and ``fwd >= min_fwd``. The
+    cone rows vanish at zero planar speed, where the thesis's velocity angle (eq. 5.17) is
+    undefined: ``min_fwd > 0`` keeps the vehicle from stopping there to turn.
     """
     qw, qx, qy, qz = q[0], q[1], q[2], q[3]
     # homogeneous in q, divided by |q|^2: exact for the integrator's slightly non-unit q
@@ -302,6 +303,8 @@ def solve_time_optimal(
         raise ValueError(f"heading must be 'free', 'fixed' or 'velocity' (got {heading!r})")
     if not 0.0 <= heading_tol_deg < 90.0:
         raise ValueError(f"heading_tol_deg must be in [0, 90) (got {heading_tol_deg})")
+    if not (np.isfinite(min_planar_speed) and min_planar_speed >= 0.0):
+        raise ValueError(f"min_planar_speed must be >= 0 m/s (got {min_planar_speed})")
     if warm_stretch is None:
         warm_stretch = 1.6 if heading == "velocity" else 1.0
     if not warm_stretch >= 1.0:

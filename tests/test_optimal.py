@@ -163,6 +163,8 @@ def test_velocity_heading_arguments_are_checked():
     course = load_course("thesis-5.2-single-gate")
     with pytest.raises(ValueError, match="heading_tol_deg"):
         solve_time_optimal(course, heading="velocity", heading_tol_deg=90.0)
+    with pytest.raises(ValueError, match="min_planar_speed"):
+        solve_time_optimal(course, heading="velocity", min_planar_speed=float("nan"))
     with pytest.raises(ValueError, match="warm_stretch"):
         solve_time_optimal(course, heading="velocity", warm_stretch=0.5)
     with pytest.raises(ValueError, match="'free', 'fixed' or 'velocity'"):
