@@ -44,6 +44,7 @@ __all__ = [
     "HeadingResult",
     "fixed_heading",
     "velocity_angle",
+    "hold_angle",
     "velocity_heading",
     "optimise_heading",
     "heading_acceleration_cost",
@@ -109,10 +110,20 @@ def velocity_angle(path: VirtualPath, tau: np.ndarray, *, rel_eps: float = 1e-6)
                 ang[i] = np.arctan2(vk[1], vk[0])
                 moving[i] = True
                 break
-    idx = np.where(moving, np.arange(len(tau)), -1)
+    return hold_angle(ang, moving)
+
+
+def hold_angle(ang: np.ndarray, moving: np.ndarray) -> np.ndarray:
+    """Unwrapped angle, each not-``moving`` sample held at a moving sample's angle.
+
+    The previous moving sample's, or the next one's where none comes before (the rule after
+    eq. 5.17); zeros where nothing moves.
+    """
+    if not moving.any():
+        return np.zeros_like(ang)
+    idx = np.where(moving, np.arange(len(ang)), -1)
     idx = np.maximum.accumulate(idx)  # previous moving sample
-    first = int(np.argmax(moving))
-    idx[idx < 0] = first  # none before: the next one
+    idx[idx < 0] = int(np.argmax(moving))  # none before: the next one
     return np.unwrap(ang[idx])
 
 

@@ -38,6 +38,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from planners.errors import PlannerError
+from planners.heading import hold_angle
 from quadrace_env.course import Course
 from quadrace_env.dynamics import QuadState, step
 from quadrace_env.rotations import orthonormalize
@@ -156,15 +157,7 @@ def _velocity_yaw(vel: np.ndarray, acc: np.ndarray, jerk: np.ndarray, *, eps: fl
     """Planar-velocity angle (unwrapped, held across zero speed) and its two time derivatives."""
     sp2 = vel[:, 0] ** 2 + vel[:, 1] ** 2
     moving = sp2 > eps**2
-    if not moving.any():
-        z = np.zeros(len(vel))
-        return z, z, z
-    ang = np.arctan2(vel[:, 1], vel[:, 0])
-    idx = np.flatnonzero(moving)
-    # the previous moving sample's angle, else the next one's (thesis, after eq. 5.17)
-    fill = np.maximum.accumulate(np.where(moving, np.arange(len(vel)), -1))
-    fill = np.where(fill < 0, idx[0], fill)
-    ang = np.unwrap(ang[fill])
+    ang = hold_angle(np.arctan2(vel[:, 1], vel[:, 0]), moving)
     cr = vel[:, 0] * acc[:, 1] - vel[:, 1] * acc[:, 0]
     dt = vel[:, 0] * acc[:, 0] + vel[:, 1] * acc[:, 1]
     den = np.where(moving, sp2, 1.0)
@@ -413,8 +406,9 @@ def solve_time_optimal(
             # first SPEED_RAMP seconds from the start): at v_h = 0 the velocity's direction is
             # undefined and the rows below would let the vehicle stop and turn on the spot,
             # which the thesis's heading (eq. 5.17, continuous in time) cannot do
-            t_k = ts[0] * kk / seg_nodes[0]
-            lo = min_planar_speed * (ca.fmin(1.0, t_k / SPEED_RAMP) if kk < seg_nodes[0] else 1.0)
+            lo = min_planar_speed
+            if kk < seg_nodes[0]:  # t_k = ts[0] kk / n_0 inside the first segment
+                lo = lo * ca.fmin(1.0, ts[0] * kk / seg_nodes[0] / SPEED_RAMP)
             for row in _heading_rows(xs[6:10, kk], xs[3:6, kk], heading_tol_deg, lo):
                 opti.subject_to(row)
     if heading == "fixed":
