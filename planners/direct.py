@@ -31,7 +31,16 @@ the tube being passed). The cuts are NLP parameters, so no re-solve rebuilds the
 until a leg has used ``SLOTS`` of them. The result passes the 1 kHz re-check (rotor limits,
 gates in order, no collision) or :class:`~planners.errors.PlannerError` says what failed.
 
-Heading: fixed (``b1d`` at a constant yaw). Needs CasADi (``pip install 'quadrace[optimal]'``).
+Heading: fixed (``b1d`` at a constant yaw), or ``heading="optimised"``: a per-leg clamped
+B-spline ``psi`` on the same knots, a second flat output optimised with the path (snap
+continuous at the joints, ``psi' = 0`` at a start at rest), which stays within
+``heading_tol`` of the planar velocity (``|side| <= tan(tol) fwd``, ``side``/``fwd`` the
+planar velocity across/along ``b1d``) while the planar speed along it is at least
+``min_planar_speed`` (ramped as ``(t / speed_ramp)^5`` over the first ``speed_ramp`` s): the rows of
+:mod:`planners.optimal`'s velocity heading, at the samples, and re-checked at ``check_hz``
+with the others (a violating run adds its worst instant as a sample). The floor keeps the
+vehicle from stopping to turn on the spot, which the cone alone would allow (its rows vanish
+at zero planar speed). Needs CasADi (``pip install 'quadrace[optimal]'``).
 """
 
 from __future__ import annotations
@@ -50,26 +59,32 @@ from planners.trajectory import TrajectoryBase, TrajectoryPoint
 from quadrace_env.course import Course
 from quadrace_env.vehicle import Vehicle
 
-__all__ = ["SplineTrajectory", "DirectResult", "refine_min_time"]
+__all__ = ["SplineTrajectory", "DirectResult", "refine_min_time", "heading_violation"]
 
 DEGREE = 5
 SLOTS = 16  # re-check samples per leg added between rebuilds of the NLP
 WALLS = 10  # collision half-space cuts per leg
 NEAR_JOINT = 0.2  # s: a collision this close to a leg's own gate passage is the tube's wall
 LIMIT_MARGIN = 2e-3  # relative margin kept inside the speed and acceleration bounds at the samples
+SPEED_MARGIN = 1.001  # the samples keep the planar speed this factor above its floor (not at
+# t = 0, where a start at rest has none)
+RAMP_POWER = 5  # the floor's ramp (t / ramp)^5: a start at rest with zero acceleration,
+# jerk and snap (thesis-8.1) leaves with a speed ~ t^4, which a linear ramp would forbid
+HEADING_CHECK_TOL = 1e-6  # m/s: the re-check's tolerance on the heading cone and floor
 
 
 @dataclass(frozen=True, eq=False)
 class SplineTrajectory(TrajectoryBase):
-    """Legs ``x(t) = C_i^T B_i((t - t_i) / T_i)``, clamped B-splines, fixed heading ``yaw``.
+    """Legs ``x(t) = C_i^T B_i((t - t_i) / T_i)``, clamped B-splines, and their heading.
 
     Attributes:
         splines: one :class:`scipy.interpolate.BSpline` per leg, in the leg's normalised time.
         durations: ``(L,)`` leg durations ``T_i``, s.
         vehicle: vehicle parameters (for the rotor thrusts).
-        yaw_angle: the fixed heading, rad.
+        yaw_angle: the fixed heading, rad (when ``headings`` is None).
         course: the course, if any (gate times).
         meta: free-form metadata saved with the ``.npz``.
+        headings: one scalar ``BSpline`` ``psi`` per leg (normalised time), or None: fixed.
     """
 
     splines: tuple
@@ -78,6 +93,7 @@ class SplineTrajectory(TrajectoryBase):
     yaw_angle: float = 0.0
     course: Course | None = None
     meta: dict = field(default_factory=dict)
+    headings: tuple | None = None
 
     @property
     def duration(self) -> float:
@@ -90,18 +106,22 @@ class SplineTrajectory(TrajectoryBase):
         return np.concatenate([[0.0], np.cumsum(self.durations)])
 
     def evaluate(self, t: np.ndarray) -> TrajectoryPoint:
-        """States at ``t`` (s, clipped to ``[0, T]``); yaw rate and acceleration are zero."""
+        """States at ``t`` (s, clipped to ``[0, T]``); a fixed heading has zero yaw rates."""
         t = np.clip(np.atleast_1d(np.asarray(t, dtype=float)), 0.0, self.duration)
         edges, leg = self.edges, self.leg_at(t)
-        d = [np.empty((t.shape[0], 3)) for _ in range(5)]
+        n = t.shape[0]
+        d = [np.empty((n, 3)) for _ in range(5)]
+        yaw = [np.full(n, self.yaw_angle), np.zeros(n), np.zeros(n)]
         for i, (spl, dur) in enumerate(zip(self.splines, self.durations, strict=True)):
             m = leg == i
             if m.any():
                 s = np.clip((t[m] - edges[i]) / dur, 0.0, 1.0)
                 for r in range(5):
                     d[r][m] = spl(s, nu=r) / dur**r
-        n = t.shape[0]
-        return TrajectoryPoint(*d, np.full(n, self.yaw_angle), np.zeros(n), np.zeros(n))
+                if self.headings is not None:
+                    for r in range(3):
+                        yaw[r][m] = self.headings[i](s, nu=r) / dur**r
+        return TrajectoryPoint(*d, *yaw)
 
     def leg_at(self, t: np.ndarray) -> np.ndarray:
         """Index of the leg flown at each time ``t`` (s)."""
@@ -160,12 +180,14 @@ def _basis(knots: np.ndarray, s: np.ndarray, order: int) -> np.ndarray:
     return np.nan_to_num(spl.derivative(order)(s) if order else spl(s))
 
 
-def _thrust_function(ca, vehicle: Vehicle, yaw: float):
-    """CasADi ``(a, j, s) -> rotor thrusts`` for one sample (3-vectors in, 4 out), fixed yaw.
+def _thrust_function(ca, vehicle: Vehicle, yaw: float | None):
+    """CasADi ``(a, j, s[, psi]) -> rotor thrusts`` for one sample (3-vectors in, 4 out).
 
-    The same map as :func:`quadrace_env.flatness.inverse_dynamics` with ``psi' = psi'' = 0``:
-    ``b3`` the unit of ``g e3 - a``, ``b2`` the unit of ``b3 x b1d``, ``b1 = b2 x b3``,
-    ``Omega = vee(R^T R')``, ``Omega' = vee(R^T R'')``, ``M = J Omega' + Omega x J Omega``.
+    The same map as :func:`quadrace_env.flatness.inverse_dynamics`: ``b3`` the unit of
+    ``g e3 - a``, ``b2`` the unit of ``b3 x b1d``, ``b1 = b2 x b3``, ``Omega = vee(R^T R')``,
+    ``Omega' = vee(R^T R'')``, ``M = J Omega' + Omega x J Omega``. With a fixed ``yaw``
+    ``b1d`` is constant; with ``yaw=None`` a fourth input ``psi = (psi, psi', psi'')`` gives
+    ``b1d = (cos psi, sin psi, 0)`` and its derivatives.
     """
     a, j, sn = ca.SX.sym("a", 3), ca.SX.sym("j", 3), ca.SX.sym("s", 3)
 
@@ -180,8 +202,20 @@ def _thrust_function(ca, vehicle: Vehicle, yaw: float):
 
     g = ca.DM([0.0, 0.0, vehicle.gravity])
     b3, db3, ddb3, norm = unit(g - a, -j, -sn)
-    h = ca.DM([np.cos(yaw), np.sin(yaw), 0.0])
-    b2, db2, ddb2, _ = unit(ca.cross(b3, h), ca.cross(db3, h), ca.cross(ddb3, h))
+    if yaw is None:
+        psi = ca.SX.sym("psi", 3)
+        c, si = ca.cos(psi[0]), ca.sin(psi[0])
+        h = ca.vertcat(c, si, 0.0)
+        hp = ca.vertcat(-si, c, 0.0)
+        dh = hp * psi[1]
+        ddh = hp * psi[2] - h * psi[1] ** 2
+        inputs = [a, j, sn, psi]
+    else:
+        h = ca.DM([np.cos(yaw), np.sin(yaw), 0.0])
+        dh = ddh = ca.DM.zeros(3)
+        inputs = [a, j, sn]
+    b2, db2, ddb2, _ = unit(ca.cross(b3, h), ca.cross(db3, h) + ca.cross(b3, dh),
+                            ca.cross(ddb3, h) + 2 * ca.cross(db3, dh) + ca.cross(b3, ddh))
     b1 = ca.cross(b2, b3)
     db1 = ca.cross(db2, b3) + ca.cross(b2, db3)
     ddb1 = ca.cross(ddb2, b3) + 2 * ca.cross(db2, db3) + ca.cross(b2, ddb3)
@@ -195,7 +229,7 @@ def _thrust_function(ca, vehicle: Vehicle, yaw: float):
     jm = ca.DM(vehicle.inertia)
     moment = jm @ omega_dot + ca.cross(omega, jm @ omega)
     wrench = ca.vertcat(vehicle.mass * norm, moment)
-    return ca.Function("thrusts", [a, j, sn], [ca.DM(vehicle.allocation_inv) @ wrench])
+    return ca.Function("thrusts", inputs, [ca.DM(vehicle.allocation_inv) @ wrench])
 
 
 def _legs(course: Course, start, tt: np.ndarray, pos: np.ndarray) -> np.ndarray:
@@ -216,16 +250,24 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
                     intervals: int = 56, samples_per_knot: int = 3, start_knots: int = 4,
                     thrust_margin: float = 0.05, gate_margin: float = 0.05,
                     min_gate_speed: float = 0.5, max_speed: float | None = None,
-                    max_accel: float | None = None, cuts: int = 6,
+                    max_accel: float | None = None, heading: str = "fixed",
+                    heading_tol: float = float(np.deg2rad(15.0)),
+                    min_planar_speed: float = 1.0, speed_ramp: float = 2.0, cuts: int = 6,
                     max_iter: int = 500, check_hz: float = 1000.0,
                     verbose: bool = False) -> DirectResult:
-    """Minimise the lap time of a fixed-heading piecewise B-spline (see module docstring).
+    """Minimise the lap time of a piecewise B-spline and its heading (see module docstring).
 
     Args:
         course: the course (start/finish conditions, gates).
         start: a trajectory (``duration``, ``evaluate``) to start from; it must pass every gate.
         vehicle: vehicle parameters (mass, inertia, allocation, rotor limits).
-        yaw: the fixed heading, rad.
+        yaw: the fixed heading, rad (``heading="fixed"``).
+        heading: ``"fixed"`` (``yaw``) or ``"optimised"``: a heading spline within
+            ``heading_tol`` of the planar velocity, warm-started from ``start``'s yaw.
+        heading_tol: the cone's half-angle, rad, in (0, pi/2).
+        min_planar_speed: the least planar speed along the heading (``"optimised"``), m/s,
+            reached linearly over the first ``speed_ramp`` s.
+        speed_ramp: s (> 0).
         intervals: knot intervals in all, shared among the legs by their durations (at
             least 3 each).
         samples_per_knot: thrust-constraint samples per knot interval.
@@ -249,6 +291,7 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
     ca = require_casadi()
     if not (isinstance(start_knots, (int, np.integer)) and start_knots >= 0):
         raise ValueError(f"start_knots must be an integer >= 0 (got {start_knots!r})")
+    cone = _cone(heading, heading_tol, min_planar_speed, speed_ramp)
     t_start = time.perf_counter()
     t0 = float(start.duration)
     tt = np.linspace(0.0, t0, max(4000, int(t0 * 400)))
@@ -260,6 +303,8 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
     # (thesis-6.2: 9.60 -> 8.86 s). Not at rest: there (thesis-8.1) IPOPT diverged with them
     # for two of the three layouts and the third got slower.
     cond = course.start.conditions()
+    if cone is not None:  # at rest: no yaw rate at t = 0
+        cone["rest"] = bool(np.all(np.isfinite(cond[1])) and not np.any(cond[1]))
     flying = np.any(np.abs(np.nan_to_num(cond[1])) > 0) and np.isfinite(cond[2]).any()
     grade = start_knots if flying else 0
     for i, (ta, tb) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
@@ -269,16 +314,21 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
             inner = np.union1d(inner, inner[1] * 0.5 ** np.arange(1, grade + 1))
         knots = np.concatenate([np.zeros(DEGREE + 1), inner[1:-1], np.ones(DEGREE + 1)])
         ts = np.linspace(ta, tb, max(200, 20 * n_int))
-        fit = make_lsq_spline((ts - ta) / (tb - ta), start.evaluate(ts).pos, knots, k=DEGREE)
+        pt = start.evaluate(ts)
+        fit = make_lsq_spline((ts - ta) / (tb - ta), pt.pos, knots, k=DEGREE)
         samples = np.linspace(0.0, 1.0, n_int * samples_per_knot + 1)
         if i == 0 and grade:  # the first interval: samples_per_knot in each graded span
             fine = inner[: grade + 2]
             samples = np.r_[np.linspace(fine[:-1], fine[1:], samples_per_knot + 1,
                                         axis=-1)[:, :-1].ravel(), samples[samples_per_knot:]]
-        legs.append({"knots": knots, "c0": fit.c, "T0": tb - ta, "s": samples})
-    thr_fn = _thrust_function(ca, vehicle, yaw)
+        leg = {"knots": knots, "c0": fit.c, "T0": tb - ta, "T": tb - ta, "s": samples}
+        if cone is not None:
+            leg["h0"] = make_lsq_spline((ts - ta) / (tb - ta), pt.yaw, knots, k=DEGREE).c
+        legs.append(leg)
+    thr_fn = _thrust_function(ca, vehicle, None if cone is not None else yaw)
     limits = Limits.for_vehicle(vehicle, max_speed=max_speed, max_accel=max_accel)
     x0 = np.concatenate([np.concatenate([leg["c0"].T.ravel() for leg in legs]),
+                         *([leg["h0"] for leg in legs] if cone is not None else []),
                          [1.0 / leg["T0"] for leg in legs]])
     status, iters, t_solve, built, t_build = "", 0, 0.0, None, 0.0
     warm: dict = {}
@@ -290,16 +340,18 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
                 leg.setdefault("walls", [])
             t_b = time.perf_counter()
             built = _build(ca, course, vehicle, legs, thr_fn, thrust_margin, gate_margin,
-                           min_gate_speed, max_speed, max_accel, max_iter)
+                           min_gate_speed, max_speed, max_accel, max_iter, cone)
             t_build += time.perf_counter() - t_b
             warm = {}
         solver, lbx, lbg, ubg, unpack, slot_rows, wall_rows = built
         lbg, ubg = lbg.copy(), ubg.copy()
         p = []
-        for leg, rows, wrows in zip(legs, slot_rows, wall_rows, strict=True):
+        for i, (leg, rows, wrows) in enumerate(zip(legs, slot_rows, wall_rows, strict=True)):
             used = len(leg["cuts"])
             s_slot = np.r_[leg["cuts"], np.full(SLOTS - used, 0.5)]
-            p += [_basis(leg["knots"], s_slot, r).ravel() for r in (1, 2, 3, 4)]
+            p += [_basis(leg["knots"], s_slot, r).ravel() for r in (0, 1, 2, 3, 4)]
+            if cone is not None:
+                p.append(_floor(cone, i, s_slot, leg["T"]))
             off = rows.reshape(-1, SLOTS)[:, used:].ravel()  # unused slots: unconstrained
             lbg[off], ubg[off] = -np.inf, np.inf
             walls = leg["walls"]
@@ -317,7 +369,9 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
         x0 = np.asarray(sol["x"]).ravel()
         warm = {"lam_x0": sol["lam_x"], "lam_g0": sol["lam_g"]}
         traj = _piecewise(legs, unpack(x0), vehicle, yaw, course)
-        check = _recheck(traj, course, limits, check_hz)
+        for leg, dur in zip(legs, traj.durations, strict=True):
+            leg["T"] = float(dur)
+        check = _recheck(traj, course, limits, check_hz, cone)
         added = _cut(traj, legs, check) + _wall_cuts(traj, legs, course, check, gate_margin)
         if verbose:
             print(f"direct round {_round}: builds so far {t_build:.2f} s, IPOPT "
@@ -332,7 +386,7 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
 
 def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrust_margin: float,
            gate_margin: float, min_gate_speed: float, max_speed: float | None,
-           max_accel: float | None, max_iter: int):
+           max_accel: float | None, max_iter: int, cone: dict | None):
     """The NLP over every leg's control points and rate ``u_i = 1 / T_i``.
 
     Besides each leg's fixed samples it has ``SLOTS`` more per leg whose basis rows are
@@ -340,7 +394,7 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
     slot gets infinite bounds). Returns the solver, the bounds, an unpacker and the
     constraint rows of every leg's slots (``(k, SLOTS)`` blocks flattened, k the rows per slot).
     """
-    cs, us, g, lb, ub, params, slot_rows, wall_rows = [], [], [], [], [], [], [], []
+    cs, hs, us, g, lb, ub, params, slot_rows, wall_rows = [], [], [], [], [], [], [], [], []
     n_rows = [0]
 
     def add(expr, lo, hi):
@@ -350,32 +404,54 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
         lb.append(np.broadcast_to(np.asarray(lo, float), (k,)))
         ub.append(np.broadcast_to(np.asarray(hi, float), (k,)))
 
+    def heading_rows(vel, psi, floor):
+        """The cone ``|side| <= tan(tol) fwd`` and the floor ``fwd >= floor`` (rows)."""
+        c, s = ca.cos(psi[0, :]), ca.sin(psi[0, :])
+        fwd = c * vel[0, :] + s * vel[1, :]
+        side = c * vel[1, :] - s * vel[0, :]
+        return [cone["tan"] * fwd - side, cone["tan"] * fwd + side, fwd - floor * SPEED_MARGIN]
+
     for i, leg in enumerate(legs):
         n = len(leg["knots"]) - DEGREE - 1
         c, u = ca.SX.sym(f"c{i}", n, 3), ca.SX.sym(f"u{i}")
         cs.append(c)
         us.append(u)
-        acc, jerk, snap = ((_sparse(ca, _basis(leg["knots"], leg["s"], r)) @ c).T * u**r
-                           for r in (2, 3, 4))
-        add(thr_fn.map(len(leg["s"]))(acc, jerk, snap), vehicle.thrust_min + thrust_margin,
-            vehicle.thrust_max - thrust_margin)
+        bases = [_sparse(ca, _basis(leg["knots"], leg["s"], r)) for r in range(5)]
+        vel, acc, jerk, snap = ((bases[r] @ c).T * u**r for r in (1, 2, 3, 4))
+        extra = []
+        if cone is not None:
+            h = ca.SX.sym(f"h{i}", n)
+            hs.append(h)
+            extra = [ca.vertcat(*[(bases[r] @ h).T * u**r for r in range(3)])]
+        add(thr_fn.map(len(leg["s"]))(acc, jerk, snap, *extra),
+            vehicle.thrust_min + thrust_margin, vehicle.thrust_max - thrust_margin)
         if max_speed is not None:
-            vel = (_sparse(ca, _basis(leg["knots"], leg["s"], 1)) @ c).T * u
             add(ca.sum1(vel**2), 0.0, (max_speed * (1 - LIMIT_MARGIN)) ** 2)
         if max_accel is not None:
             add(ca.sum1(acc**2), 0.0, (max_accel * (1 - LIMIT_MARGIN)) ** 2)
-        slot = [ca.SX.sym(f"p{i}_{r}", n, SLOTS) for r in (1, 2, 3, 4)]
+        if cone is not None:
+            for row in heading_rows(vel, extra[0], _floor(cone, i, leg["s"], leg["T0"])[None, :]):
+                add(row, 0.0, np.inf)
+        slot = [ca.SX.sym(f"p{i}_{r}", n, SLOTS) for r in range(5)]
         params += slot
-        vel, acc, jerk, snap = ((b.T @ c).T * u**r
-                                for b, r in zip(slot, (1, 2, 3, 4), strict=True))
+        vel, acc, jerk, snap = ((slot[r].T @ c).T * u**r for r in (1, 2, 3, 4))
+        if cone is not None:
+            extra = [ca.vertcat(*[(slot[r].T @ h).T * u**r for r in range(3)])]
         first = n_rows[0]
-        add(thr_fn.map(SLOTS)(acc, jerk, snap), vehicle.thrust_min + thrust_margin,
+        add(thr_fn.map(SLOTS)(acc, jerk, snap, *extra), vehicle.thrust_min + thrust_margin,
             vehicle.thrust_max - thrust_margin)
         rows = [np.arange(first, n_rows[0]).reshape(SLOTS, 4).T]  # (4, SLOTS)
         for bound, val in ((max_speed, vel), (max_accel, acc)):
             if bound is not None:
                 first = n_rows[0]
                 add(ca.sum1(val**2), 0.0, (bound * (1 - LIMIT_MARGIN)) ** 2)
+                rows.append(np.arange(first, n_rows[0])[None, :])
+        if cone is not None:
+            floor = ca.SX.sym(f"f{i}", 1, SLOTS)  # the slots' speed floors (parameters)
+            params.append(floor)
+            for row in heading_rows(vel, extra[0], floor):
+                first = n_rows[0]
+                add(row, 0.0, np.inf)
                 rows.append(np.arange(first, n_rows[0])[None, :])
         slot_rows.append(np.vstack(rows).ravel())
         # WALLS half-space cuts n . x(s) >= d (basis rows, normals, offsets as parameters)
@@ -386,8 +462,8 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
         add(ca.sum1(w_n * (w_b.T @ c).T) - w_d, 0.0, np.inf)
         wall_rows.append(np.arange(first, n_rows[0]))
 
-    def deriv(i: int, s: float, r: int):
-        return (ca.DM(_basis(legs[i]["knots"], np.array([s]), r)) @ cs[i]).T * us[i] ** r
+    def deriv(i: int, s: float, r: int, of=cs):
+        return (ca.DM(_basis(legs[i]["knots"], np.array([s]), r)) @ of[i]).T * us[i] ** r
 
     for r, val in enumerate(np.asarray(course.start.conditions(), float)[:5]):  # x, v, a, j, s
         keep = np.flatnonzero(np.isfinite(val))
@@ -399,9 +475,13 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
         keep = np.flatnonzero(np.isfinite(val))
         if keep.size:
             add(deriv(last, 1.0, r)[keep.tolist()] - ca.DM(val[keep]), 0.0, 0.0)
+    if cone is not None and cone["rest"]:  # a start at rest: no yaw rate
+        add(deriv(0, 0.0, 1, hs), 0.0, 0.0)
     for k, gate in enumerate(course.gates):
         for r in range(5):  # snap-continuous joint at the gate plane
             add(deriv(k, 1.0, r) - deriv(k + 1, 0.0, r), 0.0, 0.0)
+            if cone is not None:
+                add(deriv(k, 1.0, r, hs) - deriv(k + 1, 0.0, r, hs), 0.0, 0.0)
         rg = ca.DM(gate.rotation)
         loc = rg.T @ (deriv(k, 1.0, 0) - ca.DM(gate.position))
         vl = rg.T @ deriv(k, 1.0, 1)
@@ -420,25 +500,32 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
                 pt = sum(d[r] * tau**r / math.factorial(r) for r in range(DEGREE + 1))
                 lat = (rg.T @ (pt - ca.DM(gate.position)))[1:]
                 add(ca.sumsqr(lat), 0.0, r_in**2)
-    x = ca.vertcat(*[ca.vec(c) for c in cs], *us)
+    x = ca.vertcat(*[ca.vec(c) for c in cs], *hs, *us)
     nlp = {"x": x, "p": ca.vertcat(*[ca.vec(q) for q in params]),
            "f": sum(1.0 / u for u in us), "g": ca.vertcat(*g)}
     opts = {"print_time": False,
             "ipopt": {"max_iter": max_iter, "print_level": 0, "tol": 1e-6,
                       "acceptable_tol": 1e-4, "mu_strategy": "adaptive",
-                      "hessian_approximation": "limited-memory",
+                      # the heading's rows (yaw authority is small: J_33 / c_kf = 172 N per
+                      # rad/s^2) left quasi-Newton at its iteration limit; exact converges
+                      "hessian_approximation": "limited-memory" if cone is None else "exact",
                       "warm_start_init_point": "yes"}}
     solver = ca.nlpsol("direct", "ipopt", nlp, opts)
     sizes = [c.numel() for c in cs]
     lbx = np.full(x.numel(), -np.inf)
-    lbx[sum(sizes):] = 1e-3  # u_i > 0
+    lbx[x.numel() - len(us):] = 1e-3  # u_i > 0
 
-    def unpack(xv: np.ndarray) -> list[tuple[np.ndarray, float]]:
-        out, off = [], 0
+    def unpack(xv: np.ndarray) -> list[tuple[np.ndarray, np.ndarray | None, float]]:
+        out, heads, off = [], [], 0
         for c, size in zip(cs, sizes, strict=True):
             out.append(xv[off:off + size].reshape(3, c.shape[0]).T)
             off += size
-        return [(ctrl, 1.0 / xv[off + i]) for i, ctrl in enumerate(out)]
+        for h in hs:
+            heads.append(xv[off:off + h.numel()])
+            off += h.numel()
+        heads = heads or [None] * len(out)
+        return [(ctrl, hc, 1.0 / xv[off + i])
+                for i, (ctrl, hc) in enumerate(zip(out, heads, strict=True))]
 
     return solver, lbx, np.concatenate(lb), np.concatenate(ub), unpack, slot_rows, wall_rows
 
@@ -453,9 +540,37 @@ def _sparse(ca, a: np.ndarray):
 def _piecewise(legs: list[dict], parts, vehicle: Vehicle, yaw: float, course: Course
                ) -> SplineTrajectory:
     splines = tuple(BSpline(leg["knots"], ctrl, DEGREE)
-                    for leg, (ctrl, _) in zip(legs, parts, strict=True))
-    return SplineTrajectory(splines, np.array([dur for _, dur in parts]), vehicle, float(yaw),
-                            course)
+                    for leg, (ctrl, _, _) in zip(legs, parts, strict=True))
+    headings = None
+    if parts[0][1] is not None:
+        headings = tuple(BSpline(leg["knots"], hc, DEGREE)
+                         for leg, (_, hc, _) in zip(legs, parts, strict=True))
+    return SplineTrajectory(splines, np.array([dur for _, _, dur in parts]), vehicle, float(yaw),
+                            course, headings=headings)
+
+
+def _cone(heading: str, tol: float, min_speed: float, ramp: float) -> dict | None:
+    """The heading cone's constants (None for a fixed heading), arguments checked."""
+    if heading == "fixed":
+        return None
+    if heading != "optimised":
+        raise ValueError(f"heading must be 'fixed' or 'optimised' (got {heading!r})")
+    if not (np.isfinite(tol) and 0.0 < tol < 0.5 * np.pi):
+        raise ValueError(f"heading_tol must be in (0, pi/2) rad for the direct method (got {tol!r})")
+    if not (np.isfinite(min_speed) and min_speed >= 0.0):
+        raise ValueError(f"min_planar_speed must be >= 0 m/s (got {min_speed!r})")
+    if not (np.isfinite(ramp) and ramp > 0.0):
+        raise ValueError(f"speed_ramp must be > 0 s (got {ramp!r})")
+    return {"tol": float(tol), "tan": float(np.tan(tol) * (1.0 - 1e-3)),
+            "floor": float(min_speed), "ramp": float(ramp)}
+
+
+def _floor(cone: dict, leg: int, s: np.ndarray, duration: float) -> np.ndarray:
+    """The planar-speed floor at normalised times ``s`` of ``leg`` (ramped in leg 0), m/s."""
+    s = np.asarray(s, dtype=float)
+    if leg > 0:
+        return np.full(s.shape, cone["floor"])
+    return cone["floor"] * np.minimum(1.0, s * duration / cone["ramp"]) ** RAMP_POWER
 
 
 class _Recheck(NamedTuple):
@@ -478,12 +593,33 @@ class _Recheck(NamedTuple):
         return self.feasibility.states.x[0]
 
 
-def _recheck(traj: SplineTrajectory, course: Course, limits: Limits, check_hz: float
-             ) -> _Recheck:
+def heading_violation(traj, *, tol: float, min_planar_speed: float, speed_ramp: float,
+                      t: np.ndarray) -> np.ndarray:
+    """``(N,)`` how far the heading at ``t`` is outside the cone or below the speed floor, m/s.
+
+    ``max(|side| - tan(tol) fwd, floor(t) - fwd)`` with ``side``/``fwd`` the planar velocity
+    across/along ``b1d`` and ``floor(t) = min_planar_speed min(1, t / speed_ramp)^5``: positive
+    where violated.
+    """
+    p = traj.evaluate(t)
+    c, s = np.cos(p.yaw), np.sin(p.yaw)
+    fwd = c * p.vel[:, 0] + s * p.vel[:, 1]
+    side = c * p.vel[:, 1] - s * p.vel[:, 0]
+    floor = min_planar_speed * np.minimum(1.0, np.asarray(t) / speed_ramp) ** RAMP_POWER
+    return np.maximum(np.abs(side) - np.tan(tol) * fwd, floor - fwd)
+
+
+def _recheck(traj: SplineTrajectory, course: Course, limits: Limits, check_hz: float,
+             cone: dict | None = None) -> _Recheck:
     f = traj.feasibility(limits=limits, check_hz=check_hz)
     pos = f.states.x[0]
     hits = np.concatenate([course.gate_collisions(pos), course.obstacle_collisions(pos)], axis=1)
-    viol = np.maximum.reduce([f.thrust_violation, f.speed_violation, f.accel_violation])
+    viol = [f.thrust_violation, f.speed_violation, f.accel_violation]
+    if cone is not None:
+        viol.append(heading_violation(traj, tol=cone["tol"], min_planar_speed=cone["floor"],
+                                      speed_ramp=cone["ramp"], t=f.states.t)
+                    - HEADING_CHECK_TOL)
+    viol = np.maximum.reduce(viol)
     return _Recheck(f, np.where(np.isnan(viol), np.inf, viol), hits)  # singular: infeasible
 
 

@@ -66,8 +66,8 @@ class PlanOptions:
         yaw: fixed heading angle, rad.
         method: ``"bspline"``, ``"polynomial"`` or ``"heuristic"`` (the thesis's mapping
             methods), or ``"direct"``: beyond the thesis, the stage-1 trajectory refined by
-            optimising path and timing together (:mod:`planners.direct`; fixed heading,
-            needs CasADi).
+            optimising path and timing together (:mod:`planners.direct`; fixed or
+            optimised heading, needs CasADi).
         solver: ``"slsqp"`` or ``"penalty"``.
         n_values: unique mapping values (thesis: 12 in ch. 6, 15 recommended in 6.2.4).
         samples: tau samples of the feasibility grid.
@@ -135,9 +135,12 @@ class PlanOptions:
         if self.samples < 50:
             raise ValueError(f"samples must be >= 50 (got {self.samples})")
         if self.method == "direct":
-            if self.heading != "fixed":
-                raise ValueError(f"method 'direct' plans a fixed heading (got heading "
-                                 f"{self.heading!r}); use method 'bspline' for it")
+            if self.heading == "velocity":
+                raise ValueError("method 'direct' plans a fixed or optimised heading (got "
+                                 "heading 'velocity'); use method 'bspline' for it")
+            if self.heading == "optimised" and not self.heading_tol < 0.5 * np.pi:
+                raise ValueError(f"method 'direct' needs heading_tol < pi/2 rad (got "
+                                 f"{self.heading_tol}); use method 'bspline' for wider cones")
             if tuple(self.limit_interval) != (0.0, 1.0):
                 raise ValueError("method 'direct' applies max_speed/max_accel to the whole lap; "
                                  "leave limit_interval at (0, 1) or use method 'bspline'")
@@ -702,18 +705,30 @@ def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle
 
 
 def _plan_direct(ctx: _Context, kind: str, t_start: float) -> PlanResult:
-    """Stage 1 (boundary mapping values), then :func:`planners.direct.refine_min_time`."""
+    """A start trajectory, then :func:`planners.direct.refine_min_time`.
+
+    Fixed heading: the stage-1 trajectory (boundary mapping values). Optimised heading: the
+    whole ``bspline`` plan with that heading, which is feasible and inside the cone (from the
+    stage-1 trajectory the refinement was 4x slower and found a slower local optimum:
+    thesis-8.1 standard 32.78 s in 563 s against 27.97 s in 134 s).
+    """
     opt, veh, course = ctx.options, ctx.vehicle, ctx.course
-    lam0, lam1, s1 = _stage1(ctx)
-    mapping = boundary_mapping(lam0, lam1, kind=kind, n_values=opt.n_values)
-    start = MappedTrajectory(path=ctx.path, heading=ctx.heading, mapping=mapping, vehicle=veh,
-                             course=course)
+    if opt.heading == "fixed":
+        lam0, lam1, s1 = _stage1(ctx)
+        mapping = boundary_mapping(lam0, lam1, kind=kind, n_values=opt.n_values)
+        start = MappedTrajectory(path=ctx.path, heading=ctx.heading, mapping=mapping,
+                                 vehicle=veh, course=course)
+        stages = [s1]
+    else:
+        base = plan(course, replace(opt, method="bspline"), vehicle=veh)
+        start, mapping, stages = base.trajectory, base.mapping, list(base.stages)
     if opt.thrust_max is not None:  # ctx.limits has it already
         veh = replace(veh, thrust_max=float(opt.thrust_max))
     t0 = time.perf_counter()
     res = refine_min_time(course, start, vehicle=veh, yaw=opt.yaw, max_speed=opt.max_speed,
-                          max_accel=opt.max_accel, check_hz=opt.check_hz)
+                          max_accel=opt.max_accel, check_hz=opt.check_hz, heading=opt.heading,
+                          heading_tol=opt.heading_tol)
     s2 = StageResult("direct", res.trajectory.duration, time.perf_counter() - t0, res.iterations,
                      f"{res.status}, {res.solves} solves")
-    return PlanResult(res.trajectory, replace(ctx.waypoints, path=ctx.path), mapping, [s1, s2],
-                      opt, time.perf_counter() - t_start, res.check)  # its 1 kHz re-check
+    return PlanResult(res.trajectory, replace(ctx.waypoints, path=ctx.path), mapping,
+                      [*stages, s2], opt, time.perf_counter() - t_start, res.check)  # 1 kHz

@@ -1,11 +1,19 @@
 """The direct minimum-time refinement (planners.direct, PlanOptions(method="direct"))."""
 
+from dataclasses import replace
+
 import casadi as ca
 import numpy as np
 import pytest
 from scipy.interpolate import BSpline
 
-from planners.direct import DEGREE, SplineTrajectory, _thrust_function, refine_min_time
+from planners.direct import (
+    DEGREE,
+    SplineTrajectory,
+    _thrust_function,
+    heading_violation,
+    refine_min_time,
+)
 from planners.errors import PlannerError
 from planners.optimal import solve_time_optimal
 from planners.planner import PlanOptions, plan
@@ -24,6 +32,57 @@ def test_symbolic_thrusts_equal_the_flatness_map(vehicle, yaw):
     ours = np.asarray(f.map(50)(a.T, j.T, s.T)).T
     ref = inverse_dynamics(a, j, s, yaw, vehicle=vehicle).thrusts
     np.testing.assert_allclose(ours, ref, rtol=1e-10, atol=1e-10)
+
+
+def test_symbolic_thrusts_with_a_heading_input_equal_the_flatness_map(vehicle):
+    """With ``psi`` as an input (heading spline), the CasADi map still equals the numpy one."""
+    f = _thrust_function(ca, vehicle, None)
+    rng = np.random.default_rng(4)
+    a, j, s = rng.normal(0, 3, (50, 3)), rng.normal(0, 10, (50, 3)), rng.normal(0, 60, (50, 3))
+    psi = np.stack([rng.uniform(-np.pi, np.pi, 50), rng.normal(0, 1, 50), rng.normal(0, 2, 50)])
+    ours = np.asarray(f.map(50)(a.T, j.T, s.T, psi)).T
+    ref = inverse_dynamics(a, j, s, psi[0], psi[1], psi[2], vehicle=vehicle).thrusts
+    np.testing.assert_allclose(ours, ref, rtol=1e-10, atol=1e-10)
+
+
+def test_heading_splines_evaluate_and_the_cone_check():
+    """A heading spline per leg gives yaw, rate and acceleration; the cone check's closed form."""
+    veh = load_vehicle("standard")
+    base = _two_legs(veh)
+    knots = base.splines[0].t
+    n = len(knots) - DEGREE - 1
+    heads = tuple(BSpline(knots, np.linspace(0.0, 1.0, n) + k, DEGREE) for k in range(2))
+    tr = replace(base, headings=heads)
+    t = np.linspace(0.05, 1.45, 40)
+    h = 1e-5
+    p0, p1, pm = tr.evaluate(t), tr.evaluate(t + h), tr.evaluate(t - h)
+    np.testing.assert_allclose((p1.yaw - pm.yaw) / (2 * h), p0.yaw_rate, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose((p1.yaw_rate - pm.yaw_rate) / (2 * h), p0.yaw_acc, rtol=1e-5,
+                               atol=1e-6)
+    np.testing.assert_allclose(p0.yaw, heads[0](t / 1.5))
+    # the check: max(|side| - tan(tol) fwd, floor - fwd) with the (t / ramp)^5 floor
+    tol, vmin = np.deg2rad(20.0), 0.5
+    got = heading_violation(tr, tol=tol, min_planar_speed=vmin, speed_ramp=2.0, t=t)
+    c, si = np.cos(p0.yaw), np.sin(p0.yaw)
+    fwd = c * p0.vel[:, 0] + si * p0.vel[:, 1]
+    side = -si * p0.vel[:, 0] + c * p0.vel[:, 1]
+    ang = np.arctan2(side, fwd)  # the planar velocity's angle from b1d
+    inside = (np.abs(ang) <= tol) & (fwd >= vmin * (t / 2.0) ** 5)
+    assert inside.any() and (~inside).any()
+    np.testing.assert_array_equal(got <= 0, inside)
+
+
+def test_direct_heading_arguments_are_checked():
+    course = load_course("thesis-5.2-single-gate")
+    veh = load_vehicle("standard")
+    for kw, word in (({"heading": "velocity"}, "heading"), ({"heading_tol": 1.6}, "heading_tol"),
+                     ({"min_planar_speed": -1.0}, "min_planar_speed"),
+                     ({"speed_ramp": 0.0}, "speed_ramp")):
+        args = {"heading": "optimised", **kw}
+        with pytest.raises(ValueError, match=word):
+            refine_min_time(course, _two_legs(veh), vehicle=veh, **args)
+    with pytest.raises(ValueError, match="pi/2"):
+        PlanOptions(method="direct", heading="optimised", heading_tol=2.0)
 
 
 def _two_legs(vehicle):
@@ -132,8 +191,38 @@ def test_direct_plan_is_smooth_to_snap_across_the_gate_joints(direct_81):
         assert min(abs(x[0]) for x in loc) < 1e-6
 
 
-def test_direct_needs_fixed_heading_and_whole_lap_limits():
-    with pytest.raises(ValueError, match="direct.*fixed heading"):
+@pytest.mark.slow
+def test_direct_optimised_heading_stays_in_the_cone_and_beats_bspline(tmp_path):
+    """The heading spline optimised with the path: inside the 15-deg cone of the planar velocity
+    (checked from the saved file with the flatness map's attitude), above the planar-speed
+    floor, within the rotor limits, and faster than the bspline plan it starts from."""
+    course = load_course("thesis-8.1")  # ~3.5 min; on thesis-5.2-single-gate IPOPT wandered
+    tol = np.deg2rad(15.0)
+    res = plan(course, PlanOptions(heading="optimised", heading_tol=tol, method="direct"))
+    names = [s.name for s in res.stages]
+    assert names[-1] == "direct" and "boundary" in names
+    assert res.lap_time < 0.99 * res.stages[-2].lap_time  # the bspline plan it refined
+    res.trajectory.save(tmp_path / "heading.npz")
+    saved = load_trajectory(tmp_path / "heading.npz")
+    t = np.arange(0.0, saved.duration, 1e-3)
+    p = saved.evaluate(t)
+    out = inverse_dynamics(p.acc, p.jerk, p.snap, p.yaw, p.yaw_rate, p.yaw_acc,
+                           vehicle=load_vehicle("standard"))
+    assert out.thrusts.min() >= -1e-6 and out.thrusts.max() <= 12.0 + 1e-6
+    assert course.passages(p.pos).count == len(course.gates)
+    b2 = out.rot[:, :, 1]
+    heading = np.arctan2(-b2[:, 0], b2[:, 1])  # b1d: the horizontal direction normal to b2
+    vang = np.arctan2(p.vel[:, 1], p.vel[:, 0])
+    off = np.abs(np.angle(np.exp(1j * (vang - heading))))
+    moving = np.hypot(p.vel[:, 0], p.vel[:, 1]) > 1e-3
+    assert off[moving].max() <= tol + 1e-4
+    fwd = np.cos(heading) * p.vel[:, 0] + np.sin(heading) * p.vel[:, 1]
+    assert np.all(fwd[t >= 2.0] >= 1.0 - 1e-4)  # the floor after its 2-s ramp
+    assert abs(p.yaw_rate[0]) < 1e-6  # at rest at the start
+
+
+def test_direct_needs_a_fixed_or_optimised_heading_and_whole_lap_limits():
+    with pytest.raises(ValueError, match="direct.*fixed or optimised heading"):
         PlanOptions(method="direct", heading="velocity")
     with pytest.raises(ValueError, match="limit_interval"):
         PlanOptions(method="direct", max_speed=3.0, limit_interval=(0.2, 0.8))
