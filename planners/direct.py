@@ -65,9 +65,8 @@ DEGREE = 5
 SLOTS = 16  # re-check samples per leg added between rebuilds of the NLP
 WALLS = 10  # collision half-space cuts per leg
 NEAR_JOINT = 0.2  # s: a collision this close to a leg's own gate passage is the tube's wall
-LIMIT_MARGIN = 2e-3  # relative margin kept inside the speed and acceleration bounds at the samples
-SPEED_MARGIN = 1.001  # the samples keep the planar speed this factor above its floor (not at
-# t = 0, where a start at rest has none)
+LIMIT_MARGIN = 2e-3  # relative margin kept inside the sampled bounds: speed, acceleration and
+# the heading's cone and planar-speed floor (relative: a start at rest has no speed at t = 0)
 RAMP_POWER = 5  # the floor's ramp (t / ramp)^5: a start at rest with zero acceleration,
 # jerk and snap (thesis-8.1) leaves with a speed ~ t^4, which a linear ramp would forbid
 HEADING_CHECK_TOL = 1e-6  # m/s: the re-check's tolerance on the heading cone and floor
@@ -266,7 +265,7 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
             ``heading_tol`` of the planar velocity, warm-started from ``start``'s yaw.
         heading_tol: the cone's half-angle, rad, in (0, pi/2).
         min_planar_speed: the least planar speed along the heading (``"optimised"``), m/s,
-            reached linearly over the first ``speed_ramp`` s.
+            ramped in as ``(t / speed_ramp)^5`` over the first ``speed_ramp`` s.
         speed_ramp: s (> 0).
         intervals: knot intervals in all, shared among the legs by their durations (at
             least 3 each).
@@ -291,7 +290,9 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
     ca = require_casadi()
     if not (isinstance(start_knots, (int, np.integer)) and start_knots >= 0):
         raise ValueError(f"start_knots must be an integer >= 0 (got {start_knots!r})")
-    cone = _cone(heading, heading_tol, min_planar_speed, speed_ramp)
+    v_start = course.start.conditions()[1]
+    cone = _cone(heading, heading_tol, min_planar_speed, speed_ramp,
+                 rest=bool(np.all(np.isfinite(v_start)) and not np.any(v_start)))
     t_start = time.perf_counter()
     t0 = float(start.duration)
     tt = np.linspace(0.0, t0, max(4000, int(t0 * 400)))
@@ -303,8 +304,6 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
     # (thesis-6.2: 9.60 -> 8.86 s). Not at rest: there (thesis-8.1) IPOPT diverged with them
     # for two of the three layouts and the third got slower.
     cond = course.start.conditions()
-    if cone is not None:  # at rest: no yaw rate at t = 0
-        cone["rest"] = bool(np.all(np.isfinite(cond[1])) and not np.any(cond[1]))
     flying = np.any(np.abs(np.nan_to_num(cond[1])) > 0) and np.isfinite(cond[2]).any()
     grade = start_knots if flying else 0
     for i, (ta, tb) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
@@ -405,11 +404,10 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
         ub.append(np.broadcast_to(np.asarray(hi, float), (k,)))
 
     def heading_rows(vel, psi, floor):
-        """The cone ``|side| <= tan(tol) fwd`` and the floor ``fwd >= floor`` (rows)."""
-        c, s = ca.cos(psi[0, :]), ca.sin(psi[0, :])
-        fwd = c * vel[0, :] + s * vel[1, :]
-        side = c * vel[1, :] - s * vel[0, :]
-        return [cone["tan"] * fwd - side, cone["tan"] * fwd + side, fwd - floor * SPEED_MARGIN]
+        """The cone ``|side| <= tan(tol) fwd`` and ``fwd >= floor``, ``LIMIT_MARGIN`` inside."""
+        fwd, side = _planar_split(ca.cos(psi[0, :]), ca.sin(psi[0, :]), vel[0, :], vel[1, :])
+        tan = np.tan(cone["tol"]) * (1.0 - LIMIT_MARGIN)
+        return [tan * fwd - side, tan * fwd + side, fwd - floor * (1.0 + LIMIT_MARGIN)]
 
     for i, leg in enumerate(legs):
         n = len(leg["knots"]) - DEGREE - 1
@@ -549,8 +547,12 @@ def _piecewise(legs: list[dict], parts, vehicle: Vehicle, yaw: float, course: Co
                             course, headings=headings)
 
 
-def _cone(heading: str, tol: float, min_speed: float, ramp: float) -> dict | None:
-    """The heading cone's constants (None for a fixed heading), arguments checked."""
+def _cone(heading: str, tol: float, min_speed: float, ramp: float, *, rest: bool
+          ) -> dict | None:
+    """The heading cone's constants (None for a fixed heading), arguments checked.
+
+    ``rest``: the course starts at rest, so the heading starts with no yaw rate.
+    """
     if heading == "fixed":
         return None
     if heading != "optimised":
@@ -561,16 +563,24 @@ def _cone(heading: str, tol: float, min_speed: float, ramp: float) -> dict | Non
         raise ValueError(f"min_planar_speed must be >= 0 m/s (got {min_speed!r})")
     if not (np.isfinite(ramp) and ramp > 0.0):
         raise ValueError(f"speed_ramp must be > 0 s (got {ramp!r})")
-    return {"tol": float(tol), "tan": float(np.tan(tol) * (1.0 - 1e-3)),
-            "floor": float(min_speed), "ramp": float(ramp)}
+    return {"tol": float(tol), "floor": float(min_speed), "ramp": float(ramp), "rest": rest}
+
+
+def _speed_floor(t: np.ndarray, min_planar_speed: float, speed_ramp: float) -> np.ndarray:
+    """The planar-speed floor at lap times ``t``: ``v_min min(1, t / ramp)^5``, m/s."""
+    return min_planar_speed * np.minimum(1.0, np.asarray(t, float) / speed_ramp) ** RAMP_POWER
 
 
 def _floor(cone: dict, leg: int, s: np.ndarray, duration: float) -> np.ndarray:
-    """The planar-speed floor at normalised times ``s`` of ``leg`` (ramped in leg 0), m/s."""
+    """The floor at normalised times ``s`` of ``leg`` (only leg 0 holds the ramp), m/s."""
     s = np.asarray(s, dtype=float)
-    if leg > 0:
-        return np.full(s.shape, cone["floor"])
-    return cone["floor"] * np.minimum(1.0, s * duration / cone["ramp"]) ** RAMP_POWER
+    t = s * duration if leg == 0 else np.full(s.shape, np.inf)
+    return _speed_floor(t, cone["floor"], cone["ramp"])
+
+
+def _planar_split(c, s, vx, vy):
+    """``(fwd, side)``: the planar velocity along ``b1d = (c, s)`` and across (numpy/CasADi)."""
+    return c * vx + s * vy, c * vy - s * vx
 
 
 class _Recheck(NamedTuple):
@@ -581,7 +591,8 @@ class _Recheck(NamedTuple):
     """
 
     feasibility: Feasibility
-    violation: np.ndarray  # (N,) worst of rotor limits (N), speed, acceleration; inf if singular
+    violation: np.ndarray  # (N,) worst of rotor limits (N), speed, acceleration, heading cone
+    # and floor (m/s); inf if singular
     hits: np.ndarray  # (N, gates + obstacles) collision flags
 
     @property
@@ -602,10 +613,8 @@ def heading_violation(traj, *, tol: float, min_planar_speed: float, speed_ramp: 
     where violated.
     """
     p = traj.evaluate(t)
-    c, s = np.cos(p.yaw), np.sin(p.yaw)
-    fwd = c * p.vel[:, 0] + s * p.vel[:, 1]
-    side = c * p.vel[:, 1] - s * p.vel[:, 0]
-    floor = min_planar_speed * np.minimum(1.0, np.asarray(t) / speed_ramp) ** RAMP_POWER
+    fwd, side = _planar_split(np.cos(p.yaw), np.sin(p.yaw), p.vel[:, 0], p.vel[:, 1])
+    floor = _speed_floor(t, min_planar_speed, speed_ramp)
     return np.maximum(np.abs(side) - np.tan(tol) * fwd, floor - fwd)
 
 
