@@ -38,6 +38,7 @@ __all__ = [
     "polynomial_mapping",
     "boundary_mapping",
     "time_derivatives",
+    "mapping_basis",
     "N_CLAMP",
 ]
 
@@ -199,6 +200,29 @@ def make_mapping(kind: str, values: np.ndarray) -> Mapping:
     if kind == "polynomial":
         return polynomial_mapping(values)
     raise ValueError(f"mapping kind must be 'bspline' or 'polynomial' (got {kind!r})")
+
+
+def mapping_basis(kind: str, n_values: int, tau: np.ndarray, max_order: int = 3
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Both kinds are linear in their values: ``lambda^(r)(tau) = B[r] @ values``, ``T = w @ values``.
+
+    Returns ``B`` (``(max_order + 1, N, n_values)``) and ``w`` (``(n_values,)``), so that a
+    batch of value vectors is mapped by one matrix product (the planner's batched finite
+    differences). The columns are the spline coefficients of ``1 + e_j`` minus those of ``1``
+    (the builders reject non-positive boundary values, so unit vectors cannot be built).
+    """
+    ones = np.ones(n_values)
+    base = make_mapping(kind, ones).spline
+    cols = np.stack([make_mapping(kind, ones + e).spline.c - base.c for e in np.eye(n_values)],
+                    axis=-1)
+    spline = BSpline(base.t, cols, base.k)
+    t = np.asarray(tau, dtype=float)
+    out = np.empty((max_order + 1,) + t.shape + (n_values,))
+    out[0] = spline(t)
+    for r in range(1, max_order + 1):
+        out[r] = spline.derivative(r)(t) if r <= spline.k else 0.0
+    w = spline.antiderivative()(1.0)
+    return out, np.asarray(w, dtype=float)
 
 
 def time_derivatives(p: np.ndarray, lam: np.ndarray) -> np.ndarray:

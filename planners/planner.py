@@ -25,7 +25,11 @@ and, for the last two, the optimiser (``solver``):
 * ``"penalty"`` — the thesis's scalarised cost ``J_m = j_T T + j_f J_f^2`` (eq. 6.10) minimised
   by a derivative-free search (Powell, standing in for ``patternsearch``).
 * ``"slsqp"`` (default) — minimise ``T`` subject to every rotor thrust (and speed/acceleration
-  bound) on the grid as a hard inequality constraint.
+  bound) on the grid as a hard inequality constraint. ``T`` is linear in the mapping values (its
+  gradient is exact); the constraint Jacobian is SLSQP's forward differences, with every
+  mapping-value column in one batched pass (the mapping is linear in its values, so the
+  perturbed ``lambda``s are one matrix product) and one solve per column only for the columns
+  that move the path (waypoint parameters; boundary values where eq. 6.9 scales the conditions).
 """
 
 from __future__ import annotations
@@ -41,11 +45,18 @@ from planners.direct import SplineTrajectory, refine_min_time
 from planners.errors import PlannerError
 from planners.feasibility import Feasibility, Limits, evaluate
 from planners.heading import HeadingProfile, fixed_heading, optimise_heading, velocity_heading
-from planners.mapping import Mapping, boundary_mapping, make_mapping
+from planners.mapping import (
+    Mapping,
+    boundary_mapping,
+    make_mapping,
+    mapping_basis,
+    time_derivatives,
+)
 from planners.trajectory import MappedTrajectory
 from planners.virtual import VirtualPath, optimise_tau, solve_path, virtual_conditions
 from planners.wsa import WaypointSet, path_collisions, select_waypoints
 from quadrace_env.course import Course
+from quadrace_env.flatness import inverse_dynamics
 from quadrace_env.vehicle import Vehicle, load_vehicle
 
 __all__ = ["PlanOptions", "PlanResult", "StageResult", "make_context", "plan"]
@@ -337,16 +348,84 @@ def _stage1(ctx: _Context) -> tuple[float, float, StageResult]:
 
 def _constraints(feas: Feasibility, mapping: Mapping, limits: Limits) -> np.ndarray:
     """Inequality vector ``g >= 0``: rotor thrusts, speed/acceleration, lambda > 0."""
-    f = feas.thrusts
-    g = [((limits.thrust_max - limits.margin) - f).ravel(),
-         (f - (limits.thrust_min + limits.margin)).ravel()]
+    st = feas.states
+    return _limit_rows(feas.thrusts, st.x[1], st.x[2], mapping.spline(st.tau), st.tau, limits)
+
+
+def _limit_rows(thrusts: np.ndarray, vel: np.ndarray, acc: np.ndarray, lam: np.ndarray,
+                tau: np.ndarray, limits: Limits) -> np.ndarray:
+    """``(..., rows)`` rows of :func:`_constraints`; non-finite rows read as violated (-1e6).
+
+    From ``(..., N, 4)`` thrusts, ``(..., N, 3)`` velocity and acceleration and ``(..., N)``
+    lambda. The speed/acceleration rows are the samples inside ``limits.interval``, so every member of
+    a batch (and every iterate) has the same rows.
+    """
+    f = thrusts.reshape(thrusts.shape[:-2] + (-1,))
+    g = [(limits.thrust_max - limits.margin) - f, f - (limits.thrust_min + limits.margin)]
+    inside = (tau >= limits.interval[0]) & (tau <= limits.interval[1])
     if limits.max_speed is not None:
-        g.append(-feas.speed_violation[np.isfinite(feas.speed_violation)])
+        g.append(limits.max_speed - np.linalg.norm(vel[..., inside, :], axis=-1))
     if limits.max_accel is not None:
-        g.append(-feas.accel_violation[np.isfinite(feas.accel_violation)])
-    g.append(mapping.spline(feas.states.tau) - 1e-3)
-    out = np.concatenate(g)
+        g.append(limits.max_accel - np.linalg.norm(acc[..., inside, :], axis=-1))
+    g.append(lam - 1e-3)
+    out = np.concatenate(g, axis=-1)
     return np.where(np.isfinite(out), out, -1e6)
+
+
+#: forward-difference step of the constraint Jacobians (SLSQP's own default, sqrt(eps))
+_FD_STEP = float(np.sqrt(np.finfo(float).eps))
+
+
+def _batched_rows(ctx: _Context, kind: str, values: np.ndarray, tau: np.ndarray,
+                  ders: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """``(K, rows)`` constraint rows for ``K`` mapping value vectors on the current path.
+
+    One batched pass (the mapping is linear in its values, :func:`mapping_basis`), equal to
+    :func:`_constraints` of each vector's mapping and feasibility on ``tau``.
+    """
+    key = ("basis", kind, values.shape[1], tau.tobytes())
+    if key not in ctx.cache:
+        if len(ctx.cache) > 8:  # grids change with the re-check's extra samples
+            ctx.cache.clear()
+        ctx.cache[key] = mapping_basis(kind, values.shape[1], tau)
+    basis, _ = ctx.cache[key]
+    lam = np.einsum("rnj,kj->rkn", basis, values)
+    p, h = ders
+    k = len(values)
+    x = time_derivatives(np.broadcast_to(p[:, None], (p.shape[0], k) + p.shape[1:]), lam)
+    yaw = time_derivatives(np.broadcast_to(h[:, None], (h.shape[0], k) + h.shape[1:]), lam)
+    ctx.evaluations += k
+    thrusts = inverse_dynamics(x[2], x[3], x[4], yaw[0], yaw[1], yaw[2], vehicle=ctx.vehicle,
+                               on_singular="nan").thrusts
+    return _limit_rows(thrusts, x[1], x[2], lam[0], tau, ctx.limits)
+
+
+def _value_jacobian(ctx: _Context, kind: str, values: np.ndarray, cols: np.ndarray,
+                    tau: np.ndarray, ders: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """``(rows, len(cols))`` forward differences of the rows in the mapping values ``cols``.
+
+    The path stays fixed; all columns and the unperturbed vector share one batched pass.
+    """
+    batch = np.repeat(values[None], len(cols) + 1, axis=0)
+    steps = (values[cols] + _FD_STEP) - values[cols]
+    batch[np.arange(1, len(cols) + 1), cols] += steps
+    g = _batched_rows(ctx, kind, batch, tau, ders)
+    return ((g[1:] - g[0]) / steps[:, None]).T
+
+
+def _fd_columns(fun, x: np.ndarray, cols: np.ndarray, f0: np.ndarray,
+                upper: np.ndarray | None = None) -> np.ndarray:
+    """Forward differences of ``fun`` in ``x[cols]``, one call per column.
+
+    For the columns that move the path; a step that would pass ``upper`` goes backwards.
+    """
+    out = np.empty((len(f0), len(cols)))
+    for c, j in enumerate(cols):
+        h = _FD_STEP if upper is None or x[j] + _FD_STEP <= upper[j] else -_FD_STEP
+        xj = x.copy()
+        xj[j] = x[j] + h
+        out[:, c] = (fun(xj) - f0) / (xj[j] - x[j])
+    return out
 
 
 def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, name: str,
@@ -406,10 +485,28 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
             raise PlannerError("the mapping values to optimise are not positive",
                                status="infeasible")
         n_rows = len(_constraints(f_start, m_start, ctx.limits))
+        idx = np.flatnonzero(free)
+        # columns that move the boundary values re-solve the path: one call each; the others
+        # share one batched pass
+        moving = moves_boundary & ((idx == 0) | (idx == len(values) - 1))
 
-        res = minimize(fun, x0, method="SLSQP",
+        def cjac(x):
+            v = build(x)
+            if min(v[0], v[-1]) <= 0:
+                return _fd_columns(cons, x, np.arange(len(x)), cons(x))
+            jac = np.empty((n_rows, len(x)))
+            if moving.any():
+                jac[:, moving] = _fd_columns(cons, x, np.flatnonzero(moving), cons(x))
+                cons(x)  # back to x's path
+            ders = ctx.ders if tau_extra is None else (ctx.path.derivatives(tau, 4),
+                                                       ctx.heading.derivatives(tau, 2))
+            jac[:, ~moving] = _value_jacobian(ctx, kind, v, idx[~moving], tau, ders)
+            return jac
+
+        weights = mapping_basis(kind, len(values), np.zeros(1), 0)[1][free]
+        res = minimize(fun, x0, method="SLSQP", jac=lambda x: weights,
                        bounds=[(1e-3, None)] * int(free.sum()),
-                       constraints=[{"type": "ineq", "fun": cons}],
+                       constraints=[{"type": "ineq", "fun": cons, "jac": cjac}],
                        options={"maxiter": opt.max_iter, "ftol": 1e-9}, callback=record)
         x = res.x
         msg = str(res.message)
@@ -508,9 +605,28 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
     x0 = np.concatenate([values, tau0[1:-1]])
     m0 = make_mapping(kind, values)
     n_rows = len(_constraints(ctx.feasibility(m0), m0, ctx.limits))
-    res = minimize(fun, x0, method="SLSQP",
+    upper = np.r_[np.full(nv, np.inf), np.full(nt, 1.0 - gap)]
+    # the waypoint parameters (and, where the boundary conditions scale with them, the
+    # boundary values) move the path: one call per column; the other values share one pass
+    path_cols = np.r_[[0, nv - 1] if ctx.depends_on_lambda else [], nv + np.arange(nt)]
+    path_cols = path_cols.astype(int)
+    value_cols = np.setdiff1d(np.arange(nv), path_cols)
+
+    def cjac(x):
+        g0 = cons(x)
+        if np.all(g0[:n_rows] == -1.0):  # an invalid point (see cons): plain differences
+            return _fd_columns(cons, x, np.arange(len(x)), g0, upper)
+        jac = np.zeros((len(g0), len(x)))
+        jac[:, path_cols] = _fd_columns(cons, x, path_cols, g0, upper)
+        use(x)  # back to x's path
+        jac[:n_rows, value_cols] = _value_jacobian(ctx, kind, x[:nv], value_cols, ctx.tau,
+                                                   ctx.ders)
+        return jac
+
+    weights = np.r_[mapping_basis(kind, nv, np.zeros(1), 0)[1], np.zeros(nt)]
+    res = minimize(fun, x0, method="SLSQP", jac=lambda x: weights,
                    bounds=[(1e-3, None)] * nv + [(gap, 1.0 - gap)] * nt,
-                   constraints=[{"type": "ineq", "fun": cons}],
+                   constraints=[{"type": "ineq", "fun": cons, "jac": cjac}],
                    options={"maxiter": opt.max_iter, "ftol": 1e-9})
     msg = str(res.message)
     accepted = False

@@ -4,6 +4,8 @@ import pytest
 from planners.mapping import (
     boundary_mapping,
     bspline_mapping,
+    make_mapping,
+    mapping_basis,
     polynomial_mapping,
     time_derivatives,
 )
@@ -69,3 +71,20 @@ def test_boundary_mapping_is_a_smooth_step():
     assert m.duration == pytest.approx(4.0, rel=0.02)
     with pytest.raises(ValueError, match="> 0"):
         bspline_mapping(np.array([-1.0, 2.0]))
+
+
+@pytest.mark.parametrize("kind", ["bspline", "polynomial"])
+def test_mapping_basis_is_the_linear_map_of_the_values(kind):
+    # lambda^(r)(tau) = B[r] @ values and T = w @ values, for any positive values
+    rng = np.random.default_rng(3)
+    tau = np.linspace(0.0, 1.0, 57)
+    n = 12 if kind == "polynomial" else 25
+    basis, w = mapping_basis(kind, n, tau)
+    for _ in range(3):
+        v = rng.uniform(2.0, 40.0, n)
+        m = make_mapping(kind, v)
+        d = m.derivatives(tau, 3)
+        got = np.einsum("rnj,j->rn", basis, v)
+        for r in range(4):  # each order to its own scale (the third derivative is large)
+            np.testing.assert_allclose(got[r], d[r], rtol=0, atol=1e-9 * np.abs(d[r]).max())
+        assert w @ v == pytest.approx(m.duration, rel=1e-10)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from planners.errors import PlannerError
-from planners.planner import PlanOptions, plan
+from planners.planner import PlanOptions, make_context, plan
 from planners.trajectory import load_trajectory
 from quadrace_env.course import course_from_dict, load_course
 from quadrace_env.flatness import inverse_dynamics
@@ -43,6 +43,42 @@ def test_plan_is_feasible_collision_free_and_passes(single_gate_plan):
     times = [s.lap_time for s in r.stages]
     assert all(b <= a + 1e-9 for a, b in zip(times, times[1:], strict=False))
     assert r.lap_time == pytest.approx(r.mapping.duration)
+
+
+def test_batched_constraint_rows_and_jacobian_equal_the_single_ones():
+    # the planner's one-pass finite differences (mapping linear in its values) against
+    # scipy's per-column forward differences of the single-vector constraint rows
+    from scipy.optimize._numdiff import approx_derivative
+
+    from planners.mapping import make_mapping
+    from planners.planner import (
+        _FD_STEP,
+        _batched_rows,
+        _constraints,
+        _stage1,
+        _value_jacobian,
+    )
+
+    ctx = make_context(load_course("thesis-6.2"), PlanOptions(samples=120))
+    lam0, lam1, _ = _stage1(ctx)
+    rng = np.random.default_rng(0)
+    values = np.linspace(lam0, lam1, 10) * rng.uniform(1.0, 1.3, 10)
+    values[[0, -1]] = lam0, lam1
+
+    def rows(v):
+        m = make_mapping("bspline", v)
+        return _constraints(ctx.feasibility(m), m, ctx.limits)
+
+    batch = _batched_rows(ctx, "bspline", np.stack([values, 1.1 * values]), ctx.tau, ctx.ders)
+    np.testing.assert_allclose(batch, np.stack([rows(values), rows(1.1 * values)]),
+                               rtol=1e-10, atol=1e-9)
+    cols = np.arange(1, 9)
+    jac = _value_jacobian(ctx, "bspline", values, cols, ctx.tau, ctx.ders)
+    ref = approx_derivative(lambda x: rows(np.r_[values[0], x, values[-1]]), values[cols],
+                            method="2-point", abs_step=_FD_STEP)
+    scale = np.abs(ref).max()
+    assert scale > 0.1
+    np.testing.assert_allclose(jac, ref, atol=1e-5 * scale)
 
 
 def test_time_domain_boundary_conditions_thesis_6_2():
