@@ -44,6 +44,8 @@ def _plan_command(args: argparse.Namespace) -> int:
             kw["solver"] = args.solver
         if args.n_values:
             kw["n_values"] = args.n_values
+        if args.mapping_grade is not None:
+            kw["mapping_grade"] = args.mapping_grade
         options = PlanOptions.thesis(**kw) if args.thesis else PlanOptions(**kw)
         result = plan(course, options)
     except (CourseError, PlannerError, ValueError) as exc:
@@ -181,6 +183,9 @@ def main(argv: list[str] | None = None) -> int:
                    choices=["bspline", "polynomial", "heuristic", "direct"])
     p.add_argument("--solver", choices=["slsqp", "penalty"], default=None)
     p.add_argument("--n-values", type=int, default=None, help="number of mapping values")
+    p.add_argument("--mapping-grade", type=float, default=None,
+                   help="B-spline mapping knots u^G towards the start (1: uniform; default 2 "
+                        "for --heading velocity, else 1)")
     p.add_argument("--max-speed", type=float, default=None, help="m/s")
     p.add_argument("--max-accel", type=float, default=None, help="m/s^2")
     p.add_argument("--thrust-limit", type=float, default=None,

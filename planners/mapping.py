@@ -111,21 +111,27 @@ def _finish(kind: str, values: np.ndarray, spline: BSpline) -> Mapping:
     return Mapping(kind, values, spline, spline.antiderivative())
 
 
-def bspline_knots(n_values: int) -> np.ndarray:
-    """Clamped uniform knots for ``n_values`` unique values.
+def bspline_knots(n_values: int, *, grade: float = 1.0) -> np.ndarray:
+    """Clamped knots for ``n_values`` unique values: uniform, or graded towards ``tau = 0``.
 
-    There are ``n_values + 2 (N_CLAMP - 1)`` coefficients.
+    There are ``n_values + 2 (N_CLAMP - 1)`` coefficients. The inner knots are ``u^grade`` for
+    ``u`` uniform in ``(0, 1)``: ``grade = 1`` is the thesis's uniform spacing; ``grade > 1``
+    crowds them towards the start, so ``lambda`` can change quickly there (the velocity heading
+    from a rest start, where the first metres are slow, see :mod:`planners.planner`).
     """
+    if not (np.isfinite(grade) and grade >= 1.0):
+        raise ValueError(f"mapping knot grade must be a number >= 1 (1: uniform; got {grade!r})")
     n_coef = n_values + 2 * (N_CLAMP - 1)
     n_inner = n_coef - DEGREE - 1
-    inner = np.linspace(0.0, 1.0, n_inner + 2)[1:-1]
+    inner = np.linspace(0.0, 1.0, n_inner + 2)[1:-1] ** grade
     return np.concatenate([np.zeros(DEGREE + 1), inner, np.ones(DEGREE + 1)])
 
 
-def bspline_mapping(values: np.ndarray) -> Mapping:
+def bspline_mapping(values: np.ndarray, *, grade: float = 1.0) -> Mapping:
     """B-spline mapping from ``values = [lambda(0), interior..., lambda(1)]`` (>= 2 values).
 
-    The first and last value are each repeated ``N_CLAMP`` times as coefficients.
+    The first and last value are each repeated ``N_CLAMP`` times as coefficients; ``grade``
+    spaces the knots (:func:`bspline_knots`).
     """
     v = np.asarray(values, dtype=float)
     if v.ndim != 1 or len(v) < 2 or not np.all(np.isfinite(v)):
@@ -133,7 +139,7 @@ def bspline_mapping(values: np.ndarray) -> Mapping:
     if v[0] <= 0 or v[-1] <= 0:
         raise ValueError(f"boundary mapping values must be > 0 (got {v[0]}, {v[-1]})")
     coefs = np.concatenate([np.full(N_CLAMP - 1, v[0]), v, np.full(N_CLAMP - 1, v[-1])])
-    return _finish("bspline", v, BSpline(bspline_knots(len(v)), coefs, DEGREE))
+    return _finish("bspline", v, BSpline(bspline_knots(len(v), grade=grade), coefs, DEGREE))
 
 
 def polynomial_mapping(values: np.ndarray) -> Mapping:
@@ -179,7 +185,8 @@ def polynomial_mapping(values: np.ndarray) -> Mapping:
 
 
 def boundary_mapping(
-    start: float, end: float, *, kind: Literal["bspline", "polynomial"] = "bspline", n_values: int = 2
+    start: float, end: float, *, kind: Literal["bspline", "polynomial"] = "bspline",
+    n_values: int = 2, grade: float = 1.0
 ) -> Mapping:
     """Mapping with only boundary values (stage 1): a smooth step from ``start`` to ``end``.
 
@@ -190,20 +197,23 @@ def boundary_mapping(
     x = np.linspace(0.0, 1.0, n_values)
     s = x**4 * (35 - 84 * x + 70 * x**2 - 20 * x**3)
     values = start + (end - start) * s
-    return bspline_mapping(values) if kind == "bspline" else polynomial_mapping(values)
+    return make_mapping(kind, values, grade=grade)
 
 
-def make_mapping(kind: str, values: np.ndarray) -> Mapping:
-    """Build a mapping of ``kind`` from its optimisation vector."""
+def make_mapping(kind: str, values: np.ndarray, *, grade: float = 1.0) -> Mapping:
+    """Build a mapping of ``kind`` from its optimisation vector (``grade``: B-spline knots)."""
     if kind == "bspline":
-        return bspline_mapping(values)
+        return bspline_mapping(values, grade=grade)
+    if grade != 1.0:
+        raise ValueError(f"mapping knot grade {grade!r} applies to the B-spline mapping only "
+                         f"(kind {kind!r} has uniform nodes); use grade 1")
     if kind == "polynomial":
         return polynomial_mapping(values)
     raise ValueError(f"mapping kind must be 'bspline' or 'polynomial' (got {kind!r})")
 
 
-def mapping_basis(kind: str, n_values: int, tau: np.ndarray, max_order: int = 3
-                  ) -> tuple[np.ndarray, np.ndarray]:
+def mapping_basis(kind: str, n_values: int, tau: np.ndarray, max_order: int = 3, *,
+                  grade: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Both kinds are linear in their values: ``lambda^(r)(tau) = B[r] @ values``, ``T = w @ values``.
 
     Returns ``B`` (``(max_order + 1, N, n_values)``) and ``w`` (``(n_values,)``), so that a
@@ -212,9 +222,9 @@ def mapping_basis(kind: str, n_values: int, tau: np.ndarray, max_order: int = 3
     (the builders reject non-positive boundary values, so unit vectors cannot be built).
     """
     ones = np.ones(n_values)
-    base = make_mapping(kind, ones).spline
-    cols = np.stack([make_mapping(kind, ones + e).spline.c - base.c for e in np.eye(n_values)],
-                    axis=-1)
+    base = make_mapping(kind, ones, grade=grade).spline
+    cols = np.stack([make_mapping(kind, ones + e, grade=grade).spline.c - base.c
+                     for e in np.eye(n_values)], axis=-1)
     spline = BSpline(base.t, cols, base.k)
     t = np.asarray(tau, dtype=float)
     out = np.empty((max_order + 1,) + t.shape + (n_values,))

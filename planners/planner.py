@@ -81,6 +81,13 @@ class PlanOptions:
             optimised heading, needs CasADi).
         solver: ``"slsqp"`` or ``"penalty"``.
         n_values: unique mapping values (thesis: 12 in ch. 6, 15 recommended in 6.2.4).
+        mapping_grade: B-spline mapping knots ``u^grade`` (:func:`planners.mapping.bspline_knots`):
+            1 uniform (the thesis), > 1 crowded towards the start; None: 2 for the velocity
+            heading with the ``bspline`` method, 1 otherwise. The velocity angle of a path
+            leaving a rest start swings while the vehicle is still slow, and the yaw authority is
+            tiny (``J_33 / c_kf`` = 172 N of differential thrust per rad/s^2), so ``lambda(0)``
+            is large; finer knots there let ``lambda`` fall soon after (thesis-8.1 standard:
+            73.1 -> 49.1 s). With a fixed heading graded knots were slower (18.1 against 15.0 s).
         samples: tau samples of the feasibility grid.
         path_kind: virtual path kind (``"polynomial"`` or ``"piecewise"``).
         max_speed: speed bound, m/s (8.3) or None.
@@ -111,6 +118,7 @@ class PlanOptions:
     method: Literal["bspline", "polynomial", "heuristic", "direct"] = "bspline"
     solver: Literal["slsqp", "penalty"] = "slsqp"
     n_values: int = 25
+    mapping_grade: float | None = None
     samples: int = 400
     path_kind: Literal["polynomial", "piecewise"] = "piecewise"
     max_speed: float | None = None
@@ -145,6 +153,15 @@ class PlanOptions:
             raise ValueError(f"heading_tol must be in (0, pi] rad (got {self.heading_tol})")
         if self.samples < 50:
             raise ValueError(f"samples must be >= 50 (got {self.samples})")
+        if self.mapping_grade is not None:
+            if not (isinstance(self.mapping_grade, (int, float)) and np.isfinite(self.mapping_grade)
+                    and self.mapping_grade >= 1.0):
+                raise ValueError(f"mapping_grade must be a number >= 1 (1: uniform knots) or None "
+                                 f"(got {self.mapping_grade!r})")
+            if self.mapping_grade != 1.0 and self.method not in ("bspline", "direct"):
+                raise ValueError(f"mapping_grade {self.mapping_grade} spaces B-spline mapping "
+                                 f"knots; method {self.method!r} uses polynomial nodes: leave "
+                                 "it at None or 1")
         if self.method == "direct":
             if self.heading == "velocity":
                 raise ValueError("method 'direct' plans a fixed or optimised heading (got "
@@ -156,11 +173,18 @@ class PlanOptions:
                 raise ValueError("method 'direct' applies max_speed/max_accel to the whole lap; "
                                  "leave limit_interval at (0, 1) or use method 'bspline'")
 
+    @property
+    def knot_grade(self) -> float:
+        """``mapping_grade`` resolved (None: 2 for the velocity heading's B-spline mapping)."""
+        if self.mapping_grade is not None:
+            return float(self.mapping_grade)
+        return 2.0 if self.heading == "velocity" and self.method == "bspline" else 1.0
+
     @classmethod
     def thesis(cls, **kw) -> PlanOptions:
-        """The thesis's settings: penalty cost, 12 values (chapter 6)."""
+        """The thesis's settings: penalty cost, 12 values, uniform knots (chapter 6)."""
         base = {"solver": "penalty", "n_values": 12, "optimise_path": False,
-                "path_kind": "polynomial"}
+                "path_kind": "polynomial", "mapping_grade": 1.0}
         base.update(kw)
         return cls(**base)
 
@@ -227,6 +251,11 @@ class _Context:
     depends_on_lambda: bool = False
     evaluations: int = 0
     cache: dict = field(default_factory=dict)
+    grade: float = 1.0  # B-spline mapping knot grading (PlanOptions.knot_grade)
+
+    def mapping(self, kind: str, values: np.ndarray) -> Mapping:
+        """The mapping of ``kind`` with this context's knots."""
+        return make_mapping(kind, values, grade=self.grade)
 
     def conditions(self, lam0: float, lam1: float):
         return (virtual_conditions(self.course.start.derivatives, lam0),
@@ -294,7 +323,7 @@ def _stage1(ctx: _Context) -> tuple[float, float, StageResult]:
     kind = "polynomial" if opt.method in ("polynomial", "heuristic") else "bspline"
     for _ in range(80):
         ctx.set_boundary(lam[0], lam[1])
-        m = boundary_mapping(lam[0], lam[1], kind=kind, n_values=2)
+        m = boundary_mapping(lam[0], lam[1], kind=kind, grade=ctx.grade, n_values=2)
         feas = ctx.feasibility(m)
         halves = feas.half_costs()
         for s in (0, 1):
@@ -332,7 +361,7 @@ def _stage1(ctx: _Context) -> tuple[float, float, StageResult]:
     # the halves interact: make sure the pair is feasible as a whole
     for _ in range(30):
         ctx.set_boundary(lam[0], lam[1])
-        m = boundary_mapping(lam[0], lam[1], kind=kind, n_values=2)
+        m = boundary_mapping(lam[0], lam[1], kind=kind, grade=ctx.grade, n_values=2)
         feas = ctx.feasibility(m)
         if feas.cost == 0:
             break
@@ -387,7 +416,7 @@ def _batched_rows(ctx: _Context, kind: str, values: np.ndarray, tau: np.ndarray,
     if key not in ctx.cache:
         if len(ctx.cache) > 8:  # grids change with the re-check's extra samples
             ctx.cache.clear()
-        ctx.cache[key] = mapping_basis(kind, values.shape[1], tau)
+        ctx.cache[key] = mapping_basis(kind, values.shape[1], tau, grade=ctx.grade)
     basis, _ = ctx.cache[key]
     lam = np.einsum("rnj,kj->rkn", basis, values)
     p, h = ders
@@ -460,18 +489,18 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
             return None, None
         if moves_boundary:
             ctx.set_boundary(v[0], v[-1], reoptimise=False)
-        m = make_mapping(kind, v)
+        m = ctx.mapping(kind, v)
         return m, ctx.feasibility(m, None if tau_extra is None else tau)
 
     x0 = values[free]
 
     def record(xk, *_):
         if history is not None:
-            history.append(make_mapping(kind, build(np.asarray(xk))).duration)
+            history.append(ctx.mapping(kind, build(np.asarray(xk))).duration)
 
     if opt.solver == "slsqp":
         def fun(x):
-            m = make_mapping(kind, build(x)) if min(build(x)[[0, -1]]) > 0 else None
+            m = ctx.mapping(kind, build(x)) if min(build(x)[[0, -1]]) > 0 else None
             return m.duration if m is not None else 1e9
 
         def cons(x):
@@ -503,7 +532,7 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
             jac[:, ~moving] = _value_jacobian(ctx, kind, v, idx[~moving], tau, ders)
             return jac
 
-        weights = mapping_basis(kind, len(values), np.zeros(1), 0)[1][free]
+        weights = mapping_basis(kind, len(values), np.zeros(1), 0, grade=ctx.grade)[1][free]
         res = minimize(fun, x0, method="SLSQP", jac=lambda x: weights,
                        bounds=[(1e-3, None)] * int(free.sum()),
                        constraints=[{"type": "ineq", "fun": cons, "jac": cjac}],
@@ -557,7 +586,7 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
         msg += " (kept the start: the optimum was not better)"
     if moves_boundary:
         ctx.set_boundary(final[0], final[-1], reoptimise=False)
-    m = make_mapping(kind, final)
+    m = ctx.mapping(kind, final)
     return final, StageResult(name, m.duration, time.perf_counter() - t0,
                               ctx.evaluations - n_eval0, msg)
 
@@ -588,7 +617,7 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
         return v
 
     def fun(x):
-        return make_mapping(kind, x[:nv]).duration
+        return ctx.mapping(kind, x[:nv]).duration
 
     def cons(x):
         ti = x[nv:]
@@ -599,11 +628,11 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
             v = use(x)
         except (PlannerError, ValueError):
             return np.concatenate([-np.ones(n_rows), order])
-        m = make_mapping(kind, v)
+        m = ctx.mapping(kind, v)
         return np.concatenate([_constraints(ctx.feasibility(m), m, ctx.limits), order])
 
     x0 = np.concatenate([values, tau0[1:-1]])
-    m0 = make_mapping(kind, values)
+    m0 = ctx.mapping(kind, values)
     n_rows = len(_constraints(ctx.feasibility(m0), m0, ctx.limits))
     upper = np.r_[np.full(nv, np.inf), np.full(nt, 1.0 - gap)]
     # the waypoint parameters (and, where the boundary conditions scale with them, the
@@ -623,7 +652,7 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
                                                    ctx.ders)
         return jac
 
-    weights = np.r_[mapping_basis(kind, nv, np.zeros(1), 0)[1], np.zeros(nt)]
+    weights = np.r_[mapping_basis(kind, nv, np.zeros(1), 0, grade=ctx.grade)[1], np.zeros(nt)]
     res = minimize(fun, x0, method="SLSQP", jac=lambda x: weights,
                    bounds=[(1e-3, None)] * nv + [(gap, 1.0 - gap)] * nt,
                    constraints=[{"type": "ineq", "fun": cons, "jac": cjac}],
@@ -642,7 +671,7 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
             # values-only solve, then compare lap times
             ctx.lam = (v[0], v[-1])
             v, _ = _optimise(ctx, v, np.ones(nv, dtype=bool), kind, "restore", start_any=True)
-            m = make_mapping(kind, v)
+            m = ctx.mapping(kind, v)
             feasible = ctx.feasibility(m).cost <= _accept_tol(opt)
             accepted = feasible and m.duration < fun(x0)
             msg += f" [feasible={feasible} T={m.duration:.3f}]"
@@ -655,7 +684,7 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
     else:
         ctx.set_path(base_path, heading=base_heading)
         msg += " (rejected: kept the previous path)"
-    return values, StageResult("path", make_mapping(kind, values).duration,
+    return values, StageResult("path", ctx.mapping(kind, values).duration,
                                time.perf_counter() - t0, ctx.evaluations - n_eval0, msg)
 
 
@@ -733,7 +762,8 @@ def make_context(course: Course, options: PlanOptions, *, vehicle: Vehicle | Non
     if waypoints is None:
         waypoints = select_waypoints(course, start=start, end=end, kind=options.path_kind)
     return _Context(course, options, veh, limits, waypoints,
-                    np.linspace(0.0, 1.0, options.samples), depends_on_lambda=depends)
+                    np.linspace(0.0, 1.0, options.samples), depends_on_lambda=depends,
+                    grade=options.knot_grade)
 
 
 def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle | None = None
@@ -755,7 +785,8 @@ def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle
     for _attempt in range(3):
         lam0, lam1, s1 = _stage1(ctx)
         stages.append(s1)
-        values = boundary_mapping(lam0, lam1, kind=kind, n_values=opt.n_values).values.copy()
+        values = boundary_mapping(lam0, lam1, kind=kind, grade=ctx.grade,
+                                  n_values=opt.n_values).values.copy()
         free = np.ones(len(values), dtype=bool)
         free[[0, -1]] = False
         if opt.method == "heuristic":
@@ -789,7 +820,7 @@ def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle
         raise PlannerError("the mapped path keeps entering a gate's collision region after "
                            "re-running the WSA; loosen the boundary conditions or move the gate",
                            status="collision")
-    mapping = make_mapping(kind, values)
+    mapping = ctx.mapping(kind, values)
     # 1 kHz re-check with cutting planes
     extra = np.zeros(0)
     for _ in range(4):
@@ -802,14 +833,14 @@ def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle
             values = values * 1.01
         else:
             values, _ = _optimise(ctx, values, free, kind, "recheck", tau_extra=extra)
-        mapping = make_mapping(kind, values)
+        mapping = ctx.mapping(kind, values)
     else:
         feas, bad = _check(ctx, mapping)
         scale = 1.0
         while bad.size and scale < 1.5:
             scale *= 1.005
             ctx.set_boundary(values[0] * scale, values[-1] * scale)
-            mapping = make_mapping(kind, values * scale)
+            mapping = ctx.mapping(kind, values * scale)
             feas, bad = _check(ctx, mapping)
         if bad.size:
             raise PlannerError("the 1 kHz feasibility re-check keeps failing", status="infeasible")
@@ -831,7 +862,7 @@ def _plan_direct(ctx: _Context, kind: str, t_start: float) -> PlanResult:
     opt, veh, course = ctx.options, ctx.vehicle, ctx.course
     if opt.heading == "fixed":
         lam0, lam1, s1 = _stage1(ctx)
-        mapping = boundary_mapping(lam0, lam1, kind=kind, n_values=opt.n_values)
+        mapping = boundary_mapping(lam0, lam1, kind=kind, grade=ctx.grade, n_values=opt.n_values)
         start = MappedTrajectory(path=ctx.path, heading=ctx.heading, mapping=mapping,
                                  vehicle=veh, course=course)
         stages = [s1]

@@ -3,6 +3,7 @@ import pytest
 
 from planners.mapping import (
     boundary_mapping,
+    bspline_knots,
     bspline_mapping,
     make_mapping,
     mapping_basis,
@@ -88,3 +89,23 @@ def test_mapping_basis_is_the_linear_map_of_the_values(kind):
         for r in range(4):  # each order to its own scale (the third derivative is large)
             np.testing.assert_allclose(got[r], d[r], rtol=0, atol=1e-9 * np.abs(d[r]).max())
         assert w @ v == pytest.approx(m.duration, rel=1e-10)
+
+
+def test_graded_knots_keep_the_boundary_matching():
+    # u^grade inner knots crowd towards tau = 0; lambda(0), lambda(1) and eq. 6.8 still hold
+    uniform, graded = bspline_knots(25), bspline_knots(25, grade=2.0)
+    inner_u, inner_g = uniform[6:-6], graded[6:-6]
+    np.testing.assert_allclose(inner_g, inner_u**2, rtol=1e-12)
+    assert inner_g[0] < inner_u[0] / 10
+    v = np.linspace(300.0, 40.0, 25)
+    m = bspline_mapping(v, grade=2.0)
+    d = m.derivatives(np.array([0.0, 1.0]))
+    np.testing.assert_allclose(d[0], [300.0, 40.0], rtol=1e-12)
+    np.testing.assert_allclose(d[1:], 0.0, atol=1e-6)
+    basis, w = mapping_basis("bspline", 25, np.linspace(0, 1, 31), grade=2.0)
+    np.testing.assert_allclose(basis[0] @ v, m.spline(np.linspace(0, 1, 31)), rtol=1e-12)
+    assert w @ v == pytest.approx(m.duration, rel=1e-12)
+    with pytest.raises(ValueError, match="grade"):
+        bspline_knots(25, grade=0.5)
+    with pytest.raises(ValueError, match="B-spline mapping only"):
+        make_mapping("polynomial", v[:8], grade=2.0)

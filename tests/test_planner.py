@@ -119,6 +119,33 @@ def test_options_validated():
         PlanOptions(heading="sideways")
     with pytest.raises(ValueError, match="method"):
         PlanOptions(method="magic")
+    with pytest.raises(ValueError, match="mapping_grade"):
+        PlanOptions(mapping_grade=0.5)
+    with pytest.raises(ValueError, match="mapping_grade"):
+        PlanOptions(method="polynomial", mapping_grade=2.0)
+    # auto: graded knots for the velocity heading's B-spline mapping only; the thesis: uniform
+    assert PlanOptions(heading="velocity").knot_grade == 2.0
+    assert PlanOptions().knot_grade == 1.0
+    assert PlanOptions(heading="velocity", method="polynomial").knot_grade == 1.0
+    assert PlanOptions.thesis(heading="velocity").knot_grade == 1.0
+
+
+def test_velocity_heading_with_graded_mapping_knots():
+    # from a rest start the velocity angle swings while the vehicle is slow; knots crowded
+    # towards tau = 0 let lambda fall soon after (the thesis-8.1 rows: 73.1 -> 49.1 s)
+    course = load_course("thesis-5.2-single-gate")
+    laps = {}
+    for grade in (1.0, None):
+        r = plan(course, PlanOptions(heading="velocity", mapping_grade=grade, **FAST))
+        f, p = recheck(r.trajectory, load_vehicle("standard"), course)
+        assert f.min() >= 0.0 and f.max() <= 12.0 + 1e-9
+        assert course.passages(p.pos).count == 1 and not course.gate_collisions(p.pos).any()
+        speed = np.hypot(p.vel[:, 0], p.vel[:, 1])
+        moving = speed > 1e-3 * speed.max()
+        off = np.angle(np.exp(1j * (np.arctan2(p.vel[:, 1], p.vel[:, 0]) - p.yaw)))[moving]
+        assert np.abs(off).max() < 1e-6  # eq. 5.17: the heading is the velocity angle
+        laps[grade] = r.lap_time
+    assert laps[None] < 0.85 * laps[1.0]  # measured 38.3 against 53.3 s
 
 
 def test_infeasible_course_fails_clearly():
