@@ -464,7 +464,11 @@ def test_sb3_adapter_matches_dummy_vec_env():
             if "terminal_observation" in ib:
                 np.testing.assert_array_equal(ia["terminal_observation"],
                                               ib["terminal_observation"])
-            assert ia["position_error"] == ib["position_error"]
+            # float64 info: a batch of two and a batch of one may differ in the last bit
+            # (numpy sums a short last axis in a layout-dependent order; seen on the
+            # thesis-6.2 plan: 7.841262170794552e-05 against ...548e-05 m). The float32
+            # observations, rewards and dones above stay identical.
+            assert ia["position_error"] == pytest.approx(ib["position_error"], rel=1e-12)
 
 
 @pytest.mark.parametrize("base,controller", [("leso", LESOController), ("se3", SE3Controller)])
