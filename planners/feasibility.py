@@ -15,7 +15,8 @@ from planners.mapping import Mapping, time_derivatives
 from quadrace_env.flatness import inverse_dynamics
 from quadrace_env.vehicle import Vehicle
 
-__all__ = ["Limits", "States", "time_states", "Feasibility", "evaluate"]
+__all__ = ["Limits", "States", "time_states", "mapped_derivatives", "rotor_thrusts",
+           "Feasibility", "evaluate"]
 
 
 @dataclass(frozen=True)
@@ -75,9 +76,29 @@ def time_states(
     path_ders: np.ndarray, heading_ders: np.ndarray, mapping: Mapping, tau: np.ndarray
 ) -> States:
     """Chain rule for path (``(5, N, 3)``) and heading (``(3, N)``) derivatives at ``tau``."""
-    lam = mapping.derivatives(tau, 3)
-    return States(tau, mapping.time(tau), time_derivatives(path_ders, lam),
-                  time_derivatives(heading_ders, lam))
+    x, yaw = mapped_derivatives(path_ders, heading_ders, mapping.derivatives(tau, 3))
+    return States(tau, mapping.time(tau), x, yaw)
+
+
+def mapped_derivatives(path_ders: np.ndarray, heading_ders: np.ndarray, lam: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Time-domain ``(5, B.., N, 3)`` path and ``(3, B.., N)`` heading derivatives.
+
+    ``lam`` is ``(4, B.., N)``: ``lambda`` and its derivatives at the samples, for a batch
+    ``B`` of mappings of the same path (the planner's batched finite differences) or none.
+    """
+    batch = lam.shape[1:-1]
+    p = np.broadcast_to(path_ders[(slice(None),) + (None,) * len(batch)],
+                        path_ders.shape[:1] + batch + path_ders.shape[1:])
+    h = np.broadcast_to(heading_ders[(slice(None),) + (None,) * len(batch)],
+                        heading_ders.shape[:1] + batch + heading_ders.shape[1:])
+    return time_derivatives(p, lam), time_derivatives(h, lam)
+
+
+def rotor_thrusts(x: np.ndarray, yaw: np.ndarray, *, vehicle: Vehicle) -> np.ndarray:
+    """``(..., 4)`` rotor thrusts by inverse dynamics (NaN at flatness singularities)."""
+    return inverse_dynamics(x[2], x[3], x[4], yaw[0], yaw[1], yaw[2], vehicle=vehicle,
+                            on_singular="nan").thrusts
 
 
 @dataclass(frozen=True, eq=False)
@@ -135,9 +156,7 @@ def check_states(st: States, duration: float, *, vehicle: Vehicle, limits: Limit
                  ) -> Feasibility:
     """Rotor thrusts (inverse dynamics) and every limit's violation at time-domain states."""
     tau = st.tau
-    flat = inverse_dynamics(st.x[2], st.x[3], st.x[4], st.yaw[0], st.yaw[1], st.yaw[2],
-                            vehicle=vehicle, on_singular="nan")
-    f = flat.thrusts
+    f = rotor_thrusts(st.x, st.yaw, vehicle=vehicle)
     with np.errstate(invalid="ignore"):
         tv = np.maximum(limits.thrust_min + limits.margin - f.min(axis=1),
                         f.max(axis=1) - (limits.thrust_max - limits.margin))

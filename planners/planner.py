@@ -43,20 +43,19 @@ from scipy.optimize import minimize
 
 from planners.direct import SplineTrajectory, refine_min_time
 from planners.errors import PlannerError
-from planners.feasibility import Feasibility, Limits, evaluate
-from planners.heading import HeadingProfile, fixed_heading, optimise_heading, velocity_heading
-from planners.mapping import (
-    Mapping,
-    boundary_mapping,
-    make_mapping,
-    mapping_basis,
-    time_derivatives,
+from planners.feasibility import (
+    Feasibility,
+    Limits,
+    evaluate,
+    mapped_derivatives,
+    rotor_thrusts,
 )
+from planners.heading import HeadingProfile, fixed_heading, optimise_heading, velocity_heading
+from planners.mapping import Mapping, boundary_mapping, make_mapping, mapping_basis
 from planners.trajectory import MappedTrajectory
 from planners.virtual import VirtualPath, optimise_tau, solve_path, virtual_conditions
 from planners.wsa import WaypointSet, path_collisions, select_waypoints
 from quadrace_env.course import Course
-from quadrace_env.flatness import inverse_dynamics
 from quadrace_env.vehicle import Vehicle, load_vehicle
 
 __all__ = ["PlanOptions", "PlanResult", "StageResult", "make_context", "plan"]
@@ -251,11 +250,27 @@ class _Context:
     depends_on_lambda: bool = False
     evaluations: int = 0
     cache: dict = field(default_factory=dict)
-    grade: float = 1.0  # B-spline mapping knot grading (PlanOptions.knot_grade)
+
+    @property
+    def grade(self) -> float:
+        """B-spline mapping knot grading (:attr:`PlanOptions.knot_grade`)."""
+        return self.options.knot_grade
 
     def mapping(self, kind: str, values: np.ndarray) -> Mapping:
         """The mapping of ``kind`` with this context's knots."""
         return make_mapping(kind, values, grade=self.grade)
+
+    def basis(self, kind: str, n_values: int, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`planners.mapping.mapping_basis` on ``tau`` with this context's knots, cached.
+
+        The grid changes only with the re-check's extra samples.
+        """
+        key = (kind, n_values, tau.tobytes())
+        if key not in self.cache:
+            if len(self.cache) > 8:
+                self.cache.clear()
+            self.cache[key] = mapping_basis(kind, n_values, tau, grade=self.grade)
+        return self.cache[key]
 
     def conditions(self, lam0: float, lam1: float):
         return (virtual_conditions(self.course.start.derivatives, lam0),
@@ -412,20 +427,11 @@ def _batched_rows(ctx: _Context, kind: str, values: np.ndarray, tau: np.ndarray,
     One batched pass (the mapping is linear in its values, :func:`mapping_basis`), equal to
     :func:`_constraints` of each vector's mapping and feasibility on ``tau``.
     """
-    key = ("basis", kind, values.shape[1], tau.tobytes())
-    if key not in ctx.cache:
-        if len(ctx.cache) > 8:  # grids change with the re-check's extra samples
-            ctx.cache.clear()
-        ctx.cache[key] = mapping_basis(kind, values.shape[1], tau, grade=ctx.grade)
-    basis, _ = ctx.cache[key]
+    basis, _ = ctx.basis(kind, values.shape[1], tau)
     lam = np.einsum("rnj,kj->rkn", basis, values)
-    p, h = ders
-    k = len(values)
-    x = time_derivatives(np.broadcast_to(p[:, None], (p.shape[0], k) + p.shape[1:]), lam)
-    yaw = time_derivatives(np.broadcast_to(h[:, None], (h.shape[0], k) + h.shape[1:]), lam)
-    ctx.evaluations += k
-    thrusts = inverse_dynamics(x[2], x[3], x[4], yaw[0], yaw[1], yaw[2], vehicle=ctx.vehicle,
-                               on_singular="nan").thrusts
+    x, yaw = mapped_derivatives(*ders, lam)
+    ctx.evaluations += len(values)
+    thrusts = rotor_thrusts(x, yaw, vehicle=ctx.vehicle)
     return _limit_rows(thrusts, x[1], x[2], lam[0], tau, ctx.limits)
 
 
@@ -532,7 +538,7 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
             jac[:, ~moving] = _value_jacobian(ctx, kind, v, idx[~moving], tau, ders)
             return jac
 
-        weights = mapping_basis(kind, len(values), np.zeros(1), 0, grade=ctx.grade)[1][free]
+        weights = ctx.basis(kind, len(values), ctx.tau)[1][free]  # T = w @ values
         res = minimize(fun, x0, method="SLSQP", jac=lambda x: weights,
                        bounds=[(1e-3, None)] * int(free.sum()),
                        constraints=[{"type": "ineq", "fun": cons, "jac": cjac}],
@@ -652,7 +658,7 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
                                                    ctx.ders)
         return jac
 
-    weights = np.r_[mapping_basis(kind, nv, np.zeros(1), 0, grade=ctx.grade)[1], np.zeros(nt)]
+    weights = np.r_[ctx.basis(kind, nv, ctx.tau)[1], np.zeros(nt)]  # T = w @ values
     res = minimize(fun, x0, method="SLSQP", jac=lambda x: weights,
                    bounds=[(1e-3, None)] * nv + [(gap, 1.0 - gap)] * nt,
                    constraints=[{"type": "ineq", "fun": cons, "jac": cjac}],
@@ -762,8 +768,7 @@ def make_context(course: Course, options: PlanOptions, *, vehicle: Vehicle | Non
     if waypoints is None:
         waypoints = select_waypoints(course, start=start, end=end, kind=options.path_kind)
     return _Context(course, options, veh, limits, waypoints,
-                    np.linspace(0.0, 1.0, options.samples), depends_on_lambda=depends,
-                    grade=options.knot_grade)
+                    np.linspace(0.0, 1.0, options.samples), depends_on_lambda=depends)
 
 
 def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle | None = None
