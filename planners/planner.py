@@ -86,7 +86,8 @@ class PlanOptions:
             leaving a rest start swings while the vehicle is still slow, and the yaw authority is
             tiny (``J_33 / c_kf`` = 172 N of differential thrust per rad/s^2), so ``lambda(0)``
             is large; finer knots there let ``lambda`` fall soon after (thesis-8.1 standard:
-            73.1 -> 49.1 s). With a fixed heading graded knots were slower (18.1 against 15.0 s).
+            73.1 -> 49.1 s with one BLAS thread, 57.0 s with two: SLSQP's path is round-off
+            sensitive there). With a fixed heading graded knots were slower (18.1 against 15.0 s).
         samples: tau samples of the feasibility grid.
         path_kind: virtual path kind (``"polynomial"`` or ``"piecewise"``).
         max_speed: speed bound, m/s (8.3) or None.

@@ -132,7 +132,7 @@ def test_options_validated():
 
 def test_velocity_heading_with_graded_mapping_knots():
     # from a rest start the velocity angle swings while the vehicle is slow; knots crowded
-    # towards tau = 0 let lambda fall soon after (the thesis-8.1 rows: 73.1 -> 49.1 s)
+    # towards tau = 0 let lambda fall soon after (thesis-8.1: 73.1 -> 49.1-57.0 s)
     course = load_course("thesis-5.2-single-gate")
     laps = {}
     for grade in (1.0, None):
