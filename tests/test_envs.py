@@ -201,6 +201,55 @@ def test_random_start_places_members_behind_a_gate():
     np.testing.assert_array_equal(env0.reset(seed=3)[0], env1.reset(seed=3)[0])
 
 
+def _fly_to_targets(core) -> np.ndarray:
+    """An acceleration-mode action steering every member at its progress target (a PD law)."""
+    y, tgt = core.sim.y, core.targets[core.next_gate]
+    acc = np.clip(0.8 * (tgt - y[:, 0:3]) - 1.5 * y[:, 3:6], -6.0, 6.0) / 6.0
+    d = tgt - y[:, 0:3]
+    return np.concatenate([acc, np.arctan2(d[:, 1], d[:, 0])[:, None] / np.pi],
+                          axis=1).astype(np.float32)
+
+
+def test_replay_start_restarts_members_from_recorded_gate_passages():
+    venv = gym.make_vec("quadrace/Race-v0", num_envs=8, replay_start=0.5, random_start=0.3,
+                        action_mode="acceleration", control_hz=25.0, start_speed=3.0,
+                        replay_capacity=4)
+    core = venv.unwrapped.core
+    venv.reset(seed=0)
+    replays = 0
+    for _ in range(450):
+        obs, _, term, trunc, info = venv.step(_fly_to_targets(core))
+        done = np.flatnonzero(term | trunc)
+        for i in done:  # a restarted member is a stored passage of gate k - 1, or a fresh start
+            k = info["gates_passed"][i]
+            match = [np.array_equal(core.sim.y[i], s) for s in core.replay_states[k - 1]] \
+                if k >= 1 else [False]
+            if any(match):
+                replays += 1
+                slot = int(np.flatnonzero(match)[0])
+                np.testing.assert_array_equal(obs[i, 33:37],
+                                              core.replay_actions[k - 1, slot].astype(np.float32))
+                assert core.prev_dist[i] == pytest.approx(
+                    core.potential(core.sim.y[i:i + 1, 0:3], np.array([k]))[0])
+    assert replays > 0
+    count = core.replay_count
+    assert count.sum() > 0 and (count[count > 0] >= 1).all()
+    filled = np.flatnonzero(count)
+    for g in filled:  # every stored state is just past gate g: on its exit side, near its plane
+        n = min(count[g], 4)
+        rel = core.replay_states[g, :n, 0:3] - core.centres[g]
+        along = rel @ core.rotations[g][:, 0]
+        assert ((along >= 0.0) & (along < 1.0)).all()
+    with pytest.raises(ValueError, match="replay_start must be a probability"):
+        gym.make("quadrace/Race-v0", replay_start=0.6, random_start=0.5)
+    with pytest.raises(ValueError, match="replay_capacity must be an integer >= 1"):
+        gym.make("quadrace/Race-v0", replay_start=0.5, replay_capacity=0)
+    idle = gym.make("quadrace/Race-v0", random_start=0.3).unwrapped  # replay off: same draws
+    same = gym.make("quadrace/Race-v0", random_start=0.3, replay_start=0.0).unwrapped
+    for seed in range(5):
+        np.testing.assert_array_equal(idle.reset(seed=seed)[0], same.reset(seed=seed)[0])
+
+
 def test_approach_funnel_potential():
     """Distance to go through the approach funnel (and plain distance without one)."""
     plain = gym.make("quadrace/Race-v0", target_offset=1.5).unwrapped.core

@@ -100,7 +100,8 @@ class RaceCore(BatchedCore):
                  max_body_rate: float = 8.0, rate_gain: float = 20.0, max_accel: float = 6.0,
                  thrust_share: float = 0.95, target_offset: float = 0.0,
                  approach_distance: float = 0.0, approach_radius: float = 1.0,
-                 miss_terminates: bool = False,
+                 miss_terminates: bool = False, replay_start: float = 0.0,
+                 replay_capacity: int = 256,
                  render_mode: str | None = None, render_modes: Sequence[str] = ()):
         common = _Common(course=course, layout=layout, disturbance=disturbance,
                          wind_speed=wind_speed, disturbance_kwargs=disturbance_kwargs,
@@ -130,6 +131,14 @@ class RaceCore(BatchedCore):
         self.random_start = float(random_start)
         if not (np.isfinite(self.random_start) and 0.0 <= self.random_start <= 1.0):
             raise ValueError(f"random_start must be a probability in [0, 1] (got {random_start!r})")
+        self.replay_start = float(replay_start)
+        if not (np.isfinite(self.replay_start) and 0.0 <= self.replay_start <= 1.0
+                and self.random_start + self.replay_start <= 1.0):
+            raise ValueError("replay_start must be a probability in [0, 1] with random_start + "
+                             f"replay_start <= 1 (got replay_start={replay_start!r}, "
+                             f"random_start={random_start!r})")
+        if not (isinstance(replay_capacity, (int, np.integer)) and replay_capacity >= 1):
+            raise ValueError(f"replay_capacity must be an integer >= 1 (got {replay_capacity!r})")
         self.start_speed = float(start_speed)
         if not (np.isfinite(self.start_speed) and self.start_speed >= 0):
             raise ValueError(f"start_speed must be >= 0 m/s (got {start_speed!r})")
@@ -174,6 +183,12 @@ class RaceCore(BatchedCore):
         self.observation_space = spaces.Box(-_OBS_BOUND, _OBS_BOUND, dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (4,), np.float32)
         self.trail: deque = deque(maxlen=5000)
+        # replay starts: per gate, the packed states and previous actions of members just
+        # past it (ring buffers; filled only when replay_start > 0)
+        n_state = self.sim.y.shape[1]
+        self.replay_states = np.zeros((self.n_gates, int(replay_capacity), n_state))
+        self.replay_actions = np.zeros((self.n_gates, int(replay_capacity), 4))
+        self.replay_count = np.zeros(self.n_gates, dtype=np.int64)
 
     @property
     def next_gate(self) -> np.ndarray:
@@ -195,9 +210,23 @@ class RaceCore(BatchedCore):
         vel = np.zeros((n, 3))
         yaw = np.full(n, self.start_yaw)
         first = np.zeros(n, dtype=np.int64)
+        replayed: list[tuple[int, int, int]] = []  # (member, gate passed, buffer slot)
         for i in idx:
             pos[i] = self.course.start.position + rngs[i].uniform(-1.0, 1.0, 3) * self.start_noise
-            if self.random_start > 0 and rngs[i].random() < self.random_start:
+            if self.replay_start > 0 and self.replay_count.any():
+                u = rngs[i].random()
+                if u < self.replay_start:
+                    filled = np.flatnonzero(self.replay_count)
+                    g = int(filled[rngs[i].integers(filled.size)])
+                    slot = int(rngs[i].integers(min(self.replay_count[g],
+                                                    self.replay_states.shape[1])))
+                    replayed.append((i, g, slot))
+                    first[i] = g + 1
+                    continue
+                take_random = u < self.replay_start + self.random_start
+            else:
+                take_random = self.random_start > 0 and rngs[i].random() < self.random_start
+            if take_random:
                 k = int(rngs[i].integers(1, self.n_gates + 1))  # the gate (or finish) to fly to
                 axis = self.rotations[k - 1][:, 0]  # passing direction of the gate just passed
                 pos[i] += self.centres[k - 1] + axis * rngs[i].uniform(0.6, 2.0) \
@@ -209,9 +238,12 @@ class RaceCore(BatchedCore):
         rot = euler_to_matrix(np.stack([np.zeros(n), np.zeros(n), yaw], axis=-1))  # one call
         hover = np.full((n, 4), self.vehicle.hover_thrust)
         self.sim.reset(mask, rngs, QuadState(pos, vel, rot, np.zeros((n, 3)), hover))
-        self.gates.next_gate[idx] = first[idx]
-        self.prev_dist[idx] = self.potential(pos[idx], first[idx])
         self.prev_action[idx] = 0.0
+        for i, g, slot in replayed:
+            self.sim.y[i] = self.replay_states[g, slot]
+            self.prev_action[i] = self.replay_actions[g, slot]
+        self.gates.next_gate[idx] = first[idx]
+        self.prev_dist[idx] = self.potential(self.sim.y[idx, 0:3], first[idx])
         self.last_thrusts[idx] = self.vehicle.hover_thrust
         if mask[0]:
             self.trail.clear()
@@ -349,6 +381,8 @@ class RaceCore(BatchedCore):
         self.prev_dist = dist_new
         self.prev_action = np.array(a, dtype=float)
         terminated = crash | success
+        if self.replay_start > 0:
+            self._record_passages(np.flatnonzero(passed & ~terminated), g)
         truncated = (self.sim.steps >= self.max_steps) & ~terminated
         t = self.sim.time
         self.trail.append(p1[0].copy())
@@ -365,6 +399,16 @@ class RaceCore(BatchedCore):
             "time": t,
         }
         return reward, terminated, truncated, info
+
+    def _record_passages(self, members: np.ndarray, gate: np.ndarray) -> None:
+        """Store ``members``' states (each just past its gate ``gate[i]``) for replay starts."""
+        cap = self.replay_states.shape[1]
+        for i in members:
+            g = int(gate[i])
+            slot = self.replay_count[g] % cap
+            self.replay_states[g, slot] = self.sim.y[i]
+            self.replay_actions[g, slot] = self.prev_action[i]
+            self.replay_count[g] += 1
 
     def observe(self) -> np.ndarray:
         """``(N, 37)`` float32 observations (layout in :data:`RACE_OBSERVATION`)."""
@@ -453,7 +497,14 @@ class RaceEnv(BatchedEnv):
     random gate ``k - 1`` (0.6-2 m along its passing direction, moving along it at a speed
     uniform in ``[0, start_speed]`` m/s, level, facing gate ``k``), with gate ``k`` (or the
     finish) as its next gate and ``gates_passed = k``; its ``lap_time`` is then the time from
-    that start. Evaluate from the course start (``random_start=0``, the default).
+    that start. A second training aid: with probability ``replay_start`` an episode starts
+    instead from a recorded state of an earlier episode just past a gate (the packed state,
+    motor thrusts included, and the previous action, stored by the same core at each gate
+    passage in a ring buffer of ``replay_capacity`` per gate; the gate uniform among those with
+    a record, the record uniform among its slots), so that the legs after a gate are practised
+    from the speeds and attitudes the policy itself reaches there; until any gate has been
+    passed the draw falls through to the other starts. Evaluate from the course start
+    (``random_start=0`` and ``replay_start=0``, the defaults).
 
     ## Episode End
     Termination: entering a gate's collision region (the hollow cylinder of 2.2.2) or an
@@ -488,6 +539,7 @@ class RaceEnv(BatchedEnv):
     | ``max_body_rate``, ``rate_gain`` | ``8``, ``20`` | ctbr: rate scale (rad/s), loop gain (1/s) |
     | ``max_accel``, ``thrust_share`` | ``6``, ``0.95`` | acceleration: scale (m/s^2), thrust cap |
     | ``random_start``, ``start_speed`` | ``0``, ``2.0`` | P(start behind a random gate), top speed m/s |
+    | ``replay_start``, ``replay_capacity`` | ``0``, ``256`` | P(start from a passage), records per gate |
     | ``render_mode`` | ``None`` | ``rgb_array`` or ``human`` |
 
     ## Version History
