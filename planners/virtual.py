@@ -338,10 +338,18 @@ def _spline_knots(tau: np.ndarray) -> np.ndarray:
 
 
 def _grams(knots: np.ndarray, orders: tuple[int, ...]) -> list[np.ndarray]:
-    """Exact ``int_0^1 B_i^(r) B_j^(r)`` for each ``r`` in ``orders``.
+    """Exact ``int_0^1 B_i^(r) B_j^(r)`` for each ``r`` in ``orders`` (cached per knot vector).
 
     Gauss-Legendre with ``k + 1`` nodes per knot interval is exact for the degree-2k products.
+    The planner re-solves the path for the same waypoint parameters many times (once per
+    boundary-value or finite-difference column), so the matrices are kept for recent knots.
     """
+    return _grams_cached(knots.tobytes(), orders)
+
+
+@lru_cache(maxsize=64)
+def _grams_cached(key: bytes, orders: tuple[int, ...]) -> list[np.ndarray]:
+    knots = np.frombuffer(key)
     k = _SPLINE_DEGREE
     n_basis = len(knots) - k - 1
     nodes, weights = np.polynomial.legendre.leggauss(k + 1)
@@ -370,26 +378,35 @@ def _solve_piecewise(wp, tau, start, end, max_condition, check) -> VirtualPath:
     boundary_rows = {(t, o): basis(np.array([t]), nu=o)[0]
                      for t in (0.0, 1.0) for o in range(1, MAX_ORDER + 1)}
     coefs, conds, cost = [], [], 0.0
+    systems: dict = {}  # axes with the same condition rows share the matrix and null space
     for a in range(3):
         extra = _condition_rows(tau, start, end, a)
-        rows = [pos_rows] + [boundary_rows[(t, o)][None] for t, o, _ in extra]
-        amat = np.vstack(rows)
+        pattern = tuple((t, o) for t, o, _ in extra)
         rhs = np.concatenate([wp[:, a], [v for _, _, v in extra]])
-        # Null-space method (well conditioned, unlike the raw KKT matrix): c = c_p + N z with
-        # A c_p = b and A N = 0, then minimise the snap energy over z.
-        row_scale = np.linalg.norm(amat, axis=1, keepdims=True)
-        a_s, b_s = amat / row_scale, rhs / row_scale[:, 0]
-        cond = float(np.linalg.cond(a_s)) if check else float("nan")
-        if len(a_s) > n_basis or (check and (not np.isfinite(cond) or cond > max_condition)):
+        if pattern not in systems:
+            amat = np.vstack([pos_rows] + [boundary_rows[key][None] for key in pattern])
+            # Null-space method (well conditioned, unlike the raw KKT matrix): c = c_p + N z
+            # with A c_p = b and A N = 0, then minimise the snap energy over z.
+            row_scale = np.linalg.norm(amat, axis=1, keepdims=True)
+            a_s = amat / row_scale
+            cond = float(np.linalg.cond(a_s)) if check else float("nan")
+            null = None
+            if not (len(a_s) > n_basis or (check and (not np.isfinite(cond)
+                                                      or cond > max_condition))):
+                null = null_space(a_s)
+                reduced = (null.T @ h @ null, -null.T @ h) if null.shape[1] else None
+            systems[pattern] = (a_s, row_scale, cond, null, reduced if null is not None else None)
+        a_s, row_scale, cond, null, reduced = systems[pattern]
+        if null is None:
             raise PlannerError(
                 f"axis {a + 1}: the piecewise conditions are dependent or contradictory "
                 f"(condition number {cond:.2e}); check for coincident waypoints",
                 status="ill_conditioned",
             )
+        b_s = rhs / row_scale[:, 0]
         c_p = np.linalg.lstsq(a_s, b_s, rcond=None)[0]
-        null = null_space(a_s)
         if null.shape[1]:
-            z = np.linalg.solve(null.T @ h @ null, -null.T @ h @ c_p)
+            z = np.linalg.solve(reduced[0], reduced[1] @ c_p)
             c = c_p + null @ z
         else:
             c = c_p
