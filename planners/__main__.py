@@ -46,6 +46,8 @@ def _plan_command(args: argparse.Namespace) -> int:
             kw["n_values"] = args.n_values
         if args.mapping_grade is not None:
             kw["mapping_grade"] = args.mapping_grade
+        if args.min_planar_speed is not None:
+            kw["min_planar_speed"] = args.min_planar_speed
         options = PlanOptions.thesis(**kw) if args.thesis else PlanOptions(**kw)
         result = plan(course, options)
     except (CourseError, PlannerError, ValueError) as exc:
@@ -186,6 +188,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mapping-grade", type=float, default=None,
                    help="B-spline mapping knots u^G towards the start (1: uniform; default 2 "
                         "for --heading velocity, else 1)")
+    p.add_argument("--min-planar-speed", type=float, default=None,
+                   help="--method direct --heading optimised: least planar speed along the "
+                        "heading, m/s (default 0.5)")
     p.add_argument("--max-speed", type=float, default=None, help="m/s")
     p.add_argument("--max-accel", type=float, default=None, help="m/s^2")
     p.add_argument("--thrust-limit", type=float, default=None,

@@ -73,6 +73,12 @@ class PlanOptions:
         heading: ``"fixed"``, ``"velocity"`` or ``"optimised"``.
         heading_tol: optimised-heading tolerance, rad.
         heading_knots: unique knots of the heading spline.
+        min_planar_speed: method ``direct`` with the optimised heading: the least planar speed
+            along the heading, m/s (ramped in over the first 2 s; the cone's rows vanish at
+            zero planar speed, so without a floor the vehicle could stop and turn on the
+            spot). Lower floors let the heading turn where the path is slow: thesis-8.1
+            standard 27.74 s at 1 m/s, 20.84 s at 0.5 m/s (the default); at 0.25 m/s the
+            re-check failed.
         yaw: fixed heading angle, rad.
         method: ``"bspline"``, ``"polynomial"`` or ``"heuristic"`` (the thesis's mapping
             methods), or ``"direct"``: beyond the thesis, the stage-1 trajectory refined by
@@ -114,6 +120,7 @@ class PlanOptions:
     heading: Literal["fixed", "velocity", "optimised"] = "fixed"
     heading_tol: float = float(np.deg2rad(15.0))
     heading_knots: int = 15
+    min_planar_speed: float = 0.5
     yaw: float = 0.0
     method: Literal["bspline", "polynomial", "heuristic", "direct"] = "bspline"
     solver: Literal["slsqp", "penalty"] = "slsqp"
@@ -151,6 +158,9 @@ class PlanOptions:
             raise ValueError(f"n_values must be >= 2 (got {self.n_values})")
         if not 0 < self.heading_tol <= np.pi:
             raise ValueError(f"heading_tol must be in (0, pi] rad (got {self.heading_tol})")
+        if not (np.isfinite(self.min_planar_speed) and self.min_planar_speed >= 0.0):
+            raise ValueError(f"min_planar_speed must be a speed >= 0 m/s (got "
+                             f"{self.min_planar_speed!r})")
         if self.samples < 50:
             raise ValueError(f"samples must be >= 50 (got {self.samples})")
         if self.mapping_grade is not None:
@@ -880,7 +890,7 @@ def _plan_direct(ctx: _Context, kind: str, t_start: float) -> PlanResult:
     t0 = time.perf_counter()
     res = refine_min_time(course, start, vehicle=veh, yaw=opt.yaw, max_speed=opt.max_speed,
                           max_accel=opt.max_accel, check_hz=opt.check_hz, heading=opt.heading,
-                          heading_tol=opt.heading_tol)
+                          heading_tol=opt.heading_tol, min_planar_speed=opt.min_planar_speed)
     s2 = StageResult("direct", res.trajectory.duration, time.perf_counter() - t0, res.iterations,
                      f"{res.status}, {res.solves} solves")
     return PlanResult(res.trajectory, replace(ctx.waypoints, path=ctx.path), mapping,

@@ -83,6 +83,9 @@ def test_direct_heading_arguments_are_checked():
             refine_min_time(course, _two_legs(veh), vehicle=veh, **args)
     with pytest.raises(ValueError, match="pi/2"):
         PlanOptions(method="direct", heading="optimised", heading_tol=2.0)
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="min_planar_speed must be a speed >= 0"):
+            PlanOptions(method="direct", heading="optimised", min_planar_speed=bad)
 
 
 def _two_legs(vehicle):
@@ -217,7 +220,8 @@ def test_direct_optimised_heading_stays_in_the_cone_and_beats_bspline(tmp_path):
     moving = np.hypot(p.vel[:, 0], p.vel[:, 1]) > 1e-3
     assert off[moving].max() <= tol + 1e-4
     fwd = np.cos(heading) * p.vel[:, 0] + np.sin(heading) * p.vel[:, 1]
-    assert np.all(fwd[t >= 2.0] >= 1.0 - 1e-4)  # the floor after its 2-s ramp
+    floor = res.options.min_planar_speed
+    assert np.all(fwd[t >= 2.0] >= floor - 1e-4)  # the floor after its 2-s ramp
     assert abs(p.yaw_rate[0]) < 1e-6  # at rest at the start
 
 
