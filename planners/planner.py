@@ -543,7 +543,7 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
             jac = np.empty((n_rows, len(x)))
             if moving.any():
                 jac[:, moving] = _fd_columns(cons, x, np.flatnonzero(moving), cons(x))
-                cons(x)  # back to x's path
+                ctx.set_boundary(v[0], v[-1], reoptimise=False)  # back to x's path
             ders = ctx.ders if tau_extra is None else (ctx.path.derivatives(tau, 4),
                                                        ctx.heading.derivatives(tau, 2))
             jac[:, ~moving] = _value_jacobian(ctx, kind, v, idx[~moving], tau, ders)

@@ -390,12 +390,12 @@ def _solve_piecewise(wp, tau, start, end, max_condition, check) -> VirtualPath:
             row_scale = np.linalg.norm(amat, axis=1, keepdims=True)
             a_s = amat / row_scale
             cond = float(np.linalg.cond(a_s)) if check else float("nan")
-            null = None
+            null = reduced = None  # None: dependent or contradictory conditions
             if not (len(a_s) > n_basis or (check and (not np.isfinite(cond)
                                                       or cond > max_condition))):
                 null = null_space(a_s)
-                reduced = (null.T @ h @ null, -null.T @ h) if null.shape[1] else None
-            systems[pattern] = (a_s, row_scale, cond, null, reduced if null is not None else None)
+                reduced = (null.T @ h @ null, -null.T @ h)
+            systems[pattern] = (a_s, row_scale, cond, null, reduced)
         a_s, row_scale, cond, null, reduced = systems[pattern]
         if null is None:
             raise PlannerError(
