@@ -172,6 +172,39 @@ def test_feasible_acceleration_keeps_height_and_the_thrust_cap():
     assert 100 < fits.sum() < 900
 
 
+def test_direction_clip_shortens_commands_along_their_direction_to_the_cap():
+    env = gym.make("quadrace/Race-v0", action_mode="acceleration",
+                   acceleration_clip="direction").unwrapped
+    core = env.core
+    rng = np.random.default_rng(1)
+    acc = rng.uniform(-1.0, 1.0, (1000, 3)) * 8.0
+    acc[0] = 0.0
+    acc[1] = [0.0, 0.0, 12.0]  # more than g down: the thrust may not pull
+    out = core.feasible_acceleration(acc)
+    m, g = core.vehicle.mass, core.vehicle.gravity
+    cap = core.thrust_share * 4.0 * core.vehicle.thrust_max
+    force = m * (out - np.array([0.0, 0.0, g]))
+    norm = np.linalg.norm(force, axis=1)
+    assert norm.max() <= cap * (1 + 1e-12) and force[:, 2].max() <= 1e-9
+    s = np.einsum("ni,ni->n", out, acc) / np.maximum(np.einsum("ni,ni->n", acc, acc), 1e-300)
+    np.testing.assert_allclose(out, s[:, None] * acc, atol=1e-12)  # same direction
+    assert np.all((s >= 0) & (s <= 1 + 1e-12))
+    fits = (m * np.linalg.norm(acc - np.array([0.0, 0.0, g]), axis=1) <= cap) & (acc[:, 2] <= g)
+    np.testing.assert_allclose(out[fits], acc[fits], atol=1e-12)  # reachable: unchanged
+    assert 100 < fits.sum() < 900
+    np.testing.assert_allclose(norm[~fits & (acc[:, 2] <= g)], cap, rtol=1e-12)  # on the cap
+    np.testing.assert_allclose(out[1], [0.0, 0.0, g])  # free fall, not a pull down
+    np.testing.assert_array_equal(out[0], 0.0)
+    # a full climb with a sideways command keeps some of both (vertical first keeps none)
+    both = np.array([[0.0, 6.0, -6.0]])
+    d = core.feasible_acceleration(both)[0]
+    assert d[1] > 0.5 and d[2] < -0.5 and d[1] == pytest.approx(-d[2])
+    with pytest.raises(ValueError, match="acceleration_clip='up'.*'direction'"):
+        gym.make("quadrace/Race-v0", acceleration_clip="up")
+    with pytest.raises(ValueError, match="thrust_share=0.85 cannot hold hover"):
+        gym.make("quadrace/Race-v0", acceleration_clip="direction", thrust_share=0.85)
+
+
 def test_random_start_places_members_behind_a_gate():
     env = gym.make("quadrace/Race-v0", random_start=1.0, start_speed=2.0, start_noise=0.0,
                    target_offset=1.5).unwrapped

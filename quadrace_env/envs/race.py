@@ -24,9 +24,12 @@ from quadrace_env.envs.base import (
 from quadrace_env.envs.events import CourseMonitor
 from quadrace_env.rotations import euler_to_matrix
 
-__all__ = ["RaceCore", "RaceEnv", "RaceVectorEnv", "ACTION_MODES", "RACE_OBSERVATION"]
+__all__ = ["RaceCore", "RaceEnv", "RaceVectorEnv", "ACTION_MODES", "ACCELERATION_CLIPS",
+           "RACE_OBSERVATION"]
 
 ACTION_MODES = ("rotor_thrusts", "ctbr", "acceleration")
+#: how an acceleration command is made reachable (see RaceCore.feasible_acceleration)
+ACCELERATION_CLIPS = ("vertical_first", "direction")
 
 #: observation layout: (name, size); see the RaceEnv docstring for frames and units
 RACE_OBSERVATION = (
@@ -98,7 +101,8 @@ class RaceCore(BatchedCore):
                  start_noise: float = 0.1, random_start: float = 0.0,
                  start_speed: float = 2.0, bounds_margin: float = 3.0,
                  max_body_rate: float = 8.0, rate_gain: float = 20.0, max_accel: float = 6.0,
-                 thrust_share: float = 0.95, target_offset: float = 0.0,
+                 thrust_share: float = 0.95, acceleration_clip: str = "vertical_first",
+                 target_offset: float = 0.0,
                  approach_distance: float = 0.0, approach_radius: float = 1.0,
                  miss_terminates: bool = False, replay_start: float = 0.0,
                  replay_capacity: int = 256,
@@ -148,6 +152,13 @@ class RaceCore(BatchedCore):
         self.thrust_share = float(thrust_share)
         if not (np.isfinite(self.thrust_share) and 0.0 < self.thrust_share <= 1.0):
             raise ValueError(f"thrust_share must be in (0, 1] (got {thrust_share!r})")
+        self.acceleration_clip = check_choice("acceleration_clip", acceleration_clip,
+                                              ACCELERATION_CLIPS)
+        hover_share = self.vehicle.mass * self.vehicle.gravity / (4.0 * self.vehicle.thrust_max)
+        if self.acceleration_clip == "direction" and self.thrust_share <= hover_share:
+            raise ValueError(f"thrust_share={thrust_share!r} cannot hold hover (the vehicle "
+                             f"needs {hover_share:.3f} of its thrust); acceleration_clip="
+                             "'direction' scales commands about hover: raise thrust_share")
         self.attitude_gains = default_gains()
         self.sim = common.make_sim(num)
         if not self.course.gates:
@@ -326,22 +337,39 @@ class RaceCore(BatchedCore):
     def feasible_acceleration(self, acc: np.ndarray) -> np.ndarray:
         """``acc`` (``(N, 3)``, NED) with its thrust ``m (a - g e3)`` inside ``thrust_share``.
 
-        Vertical first: the vertical force is clipped to ``[0, F]`` (``F = thrust_share x`` the
-        nominal vehicle's four-rotor limit: like the attitude loop, it knows only the nominal
-        model under domain randomisation), then the horizontal part scaled to fit ``|f| <= F``, so that
-        a lateral command never costs height it cannot pay for (the vehicle hovers at 89 % of
-        its thrust: a saturated tilt would fall).
+        ``F = thrust_share x`` the nominal vehicle's four-rotor limit (like the attitude loop,
+        it knows only the nominal model under domain randomisation). Both rules leave a
+        reachable command unchanged and never cost height a command did not ask to lose (the
+        vehicle hovers at 89 % of its thrust: a saturated tilt would fall):
+
+        * ``acceleration_clip="vertical_first"``: the vertical force is clipped to
+          ``[0, F]``, then the horizontal part scaled to fit ``|f| <= F``. A full climb
+          leaves no horizontal force at all.
+        * ``"direction"``: the command keeps its direction from hover and is shortened to the
+          boundary, ``a = s a_d`` with the largest ``s <= 1`` for which ``|m (s a_d - g e3)|
+          <= F`` (hover lies inside, so ``s`` is the positive root of a quadratic), and the
+          thrust may not pull down (``s a_z <= g``). Climb and horizontal command share what is
+          left in proportion, so every component of the command keeps a say.
         """
-        m = self.vehicle.mass
+        m, g = self.vehicle.mass, self.vehicle.gravity
         cap = self.thrust_share * 4.0 * self.vehicle.thrust_max
-        fz = np.clip(m * (acc[:, 2] - self.vehicle.gravity), -cap, 0.0)
+        if self.acceleration_clip == "direction":
+            # |s a - g e3|^2 = (F/m)^2:  s^2 |a|^2 - 2 s g a_z + g^2 - (F/m)^2 = 0
+            aa = np.einsum("ni,ni->n", acc, acc)
+            b = g * acc[:, 2]
+            c = (cap / m) ** 2 - g ** 2  # > 0 (hover reachable), checked in __init__
+            root = (b + np.sqrt(b * b + aa * c)) / np.maximum(aa, 1e-300)
+            s = np.minimum(1.0, root)
+            s = np.where(acc[:, 2] > g, np.minimum(s, g / np.maximum(acc[:, 2], 1e-300)), s)
+            return acc * s[:, None]
+        fz = np.clip(m * (acc[:, 2] - g), -cap, 0.0)
         fh = m * acc[:, :2]
         room = np.sqrt(np.maximum(cap ** 2 - fz ** 2, 0.0))
         norm = np.linalg.norm(fh, axis=-1)
         scale = np.where(norm > room, room / np.maximum(norm, 1e-12), 1.0)
         out = np.empty_like(acc)
         out[:, :2] = fh * scale[:, None] / m
-        out[:, 2] = fz / m + self.vehicle.gravity
+        out[:, 2] = fz / m + g
         return out
 
     def step(self, actions):
@@ -455,10 +483,11 @@ class RaceEnv(BatchedEnv):
       flown by the attitude loop of Lee's SE(3) controller at ``sim_hz`` (the force
       ``m (a_d - g e3)``, its attitude and the ``k_R``, ``k_Omega`` moment of
       :mod:`controllers.se3` with zero position and velocity error), mixed with the
-      prioritised mixer. The command is first made reachable, vertical first: its force
-      ``m (a_d - g e3)`` keeps its vertical part (clipped to ``thrust_share`` of the four
-      rotors' limit) and its horizontal part is shortened to fit that limit
-      (:meth:`RaceCore.feasible_acceleration`).
+      prioritised mixer. The command is first made reachable within ``thrust_share`` of the
+      four rotors' limit (:meth:`RaceCore.feasible_acceleration`): with
+      ``acceleration_clip="vertical_first"`` its force ``m (a_d - g e3)`` keeps its vertical
+      part and its horizontal part is shortened to fit; with ``"direction"`` the command is
+      shortened along its own direction from hover.
 
     ## Observation Space
     ``Box(low, high, (37,), float32)``; ``R_g`` is the next gate's rotation (column 0 its
@@ -538,6 +567,7 @@ class RaceEnv(BatchedEnv):
     | ``start_noise`` | ``0.1`` | m |
     | ``max_body_rate``, ``rate_gain`` | ``8``, ``20`` | ctbr: rate scale (rad/s), loop gain (1/s) |
     | ``max_accel``, ``thrust_share`` | ``6``, ``0.95`` | acceleration: scale (m/s^2), thrust cap |
+    | ``acceleration_clip`` | ``"vertical_first"`` | acceleration: ``vertical_first`` or ``direction`` |
     | ``random_start``, ``start_speed`` | ``0``, ``2.0`` | P(start behind a random gate), top speed m/s |
     | ``replay_start``, ``replay_capacity`` | ``0``, ``256`` | P(start from a passage), records per gate |
     | ``render_mode`` | ``None`` | ``rgb_array`` or ``human`` |
