@@ -154,7 +154,7 @@ class RaceCore(BatchedCore):
             raise ValueError(f"thrust_share must be in (0, 1] (got {thrust_share!r})")
         self.acceleration_clip = check_choice("acceleration_clip", acceleration_clip,
                                               ACCELERATION_CLIPS)
-        hover_share = self.vehicle.mass * self.vehicle.gravity / (4.0 * self.vehicle.thrust_max)
+        hover_share = self.vehicle.hover_thrust / self.vehicle.thrust_max
         if self.acceleration_clip == "direction" and self.thrust_share <= hover_share:
             raise ValueError(f"thrust_share={thrust_share!r} cannot hold hover (the vehicle "
                              f"needs {hover_share:.3f} of its thrust); acceleration_clip="
@@ -360,7 +360,8 @@ class RaceCore(BatchedCore):
             c = (cap / m) ** 2 - g ** 2  # > 0 (hover reachable), checked in __init__
             root = (b + np.sqrt(b * b + aa * c)) / np.maximum(aa, 1e-300)
             s = np.minimum(1.0, root)
-            s = np.where(acc[:, 2] > g, np.minimum(s, g / np.maximum(acc[:, 2], 1e-300)), s)
+            pull = acc[:, 2] > g  # more than free fall asked: the thrust cannot pull down
+            s[pull] = np.minimum(s[pull], g / acc[pull, 2])
             return acc * s[:, None]
         fz = np.clip(m * (acc[:, 2] - g), -cap, 0.0)
         fh = m * acc[:, :2]
