@@ -163,7 +163,7 @@ def test_curriculum_schedule_and_validation(tmp_path):
 
 
 def test_shipped_configs_load():
-    for name in ("smoke", "track_residual", "race_ppo"):
+    for name in ("smoke", "track_residual", "race_ppo", "race_dagger"):
         cfg = load_config(name)
         assert cfg.env in ("quadrace/Track-v0", "quadrace/Race-v0")
 

@@ -29,9 +29,11 @@ A config names the environment, the algorithm, its hyperparameters and the envir
     until_step = 7_000_000
 
     [teacher]                     # optional: behaviour-clone a teacher before RL (train.teacher)
-    kind = "headroom_gain"
-    episodes = 2                  # rounds of num_envs teacher episodes
+    kind = "headroom_gain"        # headroom_gain (Track-v0) | planner_path (Race-v0, ctbr)
+    episodes = 2                  # rounds of num_envs episodes per data round
     epochs = 20
+    dagger_rounds = 0             # then rounds flown by the policy, labelled by the teacher
+    dagger_mix = 0.0              # teacher's share of the action in DAgger round r: mix ** r
 
 Unknown keys and bad values raise :class:`ConfigError` naming the file and the field.
 """

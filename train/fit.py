@@ -252,14 +252,20 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False,
         model = algo("MlpPolicy", venv, seed=cfg.seed, device="cpu", tensorboard_log=tb,
                      verbose=0, **cfg.algo_kwargs)
         if cfg.teacher:
-            from train.teacher import distill, make_teacher
+            from train.teacher import DISTILL_KEYS, distill, freeze_obs_stats, make_teacher
 
             t_bc = time.perf_counter()
             spec = cfg.teacher
-            bc = distill(model, venv, make_teacher(spec, cfg.env_kwargs), env_id=cfg.env,
-                         env_kwargs=cfg.env_kwargs, num_envs=cfg.num_envs, seed=cfg.seed,
-                         **{k: spec[k] for k in ("episodes", "epochs", "learning_rate", "noise")
-                            if k in spec})
+            freeze = spec.get("freeze_obs_stats", False)
+            if not isinstance(freeze, bool) or (freeze and not cfg.normalize_obs):
+                raise RunError(f"teacher freeze_obs_stats={freeze!r}: give true (with "
+                               "normalize_obs = true) or false")
+            bc = distill(model, venv, lambda core: make_teacher(spec, cfg.env_kwargs, core),
+                         env_id=cfg.env, env_kwargs=cfg.env_kwargs, num_envs=cfg.num_envs,
+                         seed=cfg.seed,
+                         **{k: spec[k] for k in DISTILL_KEYS if k in spec})
+            if freeze:
+                freeze_obs_stats(venv)
             wall_offset = time.perf_counter() - t_bc
             print(json.dumps({"behaviour_cloning": bc, "wall_s": round(wall_offset, 2)}))
     from quadrace_env import __version__

@@ -1,4 +1,7 @@
-"""Teachers for distilling a residual policy before reinforcement learning (behaviour cloning).
+"""Teachers for distilling a policy before reinforcement learning (behaviour cloning, DAgger).
+
+A teacher is a callable ``teacher(obs, core) -> actions`` (``(N, 4)`` in the env's normalised
+action space) that may read the raw observation and the env's batched core.
 
 :class:`HeadroomGainTeacher` is a hand-designed residual for ``Track-v0`` with
 ``residual_mode="force"``: extra proportional-derivative feedback on the tracking errors,
@@ -11,14 +14,29 @@ limit, and as the LESO's disturbance estimate grows (a minimum-time reference al
 thrust up to the limit, and extra gain without headroom destabilises the loop in strong wind).
 It reads the raw (unnormalised) observation of ``TRACK_OBSERVATION``: errors at 0-2 and 3-5,
 the base command's collective at 18, the LESO estimate at 22-24.
-:func:`distill` fits a policy's mean action to a teacher on the states the teacher visits.
+:class:`PathTeacher` flies ``Race-v0`` (``action_mode="ctbr"``) along the planner's minimum-time
+path from the state alone (no clock): the nearest reference sample on the leg to the next gate,
+looked ``lookahead`` s ahead, tracked by Lee's SE(3) law (7.1) turned into a collective thrust and
+body-rate command. :func:`distill` fits a policy's mean action to a teacher, first on the states
+the teacher visits, then (``dagger_rounds``) on the states the policy itself visits.
 """
 
 from __future__ import annotations
 
-import numpy as np
+import json
 
-__all__ = ["HeadroomGainTeacher", "make_teacher", "distill"]
+import numpy as np
+from stable_baselines3.common.running_mean_std import RunningMeanStd
+
+__all__ = ["HeadroomGainTeacher", "PathTeacher", "make_teacher", "distill", "TEACHERS",
+           "DISTILL_KEYS", "AFTER_KEYS", "FrozenRunningMeanStd", "freeze_obs_stats"]
+
+#: teacher kinds of a config's ``[teacher]`` table
+TEACHERS = ("headroom_gain", "planner_path")
+#: keys of ``[teacher]`` that configure :func:`distill`, not the teacher
+DISTILL_KEYS = ("episodes", "epochs", "learning_rate", "noise", "dagger_rounds", "dagger_mix")
+#: keys of ``[teacher]`` that configure the training after distillation (train.fit)
+AFTER_KEYS = ("freeze_obs_stats",)
 
 
 class HeadroomGainTeacher:
@@ -44,7 +62,7 @@ class HeadroomGainTeacher:
         self.d_hi, self.d_width = d_hi, d_width
         self.mass, self.force_scale = mass, force_scale
 
-    def __call__(self, obs: np.ndarray) -> np.ndarray:
+    def __call__(self, obs: np.ndarray, core=None) -> np.ndarray:
         """``(N, 4)`` normalised residual actions for raw observations ``(N, 29)``."""
         s = np.clip((self.f_hi - obs[:, 18]) / self.width, 0.0, 1.0)
         if np.isfinite(self.d_hi):
@@ -57,70 +75,260 @@ class HeadroomGainTeacher:
         return a
 
 
-def make_teacher(spec: dict, env_kwargs: dict) -> HeadroomGainTeacher:
-    """A teacher from a config's ``[teacher]`` table (``kind = "headroom_gain"``)."""
+class PathTeacher:
+    """Fly the planned minimum-time path through ``Race-v0`` from the state alone.
+
+    The reference is the planner's trajectory of the env's course (``heading``, the env's
+    layout; cached on disk like ``Track-v0``'s). Per member, the reference sample nearest the
+    position is looked for only between the passage times of the gate just passed and the
+    next gate (``window`` s either side), so a path that crosses itself is not confused; the
+    point ``lookahead`` s after it is the target ``(p_r, v_r, a_r, yaw_r, Omega_r)``. Lee's
+    law then gives the force ``A = m (a_r + k_x (p_r - p) + k_v (v_r - v)) - m g e3``, the
+    commanded attitude ``R_c`` (``b3 = -A / |A|``, ``b1`` from ``yaw_r``), the collective
+    ``-A . R e3`` and the body-rate command ``R^T R_c Omega_r - k_att e_R``, the rate loop of
+    ``action_mode="ctbr"`` doing the rest. Without a clock the teacher's action is a function
+    of the state (and the next gate) only, so a policy observing the state can learn it; the
+    lookahead both pulls a vehicle at rest at the start along and keeps it ahead of its
+    attitude lag (with ``lookahead > 0`` the lap is a little faster than the plan's, since the
+    target runs ahead of the nearest point).
+
+    Args:
+        core: the ``RaceCore`` (course, layout, vehicle, action scaling).
+        heading: the planner's heading mode (``fixed``, ``velocity``, ``optimised``).
+        plan_options: further :class:`planners.planner.PlanOptions` fields, e.g.
+            ``thrust_max`` below the rotors' limit, so the path leaves the feedback headroom.
+        kx, kv: position and velocity gains per kg, 1/s^2 and 1/s.
+        k_att: attitude gain of the rate command, 1/s.
+        lookahead: s.
+        start_lead: extra lookahead at rest, s, fading out linearly by ``start_speed`` m/s (at
+            rest the nearest sample of a path that starts at rest would never move on).
+        start_speed: m/s.
+        window: s.
+        sample_dt: spacing of the reference samples searched, s.
+    """
+
+    def __init__(self, core, *, heading: str = "fixed", plan_options: dict | None = None,
+                 kx: float = 4.0, kv: float = 3.0,
+                 k_att: float = 6.0, lookahead: float = 0.05, start_lead: float = 0.6,
+                 start_speed: float = 1.0, window: float = 0.5, sample_dt: float = 0.01):
+        from quadrace_env.envs.track import load_reference
+
+        if getattr(core, "action_mode", None) != "ctbr":
+            raise ValueError("the planner_path teacher commands collective thrust and body "
+                             "rates: set env_kwargs action_mode = 'ctbr' (got "
+                             f"{getattr(core, 'action_mode', None)!r})")
+        for name, v in (("kx", kx), ("kv", kv), ("k_att", k_att), ("window", window),
+                        ("sample_dt", sample_dt), ("start_speed", start_speed)):
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"teacher {name} must be a positive number (got {v!r})")
+        for name, v in (("lookahead", lookahead), ("start_lead", start_lead)):
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"teacher {name} must be >= 0 s (got {v!r})")
+        self.ref = load_reference(core.course, layout=core.vehicle.layout.name, heading=heading,
+                                  plan_options=plan_options)
+        gates = self.ref.gate_times
+        if gates.size != core.n_gates:
+            raise ValueError(f"the reference of {core.course.name!r} records {gates.size} gate "
+                             f"times for {core.n_gates} gates; re-plan the course")
+        self.t = np.arange(0.0, self.ref.duration, sample_dt)
+        self.samples = self.ref.evaluate(self.t).pos
+        # search window per next gate k: from gate k-1's passage (the start for k = 0) to
+        # gate k's (the end of the lap for the finish)
+        edges = np.concatenate([[-np.inf], gates, [np.inf]])
+        self.lo = edges[:-1] - window
+        self.hi = edges[1:] + window
+        self.kx, self.kv, self.k_att, self.lookahead = kx, kv, k_att, lookahead
+        self.start_lead, self.start_speed = start_lead, start_speed
+        self.mass, self.gravity = core.vehicle.mass, core.vehicle.gravity
+        self.vehicle = core.vehicle
+        self.thrust_max = core.vehicle.thrust_max
+        self.max_body_rate = core.max_body_rate
+
+    def target_times(self, pos: np.ndarray, vel: np.ndarray, next_gate: np.ndarray) -> np.ndarray:
+        """``(N,)`` reference times: the nearest sample on each member's leg, plus the lookahead."""
+        d = np.linalg.norm(pos[:, None, :] - self.samples[None], axis=-1)
+        inside = ((self.t[None] >= self.lo[next_gate][:, None])
+                  & (self.t[None] <= self.hi[next_gate][:, None]))
+        j = np.argmin(np.where(inside, d, np.inf), axis=1)
+        slow = np.clip(1.0 - np.linalg.norm(vel, axis=-1) / self.start_speed, 0.0, 1.0)
+        lead = self.lookahead + self.start_lead * slow
+        return np.minimum(self.t[j] + lead, self.ref.duration)
+
+    def __call__(self, obs: np.ndarray, core) -> np.ndarray:
+        """``(N, 4)`` ctbr actions for the members of ``core`` (``obs`` is not needed)."""
+        from controllers.se3 import reference_feedforward
+        from quadrace_env.rotations import vee
+
+        y = core.sim.y
+        n = y.shape[0]
+        p, v = y[:, 0:3], y[:, 3:6]
+        rot = y[:, 6:15].reshape(n, 3, 3)
+        q = self.ref.evaluate(self.target_times(p, v, core.next_gate))
+        ff = reference_feedforward(q, vehicle=self.vehicle)
+        m = self.mass
+        force = m * (q.acc + self.kx * (q.pos - p) + self.kv * (q.vel - v))
+        force[:, 2] -= m * self.gravity
+        b3 = -force / np.maximum(np.linalg.norm(force, axis=1, keepdims=True), 1e-9)
+        b1d = np.stack([np.cos(ff.yaw), np.sin(ff.yaw), np.zeros(n)], axis=-1)
+        b2 = np.cross(b3, b1d)
+        b2 /= np.maximum(np.linalg.norm(b2, axis=1, keepdims=True), 1e-9)
+        rc = np.stack([np.cross(b2, b3), b2, b3], axis=-1)
+        collective = -np.einsum("ni,ni->n", force, rot[:, :, 2])
+        rt = np.swapaxes(rot, 1, 2)
+        e_r = 0.5 * vee(np.swapaxes(rc, 1, 2) @ rot - rt @ rc)
+        rate = (rt @ rc @ ff.omega[..., None])[..., 0] - self.k_att * e_r
+        act = np.empty((n, 4), dtype=np.float32)
+        act[:, 0] = np.clip(collective / (2.0 * self.thrust_max) - 1.0, -1.0, 1.0)
+        act[:, 1:] = np.clip(rate / self.max_body_rate, -1.0, 1.0)
+        return act
+
+
+def make_teacher(spec: dict, env_kwargs: dict, core=None):
+    """A teacher from a config's ``[teacher]`` table.
+
+    ``kind = "headroom_gain"`` (``Track-v0``, ``residual_mode = "force"``) or
+    ``"planner_path"`` (``Race-v0``, ``action_mode = "ctbr"``; needs the env's ``core``).
+    """
     spec = dict(spec)
     kind = spec.pop("kind", "headroom_gain")
-    if kind != "headroom_gain":
-        raise ValueError(f"teacher kind={kind!r} is not valid; allowed: 'headroom_gain'")
+    if kind not in TEACHERS:
+        raise ValueError(f"teacher kind={kind!r} is not valid; allowed: {', '.join(TEACHERS)}")
+    for k in DISTILL_KEYS + AFTER_KEYS:
+        spec.pop(k, None)
+    if kind == "planner_path":
+        if core is None:
+            raise ValueError("the planner_path teacher needs the env's core")
+        return PathTeacher(core, **spec)
     if env_kwargs.get("residual_mode") != "force":
         raise ValueError("the headroom_gain teacher needs env_kwargs residual_mode = 'force'")
-    for k in ("episodes", "epochs", "learning_rate", "noise"):
-        spec.pop(k, None)
     scale = env_kwargs.get("residual_scale", (4.0, 4.0, 4.0, 0.02))
     return HeadroomGainTeacher(force_scale=float(scale[0]), **spec)
 
 
-def distill(model, venv, teacher, *, env_id: str, env_kwargs: dict, num_envs: int, seed: int,
+def distill(model, venv, build_teacher, *, env_id: str, env_kwargs: dict, num_envs: int, seed: int,
             episodes: int = 2, epochs: int = 20, learning_rate: float = 1e-3,
-            noise: float = 0.05) -> dict:
-    """Fit ``model``'s mean action to ``teacher`` on teacher-visited states (behaviour cloning).
+            noise: float = 0.05, dagger_rounds: int = 0, dagger_mix: float = 0.0,
+            progress: bool = True) -> dict:
+    """Fit ``model``'s mean action to a teacher (behaviour cloning, then DAgger).
 
-    States come from ``episodes`` rounds of ``num_envs`` teacher episodes (actions perturbed by
-    Gaussian ``noise`` so nearby states are seen too) in the native vector env, seeded
-    ``seed + 10_000 + i``; the ``VecNormalize`` statistics of ``venv`` (if any) are updated with
-    them so PPO starts from the same normalisation. Returns ``{"samples", "final_mse"}``.
+    ``build_teacher(core)`` makes the teacher for the env made here. States come from
+    ``episodes`` rounds of ``num_envs`` episodes in the native vector env, seeded
+    ``seed + 10_000 + i`` (later rounds: the next seeds): first flown by the teacher (actions
+    perturbed by Gaussian ``noise`` so nearby states are seen too); then, for each of
+    ``dagger_rounds`` rounds (Ross et al. 2011), flown by the policy fitted so far (its mean
+    action mixed with the teacher's, the teacher's share ``dagger_mix ** round``, perturbed the
+    same way), every state labelled with the teacher's action and added to the data before the
+    policy is fitted again on all of it. The ``VecNormalize`` statistics of ``venv`` (if any)
+    are updated with the teacher's states so PPO starts from the same normalisation. Returns
+    ``{"samples", "final_mse", "rounds"}``, ``rounds`` listing per round who flew (and the
+    teacher's share), the sample count, the mean squared error of the last epoch and the
+    completion rate, crash rate and mean gates passed of the episodes that ended.
     """
     import gymnasium as gym
     import torch
+    from stable_baselines3.common.vec_env import VecNormalize
 
+    if not (isinstance(dagger_rounds, int) and dagger_rounds >= 0):
+        raise ValueError(f"teacher dagger_rounds must be an integer >= 0 (got {dagger_rounds!r})")
+    if not (np.isfinite(dagger_mix) and 0.0 <= dagger_mix < 1.0):
+        raise ValueError(f"teacher dagger_mix must be in [0, 1) (got {dagger_mix!r})")
     rng = np.random.default_rng(seed + 10_000)
     env = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="vector_entry_point",
                        **env_kwargs)
-    obs_buf, act_buf = [], []
-    for ep in range(episodes):
-        obs, _ = env.reset(seed=[seed + 10_000 + ep * num_envs + i for i in range(num_envs)])
-        steps = 0
-        while steps < env.core.max_steps:
-            a = teacher(obs)
-            obs_buf.append(obs.copy())
-            act_buf.append(a)
-            noisy = np.clip(a + noise * rng.standard_normal(a.shape), -1, 1).astype(np.float32)
-            obs, *_ = env.step(noisy)
-            steps += 1
-    env.close()
-    raw = np.concatenate(obs_buf)
-    target = np.concatenate(act_buf)
-    from stable_baselines3.common.vec_env import VecNormalize
+    core = env.core
+    teacher = build_teacher(core)
+    policy = model.policy
+    normalise = venv.normalize_obs if isinstance(venv, VecNormalize) else (lambda x: x)
 
+    def policy_mean(raw: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            x = torch.as_tensor(normalise(raw), dtype=torch.float32)
+            return policy.get_distribution(x).distribution.mean.numpy()
+
+    def fly(round_: int, by_policy: bool) -> tuple[np.ndarray, np.ndarray, dict]:
+        obs_buf, act_buf = [], []
+        done_s, done_c, ended, gates = 0, 0, 0, 0.0
+        share = dagger_mix ** round_ if by_policy else 1.0  # the teacher's part of the action
+        for ep in range(episodes):
+            first = seed + 10_000 + (round_ * episodes + ep) * num_envs
+            obs, _ = env.reset(seed=[first + i for i in range(num_envs)])
+            for _ in range(core.max_steps):  # autoreset members go on with a new episode
+                label = np.asarray(teacher(obs, core), dtype=np.float32)
+                obs_buf.append(obs.copy())
+                act_buf.append(label)
+                a = label if share == 1.0 else share * label + (1 - share) * policy_mean(obs)
+                noisy = np.clip(a + noise * rng.standard_normal(a.shape), -1, 1)
+                obs, _, term, trunc, info = env.step(noisy.astype(np.float32))
+                end = term | trunc
+                if end.any():
+                    ok = np.asarray(info["final_info"].get("success", np.zeros(num_envs)), bool)
+                    done_s += int((ok & end).sum())
+                    done_c += int((term & ~ok).sum())
+                    ended += int(end.sum())
+                    passed = info["final_info"].get("gates_passed")
+                    if passed is not None:
+                        gates += float(np.asarray(passed, float)[end].sum())
+        total = max(ended, 1)
+        return (np.concatenate(obs_buf), np.concatenate(act_buf),
+                {"teacher_share": share, "episodes": ended, "completion_rate": done_s / total,
+                 "crash_rate": done_c / total, "gates_passed_mean": gates / total})
+
+    raw, target, stats = fly(0, by_policy=False)
     if isinstance(venv, VecNormalize):
         venv.obs_rms.update(raw)
-        x = venv.normalize_obs(raw)
-    else:
-        x = raw
-    policy = model.policy
     opt = torch.optim.Adam(policy.parameters(), lr=learning_rate)
-    xt = torch.as_tensor(x, dtype=torch.float32)
-    yt = torch.as_tensor(target, dtype=torch.float32)
     gen = torch.Generator().manual_seed(seed)
-    loss = torch.tensor(0.0)
-    for _ in range(epochs):
-        perm = torch.randperm(len(xt), generator=gen)
-        for i in range(0, len(xt), 1024):
-            idx = perm[i:i + 1024]
-            mean = policy.get_distribution(xt[idx]).distribution.mean
-            loss = torch.mean((mean - yt[idx]) ** 2)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-    return {"samples": int(len(xt)), "final_mse": float(loss.detach())}
+
+    def fit_all() -> float:
+        """Fit on all data so far; the mean squared error over the last epoch."""
+        xt = torch.as_tensor(normalise(raw), dtype=torch.float32)
+        yt = torch.as_tensor(target, dtype=torch.float32)
+        total = 0.0
+        for _ in range(epochs):
+            perm = torch.randperm(len(xt), generator=gen)
+            total = 0.0
+            for i in range(0, len(xt), 1024):
+                idx = perm[i:i + 1024]
+                mean = policy.get_distribution(xt[idx]).distribution.mean
+                loss = torch.mean((mean - yt[idx]) ** 2)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                total += float(loss.detach()) * len(idx)
+        return total / max(len(xt), 1)
+
+    rounds = [{"actor": "teacher", "samples": int(len(raw)), **stats, "mse": fit_all()}]
+    if progress:
+        print(json.dumps({"distill": rounds[-1]}), flush=True)
+    for r in range(1, dagger_rounds + 1):
+        more_x, more_y, stats = fly(r, by_policy=True)
+        raw = np.concatenate([raw, more_x])
+        target = np.concatenate([target, more_y])
+        rounds.append({"actor": "policy", "samples": int(len(raw)), **stats, "mse": fit_all()})
+        if progress:
+            print(json.dumps({"distill": rounds[-1]}), flush=True)
+    env.close()
+    return {"samples": int(len(raw)), "final_mse": rounds[-1]["mse"], "rounds": rounds}
+
+
+class FrozenRunningMeanStd(RunningMeanStd):
+    """Observation statistics that no longer change (``update`` does nothing).
+
+    A distilled policy is fitted on observations normalised with the teacher's state
+    statistics; if reinforcement learning then moves them (``VecNormalize`` updates them on
+    every rollout), every input the policy sees shifts and the fitted map falls apart (on
+    ``Race-v0`` the distilled racer went from 16 of 16 laps to none within 500 k PPO steps).
+    Pickles with ``VecNormalize``, so a resumed run stays frozen.
+    """
+
+    def update(self, arr: np.ndarray) -> None:  # noqa: D102 - see the class docstring
+        return None
+
+
+def freeze_obs_stats(venv) -> None:
+    """Freeze ``venv``'s (a ``VecNormalize``) observation statistics in place."""
+    frozen = FrozenRunningMeanStd(epsilon=1.0, shape=venv.obs_rms.mean.shape)
+    frozen.mean = venv.obs_rms.mean.copy()
+    frozen.var = venv.obs_rms.var.copy()
+    frozen.count = venv.obs_rms.count
+    venv.obs_rms = frozen
