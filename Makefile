@@ -26,6 +26,8 @@ demo: $(STAMP)
 	$(PY) -m quadrace_env.envs demo --plan outputs/demo/plan.npz --out outputs/demo
 	$(PY) -m train evaluate --run-dir train/pretrained/track_residual --episodes 3 \
 	    --wind-speed 5 --out outputs/demo/pretrained
+	$(PY) -m train evaluate --run-dir train/pretrained/race_dagger --episodes 3 \
+	    --out outputs/demo/racer
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_dynamics.py

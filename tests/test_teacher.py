@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -133,6 +135,8 @@ def test_a_race_fit_distils_the_path_teacher_and_keeps_its_obs_statistics(tmp_pa
         teacher={"kind": "planner_path", "episodes": 1, "epochs": 1, "dagger_rounds": 1,
                  "dagger_mix": 0.5, "freeze_obs_stats": True})
     fit(cfg, tmp_path / "r", progress_bar=False)
+    rounds = json.loads((tmp_path / "r" / "distill.json").read_text())["behaviour_cloning"]
+    assert [r["actor"] for r in rounds["rounds"]] == ["teacher", "policy"]
     _, _, vn_best = load_run(tmp_path / "r", which="best")  # the distilled policy, step 0
     _, model, vn_final = load_run(tmp_path / "r", which="final")
     assert model.num_timesteps == 64

@@ -9,7 +9,7 @@ import pytest
 
 from train.__main__ import main as train_main
 from train.config import ConfigError, TrainConfig, load_config
-from train.episodes import ZeroPolicy, run_episodes
+from train.episodes import SB3Policy, ZeroPolicy, run_episodes
 from train.evaluate import evaluate_run, parse_seeds
 from train.fit import RunError, fit, load_run
 
@@ -216,3 +216,22 @@ def test_race_run_smoke_fit_and_evaluate_against_planner_plus_leso(tmp_path, mon
     assert payload["leso"]["completion_rate"] == 1.0  # the planned lap, flown by LESO
     assert payload["leso"]["lap_time"] == pytest.approx(14.96, abs=0.05)
     assert payload["policy"]["completion_rate"] == 0.0  # 1k steps of PPO cannot race yet
+
+
+def test_shipped_pretrained_racer_completes_thesis_8_1_and_its_table_meets_the_goal():
+    from pathlib import Path
+
+    run = Path(__file__).resolve().parent.parent / "train" / "pretrained" / "race_dagger"
+    cfg, model, vn = load_run(run)
+    assert cfg.name == "race_dagger" and cfg.env_kwargs["action_mode"] == "ctbr"
+    payload = json.loads((run / "evaluation" / "evaluation.json").read_text())
+    assert payload["meta"]["seeds"] == list(range(1000, 1020))
+    # the goal on the test seeds: >= 90 % of laps complete, within 15 % of planner + LESO
+    assert payload["policy"]["completion_rate"] >= 0.9
+    assert payload["policy"]["lap_time"] <= 1.15 * payload["leso"]["lap_time"]
+    assert len(json.loads((run / "meta.json").read_text())["git_commit"]) == 40
+    # and it flies: two of the test seeds, from the course start through the real gates
+    out = run_episodes(SB3Policy(model, vn), cfg.env, cfg.evaluation_kwargs, [1000, 1001])
+    assert np.all(out["success"] == 1.0) and np.all(out["gates_passed"] == 5)
+    expected = payload["policy"]["lap_time_episodes"][:2]
+    np.testing.assert_allclose(out["lap_time"], expected, atol=1e-9)

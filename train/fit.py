@@ -8,6 +8,7 @@ A run folder (never inside the package) holds::
     best/              best model on the held-out seeds (+ its vecnormalize.pkl)
     final/             the model at the end of training
     metrics.json       learning curve (env steps, wall time, held-out metrics) and final numbers
+    distill.json       with a [teacher]: the distillation's rounds (samples, fit error, laps)
     tb/                TensorBoard logs
 
 Checkpoints are written into a fresh folder that is renamed into place, and ``latest.json`` is
@@ -267,7 +268,9 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False,
             if freeze:
                 freeze_obs_stats(venv)
             wall_offset = time.perf_counter() - t_bc
-            print(json.dumps({"behaviour_cloning": bc, "wall_s": round(wall_offset, 2)}))
+            record = {"behaviour_cloning": bc, "wall_s": round(wall_offset, 2)}
+            atomic_write_json(run / "distill.json", record)
+            print(json.dumps(record))
     from quadrace_env import __version__
 
     atomic_write_json(run / "config.json", cfg.to_dict())
