@@ -23,6 +23,7 @@ from __future__ import annotations
 import tomllib
 from dataclasses import dataclass
 from importlib import resources
+from typing import NamedTuple
 
 import numpy as np
 
@@ -31,7 +32,8 @@ from quadrace_env.flatness import inverse_dynamics
 from quadrace_env.rotations import cross, hat, vee
 from quadrace_env.vehicle import Vehicle
 
-__all__ = ["SE3Gains", "load_gains", "se3_wrench", "Reference", "reference_feedforward"]
+__all__ = ["SE3Gains", "load_gains", "se3_wrench", "attitude_command", "AttitudeCommand",
+           "Reference", "reference_feedforward"]
 
 
 @dataclass(frozen=True)
@@ -91,7 +93,25 @@ def reference_feedforward(point, *, vehicle: Vehicle) -> Reference:
                      np.asarray(point.yaw), omega, omega_dot)
 
 
-def se3_wrench(
+class AttitudeCommand(NamedTuple):
+    """The force and attitude part of Lee's law (:func:`attitude_command`), leading shape ``B``.
+
+    Attributes:
+        collective: ``B`` thrust ``f = -A . R e3`` (N).
+        rc: ``B + (3, 3)`` commanded attitude ``R_c`` (columns ``b1c, b2c, b3c``).
+        e_r: ``B + (3,)`` attitude error ``vee(R_c^T R - R^T R_c) / 2``.
+        rt_rc: ``B + (3, 3)`` ``R^T R_c``.
+        w_d: ``B + (3,)`` feed-forward rates in the body frame, ``R^T R_c Omega_r``.
+    """
+
+    collective: np.ndarray
+    rc: np.ndarray
+    e_r: np.ndarray
+    rt_rc: np.ndarray
+    w_d: np.ndarray
+
+
+def attitude_command(
     state: QuadState,
     ref: Reference,
     *,
@@ -99,16 +119,12 @@ def se3_wrench(
     gains: SE3Gains,
     disturbance: np.ndarray | None = None,
     extra_force: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """``[f, M]`` (``B + (4,)``) and the commanded attitude ``R_c`` (``B + (3, 3)``).
+) -> AttitudeCommand:
+    """Lee's force ``A``, the attitude ``R_c`` it asks for and the errors against it (7.1).
 
-    Args:
-        state: vehicle state (``B``).
-        ref: reference with feed-forward rates.
-        vehicle: vehicle parameters.
-        gains: controller gains.
-        disturbance: estimated force ``D_hat`` (N, inertial) subtracted in ``A`` (eq. 7.24).
-        extra_force: additional feedback force added to ``A`` (e.g. integral action), N.
+    The part of :func:`se3_wrench` before the moment law; a rate-command interface (collective
+    thrust and body rates) closes the attitude loop on ``e_r`` and ``w_d`` instead. Arguments
+    as :func:`se3_wrench` (``gains.kR``, ``gains.kOmega`` unused).
     """
     m = vehicle.mass
     ex = state.pos - ref.pos
@@ -132,6 +148,30 @@ def se3_wrench(
     rt_rc = np.swapaxes(rot, -1, -2) @ rc
     e_r = 0.5 * vee(np.swapaxes(rc, -1, -2) @ rot - np.swapaxes(rot, -1, -2) @ rc)
     w_d = (rt_rc @ ref.omega[..., None])[..., 0]
+    return AttitudeCommand(f, rc, e_r, rt_rc, w_d)
+
+
+def se3_wrench(
+    state: QuadState,
+    ref: Reference,
+    *,
+    vehicle: Vehicle,
+    gains: SE3Gains,
+    disturbance: np.ndarray | None = None,
+    extra_force: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``[f, M]`` (``B + (4,)``) and the commanded attitude ``R_c`` (``B + (3, 3)``).
+
+    Args:
+        state: vehicle state (``B``).
+        ref: reference with feed-forward rates.
+        vehicle: vehicle parameters.
+        gains: controller gains.
+        disturbance: estimated force ``D_hat`` (N, inertial) subtracted in ``A`` (eq. 7.24).
+        extra_force: additional feedback force added to ``A`` (e.g. integral action), N.
+    """
+    f, rc, e_r, rt_rc, w_d = attitude_command(state, ref, vehicle=vehicle, gains=gains,
+                                              disturbance=disturbance, extra_force=extra_force)
     wdot_d = (rt_rc @ ref.omega_dot[..., None])[..., 0]
     e_w = state.omega - w_d
     jw = state.omega @ vehicle.inertia.T

@@ -111,6 +111,7 @@ class PathTeacher:
                  kx: float = 4.0, kv: float = 3.0,
                  k_att: float = 6.0, lookahead: float = 0.05, start_lead: float = 0.6,
                  start_speed: float = 1.0, window: float = 0.5, sample_dt: float = 0.01):
+        from controllers.se3 import SE3Gains
         from quadrace_env.envs.track import load_reference
 
         if getattr(core, "action_mode", None) != "ctbr":
@@ -137,11 +138,10 @@ class PathTeacher:
         edges = np.concatenate([[-np.inf], gates, [np.inf]])
         self.lo = edges[:-1] - window
         self.hi = edges[1:] + window
-        self.kx, self.kv, self.k_att, self.lookahead = kx, kv, k_att, lookahead
+        self.gains = SE3Gains(kx_per_kg=kx, kv_per_kg=kv)  # Lee's force law; kR, kOmega unused
+        self.k_att, self.lookahead = k_att, lookahead
         self.start_lead, self.start_speed = start_lead, start_speed
-        self.mass, self.gravity = core.vehicle.mass, core.vehicle.gravity
         self.vehicle = core.vehicle
-        self.thrust_max = core.vehicle.thrust_max
         self.max_body_rate = core.max_body_rate
 
     def target_times(self, pos: np.ndarray, vel: np.ndarray, next_gate: np.ndarray) -> np.ndarray:
@@ -156,29 +156,15 @@ class PathTeacher:
 
     def __call__(self, obs: np.ndarray, core) -> np.ndarray:
         """``(N, 4)`` ctbr actions for the members of ``core`` (``obs`` is not needed)."""
-        from controllers.se3 import reference_feedforward
-        from quadrace_env.rotations import vee
+        from controllers.se3 import attitude_command, reference_feedforward
 
-        y = core.sim.y
-        n = y.shape[0]
-        p, v = y[:, 0:3], y[:, 3:6]
-        rot = y[:, 6:15].reshape(n, 3, 3)
-        q = self.ref.evaluate(self.target_times(p, v, core.next_gate))
-        ff = reference_feedforward(q, vehicle=self.vehicle)
-        m = self.mass
-        force = m * (q.acc + self.kx * (q.pos - p) + self.kv * (q.vel - v))
-        force[:, 2] -= m * self.gravity
-        b3 = -force / np.maximum(np.linalg.norm(force, axis=1, keepdims=True), 1e-9)
-        b1d = np.stack([np.cos(ff.yaw), np.sin(ff.yaw), np.zeros(n)], axis=-1)
-        b2 = np.cross(b3, b1d)
-        b2 /= np.maximum(np.linalg.norm(b2, axis=1, keepdims=True), 1e-9)
-        rc = np.stack([np.cross(b2, b3), b2, b3], axis=-1)
-        collective = -np.einsum("ni,ni->n", force, rot[:, :, 2])
-        rt = np.swapaxes(rot, 1, 2)
-        e_r = 0.5 * vee(np.swapaxes(rc, 1, 2) @ rot - rt @ rc)
-        rate = (rt @ rc @ ff.omega[..., None])[..., 0] - self.k_att * e_r
-        act = np.empty((n, 4), dtype=np.float32)
-        act[:, 0] = np.clip(collective / (2.0 * self.thrust_max) - 1.0, -1.0, 1.0)
+        state = core.sim.state
+        q = self.ref.evaluate(self.target_times(state.pos, state.vel, core.next_gate))
+        cmd = attitude_command(state, reference_feedforward(q, vehicle=self.vehicle),
+                               vehicle=self.vehicle, gains=self.gains)
+        rate = cmd.w_d - self.k_att * cmd.e_r
+        act = np.empty((len(rate), 4), dtype=np.float32)
+        act[:, 0] = np.clip(cmd.collective / (2.0 * self.vehicle.thrust_max) - 1.0, -1.0, 1.0)
         act[:, 1:] = np.clip(rate / self.max_body_rate, -1.0, 1.0)
         return act
 
