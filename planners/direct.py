@@ -375,7 +375,8 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
         if verbose:
             print(f"direct round {_round}: builds so far {t_build:.2f} s, IPOPT "
                   f"{st.get('iter_count')} iterations {time.perf_counter() - t1:.2f} s, {status}, "
-                  f"lap {traj.duration:.3f} s, {added} re-check samples added")
+                  f"lap {traj.duration:.3f} s, {added} re-check samples added "
+                  f"({_worst(traj, check, cone)})")
         if not added:
             break
     _verify(course, check)
@@ -630,6 +631,17 @@ def _recheck(traj: SplineTrajectory, course: Course, limits: Limits, check_hz: f
                     - HEADING_CHECK_TOL)
     viol = np.maximum.reduce(viol)
     return _Recheck(f, np.where(np.isnan(viol), np.inf, viol), hits)  # singular: infeasible
+
+
+def _worst(traj: SplineTrajectory, check: _Recheck, cone: dict | None) -> str:
+    """The re-check's worst violations, for the verbose log: what the cuts are repairing."""
+    thrust = max(float(np.nanmax(check.feasibility.thrust_violation)), 0.0)
+    out = f"worst thrust {thrust:.3g} N"
+    if cone is not None:
+        head = heading_violation(traj, tol=cone["tol"], min_planar_speed=cone["floor"],
+                                 speed_ramp=cone["ramp"], t=check.t)
+        out += f", heading {max(float(np.max(head)), 0.0):.3g} m/s"
+    return out + f", {int(check.hits.any(axis=1).sum())} colliding samples"
 
 
 def _runs(bad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -51,7 +51,13 @@ from planners.feasibility import (
     rotor_thrusts,
 )
 from planners.heading import HeadingProfile, fixed_heading, optimise_heading, velocity_heading
-from planners.mapping import Mapping, boundary_mapping, make_mapping, mapping_basis
+from planners.mapping import (
+    Mapping,
+    boundary_mapping,
+    make_mapping,
+    mapping_basis,
+    time_derivatives,
+)
 from planners.trajectory import MappedTrajectory
 from planners.virtual import VirtualPath, optimise_tau, solve_path, virtual_conditions
 from planners.wsa import WaypointSet, path_collisions, select_waypoints
@@ -431,17 +437,19 @@ def _limit_rows(thrusts: np.ndarray, vel: np.ndarray, acc: np.ndarray, lam: np.n
 _FD_STEP = float(np.sqrt(np.finfo(float).eps))
 
 
-def _batched_rows(ctx: _Context, kind: str, values: np.ndarray, tau: np.ndarray,
-                  ders: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
-    """``(K, rows)`` constraint rows for ``K`` mapping value vectors on the current path.
+def _batched_rows(ctx: _Context, lam: np.ndarray, tau: np.ndarray, path_ders: np.ndarray,
+                  heading_ders: np.ndarray) -> np.ndarray:
+    """``(K, rows)`` constraint rows of ``K`` mappings in one batched pass.
 
-    One batched pass (the mapping is linear in its values, :func:`mapping_basis`), equal to
-    :func:`_constraints` of each vector's mapping and feasibility on ``tau``.
+    ``lam`` is ``(4, K, N)`` (``lambda`` and its derivatives on ``tau``); the derivatives are
+    one path's (``(5, N, 3)`` and ``(3, N)``) or one per mapping (``(5, K, N, 3)``,
+    ``(3, K, N)``). Equal to :func:`_constraints` of each mapping's feasibility.
     """
-    basis, _ = ctx.basis(kind, values.shape[1], tau)
-    lam = np.einsum("rnj,kj->rkn", basis, values)
-    x, yaw = mapped_derivatives(*ders, lam)
-    ctx.evaluations += len(values)
+    if path_ders.ndim == 3:
+        x, yaw = mapped_derivatives(path_ders, heading_ders, lam)
+    else:
+        x, yaw = time_derivatives(path_ders, lam), time_derivatives(heading_ders, lam)
+    ctx.evaluations += lam.shape[1]
     thrusts = rotor_thrusts(x, yaw, vehicle=ctx.vehicle)
     return _limit_rows(thrusts, x[1], x[2], lam[0], tau, ctx.limits)
 
@@ -450,13 +458,38 @@ def _value_jacobian(ctx: _Context, kind: str, values: np.ndarray, cols: np.ndarr
                     tau: np.ndarray, ders: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
     """``(rows, len(cols))`` forward differences of the rows in the mapping values ``cols``.
 
-    The path stays fixed; all columns and the unperturbed vector share one batched pass.
+    The path stays fixed. A value moves ``lambda`` only on its basis function's support, so
+    each column is evaluated on its support alone (elsewhere its rows are the unperturbed
+    ones and their differences exactly zero); all columns share one batched pass, padded to
+    the widest support.
     """
-    batch = np.repeat(values[None], len(cols) + 1, axis=0)
+    basis, _ = ctx.basis(kind, len(values), tau)  # (4, N, n_values)
+    n_cols = len(cols)
     steps = (values[cols] + _FD_STEP) - values[cols]
-    batch[np.arange(1, len(cols) + 1), cols] += steps
-    g = _batched_rows(ctx, kind, batch, tau, ders)
-    return ((g[1:] - g[0]) / steps[:, None]).T
+    lam_0 = np.einsum("rnj,j->rn", basis, values)
+    x_0, yaw_0 = mapped_derivatives(*ders, lam_0)
+    thr_0 = rotor_thrusts(x_0, yaw_0, vehicle=ctx.vehicle)
+    g_0 = _limit_rows(thr_0, x_0[1], x_0[2], lam_0[0], tau, ctx.limits)
+    support = np.any(basis[:, :, cols] != 0.0, axis=0).T  # (C, N)
+    width = max(1, int(support.sum(axis=1).max()))
+    idx = np.zeros((n_cols, width), dtype=int)
+    for c in range(n_cols):
+        on = np.flatnonzero(support[c])
+        if on.size:
+            idx[c] = np.r_[on, np.full(width - on.size, on[0])]
+    perturbed = np.repeat(values[None], n_cols, axis=0)
+    perturbed[np.arange(n_cols), cols] += steps
+    lam = np.einsum("rcwj,cj->rcw", basis[:, idx, :], perturbed)  # (4, C, W)
+    x = time_derivatives(ders[0][:, idx], lam)
+    yaw = time_derivatives(ders[1][:, idx], lam)
+    ctx.evaluations += n_cols + 1
+    thr = rotor_thrusts(x, yaw, vehicle=ctx.vehicle)  # (C, W, 4)
+    rows_c = np.arange(n_cols)[:, None]
+    full = [np.repeat(a[None], n_cols, axis=0) for a in (thr_0, x_0[1], x_0[2], lam_0[0])]
+    for a, part in zip(full, (thr, x[1], x[2], lam[0]), strict=True):
+        a[rows_c, idx] = part
+    g = _limit_rows(*full, tau, ctx.limits)
+    return ((g - g_0) / steps[:, None]).T
 
 
 def _fd_columns(fun, x: np.ndarray, cols: np.ndarray, f0: np.ndarray,
@@ -658,12 +691,39 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
     path_cols = path_cols.astype(int)
     value_cols = np.setdiff1d(np.arange(nv), path_cols)
 
+    def path_jacobian(x, g0):
+        """Forward differences in the path columns: a path solve each, one batched pass."""
+        ders, lams, orders, steps, invalid = [], [], [], [], []
+        for j in path_cols:
+            h = _FD_STEP if x[j] + _FD_STEP <= upper[j] else -_FD_STEP
+            xj = x.copy()
+            xj[j] = x[j] + h
+            steps.append(xj[j] - x[j])
+            order = np.diff(np.concatenate([[0.0], xj[nv:], [1.0]])) - gap
+            orders.append(order)
+            ok = not (np.any(order <= 0) or xj[0] <= 0 or xj[nv - 1] <= 0)
+            if ok:
+                try:
+                    use(xj)
+                except (PlannerError, ValueError):
+                    ok = False
+            invalid.append(not ok)
+            ders.append(ctx.ders if ok else ders[-1] if ders else ctx.ders)
+            lams.append(ctx.mapping(kind, xj[:nv]).derivatives(ctx.tau, 3) if ok
+                        else np.ones((4, len(ctx.tau))))
+        rows = _batched_rows(ctx, np.stack(lams, axis=1), ctx.tau,
+                             np.stack([d[0] for d in ders], axis=1),
+                             np.stack([d[1] for d in ders], axis=1))
+        g = np.concatenate([rows, np.stack(orders)], axis=1)
+        g[np.asarray(invalid), :n_rows] = -1.0  # as cons reads an invalid point
+        return ((g - g0) / np.asarray(steps)[:, None]).T
+
     def cjac(x):
         g0 = cons(x)
         if np.all(g0[:n_rows] == -1.0):  # an invalid point (see cons): plain differences
             return _fd_columns(cons, x, np.arange(len(x)), g0, upper)
         jac = np.zeros((len(g0), len(x)))
-        jac[:, path_cols] = _fd_columns(cons, x, path_cols, g0, upper)
+        jac[:, path_cols] = path_jacobian(x, g0)
         use(x)  # back to x's path
         jac[:n_rows, value_cols] = _value_jacobian(ctx, kind, x[:nv], value_cols, ctx.tau,
                                                    ctx.ders)

@@ -8,6 +8,7 @@ import pytest
 from planners.errors import PlannerError
 from planners.planner import PlanOptions, make_context, plan
 from planners.trajectory import load_trajectory
+from planners.virtual import solve_path
 from quadrace_env.course import course_from_dict, load_course
 from quadrace_env.flatness import inverse_dynamics
 from quadrace_env.vehicle import load_vehicle
@@ -69,9 +70,22 @@ def test_batched_constraint_rows_and_jacobian_equal_the_single_ones():
         m = make_mapping("bspline", v)
         return _constraints(ctx.feasibility(m), m, ctx.limits)
 
-    batch = _batched_rows(ctx, "bspline", np.stack([values, 1.1 * values]), ctx.tau, ctx.ders)
+    lam = np.stack([make_mapping("bspline", v).derivatives(ctx.tau, 3)
+                    for v in (values, 1.1 * values)], axis=1)
+    batch = _batched_rows(ctx, lam, ctx.tau, *ctx.ders)
     np.testing.assert_allclose(batch, np.stack([rows(values), rows(1.1 * values)]),
                                rtol=1e-10, atol=1e-9)
+    # one path per mapping (the waypoint-parameter columns): equal to each path's own rows
+    first = ctx.ders
+    tau_i = ctx.path.tau.copy()
+    tau_i[1:-1] += 0.2 * np.diff(tau_i)[1:]  # each 20 % towards the next
+    ctx.set_path(solve_path(ctx.waypoints.positions, tau_i, *ctx.conditions(lam0, lam1),
+                            kind=ctx.options.path_kind))
+    per_path = _batched_rows(ctx, lam, ctx.tau, *(np.stack([a, b], axis=1)
+                                                   for a, b in zip(first, ctx.ders, strict=True)))
+    np.testing.assert_allclose(per_path[1], rows(1.1 * values), rtol=1e-10, atol=1e-9)
+    assert np.abs(per_path[0] - batch[0]).max() == 0.0
+    assert np.abs(per_path[1] - batch[1]).max() > 1e-3  # the second path really differs
     cols = np.arange(1, 9)
     jac = _value_jacobian(ctx, "bspline", values, cols, ctx.tau, ctx.ders)
     ref = approx_derivative(lambda x: rows(np.r_[values[0], x, values[-1]]), values[cols],
