@@ -28,8 +28,10 @@ and, for the last two, the optimiser (``solver``):
   bound) on the grid as a hard inequality constraint. ``T`` is linear in the mapping values (its
   gradient is exact); the constraint Jacobian is SLSQP's forward differences, with every
   mapping-value column in one batched pass (the mapping is linear in its values, so the
-  perturbed ``lambda``s are one matrix product) and one solve per column only for the columns
-  that move the path (waypoint parameters; boundary values where eq. 6.9 scales the conditions).
+  perturbed ``lambda``s are one matrix product, and each column is evaluated only on its basis
+  function's support, where its rows can change) and one path solve per column only for the
+  columns that move the path (waypoint parameters; boundary values where eq. 6.9 scales the
+  conditions), whose rotor thrusts then share one batched pass too.
 """
 
 from __future__ import annotations
