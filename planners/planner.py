@@ -447,13 +447,23 @@ def _batched_rows(ctx: _Context, lam: np.ndarray, tau: np.ndarray, path_ders: np
     one path's (``(5, N, 3)`` and ``(3, N)``) or one per mapping (``(5, K, N, 3)``,
     ``(3, K, N)``). Equal to :func:`_constraints` of each mapping's feasibility.
     """
+    thrusts, x = _mapped_thrusts(ctx, lam, path_ders, heading_ders)
+    ctx.evaluations += lam.shape[1]
+    return _limit_rows(thrusts, x[1], x[2], lam[0], tau, ctx.limits)
+
+
+def _mapped_thrusts(ctx: _Context, lam: np.ndarray, path_ders: np.ndarray,
+                    heading_ders: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotor thrusts and time-domain path derivatives of mapped virtual derivatives.
+
+    ``path_ders`` ``(5, N, 3)`` (one path, ``lam`` ``(4, N)`` or ``(4, K, N)``) or with the
+    batch axis of ``lam`` after the first (``(5, K, N, 3)``, one path per mapping).
+    """
     if path_ders.ndim == 3:
         x, yaw = mapped_derivatives(path_ders, heading_ders, lam)
     else:
         x, yaw = time_derivatives(path_ders, lam), time_derivatives(heading_ders, lam)
-    ctx.evaluations += lam.shape[1]
-    thrusts = rotor_thrusts(x, yaw, vehicle=ctx.vehicle)
-    return _limit_rows(thrusts, x[1], x[2], lam[0], tau, ctx.limits)
+    return rotor_thrusts(x, yaw, vehicle=ctx.vehicle), x
 
 
 def _value_jacobian(ctx: _Context, kind: str, values: np.ndarray, cols: np.ndarray,
@@ -469,8 +479,7 @@ def _value_jacobian(ctx: _Context, kind: str, values: np.ndarray, cols: np.ndarr
     n_cols = len(cols)
     steps = (values[cols] + _FD_STEP) - values[cols]
     lam_0 = np.einsum("rnj,j->rn", basis, values)
-    x_0, yaw_0 = mapped_derivatives(*ders, lam_0)
-    thr_0 = rotor_thrusts(x_0, yaw_0, vehicle=ctx.vehicle)
+    thr_0, x_0 = _mapped_thrusts(ctx, lam_0, *ders)
     g_0 = _limit_rows(thr_0, x_0[1], x_0[2], lam_0[0], tau, ctx.limits)
     support = np.any(basis[:, :, cols] != 0.0, axis=0).T  # (C, N)
     width = max(1, int(support.sum(axis=1).max()))
@@ -482,10 +491,8 @@ def _value_jacobian(ctx: _Context, kind: str, values: np.ndarray, cols: np.ndarr
     perturbed = np.repeat(values[None], n_cols, axis=0)
     perturbed[np.arange(n_cols), cols] += steps
     lam = np.einsum("rcwj,cj->rcw", basis[:, idx, :], perturbed)  # (4, C, W)
-    x = time_derivatives(ders[0][:, idx], lam)
-    yaw = time_derivatives(ders[1][:, idx], lam)
+    thr, x = _mapped_thrusts(ctx, lam, ders[0][:, idx], ders[1][:, idx])  # (C, W, 4)
     ctx.evaluations += n_cols + 1
-    thr = rotor_thrusts(x, yaw, vehicle=ctx.vehicle)  # (C, W, 4)
     rows_c = np.arange(n_cols)[:, None]
     full = [np.repeat(a[None], n_cols, axis=0) for a in (thr_0, x_0[1], x_0[2], lam_0[0])]
     for a, part in zip(full, (thr, x[1], x[2], lam[0]), strict=True):
@@ -501,12 +508,18 @@ def _fd_columns(fun, x: np.ndarray, cols: np.ndarray, f0: np.ndarray,
     For the columns that move the path; a step that would pass ``upper`` goes backwards.
     """
     out = np.empty((len(f0), len(cols)))
-    for c, j in enumerate(cols):
+    for c, (xj, step) in enumerate(_fd_points(x, cols, upper)):
+        out[:, c] = (fun(xj) - f0) / step
+    return out
+
+
+def _fd_points(x: np.ndarray, cols: np.ndarray, upper: np.ndarray | None = None):
+    """``(x + h e_j, h)`` for each ``j`` in ``cols``; backwards where ``+h`` would pass ``upper``."""
+    for j in cols:
         h = _FD_STEP if upper is None or x[j] + _FD_STEP <= upper[j] else -_FD_STEP
         xj = x.copy()
         xj[j] = x[j] + h
-        out[:, c] = (fun(xj) - f0) / (xj[j] - x[j])
-    return out
+        yield xj, xj[j] - x[j]
 
 
 def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, name: str,
@@ -671,10 +684,14 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
     def fun(x):
         return ctx.mapping(kind, x[:nv]).duration
 
+    def order_rows(x):
+        """The waypoint parameters' ordering rows, and whether ``x`` can be evaluated."""
+        order = np.diff(np.concatenate([[0.0], x[nv:], [1.0]])) - gap
+        return order, not (np.any(order <= 0) or x[0] <= 0 or x[nv - 1] <= 0)
+
     def cons(x):
-        ti = x[nv:]
-        order = np.diff(np.concatenate([[0.0], ti, [1.0]])) - gap
-        if np.any(order <= 0) or x[0] <= 0 or x[nv - 1] <= 0:
+        order, ok = order_rows(x)
+        if not ok:
             return np.concatenate([-np.ones(n_rows), order])
         try:
             v = use(x)
@@ -696,21 +713,17 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
     def path_jacobian(x, g0):
         """Forward differences in the path columns: a path solve each, one batched pass."""
         ders, lams, orders, steps, invalid = [], [], [], [], []
-        for j in path_cols:
-            h = _FD_STEP if x[j] + _FD_STEP <= upper[j] else -_FD_STEP
-            xj = x.copy()
-            xj[j] = x[j] + h
-            steps.append(xj[j] - x[j])
-            order = np.diff(np.concatenate([[0.0], xj[nv:], [1.0]])) - gap
-            orders.append(order)
-            ok = not (np.any(order <= 0) or xj[0] <= 0 or xj[nv - 1] <= 0)
+        for xj, step in _fd_points(x, path_cols, upper):
+            order, ok = order_rows(xj)
             if ok:
                 try:
                     use(xj)
                 except (PlannerError, ValueError):
                     ok = False
+            steps.append(step)
+            orders.append(order)
             invalid.append(not ok)
-            ders.append(ctx.ders if ok else ders[-1] if ders else ctx.ders)
+            ders.append(ctx.ders)  # an invalid column's rows are overwritten below
             lams.append(ctx.mapping(kind, xj[:nv]).derivatives(ctx.tau, 3) if ok
                         else np.ones((4, len(ctx.tau))))
         rows = _batched_rows(ctx, np.stack(lams, axis=1), ctx.tau,
