@@ -189,8 +189,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="B-spline mapping knots u^G towards the start (1: uniform; default 2 "
                         "for --heading velocity, else 1)")
     p.add_argument("--min-planar-speed", type=float, default=None,
-                   help="--method direct --heading optimised: least planar speed along the "
-                        "heading, m/s (default 0.5)")
+                   help="--method direct --heading optimised|velocity: least planar speed along "
+                        "the heading, m/s (default 0.5)")
     p.add_argument("--max-speed", type=float, default=None, help="m/s")
     p.add_argument("--max-accel", type=float, default=None, help="m/s^2")
     p.add_argument("--thrust-limit", type=float, default=None,

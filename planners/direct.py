@@ -40,7 +40,18 @@ planar velocity across/along ``b1d``) while the planar speed along it is at leas
 :mod:`planners.optimal`'s velocity heading, at the samples, and re-checked at ``check_hz``
 with the others (a violating run adds its worst instant as a sample). The floor keeps the
 vehicle from stopping to turn on the spot, which the cone alone would allow (its rows vanish
-at zero planar speed). Needs CasADi (``pip install 'quadrace[optimal]'``).
+at zero planar speed).
+
+Or ``heading="velocity"``: the heading is the planar velocity angle itself (eq. 5.17), no
+variables of its own: ``b1d`` is the unit of the planar velocity, its derivatives from the
+planar acceleration and jerk, inside the thrust map. The planar speed must stay above the
+same ramped floor, on a grid ``FLOOR_SAMPLES`` times finer than the knots, and the planar
+velocity may turn at most ``TURN_STEP`` between neighbours of that grid: otherwise IPOPT
+passes the velocity through zero between samples, which turns the heading for nothing at the
+samples and by a near-singular yaw acceleration between them. A start at rest with no
+acceleration, jerk or snap pins leg 0's first control points (see :func:`_build`), so the lap
+leaves along a fixed direction; the yaw there is that direction. Needs CasADi
+(``pip install 'quadrace[optimal]'``).
 """
 
 from __future__ import annotations
@@ -48,6 +59,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from typing import NamedTuple
 
 import numpy as np
@@ -55,6 +67,7 @@ from scipy.interpolate import BSpline, make_lsq_spline
 
 from planners.errors import PlannerError
 from planners.feasibility import Feasibility, Limits, States, check_states
+from planners.heading import hold_angle
 from planners.trajectory import TrajectoryBase, TrajectoryPoint
 from quadrace_env.course import Course
 from quadrace_env.vehicle import Vehicle
@@ -69,6 +82,14 @@ LIMIT_MARGIN = 2e-3  # relative margin kept inside the sampled bounds: speed, ac
 # the heading's cone and planar-speed floor (relative: a start at rest has no speed at t = 0)
 RAMP_POWER = 5  # the floor's ramp (t / ramp)^5: a start at rest with zero acceleration,
 # jerk and snap (thesis-8.1) leaves with a speed ~ t^4, which a linear ramp would forbid
+FLOOR_SAMPLES = 12  # velocity heading: planar-speed floor rows per knot interval (cheap rows;
+# between the thrust samples a dip of the planar speed is a near-singular yaw acceleration)
+TURN_STEP = float(np.deg2rad(20.0))  # velocity heading: the most the planar velocity turns
+# between consecutive floor rows
+# IPOPT's Hessian per heading mode: the heading's rows (yaw authority is small: J_33 / c_kf =
+# 172 N per rad/s^2) left quasi-Newton at its iteration limit; for the velocity heading
+# limited-memory converged to a slower lap (thesis-8.1 standard 44.1 s against 35.5 s exact)
+HESSIAN = {"fixed": "limited-memory", "optimised": "exact", "velocity": "exact"}
 HEADING_CHECK_TOL = 1e-6  # m/s: the re-check's tolerance on the heading cone and floor
 
 
@@ -83,7 +104,12 @@ class SplineTrajectory(TrajectoryBase):
         yaw_angle: the fixed heading, rad (when ``headings`` is None).
         course: the course, if any (gate times).
         meta: free-form metadata saved with the ``.npz``.
-        headings: one scalar ``BSpline`` ``psi`` per leg (normalised time), or None: fixed.
+        headings: one scalar ``BSpline`` ``psi`` per leg (normalised time), or None: fixed
+            (or the velocity heading).
+        velocity_heading: the heading is the planar velocity angle ``atan2(v2, v1)`` (eq. 5.17),
+            its rates from the planar acceleration and jerk; unwrapped along the lap, and held
+            where the planar speed is zero (the next moving angle at a start at rest, as in
+            :func:`planners.heading.hold_angle`).
     """
 
     splines: tuple
@@ -93,6 +119,7 @@ class SplineTrajectory(TrajectoryBase):
     course: Course | None = None
     meta: dict = field(default_factory=dict)
     headings: tuple | None = None
+    velocity_heading: bool = False
 
     @property
     def duration(self) -> float:
@@ -120,7 +147,36 @@ class SplineTrajectory(TrajectoryBase):
                 if self.headings is not None:
                     for r in range(3):
                         yaw[r][m] = self.headings[i](s, nu=r) / dur**r
+        if self.velocity_heading:
+            yaw = self._velocity_yaw(t, d[1], d[2], d[3])
         return TrajectoryPoint(*d, *yaw)
+
+    def _velocity_yaw(self, t, vel, acc, jerk) -> list[np.ndarray]:
+        """``atan2(v2, v1)`` and its first two time derivatives.
+
+        Where the planar speed is 0: the held angle and no rates; elsewhere on the branch of
+        the unwrapped lap reference.
+        """
+        vx, vy, ax, ay, jx, jy = vel[:, 0], vel[:, 1], acc[:, 0], acc[:, 1], jerk[:, 0], jerk[:, 1]
+        r2 = vx**2 + vy**2
+        moving = _moving(r2)
+        safe = np.where(moving, r2, 1.0)
+        cross_a, dot_a = vx * ay - vy * ax, vx * ax + vy * ay
+        rate = np.where(moving, cross_a / safe, 0.0)
+        accel = np.where(moving, (vx * jy - vy * jx) / safe - 2.0 * cross_a * dot_a / safe**2, 0.0)
+        ref_t, ref = self._yaw_reference
+        near = np.interp(t, ref_t, ref)
+        wrapped = np.arctan2(vy, vx)
+        ang = np.where(moving, wrapped + 2 * np.pi * np.round((near - wrapped) / (2 * np.pi)), near)
+        return [ang, rate, accel]
+
+    @cached_property
+    def _yaw_reference(self) -> tuple[np.ndarray, np.ndarray]:
+        """The unwrapped velocity angle on a 1 kHz grid (held where the planar speed is 0)."""
+        t = np.linspace(0.0, self.duration, int(self.duration * 1000) + 2)
+        vel = replace(self, velocity_heading=False).evaluate(t).vel
+        moving = _moving(vel[:, 0] ** 2 + vel[:, 1] ** 2)
+        return t, hold_angle(np.arctan2(vel[:, 1], vel[:, 0]), moving)
 
     def leg_at(self, t: np.ndarray) -> np.ndarray:
         """Index of the leg flown at each time ``t`` (s)."""
@@ -137,6 +193,14 @@ class SplineTrajectory(TrajectoryBase):
     def stretched(self, factor: float) -> SplineTrajectory:
         """The same path flown ``factor`` times slower."""
         return replace(self, durations=self.durations * factor, meta=dict(self.meta))
+
+
+def _moving(r2: np.ndarray) -> np.ndarray:
+    """Where a squared planar speed (m^2/s^2) is a direction, not round-off.
+
+    Speeds above ``1e-9`` of the largest (at least 1 m/s).
+    """
+    return r2 > 1e-18 * max(1.0, float(np.max(r2, initial=0.0)))
 
 
 @dataclass(frozen=True)
@@ -179,14 +243,17 @@ def _basis(knots: np.ndarray, s: np.ndarray, order: int) -> np.ndarray:
     return np.nan_to_num(spl.derivative(order)(s) if order else spl(s))
 
 
-def _thrust_function(ca, vehicle: Vehicle, yaw: float | None):
-    """CasADi ``(a, j, s[, psi]) -> rotor thrusts`` for one sample (3-vectors in, 4 out).
+def _thrust_function(ca, vehicle: Vehicle, yaw: float | str | None):
+    """CasADi ``(a, j, s[, psi | v]) -> rotor thrusts`` for one sample (3-vectors in, 4 out).
 
     The same map as :func:`quadrace_env.flatness.inverse_dynamics`: ``b3`` the unit of
     ``g e3 - a``, ``b2`` the unit of ``b3 x b1d``, ``b1 = b2 x b3``, ``Omega = vee(R^T R')``,
     ``Omega' = vee(R^T R'')``, ``M = J Omega' + Omega x J Omega``. With a fixed ``yaw``
     ``b1d`` is constant; with ``yaw=None`` a fourth input ``psi = (psi, psi', psi'')`` gives
-    ``b1d = (cos psi, sin psi, 0)`` and its derivatives.
+    ``b1d = (cos psi, sin psi, 0)`` and its derivatives; with ``yaw="velocity"`` the fourth
+    input is the velocity ``v`` and ``b1d`` is the unit of its planar part (eq. 5.17's heading
+    ``atan2(v2, v1)`` without the angle, its derivatives from the planar acceleration and
+    jerk).
     """
     a, j, sn = ca.SX.sym("a", 3), ca.SX.sym("j", 3), ca.SX.sym("s", 3)
 
@@ -201,7 +268,12 @@ def _thrust_function(ca, vehicle: Vehicle, yaw: float | None):
 
     g = ca.DM([0.0, 0.0, vehicle.gravity])
     b3, db3, ddb3, norm = unit(g - a, -j, -sn)
-    if yaw is None:
+    if yaw == "velocity":
+        v = ca.SX.sym("v", 3)
+        planar = ca.DM([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.0]])
+        h, dh, ddh, _ = unit(planar @ v, planar @ a, planar @ j)
+        inputs = [a, j, sn, v]
+    elif yaw is None:
         psi = ca.SX.sym("psi", 3)
         c, si = ca.cos(psi[0]), ca.sin(psi[0])
         h = ca.vertcat(c, si, 0.0)
@@ -252,7 +324,7 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
                     max_accel: float | None = None, heading: str = "fixed",
                     heading_tol: float = float(np.deg2rad(15.0)),
                     min_planar_speed: float = 1.0, speed_ramp: float = 2.0, cuts: int = 6,
-                    max_iter: int = 500, check_hz: float = 1000.0,
+                    max_iter: int | None = None, check_hz: float = 1000.0,
                     verbose: bool = False) -> DirectResult:
     """Minimise the lap time of a piecewise B-spline and its heading (see module docstring).
 
@@ -261,10 +333,12 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
         start: a trajectory (``duration``, ``evaluate``) to start from; it must pass every gate.
         vehicle: vehicle parameters (mass, inertia, allocation, rotor limits).
         yaw: the fixed heading, rad (``heading="fixed"``).
-        heading: ``"fixed"`` (``yaw``) or ``"optimised"``: a heading spline within
-            ``heading_tol`` of the planar velocity, warm-started from ``start``'s yaw.
+        heading: ``"fixed"`` (``yaw``), ``"optimised"``: a heading spline within
+            ``heading_tol`` of the planar velocity, warm-started from ``start``'s yaw, or
+            ``"velocity"``: the planar velocity angle (see the module docstring).
         heading_tol: the cone's half-angle, rad, in (0, pi/2).
-        min_planar_speed: the least planar speed along the heading (``"optimised"``), m/s,
+        min_planar_speed: the least planar speed along the heading (``"optimised"``,
+            ``"velocity"``), m/s,
             ramped in as ``(t / speed_ramp)^5`` over the first ``speed_ramp`` s.
         speed_ramp: s (> 0).
         intervals: knot intervals in all, shared among the legs by their durations (at
@@ -278,7 +352,8 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
         max_speed: optional speed bound over the whole lap, m/s (8.3).
         max_accel: optional acceleration-magnitude bound, m/s^2.
         cuts: re-solves with the re-check's violating instants added as samples.
-        max_iter: IPOPT iteration limit per solve.
+        max_iter: IPOPT iteration limit per solve (None: 500; 3000 for the velocity heading,
+            whose first solve took 796 on thesis-8.1 and ended far off at 500 or 1000).
         check_hz: rate of the independent re-check.
         verbose: print a line per solve (build and IPOPT times, iterations, lap).
 
@@ -293,6 +368,8 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
     v_start = course.start.conditions()[1]
     cone = _cone(heading, heading_tol, min_planar_speed, speed_ramp,
                  rest=bool(np.all(np.isfinite(v_start)) and not np.any(v_start)))
+    if max_iter is None:
+        max_iter = 3000 if _mode(cone) == "velocity" else 500
     t_start = time.perf_counter()
     t0 = float(start.duration)
     tt = np.linspace(0.0, t0, max(4000, int(t0 * 400)))
@@ -304,6 +381,9 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
     # (thesis-6.2: 9.60 -> 8.86 s). Not at rest: there (thesis-8.1) IPOPT diverged with them
     # for two of the three layouts and the third got slower.
     cond = course.start.conditions()
+    pin = bool(cone is not None and not cone["spline"] and cone["rest"]
+               and all(np.all(np.isfinite(c)) for c in cond[:5])
+               and not any(np.any(c) for c in cond[1:5]))
     flying = np.any(np.abs(np.nan_to_num(cond[1])) > 0) and np.isfinite(cond[2]).any()
     grade = start_knots if flying else 0
     for i, (ta, tb) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
@@ -315,19 +395,24 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
         ts = np.linspace(ta, tb, max(200, 20 * n_int))
         pt = start.evaluate(ts)
         fit = make_lsq_spline((ts - ta) / (tb - ta), pt.pos, knots, k=DEGREE)
+        if i == 0 and pin:  # the pinned start (see _build)
+            fit = _pinned_fit(knots, (ts - ta) / (tb - ta), pt.pos, np.asarray(cond[0], float))
         samples = np.linspace(0.0, 1.0, n_int * samples_per_knot + 1)
         if i == 0 and grade:  # the first interval: samples_per_knot in each graded span
             fine = inner[: grade + 2]
             samples = np.r_[np.linspace(fine[:-1], fine[1:], samples_per_knot + 1,
                                         axis=-1)[:, :-1].ravel(), samples[samples_per_knot:]]
+        if i == 0 and cone is not None and not cone["spline"] and cone["rest"]:
+            samples = samples[1:]  # at rest b1d (the planar velocity's unit) is undefined
         leg = {"knots": knots, "c0": fit.c, "T0": tb - ta, "T": tb - ta, "s": samples}
-        if cone is not None:
+        if cone is not None and cone["spline"]:
             leg["h0"] = make_lsq_spline((ts - ta) / (tb - ta), pt.yaw, knots, k=DEGREE).c
         legs.append(leg)
-    thr_fn = _thrust_function(ca, vehicle, None if cone is not None else yaw)
+    thr_fn = _thrust_function(ca, vehicle, yaw if cone is None else
+                              (None if cone["spline"] else "velocity"))
     limits = Limits.for_vehicle(vehicle, max_speed=max_speed, max_accel=max_accel)
     x0 = np.concatenate([np.concatenate([leg["c0"].T.ravel() for leg in legs]),
-                         *([leg["h0"] for leg in legs] if cone is not None else []),
+                         *[leg["h0"] for leg in legs if "h0" in leg],
                          [1.0 / leg["T0"] for leg in legs]])
     status, iters, t_solve, built, t_build = "", 0, 0.0, None, 0.0
     warm: dict = {}
@@ -339,10 +424,10 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
                 leg.setdefault("walls", [])
             t_b = time.perf_counter()
             built = _build(ca, course, vehicle, legs, thr_fn, thrust_margin, gate_margin,
-                           min_gate_speed, max_speed, max_accel, max_iter, cone)
+                           min_gate_speed, max_speed, max_accel, max_iter, cone, pin)
             t_build += time.perf_counter() - t_b
             warm = {}
-        solver, lbx, lbg, ubg, unpack, slot_rows, wall_rows = built
+        solver, lbx, ubx, lbg, ubg, unpack, slot_rows, wall_rows = built
         lbg, ubg = lbg.copy(), ubg.copy()
         p = []
         for i, (leg, rows, wrows) in enumerate(zip(legs, slot_rows, wall_rows, strict=True)):
@@ -361,13 +446,14 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
             p += [_basis(leg["knots"], w_s, 0).ravel(), w_n.ravel(), w_d]
             lbg[wrows[len(walls):]], ubg[wrows[len(walls):]] = -np.inf, np.inf
         t1 = time.perf_counter()
-        sol = solver(x0=x0, p=np.concatenate(p), lbx=lbx, lbg=lbg, ubg=ubg, **warm)
+        sol = solver(x0=x0, p=np.concatenate(p), lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, **warm)
         t_solve += time.perf_counter() - t1
         st = solver.stats()
         status, iters = str(st.get("return_status", "")), iters + int(st.get("iter_count", 0))
         x0 = np.asarray(sol["x"]).ravel()
         warm = {"lam_x0": sol["lam_x"], "lam_g0": sol["lam_g"]}
-        traj = _piecewise(legs, unpack(x0), vehicle, yaw, course)
+        traj = _piecewise(legs, unpack(x0), vehicle, yaw, course,
+                          velocity_heading=cone is not None and not cone["spline"])
         for leg, dur in zip(legs, traj.durations, strict=True):
             leg["T"] = float(dur)
         check = _recheck(traj, course, limits, check_hz, cone)
@@ -386,13 +472,18 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
 
 def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrust_margin: float,
            gate_margin: float, min_gate_speed: float, max_speed: float | None,
-           max_accel: float | None, max_iter: int, cone: dict | None):
+           max_accel: float | None, max_iter: int, cone: dict | None, pin: bool = False):
     """The NLP over every leg's control points and rate ``u_i = 1 / T_i``.
 
     Besides each leg's fixed samples it has ``SLOTS`` more per leg whose basis rows are
     parameters, so the re-check's cuts are added without building the NLP again (an unused
     slot gets infinite bounds). Returns the solver, the bounds, an unpacker and the
     constraint rows of every leg's slots (``(k, SLOTS)`` blocks flattened, k the rows per slot).
+    ``pin``: a start at rest with no acceleration, jerk or snap is held by fixing leg 0's
+    first ``DEGREE`` control points at the start position (bounds, not rows): the leg then
+    leaves along ``C_5 - x_0`` exactly, as ``x_0 + c s^5``, which the velocity heading's
+    ``b1d`` needs, since rows met only to IPOPT's tolerance would leave its direction at
+    ``v ~ s^4`` to round-off.
     """
     cs, hs, us, g, lb, ub, params, slot_rows, wall_rows = [], [], [], [], [], [], [], [], []
     n_rows = [0]
@@ -405,7 +496,13 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
         ub.append(np.broadcast_to(np.asarray(hi, float), (k,)))
 
     def heading_rows(vel, psi, floor):
-        """The cone ``|side| <= tan(tol) fwd`` and ``fwd >= floor``, ``LIMIT_MARGIN`` inside."""
+        """The cone ``|side| <= tan(tol) fwd`` and ``fwd >= floor``, ``LIMIT_MARGIN`` inside.
+
+        The velocity heading (``psi`` the velocity itself) has no cone (``side = 0``): only
+        the floor, as ``|v_planar|^2 >= floor^2``.
+        """
+        if not cone["spline"]:
+            return [vel[0, :] ** 2 + vel[1, :] ** 2 - (floor * (1.0 + LIMIT_MARGIN)) ** 2]
         fwd, side = _planar_split(ca.cos(psi[0, :]), ca.sin(psi[0, :]), vel[0, :], vel[1, :])
         tan = np.tan(cone["tol"]) * (1.0 - LIMIT_MARGIN)
         return [tan * fwd - side, tan * fwd + side, fwd - floor * (1.0 + LIMIT_MARGIN)]
@@ -418,10 +515,12 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
         bases = [_sparse(ca, _basis(leg["knots"], leg["s"], r)) for r in range(5)]
         vel, acc, jerk, snap = ((bases[r] @ c).T * u**r for r in (1, 2, 3, 4))
         extra = []
-        if cone is not None:
+        if cone is not None and cone["spline"]:
             h = ca.SX.sym(f"h{i}", n)
             hs.append(h)
             extra = [ca.vertcat(*[(bases[r] @ h).T * u**r for r in range(3)])]
+        elif cone is not None:
+            extra = [vel]
         add(thr_fn.map(len(leg["s"]))(acc, jerk, snap, *extra),
             vehicle.thrust_min + thrust_margin, vehicle.thrust_max - thrust_margin)
         if max_speed is not None:
@@ -431,11 +530,23 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
         if cone is not None:
             for row in heading_rows(vel, extra[0], _floor(cone, i, leg["s"], leg["T0"])[None, :]):
                 add(row, 0.0, np.inf)
+        if cone is not None and not cone["spline"]:  # the floor between the thrust samples
+            dense = np.linspace(0.0, 1.0, (len(leg["knots"]) - 2 * DEGREE - 1) * FLOOR_SAMPLES + 1)
+            v_d = (_sparse(ca, _basis(leg["knots"], dense, 1)) @ c).T * u
+            add(heading_rows(v_d, None, _floor(cone, i, dense, leg["T0"])[None, :])[0], 0.0,
+                np.inf)
+            # consecutive planar velocities less than TURN_STEP apart, so the velocity cannot
+            # pass through zero between them (a reversal turns the heading for free)
+            va, vb = v_d[:2, :-1], v_d[:2, 1:]
+            dot = ca.sum1(va * vb)
+            add(dot, 0.0, np.inf)
+            add(dot**2 - np.cos(TURN_STEP) ** 2 * ca.sum1(va**2) * ca.sum1(vb**2), 0.0, np.inf)
         slot = [ca.SX.sym(f"p{i}_{r}", n, SLOTS) for r in range(5)]
         params += slot
         vel, acc, jerk, snap = ((slot[r].T @ c).T * u**r for r in (1, 2, 3, 4))
         if cone is not None:
-            extra = [ca.vertcat(*[(slot[r].T @ h).T * u**r for r in range(3)])]
+            extra = [ca.vertcat(*[(slot[r].T @ h).T * u**r for r in range(3)])
+                     if cone["spline"] else vel]
         first = n_rows[0]
         add(thr_fn.map(SLOTS)(acc, jerk, snap, *extra), vehicle.thrust_min + thrust_margin,
             vehicle.thrust_max - thrust_margin)
@@ -465,7 +576,7 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
         return (ca.DM(_basis(legs[i]["knots"], np.array([s]), r)) @ of[i]).T * us[i] ** r
 
     for r, val in enumerate(np.asarray(course.start.conditions(), float)[:5]):  # x, v, a, j, s
-        keep = np.flatnonzero(np.isfinite(val))
+        keep = np.flatnonzero(np.isfinite(val) & (not pin))
         if keep.size:
             add(deriv(0, 0.0, r)[keep.tolist()] - ca.DM(val[keep]), 0.0, 0.0)
     last = len(legs) - 1
@@ -474,12 +585,12 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
         keep = np.flatnonzero(np.isfinite(val))
         if keep.size:
             add(deriv(last, 1.0, r)[keep.tolist()] - ca.DM(val[keep]), 0.0, 0.0)
-    if cone is not None and cone["rest"]:  # a start at rest: no yaw rate
+    if cone is not None and cone["spline"] and cone["rest"]:  # at rest: no yaw rate
         add(deriv(0, 0.0, 1, hs), 0.0, 0.0)
     for k, gate in enumerate(course.gates):
         for r in range(5):  # snap-continuous joint at the gate plane
             add(deriv(k, 1.0, r) - deriv(k + 1, 0.0, r), 0.0, 0.0)
-            if cone is not None:
+            if hs:
                 add(deriv(k, 1.0, r, hs) - deriv(k + 1, 0.0, r, hs), 0.0, 0.0)
         rg = ca.DM(gate.rotation)
         loc = rg.T @ (deriv(k, 1.0, 0) - ca.DM(gate.position))
@@ -507,12 +618,16 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
                       "acceptable_tol": 1e-4, "mu_strategy": "adaptive",
                       # the heading's rows (yaw authority is small: J_33 / c_kf = 172 N per
                       # rad/s^2) left quasi-Newton at its iteration limit; exact converges
-                      "hessian_approximation": "limited-memory" if cone is None else "exact",
+                      "hessian_approximation": HESSIAN[_mode(cone)],
                       "warm_start_init_point": "yes"}}
     solver = ca.nlpsol("direct", "ipopt", nlp, opts)
     sizes = [c.numel() for c in cs]
-    lbx = np.full(x.numel(), -np.inf)
+    lbx, ubx = np.full(x.numel(), -np.inf), np.full(x.numel(), np.inf)
     lbx[x.numel() - len(us):] = 1e-3  # u_i > 0
+    if pin:  # vec(C_0) is column-major: C_0[r, col] at col * n + r
+        n0 = cs[0].shape[0]
+        idx = (np.arange(3)[:, None] * n0 + np.arange(DEGREE)[None, :]).ravel()
+        lbx[idx] = ubx[idx] = np.repeat(np.asarray(course.start.position, float), DEGREE)
 
     def unpack(xv: np.ndarray) -> list[tuple[np.ndarray, np.ndarray | None, float]]:
         out, heads, off = [], [], 0
@@ -526,7 +641,22 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
         return [(ctrl, hc, 1.0 / xv[off + i])
                 for i, (ctrl, hc) in enumerate(zip(out, heads, strict=True))]
 
-    return solver, lbx, np.concatenate(lb), np.concatenate(ub), unpack, slot_rows, wall_rows
+    return (solver, lbx, ubx, np.concatenate(lb), np.concatenate(ub), unpack, slot_rows,
+            wall_rows)
+
+
+def _pinned_fit(knots: np.ndarray, s: np.ndarray, pos: np.ndarray, x0: np.ndarray) -> BSpline:
+    """Least-squares B-spline through ``pos`` at ``s``, its first ``DEGREE`` control points ``x0``.
+
+    It leaves ``x0`` at rest, with no acceleration, jerk or snap, along the fixed direction
+    ``C_DEGREE - x0`` (``x0 + c s^5`` on the first knot interval).
+    """
+    b = _basis(knots, s, 0)
+    ctrl = np.empty((b.shape[1], 3))
+    ctrl[:DEGREE] = x0
+    ctrl[DEGREE:] = np.linalg.lstsq(b[:, DEGREE:], pos - b[:, :DEGREE].sum(1)[:, None] * x0,
+                                    rcond=None)[0]
+    return BSpline(knots, ctrl, DEGREE)
 
 
 def _sparse(ca, a: np.ndarray):
@@ -536,8 +666,8 @@ def _sparse(ca, a: np.ndarray):
     return ca.DM(csc_matrix(np.where(np.abs(a) > 0, a, 0.0)))
 
 
-def _piecewise(legs: list[dict], parts, vehicle: Vehicle, yaw: float, course: Course
-               ) -> SplineTrajectory:
+def _piecewise(legs: list[dict], parts, vehicle: Vehicle, yaw: float, course: Course,
+               velocity_heading: bool = False) -> SplineTrajectory:
     splines = tuple(BSpline(leg["knots"], ctrl, DEGREE)
                     for leg, (ctrl, _, _) in zip(legs, parts, strict=True))
     headings = None
@@ -545,26 +675,36 @@ def _piecewise(legs: list[dict], parts, vehicle: Vehicle, yaw: float, course: Co
         headings = tuple(BSpline(leg["knots"], hc, DEGREE)
                          for leg, (_, hc, _) in zip(legs, parts, strict=True))
     return SplineTrajectory(splines, np.array([dur for _, _, dur in parts]), vehicle, float(yaw),
-                            course, headings=headings)
+                            course, headings=headings, velocity_heading=velocity_heading)
 
 
 def _cone(heading: str, tol: float, min_speed: float, ramp: float, *, rest: bool
           ) -> dict | None:
     """The heading cone's constants (None for a fixed heading), arguments checked.
 
-    ``rest``: the course starts at rest, so the heading starts with no yaw rate.
+    ``rest``: the course starts at rest, so the heading starts with no yaw rate. ``spline``:
+    the heading is a spline of its own (``"optimised"``), not the velocity angle
+    (``"velocity"``, whose cone has ``tol = 0``: only the planar-speed floor constrains it).
     """
     if heading == "fixed":
         return None
-    if heading != "optimised":
-        raise ValueError(f"heading must be 'fixed' or 'optimised' (got {heading!r})")
+    if heading not in ("optimised", "velocity"):
+        raise ValueError(f"heading must be 'fixed', 'velocity' or 'optimised' (got {heading!r})")
+    if heading == "velocity":
+        tol = 0.25 * np.pi  # unused: the velocity heading has no side velocity
     if not (np.isfinite(tol) and 0.0 < tol < 0.5 * np.pi):
         raise ValueError(f"heading_tol must be in (0, pi/2) rad for the direct method (got {tol!r})")
     if not (np.isfinite(min_speed) and min_speed >= 0.0):
         raise ValueError(f"min_planar_speed must be >= 0 m/s (got {min_speed!r})")
     if not (np.isfinite(ramp) and ramp > 0.0):
         raise ValueError(f"speed_ramp must be > 0 s (got {ramp!r})")
-    return {"tol": float(tol), "floor": float(min_speed), "ramp": float(ramp), "rest": rest}
+    return {"tol": float(tol) if heading == "optimised" else 0.0, "floor": float(min_speed),
+            "ramp": float(ramp), "rest": rest, "spline": heading == "optimised"}
+
+
+def _mode(cone: dict | None) -> str:
+    """The heading mode a cone stands for: ``fixed``, ``optimised`` or ``velocity``."""
+    return "fixed" if cone is None else ("optimised" if cone["spline"] else "velocity")
 
 
 def _speed_floor(t: np.ndarray, min_planar_speed: float, speed_ramp: float) -> np.ndarray:
@@ -635,8 +775,11 @@ def _recheck(traj: SplineTrajectory, course: Course, limits: Limits, check_hz: f
 
 def _worst(traj: SplineTrajectory, check: _Recheck, cone: dict | None) -> str:
     """The re-check's worst violations, for the verbose log: what the cuts are repairing."""
-    thrust = max(float(np.nanmax(check.feasibility.thrust_violation)), 0.0)
-    out = f"worst thrust {thrust:.3g} N"
+    viol = np.nan_to_num(check.feasibility.thrust_violation, nan=np.inf)
+    k = int(np.argmax(viol))
+    at = traj.evaluate(check.t[k:k + 1])
+    out = (f"worst thrust {max(float(viol[k]), 0.0):.3g} N at t = {check.t[k]:.3f} s, planar "
+           f"speed {float(np.hypot(*at.vel[0, :2])):.3g} m/s")
     if cone is not None:
         head = heading_violation(traj, tol=cone["tol"], min_planar_speed=cone["floor"],
                                  speed_ramp=cone["ramp"], t=check.t)

@@ -81,17 +81,17 @@ class PlanOptions:
         heading: ``"fixed"``, ``"velocity"`` or ``"optimised"``.
         heading_tol: optimised-heading tolerance, rad.
         heading_knots: unique knots of the heading spline.
-        min_planar_speed: method ``direct`` with the optimised heading: the least planar speed
-            along the heading, m/s (ramped in over the first 2 s; the cone's rows vanish at
-            zero planar speed, so without a floor the vehicle could stop and turn on the
-            spot). Lower floors let the heading turn where the path is slow: thesis-8.1
-            standard 27.74 s at 1 m/s, 20.84 s at 0.5 m/s (the default); at 0.25 m/s the
-            re-check failed.
+        min_planar_speed: method ``direct`` with the optimised (velocity) heading: the least
+            planar speed along the heading (the planar speed), m/s (ramped in over the first
+            2 s; the cone's rows vanish at zero planar speed, so without a floor the vehicle
+            could stop and turn on the spot). Lower floors let the heading turn where the
+            path is slow: thesis-8.1 standard 27.74 s at 1 m/s, 20.84 s at 0.5 m/s (the
+            default); at 0.25 m/s the re-check failed.
         yaw: fixed heading angle, rad.
         method: ``"bspline"``, ``"polynomial"`` or ``"heuristic"`` (the thesis's mapping
             methods), or ``"direct"``: beyond the thesis, the stage-1 trajectory refined by
-            optimising path and timing together (:mod:`planners.direct`; fixed or
-            optimised heading, needs CasADi).
+            optimising path and timing together (:mod:`planners.direct`; any heading, needs
+            CasADi).
         solver: ``"slsqp"`` or ``"penalty"``.
         n_values: unique mapping values (thesis: 12 in ch. 6, 15 recommended in 6.2.4).
         mapping_grade: B-spline mapping knots ``u^grade`` (:func:`planners.mapping.bspline_knots`):
@@ -181,9 +181,6 @@ class PlanOptions:
                                  f"knots; method {self.method!r} uses polynomial nodes: leave "
                                  "it at None or 1")
         if self.method == "direct":
-            if self.heading == "velocity":
-                raise ValueError("method 'direct' plans a fixed or optimised heading (got "
-                                 "heading 'velocity'); use method 'bspline' for it")
             if self.heading == "optimised" and not self.heading_tol < 0.5 * np.pi:
                 raise ValueError(f"method 'direct' needs heading_tol < pi/2 rad (got "
                                  f"{self.heading_tol}); use method 'bspline' for wider cones")
@@ -948,7 +945,10 @@ def _plan_direct(ctx: _Context, kind: str, t_start: float) -> PlanResult:
     Fixed heading: the stage-1 trajectory (boundary mapping values). Optimised heading: the
     whole ``bspline`` plan with that heading, which is feasible and inside the cone (from the
     stage-1 trajectory the refinement was 4x slower and found a slower local optimum:
-    thesis-8.1 standard 32.78 s in 563 s against 27.97 s in 134 s).
+    thesis-8.1 standard 32.78 s in 563 s against 27.97 s in 134 s). Velocity heading: the
+    ``direct`` plan with the optimised heading (its path already turns within the cone of
+    the velocity, so the exact velocity heading is nearly feasible on it); from the
+    ``bspline`` velocity plan or the stage-1 trajectory IPOPT ended infeasible.
     """
     opt, veh, course = ctx.options, ctx.vehicle, ctx.course
     if opt.heading == "fixed":
@@ -958,7 +958,9 @@ def _plan_direct(ctx: _Context, kind: str, t_start: float) -> PlanResult:
                                  vehicle=veh, course=course)
         stages = [s1]
     else:
-        base = plan(course, replace(opt, method="bspline"), vehicle=veh)
+        first = (replace(opt, method="bspline") if opt.heading == "optimised" else
+                 replace(opt, heading="optimised", method="direct"))
+        base = plan(course, first, vehicle=veh)
         start, mapping, stages = base.trajectory, base.mapping, list(base.stages)
     if opt.thrust_max is not None:  # ctx.limits has it already
         veh = replace(veh, thrust_max=float(opt.thrust_max))

@@ -10,7 +10,8 @@
 * the time-optimal bound (full model, free heading; needs ``casadi``) per layout and for
   thesis-6.2, with our lap time's ratio to it and both wall times;
 * beyond the thesis, ``method="direct"`` (:mod:`planners.direct`) for the fixed-heading rows,
-  8.3 and thesis-6.2, and (full run only) the optimised-heading rows with a heading spline.
+  8.3 and thesis-6.2, and (full run only) the optimised-heading rows with a heading spline
+  and the velocity-heading rows (the heading the planar velocity's angle inside the NLP).
 
 Every row has our lap time, our planning wall time and the thesis's lap time; ``--quick`` runs
 a subset (one case per table). Results go to ``DIR/reproduce.json`` and figures to ``DIR``.
@@ -112,6 +113,12 @@ def reproduce(out: Path, quick: bool = False) -> dict:
                                                heading="optimised"))
             results[f"8.2|{layout}|optimised|direct"] = r
             print(_row(f"{layout}, optimised, direct", r, TABLE_8_2[(layout, "optimised")],
+                       optimal.get(layout)), flush=True)
+        for layout in ("standard", "cross", "h-shape"):  # the exact velocity heading
+            r = _run("thesis-8.1", PlanOptions(layout=layout, method="direct",
+                                               heading="velocity"))
+            results[f"8.2|{layout}|velocity|direct"] = r
+            print(_row(f"{layout}, velocity, direct", r, TABLE_8_2[(layout, "velocity")],
                        optimal.get(layout)), flush=True)
 
     print("\nFigure 8.10: lap time against the heading tolerance (standard layout)")

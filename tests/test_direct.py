@@ -5,11 +5,12 @@ from dataclasses import replace
 import casadi as ca
 import numpy as np
 import pytest
-from scipy.interpolate import BSpline
+from scipy.interpolate import BSpline, make_lsq_spline
 
 from planners.direct import (
     DEGREE,
     SplineTrajectory,
+    _pinned_fit,
     _thrust_function,
     heading_violation,
     refine_min_time,
@@ -45,6 +46,84 @@ def test_symbolic_thrusts_with_a_heading_input_equal_the_flatness_map(vehicle):
     np.testing.assert_allclose(ours, ref, rtol=1e-10, atol=1e-10)
 
 
+def test_symbolic_thrusts_with_the_velocity_heading_equal_the_flatness_map(vehicle):
+    """With the velocity as input (``b1d`` its planar unit), the CasADi map is the numpy one at
+    ``yaw = atan2(v2, v1)`` and its closed-form rates (those of ``SplineTrajectory``)."""
+    f = _thrust_function(ca, vehicle, "velocity")
+    rng = np.random.default_rng(5)
+    a, j, s = rng.normal(0, 3, (50, 3)), rng.normal(0, 10, (50, 3)), rng.normal(0, 60, (50, 3))
+    v = rng.normal(0, 4, (50, 3))
+    ours = np.asarray(f.map(50)(a.T, j.T, s.T, v.T)).T
+    r2 = v[:, 0] ** 2 + v[:, 1] ** 2
+    cross, dot = v[:, 0] * a[:, 1] - v[:, 1] * a[:, 0], v[:, 0] * a[:, 0] + v[:, 1] * a[:, 1]
+    rate = cross / r2
+    acc = (v[:, 0] * j[:, 1] - v[:, 1] * j[:, 0]) / r2 - 2 * cross * dot / r2**2
+    ref = inverse_dynamics(a, j, s, np.arctan2(v[:, 1], v[:, 0]), rate, acc,
+                           vehicle=vehicle).thrusts
+    np.testing.assert_allclose(ours, ref, rtol=1e-9, atol=1e-9)
+
+
+def _assert_yaw_rates_are_differences(tr, t, *, tol):
+    """yaw_rate and yaw_acc are the central differences of yaw and yaw_rate at ``t``."""
+    h = 1e-5
+    p0, p1, pm = tr.evaluate(t), tr.evaluate(t + h), tr.evaluate(t - h)
+    np.testing.assert_allclose((p1.yaw - pm.yaw) / (2 * h), p0.yaw_rate, rtol=tol, atol=tol)
+    np.testing.assert_allclose((p1.yaw_rate - pm.yaw_rate) / (2 * h), p0.yaw_acc, rtol=tol,
+                               atol=tol)
+
+
+def test_velocity_heading_of_a_spline_trajectory():
+    """``velocity_heading``: yaw is the planar velocity angle (mod 2 pi), continuous across
+    the lap (unwrapped), and its rate and acceleration are its finite differences."""
+    veh = load_vehicle("standard")
+    two = _two_legs(veh)  # (the random legs do not join smoothly: fly the first one)
+    tr = replace(two, splines=two.splines[:1], durations=two.durations[:1],
+                 velocity_heading=True)
+    t = np.linspace(0.0, tr.duration, 3001)
+    p = tr.evaluate(t)
+    diff = np.angle(np.exp(1j * (p.yaw - np.arctan2(p.vel[:, 1], p.vel[:, 0]))))
+    np.testing.assert_allclose(diff, 0.0, atol=1e-12)
+    assert np.max(np.abs(np.diff(p.yaw))) < 0.5  # no 2 pi jumps
+    assert np.ptp(p.yaw) > 2.0  # the random path really turns
+    _assert_yaw_rates_are_differences(tr, np.linspace(0.05, 1.45, 40), tol=1e-4)
+    # stopped (no planar velocity): the angle is held and the rates are zero
+    knots = np.r_[np.zeros(DEGREE + 1), np.ones(DEGREE + 1)]
+    ctrl = np.zeros((DEGREE + 1, 3))
+    ctrl[-1] = [1.0, 1.0, -1.0]  # x0 + c s^5: leaves a rest start along 45 deg
+    rest = SplineTrajectory((BSpline(knots, ctrl, DEGREE),), np.array([2.0]), veh,
+                            velocity_heading=True)
+    q = rest.evaluate(np.array([0.0, 0.5, 1.5]))
+    np.testing.assert_allclose(q.yaw, 0.25 * np.pi, atol=1e-12)
+    np.testing.assert_allclose(q.yaw_rate, 0.0, atol=1e-12)
+    np.testing.assert_allclose(q.yaw_acc, 0.0, atol=1e-9)
+
+
+def test_pinned_fit_leaves_a_rest_start_along_one_direction():
+    """The velocity heading's rest start: the first DEGREE control points are the start, so
+    velocity ... snap vanish there and the first knot interval is ``x0 + c s^5`` (one planar
+    direction: a defined heading), while the rest still fits the path."""
+    knots = np.r_[np.zeros(DEGREE + 1), np.linspace(0, 1, 9)[1:-1], np.ones(DEGREE + 1)]
+    s = np.linspace(0.0, 1.0, 400)
+    x0 = np.array([1.0, -2.0, -1.5])
+    ctrl = np.random.default_rng(1).normal(0.0, 2.0, (len(knots) - DEGREE - 1, 3))
+    ctrl[:DEGREE] = x0
+    pos = BSpline(knots, ctrl, DEGREE)(s)  # a path that rests at s = 0
+    fit = _pinned_fit(knots, s, pos, x0)
+    np.testing.assert_array_equal(fit.c[:DEGREE], np.broadcast_to(x0, (DEGREE, 3)))
+    np.testing.assert_allclose(fit(s), pos, atol=1e-9)  # the path is in the spline space
+    for r in range(1, 5):
+        np.testing.assert_allclose(fit(0.0, nu=r), 0.0, atol=1e-9)
+    first = np.linspace(0.1, 1.0, 20) * knots[DEGREE + 1]
+    vel = fit(first, nu=1)
+    ang = np.arctan2(vel[:, 1], vel[:, 0])
+    np.testing.assert_allclose(ang, np.arctan2(*(fit.c[DEGREE] - x0)[[1, 0]]), atol=1e-9)
+    noisy = pos + np.random.default_rng(0).normal(0.0, 1e-3, pos.shape)
+    plain = make_lsq_spline(s, noisy, knots, k=DEGREE)
+    pinned = _pinned_fit(knots, s, noisy, x0)
+    assert np.abs(plain.c[:DEGREE] - x0).max() > 1e-5  # a plain fit would not rest exactly
+    assert np.abs(pinned(s) - noisy).max() < 5e-3
+
+
 def test_heading_splines_evaluate_and_the_cone_check():
     """A heading spline per leg gives yaw, rate and acceleration; the cone check's closed form."""
     veh = load_vehicle("standard")
@@ -54,11 +133,8 @@ def test_heading_splines_evaluate_and_the_cone_check():
     heads = tuple(BSpline(knots, np.linspace(0.0, 1.0, n) + k, DEGREE) for k in range(2))
     tr = replace(base, headings=heads)
     t = np.linspace(0.05, 1.45, 40)
-    h = 1e-5
-    p0, p1, pm = tr.evaluate(t), tr.evaluate(t + h), tr.evaluate(t - h)
-    np.testing.assert_allclose((p1.yaw - pm.yaw) / (2 * h), p0.yaw_rate, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose((p1.yaw_rate - pm.yaw_rate) / (2 * h), p0.yaw_acc, rtol=1e-5,
-                               atol=1e-6)
+    _assert_yaw_rates_are_differences(tr, t, tol=1e-5)
+    p0 = tr.evaluate(t)
     np.testing.assert_allclose(p0.yaw, heads[0](t / 1.5))
     # the check: max(|side| - tan(tol) fwd, floor - fwd) with the (t / ramp)^5 floor
     tol, vmin = np.deg2rad(20.0), 0.5
@@ -75,7 +151,7 @@ def test_heading_splines_evaluate_and_the_cone_check():
 def test_direct_heading_arguments_are_checked():
     course = load_course("thesis-5.2-single-gate")
     veh = load_vehicle("standard")
-    for kw, word in (({"heading": "velocity"}, "heading"), ({"heading_tol": 1.6}, "heading_tol"),
+    for kw, word in (({"heading": "sideways"}, "heading"), ({"heading_tol": 1.6}, "heading_tol"),
                      ({"min_planar_speed": -1.0}, "min_planar_speed"),
                      ({"speed_ramp": 0.0}, "speed_ramp")):
         args = {"heading": "optimised", **kw}
@@ -225,9 +301,7 @@ def test_direct_optimised_heading_stays_in_the_cone_and_beats_bspline(tmp_path):
     assert abs(p.yaw_rate[0]) < 1e-6  # at rest at the start
 
 
-def test_direct_needs_a_fixed_or_optimised_heading_and_whole_lap_limits():
-    with pytest.raises(ValueError, match="direct.*fixed or optimised heading"):
-        PlanOptions(method="direct", heading="velocity")
+def test_direct_needs_whole_lap_limits():
     with pytest.raises(ValueError, match="limit_interval"):
         PlanOptions(method="direct", max_speed=3.0, limit_interval=(0.2, 0.8))
 
