@@ -67,7 +67,7 @@ from scipy.interpolate import BSpline, make_lsq_spline
 
 from planners.errors import PlannerError
 from planners.feasibility import Feasibility, Limits, States, check_states
-from planners.heading import hold_angle
+from planners.heading import hold_angle, velocity_angle_rates
 from planners.trajectory import TrajectoryBase, TrajectoryPoint
 from quadrace_env.course import Course
 from quadrace_env.vehicle import Vehicle
@@ -157,16 +157,11 @@ class SplineTrajectory(TrajectoryBase):
         Where the planar speed is 0: the held angle and no rates; elsewhere on the branch of
         the unwrapped lap reference.
         """
-        vx, vy, ax, ay, jx, jy = vel[:, 0], vel[:, 1], acc[:, 0], acc[:, 1], jerk[:, 0], jerk[:, 1]
-        r2 = vx**2 + vy**2
-        moving = _moving(r2)
-        safe = np.where(moving, r2, 1.0)
-        cross_a, dot_a = vx * ay - vy * ax, vx * ax + vy * ay
-        rate = np.where(moving, cross_a / safe, 0.0)
-        accel = np.where(moving, (vx * jy - vy * jx) / safe - 2.0 * cross_a * dot_a / safe**2, 0.0)
+        moving = _moving(vel[:, 0] ** 2 + vel[:, 1] ** 2)
+        rate, accel = velocity_angle_rates(vel, acc, jerk, moving)
         ref_t, ref = self._yaw_reference
         near = np.interp(t, ref_t, ref)
-        wrapped = np.arctan2(vy, vx)
+        wrapped = np.arctan2(vel[:, 1], vel[:, 0])
         ang = np.where(moving, wrapped + 2 * np.pi * np.round((near - wrapped) / (2 * np.pi)), near)
         return [ang, rate, accel]
 
@@ -368,8 +363,9 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
     v_start = course.start.conditions()[1]
     cone = _cone(heading, heading_tol, min_planar_speed, speed_ramp,
                  rest=bool(np.all(np.isfinite(v_start)) and not np.any(v_start)))
+    mode = _mode(cone)
     if max_iter is None:
-        max_iter = 3000 if _mode(cone) == "velocity" else 500
+        max_iter = 3000 if mode == "velocity" else 500
     t_start = time.perf_counter()
     t0 = float(start.duration)
     tt = np.linspace(0.0, t0, max(4000, int(t0 * 400)))
@@ -381,9 +377,8 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
     # (thesis-6.2: 9.60 -> 8.86 s). Not at rest: there (thesis-8.1) IPOPT diverged with them
     # for two of the three layouts and the third got slower.
     cond = course.start.conditions()
-    pin = bool(cone is not None and not cone["spline"] and cone["rest"]
-               and all(np.all(np.isfinite(c)) for c in cond[:5])
-               and not any(np.any(c) for c in cond[1:5]))
+    pin = bool(mode == "velocity" and cone["rest"]  # at rest with no acc, jerk or snap
+               and np.all(np.isfinite(cond[2:5])) and not np.any(cond[2:5]))
     flying = np.any(np.abs(np.nan_to_num(cond[1])) > 0) and np.isfinite(cond[2]).any()
     grade = start_knots if flying else 0
     for i, (ta, tb) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
@@ -394,22 +389,22 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
         knots = np.concatenate([np.zeros(DEGREE + 1), inner[1:-1], np.ones(DEGREE + 1)])
         ts = np.linspace(ta, tb, max(200, 20 * n_int))
         pt = start.evaluate(ts)
-        fit = make_lsq_spline((ts - ta) / (tb - ta), pt.pos, knots, k=DEGREE)
         if i == 0 and pin:  # the pinned start (see _build)
             fit = _pinned_fit(knots, (ts - ta) / (tb - ta), pt.pos, np.asarray(cond[0], float))
+        else:
+            fit = make_lsq_spline((ts - ta) / (tb - ta), pt.pos, knots, k=DEGREE)
         samples = np.linspace(0.0, 1.0, n_int * samples_per_knot + 1)
         if i == 0 and grade:  # the first interval: samples_per_knot in each graded span
             fine = inner[: grade + 2]
             samples = np.r_[np.linspace(fine[:-1], fine[1:], samples_per_knot + 1,
                                         axis=-1)[:, :-1].ravel(), samples[samples_per_knot:]]
-        if i == 0 and cone is not None and not cone["spline"] and cone["rest"]:
+        if i == 0 and mode == "velocity" and cone["rest"]:
             samples = samples[1:]  # at rest b1d (the planar velocity's unit) is undefined
         leg = {"knots": knots, "c0": fit.c, "T0": tb - ta, "T": tb - ta, "s": samples}
-        if cone is not None and cone["spline"]:
+        if mode == "optimised":
             leg["h0"] = make_lsq_spline((ts - ta) / (tb - ta), pt.yaw, knots, k=DEGREE).c
         legs.append(leg)
-    thr_fn = _thrust_function(ca, vehicle, yaw if cone is None else
-                              (None if cone["spline"] else "velocity"))
+    thr_fn = _thrust_function(ca, vehicle, {"fixed": yaw, "optimised": None}.get(mode, mode))
     limits = Limits.for_vehicle(vehicle, max_speed=max_speed, max_accel=max_accel)
     x0 = np.concatenate([np.concatenate([leg["c0"].T.ravel() for leg in legs]),
                          *[leg["h0"] for leg in legs if "h0" in leg],
@@ -453,7 +448,7 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
         x0 = np.asarray(sol["x"]).ravel()
         warm = {"lam_x0": sol["lam_x"], "lam_g0": sol["lam_g"]}
         traj = _piecewise(legs, unpack(x0), vehicle, yaw, course,
-                          velocity_heading=cone is not None and not cone["spline"])
+                          velocity_heading=mode == "velocity")
         for leg, dur in zip(legs, traj.durations, strict=True):
             leg["T"] = float(dur)
         check = _recheck(traj, course, limits, check_hz, cone)
@@ -487,6 +482,7 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
     """
     cs, hs, us, g, lb, ub, params, slot_rows, wall_rows = [], [], [], [], [], [], [], [], []
     n_rows = [0]
+    mode = _mode(cone)
 
     def add(expr, lo, hi):
         g.append(ca.densify(ca.vec(expr)))  # a structural zero row must stay a row
@@ -501,7 +497,7 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
         The velocity heading (``psi`` the velocity itself) has no cone (``side = 0``): only
         the floor, as ``|v_planar|^2 >= floor^2``.
         """
-        if not cone["spline"]:
+        if mode == "velocity":
             return [vel[0, :] ** 2 + vel[1, :] ** 2 - (floor * (1.0 + LIMIT_MARGIN)) ** 2]
         fwd, side = _planar_split(ca.cos(psi[0, :]), ca.sin(psi[0, :]), vel[0, :], vel[1, :])
         tan = np.tan(cone["tol"]) * (1.0 - LIMIT_MARGIN)
@@ -515,11 +511,11 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
         bases = [_sparse(ca, _basis(leg["knots"], leg["s"], r)) for r in range(5)]
         vel, acc, jerk, snap = ((bases[r] @ c).T * u**r for r in (1, 2, 3, 4))
         extra = []
-        if cone is not None and cone["spline"]:
+        if mode == "optimised":
             h = ca.SX.sym(f"h{i}", n)
             hs.append(h)
             extra = [ca.vertcat(*[(bases[r] @ h).T * u**r for r in range(3)])]
-        elif cone is not None:
+        elif mode == "velocity":
             extra = [vel]
         add(thr_fn.map(len(leg["s"]))(acc, jerk, snap, *extra),
             vehicle.thrust_min + thrust_margin, vehicle.thrust_max - thrust_margin)
@@ -530,7 +526,7 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
         if cone is not None:
             for row in heading_rows(vel, extra[0], _floor(cone, i, leg["s"], leg["T0"])[None, :]):
                 add(row, 0.0, np.inf)
-        if cone is not None and not cone["spline"]:  # the floor between the thrust samples
+        if mode == "velocity":  # the floor between the thrust samples
             dense = np.linspace(0.0, 1.0, (len(leg["knots"]) - 2 * DEGREE - 1) * FLOOR_SAMPLES + 1)
             v_d = (_sparse(ca, _basis(leg["knots"], dense, 1)) @ c).T * u
             add(heading_rows(v_d, None, _floor(cone, i, dense, leg["T0"])[None, :])[0], 0.0,
@@ -544,9 +540,10 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
         slot = [ca.SX.sym(f"p{i}_{r}", n, SLOTS) for r in range(5)]
         params += slot
         vel, acc, jerk, snap = ((slot[r].T @ c).T * u**r for r in (1, 2, 3, 4))
-        if cone is not None:
-            extra = [ca.vertcat(*[(slot[r].T @ h).T * u**r for r in range(3)])
-                     if cone["spline"] else vel]
+        if mode == "optimised":
+            extra = [ca.vertcat(*[(slot[r].T @ h).T * u**r for r in range(3)])]
+        elif mode == "velocity":
+            extra = [vel]
         first = n_rows[0]
         add(thr_fn.map(SLOTS)(acc, jerk, snap, *extra), vehicle.thrust_min + thrust_margin,
             vehicle.thrust_max - thrust_margin)
@@ -585,7 +582,7 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
         keep = np.flatnonzero(np.isfinite(val))
         if keep.size:
             add(deriv(last, 1.0, r)[keep.tolist()] - ca.DM(val[keep]), 0.0, 0.0)
-    if cone is not None and cone["spline"] and cone["rest"]:  # at rest: no yaw rate
+    if mode == "optimised" and cone["rest"]:  # at rest: no yaw rate
         add(deriv(0, 0.0, 1, hs), 0.0, 0.0)
     for k, gate in enumerate(course.gates):
         for r in range(5):  # snap-continuous joint at the gate plane
@@ -616,9 +613,7 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
     opts = {"print_time": False,
             "ipopt": {"max_iter": max_iter, "print_level": 0, "tol": 1e-6,
                       "acceptable_tol": 1e-4, "mu_strategy": "adaptive",
-                      # the heading's rows (yaw authority is small: J_33 / c_kf = 172 N per
-                      # rad/s^2) left quasi-Newton at its iteration limit; exact converges
-                      "hessian_approximation": HESSIAN[_mode(cone)],
+                      "hessian_approximation": HESSIAN[mode],
                       "warm_start_init_point": "yes"}}
     solver = ca.nlpsol("direct", "ipopt", nlp, opts)
     sizes = [c.numel() for c in cs]

@@ -45,6 +45,7 @@ __all__ = [
     "fixed_heading",
     "velocity_angle",
     "hold_angle",
+    "velocity_angle_rates",
     "velocity_heading",
     "optimise_heading",
     "heading_acceleration_cost",
@@ -125,6 +126,23 @@ def hold_angle(ang: np.ndarray, moving: np.ndarray) -> np.ndarray:
     idx = np.maximum.accumulate(idx)  # previous moving sample
     idx[idx < 0] = int(np.argmax(moving))  # none before: the next one
     return np.unwrap(ang[idx])
+
+
+def velocity_angle_rates(vel: np.ndarray, acc: np.ndarray, jerk: np.ndarray,
+                         moving: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Time derivatives of the planar velocity angle ``atan2(v2, v1)`` from ``(N, 3)`` samples.
+
+    ``rate = cross(v, a) / |v|^2`` and ``accel = cross(v, j) / |v|^2 - 2 cross(v, a) (v . a)
+    / |v|^4`` (planar parts), both 0 where not ``moving`` (the held angle of 5.3.1).
+    """
+    sp2 = vel[:, 0] ** 2 + vel[:, 1] ** 2
+    den = np.where(moving, sp2, 1.0)
+    cr = vel[:, 0] * acc[:, 1] - vel[:, 1] * acc[:, 0]
+    dt = vel[:, 0] * acc[:, 0] + vel[:, 1] * acc[:, 1]
+    crd = vel[:, 0] * jerk[:, 1] - vel[:, 1] * jerk[:, 0]
+    rate = np.where(moving, cr / den, 0.0)
+    accel = np.where(moving, crd / den - 2 * cr * dt / den**2, 0.0)
+    return rate, accel
 
 
 def velocity_heading(path: VirtualPath, *, samples: int = 2001) -> HeadingProfile:

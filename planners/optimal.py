@@ -38,7 +38,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from planners.errors import PlannerError
-from planners.heading import hold_angle
+from planners.heading import hold_angle, velocity_angle_rates
 from quadrace_env.course import Course
 from quadrace_env.dynamics import QuadState, step
 from quadrace_env.rotations import orthonormalize
@@ -155,16 +155,9 @@ def _heading_rows(q, v, tol_deg: float, min_fwd: float = 0.0) -> list:
 
 def _velocity_yaw(vel: np.ndarray, acc: np.ndarray, jerk: np.ndarray, *, eps: float = 1e-3):
     """Planar-velocity angle (unwrapped, held across zero speed) and its two time derivatives."""
-    sp2 = vel[:, 0] ** 2 + vel[:, 1] ** 2
-    moving = sp2 > eps**2
+    moving = vel[:, 0] ** 2 + vel[:, 1] ** 2 > eps**2
     ang = hold_angle(np.arctan2(vel[:, 1], vel[:, 0]), moving)
-    cr = vel[:, 0] * acc[:, 1] - vel[:, 1] * acc[:, 0]
-    dt = vel[:, 0] * acc[:, 0] + vel[:, 1] * acc[:, 1]
-    den = np.where(moving, sp2, 1.0)
-    rate = np.where(moving, cr / den, 0.0)
-    crd = vel[:, 0] * jerk[:, 1] - vel[:, 1] * jerk[:, 0]
-    accel = np.where(moving, crd / den - 2 * cr * dt / den**2, 0.0)
-    return ang, rate, accel
+    return (ang, *velocity_angle_rates(vel, acc, jerk, moving))
 
 
 class _Stretched:
