@@ -28,7 +28,9 @@ every violating run as a new sample and re-solves from the last optimum (cutting
 where that grid enters a gate's ring or an obstacle, a half-space cut at the deepest point of
 the run pushes it out (through the nearer face or past the outer rim; into the opening for
 the tube being passed). The cuts are NLP parameters, so no re-solve rebuilds the problem
-until a leg has used ``SLOTS`` of them. The result passes the 1 kHz re-check (rotor limits,
+until a leg has used ``SLOTS`` of them. A violation the last round leaves (with no collision)
+is cleared by flying the same path re-timed by the least factor that passes (:func:`_settle`,
+at most 2 %). The result passes the 1 kHz re-check (rotor limits,
 gates in order, no collision) or :class:`~planners.errors.PlannerError` says what failed.
 
 Heading: fixed (``b1d`` at a constant yaw), or ``heading="optimised"``: a per-leg clamped
@@ -91,6 +93,9 @@ TURN_STEP = float(np.deg2rad(20.0))  # velocity heading: the most the planar vel
 # limited-memory converged to a slower lap (thesis-8.1 standard 44.1 s against 35.5 s exact)
 HESSIAN = {"fixed": "limited-memory", "optimised": "exact", "velocity": "exact"}
 HEADING_CHECK_TOL = 1e-6  # m/s: the re-check's tolerance on the heading cone and floor
+CONVERGED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+SETTLE_STRETCH = 1.02  # the most a lap is re-timed to clear a re-check violation the cuts left
+# (h-shape thesis-8.1 optimised heading: 5.4e-5 N over after 6 re-solves)
 
 
 @dataclass(frozen=True, eq=False)
@@ -320,7 +325,7 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
                     heading_tol: float = float(np.deg2rad(15.0)),
                     min_planar_speed: float = 1.0, speed_ramp: float = 2.0, cuts: int = 6,
                     max_iter: int | None = None, check_hz: float = 1000.0,
-                    verbose: bool = False) -> DirectResult:
+                    unconverged: str = "continue", verbose: bool = False) -> DirectResult:
     """Minimise the lap time of a piecewise B-spline and its heading (see module docstring).
 
     Args:
@@ -350,6 +355,9 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
         max_iter: IPOPT iteration limit per solve (None: 500; 3000 for the velocity heading,
             whose first solve took 796 on thesis-8.1 and ended far off at 500 or 1000).
         check_hz: rate of the independent re-check.
+        unconverged: ``"continue"`` (re-check and cut after a first solve that stopped at
+            ``max_iter``) or ``"raise"`` (a :class:`PlannerError` with status
+            ``"unconverged"``, so a caller can start again from elsewhere).
         verbose: print a line per solve (build and IPOPT times, iterations, lap).
 
     Raises:
@@ -358,6 +366,8 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
     from planners.optimal import require_casadi
 
     ca = require_casadi()
+    if unconverged not in ("continue", "raise"):
+        raise ValueError(f"unconverged must be 'continue' or 'raise' (got {unconverged!r})")
     if not (isinstance(start_knots, (int, np.integer)) and start_knots >= 0):
         raise ValueError(f"start_knots must be an integer >= 0 (got {start_knots!r})")
     v_start = course.start.conditions()[1]
@@ -445,6 +455,10 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
         t_solve += time.perf_counter() - t1
         st = solver.stats()
         status, iters = str(st.get("return_status", "")), iters + int(st.get("iter_count", 0))
+        if _round == 0 and unconverged == "raise" and status not in CONVERGED:
+            raise PlannerError(f"the direct refinement's first solve ended {status} after "
+                               f"{iters} iterations; start it from another trajectory or raise "
+                               "max_iter", status="unconverged")
         x0 = np.asarray(sol["x"]).ravel()
         warm = {"lam_x0": sol["lam_x"], "lam_g0": sol["lam_g"]}
         traj = _piecewise(legs, unpack(x0), vehicle, yaw, course,
@@ -460,9 +474,35 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
                   f"({_worst(traj, check, cone)})")
         if not added:
             break
+    if np.any(check.violation > 0) and not check.hits.any():
+        traj, check, factor = _settle(traj, course, limits, check_hz, cone, check)
+        if factor != 1.0:
+            status += f", re-timed {factor:.7g}x to clear the re-check"
     _verify(course, check)
     return DirectResult(traj, status, iters, _round + 1, time.perf_counter() - t_start, t_solve,
                         check.feasibility)
+
+
+def _settle(traj: SplineTrajectory, course: Course, limits: Limits, check_hz: float,
+            cone: dict | None, check: _Recheck) -> tuple[SplineTrajectory, _Recheck, float]:
+    """The same path re-timed by the least factor ``1 -+ 1e-6 * 2^k`` that passes the re-check.
+
+    Used when the cuts left a violation and no collision; of each pair the faster is tried
+    first. The path, so the gates and collisions, stays. Slower is not always safer: near free fall
+    (collective ~ 0, ``b3`` turning fast) the rotor thrusts change by ~60 N per unit of the
+    factor in either direction (thesis-8.1 fixed: 12.006 N at 1.0001x), so both directions
+    are tried, up to ``SETTLE_STRETCH - 1`` away. Returns ``(traj, check, 1.0)`` unchanged
+    when none passes (the caller's check then raises).
+    """
+    delta = 1e-6
+    while delta <= SETTLE_STRETCH - 1.0:
+        for factor in (1.0 - delta, 1.0 + delta):
+            timed = traj.stretched(factor)
+            again = _recheck(timed, course, limits, check_hz, cone)
+            if not np.any(again.violation > 0):
+                return timed, again, factor
+        delta *= 2.0
+    return traj, check, 1.0
 
 
 def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrust_margin: float,

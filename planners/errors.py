@@ -10,7 +10,8 @@ class PlannerError(ValueError):
 
     Codes used: ``ill_conditioned`` (linear system), ``wsa_limit`` (Waypoint Selection Algorithm
     gave up on a gate), ``heading_infeasible`` (no heading inside the tolerance band),
-    ``infeasible`` (constraints cannot be met).
+    ``infeasible`` (constraints cannot be met), ``unconverged`` (a direct refinement asked
+    to stop at an unconverged first solve).
     """
 
     def __init__(self, message: str, *, status: str = "failed", gate: int | None = None):

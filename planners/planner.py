@@ -939,6 +939,10 @@ def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle
     return PlanResult(traj, final_ws, mapping, stages, opt, time.perf_counter() - t_start, feas)
 
 
+VELOCITY_FIRST_ITER = 1500  # velocity/direct: IPOPT iterations before the slower start
+VELOCITY_RETRY_STRETCH = 1.3
+
+
 def _plan_direct(ctx: _Context, kind: str, t_start: float) -> PlanResult:
     """A start trajectory, then :func:`planners.direct.refine_min_time`.
 
@@ -948,7 +952,11 @@ def _plan_direct(ctx: _Context, kind: str, t_start: float) -> PlanResult:
     thesis-8.1 standard 32.78 s in 563 s against 27.97 s in 134 s). Velocity heading: the
     ``direct`` plan with the optimised heading (its path already turns within the cone of
     the velocity, so the exact velocity heading is nearly feasible on it); from the
-    ``bspline`` velocity plan or the stage-1 trajectory IPOPT ended infeasible.
+    ``bspline`` velocity plan or the stage-1 trajectory IPOPT ended infeasible. When its first
+    solve has not converged in ``VELOCITY_FIRST_ITER`` iterations, it starts again from that
+    plan flown ``VELOCITY_RETRY_STRETCH`` times slower (thesis-8.1 cross: 3000 iterations
+    without converging, against 35.45 s from the slower start; standard converges in 796 and
+    is slower, 47.50 s, from the slower start).
     """
     opt, veh, course = ctx.options, ctx.vehicle, ctx.course
     if opt.heading == "fixed":
@@ -965,10 +973,22 @@ def _plan_direct(ctx: _Context, kind: str, t_start: float) -> PlanResult:
     if opt.thrust_max is not None:  # ctx.limits has it already
         veh = replace(veh, thrust_max=float(opt.thrust_max))
     t0 = time.perf_counter()
-    res = refine_min_time(course, start, vehicle=veh, yaw=opt.yaw, max_speed=opt.max_speed,
-                          max_accel=opt.max_accel, check_hz=opt.check_hz, heading=opt.heading,
-                          heading_tol=opt.heading_tol, min_planar_speed=opt.min_planar_speed)
+    kw = dict(vehicle=veh, yaw=opt.yaw, max_speed=opt.max_speed, max_accel=opt.max_accel,
+              check_hz=opt.check_hz, heading=opt.heading, heading_tol=opt.heading_tol,
+              min_planar_speed=opt.min_planar_speed)
+    note = ""
+    if opt.heading == "velocity":
+        try:
+            res = refine_min_time(course, start, max_iter=VELOCITY_FIRST_ITER,
+                                  unconverged="raise", **kw)
+        except PlannerError as exc:
+            if exc.status != "unconverged":
+                raise
+            res = refine_min_time(course, start.stretched(VELOCITY_RETRY_STRETCH), **kw)
+            note = f", from the start flown {VELOCITY_RETRY_STRETCH}x slower ({exc})"
+    else:
+        res = refine_min_time(course, start, **kw)
     s2 = StageResult("direct", res.trajectory.duration, time.perf_counter() - t0, res.iterations,
-                     f"{res.status}, {res.solves} solves")
+                     f"{res.status}, {res.solves} solves{note}")
     return PlanResult(res.trajectory, replace(ctx.waypoints, path=ctx.path), mapping,
                       [*stages, s2], opt, time.perf_counter() - t_start, res.check)  # 1 kHz

@@ -11,11 +11,14 @@ from planners.direct import (
     DEGREE,
     SplineTrajectory,
     _pinned_fit,
+    _recheck,
+    _settle,
     _thrust_function,
     heading_violation,
     refine_min_time,
 )
 from planners.errors import PlannerError
+from planners.feasibility import Limits
 from planners.optimal import solve_time_optimal
 from planners.planner import PlanOptions, plan
 from planners.trajectory import load_trajectory
@@ -329,3 +332,29 @@ def test_speed_and_acceleration_bounds_build_and_report(direct_81):
         refine_min_time(course, res.trajectory, vehicle=veh, max_speed=3.0, max_accel=1.5,
                         max_iter=1, cuts=0)
     assert err.value.status == "infeasible"
+
+
+def test_a_violation_left_by_the_cuts_is_cleared_by_the_least_re_timing(direct_81):
+    """_settle flies the same path 1 -+ 1e-6 * 2^k times as long, the first that passes the
+    re-check (the h-shape optimised plan once ended 5.4e-5 N over), and gives up past 2 %."""
+    course, res = direct_81
+    tr = res.trajectory
+    top = float(res.check.thrusts.max())
+    tight = Limits.for_vehicle(replace(tr.vehicle, thrust_max=top - 2e-5))
+    before = _recheck(tr, course, tight, 1000.0)
+    assert before.violation.max() > 0
+    timed, check, factor = _settle(tr, course, tight, 1000.0, None, before)
+    assert factor != 1.0 and abs(factor - 1.0) <= 0.02
+    assert not np.any(check.violation > 0)
+    assert float(check.feasibility.thrusts.max()) <= top - 2e-5
+    assert timed.duration == pytest.approx(factor * tr.duration, rel=1e-12)
+    t = np.linspace(0.0, tr.duration, 200)
+    np.testing.assert_allclose(timed.evaluate(factor * t).pos, tr.evaluate(t).pos, atol=1e-12)
+    delta = abs(factor - 1.0)
+    if delta > 1.5e-6:  # the step before, both ways, still violates: the least re-timing
+        for f in (1.0 - delta / 2, 1.0 + delta / 2):
+            assert _recheck(tr.stretched(f), course, tight, 1000.0).violation.max() > 0
+    hopeless = Limits.for_vehicle(replace(tr.vehicle, thrust_max=top - 1.0))
+    check = _recheck(tr, course, hopeless, 1000.0)
+    same, again, factor = _settle(tr, course, hopeless, 1000.0, None, check)
+    assert factor == 1.0 and same is tr and again is check
