@@ -854,9 +854,18 @@ def make_context(course: Course, options: PlanOptions, *, vehicle: Vehicle | Non
                     np.linspace(0.0, 1.0, options.samples), depends_on_lambda=depends)
 
 
-def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle | None = None
-         ) -> PlanResult:
+def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle | None = None,
+         start: PlanResult | None = None) -> PlanResult:
     """Plan a minimum-time feasible trajectory through ``course``.
+
+    Args:
+        course: the course.
+        options: planner options (default :class:`PlanOptions`).
+        vehicle: vehicle parameters (default: the thesis vehicle with ``options.layout``).
+        start: method ``direct`` only: a plan of the same course to refine instead of the
+            start :func:`_plan_direct` would plan (e.g. the optimised-heading direct plan a
+            velocity-heading run starts from, when it is at hand); its stages are kept, and
+            ``wall_time`` counts this call only.
 
     Raises:
         PlannerError: no feasible trajectory (``status`` says which step; the message says what
@@ -864,12 +873,15 @@ def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle
     """
     t_start = time.perf_counter()
     opt = options or PlanOptions()
+    if start is not None and opt.method != "direct":
+        raise ValueError(f"start= is for method 'direct' (got method {opt.method!r}); leave it "
+                         "out")
     ctx = make_context(course, opt, vehicle=vehicle)
     veh = ctx.vehicle
     kind = "polynomial" if opt.method in ("polynomial", "heuristic") else "bspline"
     stages: list[StageResult] = []
     if opt.method == "direct":
-        return _plan_direct(ctx, kind, t_start)
+        return _plan_direct(ctx, kind, t_start, start)
     for _attempt in range(3):
         lam0, lam1, s1 = _stage1(ctx)
         stages.append(s1)
@@ -943,7 +955,8 @@ VELOCITY_FIRST_ITER = 1500  # velocity/direct: IPOPT iterations before the slowe
 VELOCITY_RETRY_STRETCH = 1.3
 
 
-def _plan_direct(ctx: _Context, kind: str, t_start: float) -> PlanResult:
+def _plan_direct(ctx: _Context, kind: str, t_start: float, given: PlanResult | None = None
+                 ) -> PlanResult:
     """A start trajectory, then :func:`planners.direct.refine_min_time`.
 
     Fixed heading: the stage-1 trajectory (boundary mapping values). Optimised heading: the
@@ -959,7 +972,9 @@ def _plan_direct(ctx: _Context, kind: str, t_start: float) -> PlanResult:
     is slower, 47.50 s, from the slower start).
     """
     opt, veh, course = ctx.options, ctx.vehicle, ctx.course
-    if opt.heading == "fixed":
+    if given is not None:
+        start, mapping, stages = given.trajectory, given.mapping, list(given.stages)
+    elif opt.heading == "fixed":
         lam0, lam1, s1 = _stage1(ctx)
         mapping = boundary_mapping(lam0, lam1, kind=kind, grade=ctx.grade, n_values=opt.n_values)
         start = MappedTrajectory(path=ctx.path, heading=ctx.heading, mapping=mapping,
@@ -982,7 +997,7 @@ def _plan_direct(ctx: _Context, kind: str, t_start: float) -> PlanResult:
             res = refine_min_time(course, start, max_iter=VELOCITY_FIRST_ITER,
                                   unconverged="raise", **kw)
         except PlannerError as exc:
-            if exc.status != "unconverged":
+            if exc.status != "unconverged" or not hasattr(start, "stretched"):
                 raise
             res = refine_min_time(course, start.stretched(VELOCITY_RETRY_STRETCH), **kw)
             note = f", from the start flown {VELOCITY_RETRY_STRETCH}x slower ({exc})"

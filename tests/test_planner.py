@@ -188,3 +188,28 @@ def test_cli_plan_and_failure(tmp_path):
                          text=True, timeout=60)
     assert res.returncode == 1 and "unknown course" in res.stderr
     assert not bad.exists()
+
+
+def test_direct_plan_refines_a_given_start(single_gate_plan, monkeypatch):
+    """plan(start=...) hands that plan's trajectory to the direct refinement and keeps its
+    stages (reproduce's velocity rows start from the optimised rows' plans this way)."""
+    import types
+
+    import planners.planner as planner_mod
+
+    given = single_gate_plan
+    seen = {}
+
+    def fake_refine(course, start, **kw):
+        seen["start"], seen["heading"] = start, kw["heading"]
+        return types.SimpleNamespace(trajectory=start, iterations=0, status="Solve_Succeeded",
+                                     solves=1, check=given.check)
+
+    monkeypatch.setattr(planner_mod, "refine_min_time", fake_refine)
+    course = load_course("thesis-5.2-single-gate")
+    r = plan(course, PlanOptions(method="direct", heading="optimised"), start=given)
+    assert seen["start"] is given.trajectory and seen["heading"] == "optimised"
+    assert [s.name for s in r.stages] == [s.name for s in given.stages] + ["direct"]
+    assert r.stages[-1].lap_time == pytest.approx(given.lap_time)
+    with pytest.raises(ValueError, match="start= is for method 'direct'"):
+        plan(course, PlanOptions(**FAST), start=given)
