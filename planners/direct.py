@@ -488,11 +488,12 @@ def _settle(traj: SplineTrajectory, course: Course, limits: Limits, check_hz: fl
     """The same path re-timed by the least factor ``1 -+ 1e-6 * 2^k`` that passes the re-check.
 
     Used when the cuts left a violation and no collision; of each pair the faster is tried
-    first. The path, so the gates and collisions, stays. Slower is not always safer: near free fall
-    (collective ~ 0, ``b3`` turning fast) the rotor thrusts change by ~60 N per unit of the
-    factor in either direction (thesis-8.1 fixed: 12.006 N at 1.0001x), so both directions
-    are tried, up to ``SETTLE_STRETCH - 1`` away. Returns ``(traj, check, 1.0)`` unchanged
-    when none passes (the caller's check then raises).
+    first, up to ``SETTLE_STRETCH - 1`` away. The path, so the gates and collisions, stays.
+    Slower is not always safer: near free fall (collective ~ 0, ``b3`` turning fast) the rotor
+    thrusts can change by thousands of N per unit of the factor either way (one thesis-8.1
+    fixed plan: +6e-3 N at 1 + 1e-6, +0.43 N at 1 -+ 6.4e-5); where the worst instant is such
+    a point no factor may pass. Returns ``(traj, check, 1.0)`` unchanged when none passes (the
+    caller's check then raises).
     """
     delta = 1e-6
     while delta <= SETTLE_STRETCH - 1.0:

@@ -334,27 +334,34 @@ def test_speed_and_acceleration_bounds_build_and_report(direct_81):
     assert err.value.status == "infeasible"
 
 
-def test_a_violation_left_by_the_cuts_is_cleared_by_the_least_re_timing(direct_81):
+def test_a_violation_left_by_the_cuts_is_cleared_by_the_least_re_timing():
     """_settle flies the same path 1 -+ 1e-6 * 2^k times as long, the first that passes the
-    re-check (the h-shape optimised plan once ended 5.4e-5 N over), and gives up past 2 %."""
-    course, res = direct_81
-    tr = res.trajectory
-    top = float(res.check.thrusts.max())
-    tight = Limits.for_vehicle(replace(tr.vehicle, thrust_max=top - 2e-5))
+    re-check (the h-shape optimised plan once ended 5.4e-5 N over), and gives up past 2 %.
+
+    On a rest-to-rest line 20 m above thesis-8.1's gates (no collision) the thrust peak falls
+    as the lap slows, so the least slower factor clears a limit set just under it."""
+    course = load_course("thesis-8.1")
+    veh = load_vehicle("standard")
+    knots = np.r_[np.zeros(DEGREE + 1), np.ones(DEGREE + 1)]
+    a, b = np.array([0.0, 0.0, -20.0]), np.array([10.0, 0.0, -20.0])
+    line = np.array([a, a, a, b, b, b])  # at rest at both ends to the acceleration
+    tr = SplineTrajectory((BSpline(knots, line, DEGREE),), np.array([5.0]), veh, course=course)
+    top = float(_recheck(tr, course, Limits.for_vehicle(veh), 1000.0).feasibility.thrusts.max())
+    tight = Limits.for_vehicle(replace(veh, thrust_max=top - 2e-5))
     before = _recheck(tr, course, tight, 1000.0)
-    assert before.violation.max() > 0
+    assert before.violation.max() > 0 and not before.hits.any()
     timed, check, factor = _settle(tr, course, tight, 1000.0, None, before)
-    assert factor != 1.0 and abs(factor - 1.0) <= 0.02
+    assert 1.0 < factor <= 1.02
     assert not np.any(check.violation > 0)
     assert float(check.feasibility.thrusts.max()) <= top - 2e-5
     assert timed.duration == pytest.approx(factor * tr.duration, rel=1e-12)
     t = np.linspace(0.0, tr.duration, 200)
     np.testing.assert_allclose(timed.evaluate(factor * t).pos, tr.evaluate(t).pos, atol=1e-12)
-    delta = abs(factor - 1.0)
+    delta = factor - 1.0
     if delta > 1.5e-6:  # the step before, both ways, still violates: the least re-timing
         for f in (1.0 - delta / 2, 1.0 + delta / 2):
             assert _recheck(tr.stretched(f), course, tight, 1000.0).violation.max() > 0
-    hopeless = Limits.for_vehicle(replace(tr.vehicle, thrust_max=top - 1.0))
+    hopeless = Limits.for_vehicle(replace(veh, thrust_max=top - 1.0))  # under hover: no timing
     check = _recheck(tr, course, hopeless, 1000.0)
     same, again, factor = _settle(tr, course, hopeless, 1000.0, None, check)
     assert factor == 1.0 and same is tr and again is check
