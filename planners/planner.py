@@ -102,6 +102,14 @@ class PlanOptions:
             is large; finer knots there let ``lambda`` fall soon after (thesis-8.1 standard:
             73.1 -> 49.1 s with one BLAS thread, 57.0 s with two: SLSQP's path is round-off
             sensitive there). With a fixed heading graded knots were slower (18.1 against 15.0 s).
+        direct_intervals: method ``direct``: knot intervals over the lap, shared among the
+            legs (:func:`planners.direct.refine_min_time`'s ``intervals``), or several: one
+            refinement from the same start for each, the fastest kept. None: ``(56, 112)`` for
+            the optimised heading, ``56`` otherwise. The optimised heading's yaw is a spline on
+            the path's knots and its limit a rotor thrust difference that must switch quickly
+            (yaw authority at hover 0.032 rad/s^2); each count ends in its own local optimum
+            (thesis-8.1, one BLAS thread, 56 / 112: standard 20.84 / 19.14 s, cross 22.70 /
+            20.64 s, h-shape 20.73 / 21.3+ s; 84 gave 22.48 s on standard).
         samples: tau samples of the feasibility grid.
         path_kind: virtual path kind (``"polynomial"`` or ``"piecewise"``).
         max_speed: speed bound, m/s (8.3) or None.
@@ -134,6 +142,7 @@ class PlanOptions:
     solver: Literal["slsqp", "penalty"] = "slsqp"
     n_values: int = 25
     mapping_grade: float | None = None
+    direct_intervals: int | tuple[int, ...] | None = None
     samples: int = 400
     path_kind: Literal["polynomial", "piecewise"] = "piecewise"
     max_speed: float | None = None
@@ -169,6 +178,12 @@ class PlanOptions:
         if not (np.isfinite(self.min_planar_speed) and self.min_planar_speed >= 0.0):
             raise ValueError(f"min_planar_speed must be a speed >= 0 m/s (got "
                              f"{self.min_planar_speed!r})")
+        if self.direct_intervals is not None:
+            counts = np.atleast_1d(np.asarray(self.direct_intervals, dtype=object))
+            if counts.size == 0 or not all(isinstance(n, (int, np.integer))
+                                           and not isinstance(n, bool) and n >= 3 for n in counts):
+                raise ValueError(f"direct_intervals must be an integer >= 3, a tuple of them, or "
+                                 f"None (got {self.direct_intervals!r})")
         if self.samples < 50:
             raise ValueError(f"samples must be >= 50 (got {self.samples})")
         if self.mapping_grade is not None:
@@ -187,6 +202,14 @@ class PlanOptions:
             if tuple(self.limit_interval) != (0.0, 1.0):
                 raise ValueError("method 'direct' applies max_speed/max_accel to the whole lap; "
                                  "leave limit_interval at (0, 1) or use method 'bspline'")
+
+    @property
+    def intervals(self) -> tuple[int, ...]:
+        """``direct_intervals`` resolved (None: ``(56, 112)`` optimised heading, else ``(56,)``)."""
+        if self.direct_intervals is not None:
+            return tuple(int(n) for n in np.atleast_1d(np.asarray(self.direct_intervals,
+                                                                  dtype=object)))
+        return (56, 112) if self.heading == "optimised" else (56,)
 
     @property
     def knot_grade(self) -> float:
@@ -951,6 +974,42 @@ def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle
     return PlanResult(traj, final_ws, mapping, stages, opt, time.perf_counter() - t_start, feas)
 
 
+def _refine(course: Course, start, opt: PlanOptions, kw: dict, intervals: int):
+    """One refinement; the velocity heading's fallback to a slower start (see _plan_direct)."""
+    if opt.heading != "velocity":
+        return refine_min_time(course, start, intervals=intervals, **kw), ""
+    try:
+        return refine_min_time(course, start, max_iter=VELOCITY_FIRST_ITER, unconverged="raise",
+                               intervals=intervals, **kw), ""
+    except PlannerError as exc:
+        if exc.status != "unconverged" or not hasattr(start, "stretched"):
+            raise
+        res = refine_min_time(course, start.stretched(VELOCITY_RETRY_STRETCH),
+                              intervals=intervals, **kw)
+        return res, f", from the start flown {VELOCITY_RETRY_STRETCH}x slower ({exc})"
+
+
+def _best_refinement(course: Course, start, opt: PlanOptions, kw: dict):
+    """One refinement per ``opt.intervals``; the fastest that succeeds (else the first error)."""
+    best, note, first_error = None, "", None
+    laps = []
+    for n in opt.intervals:
+        try:
+            res, how = _refine(course, start, opt, kw, n)
+        except PlannerError as exc:
+            first_error = first_error or exc
+            laps.append(f"{n}: failed")
+            continue
+        laps.append(f"{n}: {res.trajectory.duration:.2f} s")
+        if best is None or res.trajectory.duration < best.trajectory.duration:
+            best, note = res, how
+    if best is None:
+        raise first_error
+    if len(laps) > 1:
+        note += f"; knot intervals {', '.join(laps)}"
+    return best, note
+
+
 VELOCITY_FIRST_ITER = 1500  # velocity/direct: IPOPT iterations before the slower start
 VELOCITY_RETRY_STRETCH = 1.3
 
@@ -962,7 +1021,8 @@ def _plan_direct(ctx: _Context, kind: str, t_start: float, given: PlanResult | N
     Fixed heading: the stage-1 trajectory (boundary mapping values). Optimised heading: the
     whole ``bspline`` plan with that heading, which is feasible and inside the cone (from the
     stage-1 trajectory the refinement was 4x slower and found a slower local optimum:
-    thesis-8.1 standard 32.78 s in 563 s against 27.97 s in 134 s). Velocity heading: the
+    thesis-8.1 standard 32.78 s in 563 s against 27.97 s in 134 s), refined once per
+    ``PlanOptions.intervals`` (56 and 112 knot intervals), the faster kept. Velocity heading: the
     ``direct`` plan with the optimised heading (its path already turns within the cone of
     the velocity, so the exact velocity heading is nearly feasible on it); from the
     ``bspline`` velocity plan or the stage-1 trajectory IPOPT ended infeasible. When its first
@@ -991,18 +1051,7 @@ def _plan_direct(ctx: _Context, kind: str, t_start: float, given: PlanResult | N
     kw = dict(vehicle=veh, yaw=opt.yaw, max_speed=opt.max_speed, max_accel=opt.max_accel,
               check_hz=opt.check_hz, heading=opt.heading, heading_tol=opt.heading_tol,
               min_planar_speed=opt.min_planar_speed)
-    note = ""
-    if opt.heading == "velocity":
-        try:
-            res = refine_min_time(course, start, max_iter=VELOCITY_FIRST_ITER,
-                                  unconverged="raise", **kw)
-        except PlannerError as exc:
-            if exc.status != "unconverged" or not hasattr(start, "stretched"):
-                raise
-            res = refine_min_time(course, start.stretched(VELOCITY_RETRY_STRETCH), **kw)
-            note = f", from the start flown {VELOCITY_RETRY_STRETCH}x slower ({exc})"
-    else:
-        res = refine_min_time(course, start, **kw)
+    res, note = _best_refinement(course, start, opt, kw)
     s2 = StageResult("direct", res.trajectory.duration, time.perf_counter() - t0, res.iterations,
                      f"{res.status}, {res.solves} solves{note}")
     return PlanResult(res.trajectory, replace(ctx.waypoints, path=ctx.path), mapping,

@@ -165,6 +165,12 @@ def test_direct_heading_arguments_are_checked():
     for bad in (-0.1, float("nan")):
         with pytest.raises(ValueError, match="min_planar_speed must be a speed >= 0"):
             PlanOptions(method="direct", heading="optimised", min_planar_speed=bad)
+    for bad in (2, 3.5, True, (), (56, 2)):
+        with pytest.raises(ValueError, match="direct_intervals must be an integer >= 3"):
+            PlanOptions(method="direct", direct_intervals=bad)
+    assert PlanOptions(method="direct", heading="optimised").intervals == (56, 112)
+    assert PlanOptions(method="direct", heading="velocity").intervals == (56,)
+    assert PlanOptions(method="direct", heading="optimised", direct_intervals=40).intervals == (40,)
 
 
 def _two_legs(vehicle):
@@ -280,7 +286,8 @@ def test_direct_optimised_heading_stays_in_the_cone_and_beats_bspline(tmp_path):
     floor, within the rotor limits, and faster than the bspline plan it starts from."""
     course = load_course("thesis-8.1")  # ~3.5 min; on thesis-5.2-single-gate IPOPT wandered
     tol = np.deg2rad(15.0)
-    res = plan(course, PlanOptions(heading="optimised", heading_tol=tol, method="direct"))
+    res = plan(course, PlanOptions(heading="optimised", heading_tol=tol, method="direct",
+                                   direct_intervals=56))  # one of the default's two solves
     names = [s.name for s in res.stages]
     assert names[-1] == "direct" and "boundary" in names
     assert res.lap_time < 0.99 * res.stages[-2].lap_time  # the bspline plan it refined

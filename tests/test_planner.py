@@ -192,24 +192,34 @@ def test_cli_plan_and_failure(tmp_path):
 
 def test_direct_plan_refines_a_given_start(single_gate_plan, monkeypatch):
     """plan(start=...) hands that plan's trajectory to the direct refinement and keeps its
-    stages (reproduce's velocity rows start from the optimised rows' plans this way)."""
+    stages (reproduce's velocity rows start from the optimised rows' plans this way); with
+    several knot-interval counts each refines that start and the fastest is kept, a failed
+    one skipped."""
     import types
 
     import planners.planner as planner_mod
 
     given = single_gate_plan
-    seen = {}
+    seen = []
+    laps = {56: 3.0, 112: 2.5, 84: None}
 
-    def fake_refine(course, start, **kw):
-        seen["start"], seen["heading"] = start, kw["heading"]
-        return types.SimpleNamespace(trajectory=start, iterations=0, status="Solve_Succeeded",
+    def fake_refine(course, start, *, intervals, **kw):
+        seen.append((start, kw["heading"], intervals))
+        if laps[intervals] is None:
+            raise PlannerError("no", status="infeasible")
+        traj = types.SimpleNamespace(duration=laps[intervals])
+        return types.SimpleNamespace(trajectory=traj, iterations=0, status="Solve_Succeeded",
                                      solves=1, check=given.check)
 
     monkeypatch.setattr(planner_mod, "refine_min_time", fake_refine)
     course = load_course("thesis-5.2-single-gate")
     r = plan(course, PlanOptions(method="direct", heading="optimised"), start=given)
-    assert seen["start"] is given.trajectory and seen["heading"] == "optimised"
+    assert seen == [(given.trajectory, "optimised", 56), (given.trajectory, "optimised", 112)]
     assert [s.name for s in r.stages] == [s.name for s in given.stages] + ["direct"]
-    assert r.stages[-1].lap_time == pytest.approx(given.lap_time)
+    assert r.lap_time == 2.5 and "knot intervals 56: 3.00 s, 112: 2.50 s" in r.stages[-1].message
+    r = plan(course, PlanOptions(method="direct", direct_intervals=(84, 56)), start=given)
+    assert r.lap_time == 3.0 and "84: failed" in r.stages[-1].message
+    with pytest.raises(PlannerError, match="no"):
+        plan(course, PlanOptions(method="direct", direct_intervals=84), start=given)
     with pytest.raises(ValueError, match="start= is for method 'direct'"):
         plan(course, PlanOptions(**FAST), start=given)
