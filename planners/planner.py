@@ -109,7 +109,8 @@ class PlanOptions:
             the path's knots and its limit a rotor thrust difference that must switch quickly
             (yaw authority at hover 0.032 rad/s^2); each count ends in its own local optimum
             (thesis-8.1, one BLAS thread, 56 / 112: standard 20.84 / 19.14 s, cross 22.70 /
-            20.64 s, h-shape 20.73 / 20.35 s; 84 gave 22.48 s on standard).
+            20.64 s, h-shape 20.73 / 20.35 s; 84 gave 22.48 s on standard; with two threads
+            standard 22.94 / 25.84 s: round-off picks the optimum).
         samples: tau samples of the feasibility grid.
         path_kind: virtual path kind (``"polynomial"`` or ``"piecewise"``).
         max_speed: speed bound, m/s (8.3) or None.
