@@ -72,6 +72,11 @@ _FEAS_TOL = 1e-6  # N (or m/s, m/s^2): solver tolerance on the constraints
 _MARGIN = 5e-3  # N kept inside the thrust limits while optimising
 
 
+def _counts(value) -> tuple:
+    """``direct_intervals`` as a tuple of its entries (one int, or a sequence), unconverted."""
+    return tuple(np.atleast_1d(np.asarray(value, dtype=object)))
+
+
 @dataclass(frozen=True)
 class PlanOptions:
     """Planner options (defaults: the toolkit's best; ``thesis()`` gives the thesis's settings).
@@ -180,9 +185,9 @@ class PlanOptions:
             raise ValueError(f"min_planar_speed must be a speed >= 0 m/s (got "
                              f"{self.min_planar_speed!r})")
         if self.direct_intervals is not None:
-            counts = np.atleast_1d(np.asarray(self.direct_intervals, dtype=object))
-            if counts.size == 0 or not all(isinstance(n, (int, np.integer))
-                                           and not isinstance(n, bool) and n >= 3 for n in counts):
+            counts = _counts(self.direct_intervals)
+            if not counts or not all(isinstance(n, (int, np.integer)) and not isinstance(n, bool)
+                                     and n >= 3 for n in counts):
                 raise ValueError(f"direct_intervals must be an integer >= 3, a tuple of them, or "
                                  f"None (got {self.direct_intervals!r})")
         if self.samples < 50:
@@ -208,8 +213,7 @@ class PlanOptions:
     def intervals(self) -> tuple[int, ...]:
         """``direct_intervals`` resolved (None: ``(56, 112)`` optimised heading, else ``(56,)``)."""
         if self.direct_intervals is not None:
-            return tuple(int(n) for n in np.atleast_1d(np.asarray(self.direct_intervals,
-                                                                  dtype=object)))
+            return tuple(int(n) for n in _counts(self.direct_intervals))
         return (56, 112) if self.heading == "optimised" else (56,)
 
     @property
@@ -975,6 +979,10 @@ def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle
     return PlanResult(traj, final_ws, mapping, stages, opt, time.perf_counter() - t_start, feas)
 
 
+VELOCITY_FIRST_ITER = 1500  # velocity/direct: IPOPT iterations before the slower start
+VELOCITY_RETRY_STRETCH = 1.3
+
+
 def _refine(course: Course, start, opt: PlanOptions, kw: dict, intervals: int):
     """One refinement; the velocity heading's fallback to a slower start (see _plan_direct)."""
     if opt.heading != "velocity":
@@ -1009,10 +1017,6 @@ def _best_refinement(course: Course, start, opt: PlanOptions, kw: dict):
     if len(laps) > 1:
         note += f"; knot intervals {', '.join(laps)}"
     return best, note
-
-
-VELOCITY_FIRST_ITER = 1500  # velocity/direct: IPOPT iterations before the slower start
-VELOCITY_RETRY_STRETCH = 1.3
 
 
 def _plan_direct(ctx: _Context, kind: str, t_start: float, given: PlanResult | None = None
