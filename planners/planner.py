@@ -60,6 +60,7 @@ from planners.mapping import (
     mapping_basis,
     time_derivatives,
 )
+from planners.threads import single_thread_blas
 from planners.trajectory import MappedTrajectory
 from planners.virtual import VirtualPath, optimise_tau, solve_path, virtual_conditions
 from planners.wsa import WaypointSet, path_collisions, select_waypoints
@@ -113,9 +114,10 @@ class PlanOptions:
             the optimised heading, ``56`` otherwise. The optimised heading's yaw is a spline on
             the path's knots and its limit a rotor thrust difference that must switch quickly
             (yaw authority at hover 0.032 rad/s^2); each count ends in its own local optimum
-            (thesis-8.1, one BLAS thread, 56 / 112: standard 20.84 / 19.14 s, cross 22.70 /
-            20.64 s, h-shape 20.73 / 20.35 s; 84 gave 22.48 s on standard; with two threads
-            standard 22.94 / 25.84 s: round-off picks the optimum).
+            (thesis-8.1, 56 / 112: standard 20.84 / 19.14 s, cross 22.70 / 20.64 s, h-shape
+            20.73 / 20.35 s; 84 gave 22.48 s on standard). Round-off picks the optimum (with
+            two BLAS threads standard gave 22.94 / 25.84 s), so the direct method runs with one
+            (:mod:`planners.threads`) whatever the core count.
         samples: tau samples of the feasibility grid.
         path_kind: virtual path kind (``"polynomial"`` or ``"piecewise"``).
         max_speed: speed bound, m/s (8.3) or None.
@@ -904,12 +906,14 @@ def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle
     if start is not None and opt.method != "direct":
         raise ValueError(f"start= is for method 'direct' (got method {opt.method!r}); leave it "
                          "out")
+    if opt.method == "direct":  # its local optimum is round-off sensitive: see planners.threads
+        with single_thread_blas():
+            return _plan_direct(make_context(course, opt, vehicle=vehicle), "bspline", t_start,
+                                start)
     ctx = make_context(course, opt, vehicle=vehicle)
     veh = ctx.vehicle
     kind = "polynomial" if opt.method in ("polynomial", "heuristic") else "bspline"
     stages: list[StageResult] = []
-    if opt.method == "direct":
-        return _plan_direct(ctx, kind, t_start, start)
     for _attempt in range(3):
         lam0, lam1, s1 = _stage1(ctx)
         stages.append(s1)

@@ -372,3 +372,26 @@ def test_a_violation_left_by_the_cuts_is_cleared_by_the_least_re_timing():
     check = _recheck(tr, course, hopeless, 1000.0)
     same, again, factor = _settle(tr, course, hopeless, 1000.0, None, check)
     assert factor == 1.0 and same is tr and again is check
+
+
+def test_single_thread_blas_limits_both_blas_libraries_and_restores_them():
+    """numpy/scipy's OpenBLAS (threadpoolctl) and CasADi's bundled one (IPOPT's linear solver)
+    run one thread inside, nested too, and get their own counts back after."""
+    from threadpoolctl import threadpool_info
+
+    from planners.threads import _casadi_openblas, single_thread_blas
+
+    lib = _casadi_openblas()
+    assert lib is not None  # the dev extra installs CasADi, which bundles it
+    lib.openblas_set_num_threads(2)
+    casadi_before = lib.openblas_get_num_threads()  # 2, or fewer on a one-core machine
+    before = [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+    with single_thread_blas():
+        with single_thread_blas():
+            assert lib.openblas_get_num_threads() == 1
+        assert {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"} == {1}
+        assert lib.openblas_get_num_threads() == 1
+        a = np.random.default_rng(0).normal(size=(200, 200))
+        np.testing.assert_allclose(a @ np.linalg.inv(a), np.eye(200), atol=1e-8)
+    assert [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"] == before
+    assert lib.openblas_get_num_threads() == casadi_before
