@@ -110,14 +110,16 @@ class PlanOptions:
             sensitive there). With a fixed heading graded knots were slower (18.1 against 15.0 s).
         direct_intervals: method ``direct``: knot intervals over the lap, shared among the
             legs (:func:`planners.direct.refine_min_time`'s ``intervals``), or several: one
-            refinement from the same start for each, the fastest kept. None: ``(56, 112)`` for
-            the optimised heading, ``56`` otherwise. The optimised heading's yaw is a spline on
-            the path's knots and its limit a rotor thrust difference that must switch quickly
-            (yaw authority at hover 0.032 rad/s^2); each count ends in its own local optimum
-            (thesis-8.1, 56 / 112: standard 20.84 / 19.14 s, cross 22.70 / 20.64 s, h-shape
-            20.73 / 20.35 s; 84 gave 22.48 s on standard). Round-off picks the optimum (with
-            two BLAS threads standard gave 22.94 / 25.84 s), so the direct method runs with one
-            (:mod:`planners.threads`) whatever the core count.
+            refinement from the same start for each, the fastest kept. None: ``(112, 168)``
+            for the optimised heading, ``56`` otherwise. The optimised heading's yaw is a
+            spline on the path's knots and its limit a rotor thrust difference that must switch
+            quickly (yaw authority at hover 0.032 rad/s^2), so finer knots pay, and each count
+            ends in its own local optimum (thesis-8.1, 56 / 112 / 168: standard 20.84 / 19.14 /
+            18.33 s, cross 22.70 / 20.64 / 18.46 s, h-shape 20.73 / 20.35 / 18.65 s; 84 gave
+            22.48 s on standard, 140 19.56 s on cross and failed its re-check on h-shape).
+            Round-off picks the optimum (with two BLAS threads standard gave 22.94 s at 56 and
+            25.84 s at 112), so the direct method runs with one (:mod:`planners.threads`)
+            whatever the core count.
         samples: tau samples of the feasibility grid.
         path_kind: virtual path kind (``"polynomial"`` or ``"piecewise"``).
         max_speed: speed bound, m/s (8.3) or None.
@@ -213,10 +215,10 @@ class PlanOptions:
 
     @property
     def intervals(self) -> tuple[int, ...]:
-        """``direct_intervals`` resolved (None: ``(56, 112)`` optimised heading, else ``(56,)``)."""
+        """``direct_intervals`` resolved (None: ``(112, 168)`` optimised heading, else ``(56,)``)."""
         if self.direct_intervals is not None:
             return tuple(int(n) for n in _counts(self.direct_intervals))
-        return (56, 112) if self.heading == "optimised" else (56,)
+        return (112, 168) if self.heading == "optimised" else (56,)
 
     @property
     def knot_grade(self) -> float:
@@ -1031,7 +1033,7 @@ def _plan_direct(ctx: _Context, kind: str, t_start: float, given: PlanResult | N
     whole ``bspline`` plan with that heading, which is feasible and inside the cone (from the
     stage-1 trajectory the refinement was 4x slower and found a slower local optimum:
     thesis-8.1 standard 32.78 s in 563 s against 27.97 s in 134 s), refined once per
-    ``PlanOptions.intervals`` (56 and 112 knot intervals), the faster kept. Velocity heading: the
+    ``PlanOptions.intervals`` (112 and 168 knot intervals), the faster kept. Velocity heading: the
     ``direct`` plan with the optimised heading (its path already turns within the cone of
     the velocity, so the exact velocity heading is nearly feasible on it); from the
     ``bspline`` velocity plan or the stage-1 trajectory IPOPT ended infeasible. When its first

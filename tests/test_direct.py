@@ -168,7 +168,7 @@ def test_direct_heading_arguments_are_checked():
     for bad in (2, 3.5, True, (), (56, 2)):
         with pytest.raises(ValueError, match="direct_intervals must be an integer >= 3"):
             PlanOptions(method="direct", direct_intervals=bad)
-    assert PlanOptions(method="direct", heading="optimised").intervals == (56, 112)
+    assert PlanOptions(method="direct", heading="optimised").intervals == (112, 168)
     assert PlanOptions(method="direct", heading="velocity").intervals == (56,)
     assert PlanOptions(method="direct", heading="optimised", direct_intervals=40).intervals == (40,)
 
