@@ -986,6 +986,7 @@ def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle
 
 
 VELOCITY_FIRST_ITER = 1500  # velocity/direct: IPOPT iterations before the slower start
+VELOCITY_START_INTERVALS = (112,)  # velocity/direct: its optimised-heading start's knot intervals
 VELOCITY_RETRY_STRETCH = 1.3
 
 
@@ -1035,8 +1036,11 @@ def _plan_direct(ctx: _Context, kind: str, t_start: float, given: PlanResult | N
     thesis-8.1 standard 32.78 s in 563 s against 27.97 s in 134 s), refined once per
     ``PlanOptions.intervals`` (112 and 168 knot intervals), the faster kept. Velocity heading: the
     ``direct`` plan with the optimised heading (its path already turns within the cone of
-    the velocity, so the exact velocity heading is nearly feasible on it); from the
-    ``bspline`` velocity plan or the stage-1 trajectory IPOPT ended infeasible. When its first
+    the velocity, so the exact velocity heading is nearly feasible on it), refined with
+    ``VELOCITY_START_INTERVALS`` (112) only: from the 168-interval plans, which the optimised
+    heading keeps, the first velocity solve ended infeasible on cross (1114 iterations) and
+    unconverged on h-shape (1500), and standard gave 35.28 s against 35.06 s from 112; from
+    the ``bspline`` velocity plan or the stage-1 trajectory IPOPT ended infeasible. When its first
     solve has not converged in ``VELOCITY_FIRST_ITER`` iterations, it starts again from that
     plan flown ``VELOCITY_RETRY_STRETCH`` times slower (thesis-8.1 cross: 3000 iterations
     without converging, against 35.45 s from the slower start; standard converges in 796 and
@@ -1053,7 +1057,8 @@ def _plan_direct(ctx: _Context, kind: str, t_start: float, given: PlanResult | N
         stages = [s1]
     else:
         first = (replace(opt, method="bspline") if opt.heading == "optimised" else
-                 replace(opt, heading="optimised", method="direct"))
+                 replace(opt, heading="optimised", method="direct",
+                         direct_intervals=VELOCITY_START_INTERVALS))
         base = plan(course, first, vehicle=veh)
         start, mapping, stages = base.trajectory, base.mapping, list(base.stages)
     if opt.thrust_max is not None:  # ctx.limits has it already

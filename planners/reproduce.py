@@ -12,8 +12,8 @@
 * beyond the thesis, ``method="direct"`` (:mod:`planners.direct`) for the fixed-heading rows,
   8.3 and thesis-6.2, and (full run only) the optimised-heading rows with a heading spline
   and the velocity-heading rows (the heading the planar velocity's angle inside the NLP),
-  each refined from its layout's optimised row (``plan(start=...)``; its wall time counts
-  that row's as well).
+  each refined from its own 112-interval optimised-heading plan (``plan`` plans it; its wall
+  time counts it).
 
 Every row has our lap time, our planning wall time and the thesis's lap time; ``--quick`` runs
 a subset (one case per table). Results go to ``DIR/reproduce.json`` and figures to ``DIR``.
@@ -42,16 +42,14 @@ STAGES_6_2 = {"heuristic": (18.50, 16.20, 12.65), "polynomial": (18.50, 13.09, 1
 TOLS_8_10 = [5, 10, 15, 20, 25, 30, 35, 40, 45, 50, 60, 70, 80, 90, 120, 150, 180]
 
 
-def _run(course_name: str, options: PlanOptions, start: dict | None = None) -> dict:
+def _run(course_name: str, options: PlanOptions) -> dict:
     t0 = time.perf_counter()
-    given = start.get("_result") if start else None
     try:
-        r = plan(load_course(course_name), options, start=given)
+        r = plan(load_course(course_name), options)
     except PlannerError as exc:
         return {"ok": False, "error": str(exc), "wall_time_s": time.perf_counter() - t0}
     s = r.check
-    wall = r.wall_time + (given.wall_time if given is not None else 0.0)  # with its start's
-    return {"ok": True, "lap_time_s": round(r.lap_time, 3), "wall_time_s": round(wall, 2),
+    return {"ok": True, "lap_time_s": round(r.lap_time, 3), "wall_time_s": round(r.wall_time, 2),
             "max_thrust_N": round(float(np.nanmax(s.thrusts)), 4),
             "min_thrust_N": round(float(np.nanmin(s.thrusts)), 4),
             "stages": [(st.name, round(st.lap_time, 3)) for st in r.stages], "_result": r}
@@ -119,9 +117,9 @@ def reproduce(out: Path, quick: bool = False) -> dict:
             print(_row(f"{layout}, optimised, direct", r, TABLE_8_2[(layout, "optimised")],
                        optimal.get(layout)), flush=True)
         for layout in ("standard", "cross", "h-shape"):  # the exact velocity heading, from
-            r = _run("thesis-8.1", PlanOptions(layout=layout, method="direct",  # the row above
-                                               heading="velocity"),
-                     start=results[f"8.2|{layout}|optimised|direct"])
+            # its own 112-interval optimised start (the row above keeps 168 where faster)
+            r = _run("thesis-8.1", PlanOptions(layout=layout, method="direct",
+                                               heading="velocity"))
             results[f"8.2|{layout}|velocity|direct"] = r
             print(_row(f"{layout}, velocity, direct", r, TABLE_8_2[(layout, "velocity")],
                        optimal.get(layout)), flush=True)

@@ -192,16 +192,15 @@ def test_cli_plan_and_failure(tmp_path):
 
 def test_direct_plan_refines_a_given_start(single_gate_plan, monkeypatch):
     """plan(start=...) hands that plan's trajectory to the direct refinement and keeps its
-    stages (reproduce's velocity rows start from the optimised rows' plans this way); with
-    several knot-interval counts each refines that start and the fastest is kept, a failed
-    one skipped."""
+    stages; with several knot-interval counts (the optimised heading's default 112 and 168)
+    each refines that start and the fastest is kept, a failed one skipped."""
     import types
 
     import planners.planner as planner_mod
 
     given = single_gate_plan
     seen = []
-    laps = {56: 3.0, 112: 2.5, 84: None}
+    laps = {56: 3.0, 112: 2.5, 168: 2.75, 84: None}
 
     def fake_refine(course, start, *, intervals, **kw):
         seen.append((start, kw["heading"], intervals))
@@ -214,9 +213,12 @@ def test_direct_plan_refines_a_given_start(single_gate_plan, monkeypatch):
     monkeypatch.setattr(planner_mod, "refine_min_time", fake_refine)
     course = load_course("thesis-5.2-single-gate")
     r = plan(course, PlanOptions(method="direct", heading="optimised"), start=given)
-    assert seen == [(given.trajectory, "optimised", 56), (given.trajectory, "optimised", 112)]
+    assert seen == [(given.trajectory, "optimised", 112), (given.trajectory, "optimised", 168)]
     assert [s.name for s in r.stages] == [s.name for s in given.stages] + ["direct"]
-    assert r.lap_time == 2.5 and "knot intervals 56: 3.00 s, 112: 2.50 s" in r.stages[-1].message
+    assert r.lap_time == 2.5 and "knot intervals 112: 2.50 s, 168: 2.75 s" in r.stages[-1].message
+    seen.clear()  # the velocity heading: its optimised start with 112 intervals only
+    plan(course, PlanOptions(method="direct", heading="velocity", **FAST))
+    assert [(h, n) for _, h, n in seen] == [("optimised", 112), ("velocity", 56)]
     r = plan(course, PlanOptions(method="direct", direct_intervals=(84, 56)), start=given)
     assert r.lap_time == 3.0 and "84: failed" in r.stages[-1].message
     with pytest.raises(PlannerError, match="no"):
