@@ -1037,10 +1037,12 @@ def _plan_direct(ctx: _Context, kind: str, t_start: float, given: PlanResult | N
     ``PlanOptions.intervals`` (112 and 168 knot intervals), the faster kept. Velocity heading: the
     ``direct`` plan with the optimised heading (its path already turns within the cone of
     the velocity, so the exact velocity heading is nearly feasible on it), refined with
-    ``VELOCITY_START_INTERVALS`` (112) only: from the 168-interval plans, which the optimised
-    heading keeps, the first velocity solve ended infeasible on cross (1114 iterations) and
-    unconverged on h-shape (1500), and standard gave 35.28 s against 35.06 s from 112; from
-    the ``bspline`` velocity plan or the stage-1 trajectory IPOPT ended infeasible. When its first
+    ``VELOCITY_START_INTERVALS`` (112) only: from the 168-interval plans (re-sampled from their
+    files), which the optimised heading keeps, the first velocity solve ended infeasible on
+    cross (1114 iterations) and unconverged on h-shape (1500); standard gave 35.28 s. From the
+    112-interval plan itself standard gives 45.25 s, from it re-sampled 35.06 s: the local
+    optimum is that sensitive to the start. From the ``bspline`` velocity plan or the stage-1
+    trajectory IPOPT ended infeasible. When its first
     solve has not converged in ``VELOCITY_FIRST_ITER`` iterations, it starts again from that
     plan flown ``VELOCITY_RETRY_STRETCH`` times slower (thesis-8.1 cross: 3000 iterations
     without converging, against 35.45 s from the slower start; standard converges in 796 and
