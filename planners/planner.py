@@ -910,8 +910,7 @@ def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle
                          "out")
     if opt.method == "direct":  # its local optimum is round-off sensitive: see planners.threads
         with single_thread_blas():
-            return _plan_direct(make_context(course, opt, vehicle=vehicle), "bspline", t_start,
-                                start)
+            return _plan_direct(make_context(course, opt, vehicle=vehicle), t_start, start)
     ctx = make_context(course, opt, vehicle=vehicle)
     veh = ctx.vehicle
     kind = "polynomial" if opt.method in ("polynomial", "heuristic") else "bspline"
@@ -1026,8 +1025,7 @@ def _best_refinement(course: Course, start, opt: PlanOptions, kw: dict):
     return best, note
 
 
-def _plan_direct(ctx: _Context, kind: str, t_start: float, given: PlanResult | None = None
-                 ) -> PlanResult:
+def _plan_direct(ctx: _Context, t_start: float, given: PlanResult | None = None) -> PlanResult:
     """A start trajectory, then :func:`planners.direct.refine_min_time`.
 
     Fixed heading: the stage-1 trajectory (boundary mapping values). Optimised heading: the
@@ -1042,18 +1040,19 @@ def _plan_direct(ctx: _Context, kind: str, t_start: float, given: PlanResult | N
     cross (1114 iterations) and unconverged on h-shape (1500); standard gave 35.28 s. From the
     112-interval plan itself standard gives 45.25 s, from it re-sampled 35.06 s: the local
     optimum is that sensitive to the start. From the ``bspline`` velocity plan or the stage-1
-    trajectory IPOPT ended infeasible. When its first
-    solve has not converged in ``VELOCITY_FIRST_ITER`` iterations, it starts again from that
-    plan flown ``VELOCITY_RETRY_STRETCH`` times slower (thesis-8.1 cross: 3000 iterations
-    without converging, against 35.45 s from the slower start; standard converges in 796 and
-    is slower, 47.50 s, from the slower start).
+    trajectory IPOPT ended infeasible. When its first solve has not converged in
+    ``VELOCITY_FIRST_ITER`` iterations, it starts again from that plan flown
+    ``VELOCITY_RETRY_STRETCH`` times slower (thesis-8.1 cross: 3000 iterations without
+    converging, against 35.45 s from the slower start; standard converges in 796 and is
+    slower, 47.50 s, from the slower start).
     """
     opt, veh, course = ctx.options, ctx.vehicle, ctx.course
     if given is not None:
         start, mapping, stages = given.trajectory, given.mapping, list(given.stages)
     elif opt.heading == "fixed":
         lam0, lam1, s1 = _stage1(ctx)
-        mapping = boundary_mapping(lam0, lam1, kind=kind, grade=ctx.grade, n_values=opt.n_values)
+        mapping = boundary_mapping(lam0, lam1, kind="bspline", grade=ctx.grade,
+                                   n_values=opt.n_values)
         start = MappedTrajectory(path=ctx.path, heading=ctx.heading, mapping=mapping,
                                  vehicle=veh, course=course)
         stages = [s1]

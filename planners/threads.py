@@ -56,12 +56,12 @@ def single_thread_blas():
     from threadpoolctl import threadpool_limits
 
     lib = _casadi_openblas()
-    before = int(lib.openblas_get_num_threads()) if lib is not None else 0
     if lib is not None:
+        before = lib.openblas_get_num_threads()
         lib.openblas_set_num_threads(1)
     try:
         with threadpool_limits(limits=1, user_api="blas"):
             yield
     finally:
-        if lib is not None and before > 0:
+        if lib is not None:
             lib.openblas_set_num_threads(before)
