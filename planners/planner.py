@@ -895,9 +895,9 @@ def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle
         options: planner options (default :class:`PlanOptions`).
         vehicle: vehicle parameters (default: the thesis vehicle with ``options.layout``).
         start: method ``direct`` only: a plan of the same course to refine instead of the
-            start :func:`_plan_direct` would plan (e.g. the optimised-heading direct plan a
-            velocity-heading run starts from, when it is at hand); its stages are kept, and
-            ``wall_time`` counts this call only.
+            start :func:`_plan_direct` would plan (e.g. the ``bspline`` optimised-heading plan
+            an optimised- or velocity-heading run starts from, when it is at hand); its stages
+            are kept, and ``wall_time`` counts this call only.
 
     Raises:
         PlannerError: no feasible trajectory (``status`` says which step; the message says what
@@ -985,14 +985,26 @@ def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle
 
 
 VELOCITY_FIRST_ITER = 1500  # velocity/direct: IPOPT iterations before the slower start
-VELOCITY_START_INTERVALS = (112,)  # velocity/direct: its optimised-heading start's knot intervals
 VELOCITY_RETRY_STRETCH = 1.3
+#: velocity/direct: the yaw-inertia continuation, ``J_33`` scaled by each factor in turn, each
+#: solve started from the last; only the last (1, the vehicle itself) is the plan
+VELOCITY_YAW_STEPS = (0.1, 0.3, 0.45, 0.6, 0.75, 0.8, 0.85, 0.9, 0.95, 1.0)
 
 
-def _refine(course: Course, start, opt: PlanOptions, kw: dict, intervals: int):
-    """One refinement; the velocity heading's fallback to a slower start (see _plan_direct)."""
-    if opt.heading != "velocity":
-        return refine_min_time(course, start, intervals=intervals, **kw), ""
+def _yaw_inertia_scaled(vehicle: Vehicle, scale: float) -> Vehicle:
+    """``vehicle`` with ``J_33`` times ``scale`` (``D J D``, ``D = diag(1, 1, sqrt(scale))``).
+
+    The other principal moments stay; a product of inertia with the third axis scales by
+    ``sqrt(scale)``, so the inertia stays symmetric positive definite.
+    """
+    if scale == 1.0:
+        return vehicle
+    d = np.diag([1.0, 1.0, np.sqrt(scale)])
+    return replace(vehicle, inertia=d @ np.asarray(vehicle.inertia, float) @ d)
+
+
+def _refine_once(course: Course, start, kw: dict, intervals: int):
+    """A velocity-heading refinement; from ``start`` flown slower when it does not converge."""
     try:
         return refine_min_time(course, start, max_iter=VELOCITY_FIRST_ITER, unconverged="raise",
                                intervals=intervals, **kw), ""
@@ -1001,7 +1013,31 @@ def _refine(course: Course, start, opt: PlanOptions, kw: dict, intervals: int):
             raise
         res = refine_min_time(course, start.stretched(VELOCITY_RETRY_STRETCH),
                               intervals=intervals, **kw)
-        return res, f", from the start flown {VELOCITY_RETRY_STRETCH}x slower ({exc})"
+        return res, f", from its start flown {VELOCITY_RETRY_STRETCH}x slower ({exc})"
+
+
+def _refine(course: Course, start, opt: PlanOptions, kw: dict, intervals: int):
+    """One refinement; the velocity heading's yaw-inertia continuation (see _plan_direct)."""
+    if opt.heading != "velocity":
+        return refine_min_time(course, start, intervals=intervals, **kw), ""
+    note, laps, done = "", [], []
+    for scale in VELOCITY_YAW_STEPS:
+        step = dict(kw, vehicle=_yaw_inertia_scaled(kw["vehicle"], scale))
+        try:
+            res, how = _refine_once(course, start, step, intervals)
+        except PlannerError as exc:
+            raise PlannerError(f"velocity heading, yaw-inertia continuation at J_33 x {scale:g}: "
+                               f"{exc}", status=exc.status) from exc
+        if how:
+            note += f", J_33 x {scale:g}{how}"
+        laps.append(f"{scale:g}: {res.trajectory.duration:.2f} s")
+        done.append(res)
+        start = res.trajectory
+    res = replace(res, iterations=sum(r.iterations for r in done),
+                  solves=sum(r.solves for r in done),
+                  wall_time=sum(r.wall_time for r in done),
+                  solve_time=sum(r.solve_time for r in done))
+    return res, f"{note}; yaw-inertia continuation J_33 x {', '.join(laps)}"
 
 
 def _best_refinement(course: Course, start, opt: PlanOptions, kw: dict):
@@ -1032,19 +1068,21 @@ def _plan_direct(ctx: _Context, t_start: float, given: PlanResult | None = None)
     whole ``bspline`` plan with that heading, which is feasible and inside the cone (from the
     stage-1 trajectory the refinement was 4x slower and found a slower local optimum:
     thesis-8.1 standard 32.78 s in 563 s against 27.97 s in 134 s), refined once per
-    ``PlanOptions.intervals`` (112 and 168 knot intervals), the faster kept. Velocity heading: the
-    ``direct`` plan with the optimised heading (its path already turns within the cone of
-    the velocity, so the exact velocity heading is nearly feasible on it), refined with
-    ``VELOCITY_START_INTERVALS`` (112) only: from the 168-interval plans (re-sampled from their
-    files), which the optimised heading keeps, the first velocity solve ended infeasible on
-    cross (1114 iterations) and unconverged on h-shape (1500); standard gave 35.28 s. From the
-    112-interval plan itself standard gives 45.25 s, from it re-sampled 35.06 s: the local
-    optimum is that sensitive to the start. From the ``bspline`` velocity plan or the stage-1
-    trajectory IPOPT ended infeasible. When its first solve has not converged in
-    ``VELOCITY_FIRST_ITER`` iterations, it starts again from that plan flown
-    ``VELOCITY_RETRY_STRETCH`` times slower (thesis-8.1 cross: 3000 iterations without
-    converging, against 35.45 s from the slower start; standard converges in 796 and is
-    slower, 47.50 s, from the slower start).
+    ``PlanOptions.intervals`` (112 and 168 knot intervals), the faster kept. Velocity heading:
+    the same ``bspline`` optimised-heading plan, then a continuation in the yaw inertia
+    (``VELOCITY_YAW_STEPS``): the heading must turn with the planar velocity, and the yaw
+    authority is what sets the lap (``J_33 / c_kf`` = 172 N of differential thrust per
+    rad/s^2), so the first solve is for the vehicle with a tenth of its ``J_33``, where the
+    velocity heading costs little (thesis-8.1 standard 15.20 s), and each next solve, for a
+    heavier yaw axis, starts from the last: 20.85 s at 0.3, 24.29 s at 0.45, 27.60 s at 0.6,
+    31.69 s at 0.75, ... 34.71 s at 1 (the vehicle itself). The last steps are finer: with
+    0.75, 0.9, 1 cross jumped to a slower branch at 0.9 (43.26 s) and ended at 35.52 s (34.65 s
+    with the finer steps; standard 34.66 / 34.71 s, h-shape 34.76 / 34.97 s). Started at the
+    vehicle itself, from the optimised-heading ``direct`` plan, IPOPT found 45.25 s (35.06 s
+    from the same plan re-sampled from its file: that sensitive), and ended infeasible from
+    the ``bspline`` velocity plan, the stage-1 trajectory, or with a counter-clockwise-only
+    turn constraint. A step whose first solve has not converged in ``VELOCITY_FIRST_ITER``
+    iterations starts again from its start flown ``VELOCITY_RETRY_STRETCH`` times slower.
     """
     opt, veh, course = ctx.options, ctx.vehicle, ctx.course
     if given is not None:
@@ -1057,10 +1095,7 @@ def _plan_direct(ctx: _Context, t_start: float, given: PlanResult | None = None)
                                  vehicle=veh, course=course)
         stages = [s1]
     else:
-        first = (replace(opt, method="bspline") if opt.heading == "optimised" else
-                 replace(opt, heading="optimised", method="direct",
-                         direct_intervals=VELOCITY_START_INTERVALS))
-        base = plan(course, first, vehicle=veh)
+        base = plan(course, replace(opt, heading="optimised", method="bspline"), vehicle=veh)
         start, mapping, stages = base.trajectory, base.mapping, list(base.stages)
     if opt.thrust_max is not None:  # ctx.limits has it already
         veh = replace(veh, thrust_max=float(opt.thrust_max))

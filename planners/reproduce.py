@@ -12,8 +12,8 @@
 * beyond the thesis, ``method="direct"`` (:mod:`planners.direct`) for the fixed-heading rows,
   8.3 and thesis-6.2, and (full run only) the optimised-heading rows with a heading spline
   and the velocity-heading rows (the heading the planar velocity's angle inside the NLP),
-  each refined from its own 112-interval optimised-heading plan (``plan`` plans it; its wall
-  time counts it).
+  each from its ``bspline`` optimised-heading plan through a continuation in the yaw inertia
+  (``plan`` plans it; its wall time counts it).
 
 Every row has our lap time, our planning wall time and the thesis's lap time; ``--quick`` runs
 a subset (one case per table). Results go to ``DIR/reproduce.json`` and figures to ``DIR``.
@@ -116,8 +116,8 @@ def reproduce(out: Path, quick: bool = False) -> dict:
             results[f"8.2|{layout}|optimised|direct"] = r
             print(_row(f"{layout}, optimised, direct", r, TABLE_8_2[(layout, "optimised")],
                        optimal.get(layout)), flush=True)
-        for layout in ("standard", "cross", "h-shape"):  # the exact velocity heading, from
-            # its own 112-interval optimised start (the row above keeps 168 where faster)
+        for layout in ("standard", "cross", "h-shape"):  # the exact velocity heading: from
+            # the bspline optimised-heading plan, continued in the yaw inertia (_plan_direct)
             r = _run("thesis-8.1", PlanOptions(layout=layout, method="direct",
                                                heading="velocity"))
             results[f"8.2|{layout}|velocity|direct"] = r

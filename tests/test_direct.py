@@ -395,3 +395,73 @@ def test_single_thread_blas_limits_both_blas_libraries_and_restores_them():
         np.testing.assert_allclose(a @ np.linalg.inv(a), np.eye(200), atol=1e-8)
     assert [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"] == before
     assert lib.openblas_get_num_threads() == casadi_before
+
+
+def test_yaw_inertia_scaling_keeps_the_other_moments_and_stays_positive_definite(vehicle):
+    """``_yaw_inertia_scaled``: ``J_33`` times the factor, ``J_11``/``J_22`` kept, a product of
+    inertia with the third axis times its square root; factor 1 is the vehicle itself."""
+    from planners.planner import _yaw_inertia_scaled
+
+    assert _yaw_inertia_scaled(vehicle, 1.0) is vehicle
+    light = _yaw_inertia_scaled(vehicle, 0.3)
+    np.testing.assert_allclose(np.diag(light.inertia),
+                               np.diag(vehicle.inertia) * [1.0, 1.0, 0.3], rtol=1e-15)
+    np.testing.assert_allclose(light.inertia_inv @ light.inertia, np.eye(3), atol=1e-12)
+    tilted = replace(vehicle, inertia=np.array([[0.08, 0.0, 0.01], [0.0, 0.09, 0.0],
+                                                [0.01, 0.0, 0.14]]))
+    scaled = _yaw_inertia_scaled(tilted, 0.25).inertia
+    assert scaled[2, 2] == pytest.approx(0.035) and scaled[0, 2] == pytest.approx(0.005)
+    assert scaled[0, 0] == 0.08 and np.all(np.linalg.eigvalsh(scaled) > 0)
+
+
+class _Leg:
+    def __init__(self, duration, slow=1.0):
+        self.duration, self.slow = duration, slow
+
+    def stretched(self, factor):
+        return _Leg(self.duration * factor, self.slow * factor)
+
+
+def test_velocity_heading_continues_in_the_yaw_inertia(monkeypatch, vehicle):
+    """The velocity heading's refinement: one solve per ``VELOCITY_YAW_STEPS`` factor, ``J_33``
+    scaled by it, each from the last one's trajectory; the last is the vehicle itself and is
+    returned with the iterations summed. An unconverged step restarts from its start flown
+    slower; any other failure names the step."""
+    from planners import planner as pp
+    from planners.direct import DirectResult
+
+    calls = []
+
+    def fake(course, start, *, vehicle, intervals, unconverged="continue", **kw):
+        calls.append((start, vehicle.inertia[2, 2], unconverged))
+        if fail.get(len(calls)) is not None:
+            raise PlannerError("stopped", status=fail[len(calls)])
+        return DirectResult(_Leg(start.duration + 1.0), "Solve_Succeeded", 10, 2, 1.0, 0.5, None)
+
+    monkeypatch.setattr(pp, "refine_min_time", fake)
+    kw = dict(vehicle=vehicle, heading="velocity")
+    opt = PlanOptions(method="direct", heading="velocity")
+    fail: dict = {}
+    first = _Leg(20.0)
+    res, note = pp._refine(None, first, opt, kw, 56)
+    steps = pp.VELOCITY_YAW_STEPS
+    assert steps[-1] == 1.0 and list(steps) == sorted(steps)
+    np.testing.assert_allclose([c[1] for c in calls], np.multiply(steps, vehicle.inertia[2, 2]))
+    assert calls[0][0] is first
+    for (start, *_), (prev, *_) in zip(calls[1:], calls[:-1], strict=True):
+        assert start.duration == prev.duration + 1.0  # from the previous step's result
+    assert res.trajectory.duration == 20.0 + len(steps)
+    assert (res.iterations, res.solves, res.wall_time) == (10 * len(steps), 2 * len(steps),
+                                                           float(len(steps)))
+    assert note.startswith("; yaw-inertia continuation J_33 x 0.1: 21.00 s")
+    # step 2 unconverged: its retry (call 3) is from step 2's start flown slower
+    calls.clear()
+    fail = {2: "unconverged"}
+    res, note = pp._refine(None, first, opt, kw, 56)
+    assert calls[2][0].slow == pp.VELOCITY_RETRY_STRETCH and calls[2][2] == "continue"
+    assert calls[2][1] == calls[1][1] == pytest.approx(steps[1] * vehicle.inertia[2, 2])
+    assert f"J_33 x {steps[1]:g}, from its start flown" in note
+    calls.clear()
+    fail = {3: "infeasible"}
+    with pytest.raises(PlannerError, match=f"continuation at J_33 x {steps[2]:g}: stopped"):
+        pp._refine(None, first, opt, kw, 56)

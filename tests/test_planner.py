@@ -5,8 +5,9 @@ import sys
 import numpy as np
 import pytest
 
+from planners.direct import DirectResult
 from planners.errors import PlannerError
-from planners.planner import PlanOptions, make_context, plan
+from planners.planner import VELOCITY_YAW_STEPS, PlanOptions, make_context, plan
 from planners.trajectory import load_trajectory
 from planners.virtual import solve_path
 from quadrace_env.course import course_from_dict, load_course
@@ -207,8 +208,7 @@ def test_direct_plan_refines_a_given_start(single_gate_plan, monkeypatch):
         if laps[intervals] is None:
             raise PlannerError("no", status="infeasible")
         traj = types.SimpleNamespace(duration=laps[intervals])
-        return types.SimpleNamespace(trajectory=traj, iterations=0, status="Solve_Succeeded",
-                                     solves=1, check=given.check)
+        return DirectResult(traj, "Solve_Succeeded", 0, 1, 0.0, 0.0, given.check)
 
     monkeypatch.setattr(planner_mod, "refine_min_time", fake_refine)
     course = load_course("thesis-5.2-single-gate")
@@ -216,9 +216,9 @@ def test_direct_plan_refines_a_given_start(single_gate_plan, monkeypatch):
     assert seen == [(given.trajectory, "optimised", 112), (given.trajectory, "optimised", 168)]
     assert [s.name for s in r.stages] == [s.name for s in given.stages] + ["direct"]
     assert r.lap_time == 2.5 and "knot intervals 112: 2.50 s, 168: 2.75 s" in r.stages[-1].message
-    seen.clear()  # the velocity heading: its optimised start with 112 intervals only
+    seen.clear()  # the velocity heading: from the bspline plan, one solve per yaw-inertia step
     plan(course, PlanOptions(method="direct", heading="velocity", **FAST))
-    assert [(h, n) for _, h, n in seen] == [("optimised", 112), ("velocity", 56)]
+    assert [(h, n) for _, h, n in seen] == [("velocity", 56)] * len(VELOCITY_YAW_STEPS)
     r = plan(course, PlanOptions(method="direct", direct_intervals=(84, 56)), start=given)
     assert r.lap_time == 3.0 and "84: failed" in r.stages[-1].message
     with pytest.raises(PlannerError, match="no"):
