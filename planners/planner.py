@@ -1020,7 +1020,7 @@ def _refine(course: Course, start, opt: PlanOptions, kw: dict, intervals: int):
     """One refinement; the velocity heading's yaw-inertia continuation (see _plan_direct)."""
     if opt.heading != "velocity":
         return refine_min_time(course, start, intervals=intervals, **kw), ""
-    note, laps, done = "", [], []
+    note, done = "", []
     for scale in VELOCITY_YAW_STEPS:
         step = dict(kw, vehicle=_yaw_inertia_scaled(kw["vehicle"], scale))
         try:
@@ -1030,14 +1030,15 @@ def _refine(course: Course, start, opt: PlanOptions, kw: dict, intervals: int):
                                f"{exc}", status=exc.status) from exc
         if how:
             note += f", J_33 x {scale:g}{how}"
-        laps.append(f"{scale:g}: {res.trajectory.duration:.2f} s")
         done.append(res)
         start = res.trajectory
+    laps = ", ".join(f"{scale:g}: {r.trajectory.duration:.2f} s"
+                     for scale, r in zip(VELOCITY_YAW_STEPS, done, strict=True))
     res = replace(res, iterations=sum(r.iterations for r in done),
                   solves=sum(r.solves for r in done),
                   wall_time=sum(r.wall_time for r in done),
                   solve_time=sum(r.solve_time for r in done))
-    return res, f"{note}; yaw-inertia continuation J_33 x {', '.join(laps)}"
+    return res, f"{note}; yaw-inertia continuation J_33 x {laps}"
 
 
 def _best_refinement(course: Course, start, opt: PlanOptions, kw: dict):
