@@ -4,7 +4,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test demo bench lint clean
+.PHONY: setup test test-other-blas demo bench repro lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -19,11 +19,24 @@ setup: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
+# the planner, env and train tests again under another OpenBLAS kernel and thread count, which
+# stand in for another CPU: a test that rests on one machine's round-off fails here (CI runs it)
+OTHER_BLAS := OPENBLAS_CORETYPE=Sandybridge OPENBLAS_NUM_THREADS=2
+MACHINE_TESTS := tests/test_planner.py tests/test_direct.py tests/test_optimal.py \
+	tests/test_heading.py tests/test_wsa.py tests/test_references.py tests/test_envs.py \
+	tests/test_teacher.py tests/test_train.py
+# (less the two longest direct-method solves, 5 min of CI, which the first pass runs)
+LONGEST := --deselect \
+	tests/test_direct.py::test_direct_optimised_heading_stays_in_the_cone_and_beats_bspline \
+	--deselect tests/test_direct.py::test_flying_start_gets_graded_knots_and_a_short_thrust_ramp
+test-other-blas: $(STAMP)
+	$(OTHER_BLAS) $(PY) -m pytest -q -p no:cacheprovider $(MACHINE_TESTS) $(LONGEST)
+
 demo: $(STAMP)
 	$(PY) -m quadrace_env demo --out outputs/demo
 	$(PY) -m planners demo --out outputs/demo
 	$(PY) -m controllers demo --plan outputs/demo/plan.npz --out outputs/demo
-	$(PY) -m quadrace_env.envs demo --plan outputs/demo/plan.npz --out outputs/demo
+	$(PY) -m quadrace_env.envs demo --out outputs/demo
 	$(PY) -m train evaluate --run-dir train/pretrained/track_residual --episodes 3 \
 	    --wind-speed 5 --out outputs/demo/pretrained
 	$(PY) -m train evaluate --run-dir train/pretrained/race_dagger --episodes 3 \
@@ -32,6 +45,9 @@ demo: $(STAMP)
 bench: $(STAMP)
 	$(PY) benchmarks/bench_dynamics.py
 	$(PY) benchmarks/bench_envs.py
+
+repro: $(STAMP)
+	$(PY) benchmarks/bench_reproducibility.py --update-docs docs/results.md
 
 lint: $(STAMP)
 	$(PY) -m ruff check quadrace_env planners controllers train tests benchmarks studies

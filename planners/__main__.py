@@ -14,6 +14,11 @@ plan exits with status 1 and a message naming the gate or constraint, and writes
 plays planner trajectories, flight logs and recorded env episodes back in 3-D with synchronised
 state plots (:mod:`planners.analyser`, thesis 8.4).
 
+``python -m planners references [--out quadrace_env/data/references] [--only NAME ...]``
+
+plans, re-checks at 1 kHz and saves the shipped default references (:mod:`planners.references`);
+it resumes, keeping the valid files already there unless ``--refresh``.
+
 ``python -m planners sr-examples [--rrt-seeds 20]`` runs the sub-Riemannian examples of thesis
 3.5.1, 3.6 and ch. 4 (:mod:`planners.sr_examples`) and prints one JSON line each.
 """
@@ -123,25 +128,40 @@ def _optimal_command(args: argparse.Namespace) -> int:
 
 def _demo_command(args: argparse.Namespace) -> int:
     from planners.plotting import plot_plan
+    from planners.references import shipped_reference
 
     course = load_course(args.course)
-    result = plan(course, PlanOptions(layout=args.layout))
-    traj = result.trajectory
+    traj = None if args.replan else shipped_reference(course, args.layout, "fixed")
+    shipped = traj is not None
+    if shipped:
+        meta = traj.meta
+        print(f"{course.name} ({args.layout} layout, fixed heading), the shipped reference "
+              f"(quadrace_env/data/references, made by `python -m planners references`): lap "
+              f"time {traj.duration:.2f} s (thesis Table 8.2: 15.18 / 15.00 / 15.08 s)")
+        print("its stages: " + ", ".join(f"{k.split(':', 1)[1]} {v:.2f} s"
+                                         for k, v in meta.get("stages", {}).items()))
+        waypoints = None
+    else:
+        result = plan(course, PlanOptions(layout=args.layout))
+        traj = result.trajectory
+        print(f"planned {course.name} ({args.layout} layout, fixed heading): lap time "
+              f"{result.lap_time:.2f} s (thesis Table 8.2: 15.18 / 15.00 / 15.08 s) in "
+              f"{result.wall_time:.1f} s of planning")
+        print("stages: " + ", ".join(f"{st.name} {st.lap_time:.2f} s" for st in result.stages))
+        waypoints = result.waypoints.positions
     s = traj.sample(1e-3)
     gates = course.passages(s["pos"]).count
-    print(f"planned {course.name} ({args.layout} layout, fixed heading): lap time "
-          f"{result.lap_time:.2f} s (thesis Table 8.2: 15.18 / 15.00 / 15.08 s) in "
-          f"{result.wall_time:.1f} s of planning")
-    print("stages: " + ", ".join(f"{st.name} {st.lap_time:.2f} s" for st in result.stages))
     print(f"1 kHz re-check: rotor thrusts {np.nanmin(s['thrusts']):.2f}..."
           f"{np.nanmax(s['thrusts']):.3f} N (limits 0..12 N), gates passed {gates}/"
-          f"{len(course.gates)}, collision free: {not course.gate_collisions(s['pos']).any()}")
+          f"{len(course.gates)}, collision free: {not course.in_collision(s['pos']).any()}")
     out = Path(args.out)
     traj.save(out / "plan.npz", meta={"course": course.name})
     pic = plot_plan(course, s["t"], s["pos"], s["thrusts"], out / "plan.png",
-                    title=f"{course.name}: T = {result.lap_time:.2f} s",
-                    waypoints=result.waypoints.positions)
+                    title=f"{course.name}: T = {traj.duration:.2f} s", waypoints=waypoints)
     print(f"saved {out / 'plan.npz'} and {pic}")
+    if shipped:
+        print("(`python -m planners demo --replan` plans it here instead, and with method direct)")
+        return 0
     try:  # beyond the thesis: path and timing optimised together (needs CasADi)
         fast = plan(course, PlanOptions(layout=args.layout, method="direct"))
     except PlannerError as exc:
@@ -152,6 +172,21 @@ def _demo_command(args: argparse.Namespace) -> int:
     print(f"method direct (path and timing optimised together): lap time {fast.lap_time:.2f} s "
           f"in {fast.wall_time:.1f} s of planning, rotor thrusts {np.nanmin(fast.check.thrusts):.2f}"
           f"...{np.nanmax(fast.check.thrusts):.3f} N at 1 kHz; saved {out / 'plan_direct.npz'}")
+    return 0
+
+
+def _references_command(args: argparse.Namespace) -> int:
+    from planners.references import make_references
+
+    try:
+        manifest = make_references(args.out, only=tuple(args.only or ()), refresh=args.refresh)
+    except (CourseError, PlannerError, ValueError, RuntimeError) as exc:
+        print(f"references failed: {exc}", file=sys.stderr)
+        return 1
+    bad = [k for k, v in manifest["references"].items() if not v["check"]["passed"]]
+    if bad:
+        print(f"references failed their 1 kHz re-check: {bad}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -219,6 +254,15 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--course", default="thesis-8.1")
     d.add_argument("--layout", default="standard", choices=LAYOUT_NAMES)
     d.add_argument("--out", default="outputs/demo")
+    d.add_argument("--replan", action="store_true",
+                   help="plan here (bspline and direct) instead of showing the shipped reference")
+    rf = sub.add_parser("references", help="plan, re-check and save the shipped default "
+                        "references (Track-v0's and the racer's teacher's)")
+    rf.add_argument("--out", default="quadrace_env/data/references", help="output folder")
+    rf.add_argument("--only", nargs="+", default=None,
+                    help="names (course-layout-heading) or prefixes to (re-)make")
+    rf.add_argument("--refresh", action="store_true",
+                    help="re-plan files that exist (default: keep valid ones, so it resumes)")
     r = sub.add_parser("reproduce", help="Table 8.2, Figure 8.10, 8.3 and the chapter-6 stages")
     r.add_argument("--quick", action="store_true", help="one case per table")
     r.add_argument("--out", default="outputs/reproduce")
@@ -255,6 +299,8 @@ def main(argv: list[str] | None = None) -> int:
         return _plan_command(args)
     if args.command == "demo":
         return _demo_command(args)
+    if args.command == "references":
+        return _references_command(args)
     if args.command == "optimal":
         return _optimal_command(args)
     return 2  # pragma: no cover

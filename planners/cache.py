@@ -15,10 +15,10 @@ from dataclasses import asdict
 from pathlib import Path
 
 from planners.planner import PlanOptions, plan
-from planners.trajectory import SampledTrajectory, load_trajectory
+from planners.trajectory import load_trajectory
 from quadrace_env.course import Course, load_course
 
-__all__ = ["cache_dir", "cached_plan"]
+__all__ = ["cache_dir", "cached_plan", "course_digest"]
 
 
 def cache_dir() -> Path:
@@ -31,16 +31,34 @@ def _course_key(course: Course) -> str:
     parts = [course.name, course.start.conditions().tolist(), course.finish.conditions().tolist()]
     parts += [[g.position.tolist(), g.euler_deg.tolist(), g.inner_radius, g.outer_radius,
                g.length] for g in course.gates]
+    parts += [["sphere", o.centre.tolist(), o.radius] for o in course.obstacles]
     return json.dumps(parts, default=str)
 
 
+def course_digest(course: Course) -> str:
+    """sha256 of a course's content (name, boundary conditions, gates and obstacles)."""
+    return hashlib.sha256(_course_key(course).encode()).hexdigest()
+
+
 def cached_plan(course: str | Course, options: PlanOptions | None = None, *,
-                refresh: bool = False) -> SampledTrajectory:
-    """Plan ``course`` with ``options`` once and reuse the saved trajectory afterwards."""
+                refresh: bool = False):
+    """Plan ``course`` with ``options`` once and reuse the saved trajectory afterwards.
+
+    A shipped course (unchanged) with the options of a shipped reference gets the reference that
+    ships with the package (:mod:`planners.references`), the same on every machine; anything
+    else is planned here and cached as a :class:`~planners.trajectory.SampledTrajectory`.
+    ``refresh`` re-plans (and skips the shipped reference).
+    """
     from quadrace_env import __version__
 
     c = course if isinstance(course, Course) else load_course(course)
     opt = options or PlanOptions()
+    if not refresh:
+        from planners.references import shipped_reference
+
+        shipped = shipped_reference(c, opt.layout, opt.heading, opt)
+        if shipped is not None:  # a shipped course and options: the pinned reference
+            return shipped
     key = hashlib.sha256(
         (_course_key(c) + json.dumps(asdict(opt), default=str) + __version__).encode()
     ).hexdigest()[:20]

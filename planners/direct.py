@@ -70,7 +70,7 @@ from scipy.interpolate import BSpline, make_lsq_spline
 from planners.errors import PlannerError
 from planners.feasibility import Feasibility, Limits, States, check_states
 from planners.heading import hold_angle, velocity_angle_rates
-from planners.threads import single_thread_blas
+from planners.threads import single_threaded
 from planners.trajectory import TrajectoryBase, TrajectoryPoint
 from quadrace_env.course import Course
 from quadrace_env.vehicle import Vehicle
@@ -318,7 +318,7 @@ def _legs(course: Course, start, tt: np.ndarray, pos: np.ndarray) -> np.ndarray:
     return np.array(times)
 
 
-@single_thread_blas()
+@single_threaded
 def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0,
                     intervals: int = 56, samples_per_knot: int = 3, start_knots: int = 4,
                     thrust_margin: float = 0.05, gate_margin: float = 0.05,

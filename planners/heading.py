@@ -37,6 +37,7 @@ from scipy.interpolate import BSpline, make_interp_spline, make_lsq_spline
 from scipy.optimize import minimize
 
 from planners.errors import PlannerError
+from planners.threads import single_threaded
 from planners.virtual import MAX_ORDER, VirtualPath
 
 __all__ = [
@@ -205,6 +206,7 @@ def _violation(theta: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return np.maximum(lo - theta, theta - hi)
 
 
+@single_threaded
 def optimise_heading(
     path: VirtualPath | None = None,
     *,

@@ -39,6 +39,7 @@ from scipy.spatial.transform import Rotation
 
 from planners.errors import PlannerError
 from planners.heading import hold_angle, velocity_angle_rates
+from planners.threads import single_threaded
 from quadrace_env.course import Course
 from quadrace_env.dynamics import QuadState, step
 from quadrace_env.rotations import orthonormalize
@@ -228,6 +229,7 @@ def _warm_from_trajectory(traj, course: Course, vehicle: Vehicle, seg_nodes: lis
         thr_mid
 
 
+@single_threaded
 def solve_time_optimal(
     course: Course,
     *,
@@ -528,6 +530,7 @@ def _point_mass(course, veh, pos0, vel0, seg_t0, seg_nodes, margin, ca) -> float
         return float("nan")
 
 
+@single_threaded
 def solve_multistart(course: Course, *, initial_yaws_deg: tuple[float, ...] = (0.0, 90.0, 180.0,
                                                                              270.0),
                      warm_start=None, layout: str = "standard", **kw) -> OptimalResult:

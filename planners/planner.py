@@ -26,8 +26,9 @@ and, for the last two, the optimiser (``solver``):
   by a derivative-free search (Powell, standing in for ``patternsearch``).
 * ``"slsqp"`` (default) — minimise ``T`` subject to every rotor thrust (and speed/acceleration
   bound) on the grid as a hard inequality constraint. ``T`` is linear in the mapping values (its
-  gradient is exact); the constraint Jacobian is SLSQP's forward differences, with every
-  mapping-value column in one batched pass (the mapping is linear in its values, so the
+  gradient is exact); the constraint Jacobian is central differences (forward ones, SLSQP's
+  default, were accurate to ~1e-4 and let round-off pick where the line search stopped), with
+  every mapping-value column in one batched pass per side (the mapping is linear in its values, so the
   perturbed ``lambda``s are one matrix product, and each column is evaluated only on its basis
   function's support, where its rows can change) and one path solve per column only for the
   columns that move the path (waypoint parameters; boundary values where eq. 6.9 scales the
@@ -60,7 +61,7 @@ from planners.mapping import (
     mapping_basis,
     time_derivatives,
 )
-from planners.threads import single_thread_blas
+from planners.threads import single_threaded
 from planners.trajectory import MappedTrajectory
 from planners.virtual import VirtualPath, optimise_tau, solve_path, virtual_conditions
 from planners.wsa import WaypointSet, path_collisions, select_waypoints
@@ -464,8 +465,10 @@ def _limit_rows(thrusts: np.ndarray, vel: np.ndarray, acc: np.ndarray, lam: np.n
     return np.where(np.isfinite(out), out, -1e6)
 
 
-#: forward-difference step of the constraint Jacobians (SLSQP's own default, sqrt(eps))
-_FD_STEP = float(np.sqrt(np.finfo(float).eps))
+#: central-difference step of the constraint Jacobians (error ~ eps^(2/3), against ~ eps^(1/2)
+#: for SLSQP's own forward differences: those left ~1e-4 relative error in the path columns,
+#: and where the path stages' line search then stopped was round-off's choice)
+_FD_STEP = float(np.finfo(float).eps ** (1 / 3))
 
 
 def _batched_rows(ctx: _Context, lam: np.ndarray, tau: np.ndarray, path_ders: np.ndarray,
@@ -497,19 +500,17 @@ def _mapped_thrusts(ctx: _Context, lam: np.ndarray, path_ders: np.ndarray,
 
 def _value_jacobian(ctx: _Context, kind: str, values: np.ndarray, cols: np.ndarray,
                     tau: np.ndarray, ders: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
-    """``(rows, len(cols))`` forward differences of the rows in the mapping values ``cols``.
+    """``(rows, len(cols))`` central differences of the rows in the mapping values ``cols``.
 
     The path stays fixed. A value moves ``lambda`` only on its basis function's support, so
     each column is evaluated on its support alone (elsewhere its rows are the unperturbed
-    ones and their differences exactly zero); all columns share one batched pass, padded to
-    the widest support.
+    ones and their differences exactly zero); all columns share one batched pass per side,
+    padded to the widest support.
     """
     basis, _ = ctx.basis(kind, len(values), tau)  # (4, N, n_values)
     n_cols = len(cols)
-    steps = (values[cols] + _FD_STEP) - values[cols]
     lam_0 = np.einsum("rnj,j->rn", basis, values)
     thr_0, x_0 = _mapped_thrusts(ctx, lam_0, *ders)
-    g_0 = _limit_rows(thr_0, x_0[1], x_0[2], lam_0[0], tau, ctx.limits)
     support = np.any(basis[:, :, cols] != 0.0, axis=0).T  # (C, N)
     width = max(1, int(support.sum(axis=1).max()))
     idx = np.zeros((n_cols, width), dtype=int)
@@ -517,38 +518,52 @@ def _value_jacobian(ctx: _Context, kind: str, values: np.ndarray, cols: np.ndarr
         on = np.flatnonzero(support[c])
         if on.size:
             idx[c] = np.r_[on, np.full(width - on.size, on[0])]
-    perturbed = np.repeat(values[None], n_cols, axis=0)
-    perturbed[np.arange(n_cols), cols] += steps
-    lam = np.einsum("rcwj,cj->rcw", basis[:, idx, :], perturbed)  # (4, C, W)
-    thr, x = _mapped_thrusts(ctx, lam, ders[0][:, idx], ders[1][:, idx])  # (C, W, 4)
-    ctx.evaluations += n_cols + 1
     rows_c = np.arange(n_cols)[:, None]
-    full = [np.repeat(a[None], n_cols, axis=0) for a in (thr_0, x_0[1], x_0[2], lam_0[0])]
-    for a, part in zip(full, (thr, x[1], x[2], lam[0]), strict=True):
-        a[rows_c, idx] = part
-    g = _limit_rows(*full, tau, ctx.limits)
-    return ((g - g_0) / steps[:, None]).T
+
+    def rows_at(moved: np.ndarray) -> np.ndarray:
+        perturbed = np.repeat(values[None], n_cols, axis=0)
+        perturbed[np.arange(n_cols), cols] = moved
+        lam = np.einsum("rcwj,cj->rcw", basis[:, idx, :], perturbed)  # (4, C, W)
+        thr, x = _mapped_thrusts(ctx, lam, ders[0][:, idx], ders[1][:, idx])  # (C, W, 4)
+        ctx.evaluations += n_cols
+        full = [np.repeat(a[None], n_cols, axis=0) for a in (thr_0, x_0[1], x_0[2], lam_0[0])]
+        for a, part in zip(full, (thr, x[1], x[2], lam[0]), strict=True):
+            a[rows_c, idx] = part
+        return _limit_rows(*full, tau, ctx.limits)
+
+    ctx.evaluations += 1
+    hi, lo = values[cols] + _FD_STEP, values[cols] - _FD_STEP
+    return ((rows_at(hi) - rows_at(lo)) / (hi - lo)[:, None]).T
 
 
-def _fd_columns(fun, x: np.ndarray, cols: np.ndarray, f0: np.ndarray,
-                upper: np.ndarray | None = None) -> np.ndarray:
-    """Forward differences of ``fun`` in ``x[cols]``, one call per column.
+def _fd_columns(fun, x: np.ndarray, cols: np.ndarray, upper: np.ndarray | None = None,
+                lower: np.ndarray | None = None) -> np.ndarray:
+    """Central differences of ``fun`` in ``x[cols]``, two calls per column.
 
-    For the columns that move the path; a step that would pass ``upper`` goes backwards.
+    For the columns that move the path (see :func:`_fd_points`).
     """
-    out = np.empty((len(f0), len(cols)))
-    for c, (xj, step) in enumerate(_fd_points(x, cols, upper)):
-        out[:, c] = (fun(xj) - f0) / step
-    return out
+    pairs = _fd_points(x, cols, upper, lower)
+    return np.stack([(fun(p) - fun(m)) / (p[j] - m[j]) for j, (p, m) in zip(cols, pairs,
+                                                                             strict=True)],
+                    axis=1)
 
 
-def _fd_points(x: np.ndarray, cols: np.ndarray, upper: np.ndarray | None = None):
-    """``(x + h e_j, h)`` for each ``j`` in ``cols``; backwards where ``+h`` would pass ``upper``."""
+def _fd_points(x: np.ndarray, cols: np.ndarray, upper: np.ndarray | None = None,
+               lower: np.ndarray | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Central-difference pairs ``(x + h e_j, x - h e_j)`` for each ``j`` in ``cols``.
+
+    Where ``x + h`` would pass ``upper`` the pair is ``(x, x - h e_j)`` (backwards), where
+    ``x - h`` would pass ``lower`` it is ``(x + h e_j, x)`` (forwards).
+    """
+    out = []
     for j in cols:
-        h = _FD_STEP if upper is None or x[j] + _FD_STEP <= upper[j] else -_FD_STEP
-        xj = x.copy()
-        xj[j] = x[j] + h
-        yield xj, xj[j] - x[j]
+        plus, minus = x.copy(), x.copy()
+        if upper is None or x[j] + _FD_STEP <= upper[j]:
+            plus[j] = x[j] + _FD_STEP
+        if lower is None or x[j] - _FD_STEP >= lower[j] or plus[j] == x[j]:
+            minus[j] = x[j] - _FD_STEP
+        out.append((plus, minus))
+    return out
 
 
 def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, name: str,
@@ -616,10 +631,10 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
         def cjac(x):
             v = build(x)
             if min(v[0], v[-1]) <= 0:
-                return _fd_columns(cons, x, np.arange(len(x)), cons(x))
+                return _fd_columns(cons, x, np.arange(len(x)))
             jac = np.empty((n_rows, len(x)))
             if moving.any():
-                jac[:, moving] = _fd_columns(cons, x, np.flatnonzero(moving), cons(x))
+                jac[:, moving] = _fd_columns(cons, x, np.flatnonzero(moving))
                 ctx.set_boundary(v[0], v[-1], reoptimise=False)  # back to x's path
             ders = ctx.ders if tau_extra is None else (ctx.path.derivatives(tau, 4),
                                                        ctx.heading.derivatives(tau, 2))
@@ -733,26 +748,26 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
     m0 = ctx.mapping(kind, values)
     n_rows = len(_constraints(ctx.feasibility(m0), m0, ctx.limits))
     upper = np.r_[np.full(nv, np.inf), np.full(nt, 1.0 - gap)]
+    lower = np.r_[np.full(nv, 1e-3), np.full(nt, gap)]
     # the waypoint parameters (and, where the boundary conditions scale with them, the
     # boundary values) move the path: one call per column; the other values share one pass
     path_cols = np.r_[[0, nv - 1] if ctx.depends_on_lambda else [], nv + np.arange(nt)]
     path_cols = path_cols.astype(int)
     value_cols = np.setdiff1d(np.arange(nv), path_cols)
 
-    def path_jacobian(x, g0):
-        """Forward differences in the path columns: a path solve each, one batched pass."""
-        ders, lams, orders, steps, invalid = [], [], [], [], []
-        for xj, step in _fd_points(x, path_cols, upper):
+    def rows_of(points: list[np.ndarray]) -> np.ndarray:
+        """``(len(points), rows)``: a path solve per point, their thrusts in one batched pass."""
+        ders, lams, orders, invalid = [], [], [], []
+        for xj in points:
             order, ok = order_rows(xj)
             if ok:
                 try:
                     use(xj)
                 except (PlannerError, ValueError):
                     ok = False
-            steps.append(step)
             orders.append(order)
             invalid.append(not ok)
-            ders.append(ctx.ders)  # an invalid column's rows are overwritten below
+            ders.append(ctx.ders)  # an invalid point's rows are overwritten below
             lams.append(ctx.mapping(kind, xj[:nv]).derivatives(ctx.tau, 3) if ok
                         else np.ones((4, len(ctx.tau))))
         rows = _batched_rows(ctx, np.stack(lams, axis=1), ctx.tau,
@@ -760,14 +775,21 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
                              np.stack([d[1] for d in ders], axis=1))
         g = np.concatenate([rows, np.stack(orders)], axis=1)
         g[np.asarray(invalid), :n_rows] = -1.0  # as cons reads an invalid point
-        return ((g - g0) / np.asarray(steps)[:, None]).T
+        return g
+
+    def path_jacobian(x):
+        """Central differences in the path columns (:func:`_fd_points`)."""
+        pairs = _fd_points(x, path_cols, upper, lower)
+        steps = np.array([p[j] - m[j] for j, (p, m) in zip(path_cols, pairs, strict=True)])
+        g_plus, g_minus = rows_of([p for p, _ in pairs]), rows_of([m for _, m in pairs])
+        return ((g_plus - g_minus) / steps[:, None]).T
 
     def cjac(x):
         g0 = cons(x)
         if np.all(g0[:n_rows] == -1.0):  # an invalid point (see cons): plain differences
-            return _fd_columns(cons, x, np.arange(len(x)), g0, upper)
+            return _fd_columns(cons, x, np.arange(len(x)), upper, lower)
         jac = np.zeros((len(g0), len(x)))
-        jac[:, path_cols] = path_jacobian(x, g0)
+        jac[:, path_cols] = path_jacobian(x)
         use(x)  # back to x's path
         jac[:n_rows, value_cols] = _value_jacobian(ctx, kind, x[:nv], value_cols, ctx.tau,
                                                    ctx.ders)
@@ -886,6 +908,7 @@ def make_context(course: Course, options: PlanOptions, *, vehicle: Vehicle | Non
                     np.linspace(0.0, 1.0, options.samples), depends_on_lambda=depends)
 
 
+@single_threaded
 def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle | None = None,
          start: PlanResult | None = None) -> PlanResult:
     """Plan a minimum-time feasible trajectory through ``course``.
@@ -908,9 +931,8 @@ def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle
     if start is not None and opt.method != "direct":
         raise ValueError(f"start= is for method 'direct' (got method {opt.method!r}); leave it "
                          "out")
-    if opt.method == "direct":  # its local optimum is round-off sensitive: see planners.threads
-        with single_thread_blas():
-            return _plan_direct(make_context(course, opt, vehicle=vehicle), t_start, start)
+    if opt.method == "direct":
+        return _plan_direct(make_context(course, opt, vehicle=vehicle), t_start, start)
     ctx = make_context(course, opt, vehicle=vehicle)
     veh = ctx.vehicle
     kind = "polynomial" if opt.method in ("polynomial", "heuristic") else "bspline"

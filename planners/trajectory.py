@@ -122,7 +122,7 @@ class TrajectoryBase:
     def save(self, path: str | Path, *, dt: float = 1e-3, meta: dict | None = None) -> None:
         """Write the ``.npz`` atomically (never a partial file under ``path``)."""
         arrays = self.sample(dt)
-        info = dict(self.meta)
+        info = {k: v for k, v in self.meta.items() if k != "format"}  # a sampled file
         info.update(meta or {})
         info.setdefault("lap_time", self.duration)
         info.setdefault("layout", self.vehicle.layout.name)

@@ -42,6 +42,7 @@ from scipy.linalg import null_space
 from scipy.optimize import minimize
 
 from planners.errors import PlannerError
+from planners.threads import single_threaded
 
 __all__ = [
     "MAX_ORDER",
@@ -224,6 +225,7 @@ def _validate(tau: np.ndarray, waypoints: np.ndarray) -> tuple[np.ndarray, np.nd
     return tau, wp
 
 
+@single_threaded
 def solve_path(
     waypoints: np.ndarray,
     tau: np.ndarray,
@@ -447,6 +449,7 @@ class TauResult:
     wall_time: float
 
 
+@single_threaded
 def optimise_tau(
     waypoints: np.ndarray,
     start: np.ndarray | None = None,

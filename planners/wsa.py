@@ -25,6 +25,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from planners.errors import PlannerError
+from planners.threads import single_threaded
 from planners.virtual import Basis, Kind, VirtualPath, optimise_tau
 from quadrace_env.course import Course
 
@@ -84,6 +85,7 @@ def _conditions(course: Course, start, end):
     return s, e
 
 
+@single_threaded
 def centre_waypoints(
     course: Course,
     *,
@@ -102,6 +104,7 @@ def centre_waypoints(
                        time.perf_counter() - t0)
 
 
+@single_threaded
 def simple_waypoints(
     course: Course,
     *,
@@ -143,6 +146,7 @@ def _direction(v_hat: np.ndarray, axis: np.ndarray, sigma: float) -> np.ndarray:
     return Rotation.from_rotvec(rot_axis / n * (sigma_max - sigma)).apply(np.array(axis))
 
 
+@single_threaded
 def select_waypoints(
     course: Course,
     *,

@@ -33,3 +33,20 @@ def figure_eight(t: np.ndarray):
     yaw = sin_derivs(0.2, 0.3, 0.0, t, 2)
     yaw[0] += 0.1
     return p, yaw
+
+
+def assert_same_arithmetic(actual, expected) -> None:
+    """Equal up to the order of the same floating-point operations.
+
+    For two code paths that do the same arithmetic in another order or layout (a batch of one
+    against a member of a batch: numpy's SIMD loops group a short axis by its length): float64
+    to a relative 1e-12, float32 (rounded from float64) to one unit in the last place.
+    """
+    a, b = np.asarray(actual), np.asarray(expected)
+    assert a.shape == b.shape, (a.shape, b.shape)
+    if a.dtype == np.float32 or b.dtype == np.float32:
+        np.testing.assert_array_max_ulp(a.astype(np.float32), b.astype(np.float32), maxulp=1)
+    elif np.issubdtype(a.dtype, np.floating):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15)
+    else:
+        np.testing.assert_array_equal(a, b)

@@ -18,6 +18,7 @@ from quadrace_env.disturbances import BankedWind, Sinusoid
 from quadrace_env.envs import ENV_IDS
 from quadrace_env.envs.sb3 import SB3VecEnv
 from quadrace_env.simulate import simulate
+from tests.conftest import assert_same_arithmetic
 
 TRACK = {"course": "thesis-6.2"}  # the quickest thesis course to plan (cached on disk)
 
@@ -498,11 +499,13 @@ def test_batched_equals_single_step_by_step(env_id, kwargs):
         obs, rew, te, tr, info = venv.step(actions[k])
         for i in range(n):
             o, r, t_e, t_r, final = ref[i][k]
-            np.testing.assert_array_equal(obs[i], o)
-            assert rew[i] == r and te[i] == t_e and tr[i] == t_r
+            # the same arithmetic for a batch of one and of three, in another SIMD layout
+            assert_same_arithmetic(obs[i], o)
+            assert_same_arithmetic(rew[i], r)
+            assert te[i] == t_e and tr[i] == t_r
             if t_e or t_r:
                 ends += 1
-                np.testing.assert_array_equal(info["final_obs"][i], final)
+                assert_same_arithmetic(info["final_obs"][i], final)
                 assert info["_final_obs"][i]
     assert ends >= n  # every member went through an autoreset
 
@@ -521,10 +524,10 @@ def test_native_vector_env_matches_gymnasium_sync_vector_env():
         act = (rng.uniform(-0.2, 0.2, (2, 4)) - 0.29).astype(np.float32)
         a, b = native.step(act), sync.step(act)
         for x, y in zip(a[:4], b[:4], strict=True):
-            np.testing.assert_array_equal(x, y)
+            assert_same_arithmetic(x, y)
         if "final_obs" in b[4]:
             for i in np.flatnonzero(b[4]["_final_obs"]):
-                np.testing.assert_array_equal(a[4]["final_obs"][i], b[4]["final_obs"][i])
+                assert_same_arithmetic(a[4]["final_obs"][i], b[4]["final_obs"][i])
 
 
 def test_sb3_adapter_matches_dummy_vec_env():
@@ -534,23 +537,18 @@ def test_sb3_adapter_matches_dummy_vec_env():
     dummy = DummyVecEnv([lambda: gym.make("quadrace/Track-v0", **kwargs) for _ in range(2)])
     adapter.seed(7)
     dummy.seed(7)
-    np.testing.assert_array_equal(adapter.reset(), dummy.reset())
+    assert_same_arithmetic(adapter.reset(), dummy.reset())
     rng = np.random.default_rng(2)
     for _ in range(30):
         act = rng.uniform(-1, 1, (2, 4)).astype(np.float32)
         a, b = adapter.step(act), dummy.step(act)
         for x, y in zip(a[:3], b[:3], strict=True):
-            np.testing.assert_array_equal(x, y)
+            assert_same_arithmetic(x, y)
         for ia, ib in zip(a[3], b[3], strict=True):
             assert ia["TimeLimit.truncated"] == ib["TimeLimit.truncated"]
             if "terminal_observation" in ib:
-                np.testing.assert_array_equal(ia["terminal_observation"],
-                                              ib["terminal_observation"])
-            # float64 info: a batch of two and a batch of one may differ in the last bit
-            # (numpy sums a short last axis in a layout-dependent order; seen on the
-            # thesis-6.2 plan: 7.841262170794552e-05 against ...548e-05 m). The float32
-            # observations, rewards and dones above stay identical.
-            assert ia["position_error"] == pytest.approx(ib["position_error"], rel=1e-12)
+                assert_same_arithmetic(ia["terminal_observation"], ib["terminal_observation"])
+            assert_same_arithmetic(ia["position_error"], ib["position_error"])
 
 
 @pytest.mark.parametrize("base,controller", [("leso", LESOController), ("se3", SE3Controller)])

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import quadrace_env  # noqa: F401
+from planners.references import load_reference_file, shipped_reference_path
 from train.teacher import PathTeacher, distill, make_teacher
 
 RACE = {"course": "thesis-8.1", "action_mode": "ctbr", "control_hz": 50.0}
@@ -40,9 +41,11 @@ def test_path_teacher_flies_the_planned_path_from_the_state_alone():
     teacher = PathTeacher(env.core)
     success, lap, gates = _fly(env, teacher, env.core.max_steps)
     assert success.all() and (gates == 5).all()
-    # the lookahead runs ahead of the plan's clock: a little faster than its 14.96 s lap
+    # the teacher flies the shipped reference, which is within the thesis's Table 8.2 lap;
+    # the lookahead runs ahead of the plan's clock: a little faster than its lap
     plan = teacher.ref.duration
-    assert plan == pytest.approx(14.96, abs=0.05)
+    shipped = load_reference_file(shipped_reference_path("thesis-8.1", "standard", "fixed"))
+    assert plan == shipped.duration <= 15.18
     assert np.all(lap < plan) and np.all(lap > 0.8 * plan)
     # no clock: the action depends on the state and the next gate only
     env.reset(seed=[0, 1, 2, 3])

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from planners.references import load_reference_file, shipped_reference_path
 from train.__main__ import main as train_main
 from train.config import ConfigError, TrainConfig, load_config
 from train.episodes import SB3Policy, ZeroPolicy, run_episodes
@@ -214,7 +215,9 @@ def test_race_run_smoke_fit_and_evaluate_against_planner_plus_leso(tmp_path, mon
                                                                    abs=0.006)
     payload = evaluate_run(tmp_path / "race", seeds=[1000], out=tmp_path / "e", plot=False)
     assert payload["leso"]["completion_rate"] == 1.0  # the planned lap, flown by LESO
-    assert payload["leso"]["lap_time"] == pytest.approx(14.96, abs=0.05)
+    # LESO flies the shipped reference's lap (to a few control steps)
+    shipped = load_reference_file(shipped_reference_path("thesis-8.1", "standard", "fixed"))
+    assert payload["leso"]["lap_time"] == pytest.approx(shipped.duration, abs=0.05)
     assert payload["policy"]["completion_rate"] == 0.0  # 1k steps of PPO cannot race yet
 
 

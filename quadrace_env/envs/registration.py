@@ -4,13 +4,20 @@ from __future__ import annotations
 
 from gymnasium.envs.registration import register, registry
 
-__all__ = ["ENV_IDS", "register_envs"]
+__all__ = ["ENV_IDS", "TRACK_REFERENCE_DIGEST", "register_envs"]
 
 #: id -> (entry point, vector entry point)
 ENV_IDS = {
     "quadrace/Race-v0": ("quadrace_env.envs.race:RaceEnv", "quadrace_env.envs.race:RaceVectorEnv"),
     "quadrace/Track-v0": ("quadrace_env.envs.track:TrackEnv",
                           "quadrace_env.envs.track:TrackVectorEnv"),
+}
+
+
+#: id -> the digest (:func:`planners.references.references_digest`) of the default references
+#: that version flies: a Track env's task is its reference, so a new set is a new version
+TRACK_REFERENCE_DIGEST = {
+    "quadrace/Track-v0": "82d1129c4832cec65ade340e73e2772ee151535d90480ddfe02309f0ade0cc78",
 }
 
 

@@ -51,26 +51,35 @@ _BIG = 1e6  # bound of the unbounded entries (the base command is clipped to it 
 
 def load_reference(course, *, layout: str, heading: str, reference=None,
                    plan_options: dict | None = None):
-    """The reference trajectory: an ``.npz`` file (``reference``) or the cached plan.
+    """The reference trajectory: a file (``reference``), the shipped one, or the cached plan.
 
-    Planning happens once per (course, layout, heading, options) and is cached on disk by
+    With no file, a shipped course (unchanged) whose options (``plan_options`` over the
+    defaults of ``layout`` and ``heading``) are those of a shipped reference flies that
+    reference (:mod:`planners.references`), so the task is the same on every machine; any
+    other course or options is planned once and cached on disk by
     :func:`planners.cache.cached_plan`, so constructing and resetting environments stays cheap.
+    A reference file is either format: a compact reference or a planner ``.npz``.
     """
     from planners.cache import cached_plan
     from planners.planner import PlanOptions
+    from planners.references import is_reference_file, load_reference_file
     from planners.trajectory import load_trajectory
+    from quadrace_env.course import Course, load_course
 
+    c = course if isinstance(course, Course) else load_course(course)
     if reference is not None:
         path = Path(reference)
         if not path.is_file():
             raise ValueError(f"reference={str(reference)!r}: no such file (give a planner .npz "
                              "from `python -m planners plan` or leave it None to plan)")
+        if is_reference_file(path):
+            return load_reference_file(path, course=c)
         return load_trajectory(path)
     try:
         options = PlanOptions(layout=layout, heading=heading, **dict(plan_options or {}))
     except TypeError as exc:
         raise ValueError(f"plan_options {plan_options}: {exc}") from None
-    return cached_plan(course, options)
+    return cached_plan(c, options)
 
 
 class TrackCore(BatchedCore):
@@ -321,8 +330,10 @@ class TrackEnv(BatchedEnv):
     under a disturbance, with a base tracking controller — Lee's SE(3) (``se3``), the thesis's
     LESO-modified controller (``leso``, ch. 7) or none — plus a **residual action** added to the
     base controller's wrench before the mixer. With a zero action the closed loop is exactly
-    :func:`quadrace_env.simulate.simulate` with that controller (tested). The reference is
-    planned once per (course, layout, heading) and cached on disk (``$QUADRACE_CACHE``); pass
+    :func:`quadrace_env.simulate.simulate` with that controller (tested). On a shipped course
+    the reference is the one shipped with the package for that layout and heading
+    (``quadrace_env/data/references``), so the task is the same on every machine; another
+    course (or ``plan_options``) is planned once and cached on disk (``$QUADRACE_CACHE``); pass
     ``reference="plan.npz"`` to fly a saved plan. Frames NED / FRD, SI units.
 
     ## Action Space
@@ -394,7 +405,8 @@ class TrackEnv(BatchedEnv):
     | ``render_mode`` | ``None`` | ``rgb_array`` or ``human`` |
 
     ## Version History
-    * v0: initial version.
+    * v0: initial version; its default references are the shipped set whose digest is
+      ``TRACK_REFERENCE_DIGEST["quadrace/Track-v0"]`` (a new set is a new version).
 
     Example:
         >>> import gymnasium as gym
