@@ -34,7 +34,7 @@ def bench(name: str, batch: int, seconds: float) -> float:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
+    ap = argparse.ArgumentParser(description=__doc__, allow_abbrev=False)
     ap.add_argument("--seconds", type=float, default=1.0)
     args = ap.parse_args()
     print(f"{'controller':<12}{'batch':>7}{'updates/s':>12}{'vehicle-updates/s':>19}")

@@ -47,7 +47,7 @@ def bench(batch: int, seconds: float, dt: float = 2e-3) -> tuple[float, int]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
+    ap = argparse.ArgumentParser(description=__doc__, allow_abbrev=False)
     ap.add_argument("--seconds", type=float, default=1.0, help="time per batch size")
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024, 16384])
     args = ap.parse_args()

@@ -30,6 +30,7 @@ from controllers.tracking import CONTROLLER_NAMES, make_controller
 from planners.cache import cached_plan
 from planners.errors import PlannerError
 from planners.planner import PlanOptions
+from quadrace_env.cli import ArgumentParser, at_least, output_dir, output_file
 from quadrace_env.course import CourseError, load_course
 from quadrace_env.disturbances import DISTURBANCE_NAMES, MomentStep, make_disturbance
 from quadrace_env.io import atomic_write_json
@@ -132,8 +133,15 @@ def _demo(args: argparse.Namespace) -> int:
     from planners.trajectory import load_trajectory
 
     course = load_course(args.course)
-    ref = load_trajectory(args.plan) if args.plan and Path(args.plan).exists() else cached_plan(
-        course, PlanOptions())
+    # a --plan that is missing or unreadable is an error naming it (ValueError), never
+    # silently replaced by the cached plan
+    if args.plan is None:
+        ref = cached_plan(course, PlanOptions())
+    else:
+        try:
+            ref = load_trajectory(args.plan)
+        except ValueError as exc:
+            raise ValueError(f"--plan: {exc} (leave --plan out to fly the cached plan)") from None
     vehicle = load_vehicle("standard")
     print(f"flying {course.name} (lap {ref.duration:.2f} s) in {args.wind_speed:g} m/s "
           "turbulent wind, 100 Hz control, 500 Hz simulation:")
@@ -176,15 +184,15 @@ def _demo(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
-    ap = argparse.ArgumentParser(prog="python -m controllers", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = ArgumentParser(prog="python -m controllers", description=__doc__,
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="command", required=True)
     e = sub.add_parser("evaluate", help="fly a planned reference with a controller")
     e.add_argument("--course", required=True)
     e.add_argument("--controller", required=True, choices=CONTROLLER_NAMES)
     e.add_argument("--disturbance", default="none", choices=DISTURBANCE_NAMES)
     e.add_argument("--wind-speed", type=float, default=5.0, help="mean wind, m/s")
-    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--seed", type=at_least(0), default=0)
     e.add_argument("--layout", default="standard", choices=LAYOUT_NAMES)
     e.add_argument("--heading", default="fixed", choices=["fixed", "velocity", "optimised"])
     e.add_argument("--plan-thrust-limit", type=float, default=None, help="N per rotor")
@@ -194,21 +202,25 @@ def main(argv: list[str] | None = None) -> int:
                    help="LESO only: add the rotational ESO (beyond the thesis)")
     e.add_argument("--moment-disturbance", type=float, nargs=3, default=None,
                    metavar=("M1", "M2", "M3"), help="body moment step from t = 1 s, N m")
-    e.add_argument("--plot", type=Path, default=None)
-    e.add_argument("--log", type=Path, default=None,
+    e.add_argument("--plot", type=output_file(".png file"), default=None)
+    e.add_argument("--log", type=output_file(".npz file"), default=None,
                    help="also save the flight as a flight-log .npz (python -m planners animate)")
-    e.add_argument("--out", type=Path, required=True)
+    e.add_argument("--out", type=output_file(".json file"), required=True)
     r = sub.add_parser("reproduce", help="both controllers x the thesis's three disturbances")
-    r.add_argument("--out", type=Path, default=Path("outputs/controllers"))
+    r.add_argument("--out", type=output_dir, default="outputs/controllers")
     d = sub.add_parser("demo", help="fly a planned course with SE(3) and LESO in wind")
     d.add_argument("--course", default="thesis-8.1")
     d.add_argument("--plan", default=None, help="planner .npz (default: plan and cache)")
     d.add_argument("--wind-speed", type=float, default=5.0)
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--out", default="outputs/demo")
+    d.add_argument("--seed", type=at_least(0), default=0)
+    d.add_argument("--out", type=output_dir, default="outputs/demo")
     args = ap.parse_args(argv)
     if args.command == "demo":
-        return _demo(args)
+        try:
+            return _demo(args)
+        except (CourseError, PlannerError, ValueError) as exc:
+            print(f"demo failed: {exc}", file=sys.stderr)
+            return 1
     if args.command == "reproduce":
         from controllers.reproduce import reproduce
 

@@ -34,15 +34,28 @@ import numpy as np
 
 from planners.errors import PlannerError
 from planners.planner import PlanOptions, plan
+from quadrace_env.cli import ArgumentParser, at_least, output_dir, output_file, positive_float
 from quadrace_env.course import CourseError, load_course
 from quadrace_env.vehicle import LAYOUT_NAMES
 
 
+def _heading_tol_rad(args: argparse.Namespace) -> float:
+    """``--heading-tol-deg`` in rad, checked in the degrees it was given in."""
+    deg = args.heading_tol_deg
+    if not (np.isfinite(deg) and 0.0 < deg <= 180.0):
+        raise ValueError(f"--heading-tol-deg must be in (0, 180] degrees (got {deg:g})")
+    if args.method == "direct" and args.heading == "optimised" and not deg < 90.0:
+        raise ValueError(f"--method direct --heading optimised needs --heading-tol-deg < 90 "
+                         f"degrees (got {deg:g}); use --method bspline for wider cones")
+    return float(np.deg2rad(deg))
+
+
 def _plan_command(args: argparse.Namespace) -> int:
     try:
+        heading_tol = _heading_tol_rad(args)
         course = load_course(args.course)
         kw = dict(layout=args.layout, heading=args.heading,
-                  heading_tol=float(np.deg2rad(args.heading_tol_deg)), method=args.method,
+                  heading_tol=heading_tol, method=args.method,
                   max_speed=args.max_speed, max_accel=args.max_accel,
                   thrust_max=args.thrust_limit)
         if args.solver:
@@ -208,8 +221,8 @@ def _animate_command(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
-    ap = argparse.ArgumentParser(prog="python -m planners", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = ArgumentParser(prog="python -m planners", description=__doc__,
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="command", required=True)
     p = sub.add_parser("plan", help="plan a minimum-time trajectory through a course")
     p.add_argument("--course", required=True, help="shipped course name or TOML file")
@@ -219,7 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--method", default="bspline",
                    choices=["bspline", "polynomial", "heuristic", "direct"])
     p.add_argument("--solver", choices=["slsqp", "penalty"], default=None)
-    p.add_argument("--n-values", type=int, default=None, help="number of mapping values")
+    p.add_argument("--n-values", type=at_least(2), default=None, help="number of mapping values")
     p.add_argument("--mapping-grade", type=float, default=None,
                    help="B-spline mapping knots u^G towards the start (1: uniform; default 2 "
                         "for --heading velocity, else 1)")
@@ -232,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="plan with a rotor limit below the vehicle's (N)")
     p.add_argument("--thesis", action="store_true",
                    help="the thesis's pipeline (penalty cost, 12 values, no path stage)")
-    p.add_argument("--out", required=True, help="output .npz")
+    p.add_argument("--out", required=True, type=output_file(".npz file"), help="output .npz")
     o = sub.add_parser("optimal", help="time-optimal lap over the full model (needs casadi)")
     o.add_argument("--course", required=True)
     o.add_argument("--layout", default="standard", choices=LAYOUT_NAMES)
@@ -242,30 +255,32 @@ def main(argv: list[str] | None = None) -> int:
                    help="velocity heading's tolerance, deg (0 = exactly along the velocity)")
     o.add_argument("--warm-stretch", type=float, default=None,
                    help="fly the warm start this many times slower (default 1.6 for velocity)")
-    o.add_argument("--nodes", type=int, default=20, help="shooting intervals between gates")
+    o.add_argument("--nodes", type=at_least(1), default=20,
+                   help="shooting intervals between gates")
     o.add_argument("--warm-start", default=None, help="planner .npz (default: plan one)")
     o.add_argument("--ground", type=float, default=None, help="x3 <= ground (NED), m")
     o.add_argument("--max-rate", type=float, default=None, help="body-rate bound, rad/s")
     o.add_argument("--starts", type=float, nargs="+", default=None,
                    help="initial headings (deg) of the multi-start; the best verified wins "
                         "(default 0 90 180 270; 0 for the velocity heading)")
-    o.add_argument("--out", required=True)
+    o.add_argument("--out", required=True, type=output_file(".npz file"))
     d = sub.add_parser("demo", help="plan a thesis course, re-check it, save a picture")
     d.add_argument("--course", default="thesis-8.1")
     d.add_argument("--layout", default="standard", choices=LAYOUT_NAMES)
-    d.add_argument("--out", default="outputs/demo")
+    d.add_argument("--out", default="outputs/demo", type=output_dir, help="output folder")
     d.add_argument("--replan", action="store_true",
                    help="plan here (bspline and direct) instead of showing the shipped reference")
     rf = sub.add_parser("references", help="plan, re-check and save the shipped default "
                         "references (Track-v0's and the racer's teacher's)")
-    rf.add_argument("--out", default="quadrace_env/data/references", help="output folder")
+    rf.add_argument("--out", default="quadrace_env/data/references", type=output_dir,
+                    help="output folder")
     rf.add_argument("--only", nargs="+", default=None,
                     help="names (course-layout-heading) or prefixes to (re-)make")
     rf.add_argument("--refresh", action="store_true",
                     help="re-plan files that exist (default: keep valid ones, so it resumes)")
     r = sub.add_parser("reproduce", help="Table 8.2, Figure 8.10, 8.3 and the chapter-6 stages")
     r.add_argument("--quick", action="store_true", help="one case per table")
-    r.add_argument("--out", default="outputs/reproduce")
+    r.add_argument("--out", default="outputs/reproduce", type=output_dir, help="output folder")
     a = sub.add_parser("animate", help="Quadrotor Trajectory Analyser (8.4): 3-D playback + "
                        "state plots to GIF/MP4/PNG")
     a.add_argument("inputs", nargs="+", help="planner .npz, flight log .npz or positions .npz; "
@@ -275,15 +290,17 @@ def main(argv: list[str] | None = None) -> int:
                    help="comma list of thrusts, attitude, position, velocity, acceleration, "
                    "speed, tracking_error (empty for none)")
     a.add_argument("--camera", default="static", choices=["static", "follow"])
-    a.add_argument("--speed", type=float, default=1.0, help="playback speed")
-    a.add_argument("--fps", type=float, default=10.0)
-    a.add_argument("--frames", type=int, default=None, help="cap on the number of frames")
+    a.add_argument("--speed", type=positive_float, default=1.0, help="playback speed")
+    a.add_argument("--fps", type=positive_float, default=10.0)
+    a.add_argument("--frames", type=at_least(1), default=None, help="cap on the number of frames")
     a.add_argument("--time", type=float, default=None, help="instant of a .png snapshot, s")
-    a.add_argument("--dpi", type=int, default=72)
-    a.add_argument("--out", required=True, help="FILE.gif, FILE.mp4 or FILE.png")
+    a.add_argument("--dpi", type=at_least(1), default=72)
+    a.add_argument("--out", required=True, type=output_file(".gif, .mp4 or .png file"),
+                   help="FILE.gif, FILE.mp4 or FILE.png")
     sr = sub.add_parser("sr-examples", help="sub-Riemannian curves and RRT examples (ch. 3, 4)")
-    sr.add_argument("--rrt-seeds", type=int, default=20)
-    sr.add_argument("--seed", type=int, default=0)
+    sr.add_argument("--rrt-seeds", type=at_least(1), default=20,
+                    help="RRT runs per example (>= 1)")
+    sr.add_argument("--seed", type=at_least(0), default=0, help="first RRT seed (>= 0)")
     args = ap.parse_args(argv)
     if args.command == "sr-examples":
         from planners.sr_examples import main as sr_main
@@ -298,7 +315,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "plan":
         return _plan_command(args)
     if args.command == "demo":
-        return _demo_command(args)
+        try:
+            return _demo_command(args)
+        except (CourseError, PlannerError, ValueError) as exc:
+            print(f"demo failed: {exc}", file=sys.stderr)
+            return 1
     if args.command == "references":
         return _references_command(args)
     if args.command == "optimal":

@@ -63,10 +63,13 @@ def cached_plan(course: str | Course, options: PlanOptions | None = None, *,
         (_course_key(c) + json.dumps(asdict(opt), default=str) + __version__).encode()
     ).hexdigest()[:20]
     path = cache_dir() / f"{c.name}-{opt.layout}-{opt.heading}-{key}.npz"
+    if path.is_dir():
+        raise ValueError(f"plan cache entry {path} is a directory; remove it (or point "
+                         "$QUADRACE_CACHE elsewhere)")
     if path.exists() and not refresh:
         try:
             return load_trajectory(path)
-        except ValueError:
+        except ValueError:  # truncated, corrupt or incomplete (read_npz reads it all)
             path.unlink(missing_ok=True)  # a corrupt cache entry is re-planned
     result = plan(c, opt)
     result.trajectory.save(path, meta={"course": c.name, "options": asdict(opt)})

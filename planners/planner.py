@@ -753,6 +753,11 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
     # boundary values) move the path: one call per column; the other values share one pass
     path_cols = np.r_[[0, nv - 1] if ctx.depends_on_lambda else [], nv + np.arange(nt)]
     path_cols = path_cols.astype(int)
+    if path_cols.size == 0:  # no gate and fixed boundary values: the path cannot move
+        return values, StageResult("path", m0.duration, time.perf_counter() - t0,
+                                   ctx.evaluations - n_eval0,
+                                   "skipped: a course without gates has no interior waypoint to "
+                                   "move (rejected: kept the path)")
     value_cols = np.setdiff1d(np.arange(nv), path_cols)
 
     def rows_of(points: list[np.ndarray]) -> np.ndarray:

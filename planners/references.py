@@ -196,9 +196,9 @@ def save_reference(traj: Trajectory, path: str | Path, *, meta: dict | None = No
 def is_reference_file(path: str | Path) -> bool:
     """Whether ``path`` is an ``.npz`` in this format (rather than a sampled planner file)."""
     try:
-        with np.load(path, allow_pickle=False) as data:
-            return "kind" in data.files and npz_meta(data).get("format") == FORMAT
-    except (OSError, ValueError):
+        data = read_npz(path)
+        return "kind" in data.files and npz_meta(data).get("format") == FORMAT
+    except ValueError:  # missing, unreadable or corrupt: not one (its loader says why)
         return False
 
 
@@ -216,10 +216,7 @@ def load_reference_file(path: str | Path, *, course: Course | None = None) -> Tr
     """
     path = Path(path)
     data = read_npz(path, what="reference file", required=("meta", "kind"))
-    try:
-        meta = npz_meta(data)
-    except ValueError as exc:
-        raise ValueError(f"{path}: field 'meta' is not JSON ({exc})") from None
+    meta = npz_meta(data)  # a ValueError naming the file if it is not JSON
     if meta.get("format") != FORMAT:
         raise ValueError(f"{path}: not a {FORMAT} file (format {meta.get('format')!r}); re-make "
                          "it with `python -m planners references`")
@@ -338,13 +335,13 @@ def references_digest(folder: str | Path | None = None) -> str:
     h = hashlib.sha256()
     for p in sorted(folder.glob("*.npz")):
         h.update(p.name.encode() + b"\0")
-        with np.load(p, allow_pickle=False) as data:
-            meta = npz_meta(data)
-            task = {k: meta.get(k) for k in _TASK_FIELDS}
-            h.update(json.dumps(task, sort_keys=True, default=str).encode())
-            for k in sorted(f for f in data.files if f != "meta"):
-                a = np.ascontiguousarray(data[k])
-                h.update(k.encode() + str(a.dtype).encode() + str(a.shape).encode() + a.tobytes())
+        data = read_npz(p, what="reference file")
+        meta = npz_meta(data)
+        task = {k: meta.get(k) for k in _TASK_FIELDS}
+        h.update(json.dumps(task, sort_keys=True, default=str).encode())
+        for k in sorted(f for f in data.files if f != "meta"):
+            a = np.ascontiguousarray(data[k])
+            h.update(k.encode() + str(a.dtype).encode() + str(a.shape).encode() + a.tobytes())
     return h.hexdigest()
 
 

@@ -206,12 +206,27 @@ def load_trajectory(path: str | Path) -> SampledTrajectory:
     """Load a planner ``.npz``; a missing field or bad shape raises ``ValueError`` naming it."""
     path = Path(path)
     data = read_npz(path, what="trajectory file", required=NPZ_FIELDS)
-    arrays = {k: np.asarray(data[k], dtype=float) for k in data.files if k != "meta"}
+    arrays = {}
+    for k in data.files:
+        if k == "meta":
+            continue
+        try:
+            arrays[k] = np.asarray(data[k], dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"{path}: field {k!r} must be numbers (got dtype "
+                             f"{data[k].dtype})") from None
+    if arrays["t"].ndim != 1 or len(arrays["t"]) < 2:
+        raise ValueError(f"{path}: field 't' must be a 1-D array of >= 2 times, got shape "
+                         f"{arrays['t'].shape}")
     n = len(arrays["t"])
     for k in ("pos", "vel", "acc", "jerk", "snap"):
         if arrays[k].shape != (n, 3):
             raise ValueError(f"{path}: field {k!r} must have shape ({n}, 3), got {arrays[k].shape}")
-    if np.any(np.diff(arrays["t"]) <= 0):
+    for k in ("yaw", "yaw_rate", "yaw_acc"):
+        if arrays[k].shape[:1] != (n,):
+            raise ValueError(f"{path}: field {k!r} must have {n} samples, got shape "
+                             f"{arrays[k].shape}")
+    if not np.all(np.diff(arrays["t"]) > 0):
         raise ValueError(f"{path}: field 't' must strictly increase")
     meta = npz_meta(data)
     return SampledTrajectory(arrays["t"], arrays, meta)

@@ -7,7 +7,6 @@ forms and saves ``DIR/step_response.png``.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -15,7 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
+from quadrace_env.cli import ArgumentParser, output_dir
 from quadrace_env.dynamics import hover_state, rollout
+from quadrace_env.io import check_output_dir
 from quadrace_env.vehicle import LAYOUT_NAMES, load_vehicle
 
 
@@ -81,6 +82,7 @@ def _plot(results: list[dict], path: Path) -> None:
 
 def demo(out_dir: Path) -> int:
     """Run the step-response demo for every layout and save the picture."""
+    out_dir = check_output_dir(out_dir, option="out_dir")  # before the work, not after
     t0 = time.perf_counter()
     results = [_step_response(name) for name in LAYOUT_NAMES]
     print("QuadRace demo: thesis vehicle, open-loop hover and step responses (RK4, dt = 1 ms)")
@@ -103,10 +105,10 @@ def demo(out_dir: Path) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
-    parser = argparse.ArgumentParser(prog="python -m quadrace_env", description=__doc__)
+    parser = ArgumentParser(prog="python -m quadrace_env", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     p_demo = sub.add_parser("demo", help="hover-and-step response of the thesis vehicle")
-    p_demo.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder")
+    p_demo.add_argument("--out", type=output_dir, default="outputs/demo", help="output folder")
     args = parser.parse_args(argv)
     if args.command == "demo":
         return demo(args.out)

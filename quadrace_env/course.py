@@ -26,6 +26,10 @@ Course file format (TOML)::
     centre = [3.0, 1.0, -1.0]
     radius = 0.5
 
+A course has at most :data:`MAX_GATES` gates and :data:`MAX_OBSTACLES` obstacles, in a file of at
+most :data:`MAX_COURSE_BYTES` bytes (checked before it is parsed). A course may have no gates
+(a start-to-finish leg); ``quadrace/Race-v0`` needs at least one.
+
 Example:
     >>> from quadrace_env.course import load_course
     >>> c = load_course("thesis-8.1")
@@ -54,9 +58,22 @@ __all__ = [
     "CourseError",
     "PassageResult",
     "collision_region_from_hoop",
+    "course_from_dict",
     "load_course",
     "available_courses",
+    "MAX_GATES",
+    "MAX_OBSTACLES",
+    "MAX_COURSE_BYTES",
 ]
+
+#: most gates a course may have (the thesis's have 1 ... 5); checked before any is built, as
+#: the planner's and the environments' arrays grow with the count
+MAX_GATES = 1000
+#: most spherical obstacles a course may have
+MAX_OBSTACLES = 1000
+#: largest course file, bytes (a gate table is ~100 bytes: room for the counts above and
+#: comments); checked before the TOML is parsed, which takes seconds for a file of megabytes
+MAX_COURSE_BYTES = 4 * 1024 * 1024
 
 _COURSES = resources.files("quadrace_env") / "data" / "courses"
 _TOP_KEYS = {"name", "description", "start", "finish", "gates", "obstacles"}
@@ -380,7 +397,14 @@ def _boundary(table: Any, where: str) -> Boundary:
 
 
 def course_from_dict(data: dict, *, source: str = "<dict>") -> Course:
-    """Validate a parsed course table and build a :class:`Course` (errors name the field)."""
+    """Validate a parsed course table and build a :class:`Course` (errors name the field).
+
+    Raises:
+        CourseError: a malformed table or field (named), or more than :data:`MAX_GATES` gates
+            or :data:`MAX_OBSTACLES` obstacles (checked before any is built).
+    """
+    if not isinstance(data, dict):
+        raise CourseError(f"{source}: a course must be a table (got {type(data).__name__})")
     _unknown(data, _TOP_KEYS, source)
     for key in ("start", "finish"):
         if key not in data:
@@ -390,7 +414,17 @@ def course_from_dict(data: dict, *, source: str = "<dict>") -> Course:
     gates = []
     raw_gates = data.get("gates", [])
     if not isinstance(raw_gates, list):
-        raise CourseError(f"{source}: gates must be an array of tables ([[gates]])")
+        raise CourseError(f"{source}: gates must be an array of tables ([[gates]]) (got "
+                          f"{type(raw_gates).__name__} {raw_gates!r:.40})")
+    raw_obstacles = data.get("obstacles", [])
+    if not isinstance(raw_obstacles, list):
+        raise CourseError(f"{source}: obstacles must be an array of tables ([[obstacles]]) (got "
+                          f"{type(raw_obstacles).__name__} {raw_obstacles!r:.40})")
+    for key, items, most in (("gates", raw_gates, MAX_GATES),
+                             ("obstacles", raw_obstacles, MAX_OBSTACLES)):
+        if len(items) > most:
+            raise CourseError(f"{source}: {len(items)} {key}; a course may have at most {most} "
+                              f"(quadrace_env.course.MAX_{key.upper()})")
     for i, g in enumerate(raw_gates):
         where = f"{source}: gates[{i}]"
         if not isinstance(g, dict):
@@ -415,7 +449,7 @@ def course_from_dict(data: dict, *, source: str = "<dict>") -> Course:
         except ValueError as exc:
             raise CourseError(f"{where}: {exc}") from exc
     obstacles = []
-    for i, o in enumerate(data.get("obstacles", [])):
+    for i, o in enumerate(raw_obstacles):
         where = f"{source}: obstacles[{i}]"
         if not isinstance(o, dict):
             raise CourseError(f"{where}: must be a table")
@@ -447,18 +481,31 @@ def load_course(name_or_path: str | Path) -> Course:
     """Load a shipped course by name (see :func:`available_courses`) or a TOML file by path.
 
     Raises:
-        CourseError: unknown name, unreadable/malformed TOML, or an invalid field (the message
-            names the file, the gate/obstacle index and the field).
+        CourseError: unknown name, a folder, a file over :data:`MAX_COURSE_BYTES`,
+            unreadable/malformed TOML, or an invalid field (the message names the file, the
+            gate/obstacle index and the field).
     """
     text = str(name_or_path)
     path = Path(text)
     shipped = _COURSES / f"{text}.toml"
     if path.is_file():
-        raw = path.read_bytes()
+        size = path.stat().st_size
+        if size > MAX_COURSE_BYTES:
+            raise CourseError(f"course file {text!r} is {size / 2**20:.1f} MiB; a course file may "
+                              f"be at most {MAX_COURSE_BYTES / 2**20:g} MiB (at most {MAX_GATES} "
+                              f"gates and {MAX_OBSTACLES} obstacles)")
+        try:
+            raw = path.read_bytes()
+        except OSError as exc:
+            raise CourseError(f"course file {text!r} cannot be read ({exc.strerror or exc})"
+                              ) from None
         source = str(path)
     elif "/" not in text and shipped.is_file():
         raw = shipped.read_bytes()
         source = f"{text}.toml (shipped)"
+    elif path.is_dir():
+        raise CourseError(f"course {text!r} is a directory; give a course TOML file or a shipped "
+                          f"name: {available_courses()}")
     elif text.endswith(".toml") or "/" in text:
         raise CourseError(f"course file {text!r} does not exist")
     else:

@@ -1,14 +1,29 @@
-"""Small I/O helpers: atomic writes so a killed job never leaves a half-written file."""
+"""Small I/O helpers: atomic writes so a killed job never leaves a half-written file.
+
+Also the up-front checks of output paths (:func:`check_output_file`, :func:`check_output_dir`)
+that the command lines run before any long work, and :func:`read_npz`, which reads a whole
+``.npz`` at once so that a truncated or corrupt archive is one ``ValueError`` naming the file.
+"""
 
 from __future__ import annotations
 
 import json
 import os
 import tempfile
+import zipfile
+import zlib
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-__all__ = ["atomic_write_bytes", "atomic_write_json", "read_json", "read_npz", "npz_meta"]
+__all__ = ["atomic_write_bytes", "atomic_write_json", "read_json", "read_npz", "npz_meta",
+           "NpzContents", "NPZ_READ_ERRORS", "check_output_file", "check_output_dir"]
+
+#: what reading a damaged ``.npz`` raises, by layer: the zip container (truncated: no central
+#: directory; a flipped bit: bad CRC), the deflate stream, a member cut short (numpy's header
+#: or array reader), a member the directory names but the archive lacks
+NPZ_READ_ERRORS = (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, KeyError,
+                   NotImplementedError)
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
@@ -44,27 +59,121 @@ def read_json(path: str | Path) -> Any:
         raise ValueError(f"{path}: corrupt JSON ({exc}); delete it to start afresh") from exc
 
 
-def read_npz(path: str | Path, *, what: str = "file", required: tuple[str, ...] = ()):
-    """Open an ``.npz`` (no pickles).
+class NpzContents(Mapping):
+    """The arrays of a read ``.npz``: ``data[name]``, ``name in data``, ``data.files``."""
 
-    A missing file, an unreadable archive or a missing field raises ``ValueError`` naming the
-    file (``what`` says what it should be) and the fields.
+    def __init__(self, arrays: dict, path: Path | None = None):
+        self._arrays = arrays
+        self.path = path
+
+    @property
+    def files(self) -> list[str]:
+        """The field names, in the archive's order (as ``numpy.lib.npyio.NpzFile.files``)."""
+        return list(self._arrays)
+
+    def __getitem__(self, key: str):
+        return self._arrays[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._arrays)
+
+    def __len__(self) -> int:
+        return len(self._arrays)
+
+
+def read_npz(path: str | Path, *, what: str = "file", required: tuple[str, ...] = ()
+             ) -> NpzContents:
+    """Read a whole ``.npz`` (no pickles) into memory.
+
+    Every member is read here, so a missing file, a folder, a truncated, bit-flipped or
+    otherwise unreadable archive (:data:`NPZ_READ_ERRORS`) or a missing field raises one
+    ``ValueError`` naming the file (``what`` says what it should be) and the fields, never a
+    ``BadZipFile`` or ``EOFError`` later at the first access.
     """
     import numpy as np
 
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{what} {path} is a directory; give the .npz file's path")
     if not path.is_file():
         raise ValueError(f"{what} {path} does not exist")
     try:
-        data = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise ValueError(f"{path}: not a readable .npz ({exc})") from exc
-    missing = [k for k in required if k not in data.files]
+        with np.load(path, allow_pickle=False) as data:
+            if not hasattr(data, "files"):  # a bare .npy array, not an archive
+                raise ValueError("a single .npy array, not an .npz archive")
+            arrays = {k: data[k] for k in data.files}
+    except NPZ_READ_ERRORS as exc:
+        raise ValueError(f"{path}: not a readable .npz {what} ({exc or type(exc).__name__}); "
+                         "the file is truncated or corrupt: re-create it") from None
+    missing = [k for k in required if k not in arrays]
     if missing:
         raise ValueError(f"{path}: missing field(s) {missing}; a {what} has {list(required)}")
-    return data
+    return NpzContents(arrays, path)
 
 
 def npz_meta(data) -> dict:
-    """The JSON ``meta`` entry of an opened ``.npz`` (``{}`` when absent)."""
-    return json.loads(str(data["meta"])) if "meta" in data.files else {}
+    """The JSON ``meta`` entry of an opened ``.npz`` (``{}`` when absent).
+
+    Raises:
+        ValueError: ``meta`` is not a JSON object (the message names the file when ``data``
+            came from :func:`read_npz`).
+    """
+    if "meta" not in data.files:
+        return {}
+    where = f"{data.path}: " if getattr(data, "path", None) is not None else ""
+    try:
+        meta = json.loads(str(data["meta"]))
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{where}field 'meta' is not JSON ({exc})") from None
+    if not isinstance(meta, dict):
+        raise ValueError(f"{where}field 'meta' must be a JSON object (got "
+                         f"{type(meta).__name__})")
+    return meta
+
+
+def _writable_folder(folder: Path, name: str, option: str) -> None:
+    """``folder`` exists or can be made, and a file can be created in it (else ``ValueError``)."""
+    probe = folder.absolute()
+    try:
+        while not probe.exists():
+            probe = probe.parent
+        if not probe.is_dir():
+            raise ValueError(f"{name}: {probe} is a file, so no folder can be made there; "
+                             f"choose another {option}")
+        with tempfile.TemporaryFile(dir=probe):
+            pass
+    except OSError as exc:
+        raise ValueError(f"{name}: cannot write in {probe} ({exc.strerror or exc}); choose a "
+                         f"writable {option}") from None
+
+
+def check_output_file(path: str | Path, *, option: str = "", kind: str = "file") -> Path:
+    """Check, before any work, that ``path`` can be written as a file; returns it as a ``Path``.
+
+    Raises:
+        ValueError: ``path`` is a directory, or its folder can neither be made nor written
+            (the message names ``option``, e.g. ``"--out"``, and says what to give instead;
+            ``kind``: e.g. ``".npz file"``).
+    """
+    path = Path(path)
+    name = f"{option} {path}" if option else str(path)
+    if path.is_dir():
+        raise ValueError(f"{name} is a directory; give a {kind} path")
+    _writable_folder(path.parent, name, option or "path")
+    return path
+
+
+def check_output_dir(path: str | Path, *, option: str = "") -> Path:
+    """Check, before any work, that ``path`` is or can be made a writable folder.
+
+    Raises:
+        ValueError: ``path`` is an existing file, or the folder can neither be made nor
+            written (the message names ``option``, e.g. ``"--run-dir"``).
+    """
+    path = Path(path)
+    name = f"{option} {path}" if option else str(path)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{name} is an existing file, not a folder; give a folder path (it is "
+                         "created if missing)")
+    _writable_folder(path, name, option or "folder")
+    return path

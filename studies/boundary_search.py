@@ -24,7 +24,8 @@ from quadrace_env.course import load_course
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter,
+                                 allow_abbrev=False)
     ap.add_argument("--course", default="thesis-6.2")
     ap.add_argument("--layout", default="standard")
     ap.add_argument("--max-lambda", type=int, default=60, help="grid 1..N (thesis: 100)")

@@ -33,7 +33,8 @@ def summarise(rows):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter,
+                                 allow_abbrev=False)
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--speeds", type=float, nargs="+", default=[3.0, 5.0, 8.0])
     ap.add_argument("--course", default="thesis-6.2")

@@ -130,7 +130,8 @@ def plot(table, tols, knots, methods, path: Path):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter,
+                                 allow_abbrev=False)
     ap.add_argument("--trajectories", type=int, default=3,
                     help="number of random trajectories (1000 = thesis)")
     ap.add_argument("--seed", type=int, default=0)

@@ -77,7 +77,7 @@ class Teacher:
 
 def main(argv: list[str] | None = None) -> dict:
     """Run the experiment (see the module docstring)."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
     ap.add_argument("--iterations", type=int, default=20)
     ap.add_argument("--look", type=int, default=3)
     ap.add_argument("--envs", type=int, default=32)

@@ -61,7 +61,7 @@ def multiple(n: int, rng: np.random.Generator) -> np.ndarray:
 
 def main(argv: list[str] | None = None) -> dict:
     """Run both Monte Carlo sets, print their extents and save the figure."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
     ap.add_argument("--n", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="outputs/studies")

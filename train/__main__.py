@@ -13,34 +13,37 @@ import argparse
 import json
 import sys
 
-from train.config import ConfigError, load_config
+from quadrace_env.cli import ArgumentParser, at_least, output_dir
+from train.config import ConfigError, check_kwargs, load_config
 from train.fit import RunError
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
-    ap = argparse.ArgumentParser(prog="python -m train", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = ArgumentParser(prog="python -m train", description=__doc__,
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="command", required=True)
     f = sub.add_parser("fit", help="train a policy (SB3) on a QuadRace environment")
     f.add_argument("--config", required=True, help="train/configs/NAME.toml name or a TOML file")
     f.add_argument("--env", default=None, help="environment id (default: the config's)")
     f.add_argument("--algo", default=None, choices=["ppo", "sac"])
-    f.add_argument("--timesteps", type=int, default=None)
-    f.add_argument("--seed", type=int, default=None)
-    f.add_argument("--num-envs", type=int, default=None)
+    f.add_argument("--timesteps", type=at_least(1), default=None)
+    f.add_argument("--seed", type=at_least(0), default=None)
+    f.add_argument("--num-envs", type=at_least(1), default=None)
     f.add_argument("--env-kwargs", default=None, help="JSON object merged into env_kwargs")
-    f.add_argument("--run-dir", required=True)
+    f.add_argument("--run-dir", required=True, type=output_dir, help="run folder (made if missing)")
     f.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
     f.add_argument("--no-progress", action="store_true", help="no progress bar")
     e = sub.add_parser("evaluate", help="compare a run's policy with SE(3) and LESO")
     e.add_argument("--run-dir", required=True)
-    e.add_argument("--episodes", type=int, default=20)
+    e.add_argument("--episodes", type=at_least(1), default=20,
+                   help="episodes (seeds 1000, 1001, ...) when --seeds is not given")
     e.add_argument("--seeds", default=None, help="FIRST-LAST (inclusive) or a comma list")
     e.add_argument("--disturbance", default=None, choices=["none", "square", "sine", "wind"])
     e.add_argument("--wind-speed", type=float, nargs="+", default=None)
     e.add_argument("--model", default="best", choices=["best", "final", "latest"])
-    e.add_argument("--out", default=None)
+    e.add_argument("--out", type=output_dir, default=None,
+                   help="output folder (default RUN_DIR/evaluation)")
     args = ap.parse_args(argv)
     try:
         if args.command == "fit":
@@ -52,6 +55,7 @@ def main(argv: list[str] | None = None) -> int:
                 raise ConfigError("--env-kwargs must be a JSON object")
             cfg = cfg.with_overrides(env=args.env, algo=args.algo, timesteps=args.timesteps,
                                      seed=args.seed, num_envs=args.num_envs, env_kwargs=extra)
+            check_kwargs(cfg, source=f"config {args.config}")  # before any folder or env
             fit(cfg, args.run_dir, resume=args.resume, progress_bar=not args.no_progress)
             return 0
         from train.evaluate import evaluate_run, parse_seeds

@@ -35,7 +35,9 @@ A config names the environment, the algorithm, its hyperparameters and the envir
     dagger_rounds = 0             # then rounds flown by the policy, labelled by the teacher
     dagger_mix = 0.0              # teacher's share of the action in DAgger round r: mix ** r
 
-Unknown keys and bad values raise :class:`ConfigError` naming the file and the field.
+Unknown keys and bad values raise :class:`ConfigError` naming the file and the field;
+:func:`check_kwargs` checks the keys of ``[env_kwargs]``, ``[eval_env_kwargs]`` and
+``[algo_kwargs]`` against the environment and the algorithm (before a run folder is made).
 """
 
 from __future__ import annotations
@@ -45,10 +47,12 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-__all__ = ["TrainConfig", "ConfigError", "load_config", "ALGOS", "CONFIG_DIR"]
+__all__ = ["TrainConfig", "ConfigError", "load_config", "check_kwargs", "ALGOS", "CONFIG_DIR"]
 
 ALGOS = ("ppo", "sac")
 CONFIG_DIR = Path(__file__).parent / "configs"
+#: the algorithm's constructor arguments that :func:`train.fit.fit` sets itself
+FIT_SETS = ("policy", "env", "seed", "device", "tensorboard_log", "verbose", "_init_setup_model")
 
 
 class ConfigError(ValueError):
@@ -165,8 +169,61 @@ def load_config(name_or_path: str | Path) -> TrainConfig:
                               f" shipped: {names}")
         path = shipped
     try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+        data = tomllib.loads(path.read_bytes().decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"config {path}: not valid TOML ({exc})") from None
+    except OSError as exc:
+        raise ConfigError(f"config {path}: cannot be read ({exc.strerror or exc})") from None
     data.setdefault("name", path.stem)
     return TrainConfig.from_dict(data, source=str(path))
+
+
+def _unknown(keys, allowed, where: str, what: str) -> None:
+    unknown = sorted(set(keys) - set(allowed))
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {unknown} ({what}); allowed: "
+                          f"{', '.join(sorted(allowed))}")
+
+
+def check_kwargs(cfg: TrainConfig, *, source: str | None = None) -> None:
+    """Check ``cfg.env`` is registered and the kwargs tables' keys are ones it and the algorithm take.
+
+    Cheap (no environment is made): run it before any folder is created.
+
+    Raises:
+        ConfigError: an unregistered env id, or an unknown key of ``[env_kwargs]``,
+            ``[eval_env_kwargs]`` (the environment's kwargs) or ``[algo_kwargs]`` (the SB3
+            algorithm's constructor arguments, less those :func:`train.fit.fit` sets); the
+            message names the table, the key and the allowed ones.
+    """
+    import inspect
+
+    import gymnasium as gym
+    from gymnasium.envs.registration import load_env_creator
+
+    import quadrace_env  # noqa: F401  (registers the ids)
+
+    where = source or cfg.name
+    try:
+        spec = gym.spec(cfg.env)
+    except gym.error.Error as exc:
+        ids = sorted(k for k in gym.registry if k.startswith("quadrace/"))
+        raise ConfigError(f"{where}: env {cfg.env!r} is not a registered environment ({exc}); "
+                          f"QuadRace's: {', '.join(ids)}") from None
+    entry = spec.vector_entry_point or spec.entry_point
+    creator = load_env_creator(entry) if isinstance(entry, str) else entry
+    core = getattr(creator, "core_class", None)
+    if core is not None:  # a QuadRace env: its kwargs are its core's
+        from quadrace_env.envs.base import core_kwargs
+
+        allowed = core_kwargs(core)
+        _unknown(cfg.env_kwargs, allowed, f"{where}: [env_kwargs]", f"not a {cfg.env} kwarg")
+        _unknown(cfg.eval_env_kwargs, allowed, f"{where}: [eval_env_kwargs]",
+                 f"not a {cfg.env} kwarg")
+    from stable_baselines3 import PPO, SAC
+
+    algo = {"ppo": PPO, "sac": SAC}[cfg.algo]
+    params = inspect.signature(algo.__init__).parameters
+    allowed = [k for k in params if k not in FIT_SETS + ("self",)]
+    _unknown(cfg.algo_kwargs, allowed, f"{where}: [algo_kwargs]",
+             f"not an argument of SB3's {algo.__name__}, or one that fit sets itself")

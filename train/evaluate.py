@@ -33,18 +33,30 @@ TABLE_METRICS = ("rms_pos_error", "max_pos_error", "gates_passed_mean", "crash_r
 
 
 def parse_seeds(text: str | None, episodes: int, start: int = 1000) -> list[int]:
-    """``"1000-1019"`` (inclusive) or ``"1,5,9"``; default ``start .. start + episodes - 1``."""
+    """``"1000-1019"`` (inclusive) or ``"1,5,9"``; default ``start .. start + episodes - 1``.
+
+    Raises:
+        ValueError: ``episodes < 1`` (without ``text``), or ``text`` is malformed, names no
+            seed or a negative one (the message names ``--episodes`` / ``--seeds``).
+    """
     if not text:
+        if not (isinstance(episodes, int) and episodes >= 1):
+            raise ValueError(f"--episodes must be an integer >= 1 (got {episodes!r})")
         return list(range(start, start + episodes))
     try:
         if "-" in text:
             a, b = (int(x) for x in text.split("-", 1))
             if b < a:
                 raise ValueError
-            return list(range(a, b + 1))
-        return [int(x) for x in text.split(",") if x]
+            seeds = list(range(a, b + 1))
+        else:
+            seeds = [int(x) for x in text.split(",") if x]
     except ValueError:
         raise ValueError(f"--seeds {text!r}: give FIRST-LAST (inclusive) or a comma list") from None
+    if not seeds or min(seeds) < 0:
+        raise ValueError(f"--seeds {text!r}: give at least one seed, each >= 0 (FIRST-LAST or a "
+                         "comma list)")
+    return seeds
 
 
 def _baseline_kwargs(kw: dict, race: bool) -> dict:
@@ -64,6 +76,8 @@ def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | No
                  wind_speeds: list[float] | None = None, out: str | Path | None = None,
                  which: str = "best", plot: bool = True) -> dict:
     """Evaluate a run against the SE(3) and LESO baselines (see the module docstring)."""
+    if not seeds:
+        raise ValueError("seeds: give at least one episode seed")
     cfg, model, vn = load_run(run_dir, which=which)
     race = cfg.env.startswith("quadrace/Race")
     out = Path(out) if out is not None else Path(run_dir) / "evaluation"

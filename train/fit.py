@@ -28,8 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from quadrace_env.io import atomic_write_json, read_json
-from train.config import TrainConfig
+from quadrace_env.io import atomic_write_json, check_output_dir, read_json
+from train.config import ConfigError, TrainConfig, check_kwargs
 from train.episodes import SB3Policy, run_episodes, summarise
 
 __all__ = ["fit", "load_run", "RunError", "git_commit"]
@@ -216,6 +216,11 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False,
     pkg = Path(__file__).resolve().parent.parent
     if run.resolve().is_relative_to(pkg / "train") and "pretrained" not in run.parts:
         raise RunError(f"run_dir {run} is inside the package; write runs elsewhere (e.g. runs/)")
+    try:  # before any environment is made or folder created
+        check_output_dir(run, option="run_dir")
+    except ValueError as exc:
+        raise RunError(str(exc)) from None
+    check_kwargs(cfg)
     history: list = []
     wall_offset = 0.0
     venv = _make_venv(cfg)
@@ -242,7 +247,6 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False,
         if (run / "checkpoints").exists():
             raise RunError(f"{run} already holds a run; pass --resume to continue it or choose "
                            "another --run-dir")
-        run.mkdir(parents=True, exist_ok=True)
         tb = None
         try:
             import tensorboard  # noqa: F401
@@ -250,8 +254,14 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False,
             tb = str(run / "tb")
         except ImportError:  # pragma: no cover - tensorboard is a dependency
             print("tensorboard not installed: no TensorBoard logs", file=sys.stderr)
-        model = algo("MlpPolicy", venv, seed=cfg.seed, device="cpu", tensorboard_log=tb,
-                     verbose=0, **cfg.algo_kwargs)
+        try:  # made before the run folder, so a bad value leaves no empty folder behind
+            model = algo("MlpPolicy", venv, seed=cfg.seed, device="cpu", tensorboard_log=tb,
+                         verbose=0, **cfg.algo_kwargs)
+        except (TypeError, ValueError) as exc:
+            venv.close()
+            raise ConfigError(f"{cfg.name}: [algo_kwargs] {cfg.algo_kwargs} rejected by SB3's "
+                              f"{algo.__name__} ({type(exc).__name__}: {exc})") from None
+        run.mkdir(parents=True, exist_ok=True)
         if cfg.teacher:
             from train.teacher import DISTILL_KEYS, distill, freeze_obs_stats, make_teacher
 

@@ -16,6 +16,7 @@ import gymnasium as gym
 import numpy as np
 
 import quadrace_env  # noqa: F401  (registers the ids)
+from quadrace_env.cli import ArgumentParser, at_least, output_dir
 from quadrace_env.io import atomic_write_json
 
 
@@ -23,7 +24,7 @@ def demo(args: argparse.Namespace) -> int:
     """Run the demo (see the module docstring); returns the exit status."""
     kw = {"course": args.course, "base_controller": "leso", "disturbance": "wind",
           "wind_speed": args.wind_speed, "render_mode": "rgb_array"}
-    if args.plan and Path(args.plan).exists():
+    if args.plan is not None:  # a missing file is the env's error naming it, not the cached plan
         kw["reference"] = args.plan
     t0 = time.perf_counter()
     env = gym.make("quadrace/Track-v0", **kw)
@@ -69,17 +70,21 @@ def demo(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
-    ap = argparse.ArgumentParser(prog="python -m quadrace_env.envs", description=__doc__)
+    ap = ArgumentParser(prog="python -m quadrace_env.envs", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
     d = sub.add_parser("demo", help="fly the planned lap in Track-v0 (LESO, wind), render it")
     d.add_argument("--course", default="thesis-8.1")
     d.add_argument("--plan", default=None, help="planner .npz (default: plan and cache)")
     d.add_argument("--wind-speed", type=float, default=5.0)
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--frames", type=int, default=30, help="animation frames")
-    d.add_argument("--out", default="outputs/demo")
+    d.add_argument("--seed", type=at_least(0), default=0)
+    d.add_argument("--frames", type=at_least(1), default=30, help="animation frames")
+    d.add_argument("--out", type=output_dir, default="outputs/demo", help="output folder")
     args = ap.parse_args(argv)
-    return demo(args)
+    try:
+        return demo(args)
+    except ValueError as exc:  # a bad --plan or --course, named by the env
+        print(f"demo failed: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -24,6 +24,7 @@ step (as :func:`quadrace_env.simulate.simulate` does).
 
 from __future__ import annotations
 
+import inspect
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -48,7 +49,9 @@ __all__ = [
     "BatchedCore",
     "BatchedEnv",
     "BatchedVectorEnv",
+    "EnvKwargError",
     "check_choice",
+    "episode_steps",
     "make_env_disturbance",
 ]
 
@@ -56,6 +59,51 @@ __all__ = [
 ENV_DISTURBANCES = ("none", "square", "sine", "wind")
 #: the keys of the ``domain_randomization`` kwarg
 RANDOMIZABLE = ("mass", "thrust_max", "wind_speed")
+
+
+class EnvKwargError(TypeError, ValueError):
+    """An unknown environment kwarg; the message lists the allowed ones.
+
+    A ``TypeError``, as Python's own unexpected-keyword error, and a ``ValueError``, as the
+    environments' other bad-kwarg errors (which the command lines report).
+    """
+
+
+def core_kwargs(core_class: type) -> tuple[str, ...]:
+    """The kwargs a core takes from the environment's caller (its keyword-only parameters)."""
+    params = inspect.signature(core_class.__init__).parameters.values()
+    return tuple(p.name for p in params if p.kind is p.KEYWORD_ONLY and p.name != "render_modes")
+
+
+def _check_kwargs(env_class: type, kwargs: dict, extra: tuple[str, ...] = ()) -> None:
+    """``EnvKwargError`` naming each unknown kwarg of ``env_class`` and listing the allowed."""
+    allowed = core_kwargs(env_class.core_class) + extra
+    unknown = sorted(set(kwargs) - set(allowed))
+    if unknown:
+        raise EnvKwargError(f"{env_class.__name__}: unknown kwarg(s) {unknown}; allowed: "
+                            f"{', '.join(sorted(allowed))}")
+
+
+def episode_steps(max_episode_steps: int | None, episode_seconds: float | None,
+                  control_hz: float) -> int:
+    """Control steps before truncation: ``max_episode_steps``, else ``episode_seconds`` s.
+
+    Raises:
+        ValueError: naming the kwarg that was given: ``max_episode_steps`` < 1, or
+            ``episode_seconds`` not positive or shorter than one control period.
+    """
+    if max_episode_steps is not None:
+        if int(max_episode_steps) != max_episode_steps or max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be an integer >= 1 (got "
+                             f"{max_episode_steps!r})")
+        return int(max_episode_steps)
+    seconds = check_positive("episode_seconds", episode_seconds)
+    steps = int(round(seconds * control_hz))
+    if steps < 1:
+        raise ValueError(f"episode_seconds={episode_seconds!r} s is shorter than one control "
+                         f"period (1/control_hz = {1.0 / control_hz:g} s); give at least "
+                         f"{1.0 / control_hz:g} s")
+    return steps
 
 
 def check_choice(kwarg: str, value: Any, allowed: Sequence[Any]) -> Any:
@@ -337,6 +385,7 @@ class BatchedEnv(gym.Env):
     metadata: dict[str, Any] = {"render_modes": ["human", "rgb_array"], "render_fps": 25}
 
     def __init__(self, render_mode: str | None = None, **kwargs):
+        _check_kwargs(type(self), kwargs)
         self.core = self.core_class(1, render_mode=render_mode,
                                     render_modes=self.metadata["render_modes"], **kwargs)
         self.observation_space = self.core.observation_space
@@ -387,6 +436,7 @@ class BatchedVectorEnv(VectorEnv):
                  max_episode_steps: int | None = None, **kwargs):
         if int(num_envs) != num_envs or num_envs < 1:
             raise ValueError(f"num_envs must be an integer >= 1 (got {num_envs!r})")
+        _check_kwargs(type(self), kwargs, ("num_envs",))
         self.num_envs = int(num_envs)
         self.core = self.core_class(self.num_envs, render_mode=render_mode,
                                     render_modes=self.metadata["render_modes"],

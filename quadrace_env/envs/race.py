@@ -20,6 +20,7 @@ from quadrace_env.envs.base import (
     _Common,
     check_choice,
     check_positive,
+    episode_steps,
 )
 from quadrace_env.envs.events import CourseMonitor
 from quadrace_env.rotations import euler_to_matrix
@@ -117,11 +118,7 @@ class RaceCore(BatchedCore):
         self.vehicle = common.vehicle
         self.control_hz = common.control_hz
         self.action_mode = check_choice("action_mode", action_mode, ACTION_MODES)
-        self.max_steps = (int(max_episode_steps) if max_episode_steps is not None
-                          else int(round(check_positive("episode_seconds", episode_seconds)
-                                         * self.control_hz)))
-        if self.max_steps < 1:
-            raise ValueError(f"max_episode_steps must be >= 1 (got {max_episode_steps})")
+        self.max_steps = episode_steps(max_episode_steps, episode_seconds, self.control_hz)
         self.weights = {k: float(v) for k, v in (("progress", progress_weight),
                                                  ("gate", gate_weight), ("crash", crash_weight),
                                                  ("rate", rate_weight), ("time", time_weight))}

@@ -20,6 +20,7 @@ from quadrace_env.envs.base import (
     _Common,
     check_choice,
     check_positive,
+    episode_steps,
 )
 from quadrace_env.envs.events import CourseMonitor
 from quadrace_env.flatness import inverse_dynamics
@@ -129,15 +130,9 @@ class TrackCore(BatchedCore):
         if self.n_ref < 1:
             raise ValueError(f"the reference lasts {self.duration} s, shorter than one control "
                              f"period at control_hz={control_hz}")
-        if max_episode_steps is not None:
-            self.max_steps = int(max_episode_steps)
-        elif episode_seconds is not None:
-            self.max_steps = int(round(check_positive("episode_seconds", episode_seconds)
-                                       * self.control_hz))
-        else:
-            self.max_steps = self.n_ref
-        if self.max_steps < 1:
-            raise ValueError(f"max_episode_steps must be >= 1 (got {max_episode_steps})")
+        self.max_steps = (self.n_ref if max_episode_steps is None and episode_seconds is None
+                          else episode_steps(max_episode_steps, episode_seconds,
+                                             self.control_hz))
         dt = 1.0 / self.control_hz
         t_ctrl = np.arange(self.n_ref + 1) * dt
         self.points = self.reference.evaluate(t_ctrl)

@@ -1,0 +1,91 @@
+"""Argument types shared by the command lines (``python -m planners``, ``controllers``, ...).
+
+Each is an ``argparse`` ``type=`` callable: a bad value stops the command while its arguments
+are parsed — before any planning, flying or training — with exit status 2 and a message that
+names the option and says what to give, e.g.
+``argument --out: plan.npz/ is a directory; give a .npz file path``.
+
+Every parser of the toolkit is an :class:`ArgumentParser`: ``argparse``'s with
+``allow_abbrev=False``, for its subcommands too, so a misspelt or shortened option (``--plan``
+for ``--plan-thrust-limit``) is an error rather than silently taken for a longer one.
+
+Example:
+    >>> import argparse
+    >>> from quadrace_env.cli import ArgumentParser, at_least
+    >>> ap = ArgumentParser(prog="demo")
+    >>> _ = ap.add_argument("--episodes", type=at_least(1), default=20)
+    >>> ap.parse_args(["--episodes", "3"]).episodes
+    3
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable
+from pathlib import Path
+
+from quadrace_env.io import check_output_dir, check_output_file
+
+__all__ = ["ArgumentParser", "at_least", "positive_float", "output_file", "output_dir"]
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """``argparse.ArgumentParser`` that takes no abbreviated options (nor do its subcommands).
+
+    ``add_subparsers`` makes its subcommands' parsers of this class too, so the default holds
+    for them.
+    """
+
+    def __init__(self, *args, allow_abbrev: bool = False, **kwargs):
+        super().__init__(*args, allow_abbrev=allow_abbrev, **kwargs)
+
+
+def at_least(low: int) -> Callable[[str], int]:
+    """An integer option's type: an ``int`` >= ``low`` (counts: 1; seeds: 0)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {low} (got {text!r})") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {low} (got {value})")
+        return value
+
+    parse.__name__ = f"integer >= {low}"
+    return parse
+
+
+def positive_float(text: str) -> float:
+    """A float option's type: a finite number > 0 (rates, speeds, durations)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number > 0 (got {text!r})") from None
+    if not (value > 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0 (got {text})")
+    return value
+
+
+def output_file(kind: str = "file") -> Callable[[str], Path]:
+    """An output file option's type: not a directory, in a folder that can be written.
+
+    ``kind`` names what to give instead of a directory (``".npz file"``, ``".json file"``).
+    """
+
+    def parse(text: str) -> Path:
+        try:
+            return check_output_file(text, kind=kind)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    parse.__name__ = f"{kind} path"
+    return parse
+
+
+def output_dir(text: str) -> Path:
+    """An output folder option's type: not an existing file, and it can be made and written."""
+    try:
+        return check_output_dir(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
