@@ -160,13 +160,18 @@ class BatchedSim:
 
     def reset(self, mask: np.ndarray, rngs: Sequence[np.random.Generator], state: QuadState
               ) -> None:
-        """Put members ``mask`` at ``state`` (``(N, ...)`` arrays) and draw their parameters.
+        """Put members ``mask`` at ``state`` and draw their parameters.
 
+        ``state`` holds the reset members only: ``(K, ...)`` arrays for the ``K`` members of
+        ``mask``, in member order (so a reset costs what is reset, not the batch size).
         Draw order per member (from ``rngs[i]``): the disturbance's draws, then the mass scale,
         then the thrust-limit scale (each only when randomised).
         """
         idx = np.flatnonzero(mask)
-        self.y[idx] = pack_state(state.index(idx))
+        if state.batch_shape != (idx.size,):
+            raise ValueError(f"reset state has batch shape {state.batch_shape}; expected "
+                             f"({idx.size},), one row per reset member")
+        self.y[idx] = pack_state(state)
         self.steps[idx] = 0
         self.disturbance.reset_members(mask, rngs)
         for i in idx:

@@ -216,14 +216,14 @@ class RaceCore(BatchedCore):
         disturbance and domain-randomisation draws.
         """
         idx = np.flatnonzero(mask)
-        n = self.num
-        pos = np.zeros((n, 3))
-        vel = np.zeros((n, 3))
-        yaw = np.full(n, self.start_yaw)
-        first = np.zeros(n, dtype=np.int64)
+        k = idx.size  # start states for the reset members only (row j: member idx[j])
+        pos = np.zeros((k, 3))
+        vel = np.zeros((k, 3))
+        yaw = np.full(k, self.start_yaw)
+        first = np.zeros(k, dtype=np.int64)
         replayed: list[tuple[int, int, int]] = []  # (member, gate passed, buffer slot)
-        for i in idx:
-            pos[i] = self.course.start.position + rngs[i].uniform(-1.0, 1.0, 3) * self.start_noise
+        for j, i in enumerate(idx):
+            pos[j] = self.course.start.position + rngs[i].uniform(-1.0, 1.0, 3) * self.start_noise
             if self.replay_start > 0 and self.replay_count.any():
                 u = rngs[i].random()
                 if u < self.replay_start:
@@ -232,29 +232,29 @@ class RaceCore(BatchedCore):
                     slot = int(rngs[i].integers(min(self.replay_count[g],
                                                     self.replay_states.shape[1])))
                     replayed.append((i, g, slot))
-                    first[i] = g + 1
+                    first[j] = g + 1
                     continue
                 take_random = u < self.replay_start + self.random_start
             else:
                 take_random = self.random_start > 0 and rngs[i].random() < self.random_start
             if take_random:
-                k = int(rngs[i].integers(1, self.n_gates + 1))  # the gate (or finish) to fly to
-                axis = self.rotations[k - 1][:, 0]  # passing direction of the gate just passed
-                pos[i] += self.centres[k - 1] + axis * rngs[i].uniform(0.6, 2.0) \
+                gk = int(rngs[i].integers(1, self.n_gates + 1))  # the gate (or finish) to fly to
+                axis = self.rotations[gk - 1][:, 0]  # passing direction of the gate just passed
+                pos[j] += self.centres[gk - 1] + axis * rngs[i].uniform(0.6, 2.0) \
                     - self.course.start.position
-                vel[i] = axis * rngs[i].uniform(0.0, self.start_speed)
-                d = self.centres[k] - pos[i]
-                yaw[i] = np.arctan2(d[1], d[0])
-                first[i] = k
-        rot = euler_to_matrix(np.stack([np.zeros(n), np.zeros(n), yaw], axis=-1))  # one call
-        hover = np.full((n, 4), self.vehicle.hover_thrust)
-        self.sim.reset(mask, rngs, QuadState(pos, vel, rot, np.zeros((n, 3)), hover))
+                vel[j] = axis * rngs[i].uniform(0.0, self.start_speed)
+                d = self.centres[gk] - pos[j]
+                yaw[j] = np.arctan2(d[1], d[0])
+                first[j] = gk
+        rot = euler_to_matrix(np.stack([np.zeros(k), np.zeros(k), yaw], axis=-1))  # one call
+        hover = np.full((k, 4), self.vehicle.hover_thrust)
+        self.sim.reset(mask, rngs, QuadState(pos, vel, rot, np.zeros((k, 3)), hover))
         self.prev_action[idx] = 0.0
         for i, g, slot in replayed:
             self.sim.y[i] = self.replay_states[g, slot]
             self.prev_action[i] = self.replay_actions[g, slot]
-        self.gates.next_gate[idx] = first[idx]
-        self.prev_dist[idx] = self.potential(self.sim.y[idx, 0:3], first[idx])
+        self.gates.next_gate[idx] = first
+        self.prev_dist[idx] = self.potential(self.sim.y[idx, 0:3], first)
         self.last_thrusts[idx] = self.vehicle.hover_thrust
         if mask[0]:
             self.trail.clear()

@@ -208,15 +208,15 @@ class TrackCore(BatchedCore):
     def reset(self, mask, rngs, options):
         """Members ``mask`` start on the reference's initial state (see :class:`TrackEnv`)."""
         idx = np.flatnonzero(mask)
-        n = self.num
-        pos = np.broadcast_to(self.points.pos[0], (n, 3)).copy()
+        k = idx.size  # start states for the reset members only (row j: member idx[j])
+        pos = np.broadcast_to(self.points.pos[0], (k, 3)).copy()
         if self.start_noise > 0:  # no draw otherwise: the zero-action loop equals simulate()'s
-            for i in idx:
-                pos[i] = pos[i] + rngs[i].uniform(-1.0, 1.0, 3) * self.start_noise
-        state = QuadState(pos, np.broadcast_to(self.points.vel[0], (n, 3)),
-                          np.broadcast_to(self.ref_rot[0], (n, 3, 3)),
-                          np.broadcast_to(self.ref_omega[0], (n, 3)),
-                          np.broadcast_to(self.ref_thrust[0], (n, 4)))
+            for j, i in enumerate(idx):
+                pos[j] = pos[j] + rngs[i].uniform(-1.0, 1.0, 3) * self.start_noise
+        state = QuadState(pos, np.broadcast_to(self.points.vel[0], (k, 3)),
+                          np.broadcast_to(self.ref_rot[0], (k, 3, 3)),
+                          np.broadcast_to(self.ref_omega[0], (k, 3)),
+                          np.broadcast_to(self.ref_thrust[0], (k, 4)))
         self.sim.reset(mask, rngs, state)
         if self.controller is not None:
             self.controller.reset(self.sim.state, mask)
