@@ -245,8 +245,9 @@ def step(
 
     Commands are saturated to the vehicle's thrust limits; ``force`` (inertial, N) and ``moment``
     (body, N m) are held constant over the step. The attitude is re-projected onto SO(3). The
-    step runs in the compiled kernel of :mod:`quadrace_env.integrator` (multi-threaded for large
-    batches); :func:`reference_step` is the same step in broadcast numpy.
+    step runs in the compiled kernel of :mod:`quadrace_env.integrator` (threaded from
+    :data:`quadrace_env.kernels.PARALLEL_THRESHOLD` members on); :func:`reference_step` is the
+    same step in broadcast numpy.
 
     Args:
         state: current state, batch shape ``B``.

@@ -24,13 +24,12 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-__all__ = ["rk4_step", "PARALLEL_THRESHOLD", "MAX_POSITION", "MAX_SPEED", "MAX_RATE"]
+from quadrace_env.kernels import BatchKernel
+
+__all__ = ["rk4_step", "MAX_POSITION", "MAX_SPEED", "MAX_RATE"]
 
 #: divergence bounds: a state beyond them (or non-finite) counts as diverged (m, m/s, rad/s)
 MAX_POSITION, MAX_SPEED, MAX_RATE = 1e4, 1e3, 1e3
-
-#: batches at least this large use the multi-threaded kernel
-PARALLEL_THRESHOLD = 512
 
 _NY = 22
 
@@ -137,8 +136,7 @@ def _rk4_member(b, y, cmd, frc, mom, inv_m, dt, jm, jinv, alloc, tau, g, out, wo
                 ob[i] = yb[i]
 
 
-# Two kernels with their own names: numba's on-disk cache is keyed by function name, so one
-# Python function compiled twice (serial and parallel) would share a cache entry.
+# serial and threaded variants, picked by batch size (quadrace_env.kernels)
 @njit(cache=True)
 def _rk4_serial(y, cmd, frc, mom, inv_m, dt, jm, jinv, alloc, tau, g, freeze):  # pragma: no cover
     n = y.shape[0]
@@ -165,6 +163,9 @@ def _rk4_parallel(y, cmd, frc, mom, inv_m, dt, jm, jinv, alloc, tau, g, freeze):
     return out, bad
 
 
+_RK4 = BatchKernel("integrator.rk4_step", _rk4_serial, _rk4_parallel)
+
+
 def rk4_step(y: np.ndarray, cmd: np.ndarray, force: np.ndarray, moment: np.ndarray,
              inv_mass: np.ndarray, dt: float, *, inertia: np.ndarray, inertia_inv: np.ndarray,
              allocation: np.ndarray, motor_time_constant: float, gravity: float,
@@ -189,6 +190,6 @@ def rk4_step(y: np.ndarray, cmd: np.ndarray, force: np.ndarray, moment: np.ndarr
     Returns:
         The new ``(N, 22)`` packed states and the ``(N,)`` boolean mask of diverged members.
     """
-    kernel = _rk4_parallel if y.shape[0] >= PARALLEL_THRESHOLD else _rk4_serial
-    return kernel(y, cmd, force, moment, inv_mass, float(dt), inertia, inertia_inv, allocation,
-                  float(motor_time_constant), float(gravity), bool(freeze))
+    return _RK4.select(y.shape[0])(y, cmd, force, moment, inv_mass, float(dt), inertia,
+                                   inertia_inv, allocation, float(motor_time_constant),
+                                   float(gravity), bool(freeze))

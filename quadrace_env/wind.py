@@ -36,6 +36,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
+from quadrace_env.kernels import BatchKernel
+
 __all__ = [
     "drag_force",
     "kaimal_spectrum",
@@ -203,6 +205,9 @@ def _sample_parallel(bank, member, t, pos, e_u, e_v, e_w, speed, dt, n_t, g0, dg
     return out
 
 
+_SAMPLE = BatchKernel("wind.sample", _sample_serial, _sample_parallel)
+
+
 def _sample(bank: np.ndarray, member, t, pos: np.ndarray, field: TurbulentWindField
             ) -> np.ndarray:
     """Trilinear (time, cross-wind, vertical) sample of ``bank[member]`` (``(K, T, ny, nz, 3)``).
@@ -217,10 +222,9 @@ def _sample(bank: np.ndarray, member, t, pos: np.ndarray, field: TurbulentWindFi
     tt = np.ascontiguousarray(np.broadcast_to(np.asarray(t, dtype=float), lead).reshape(n))
     mm = np.ascontiguousarray(np.broadcast_to(np.asarray(member, dtype=np.int64), lead).reshape(n))
     g = field.grid
-    kernel = _sample_parallel if n >= 1024 else _sample_serial
-    out = kernel(bank, mm, tt, flat, field.e_u, field.e_v, field.e_w,
-                         float(field.mean_speed), float(field.dt), int(field.n_t), float(g[0]),
-                         float(g[1] - g[0]), len(g))
+    out = _SAMPLE.select(n)(bank, mm, tt, flat, field.e_u, field.e_v, field.e_w,
+                            float(field.mean_speed), float(field.dt), int(field.n_t),
+                            float(g[0]), float(g[1] - g[0]), len(g))
     return out.reshape(lead + (3,))
 
 

@@ -22,6 +22,7 @@ import numpy as np
 from numba import njit, prange
 
 from quadrace_env.course import Course
+from quadrace_env.kernels import BatchKernel
 
 __all__ = ["CourseMonitor", "CHORD_STEP"]
 
@@ -29,68 +30,90 @@ __all__ = ["CourseMonitor", "CHORD_STEP"]
 CHORD_STEP = 0.05
 
 
+@njit(cache=True, inline="always")
+def _events_member(b, p0, p1, next_gate, centres, rotations, inner, outer, length, n_gates,
+                   obs_c, obs_r, lo, hi, chord_step, passed, collision, outside, missed
+                   ):  # pragma: no cover - compiled
+    g = next_gate[b]
+    passed[b] = False
+    missed[b] = False
+    if g < n_gates:
+        r = rotations[g]
+        u0 = p0[b, 0] - centres[g, 0]
+        u1 = p0[b, 1] - centres[g, 1]
+        u2 = p0[b, 2] - centres[g, 2]
+        w0 = p1[b, 0] - centres[g, 0]
+        w1 = p1[b, 1] - centres[g, 1]
+        w2 = p1[b, 2] - centres[g, 2]
+        a0 = u0 * r[0, 0] + u1 * r[1, 0] + u2 * r[2, 0]
+        a1 = w0 * r[0, 0] + w1 * r[1, 0] + w2 * r[2, 0]
+        if a0 < 0.0 and a1 >= 0.0:
+            s = -a0 / (a1 - a0)
+            y0 = u0 * r[0, 1] + u1 * r[1, 1] + u2 * r[2, 1]
+            z0 = u0 * r[0, 2] + u1 * r[1, 2] + u2 * r[2, 2]
+            y1 = w0 * r[0, 1] + w1 * r[1, 1] + w2 * r[2, 1]
+            z1 = w0 * r[0, 2] + w1 * r[1, 2] + w2 * r[2, 2]
+            if np.hypot(y0 + s * (y1 - y0), z0 + s * (z1 - z0)) < inner[g]:
+                passed[b] = True
+                next_gate[b] = g + 1
+            else:
+                missed[b] = True
+    # collision regions along the chord p0 -> p1, sampled every <= CHORD_STEP m (a slow
+    # control rate at speed would otherwise step over a 0.5 m gate wall)
+    seg = np.sqrt((p1[b, 0] - p0[b, 0]) ** 2 + (p1[b, 1] - p0[b, 1]) ** 2
+                  + (p1[b, 2] - p0[b, 2]) ** 2)
+    n_sub = max(1, int(np.ceil(seg / chord_step)))
+    hit = False
+    for j in range(1, n_sub + 1):
+        f = j / n_sub
+        q0 = p0[b, 0] + f * (p1[b, 0] - p0[b, 0])
+        q1 = p0[b, 1] + f * (p1[b, 1] - p0[b, 1])
+        q2 = p0[b, 2] + f * (p1[b, 2] - p0[b, 2])
+        for k in range(n_gates):
+            r = rotations[k]
+            d0 = q0 - centres[k, 0]
+            d1 = q1 - centres[k, 1]
+            d2 = q2 - centres[k, 2]
+            ax = d0 * r[0, 0] + d1 * r[1, 0] + d2 * r[2, 0]
+            y = d0 * r[0, 1] + d1 * r[1, 1] + d2 * r[2, 1]
+            z = d0 * r[0, 2] + d1 * r[1, 2] + d2 * r[2, 2]
+            rad = np.hypot(y, z)
+            if abs(ax) <= 0.5 * length[k] and rad >= inner[k] and rad <= outer[k]:
+                hit = True
+        for k in range(obs_c.shape[0]):
+            d0 = q0 - obs_c[k, 0]
+            d1 = q1 - obs_c[k, 1]
+            d2 = q2 - obs_c[k, 2]
+            if np.sqrt(d0 * d0 + d1 * d1 + d2 * d2) <= obs_r[k]:
+                hit = True
+    collision[b] = hit
+    out = False
+    for j in range(3):
+        if p1[b, j] < lo[j] or p1[b, j] > hi[j]:
+            out = True
+    outside[b] = out
+
+
+# serial and threaded variants, picked by batch size (quadrace_env.kernels)
+@njit(cache=True)
+def _events_serial(p0, p1, next_gate, centres, rotations, inner, outer, length, n_gates, obs_c,
+                   obs_r, lo, hi, chord_step, passed, collision, outside, missed
+                   ):  # pragma: no cover - compiled
+    for b in range(p0.shape[0]):
+        _events_member(b, p0, p1, next_gate, centres, rotations, inner, outer, length, n_gates,
+                       obs_c, obs_r, lo, hi, chord_step, passed, collision, outside, missed)
+
+
 @njit(cache=True, parallel=True)
-def _events(p0, p1, next_gate, centres, rotations, inner, outer, length, n_gates, obs_c, obs_r,
-            lo, hi, chord_step, passed, collision, outside, missed):  # pragma: no cover
+def _events_parallel(p0, p1, next_gate, centres, rotations, inner, outer, length, n_gates, obs_c,
+                     obs_r, lo, hi, chord_step, passed, collision, outside, missed
+                     ):  # pragma: no cover - compiled
     for b in prange(p0.shape[0]):
-        g = next_gate[b]
-        passed[b] = False
-        missed[b] = False
-        if g < n_gates:
-            r = rotations[g]
-            u0 = p0[b, 0] - centres[g, 0]
-            u1 = p0[b, 1] - centres[g, 1]
-            u2 = p0[b, 2] - centres[g, 2]
-            w0 = p1[b, 0] - centres[g, 0]
-            w1 = p1[b, 1] - centres[g, 1]
-            w2 = p1[b, 2] - centres[g, 2]
-            a0 = u0 * r[0, 0] + u1 * r[1, 0] + u2 * r[2, 0]
-            a1 = w0 * r[0, 0] + w1 * r[1, 0] + w2 * r[2, 0]
-            if a0 < 0.0 and a1 >= 0.0:
-                s = -a0 / (a1 - a0)
-                y0 = u0 * r[0, 1] + u1 * r[1, 1] + u2 * r[2, 1]
-                z0 = u0 * r[0, 2] + u1 * r[1, 2] + u2 * r[2, 2]
-                y1 = w0 * r[0, 1] + w1 * r[1, 1] + w2 * r[2, 1]
-                z1 = w0 * r[0, 2] + w1 * r[1, 2] + w2 * r[2, 2]
-                if np.hypot(y0 + s * (y1 - y0), z0 + s * (z1 - z0)) < inner[g]:
-                    passed[b] = True
-                    next_gate[b] = g + 1
-                else:
-                    missed[b] = True
-        # collision regions along the chord p0 -> p1, sampled every <= CHORD_STEP m (a slow
-        # control rate at speed would otherwise step over a 0.5 m gate wall)
-        seg = np.sqrt((p1[b, 0] - p0[b, 0]) ** 2 + (p1[b, 1] - p0[b, 1]) ** 2
-                      + (p1[b, 2] - p0[b, 2]) ** 2)
-        n_sub = max(1, int(np.ceil(seg / chord_step)))
-        hit = False
-        for j in range(1, n_sub + 1):
-            f = j / n_sub
-            q0 = p0[b, 0] + f * (p1[b, 0] - p0[b, 0])
-            q1 = p0[b, 1] + f * (p1[b, 1] - p0[b, 1])
-            q2 = p0[b, 2] + f * (p1[b, 2] - p0[b, 2])
-            for k in range(n_gates):
-                r = rotations[k]
-                d0 = q0 - centres[k, 0]
-                d1 = q1 - centres[k, 1]
-                d2 = q2 - centres[k, 2]
-                ax = d0 * r[0, 0] + d1 * r[1, 0] + d2 * r[2, 0]
-                y = d0 * r[0, 1] + d1 * r[1, 1] + d2 * r[2, 1]
-                z = d0 * r[0, 2] + d1 * r[1, 2] + d2 * r[2, 2]
-                rad = np.hypot(y, z)
-                if abs(ax) <= 0.5 * length[k] and rad >= inner[k] and rad <= outer[k]:
-                    hit = True
-            for k in range(obs_c.shape[0]):
-                d0 = q0 - obs_c[k, 0]
-                d1 = q1 - obs_c[k, 1]
-                d2 = q2 - obs_c[k, 2]
-                if np.sqrt(d0 * d0 + d1 * d1 + d2 * d2) <= obs_r[k]:
-                    hit = True
-        collision[b] = hit
-        out = False
-        for j in range(3):
-            if p1[b, j] < lo[j] or p1[b, j] > hi[j]:
-                out = True
-        outside[b] = out
+        _events_member(b, p0, p1, next_gate, centres, rotations, inner, outer, length, n_gates,
+                       obs_c, obs_r, lo, hi, chord_step, passed, collision, outside, missed)
+
+
+_EVENTS = BatchKernel("events.update", _events_serial, _events_parallel)
 
 
 class CourseMonitor:
@@ -126,8 +149,8 @@ class CourseMonitor:
         passed = np.empty(n, dtype=bool)
         collision = np.empty(n, dtype=bool)
         outside = np.empty(n, dtype=bool)
-        _events(np.ascontiguousarray(p0), np.ascontiguousarray(p1), self.next_gate, self.centres,
-                self.rotations, self.inner, self.outer, self.length, self.n_gates,
-                self.obstacle_centres, self.obstacle_radii, self.lo, self.hi, CHORD_STEP, passed,
-                collision, outside, self.missed)
+        _EVENTS.select(n)(np.ascontiguousarray(p0), np.ascontiguousarray(p1), self.next_gate,
+                          self.centres, self.rotations, self.inner, self.outer, self.length,
+                          self.n_gates, self.obstacle_centres, self.obstacle_radii, self.lo,
+                          self.hi, CHORD_STEP, passed, collision, outside, self.missed)
         return passed, collision, outside

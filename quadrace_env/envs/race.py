@@ -22,6 +22,7 @@ from quadrace_env.envs.base import (
     check_positive,
 )
 from quadrace_env.envs.events import CourseMonitor
+from quadrace_env.kernels import BatchKernel
 from quadrace_env.rotations import euler_to_matrix
 
 __all__ = ["RaceCore", "RaceEnv", "RaceVectorEnv", "ACTION_MODES", "ACCELERATION_CLIPS",
@@ -50,41 +51,59 @@ _OBS_BOUND = np.concatenate([np.full(3, 1e4), np.full(3, 1e3), np.ones(6), np.fu
                              np.ones(4)]).astype(np.float32)
 
 
-@njit(cache=True, parallel=True)
-def _race_observation(y, gate, centres, rotations, prev_action, n_gates, out):  # pragma: no cover
-    """Fill ``out`` (``(N, 37)``) as the RaceEnv docstring's table.
+@njit(cache=True, inline="always")
+def _observe_member(b, y, gate, centres, rotations, prev_action, n_gates, out
+                    ):  # pragma: no cover - compiled
+    """Fill row ``b`` of ``out`` (``(N, 37)``) as the RaceEnv docstring's table.
 
     Compiled: in numpy, with its ``(N, 3, 3)`` gathers, the observation was most of a large
     batch's step time.
     """
-    for b in prange(y.shape[0]):
-        g = gate[b]
-        rg = rotations[g]
-        for i in range(3):  # R_g^T (x - c), R_g^T v
-            out[b, i] = (rg[0, i] * (y[b, 0] - centres[g, 0]) + rg[1, i] * (y[b, 1] - centres[g, 1])
-                         + rg[2, i] * (y[b, 2] - centres[g, 2]))
-            out[b, 3 + i] = rg[0, i] * y[b, 3] + rg[1, i] * y[b, 4] + rg[2, i] * y[b, 5]
-        for c in range(2):  # columns 0, 1 of R_g^T R (R row-major at y[6:15])
-            for i in range(3):
-                out[b, 6 + 3 * c + i] = (rg[0, i] * y[b, 6 + c] + rg[1, i] * y[b, 9 + c]
-                                         + rg[2, i] * y[b, 12 + c])
+    g = gate[b]
+    rg = rotations[g]
+    for i in range(3):  # R_g^T (x - c), R_g^T v
+        out[b, i] = (rg[0, i] * (y[b, 0] - centres[g, 0]) + rg[1, i] * (y[b, 1] - centres[g, 1])
+                     + rg[2, i] * (y[b, 2] - centres[g, 2]))
+        out[b, 3 + i] = rg[0, i] * y[b, 3] + rg[1, i] * y[b, 4] + rg[2, i] * y[b, 5]
+    for c in range(2):  # columns 0, 1 of R_g^T R (R row-major at y[6:15])
         for i in range(3):
-            out[b, 12 + i] = y[b, 15 + i]
-        col = 15
-        for k in (1, 2):
-            gk = min(g + k, n_gates)
+            out[b, 6 + 3 * c + i] = (rg[0, i] * y[b, 6 + c] + rg[1, i] * y[b, 9 + c]
+                                     + rg[2, i] * y[b, 12 + c])
+    for i in range(3):
+        out[b, 12 + i] = y[b, 15 + i]
+    col = 15
+    for k in (1, 2):
+        gk = min(g + k, n_gates)
+        for i in range(3):
+            out[b, col + i] = (rg[0, i] * (centres[gk, 0] - centres[g, 0])
+                               + rg[1, i] * (centres[gk, 1] - centres[g, 1])
+                               + rg[2, i] * (centres[gk, 2] - centres[g, 2]))
+        rk = rotations[gk]
+        for c in range(2):
             for i in range(3):
-                out[b, col + i] = (rg[0, i] * (centres[gk, 0] - centres[g, 0])
-                                   + rg[1, i] * (centres[gk, 1] - centres[g, 1])
-                                   + rg[2, i] * (centres[gk, 2] - centres[g, 2]))
-            rk = rotations[gk]
-            for c in range(2):
-                for i in range(3):
-                    out[b, col + 3 + 3 * c + i] = (rg[0, i] * rk[0, c] + rg[1, i] * rk[1, c]
-                                                   + rg[2, i] * rk[2, c])
-            col += 9
-        for i in range(4):
-            out[b, 33 + i] = prev_action[b, i]
+                out[b, col + 3 + 3 * c + i] = (rg[0, i] * rk[0, c] + rg[1, i] * rk[1, c]
+                                               + rg[2, i] * rk[2, c])
+        col += 9
+    for i in range(4):
+        out[b, 33 + i] = prev_action[b, i]
+
+
+# serial and threaded variants, picked by batch size (quadrace_env.kernels)
+@njit(cache=True)
+def _race_observation_serial(y, gate, centres, rotations, prev_action, n_gates, out
+                             ):  # pragma: no cover - compiled
+    for b in range(y.shape[0]):
+        _observe_member(b, y, gate, centres, rotations, prev_action, n_gates, out)
+
+
+@njit(cache=True, parallel=True)
+def _race_observation_parallel(y, gate, centres, rotations, prev_action, n_gates, out
+                               ):  # pragma: no cover - compiled
+    for b in prange(y.shape[0]):
+        _observe_member(b, y, gate, centres, rotations, prev_action, n_gates, out)
+
+
+_OBSERVATION = BatchKernel("race.observe", _race_observation_serial, _race_observation_parallel)
 
 
 class RaceCore(BatchedCore):
@@ -442,8 +461,8 @@ class RaceCore(BatchedCore):
     def observe(self) -> np.ndarray:
         """``(N, 37)`` float32 observations (layout in :data:`RACE_OBSERVATION`)."""
         obs = np.empty((self.num, _OBS_DIM), dtype=np.float32)
-        _race_observation(self.sim.y, self.next_gate, self.centres, self.rotations,
-                          self.prev_action, self.n_gates, obs)
+        _OBSERVATION.select(self.num)(self.sim.y, self.next_gate, self.centres, self.rotations,
+                                      self.prev_action, self.n_gates, obs)
         return obs
 
     # --- what the renderer draws ----------------------------------------------------------
