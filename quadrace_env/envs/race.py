@@ -23,6 +23,7 @@ from quadrace_env.envs.base import (
     episode_steps,
 )
 from quadrace_env.envs.events import CourseMonitor
+from quadrace_env.kernels import BatchKernel
 from quadrace_env.rotations import euler_to_matrix
 
 __all__ = ["RaceCore", "RaceEnv", "RaceVectorEnv", "ACTION_MODES", "ACCELERATION_CLIPS",
@@ -51,41 +52,59 @@ _OBS_BOUND = np.concatenate([np.full(3, 1e4), np.full(3, 1e3), np.ones(6), np.fu
                              np.ones(4)]).astype(np.float32)
 
 
-@njit(cache=True, parallel=True)
-def _race_observation(y, gate, centres, rotations, prev_action, n_gates, out):  # pragma: no cover
-    """Fill ``out`` (``(N, 37)``) as the RaceEnv docstring's table.
+@njit(cache=True, inline="always")
+def _observe_member(b, y, gate, centres, rotations, prev_action, n_gates, out
+                    ):  # pragma: no cover - compiled
+    """Fill row ``b`` of ``out`` (``(N, 37)``) as the RaceEnv docstring's table.
 
     Compiled: in numpy, with its ``(N, 3, 3)`` gathers, the observation was most of a large
     batch's step time.
     """
-    for b in prange(y.shape[0]):
-        g = gate[b]
-        rg = rotations[g]
-        for i in range(3):  # R_g^T (x - c), R_g^T v
-            out[b, i] = (rg[0, i] * (y[b, 0] - centres[g, 0]) + rg[1, i] * (y[b, 1] - centres[g, 1])
-                         + rg[2, i] * (y[b, 2] - centres[g, 2]))
-            out[b, 3 + i] = rg[0, i] * y[b, 3] + rg[1, i] * y[b, 4] + rg[2, i] * y[b, 5]
-        for c in range(2):  # columns 0, 1 of R_g^T R (R row-major at y[6:15])
-            for i in range(3):
-                out[b, 6 + 3 * c + i] = (rg[0, i] * y[b, 6 + c] + rg[1, i] * y[b, 9 + c]
-                                         + rg[2, i] * y[b, 12 + c])
+    g = gate[b]
+    rg = rotations[g]
+    for i in range(3):  # R_g^T (x - c), R_g^T v
+        out[b, i] = (rg[0, i] * (y[b, 0] - centres[g, 0]) + rg[1, i] * (y[b, 1] - centres[g, 1])
+                     + rg[2, i] * (y[b, 2] - centres[g, 2]))
+        out[b, 3 + i] = rg[0, i] * y[b, 3] + rg[1, i] * y[b, 4] + rg[2, i] * y[b, 5]
+    for c in range(2):  # columns 0, 1 of R_g^T R (R row-major at y[6:15])
         for i in range(3):
-            out[b, 12 + i] = y[b, 15 + i]
-        col = 15
-        for k in (1, 2):
-            gk = min(g + k, n_gates)
+            out[b, 6 + 3 * c + i] = (rg[0, i] * y[b, 6 + c] + rg[1, i] * y[b, 9 + c]
+                                     + rg[2, i] * y[b, 12 + c])
+    for i in range(3):
+        out[b, 12 + i] = y[b, 15 + i]
+    col = 15
+    for k in (1, 2):
+        gk = min(g + k, n_gates)
+        for i in range(3):
+            out[b, col + i] = (rg[0, i] * (centres[gk, 0] - centres[g, 0])
+                               + rg[1, i] * (centres[gk, 1] - centres[g, 1])
+                               + rg[2, i] * (centres[gk, 2] - centres[g, 2]))
+        rk = rotations[gk]
+        for c in range(2):
             for i in range(3):
-                out[b, col + i] = (rg[0, i] * (centres[gk, 0] - centres[g, 0])
-                                   + rg[1, i] * (centres[gk, 1] - centres[g, 1])
-                                   + rg[2, i] * (centres[gk, 2] - centres[g, 2]))
-            rk = rotations[gk]
-            for c in range(2):
-                for i in range(3):
-                    out[b, col + 3 + 3 * c + i] = (rg[0, i] * rk[0, c] + rg[1, i] * rk[1, c]
-                                                   + rg[2, i] * rk[2, c])
-            col += 9
-        for i in range(4):
-            out[b, 33 + i] = prev_action[b, i]
+                out[b, col + 3 + 3 * c + i] = (rg[0, i] * rk[0, c] + rg[1, i] * rk[1, c]
+                                               + rg[2, i] * rk[2, c])
+        col += 9
+    for i in range(4):
+        out[b, 33 + i] = prev_action[b, i]
+
+
+# serial and threaded variants, picked by batch size (quadrace_env.kernels)
+@njit(cache=True)
+def _race_observation_serial(y, gate, centres, rotations, prev_action, n_gates, out
+                             ):  # pragma: no cover - compiled
+    for b in range(y.shape[0]):
+        _observe_member(b, y, gate, centres, rotations, prev_action, n_gates, out)
+
+
+@njit(cache=True, parallel=True)
+def _race_observation_parallel(y, gate, centres, rotations, prev_action, n_gates, out
+                               ):  # pragma: no cover - compiled
+    for b in prange(y.shape[0]):
+        _observe_member(b, y, gate, centres, rotations, prev_action, n_gates, out)
+
+
+_OBSERVATION = BatchKernel("race.observe", _race_observation_serial, _race_observation_parallel)
 
 
 class RaceCore(BatchedCore):
@@ -213,14 +232,14 @@ class RaceCore(BatchedCore):
         disturbance and domain-randomisation draws.
         """
         idx = np.flatnonzero(mask)
-        n = self.num
-        pos = np.zeros((n, 3))
-        vel = np.zeros((n, 3))
-        yaw = np.full(n, self.start_yaw)
-        first = np.zeros(n, dtype=np.int64)
+        k = idx.size  # start states for the reset members only (row j: member idx[j])
+        pos = np.zeros((k, 3))
+        vel = np.zeros((k, 3))
+        yaw = np.full(k, self.start_yaw)
+        first = np.zeros(k, dtype=np.int64)
         replayed: list[tuple[int, int, int]] = []  # (member, gate passed, buffer slot)
-        for i in idx:
-            pos[i] = self.course.start.position + rngs[i].uniform(-1.0, 1.0, 3) * self.start_noise
+        for j, i in enumerate(idx):
+            pos[j] = self.course.start.position + rngs[i].uniform(-1.0, 1.0, 3) * self.start_noise
             if self.replay_start > 0 and self.replay_count.any():
                 u = rngs[i].random()
                 if u < self.replay_start:
@@ -229,29 +248,29 @@ class RaceCore(BatchedCore):
                     slot = int(rngs[i].integers(min(self.replay_count[g],
                                                     self.replay_states.shape[1])))
                     replayed.append((i, g, slot))
-                    first[i] = g + 1
+                    first[j] = g + 1
                     continue
                 take_random = u < self.replay_start + self.random_start
             else:
                 take_random = self.random_start > 0 and rngs[i].random() < self.random_start
             if take_random:
-                k = int(rngs[i].integers(1, self.n_gates + 1))  # the gate (or finish) to fly to
-                axis = self.rotations[k - 1][:, 0]  # passing direction of the gate just passed
-                pos[i] += self.centres[k - 1] + axis * rngs[i].uniform(0.6, 2.0) \
+                gk = int(rngs[i].integers(1, self.n_gates + 1))  # the gate (or finish) to fly to
+                axis = self.rotations[gk - 1][:, 0]  # passing direction of the gate just passed
+                pos[j] += self.centres[gk - 1] + axis * rngs[i].uniform(0.6, 2.0) \
                     - self.course.start.position
-                vel[i] = axis * rngs[i].uniform(0.0, self.start_speed)
-                d = self.centres[k] - pos[i]
-                yaw[i] = np.arctan2(d[1], d[0])
-                first[i] = k
-        rot = euler_to_matrix(np.stack([np.zeros(n), np.zeros(n), yaw], axis=-1))  # one call
-        hover = np.full((n, 4), self.vehicle.hover_thrust)
-        self.sim.reset(mask, rngs, QuadState(pos, vel, rot, np.zeros((n, 3)), hover))
+                vel[j] = axis * rngs[i].uniform(0.0, self.start_speed)
+                d = self.centres[gk] - pos[j]
+                yaw[j] = np.arctan2(d[1], d[0])
+                first[j] = gk
+        rot = euler_to_matrix(np.stack([np.zeros(k), np.zeros(k), yaw], axis=-1))  # one call
+        hover = np.full((k, 4), self.vehicle.hover_thrust)
+        self.sim.reset(mask, rngs, QuadState(pos, vel, rot, np.zeros((k, 3)), hover))
         self.prev_action[idx] = 0.0
         for i, g, slot in replayed:
             self.sim.y[i] = self.replay_states[g, slot]
             self.prev_action[i] = self.replay_actions[g, slot]
-        self.gates.next_gate[idx] = first[idx]
-        self.prev_dist[idx] = self.potential(self.sim.y[idx, 0:3], first[idx])
+        self.gates.next_gate[idx] = first
+        self.prev_dist[idx] = self.potential(self.sim.y[idx, 0:3], first)
         self.last_thrusts[idx] = self.vehicle.hover_thrust
         if mask[0]:
             self.trail.clear()
@@ -439,8 +458,8 @@ class RaceCore(BatchedCore):
     def observe(self) -> np.ndarray:
         """``(N, 37)`` float32 observations (layout in :data:`RACE_OBSERVATION`)."""
         obs = np.empty((self.num, _OBS_DIM), dtype=np.float32)
-        _race_observation(self.sim.y, self.next_gate, self.centres, self.rotations,
-                          self.prev_action, self.n_gates, obs)
+        _OBSERVATION.select(self.num)(self.sim.y, self.next_gate, self.centres, self.rotations,
+                                      self.prev_action, self.n_gates, obs)
         return obs
 
     # --- what the renderer draws ----------------------------------------------------------
