@@ -10,7 +10,8 @@ an unsupported or unknown name, which OpenBLAS silently replaces, is left out) t
 spread ``(max - min) / min`` against the goal of 0.5 %, and the 1 kHz re-check of each plan
 (rotor thrusts within the limits, every gate passed, no collision). A converged optimum does not
 move with round-off; one that moves shows an optimiser that stopped early. Results go to
-``OUT/reproducibility.json``; ``--worker`` is the subprocess's entry (one row, one JSON line).
+``OUT/reproducibility.json``, rewritten after every plan, so ``--resume`` goes on where a killed
+run stopped; ``--worker`` is the subprocess's entry (one row, one JSON line).
 """
 
 from __future__ import annotations
@@ -154,6 +155,8 @@ def main() -> int:
     ap.add_argument("--jobs", type=int, default=2, help="subprocesses at once")
     ap.add_argument("--timeout", type=float, default=900.0, help="per plan, s")
     ap.add_argument("--out", default="outputs/repro")
+    ap.add_argument("--resume", action="store_true",
+                    help="keep the finished plans of OUT/reproducibility.json, run the rest")
     ap.add_argument("--update-docs", default=None, metavar="FILE",
                     help="write the table into FILE's marked section (docs/results.md)")
     args = ap.parse_args()
@@ -175,8 +178,17 @@ def main() -> int:
           + ", ".join(f"{k} -> {v}" for k, v in accepted.items()) + f"; threads {args.threads}; "
           f"{len(args.rows)} rows x {len(configs)} configurations, {args.jobs} at once",
           flush=True)
-    tasks = [(row, k, t) for row in args.rows for k, t in configs]
+    from quadrace_env.io import atomic_write_json, read_json
+
     results: dict = {row: {} for row in args.rows}
+    saved = out / "reproducibility.json"
+    if args.resume and saved.is_file():  # keep the finished plans of an earlier run
+        for row, runs in read_json(saved).get("runs", {}).items():
+            if row in results:
+                results[row] = {c: r for c, r in runs.items() if r.get("ok")}
+    tasks = [(row, k, t) for row in args.rows for k, t in configs
+             if f"{k}/{t}" not in results[row]]
+    print(f"{len(tasks)} plans to run ({sum(map(len, results.values()))} kept)", flush=True)
     t0 = time.perf_counter()
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         futures = {pool.submit(_run, row, k, t, args.timeout): (row, k, t) for row, k, t in tasks}
@@ -184,6 +196,8 @@ def main() -> int:
             row, k, t = futures[fut]
             r = fut.result()
             results[row][f"{k}/{t}"] = r
+            atomic_write_json(saved, {"kernels": accepted, "threads": args.threads, "goal": GOAL,
+                                      "runs": results})  # a checkpoint: --resume goes on
             lap = f"{r['lap_time']:.4f} s" if r.get("ok") else f"FAILED ({r.get('error')})"
             print(f"[{n}/{len(tasks)}] {row} {k}/{t}: {lap} "
                   f"({time.perf_counter() - t0:.0f} s)", flush=True)
@@ -218,9 +232,7 @@ def main() -> int:
     met = sum(s["meets_goal"] for s in summary.values())
     print(f"\n{met}/{len(summary)} rows within the {100 * GOAL:.1f} % goal; "
           f"{time.perf_counter() - t0:.0f} s")
-    from quadrace_env.io import atomic_write_json
-
-    atomic_write_json(out / "reproducibility.json",
+    atomic_write_json(saved,
                       {"kernels": accepted, "threads": args.threads, "goal": GOAL,
                        "summary": summary, "runs": results})
     print(f"wrote {out / 'reproducibility.json'}")

@@ -307,11 +307,12 @@ def check_reference(traj: Trajectory, course: Course, *, thrust_max: float | Non
     """The 1 kHz re-check: rotor thrusts within the limits, every gate passed, no collision.
 
     ``thrust_max`` is the plan's rotor limit (default the vehicle's); the thrusts come from the
-    inverse dynamics of the trajectory's vehicle, the gates and collisions from the course.
+    inverse dynamics of the trajectory's vehicle at the instants ``k / hz`` and the end (those
+    of the planner's own re-check), the gates and collisions from the course.
     """
     v = traj.vehicle
     top = float(v.thrust_max if thrust_max is None else thrust_max)
-    t = np.linspace(0.0, traj.duration, int(np.ceil(traj.duration * hz)) + 1)
+    t = np.append(np.arange(0.0, traj.duration, 1.0 / hz), traj.duration)  # the planner's grid
     pos = traj.evaluate(t).pos
     thr = traj.thrusts(t)
     finite = bool(np.isfinite(thr).all())
