@@ -196,9 +196,9 @@ def save_reference(traj: Trajectory, path: str | Path, *, meta: dict | None = No
 def is_reference_file(path: str | Path) -> bool:
     """Whether ``path`` is an ``.npz`` in this format (rather than a sampled planner file)."""
     try:
-        with np.load(path, allow_pickle=False) as data:
-            return "kind" in data.files and npz_meta(data).get("format") == FORMAT
-    except (OSError, ValueError):
+        data = read_npz(path)
+        return "kind" in data.files and npz_meta(data).get("format") == FORMAT
+    except ValueError:  # missing, unreadable or corrupt: not one (its loader says why)
         return False
 
 
@@ -216,10 +216,7 @@ def load_reference_file(path: str | Path, *, course: Course | None = None) -> Tr
     """
     path = Path(path)
     data = read_npz(path, what="reference file", required=("meta", "kind"))
-    try:
-        meta = npz_meta(data)
-    except ValueError as exc:
-        raise ValueError(f"{path}: field 'meta' is not JSON ({exc})") from None
+    meta = npz_meta(data)  # a ValueError naming the file if it is not JSON
     if meta.get("format") != FORMAT:
         raise ValueError(f"{path}: not a {FORMAT} file (format {meta.get('format')!r}); re-make "
                          "it with `python -m planners references`")
@@ -310,11 +307,12 @@ def check_reference(traj: Trajectory, course: Course, *, thrust_max: float | Non
     """The 1 kHz re-check: rotor thrusts within the limits, every gate passed, no collision.
 
     ``thrust_max`` is the plan's rotor limit (default the vehicle's); the thrusts come from the
-    inverse dynamics of the trajectory's vehicle, the gates and collisions from the course.
+    inverse dynamics of the trajectory's vehicle at the instants ``k / hz`` and the end (those
+    of the planner's own re-check), the gates and collisions from the course.
     """
     v = traj.vehicle
     top = float(v.thrust_max if thrust_max is None else thrust_max)
-    t = np.linspace(0.0, traj.duration, int(np.ceil(traj.duration * hz)) + 1)
+    t = np.append(np.arange(0.0, traj.duration, 1.0 / hz), traj.duration)  # the planner's grid
     pos = traj.evaluate(t).pos
     thr = traj.thrusts(t)
     finite = bool(np.isfinite(thr).all())
@@ -338,13 +336,13 @@ def references_digest(folder: str | Path | None = None) -> str:
     h = hashlib.sha256()
     for p in sorted(folder.glob("*.npz")):
         h.update(p.name.encode() + b"\0")
-        with np.load(p, allow_pickle=False) as data:
-            meta = npz_meta(data)
-            task = {k: meta.get(k) for k in _TASK_FIELDS}
-            h.update(json.dumps(task, sort_keys=True, default=str).encode())
-            for k in sorted(f for f in data.files if f != "meta"):
-                a = np.ascontiguousarray(data[k])
-                h.update(k.encode() + str(a.dtype).encode() + str(a.shape).encode() + a.tobytes())
+        data = read_npz(p, what="reference file")
+        meta = npz_meta(data)
+        task = {k: meta.get(k) for k in _TASK_FIELDS}
+        h.update(json.dumps(task, sort_keys=True, default=str).encode())
+        for k in sorted(f for f in data.files if f != "meta"):
+            a = np.ascontiguousarray(data[k])
+            h.update(k.encode() + str(a.dtype).encode() + str(a.shape).encode() + a.tobytes())
     return h.hexdigest()
 
 

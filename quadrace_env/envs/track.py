@@ -20,6 +20,7 @@ from quadrace_env.envs.base import (
     _Common,
     check_choice,
     check_positive,
+    episode_steps,
 )
 from quadrace_env.envs.events import CourseMonitor
 from quadrace_env.flatness import inverse_dynamics
@@ -129,15 +130,9 @@ class TrackCore(BatchedCore):
         if self.n_ref < 1:
             raise ValueError(f"the reference lasts {self.duration} s, shorter than one control "
                              f"period at control_hz={control_hz}")
-        if max_episode_steps is not None:
-            self.max_steps = int(max_episode_steps)
-        elif episode_seconds is not None:
-            self.max_steps = int(round(check_positive("episode_seconds", episode_seconds)
-                                       * self.control_hz))
-        else:
-            self.max_steps = self.n_ref
-        if self.max_steps < 1:
-            raise ValueError(f"max_episode_steps must be >= 1 (got {max_episode_steps})")
+        self.max_steps = (self.n_ref if max_episode_steps is None and episode_seconds is None
+                          else episode_steps(max_episode_steps, episode_seconds,
+                                             self.control_hz))
         dt = 1.0 / self.control_hz
         t_ctrl = np.arange(self.n_ref + 1) * dt
         self.points = self.reference.evaluate(t_ctrl)
@@ -208,15 +203,15 @@ class TrackCore(BatchedCore):
     def reset(self, mask, rngs, options):
         """Members ``mask`` start on the reference's initial state (see :class:`TrackEnv`)."""
         idx = np.flatnonzero(mask)
-        n = self.num
-        pos = np.broadcast_to(self.points.pos[0], (n, 3)).copy()
+        k = idx.size  # start states for the reset members only (row j: member idx[j])
+        pos = np.broadcast_to(self.points.pos[0], (k, 3)).copy()
         if self.start_noise > 0:  # no draw otherwise: the zero-action loop equals simulate()'s
-            for i in idx:
-                pos[i] = pos[i] + rngs[i].uniform(-1.0, 1.0, 3) * self.start_noise
-        state = QuadState(pos, np.broadcast_to(self.points.vel[0], (n, 3)),
-                          np.broadcast_to(self.ref_rot[0], (n, 3, 3)),
-                          np.broadcast_to(self.ref_omega[0], (n, 3)),
-                          np.broadcast_to(self.ref_thrust[0], (n, 4)))
+            for j, i in enumerate(idx):
+                pos[j] = pos[j] + rngs[i].uniform(-1.0, 1.0, 3) * self.start_noise
+        state = QuadState(pos, np.broadcast_to(self.points.vel[0], (k, 3)),
+                          np.broadcast_to(self.ref_rot[0], (k, 3, 3)),
+                          np.broadcast_to(self.ref_omega[0], (k, 3)),
+                          np.broadcast_to(self.ref_thrust[0], (k, 4)))
         self.sim.reset(mask, rngs, state)
         if self.controller is not None:
             self.controller.reset(self.sim.state, mask)
