@@ -103,7 +103,7 @@ def _ask(proc: subprocess.Popen, req: dict) -> dict:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(allow_abbrev=False, description=__doc__.splitlines()[0])
     parser.add_argument("--before", default="HEAD~1", help="the commit to compare against")
     parser.add_argument("--sizes", type=int, nargs="*", default=[1, 64, 1024, 4096])
     parser.add_argument("--reset-sizes", type=int, nargs="*", default=[4096, 16384])

@@ -194,11 +194,23 @@ def save_reference(traj: Trajectory, path: str | Path, *, meta: dict | None = No
 
 
 def is_reference_file(path: str | Path) -> bool:
-    """Whether ``path`` is an ``.npz`` in this format (rather than a sampled planner file)."""
+    """Whether ``path`` is an ``.npz`` in this format (rather than a sampled planner file).
+
+    Reads only the ``kind`` and ``meta`` fields; a missing, unreadable or corrupt file is not
+    one (its loader then says why).
+    """
+    from quadrace_env.io import NPZ_READ_ERRORS
+
     try:
-        data = read_npz(path)
-        return "kind" in data.files and npz_meta(data).get("format") == FORMAT
-    except ValueError:  # missing, unreadable or corrupt: not one (its loader says why)
+        data = np.load(path, allow_pickle=False)
+    except (OSError, *NPZ_READ_ERRORS):
+        return False
+    if not isinstance(data, np.lib.npyio.NpzFile):
+        return False
+    try:
+        with data:
+            return "kind" in data.files and npz_meta(data).get("format") == FORMAT
+    except (OSError, *NPZ_READ_ERRORS):
         return False
 
 

@@ -98,13 +98,19 @@ def read_npz(path: str | Path, *, what: str = "file", required: tuple[str, ...] 
     if not path.is_file():
         raise ValueError(f"{what} {path} does not exist")
     try:
-        with np.load(path, allow_pickle=False) as data:
-            if not hasattr(data, "files"):  # a bare .npy array, not an archive
-                raise ValueError("a single .npy array, not an .npz archive")
+        data = np.load(path, allow_pickle=False)
+    except NPZ_READ_ERRORS as exc:
+        raise ValueError(f"{path}: not a readable .npz {what} ({exc or type(exc).__name__}); "
+                         "the file is truncated or corrupt (or pickled): re-create it") from None
+    if not isinstance(data, np.lib.npyio.NpzFile):  # a bare .npy array, not an archive
+        raise ValueError(f"{path}: a single .npy array, not an .npz {what} archive")
+    try:
+        with data:
             arrays = {k: data[k] for k in data.files}
     except NPZ_READ_ERRORS as exc:
         raise ValueError(f"{path}: not a readable .npz {what} ({exc or type(exc).__name__}); "
-                         "the file is truncated or corrupt: re-create it") from None
+                         "the file is truncated or corrupt (or holds pickled objects): re-create "
+                         "it") from None
     missing = [k for k in required if k not in arrays]
     if missing:
         raise ValueError(f"{path}: missing field(s) {missing}; a {what} has {list(required)}")

@@ -257,20 +257,22 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False,
         try:  # made before the run folder, so a bad value leaves no empty folder behind
             model = algo("MlpPolicy", venv, seed=cfg.seed, device="cpu", tensorboard_log=tb,
                          verbose=0, **cfg.algo_kwargs)
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, AssertionError) as exc:  # SB3 asserts some values
             venv.close()
-            raise ConfigError(f"{cfg.name}: [algo_kwargs] {cfg.algo_kwargs} rejected by SB3's "
-                              f"{algo.__name__} ({type(exc).__name__}: {exc})") from None
+            raise ConfigError(f"{cfg.name}: [algo_kwargs] {cfg.algo_kwargs} with {cfg.num_envs} "
+                              f"envs rejected by SB3's {algo.__name__} ({type(exc).__name__}: "
+                              f"{exc})") from None
+        freeze = (cfg.teacher or {}).get("freeze_obs_stats", False)
+        if not isinstance(freeze, bool) or (freeze and not cfg.normalize_obs):
+            venv.close()
+            raise RunError(f"teacher freeze_obs_stats={freeze!r}: give true (with "
+                           "normalize_obs = true) or false")
         run.mkdir(parents=True, exist_ok=True)
         if cfg.teacher:
             from train.teacher import DISTILL_KEYS, distill, freeze_obs_stats, make_teacher
 
             t_bc = time.perf_counter()
             spec = cfg.teacher
-            freeze = spec.get("freeze_obs_stats", False)
-            if not isinstance(freeze, bool) or (freeze and not cfg.normalize_obs):
-                raise RunError(f"teacher freeze_obs_stats={freeze!r}: give true (with "
-                               "normalize_obs = true) or false")
             bc = distill(model, venv, lambda core: make_teacher(spec, cfg.env_kwargs, core),
                          env_id=cfg.env, env_kwargs=cfg.env_kwargs, num_envs=cfg.num_envs,
                          seed=cfg.seed,
