@@ -30,7 +30,7 @@ from controllers.tracking import CONTROLLER_NAMES, make_controller
 from planners.cache import cached_plan
 from planners.errors import PlannerError
 from planners.planner import PlanOptions
-from quadrace_env.cli import ArgumentParser, at_least, output_dir, output_file
+from quadrace_env.cli import ArgumentParser, at_least, output_dir, output_file, report_errors
 from quadrace_env.course import CourseError, load_course
 from quadrace_env.disturbances import DISTURBANCE_NAMES, MomentStep, make_disturbance
 from quadrace_env.io import atomic_write_json
@@ -216,11 +216,7 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--out", type=output_dir, default="outputs/demo")
     args = ap.parse_args(argv)
     if args.command == "demo":
-        try:
-            return _demo(args)
-        except (CourseError, PlannerError, ValueError) as exc:
-            print(f"demo failed: {exc}", file=sys.stderr)
-            return 1
+        return report_errors("demo", _demo, args)
     if args.command == "reproduce":
         from controllers.reproduce import reproduce
 

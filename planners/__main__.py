@@ -34,7 +34,14 @@ import numpy as np
 
 from planners.errors import PlannerError
 from planners.planner import PlanOptions, plan
-from quadrace_env.cli import ArgumentParser, at_least, output_dir, output_file, positive_float
+from quadrace_env.cli import (
+    ArgumentParser,
+    at_least,
+    output_dir,
+    output_file,
+    positive_float,
+    report_errors,
+)
 from quadrace_env.course import CourseError, load_course
 from quadrace_env.vehicle import LAYOUT_NAMES
 
@@ -191,11 +198,7 @@ def _demo_command(args: argparse.Namespace) -> int:
 def _references_command(args: argparse.Namespace) -> int:
     from planners.references import make_references
 
-    try:
-        manifest = make_references(args.out, only=tuple(args.only or ()), refresh=args.refresh)
-    except (CourseError, PlannerError, ValueError, RuntimeError) as exc:
-        print(f"references failed: {exc}", file=sys.stderr)
-        return 1
+    manifest = make_references(args.out, only=tuple(args.only or ()), refresh=args.refresh)
     bad = [k for k, v in manifest["references"].items() if not v["check"]["passed"]]
     if bad:
         print(f"references failed their 1 kHz re-check: {bad}", file=sys.stderr)
@@ -315,13 +318,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "plan":
         return _plan_command(args)
     if args.command == "demo":
-        try:
-            return _demo_command(args)
-        except (CourseError, PlannerError, ValueError) as exc:
-            print(f"demo failed: {exc}", file=sys.stderr)
-            return 1
+        return report_errors("demo", _demo_command, args)
     if args.command == "references":
-        return _references_command(args)
+        return report_errors("references", _references_command, args)
     if args.command == "optimal":
         return _optimal_command(args)
     return 2  # pragma: no cover

@@ -519,14 +519,16 @@ def _value_jacobian(ctx: _Context, kind: str, values: np.ndarray, cols: np.ndarr
         if on.size:
             idx[c] = np.r_[on, np.full(width - on.size, on[0])]
     rows_c = np.arange(n_cols)[:, None]
+    base = [np.repeat(a[None], n_cols, axis=0) for a in (thr_0, x_0[1], x_0[2], lam_0[0])]
+    path_ders = (ders[0][:, idx], ders[1][:, idx])
 
     def rows_at(moved: np.ndarray) -> np.ndarray:
         perturbed = np.repeat(values[None], n_cols, axis=0)
         perturbed[np.arange(n_cols), cols] = moved
         lam = np.einsum("rcwj,cj->rcw", basis[:, idx, :], perturbed)  # (4, C, W)
-        thr, x = _mapped_thrusts(ctx, lam, ders[0][:, idx], ders[1][:, idx])  # (C, W, 4)
+        thr, x = _mapped_thrusts(ctx, lam, *path_ders)  # (C, W, 4)
         ctx.evaluations += n_cols
-        full = [np.repeat(a[None], n_cols, axis=0) for a in (thr_0, x_0[1], x_0[2], lam_0[0])]
+        full = [a.copy() for a in base]  # off its support a column's rows are the base rows
         for a, part in zip(full, (thr, x[1], x[2], lam[0]), strict=True):
             a[rows_c, idx] = part
         return _limit_rows(*full, tau, ctx.limits)

@@ -41,6 +41,7 @@ import numpy as np
 from scipy.interpolate import BSpline
 
 from planners.cache import course_digest
+from planners.errors import PlannerError
 from planners.heading import HeadingProfile, fixed_heading
 from planners.mapping import Mapping
 from planners.trajectory import MappedTrajectory, Trajectory
@@ -78,6 +79,7 @@ def vehicle_digest(vehicle: Vehicle) -> str:
              vehicle.thrust_min, vehicle.thrust_max,
              np.asarray(vehicle.allocation, float).tolist()]
     return hashlib.sha256(json.dumps(parts).encode()).hexdigest()
+
 
 @dataclass(frozen=True)
 class ReferenceSpec:
@@ -414,7 +416,8 @@ def make_references(out: str | Path, *, only: tuple[str, ...] = (), refresh: boo
             check = check_reference(result.trajectory, course,
                                     thrust_max=result.options.thrust_max)
             if not check["passed"]:
-                raise RuntimeError(f"{spec.name}: the plan failed its 1 kHz re-check: {check}")
+                raise PlannerError(f"{spec.name}: the plan failed its 1 kHz re-check: {check}",
+                                   status="infeasible")
             meta = {"heading": spec.heading, "method": result.options.method,
                     "options": wanted,
                     "stages": {f"{j}:{s.name}": round(s.lap_time, 6)

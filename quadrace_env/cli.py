@@ -21,12 +21,14 @@ Example:
 from __future__ import annotations
 
 import argparse
+import sys
 from collections.abc import Callable
 from pathlib import Path
 
 from quadrace_env.io import check_output_dir, check_output_file
 
-__all__ = ["ArgumentParser", "at_least", "positive_float", "output_file", "output_dir"]
+__all__ = ["ArgumentParser", "at_least", "positive_float", "output_file", "output_dir",
+           "report_errors"]
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -89,3 +91,16 @@ def output_dir(text: str) -> Path:
         return check_output_dir(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def report_errors(label: str, command: Callable[..., int], *args) -> int:
+    """Run ``command(*args)``; a ``ValueError`` is one ``label failed: ...`` line and status 1.
+
+    The toolkit's errors (``CourseError``, ``PlannerError`` among them) are ``ValueError``s that
+    name what to change, so the command line prints them instead of a traceback.
+    """
+    try:
+        return command(*args)
+    except ValueError as exc:
+        print(f"{label} failed: {exc}", file=sys.stderr)
+        return 1

@@ -16,7 +16,7 @@ import gymnasium as gym
 import numpy as np
 
 import quadrace_env  # noqa: F401  (registers the ids)
-from quadrace_env.cli import ArgumentParser, at_least, output_dir
+from quadrace_env.cli import ArgumentParser, at_least, output_dir, report_errors
 from quadrace_env.io import atomic_write_json
 
 
@@ -80,11 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--frames", type=at_least(1), default=30, help="animation frames")
     d.add_argument("--out", type=output_dir, default="outputs/demo", help="output folder")
     args = ap.parse_args(argv)
-    try:
-        return demo(args)
-    except ValueError as exc:  # a bad --plan or --course, named by the env
-        print(f"demo failed: {exc}", file=sys.stderr)
-        return 1
+    return report_errors("demo", demo, args)  # a bad --plan or --course, named by the env
 
 
 if __name__ == "__main__":
