@@ -1,6 +1,14 @@
 """Planning wall time per case (median of repeats), lap time, and the time-optimal comparison.
 
-Run: ``python benchmarks/bench_planner.py [--repeats 3] [--cases ...] [--no-optimal]``.
+Run: ``python benchmarks/bench_planner.py [--repeats 3] [--cases ...] [--no-optimal]``, or
+``python benchmarks/bench_planner.py --suite [--method M] [--headings fixed optimised velocity]
+[--only NAME ...] [--fresh]``: every course of ``benchmarks/suite/`` (``make_suite.py``) planned
+once per heading, each row lap, stored limit, lap / limit, plan wall time, real-time factor
+(plan wall / lap), whether every stage's solver converged (else the stages that did not) and
+the 1 kHz re-check (:func:`planners.references.check_reference`); then the median and worst
+ratio and the worst real-time factor (the planner issue's goals: median <= 1.10, worst <= 1.15,
+factor <= 0.10). Rows go to ``suite/results-METHOD.json`` after every plan, atomically, and a
+re-run resumes from there unless ``--fresh``.
 For every fixed-heading case the time-optimal solver (needs ``casadi``; free heading unless
 ``--optimal-heading fixed``) runs in the same process, warm-started by the plan; the table
 prints both lap times and both wall times with
@@ -31,8 +39,95 @@ CASES = {
 }
 
 
+def _suite_row(name: str, heading: str, method: str, budget: float) -> dict:
+    """Plan one suite course with one heading; the row of the suite table."""
+    from make_suite import course_file
+
+    from planners.references import check_reference
+
+    course = load_course(course_file(name))
+    row = {"course": name, "heading": heading, "method": method, "gates": len(course.gates),
+           "obstacles": len(course.obstacles)}
+    t0 = time.perf_counter()
+    try:
+        r = plan(course, PlanOptions(heading=heading, method=method, time_budget=budget))
+    except PlannerError as exc:
+        row.update(wall_s=round(time.perf_counter() - t0, 2), status=f"failed ({exc.status})",
+                   error=str(exc)[:300])
+        return row
+    wall = time.perf_counter() - t0
+    check = check_reference(r.trajectory, course)
+    row.update(lap_s=round(r.lap_time, 4), wall_s=round(wall, 2),
+               rtf=round(wall / r.lap_time, 3), converged=r.converged,
+               unconverged=[st.name for st in r.stages if not st.converged],
+               recheck="passed" if check["passed"] else "FAILED", status="planned")
+    return row
+
+
+def suite(args: argparse.Namespace) -> int:
+    """``--suite``: the robustness suite table (see the module docstring)."""
+    import json
+    import os
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from make_suite import SUITE, THESIS
+
+    store = SUITE / "limits.json"
+    limits = json.loads(store.read_text()) if store.exists() else {}
+    names = [n for n in [*THESIS, *sorted(p.stem for p in (SUITE / "courses").glob("*.toml"))]
+             if args.only is None or n in args.only]
+    out = SUITE / f"results-{args.method}.json"
+    rows = {} if args.fresh or not out.exists() else json.loads(out.read_text())
+    todo = [(n, h) for n in names for h in args.headings]
+    print(f"{'course':<12}{'heading':<10}{'lap s':>8}{'limit s':>9}{'ratio':>7}{'wall s':>8}"
+          f"{'RTF':>7}  {'converged':<22}{'1 kHz':<8}")
+    for i, (name, heading) in enumerate(todo, 1):
+        key = f"{name}/{heading}"
+        if key not in rows:
+            print(f"[{i}/{len(todo)}] {key} ...", file=sys.stderr, flush=True)
+            rows[key] = _suite_row(name, heading, args.method, args.time_budget)
+            tmp = out.with_name(out.name + f".tmp{os.getpid()}")
+            tmp.write_text(json.dumps(rows, indent=1, sort_keys=True) + "\n")
+            os.replace(tmp, out)
+        r = rows[key]
+        if r["status"] != "planned":
+            print(f"{name:<12}{heading:<10}{r['status']}: {r.get('error', '')[:90]}", flush=True)
+            continue
+        conv = "yes" if r["converged"] else "no: " + ",".join(r["unconverged"])
+        limit = limits.get(name, {}).get("limit_s")
+        if limit:
+            r["limit_s"], r["ratio"] = limit, r["lap_s"] / limit
+        lim = f"{limit:>9.2f}" if limit else f"{'-':>9}"
+        ratio = f"{r['ratio']:>7.3f}" if limit else f"{'-':>7}"
+        print(f"{name:<12}{heading:<10}{r['lap_s']:>8.2f}{lim}{ratio}{r['wall_s']:>8.1f}"
+              f"{r['rtf']:>7.2f}  {conv[:21]:<22}{r['recheck']:<8}", flush=True)
+    for heading in args.headings:
+        got = [rows[f"{n}/{heading}"] for n in names if f"{n}/{heading}" in rows]
+        ok = [r for r in got if r["status"] == "planned"]
+        ratios = [r["ratio"] for r in ok if "ratio" in r]
+        if not ratios:
+            continue
+        print(f"{heading}: {len(ok)}/{len(got)} planned, lap/limit median "
+              f"{statistics.median(ratios):.3f} worst {max(ratios):.3f}, real-time factor "
+              f"median {statistics.median(r['rtf'] for r in ok):.2f} worst "
+              f"{max(r['rtf'] for r in ok):.2f}, all stages converged on "
+              f"{sum(r['converged'] for r in ok)}/{len(ok)}, 1 kHz re-check passed on "
+              f"{sum(r['recheck'] == 'passed' for r in ok)}/{len(ok)}")
+    return 0
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, allow_abbrev=False)
+    ap.add_argument("--suite", action="store_true", help="the robustness suite table")
+    ap.add_argument("--method", default="bspline",
+                    choices=("bspline", "polynomial", "heuristic", "direct"))
+    ap.add_argument("--headings", nargs="+", default=["fixed"],
+                    choices=("fixed", "optimised", "velocity"))
+    ap.add_argument("--only", nargs="+", default=None, help="suite course names")
+    ap.add_argument("--time-budget", type=float, default=900.0, help="s per plan")
+    ap.add_argument("--fresh", action="store_true", help="plan every row again")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
     ap.add_argument("--optimal-heading", choices=("free", "fixed"), default="free",
@@ -40,6 +135,8 @@ def main() -> None:
                          "fixed-heading plans)")
     ap.add_argument("--no-optimal", action="store_true")
     args = ap.parse_args()
+    if args.suite:
+        raise SystemExit(suite(args))
     print(f"{'case':<26}{'lap s':>8}{'median wall s':>15}{'min':>7}{'max':>7}"
           f"{'opt lap s':>11}{'lap/opt':>9}{'opt wall s':>12}{'wall/opt':>10}")
     for name in args.cases:

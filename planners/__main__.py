@@ -2,11 +2,13 @@
 
 ``python -m planners plan --course NAME_OR_FILE --layout standard|cross|h-shape
 --heading fixed|velocity|optimised [--heading-tol-deg 15] [--method bspline|polynomial|heuristic|direct]
-[--max-speed V] [--max-accel A] --out traj.npz``
+[--max-speed V] [--max-accel A] [--time-budget S] [--quiet] --out traj.npz``
 
 writes the trajectory ``.npz`` (see :mod:`planners.trajectory`) atomically and prints one JSON
-line: lap time, planning wall time, min/max rotor thrust, gates passed, stage times. A failed
-plan exits with status 1 and a message naming the gate or constraint, and writes no file.
+line: lap time, planning wall time, min/max rotor thrust, gates passed, stage times, whether
+every stage's solver converged. While it runs, one progress line per stage goes to stderr
+(``--quiet`` silences them). A failed plan (including one past ``--time-budget``) exits with
+status 1 and a message naming the gate, obstacle, constraint or stage, and writes no file.
 
 ``python -m planners animate INPUT [INPUT ...] [--course NAME_OR_FILE] [--states speed,thrusts,...]
 [--camera static|follow] [--speed 1.0] [--fps 10] [--frames N] [--time T] --out FILE.gif|mp4|png``
@@ -57,6 +59,11 @@ def _heading_tol_rad(args: argparse.Namespace) -> float:
     return float(np.deg2rad(deg))
 
 
+def _progress(line: str) -> None:
+    """A stage's progress line, on stderr (stdout keeps the one JSON line)."""
+    print(f"plan: {line}", file=sys.stderr, flush=True)
+
+
 def _plan_command(args: argparse.Namespace) -> int:
     try:
         heading_tol = _heading_tol_rad(args)
@@ -73,8 +80,10 @@ def _plan_command(args: argparse.Namespace) -> int:
             kw["mapping_grade"] = args.mapping_grade
         if args.min_planar_speed is not None:
             kw["min_planar_speed"] = args.min_planar_speed
+        if args.time_budget is not None:
+            kw["time_budget"] = args.time_budget
         options = PlanOptions.thesis(**kw) if args.thesis else PlanOptions(**kw)
-        result = plan(course, options)
+        result = plan(course, options, progress=None if args.quiet else _progress)
     except (CourseError, PlannerError, ValueError) as exc:
         print(f"plan failed: {exc}", file=sys.stderr)
         return 1
@@ -94,6 +103,9 @@ def _plan_command(args: argparse.Namespace) -> int:
         "gates_total": len(course.gates),
         "stage_times_s": {f"{i + 1}:{s.name}": round(s.lap_time, 4)
                           for i, s in enumerate(result.stages)},
+        "converged": result.converged,
+        "unconverged_stages": [f"{i + 1}:{s.name}" for i, s in enumerate(result.stages)
+                               if not s.converged],
         "out": str(args.out),
     }
     print(json.dumps(line))
@@ -248,6 +260,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="plan with a rotor limit below the vehicle's (N)")
     p.add_argument("--thesis", action="store_true",
                    help="the thesis's pipeline (penalty cost, 12 values, no path stage)")
+    p.add_argument("--time-budget", type=positive_float, default=None,
+                   help="seconds the plan may take (default 900); past it the plan fails "
+                        "naming the stage")
+    p.add_argument("--quiet", action="store_true",
+                   help="no progress line per stage on stderr")
     p.add_argument("--out", required=True, type=output_file(".npz file"), help="output .npz")
     o = sub.add_parser("optimal", help="time-optimal lap over the full model (needs casadi)")
     o.add_argument("--course", required=True)

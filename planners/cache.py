@@ -11,12 +11,11 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from dataclasses import asdict
 from pathlib import Path
 
 from planners.planner import PlanOptions, plan
 from planners.trajectory import load_trajectory
-from quadrace_env.course import Course, load_course
+from quadrace_env.course import Course, course_digest, course_key, load_course
 
 __all__ = ["cache_dir", "cached_plan", "course_digest"]
 
@@ -25,19 +24,6 @@ def cache_dir() -> Path:
     """The cache folder (``$QUADRACE_CACHE`` or ``~/.cache/quadrace/plans``)."""
     root = os.environ.get("QUADRACE_CACHE")
     return Path(root) if root else Path.home() / ".cache" / "quadrace" / "plans"
-
-
-def _course_key(course: Course) -> str:
-    parts = [course.name, course.start.conditions().tolist(), course.finish.conditions().tolist()]
-    parts += [[g.position.tolist(), g.euler_deg.tolist(), g.inner_radius, g.outer_radius,
-               g.length] for g in course.gates]
-    parts += [["sphere", o.centre.tolist(), o.radius] for o in course.obstacles]
-    return json.dumps(parts, default=str)
-
-
-def course_digest(course: Course) -> str:
-    """sha256 of a course's content (name, boundary conditions, gates and obstacles)."""
-    return hashlib.sha256(_course_key(course).encode()).hexdigest()
 
 
 def cached_plan(course: str | Course, options: PlanOptions | None = None, *,
@@ -60,7 +46,7 @@ def cached_plan(course: str | Course, options: PlanOptions | None = None, *,
         if shipped is not None:  # a shipped course and options: the pinned reference
             return shipped
     key = hashlib.sha256(
-        (_course_key(c) + json.dumps(asdict(opt), default=str) + __version__).encode()
+        (course_key(c) + json.dumps(opt.as_task(), default=str) + __version__).encode()
     ).hexdigest()[:20]
     path = cache_dir() / f"{c.name}-{opt.layout}-{opt.heading}-{key}.npz"
     if path.is_dir():
@@ -72,5 +58,5 @@ def cached_plan(course: str | Course, options: PlanOptions | None = None, *,
         except ValueError:  # truncated, corrupt or incomplete (read_npz reads it all)
             path.unlink(missing_ok=True)  # a corrupt cache entry is re-planned
     result = plan(c, opt)
-    result.trajectory.save(path, meta={"course": c.name, "options": asdict(opt)})
+    result.trajectory.save(path, meta={"course": c.name, "options": opt.as_task()})
     return load_trajectory(path)

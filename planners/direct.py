@@ -67,7 +67,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy.interpolate import BSpline, make_lsq_spline
 
-from planners.errors import PlannerError
+from planners.errors import BudgetExceeded, PlannerError, require_casadi
 from planners.feasibility import Feasibility, Limits, States, check_states
 from planners.heading import hold_angle, velocity_angle_rates
 from planners.threads import single_threaded
@@ -91,7 +91,7 @@ TURN_STEP = float(np.deg2rad(20.0))  # velocity heading: the most the planar vel
 # between consecutive floor rows
 # IPOPT's Hessian per heading mode: the heading's rows (yaw authority is small: J_33 / c_kf =
 # 172 N per rad/s^2) left quasi-Newton at its iteration limit; for the velocity heading
-# limited-memory converged to a slower lap (thesis-8.1 standard 44.1 s against 35.5 s exact)
+# limited-memory converged to a slower lap than the exact Hessian
 HESSIAN = {"fixed": "limited-memory", "optimised": "exact", "velocity": "exact"}
 HEADING_CHECK_TOL = 1e-6  # m/s: the re-check's tolerance on the heading cone and floor
 CONVERGED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
@@ -327,7 +327,8 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
                     heading_tol: float = float(np.deg2rad(15.0)),
                     min_planar_speed: float = 1.0, speed_ramp: float = 2.0, cuts: int = 6,
                     max_iter: int | None = None, check_hz: float = 1000.0,
-                    unconverged: str = "continue", verbose: bool = False) -> DirectResult:
+                    unconverged: str = "continue", verbose: bool = False,
+                    deadline: float | None = None) -> DirectResult:
     """Minimise the lap time of a piecewise B-spline and its heading (see module docstring).
 
     Args:
@@ -361,12 +362,13 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
             ``max_iter``) or ``"raise"`` (a :class:`PlannerError` with status
             ``"unconverged"``, so a caller can start again from elsewhere).
         verbose: print a line per solve (build and IPOPT times, iterations, lap).
+        deadline: ``time.perf_counter()`` value by which to stop (IPOPT's ``max_wall_time``
+            is what is left at each build), or None.
 
     Raises:
         PlannerError: CasADi missing, the start misses a gate, or no feasible refinement.
+        BudgetExceeded: ``deadline`` passed (:func:`planners.planner.plan` reports it).
     """
-    from planners.optimal import require_casadi
-
     ca = require_casadi()
     if unconverged not in ("continue", "raise"):
         raise ValueError(f"unconverged must be 'continue' or 'raise' (got {unconverged!r})")
@@ -385,9 +387,9 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
     bounds = _legs(course, start, tt, pos0)
     legs = []
     # a flying start with a fixed acceleration (jerk, snap) must ramp the thrust from there:
-    # knots graded towards t = 0 let that ramp be short instead of one knot interval long
-    # (thesis-6.2: 9.60 -> 8.86 s). Not at rest: there (thesis-8.1) IPOPT diverged with them
-    # for two of the three layouts and the third got slower.
+    # knots graded towards t = 0 let that ramp be short instead of one knot interval long.
+    # Not at rest: there IPOPT diverged with them for two of the three layouts and the third
+    # got slower (docs/results.md).
     cond = course.start.conditions()
     pin = bool(mode == "velocity" and cone["rest"]  # at rest with no acc, jerk or snap
                and np.all(np.isfinite(cond[2:5])) and not np.any(cond[2:5]))
@@ -431,7 +433,8 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
                 leg.setdefault("walls", [])
             t_b = time.perf_counter()
             built = _build(ca, course, vehicle, legs, thr_fn, thrust_margin, gate_margin,
-                           min_gate_speed, max_speed, max_accel, max_iter, cone, pin)
+                           min_gate_speed, max_speed, max_accel, max_iter, cone, pin,
+                           None if deadline is None else deadline - time.perf_counter())
             t_build += time.perf_counter() - t_b
             warm = {}
         solver, lbx, ubx, lbg, ubg, unpack, slot_rows, wall_rows = built
@@ -453,10 +456,14 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
             p += [_basis(leg["knots"], w_s, 0).ravel(), w_n.ravel(), w_d]
             lbg[wrows[len(walls):]], ubg[wrows[len(walls):]] = -np.inf, np.inf
         t1 = time.perf_counter()
+        if deadline is not None and t1 >= deadline:
+            raise BudgetExceeded(f"direct, solve {_round + 1}")
         sol = solver(x0=x0, p=np.concatenate(p), lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, **warm)
         t_solve += time.perf_counter() - t1
         st = solver.stats()
         status, iters = str(st.get("return_status", "")), iters + int(st.get("iter_count", 0))
+        if status == "Maximum_WallTime_Exceeded":
+            raise BudgetExceeded(f"direct, solve {_round + 1} (IPOPT stopped at the budget)")
         if _round == 0 and unconverged == "raise" and status not in CONVERGED:
             raise PlannerError(f"the direct refinement's first solve ended {status} after "
                                f"{iters} iterations; start it from another trajectory or raise "
@@ -510,7 +517,8 @@ def _settle(traj: SplineTrajectory, course: Course, limits: Limits, check_hz: fl
 
 def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrust_margin: float,
            gate_margin: float, min_gate_speed: float, max_speed: float | None,
-           max_accel: float | None, max_iter: int, cone: dict | None, pin: bool = False):
+           max_accel: float | None, max_iter: int, cone: dict | None, pin: bool = False,
+           wall_time: float | None = None):
     """The NLP over every leg's control points and rate ``u_i = 1 / T_i``.
 
     Besides each leg's fixed samples it has ``SLOTS`` more per leg whose basis rows are
@@ -658,6 +666,8 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
                       "acceptable_tol": 1e-4, "mu_strategy": "adaptive",
                       "hessian_approximation": HESSIAN[mode],
                       "warm_start_init_point": "yes"}}
+    if wall_time is not None:  # what is left of the plan's time budget
+        opts["ipopt"]["max_wall_time"] = max(float(wall_time), 1.0)
     solver = ca.nlpsol("direct", "ipopt", nlp, opts)
     sizes = [c.numel() for c in cs]
     lbx, ubx = np.full(x.numel(), -np.inf), np.full(x.numel(), np.inf)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["PlannerError"]
+__all__ = ["PlannerError", "BudgetExceeded", "require_casadi"]
 
 
 class PlannerError(ValueError):
@@ -10,11 +10,38 @@ class PlannerError(ValueError):
 
     Codes used: ``ill_conditioned`` (linear system), ``wsa_limit`` (Waypoint Selection Algorithm
     gave up on a gate), ``heading_infeasible`` (no heading inside the tolerance band),
-    ``infeasible`` (constraints cannot be met), ``unconverged`` (a direct refinement asked
-    to stop at an unconverged first solve).
+    ``infeasible`` (constraints cannot be met), ``unbounded`` (no lower bound on the lap),
+    ``unconverged`` (a direct refinement asked
+    to stop at an unconverged first solve), ``obstacle`` (a sphere no path avoids),
+    ``collision`` (the lap enters a gate ring or a sphere), ``budget`` (the plan's time budget
+    ran out; the message names the stage).
     """
 
     def __init__(self, message: str, *, status: str = "failed", gate: int | None = None):
         super().__init__(message)
         self.status = status
         self.gate = gate
+
+
+class BudgetExceeded(Exception):
+    """Raised inside a stage when the plan's time budget is spent.
+
+    Deliberately not a :class:`PlannerError`: the stages catch those to try another step, and
+    this one must reach :func:`planners.planner.plan`, which reports it as a ``PlannerError``
+    with ``status="budget"`` naming the stage.
+    """
+
+    def __init__(self, stage: str):
+        super().__init__(stage)
+        self.stage = stage
+
+
+def require_casadi():
+    """Import CasADi (the ``direct`` method and the time-optimal solver) or name the extra."""
+    try:
+        import casadi
+    except ImportError as exc:
+        raise PlannerError(
+            "the time-optimal solver and method 'direct' need CasADi: pip install "
+            "'quadrace[optimal]' (or pip install casadi)", status="missing_dependency") from exc
+    return casadi

@@ -18,14 +18,16 @@ shooting, CasADi + IPOPT):
 * heading free (the result bounds every heading policy), fixed (``b2 . e1 = 0``) or velocity:
   within a tolerance cone (0 = exactly along) of the planar velocity at every node, with the
   planar speed along the heading kept above a floor (the bound of the thesis's velocity and
-  optimised headings, Table 8.2); optional ground plane (``x3 <= ground``) and body-rate bound.
+  optimised headings, Table 8.2); every node between start and finish outside each spherical
+  obstacle by the margin; optional ground plane (``x3 <= ground``) and body-rate bound.
 
 Warm start: a feasible trajectory of the toolkit's planner (its nodes sampled at the gate-face
 times), or, without one, the point-mass solution. The point-mass relaxation (``||g e3 - a|| <=
 4 f_max / m``, same gate constraints) is solved too and its lap time returned: a looser bound.
 Before a lap time is returned, the thrust sequence is re-simulated at ``check_hz`` through
 :func:`quadrace_env.dynamics.step`; the result is marked verified only if the flown path passes
-every gate in order without entering a collision region and ends at the finish.
+every gate in order without entering a gate's collision region or an obstacle and ends at the
+finish.
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from planners.errors import PlannerError
+from planners.errors import PlannerError, require_casadi
 from planners.heading import hold_angle, velocity_angle_rates
 from planners.threads import single_threaded
 from quadrace_env.course import Course
@@ -49,16 +51,6 @@ __all__ = ["OptimalResult", "solve_time_optimal", "solve_multistart", "require_c
 
 SPEED_RAMP = 1.0  # s: the velocity heading's least planar speed is ramped up over this time
 
-
-def require_casadi():
-    """Import CasADi or raise a clear error naming the extra."""
-    try:
-        import casadi
-    except ImportError as exc:
-        raise PlannerError(
-            "the time-optimal solver needs CasADi: pip install 'quadrace[optimal]' "
-            "(or pip install casadi)", status="missing_dependency") from exc
-    return casadi
 
 
 @dataclass(frozen=True, eq=False)
@@ -200,9 +192,17 @@ def _warm_from_trajectory(traj, course: Course, vehicle: Vehicle, seg_nodes: lis
             ends.append(traj.duration)
             continue
         gate = course.gates[g]
-        axial = gate.local(pos)[:, 0]
+        local = gate.local(pos)
+        axial = local[:, 0]
         target = _face(kind, gate)
         idx = np.flatnonzero((axial[k0:-1] < target) & (axial[k0 + 1:] >= target))
+        # a crossing of the face's plane counts only near the gate (the plane is unbounded:
+        # a hairpin can cross it far away first)
+        idx = idx[np.hypot(local[k0 + idx, 1], local[k0 + idx, 2]) < gate.outer_radius]
+        if idx.size == 0 and kind == "exit" and k0 > 0:
+            # a plan may pass the gate plane and turn back inside the tube (a hairpin at the
+            # gate): the exit node starts at the plane, and IPOPT moves it out
+            idx = np.array([0])
         if idx.size == 0:
             raise PlannerError(f"warm start does not pass gate {g}", status="warm_start")
         k = k0 + int(idx[0])
@@ -411,6 +411,10 @@ def solve_time_optimal(
             qk = xs[6:10, kk]
             # b2 . e1 = R[0, 1] = 2 (x y - w z) = 0
             opti.subject_to(2 * (qk[1] * qk[2] - qk[0] * qk[3]) == 0)
+    for sph in course.obstacles:  # every node outside each sphere (2.1.6), by the margin
+        keep = (sph.radius + margin) ** 2
+        for kk in range(1, n_total):
+            opti.subject_to(ca.sumsqr(xs[0:3, kk] - ca.DM(sph.centre)) >= keep)
     if ground is not None:
         opti.subject_to(xs[2, :] <= ground)
     if max_rate is not None:
@@ -478,7 +482,7 @@ def _verify(course: Course, veh: Vehicle, t_nodes, xv, thrusts, check_hz: float)
             pts.append(s.pos)
     path = np.array(pts)
     passed = course.passages(path).count
-    collision = bool(course.gate_collisions(path).any())
+    collision = bool(course.in_collision(path).any())
     final_error = float(np.linalg.norm(path[-1] - course.finish.position))
     ok = passed == len(course.gates) and not collision and final_error < 0.25
     return {"ok": ok, "gates_passed": passed, "collision": collision,

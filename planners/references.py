@@ -33,20 +33,19 @@ import json
 import platform
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
 from scipy.interpolate import BSpline
 
-from planners.cache import course_digest
 from planners.errors import PlannerError
 from planners.heading import HeadingProfile, fixed_heading
 from planners.mapping import Mapping
 from planners.trajectory import MappedTrajectory, Trajectory
 from planners.virtual import VirtualPath
-from quadrace_env.course import Course, load_course
+from quadrace_env.course import Course, course_digest, load_course
 from quadrace_env.io import atomic_write_bytes, atomic_write_json, npz_meta, read_npz
 from quadrace_env.vehicle import LAYOUT_NAMES, Vehicle, load_vehicle
 
@@ -402,7 +401,7 @@ def make_references(out: str | Path, *, only: tuple[str, ...] = (), refresh: boo
         course = load_course(spec.course)
         t0 = time.perf_counter()
         traj = None
-        wanted = json.loads(json.dumps(asdict(spec.plan_options()), default=str))
+        wanted = json.loads(json.dumps(spec.plan_options().as_task(), default=str))
         if target.is_file() and not refresh:
             try:
                 traj = load_reference_file(target, course=course)

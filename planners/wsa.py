@@ -12,6 +12,13 @@ reaching it at ``sigma_max = acos(v . b_h1)`` (eq. 5.16). Each collision advance
 names the gate. After every change the waypoint parameters are re-optimised (warm started).
 A path that passes a gate backwards (``v . b_h1 <= 0``) is treated as an entry collision.
 
+Spherical obstacles (2.1.6) get the same treatment after each sweep over the gates: where the
+path enters a sphere, a *detour* waypoint goes at the deepest sample pushed out sideways (across
+the path's direction) to ``radius + clearance``; each further hit of the same sphere next to it
+moves it out by another ``clearance``, up to ``max_offset`` beyond the radius, beyond which a
+:class:`~planners.errors.PlannerError` names the obstacle. A sphere over the start, the finish
+or a gate's centre is refused before any path is solved (:func:`check_obstacles`).
+
 The "simple approach" of 5.2.3 puts an entry and an exit waypoint on every gate's axis at a
 fixed offset, for comparison.
 """
@@ -29,7 +36,11 @@ from planners.threads import single_threaded
 from planners.virtual import Basis, Kind, VirtualPath, optimise_tau
 from quadrace_env.course import Course
 
-__all__ = ["WaypointSet", "select_waypoints", "simple_waypoints", "centre_waypoints", "path_collisions"]
+__all__ = ["WaypointSet", "select_waypoints", "simple_waypoints", "centre_waypoints",
+           "path_collisions", "check_obstacles"]
+
+#: detour waypoints placed or moved per obstacle and sweep before the WSA gives up on it
+MAX_DETOUR_MOVES = 24
 
 
 @dataclass(frozen=True, eq=False)
@@ -38,12 +49,13 @@ class WaypointSet:
 
     Attributes:
         positions: ``(W, 3)`` waypoint positions, m (NED).
-        kinds: per waypoint ``"start"``, ``"gate"``, ``"entry"``, ``"exit"`` or ``"finish"``.
-        gate_index: ``(W,)`` gate each waypoint belongs to (-1 for start and finish).
+        kinds: per waypoint ``"start"``, ``"gate"``, ``"entry"``, ``"exit"``, ``"obstacle"`` (a
+            detour round a sphere) or ``"finish"``.
+        gate_index: ``(W,)`` gate each waypoint belongs to (-1 for start, finish and detours).
         path: the optimised :class:`~planners.virtual.VirtualPath`.
         method: ``"wsa"``, ``"simple"`` or ``"centres"``.
         iterations: path solves the method needed (1 for a single solve).
-        collision_free: dense check of the final path against every gate region.
+        collision_free: dense check of the final path against every gate region and obstacle.
         wall_time: seconds.
     """
 
@@ -63,9 +75,35 @@ class WaypointSet:
 
 
 def path_collisions(path: VirtualPath, course: Course, samples: int = 4001) -> np.ndarray:
-    """``(samples, G)`` boolean: dense samples of ``path`` inside each gate's region."""
-    tau = np.linspace(0.0, 1.0, samples)
-    return course.gate_collisions(path(tau))
+    """``(samples, G + O)`` boolean: dense samples of ``path`` in gate regions, then spheres."""
+    pts = path(np.linspace(0.0, 1.0, samples))
+    return np.concatenate([course.gate_collisions(pts), course.obstacle_collisions(pts)], axis=1)
+
+
+def check_obstacles(course: Course) -> None:
+    """Refuse a course whose obstacles no path can avoid.
+
+    That is a sphere over the start, the finish or a gate's centre.
+
+    Raises:
+        PlannerError: ``status="obstacle"``, naming the obstacle and what it covers.
+    """
+    for o, sph in enumerate(course.obstacles):
+        where = (f"obstacle {o} (centre {np.round(sph.centre, 3).tolist()} m, radius "
+                 f"{sph.radius:g} m)")
+        for name, point in (("the start", course.start.position),
+                            ("the finish", course.finish.position)):
+            if np.linalg.norm(point - sph.centre) <= sph.radius:
+                raise PlannerError(f"{where} covers {name} {np.round(point, 3).tolist()}; no "
+                                   "path can avoid it: move or shrink the obstacle",
+                                   status="obstacle")
+        for g, gate in enumerate(course.gates):
+            gap = np.linalg.norm(gate.position - sph.centre)
+            if gap <= sph.radius:
+                raise PlannerError(f"{where} covers gate {g}'s opening (centre "
+                                   f"{np.round(gate.position, 3).tolist()} m); no path can pass "
+                                   "the gate: move or shrink the obstacle", status="obstacle",
+                                   gate=g)
 
 
 def _solve(positions, start, end, tau0, kind, basis) -> VirtualPath:
@@ -172,21 +210,25 @@ def select_waypoints(
         basis: polynomial basis.
         sigma_steps: rotation steps from the velocity direction to the gate axis.
         offset: first correction offset ``r`` (m); default the gate length.
-        offset_step: offset increment (m); default half the gate length.
-        max_offset: largest offset before giving up (m); default 6 x the outer radius.
+        offset_step: offset increment (m); default half the gate length (an obstacle's detour:
+            half its radius).
+        max_offset: largest offset before giving up (m); default 6 x the outer radius (an
+            obstacle's detour: 6 x its radius beyond its surface).
         samples: dense samples of tau for the collision checks.
         max_passes: sweeps over all gates (a later correction can disturb an earlier gate).
 
     Raises:
         PlannerError: ``status="wsa_limit"`` naming the gate whose correction exceeded
-            ``max_offset``.
+            ``max_offset``; ``status="obstacle"`` naming an obstacle no detour clears.
     """
     t0 = time.perf_counter()
     if sigma_steps < 1:
         raise ValueError(f"sigma_steps must be >= 1 (got {sigma_steps})")
+    check_obstacles(course)
     s_cond, e_cond = _conditions(course, start, end)
     pos, kinds, gidx = _base(course)
     pos = [np.asarray(p, dtype=float) for p in pos]
+    owner = [-1] * len(pos)  # the obstacle a detour waypoint goes round
     tau = np.linspace(0.0, 1.0, len(pos))
     path = _solve(np.array(pos), s_cond, e_cond, tau, kind, basis)
     iterations = 1
@@ -251,12 +293,66 @@ def select_waypoints(
                             t_gate + 0.3 * (nb - t_gate))
                         pos.insert(at, point)
                         kinds.insert(at, side)
+                        owner.insert(at, -1)
                         gidx.insert(at, g)
                         tau_list.insert(at, new_t)
                     path = _solve(np.array(pos), s_cond, e_cond, np.array(tau_list), kind, basis)
                     iterations += 1
+        for o, sph in enumerate(course.obstacles):
+            reach = 6.0 * sph.radius if max_offset is None else max_offset
+            clear = 0.5 * sph.radius if offset_step is None else offset_step
+            for _fix in range(MAX_DETOUR_MOVES + 1):
+                pts = path(tau_grid)
+                depth = sph.radius - np.linalg.norm(pts - sph.centre, axis=1)
+                k = int(np.argmax(depth))
+                if depth[k] < 0.0:
+                    break
+                if _fix == MAX_DETOUR_MOVES:
+                    raise PlannerError(
+                        f"obstacle {o} (centre {np.round(sph.centre, 3).tolist()} m, radius "
+                        f"{sph.radius:g} m): the path still enters it after "
+                        f"{MAX_DETOUR_MOVES} detour moves; move or shrink it, or give the gates "
+                        "near it more room", status="obstacle")
+                tau_list = list(path.tau)
+                at = int(np.searchsorted(path.tau, tau_grid[k]))
+                near = [i for i in (at - 1, at) if kinds[i] == "obstacle" and owner[i] == o]
+                if near:  # a detour of this sphere beside the hit: move it further out
+                    i = near[0]
+                    out = pos[i] - sph.centre
+                    dist = np.linalg.norm(out) + clear
+                    if dist > sph.radius + reach:
+                        raise PlannerError(
+                            f"obstacle {o} (centre {np.round(sph.centre, 3).tolist()} m, radius "
+                            f"{sph.radius:g} m): the Waypoint Selection Algorithm found no path "
+                            f"round it within {reach:.2f} m of its surface; move or shrink it, "
+                            "or give the gates near it more room", status="obstacle")
+                    pos[i] = sph.centre + dist * out / np.linalg.norm(out)
+                else:
+                    pos.insert(at, sph.centre + (sph.radius + clear) * _sideways(
+                        pts[k] - sph.centre, path(tau_grid[k], 1)))
+                    kinds.insert(at, "obstacle")
+                    gidx.insert(at, -1)
+                    owner.insert(at, o)
+                    tau_list.insert(at, float(np.clip(tau_grid[k], tau_list[at - 1] + 1e-3,
+                                                      tau_list[at] - 1e-3)))
+                path = _solve(np.array(pos), s_cond, e_cond, np.array(tau_list), kind, basis)
+                iterations += 1
         if not path_collisions(path, course, samples).any():
             break
     free = not path_collisions(path, course, samples).any()
     return WaypointSet(np.array(pos), tuple(kinds), np.array(gidx), path, "wsa", iterations, free,
                        time.perf_counter() - t0)
+
+
+def _sideways(offset: np.ndarray, velocity: np.ndarray) -> np.ndarray:
+    """Unit direction of ``offset`` (centre to path sample) across ``velocity``.
+
+    A path through the centre turns to the horizontal side (or any side of a vertical path).
+    """
+    v = velocity / max(np.linalg.norm(velocity), 1e-12)
+    across = offset - (offset @ v) * v
+    if np.linalg.norm(across) < 1e-6:
+        across = np.cross(v, [0.0, 0.0, 1.0])
+        if np.linalg.norm(across) < 1e-6:
+            across = np.array([1.0, 0.0, 0.0])
+    return across / np.linalg.norm(across)

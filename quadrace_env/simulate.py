@@ -5,7 +5,8 @@ The controller runs at ``control_hz`` and its rotor commands are held over the s
 state ``latency`` seconds ago plus Gaussian position/velocity noise from the generator passed
 in. Disturbance forces and moments are evaluated at every simulation step. A member that
 diverges (non-finite or runaway state) is marked crashed and frozen; one that enters a gate's
-collision region is marked crashed too (and keeps flying, so the log stays rectangular).
+collision region or a spherical obstacle is marked crashed too (and keeps flying, so the log
+stays rectangular).
 
 Anything with ``evaluate(t) -> point`` (pos ... snap, yaw, yaw rate, yaw acc) and ``duration``
 is a reference; anything with ``reset(state)`` and ``command(state, point, dt, feedforward)``
@@ -44,7 +45,7 @@ class SimLog:
         saturated: ``(K,) + B`` mixer saturation flags.
         d_hat: ``(K,) + B + (3,)`` disturbance estimate (NaN for controllers without one).
         force: ``(K,) + B + (3,)`` true disturbance force, N.
-        crashed: ``B`` diverged or entered a gate collision region.
+        crashed: ``B`` diverged, entered a gate collision region or an obstacle.
         diverged: ``B``.
     """
 
@@ -165,8 +166,8 @@ def simulate(
                                                                                   strict=True)))
             s = new
             history = history[1:] + [s]
-        if course is not None and course.gates:
-            crashed |= course.gate_collisions(s.pos).any(axis=-1)
+        if course is not None and (course.gates or course.obstacles):
+            crashed |= course.in_collision(s.pos)
         for key, val in (("thrusts", out.thrusts), ("saturated", out.saturated),
                          ("force", force_log)):
             logs[key].append(np.array(val, copy=True))

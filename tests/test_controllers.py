@@ -326,3 +326,18 @@ def test_dryden_intensities_and_correlation_time():
     u = xs[:, :, 0]
     rho = np.mean(u[lag:] * u[:-lag]) / np.mean(u * u)
     assert abs(rho - np.exp(-1)) < 0.1
+
+
+def test_flight_into_a_sphere_is_a_crash():
+    """A hover inside a spherical obstacle (and no gate) crashes; outside it does not."""
+    from quadrace_env.course import Boundary, Course, Sphere
+
+    def course(centre):
+        return Course("sphere", Boundary(np.zeros(3)), Boundary(np.zeros(3)),
+                      obstacles=(Sphere(np.asarray(centre, float), 0.5),))
+
+    hit = simulate(Hover(), SE3Controller(V), vehicle=V, duration=1.0,
+                   course=course([0.2, 0.0, 0.0]))
+    miss = simulate(Hover(), SE3Controller(V), vehicle=V, duration=1.0,
+                    course=course([2.0, 0.0, 0.0]))
+    assert bool(hit.crashed) and not bool(miss.crashed)

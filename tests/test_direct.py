@@ -465,3 +465,16 @@ def test_velocity_heading_continues_in_the_yaw_inertia(monkeypatch, vehicle):
     fail = {3: "infeasible"}
     with pytest.raises(PlannerError, match=f"continuation at J_33 x {steps[2]:g}: stopped"):
         pp._refine(None, first, opt, kw, 56)
+
+
+def test_direct_goes_round_a_sphere_and_reports_ipopt_convergence():
+    from tests.test_wsa import _sphere_course, on_the_path
+
+    course = _sphere_course(on_the_path())
+    r = plan(course, PlanOptions(method="direct"))
+    p = r.trajectory.evaluate(np.arange(0.0, r.lap_time, 1e-3)).pos
+    assert not course.in_collision(p).any() and course.passages(p).count == 2
+    last = r.stages[-1]
+    assert last.name == "direct" and "IPOPT" in last.solver
+    assert last.converged == last.message.startswith(("Solve_Succeeded",
+                                                      "Solved_To_Acceptable_Level"))

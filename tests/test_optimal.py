@@ -169,3 +169,14 @@ def test_velocity_heading_arguments_are_checked():
         solve_time_optimal(course, heading="velocity", warm_stretch=0.5)
     with pytest.raises(ValueError, match="'free', 'fixed' or 'velocity'"):
         solve_time_optimal(course, heading="camera")
+
+
+def test_time_optimal_lap_keeps_out_of_a_sphere():
+    from tests.test_wsa import _sphere_course, on_the_path
+
+    course = _sphere_course(on_the_path())
+    warm = plan(course, PlanOptions(n_values=8, samples=200, path_rounds=1, max_iter=60))
+    r = solve_time_optimal(course, warm_start=warm.trajectory, nodes_per_segment=8, refine=0)
+    assert np.isfinite(r.lap_time), r.status
+    sph = course.obstacles[0]  # every node outside it by the margin (0.05 m)
+    assert np.linalg.norm(r.pos - sph.centre, axis=1).min() >= sph.radius + 0.05 - 1e-6

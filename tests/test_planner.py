@@ -52,14 +52,9 @@ def test_batched_constraint_rows_and_jacobian_equal_the_single_ones():
     # scipy's per-column central differences of the single-vector constraint rows
     from scipy.optimize._numdiff import approx_derivative
 
+    from planners.context import _FD_STEP, _batched_rows, _constraints, _value_jacobian
     from planners.mapping import make_mapping
-    from planners.planner import (
-        _FD_STEP,
-        _batched_rows,
-        _constraints,
-        _stage1,
-        _value_jacobian,
-    )
+    from planners.stages import _stage1
 
     ctx = make_context(load_course("thesis-6.2"), PlanOptions(samples=120))
     lam0, lam1, _ = _stage1(ctx)
@@ -188,6 +183,12 @@ def test_cli_plan_and_failure(tmp_path):
     line = json.loads(res.stdout.strip().splitlines()[-1])
     assert line["gates_passed"] == 1 and line["max_rotor_thrust_N"] <= 12.0
     assert out.exists()
+    # one progress line per stage on stderr, each with its solver's status
+    stages = [ln for ln in res.stderr.splitlines() if ln.startswith("plan: stage ")]
+    assert len(stages) == len(line["stage_times_s"]) and all("converged" in ln for ln in stages)
+    assert isinstance(line["converged"], bool)
+    quiet = subprocess.run(cmd + ["--quiet"], capture_output=True, text=True, timeout=300)
+    assert quiet.returncode == 0 and "plan: stage" not in quiet.stderr
     bad = tmp_path / "none.npz"
     res = subprocess.run(cmd[:5] + ["no-such-course", "--out", str(bad)], capture_output=True,
                          text=True, timeout=60)
@@ -260,3 +261,46 @@ def test_every_planning_entry_point_runs_with_one_blas_thread(monkeypatch):
     for fn in (plan, refine_min_time, optimise_heading, solve_time_optimal, solve_multistart,
                optimise_tau, solve_path, select_waypoints, simple_waypoints, centre_waypoints):
         assert getattr(fn, "single_threaded", False), fn.__name__  # threads.single_threaded
+
+
+def test_stages_report_their_solver_status_and_progress(single_gate_plan):
+    lines = []
+    r = plan(load_course("thesis-5.2-single-gate"), PlanOptions(**FAST), progress=lines.append)
+    assert len(lines) == len(r.stages)
+    for st, line in zip(r.stages, lines, strict=True):
+        assert st.solver and line == st.line()
+        assert ("NOT converged" in line) == (not st.converged)
+    assert r.converged == all(st.converged for st in r.stages)
+    assert r.stages[0].name == "boundary" and r.stages[0].converged
+
+
+def test_a_spent_time_budget_names_the_stage():
+    with pytest.raises(PlannerError, match="time budget of 0.5 s ran out in stage") as info:
+        plan(load_course("thesis-8.1"), PlanOptions(time_budget=0.5, max_accel=0.1))
+    assert info.value.status == "budget"
+    with pytest.raises(ValueError, match="time_budget must be"):
+        PlanOptions(time_budget=0)
+
+
+def test_plan_goes_round_a_sphere_and_refuses_one_over_a_gate():
+    from tests.test_wsa import _sphere_course, on_the_path
+
+    course = _sphere_course(on_the_path())
+    r = plan(course, PlanOptions(**FAST))
+    p = r.trajectory.evaluate(np.arange(0.0, r.lap_time, 1e-3))
+    assert not course.in_collision(p.pos).any() and course.passages(p.pos).count == 2
+    with pytest.raises(PlannerError, match="obstacle 0 .* covers gate 1") as info:
+        plan(_sphere_course([14.0, 0.3, -2.0]), PlanOptions(**FAST))
+    assert info.value.status == "obstacle"
+
+
+@pytest.mark.parametrize("thesis", [True, False])
+def test_an_unbounded_lap_is_refused_not_planned_at_zero_seconds(thesis):
+    data = {"name": "gateless", "start": {"position": [0.0, 0.0, 0.0]},
+            "finish": {"position": [10.0, 0.0, -1.0]}}
+    if not thesis:  # the snap-minimal piecewise path bends: a real lap, never 0 s
+        assert plan(course_from_dict(data), PlanOptions(**FAST)).lap_time > 0.5
+        return
+    with pytest.raises(PlannerError, match="no lower bound") as info:
+        plan(course_from_dict(data), PlanOptions.thesis(**FAST))
+    assert info.value.status == "unbounded"

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from dataclasses import asdict
 from importlib.resources import files
 
 import gymnasium as gym
@@ -47,7 +46,7 @@ def test_every_shipped_reference_is_compact_and_passes_the_1khz_recheck(spec, tm
     assert (meta["course"], meta["layout"], meta["heading"]) == (spec.course, spec.layout,
                                                                  spec.heading)
     assert meta["course_digest"] == course_digest(course)
-    assert meta["options"] == json.loads(json.dumps(asdict(spec.plan_options()), default=str))
+    assert meta["options"] == json.loads(json.dumps(spec.plan_options().as_task(), default=str))
     thrust_max = dict(spec.options).get("thrust_max", traj.vehicle.thrust_max)
     check = check_reference(traj, course, thrust_max=thrust_max)
     assert check["passed"], check

@@ -52,3 +52,37 @@ def test_wsa_limit_names_the_gate():
     with pytest.raises(PlannerError, match="gate 0") as info:
         select_waypoints(course, max_offset=0.5)
     assert info.value.status == "wsa_limit" and info.value.gate == 0
+
+
+def _sphere_course(centre, radius=0.6):
+    from quadrace_env.course import Boundary, Course, Gate, Sphere
+
+    rest = np.zeros((4, 3))
+    gates = (Gate(np.array([5.0, 0.0, -2.0])), Gate(np.array([14.0, 0.0, -2.0])))
+    return Course("sphere", Boundary(np.zeros(3), rest), Boundary(np.array([18.0, 0.0, -2.0])),
+                  gates=gates, obstacles=(Sphere(np.asarray(centre, float), radius),))
+
+
+def on_the_path(kind="piecewise"):
+    """A point of the WSA's path between the two gates when no sphere is in the way."""
+    pts = select_waypoints(_sphere_course([9.5, 30.0, -2.0]), kind=kind).path(DENSE)
+    return pts[np.argmin(np.abs(pts[:, 0] - 9.5))] + [0.0, 0.1, 0.0]
+
+
+def test_wsa_goes_round_a_sphere_on_the_line_between_gates():
+    course = _sphere_course(on_the_path())
+    assert not centre_waypoints(course, kind="piecewise").collision_free  # the path hits it
+    ws = select_waypoints(course, kind="piecewise")
+    assert ws.collision_free and "obstacle" in ws.kinds
+    pts = ws.path(DENSE)
+    assert not course.in_collision(pts).any()
+    assert course.passages(pts).count == 2
+
+
+@pytest.mark.parametrize("centre, what", [([5.0, 0.2, -2.0], "gate 0's opening"),
+                                           ([0.1, 0.0, 0.0], "the start"),
+                                           ([18.0, 0.0, -2.3], "the finish")])
+def test_an_unavoidable_sphere_is_named(centre, what):
+    with pytest.raises(PlannerError, match=f"obstacle 0 .* covers {what}") as info:
+        select_waypoints(_sphere_course(centre))
+    assert info.value.status == "obstacle"

@@ -1,0 +1,106 @@
+"""Build the planner's robustness suite: ``benchmarks/suite/`` (the planner issue, item 3).
+
+Run: ``python benchmarks/make_suite.py [--seeds 0-23] [--refresh] [--only NAME ...]``.
+
+The suite is the shipped thesis courses plus courses from
+:func:`quadrace_env.course.random_course` (seed ``s`` with ``s % 3`` spherical obstacles), each
+written to ``suite/courses/random-SS.toml``. For every course the full-model time-optimal lap
+with free yaw (:func:`planners.optimal.solve_multistart`, the ceiling the planner is measured
+against) is solved once and stored in ``suite/limits.json`` with its status, starts and wall
+time. The file is rewritten atomically after every course (merged with what other runs wrote
+there meanwhile, under a lock), so a killed run resumes where it stopped and two runs with
+different ``--only`` lists can share it; ``--refresh`` solves the named courses again.
+Courses are data: the TOML files, not the seeds, are what ``bench_planner.py --suite`` reads.
+"""
+
+from __future__ import annotations
+
+import argparse
+import fcntl
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from quadrace_env.course import course_to_toml, load_course, random_course
+
+SUITE = Path(__file__).resolve().parent / "suite"
+THESIS = ("thesis-8.1", "thesis-6.2")
+STARTS = (0.0, 180.0)
+
+
+def seed_range(text: str) -> list[int]:
+    """``"0-23"`` or ``"3,5,8"`` as a list of seeds."""
+    out: list[int] = []
+    for part in text.split(","):
+        lo, _, hi = part.partition("-")
+        out += list(range(int(lo), int(hi or lo) + 1))
+    return out
+
+
+def course_file(name: str) -> str:
+    """A suite entry's course: a shipped name, or the TOML under ``suite/courses``."""
+    return name if name in THESIS else str(SUITE / "courses" / f"{name}.toml")
+
+
+def write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def store_entry(store: Path, name: str, entry: dict) -> dict:
+    """Add ``entry`` under ``name`` to the JSON at ``store`` (read again under a lock)."""
+    with open(store.with_name(store.name + ".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        limits = json.loads(store.read_text()) if store.exists() else {}
+        limits[name] = entry
+        write_atomic(store, json.dumps(limits, indent=1, sort_keys=True) + "\n")
+    return limits
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0], allow_abbrev=False)
+    ap.add_argument("--seeds", type=seed_range, default=seed_range("0-23"))
+    ap.add_argument("--only", nargs="+", default=None, help="suite names to (re)solve")
+    ap.add_argument("--refresh", action="store_true", help="solve stored limits again")
+    ap.add_argument("--store", type=Path, default=SUITE / "limits.json", help="limits JSON")
+    args = ap.parse_args()
+    from planners.optimal import solve_multistart
+
+    (SUITE / "courses").mkdir(parents=True, exist_ok=True)
+    names = list(THESIS)
+    for seed in args.seeds:
+        name = f"random-{seed:02d}"
+        path = SUITE / "courses" / f"{name}.toml"
+        course = random_course(seed, obstacles=seed % 3)
+        text = course_to_toml(course).replace(f'"random-{seed}"', f'"{name}"', 1)
+        if not path.exists() or path.read_text() != text:
+            write_atomic(path, text)
+        names.append(name)
+    store = args.store
+    limits = json.loads(store.read_text()) if store.exists() else {}
+    todo = [n for n in names if (args.only is None or n in args.only)
+            and (args.refresh or n not in limits)]
+    for i, name in enumerate(todo, 1):
+        course = load_course(course_file(name))
+        t0 = time.perf_counter()
+        print(f"[{i}/{len(todo)}] {name}: {len(course.gates)} gates, {len(course.obstacles)} "
+              "obstacles ...", file=sys.stderr, flush=True)
+        try:
+            res = solve_multistart(course, initial_yaws_deg=STARTS)
+            entry = {"limit_s": float(res.lap_time), "status": res.status,
+                     "starts": res.check.get("starts", []), "iterations": res.iterations}
+        except Exception as exc:  # noqa: BLE001 - stored as the entry's status, never dropped
+            entry = {"limit_s": None, "status": f"failed: {type(exc).__name__}: {exc}"}
+        entry["wall_s"] = round(time.perf_counter() - t0, 1)
+        entry["gates"], entry["obstacles"] = len(course.gates), len(course.obstacles)
+        limits = store_entry(store, name, entry)
+        print(f"    {entry['status']}, limit {entry['limit_s']}, {entry['wall_s']} s",
+              file=sys.stderr, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

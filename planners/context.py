@@ -1,0 +1,298 @@
+"""The staged planner's working state and its constraint rows (thesis 6.2).
+
+:class:`_Context` holds the course, the options, the waypoints, the virtual path and heading
+with their derivatives on the feasibility grid, and the time budget; it evaluates a mapping's
+feasibility there. The constraint rows (rotor thrusts, speed and acceleration bounds) and their
+Jacobian with respect to the mapping values (central differences, batched: the mapping is linear
+in its values) live here too, next to the grid they are built on.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from planners.errors import BudgetExceeded
+from planners.feasibility import (
+    Feasibility,
+    Limits,
+    evaluate,
+    mapped_derivatives,
+    rotor_thrusts,
+)
+from planners.heading import HeadingProfile, fixed_heading, optimise_heading, velocity_heading
+from planners.mapping import (
+    Mapping,
+    make_mapping,
+    mapping_basis,
+    time_derivatives,
+)
+from planners.options import PlanOptions
+from planners.virtual import VirtualPath, optimise_tau, solve_path, virtual_conditions
+from planners.wsa import WaypointSet, check_obstacles, select_waypoints
+from quadrace_env.course import Course
+from quadrace_env.vehicle import Vehicle, load_vehicle
+
+__all__ = ["make_context"]
+
+@dataclass(eq=False)
+class _Context:
+    """The path, heading and their derivatives on the grid, rebuilt when boundary values move."""
+
+    course: Course
+    options: PlanOptions
+    vehicle: Vehicle
+    limits: Limits
+    waypoints: WaypointSet
+    tau: np.ndarray
+    lam: tuple[float, float] = (1.0, 1.0)
+    path: VirtualPath | None = None
+    heading: HeadingProfile | None = None
+    ders: tuple[np.ndarray, np.ndarray] | None = None
+    depends_on_lambda: bool = False
+    evaluations: int = 0
+    deadline: float = np.inf  # time.perf_counter() value of the end of the time budget
+    stage: str = "setup"  # the stage running, named when the budget runs out
+    cache: dict = field(default_factory=dict)
+
+    @property
+    def grade(self) -> float:
+        """B-spline mapping knot grading (:attr:`PlanOptions.knot_grade`)."""
+        return self.options.knot_grade
+
+    def mapping(self, kind: str, values: np.ndarray) -> Mapping:
+        """The mapping of ``kind`` with this context's knots."""
+        return make_mapping(kind, values, grade=self.grade)
+
+    def basis(self, kind: str, n_values: int, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`planners.mapping.mapping_basis` on ``tau`` with this context's knots, cached.
+
+        The grid changes only with the re-check's extra samples.
+        """
+        key = (kind, n_values, tau.tobytes())
+        if key not in self.cache:
+            if len(self.cache) > 8:
+                self.cache.clear()
+            self.cache[key] = mapping_basis(kind, n_values, tau, grade=self.grade)
+        return self.cache[key]
+
+    def conditions(self, lam0: float, lam1: float):
+        return (virtual_conditions(self.course.start.derivatives, lam0),
+                virtual_conditions(self.course.finish.derivatives, lam1))
+
+    def set_boundary(self, lam0: float, lam1: float, *, reoptimise: bool = True) -> None:
+        """Re-solve the virtual path for new boundary mapping values (eq. 6.9) if needed."""
+        if self.path is not None and (not self.depends_on_lambda or (lam0, lam1) == self.lam):
+            return
+        start, end = self.conditions(lam0, lam1)
+        if self.path is not None and np.array_equal(start, self.path.start, equal_nan=True) \
+                and np.array_equal(end, self.path.end, equal_nan=True):
+            self.lam = (lam0, lam1)  # e.g. only lambda(1) moved and the finish is at rest
+            return
+        wp = self.waypoints
+        if reoptimise or self.path is None:
+            res = optimise_tau(wp.positions, start, end, tau0=wp.path.tau,
+                               kind=self.options.path_kind)
+            path = res.path
+        else:
+            path = solve_path(wp.positions, self.path.tau, start, end,
+                              kind=self.options.path_kind, check_condition=False)
+        self.path = path
+        self.lam = (lam0, lam1)
+        self.heading = _heading(path, self.options)
+        self.ders = (path.derivatives(self.tau, 4), self.heading.derivatives(self.tau, 2))
+
+    def set_path(self, path: VirtualPath, *, heading: HeadingProfile | None = None) -> None:
+        """Use ``path`` (and recompute the heading unless one is given)."""
+        self.path = path
+        self.heading = heading if heading is not None else _heading(path, self.options)
+        self.ders = (path.derivatives(self.tau, 4), self.heading.derivatives(self.tau, 2))
+
+    def feasibility(self, mapping: Mapping, tau: np.ndarray | None = None, *,
+                    limits: Limits | None = None) -> Feasibility:
+        """Feasibility on the grid (cached derivatives) or on ``tau``.
+
+        ``limits`` default to the margin-tightened ones.
+        """
+        self.evaluations += 1
+        if time.perf_counter() > self.deadline:
+            raise BudgetExceeded(self.stage)
+        lim = self.limits if limits is None else limits
+        if tau is None:
+            return evaluate(*self.ders, mapping, self.tau, vehicle=self.vehicle, limits=lim)
+        return evaluate(self.path.derivatives(tau, 4), self.heading.derivatives(tau, 2), mapping,
+                        tau, vehicle=self.vehicle, limits=lim)
+
+
+def _heading(path: VirtualPath, options: PlanOptions) -> HeadingProfile:
+    if options.heading == "fixed":
+        return fixed_heading(options.yaw)
+    if options.heading == "velocity":
+        return velocity_heading(path)
+    return optimise_heading(path, tol=options.heading_tol, n_knots=options.heading_knots,
+                            clamp_start=True, clamp_end=False).profile
+
+
+def _constraints(feas: Feasibility, mapping: Mapping, limits: Limits) -> np.ndarray:
+    """Inequality vector ``g >= 0``: rotor thrusts, speed/acceleration, lambda > 0."""
+    st = feas.states
+    return _limit_rows(feas.thrusts, st.x[1], st.x[2], mapping.spline(st.tau), st.tau, limits)
+
+
+def _limit_rows(thrusts: np.ndarray, vel: np.ndarray, acc: np.ndarray, lam: np.ndarray,
+                tau: np.ndarray, limits: Limits) -> np.ndarray:
+    """``(..., rows)`` rows of :func:`_constraints`; non-finite rows read as violated (-1e6).
+
+    From ``(..., N, 4)`` thrusts, ``(..., N, 3)`` velocity and acceleration and ``(..., N)``
+    lambda. The speed/acceleration rows are the samples inside ``limits.interval``, so every member of
+    a batch (and every iterate) has the same rows.
+    """
+    f = thrusts.reshape(thrusts.shape[:-2] + (-1,))
+    g = [(limits.thrust_max - limits.margin) - f, f - (limits.thrust_min + limits.margin)]
+    inside = (tau >= limits.interval[0]) & (tau <= limits.interval[1])
+    if limits.max_speed is not None:
+        g.append(limits.max_speed - np.linalg.norm(vel[..., inside, :], axis=-1))
+    if limits.max_accel is not None:
+        g.append(limits.max_accel - np.linalg.norm(acc[..., inside, :], axis=-1))
+    g.append(lam - 1e-3)
+    out = np.concatenate(g, axis=-1)
+    return np.where(np.isfinite(out), out, -1e6)
+
+
+#: central-difference step of the constraint Jacobians (error ~ eps^(2/3), against ~ eps^(1/2)
+#: for SLSQP's own forward differences: those left ~1e-4 relative error in the path columns,
+#: and where the path stages' line search then stopped was round-off's choice)
+_FD_STEP = float(np.finfo(float).eps ** (1 / 3))
+
+
+def _batched_rows(ctx: _Context, lam: np.ndarray, tau: np.ndarray, path_ders: np.ndarray,
+                  heading_ders: np.ndarray) -> np.ndarray:
+    """``(K, rows)`` constraint rows of ``K`` mappings in one batched pass.
+
+    ``lam`` is ``(4, K, N)`` (``lambda`` and its derivatives on ``tau``); the derivatives are
+    one path's (``(5, N, 3)`` and ``(3, N)``) or one per mapping (``(5, K, N, 3)``,
+    ``(3, K, N)``). Equal to :func:`_constraints` of each mapping's feasibility.
+    """
+    thrusts, x = _mapped_thrusts(ctx, lam, path_ders, heading_ders)
+    ctx.evaluations += lam.shape[1]
+    return _limit_rows(thrusts, x[1], x[2], lam[0], tau, ctx.limits)
+
+
+def _mapped_thrusts(ctx: _Context, lam: np.ndarray, path_ders: np.ndarray,
+                    heading_ders: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotor thrusts and time-domain path derivatives of mapped virtual derivatives.
+
+    ``path_ders`` ``(5, N, 3)`` (one path, ``lam`` ``(4, N)`` or ``(4, K, N)``) or with the
+    batch axis of ``lam`` after the first (``(5, K, N, 3)``, one path per mapping).
+    """
+    if path_ders.ndim == 3:
+        x, yaw = mapped_derivatives(path_ders, heading_ders, lam)
+    else:
+        x, yaw = time_derivatives(path_ders, lam), time_derivatives(heading_ders, lam)
+    return rotor_thrusts(x, yaw, vehicle=ctx.vehicle), x
+
+
+def _value_jacobian(ctx: _Context, kind: str, values: np.ndarray, cols: np.ndarray,
+                    tau: np.ndarray, ders: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """``(rows, len(cols))`` central differences of the rows in the mapping values ``cols``.
+
+    The path stays fixed. A value moves ``lambda`` only on its basis function's support, so
+    each column is evaluated on its support alone (elsewhere its rows are the unperturbed
+    ones and their differences exactly zero); all columns share one batched pass per side,
+    padded to the widest support.
+    """
+    basis, _ = ctx.basis(kind, len(values), tau)  # (4, N, n_values)
+    n_cols = len(cols)
+    lam_0 = np.einsum("rnj,j->rn", basis, values)
+    thr_0, x_0 = _mapped_thrusts(ctx, lam_0, *ders)
+    support = np.any(basis[:, :, cols] != 0.0, axis=0).T  # (C, N)
+    width = max(1, int(support.sum(axis=1).max()))
+    idx = np.zeros((n_cols, width), dtype=int)
+    for c in range(n_cols):
+        on = np.flatnonzero(support[c])
+        if on.size:
+            idx[c] = np.r_[on, np.full(width - on.size, on[0])]
+    rows_c = np.arange(n_cols)[:, None]
+    base = [np.repeat(a[None], n_cols, axis=0) for a in (thr_0, x_0[1], x_0[2], lam_0[0])]
+    path_ders = (ders[0][:, idx], ders[1][:, idx])
+
+    def rows_at(moved: np.ndarray) -> np.ndarray:
+        perturbed = np.repeat(values[None], n_cols, axis=0)
+        perturbed[np.arange(n_cols), cols] = moved
+        lam = np.einsum("rcwj,cj->rcw", basis[:, idx, :], perturbed)  # (4, C, W)
+        thr, x = _mapped_thrusts(ctx, lam, *path_ders)  # (C, W, 4)
+        ctx.evaluations += n_cols
+        full = [a.copy() for a in base]  # off its support a column's rows are the base rows
+        for a, part in zip(full, (thr, x[1], x[2], lam[0]), strict=True):
+            a[rows_c, idx] = part
+        return _limit_rows(*full, tau, ctx.limits)
+
+    ctx.evaluations += 1
+    hi, lo = values[cols] + _FD_STEP, values[cols] - _FD_STEP
+    return ((rows_at(hi) - rows_at(lo)) / (hi - lo)[:, None]).T
+
+
+def _fd_columns(fun, x: np.ndarray, cols: np.ndarray, upper: np.ndarray | None = None,
+                lower: np.ndarray | None = None) -> np.ndarray:
+    """Central differences of ``fun`` in ``x[cols]``, two calls per column.
+
+    For the columns that move the path (see :func:`_fd_points`).
+    """
+    pairs = _fd_points(x, cols, upper, lower)
+    return np.stack([(fun(p) - fun(m)) / (p[j] - m[j]) for j, (p, m) in zip(cols, pairs,
+                                                                             strict=True)],
+                    axis=1)
+
+
+def _fd_points(x: np.ndarray, cols: np.ndarray, upper: np.ndarray | None = None,
+               lower: np.ndarray | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Central-difference pairs ``(x + h e_j, x - h e_j)`` for each ``j`` in ``cols``.
+
+    Where ``x + h`` would pass ``upper`` the pair is ``(x, x - h e_j)`` (backwards), where
+    ``x - h`` would pass ``lower`` it is ``(x + h e_j, x)`` (forwards).
+    """
+    out = []
+    for j in cols:
+        plus, minus = x.copy(), x.copy()
+        if upper is None or x[j] + _FD_STEP <= upper[j]:
+            plus[j] = x[j] + _FD_STEP
+        if lower is None or x[j] - _FD_STEP >= lower[j] or plus[j] == x[j]:
+            minus[j] = x[j] - _FD_STEP
+        out.append((plus, minus))
+    return out
+
+
+def _check(ctx: _Context, mapping: Mapping) -> tuple[Feasibility, np.ndarray]:
+    """Feasibility at ``check_hz`` in time; returns it and the tau of violating samples."""
+    t = np.arange(0.0, mapping.duration, 1.0 / ctx.options.check_hz)
+    t = np.append(t, mapping.duration)
+    tau = mapping.tau_at(t)
+    feas = ctx.feasibility(mapping, tau, limits=replace(ctx.limits, margin=0.0))
+    viol = np.maximum.reduce([feas.thrust_violation, feas.speed_violation, feas.accel_violation])
+    return feas, tau[viol > 0]
+
+
+def make_context(course: Course, options: PlanOptions, *, vehicle: Vehicle | None = None,
+                 waypoints: WaypointSet | None = None) -> _Context:
+    """The planner's working state for ``course``.
+
+    Vehicle, limits (with the optimisation margin), waypoints (the WSA's unless given) and the
+    feasibility grid. Used by :func:`plan` and by the studies that run single stages.
+    """
+    check_obstacles(course)
+    veh = vehicle or load_vehicle(options.layout)
+    limits = Limits.for_vehicle(veh, thrust_max=options.thrust_max, max_speed=options.max_speed,
+                                max_accel=options.max_accel, interval=options.limit_interval,
+                                margin=options.margin)
+    start = virtual_conditions(course.start.derivatives)
+    end = virtual_conditions(course.finish.derivatives)
+    # the virtual boundary conditions scale with lambda^r (eq. 6.9) unless they are all 0/free
+    depends = bool(np.any(np.nan_to_num(start) != 0) or np.any(np.nan_to_num(end) != 0))
+    if waypoints is None:
+        waypoints = select_waypoints(course, start=start, end=end, kind=options.path_kind)
+    return _Context(course, options, veh, limits, waypoints,
+                    np.linspace(0.0, 1.0, options.samples), depends_on_lambda=depends)
+
+

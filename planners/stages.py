@@ -1,0 +1,429 @@
+"""The thesis's planning stages (6.2): boundary values, mapping values, mapping and path together.
+
+:func:`_stage1` is the doubling-and-refinement search of Figure 6.2; :func:`_optimise` the
+interior and all-value stages (SLSQP with hard constraints or the thesis's penalty cost);
+:func:`_optimise_path` the joint mapping-value and waypoint-parameter stage (beyond the
+thesis); :func:`_heuristic` the node-by-node reduction of 6.2.3.1. Each returns a
+:class:`~planners.options.StageResult` with its solver's convergence status.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from scipy.optimize import minimize
+
+from planners.context import (
+    _batched_rows,
+    _constraints,
+    _Context,
+    _fd_columns,
+    _fd_points,
+    _value_jacobian,
+)
+from planners.errors import PlannerError
+from planners.mapping import (
+    boundary_mapping,
+    make_mapping,
+)
+from planners.options import StageResult, _accept_tol
+from planners.virtual import solve_path
+
+
+def _stage1(ctx: _Context) -> tuple[float, float, StageResult]:
+    """Boundary mapping values: doubling, then bisection on each half (Figure 6.2)."""
+    t0 = time.perf_counter()
+    opt = ctx.options
+    ctx.stage = "boundary"
+    n_eval0 = ctx.evaluations
+    lam = [1.0, 1.0]
+    converged = False
+    bad = [0.0, 0.0]  # largest value known infeasible on that half (0: none)
+    good: list[float | None] = [None, None]
+    kind = "polynomial" if opt.method in ("polynomial", "heuristic") else "bspline"
+    for _ in range(80):
+        ctx.set_boundary(lam[0], lam[1])
+        m = boundary_mapping(lam[0], lam[1], kind=kind, grade=ctx.grade, n_values=2)
+        feas = ctx.feasibility(m)
+        halves = feas.half_costs()
+        for s in (0, 1):
+            if halves[s] > 0:
+                bad[s] = lam[s]
+            else:
+                good[s] = lam[s] if good[s] is None else min(good[s], lam[s])
+        if any(g is None for g in good):
+            for s in (0, 1):
+                if good[s] is None:
+                    lam[s] *= 2.0
+            if max(lam) > 1e6:
+                break
+            continue
+        # refinement: bisect each side between its infeasible and feasible values
+        peak = np.nanmax(feas.thrusts) if np.isfinite(feas.thrusts).any() else np.inf
+        done = []
+        for s in (0, 1):
+            step_small = (good[s] - bad[s]) <= opt.boundary_step_tol * good[s]
+            done.append(step_small)
+        near_limit = feas.cost == 0 and peak >= ctx.limits.thrust_max - opt.boundary_thrust_tol
+        if all(done) or (near_limit and lam == [good[0], good[1]]):
+            converged = True
+            break
+        lam = [0.5 * (bad[s] + good[s]) if not done[s] else good[s] for s in (0, 1)]
+    if any(g is None for g in good):
+        raise PlannerError(
+            "stage 1 found no feasible boundary mapping values (lambda grew past 1e6): the "
+            "course's boundary conditions or gates cannot be flown within the thrust limits; "
+            "relax the start/finish derivatives or the speed/acceleration bounds",
+            status="infeasible",
+        )
+    if min(good) < 1e-6:
+        raise PlannerError(
+            f"stage 1: the lap has no lower bound (lambda fell to {min(good):.3g} and every "
+            "value stayed feasible): with free start/finish derivatives the path needs no "
+            "thrust change at any speed; give the start a velocity (e.g. velocity = [0, 0, 0] "
+            "in [start]) or a gate to pass", status="unbounded")
+    lam = [good[0], good[1]]
+    # the halves interact: make sure the pair is feasible as a whole
+    for _ in range(80):  # up to 1.1^80 ~ 2000x
+        ctx.set_boundary(lam[0], lam[1])
+        m = boundary_mapping(lam[0], lam[1], kind=kind, grade=ctx.grade, n_values=2)
+        feas = ctx.feasibility(m)
+        if feas.cost == 0:
+            break
+        h = feas.half_costs()
+        lam = [lam[s] * (1.1 if h[s] > 0 else 1.0) for s in (0, 1)]
+    else:
+        raise PlannerError("stage 1 could not make both halves feasible together",
+                           status="infeasible")
+    res = StageResult("boundary", m.duration, time.perf_counter() - t0, ctx.evaluations - n_eval0,
+                      f"lambda(0)={lam[0]:.4g}, lambda(1)={lam[1]:.4g}", converged,
+                      f"bisection to {opt.boundary_step_tol:g} relative or "
+                      f"{opt.boundary_thrust_tol:g} N of the limit, 80 steps")
+    return lam[0], lam[1], res
+
+
+def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, name: str,
+              tau_extra: np.ndarray | None = None, start_any: bool = False,
+              history: list | None = None) -> tuple[np.ndarray, StageResult]:
+    """Stage 2/3 optimisation of the mapping values marked ``free``.
+
+    The result replaces ``values`` only when it is feasible and (unless ``start_any``, for an
+    infeasible start) not slower. ``history``, when given, receives the lap time of every
+    optimiser iterate (the 6.2.4 convergence study).
+    """
+    t0 = time.perf_counter()
+    opt = ctx.options
+    ctx.stage = name
+    n_eval0 = ctx.evaluations
+    values = np.array(values, dtype=float)
+    moves_boundary = bool(free[0] or free[-1]) and ctx.depends_on_lambda
+    if moves_boundary and opt.heading == "optimised":
+        # re-optimising the heading spline inside every cost evaluation is too slow: keep the
+        # boundary values (and so the path and its heading) fixed in that case
+        free = free.copy()
+        free[0] = free[-1] = False
+    tau = ctx.tau if tau_extra is None else np.union1d(ctx.tau, tau_extra)
+
+    def build(x):
+        v = values.copy()
+        v[free] = x
+        return v
+
+    def feas_of(x):
+        v = build(x)
+        if v[0] <= 0 or v[-1] <= 0:
+            return None, None
+        if moves_boundary:
+            ctx.set_boundary(v[0], v[-1], reoptimise=False)
+        m = ctx.mapping(kind, v)
+        return m, ctx.feasibility(m, None if tau_extra is None else tau)
+
+    x0 = values[free]
+
+    def record(xk, *_):
+        if history is not None:
+            history.append(ctx.mapping(kind, build(np.asarray(xk))).duration)
+
+    if opt.solver == "slsqp":
+        def fun(x):
+            m = ctx.mapping(kind, build(x)) if min(build(x)[[0, -1]]) > 0 else None
+            return m.duration if m is not None else 1e9
+
+        def cons(x):
+            m, feas = feas_of(x)
+            if m is None:  # invalid point: every row violated (same length as a valid one)
+                return -np.ones(n_rows)
+            return _constraints(feas, m, ctx.limits)
+
+        m_start, f_start = feas_of(x0)
+        if m_start is None:
+            raise PlannerError("the mapping values to optimise are not positive",
+                               status="infeasible")
+        n_rows = len(_constraints(f_start, m_start, ctx.limits))
+        idx = np.flatnonzero(free)
+        # columns that move the boundary values re-solve the path: one call each; the others
+        # share one batched pass
+        moving = moves_boundary & ((idx == 0) | (idx == len(values) - 1))
+
+        def cjac(x):
+            v = build(x)
+            if min(v[0], v[-1]) <= 0:
+                return _fd_columns(cons, x, np.arange(len(x)))
+            jac = np.empty((n_rows, len(x)))
+            if moving.any():
+                jac[:, moving] = _fd_columns(cons, x, np.flatnonzero(moving))
+                ctx.set_boundary(v[0], v[-1], reoptimise=False)  # back to x's path
+            ders = ctx.ders if tau_extra is None else (ctx.path.derivatives(tau, 4),
+                                                       ctx.heading.derivatives(tau, 2))
+            jac[:, ~moving] = _value_jacobian(ctx, kind, v, idx[~moving], tau, ders)
+            return jac
+
+        weights = ctx.basis(kind, len(values), ctx.tau)[1][free]  # T = w @ values
+        res = minimize(fun, x0, method="SLSQP", jac=lambda x: weights,
+                       bounds=[(1e-3, None)] * int(free.sum()),
+                       constraints=[{"type": "ineq", "fun": cons, "jac": cjac}],
+                       options={"maxiter": opt.max_iter, "ftol": 1e-9}, callback=record)
+        x = res.x
+        msg = str(res.message)
+        solver = f"SLSQP ftol 1e-9, {res.nit}/{opt.max_iter} iterations"
+    else:
+        def jm(x):
+            m, feas = feas_of(x)
+            if m is None:
+                return 1e12
+            jf = feas.cost
+            return opt.j_time * m.duration + opt.j_feasibility * (jf**2 if np.isfinite(jf)
+                                                                   else 1e10)
+
+        res = minimize(jm, x0, method="Powell", bounds=[(1e-3, None)] * int(free.sum()),
+                       options={"maxiter": opt.max_iter, "maxfev": 20 * opt.max_iter,
+                                "xtol": 1e-4, "ftol": 1e-9},
+                       callback=record)
+        x = res.x
+        msg = str(res.message)
+        solver = f"Powell xtol 1e-4 ftol 1e-9, {res.nit}/{opt.max_iter} iterations"
+        # the penalty optimum may violate the limits slightly (5.3.2, 6.2.1): stretch it in
+        # time, free values only, by the smallest factor that makes it feasible again
+        m_x, f_x = feas_of(x)
+        if m_x is not None and f_x.cost > _accept_tol(opt):
+            lo, hi = 1.0, 1.0
+            while hi < 4.0:
+                hi *= 1.05
+                m_h, f_h = feas_of(x * hi)
+                if m_h is not None and f_h.cost <= _accept_tol(opt):
+                    break
+            for _ in range(20):
+                mid = 0.5 * (lo + hi)
+                m_m, f_m = feas_of(x * mid)
+                if m_m is not None and f_m.cost <= _accept_tol(opt):
+                    hi = mid
+                else:
+                    lo = mid
+            x = x * hi
+            msg += f" (stretched x{hi:.4f} to restore feasibility)"
+    # accept the optimum unless it is worse than the start (violations within the solver's
+    # tolerance are covered by the optimisation margin and the final re-check)
+    m_c, f_c = feas_of(x)
+    m_0, f_0 = feas_of(x0)
+    ok_c = m_c is not None and f_c.cost <= _accept_tol(opt)
+    ok_0 = m_0 is not None and f_0.cost <= _accept_tol(opt)
+    if ok_c and (start_any or not ok_0 or m_c.duration <= m_0.duration):
+        final = build(x)
+    else:
+        final = values
+        msg += " (kept the start: the optimum was not better)"
+    if moves_boundary:
+        ctx.set_boundary(final[0], final[-1], reoptimise=False)
+    m = ctx.mapping(kind, final)
+    return final, StageResult(name, m.duration, time.perf_counter() - t0,
+                              ctx.evaluations - n_eval0, msg, bool(res.success), solver)
+
+
+def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
+                   ) -> tuple[np.ndarray, StageResult]:
+    """Mapping values and interior waypoint parameters together, minimising T (SLSQP)."""
+    t0 = time.perf_counter()
+    ctx.stage = "path"
+    n_eval0 = ctx.evaluations
+    opt = ctx.options
+    base_path, base_heading = ctx.path, ctx.heading
+    positions = ctx.waypoints.positions
+    nv, tau0 = len(values), base_path.tau.copy()
+    nt = len(tau0) - 2
+    keep_heading = base_heading if opt.heading == "optimised" else None
+    gap = 1e-3
+    memo: dict = {}
+
+    def use(x):
+        v, ti = x[:nv], x[nv:]
+        key = (tuple(ti), v[0], v[-1])
+        if memo.get("key") != key:
+            start, end = ctx.conditions(v[0], v[-1])
+            path = solve_path(positions, np.concatenate([[0.0], ti, [1.0]]), start, end,
+                              kind=opt.path_kind, check_condition=False)
+            ctx.set_path(path, heading=keep_heading)
+            memo["key"] = key
+        return v
+
+    def fun(x):
+        return ctx.mapping(kind, x[:nv]).duration
+
+    def order_rows(x):
+        """The waypoint parameters' ordering rows, and whether ``x`` can be evaluated."""
+        order = np.diff(np.concatenate([[0.0], x[nv:], [1.0]])) - gap
+        return order, not (np.any(order <= 0) or x[0] <= 0 or x[nv - 1] <= 0)
+
+    def cons(x):
+        order, ok = order_rows(x)
+        if not ok:
+            return np.concatenate([-np.ones(n_rows), order])
+        try:
+            v = use(x)
+        except (PlannerError, ValueError):
+            return np.concatenate([-np.ones(n_rows), order])
+        m = ctx.mapping(kind, v)
+        return np.concatenate([_constraints(ctx.feasibility(m), m, ctx.limits), order])
+
+    x0 = np.concatenate([values, tau0[1:-1]])
+    m0 = ctx.mapping(kind, values)
+    n_rows = len(_constraints(ctx.feasibility(m0), m0, ctx.limits))
+    upper = np.r_[np.full(nv, np.inf), np.full(nt, 1.0 - gap)]
+    lower = np.r_[np.full(nv, 1e-3), np.full(nt, gap)]
+    # the waypoint parameters (and, where the boundary conditions scale with them, the
+    # boundary values) move the path: one call per column; the other values share one pass
+    path_cols = np.r_[[0, nv - 1] if ctx.depends_on_lambda else [], nv + np.arange(nt)]
+    path_cols = path_cols.astype(int)
+    if path_cols.size == 0:  # no gate and fixed boundary values: the path cannot move
+        return values, StageResult("path", m0.duration, time.perf_counter() - t0,
+                                   ctx.evaluations - n_eval0,
+                                   "skipped: a course without gates has no interior waypoint to "
+                                   "move (rejected: kept the path)", True, "none")
+    value_cols = np.setdiff1d(np.arange(nv), path_cols)
+
+    def rows_of(points: list[np.ndarray]) -> np.ndarray:
+        """``(len(points), rows)``: a path solve per point, their thrusts in one batched pass."""
+        ders, lams, orders, invalid = [], [], [], []
+        for xj in points:
+            order, ok = order_rows(xj)
+            if ok:
+                try:
+                    use(xj)
+                except (PlannerError, ValueError):
+                    ok = False
+            orders.append(order)
+            invalid.append(not ok)
+            ders.append(ctx.ders)  # an invalid point's rows are overwritten below
+            lams.append(ctx.mapping(kind, xj[:nv]).derivatives(ctx.tau, 3) if ok
+                        else np.ones((4, len(ctx.tau))))
+        rows = _batched_rows(ctx, np.stack(lams, axis=1), ctx.tau,
+                             np.stack([d[0] for d in ders], axis=1),
+                             np.stack([d[1] for d in ders], axis=1))
+        g = np.concatenate([rows, np.stack(orders)], axis=1)
+        g[np.asarray(invalid), :n_rows] = -1.0  # as cons reads an invalid point
+        return g
+
+    def path_jacobian(x):
+        """Central differences in the path columns (:func:`_fd_points`)."""
+        pairs = _fd_points(x, path_cols, upper, lower)
+        steps = np.array([p[j] - m[j] for j, (p, m) in zip(path_cols, pairs, strict=True)])
+        g_plus, g_minus = rows_of([p for p, _ in pairs]), rows_of([m for _, m in pairs])
+        return ((g_plus - g_minus) / steps[:, None]).T
+
+    def cjac(x):
+        g0 = cons(x)
+        if np.all(g0[:n_rows] == -1.0):  # an invalid point (see cons): plain differences
+            return _fd_columns(cons, x, np.arange(len(x)), upper, lower)
+        jac = np.zeros((len(g0), len(x)))
+        jac[:, path_cols] = path_jacobian(x)
+        use(x)  # back to x's path
+        jac[:n_rows, value_cols] = _value_jacobian(ctx, kind, x[:nv], value_cols, ctx.tau,
+                                                   ctx.ders)
+        return jac
+
+    weights = np.r_[ctx.basis(kind, nv, ctx.tau)[1], np.zeros(nt)]  # T = w @ values
+    res = minimize(fun, x0, method="SLSQP", jac=lambda x: weights,
+                   bounds=[(1e-3, None)] * nv + [(gap, 1.0 - gap)] * nt,
+                   constraints=[{"type": "ineq", "fun": cons, "jac": cjac}],
+                   options={"maxiter": opt.max_iter, "ftol": 1e-9})
+    msg = str(res.message)
+    accepted = False
+    try:
+        v = use(res.x)
+        if keep_heading is not None:  # re-fit the heading band to the new path
+            ctx.set_path(ctx.path)
+        pts = ctx.path(np.linspace(0.0, 1.0, 4001))
+        collision_free = not ctx.course.in_collision(pts).any()
+        passes = ctx.course.passages(pts).count == len(ctx.course.gates)
+        if collision_free and passes:
+            # SLSQP may stop marginally infeasible: restore feasibility on the new path with a
+            # values-only solve, then compare lap times
+            ctx.lam = (v[0], v[-1])
+            v, _ = _optimise(ctx, v, np.ones(nv, dtype=bool), kind, "restore", start_any=True)
+            m = ctx.mapping(kind, v)
+            feasible = ctx.feasibility(m).cost <= _accept_tol(opt)
+            accepted = feasible and m.duration < fun(x0)
+            msg += f" [feasible={feasible} T={m.duration:.3f}]"
+        else:
+            msg += f" [collision_free={collision_free} gates_passed={passes}]"
+    except (PlannerError, ValueError) as exc:
+        msg += f" [{exc}]"
+    if accepted:
+        values = v
+    else:
+        ctx.set_path(base_path, heading=base_heading)
+        msg += " (rejected: kept the previous path)"
+    return values, StageResult("path", ctx.mapping(kind, values).duration,
+                               time.perf_counter() - t0, ctx.evaluations - n_eval0, msg,
+                               bool(res.success),
+                               f"SLSQP ftol 1e-9, {res.nit}/{opt.max_iter} iterations")
+
+
+def _heuristic(ctx: _Context, values: np.ndarray, name: str, first: bool
+               ) -> tuple[np.ndarray, StageResult]:
+    """6.2.3.1: reduce each node value as far as feasibility allows."""
+    t0 = time.perf_counter()
+    ctx.stage = name
+    n_eval0 = ctx.evaluations
+    v = np.array(values, dtype=float)
+    n = len(v)
+    interior = list(range(1, n - 1))
+    if first:  # alternate from the ends inwards
+        order = []
+        lo, hi = 0, len(interior) - 1
+        while lo <= hi:
+            order.append(interior[lo])
+            if hi != lo:
+                order.append(interior[hi])
+            lo, hi = lo + 1, hi - 1
+        sweeps = [order]
+    else:
+        sweeps = [interior] * 20
+
+    def feasible(vals):
+        if np.any(vals <= 0):
+            return False
+        try:
+            return ctx.feasibility(make_mapping("polynomial", vals)).cost == 0
+        except PlannerError:
+            return False
+
+    for sweep in sweeps:
+        improved = False
+        for i in sweep:
+            step = 0.5 * v[i]
+            while step >= ctx.options.heuristic_step:
+                trial = v.copy()
+                trial[i] -= step
+                if feasible(trial):
+                    v = trial
+                    improved = True
+                else:
+                    step *= 0.5
+        if not first and not improved:
+            break
+    m = make_mapping("polynomial", v)
+    return v, StageResult(name, m.duration, time.perf_counter() - t0, ctx.evaluations - n_eval0,
+                          "", True, f"halving each value's step to {ctx.options.heuristic_step:g}")
+
+
