@@ -13,6 +13,8 @@ is tested with a stand-in planner.
 from __future__ import annotations
 
 import ast
+import dataclasses
+import json
 import os
 import re
 import subprocess
@@ -28,14 +30,21 @@ import quadrace_env  # noqa: F401  (registers the ids)
 from controllers.__main__ import main as controllers_main
 from planners.__main__ import main as planners_main
 from quadrace_env.__main__ import main as quadrace_main
-from quadrace_env.course import MAX_GATES, MAX_OBSTACLES, CourseError, course_from_dict, load_course
+from quadrace_env.course import (
+    MAX_GATES,
+    MAX_OBSTACLES,
+    Boundary,
+    CourseError,
+    course_from_dict,
+    load_course,
+)
 from quadrace_env.envs.__main__ import main as envs_main
-from quadrace_env.envs.base import EnvKwargError
+from quadrace_env.envs.base import MAX_COURSE_EXTENT, EnvKwargError, ResetNeededError
 from quadrace_env.io import read_npz
 from train.__main__ import main as train_main
 from train.config import CONFIG_DIR, ConfigError, check_kwargs, load_config
 from train.evaluate import parse_seeds
-from train.fit import RunError
+from train.fit import RUN_SCHEMA, RunError, find_checkpoint, read_run_meta
 
 ROOT = Path(__file__).resolve().parent.parent
 RAW = ("Traceback", "BadZipFile:", "EOFError", "IsADirectoryError", "FileExistsError",
@@ -49,6 +58,15 @@ OBSTACLE = {"centre": [3.0, 1.0, -1.0], "radius": 0.5}
 
 def _course(**kw) -> dict:
     return {"name": "hostile", "start": START, "finish": FINISH, **kw}
+
+
+def _run_meta(**kw) -> dict:
+    """A schema-1 ``meta.json`` of a run (what ``train fit`` writes)."""
+    entry = {"command": ["fit"], "started": "Fri Dec 18 10:00:00 2026", "version": "0.1.0",
+             "git_commit": None, "resumed_from_step": None, "checkpoint": None,
+             "evaluated_on_resume": False}
+    return {"schema": RUN_SCHEMA, "schema_version": 1, "version": "0.1.0", "git_commit": None,
+            "command": ["fit"], "started": entry["started"], "history": [entry], **kw}
 
 
 def _trajectory_npz(path: Path, n: int = 41) -> Path:
@@ -88,6 +106,16 @@ def files(tmp_path):
     (tmp_path / "nogates.toml").write_text(
         'name = "nogates"\ngates = []\n[start]\nposition = [0.0, 0.0, 0.0]\n'
         '[finish]\nposition = [0.0, 2.0, -1.0]\n')
+    (tmp_path / "far.toml").write_text(  # loads (finite numbers), refused by the envs
+        'name = "far"\n[start]\nposition = [0.0, 0.0, 0.0]\n[finish]\nposition = [0.0, 2.0, '
+        '-1.0]\n[[gates]]\nposition = [1e300, 0.0, 0.0]\ninner_radius = 0.35\n'
+        'outer_radius = 1.0\nlength = 0.5\n')
+    # run folders: not a run (a stray file; another tool's or a corrupt meta.json), a run
+    for name, meta in (("stray_dir", None), ("foreign_meta", '{"tool": "other"}\n'),
+                       ("corrupt_meta", '{"schema": "quadr'), ("a_run", json.dumps(_run_meta()))):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / ("notes.txt" if meta is None else "meta.json")).write_text(meta or "x")
+    (tmp_path / "a_run" / "config.json").write_text(json.dumps(load_config("smoke").to_dict()))
     return {p.stem if p.is_file() else p.name: str(p) for p in tmp_path.iterdir()} | {
         "tmp": str(tmp_path), "dir": str(tmp_path / "a_dir"), "file": str(tmp_path / "a_file"),
         "missing": str(tmp_path / "missing.npz")}
@@ -195,6 +223,35 @@ CLI_CASES = [
     ("train-env-kwargs-json-typo", train_main,
      ["fit", "--config", "smoke", "--env-kwargs", '{{"corse": "thesis-8.1"}}', "--run-dir",
       "{tmp}/r"], r"\[env_kwargs\]: unknown key\(s\) \['corse'\]"),
+    # 8. run folders: fit starts only in a new or empty folder, --resume only in a run
+    ("train-fit-non-empty-folder", train_main,
+     ["fit", "--config", "smoke", "--run-dir", "{stray_dir}"],
+     r"stray_dir is not empty and is not a run folder .*no meta\.json marker.*--overwrite"),
+    ("train-fit-foreign-meta", train_main,
+     ["fit", "--config", "smoke", "--run-dir", "{foreign_meta}"],
+     r"foreign_meta is not empty and is not a run folder"),
+    ("train-fit-corrupt-meta", train_main,
+     ["fit", "--config", "smoke", "--run-dir", "{corrupt_meta}"],
+     r"corrupt_meta/meta\.json is not a readable run marker .*restore it .*--overwrite"),
+    ("train-fit-existing-run", train_main, ["fit", "--config", "smoke", "--run-dir", "{a_run}"],
+     r"a_run already holds a run \(its meta\.json\); pass --resume .*--overwrite"),
+    ("train-fit-shipped-pretrained", train_main,
+     ["fit", "--config", "track_residual", "--run-dir",
+      str(ROOT / "train" / "pretrained" / "track_residual")],
+     r"is a pretrained run shipped with the package.*--overwrite to retrain it in place"),
+    ("train-resume-not-a-run", train_main,
+     ["fit", "--config", "smoke", "--run-dir", "{stray_dir}", "--resume"],
+     r"not a run folder .*nothing to resume; start without --resume"),
+    ("train-resume-no-checkpoint", train_main,
+     ["fit", "--config", "smoke", "--run-dir", "{a_run}", "--resume"],
+     r"no checkpoint to resume from \(.*holds no step_<N> checkpoint folder\).*--overwrite"),
+    ("train-resume-shipped-pretrained", train_main,
+     ["fit", "--config", "track_residual", "--run-dir",
+      str(ROOT / "train" / "pretrained" / "track_residual"), "--resume"],
+     r"no checkpoint to resume from .*left as it is"),
+    ("train-resume-and-overwrite", train_main,
+     ["fit", "--config", "smoke", "--run-dir", "{a_run}", "--resume", "--overwrite"],
+     r"argument --overwrite: not allowed with argument --resume"),
     # 6. courses on the command line
     ("plan-course-is-a-directory", planners_main, ["plan", "--course", "{dir}", "--out",
                                                    "{tmp}/x.npz"],
@@ -308,6 +365,45 @@ API_CASES = [
     ("course-directory", lambda f: load_course(f["dir"]), CourseError, r"is a directory"),
     ("race-no-gates", lambda f: gym.make("quadrace/Race-v0", course=f["nogates"]), ValueError,
      r"has no gates; Race-v0 needs at least one"),
+    # 9. non-finite or absurd courses and references: refused when the env is built
+    ("race-gate-at-1e300", lambda f: gym.make("quadrace/Race-v0", course=course_from_dict(
+        _course(gates=[GATE, dict(GATE, position=[1e300, 0.0, 0.0])]))), CourseError,
+     r"course 'hostile': gates\[1\]\.position \[1e\+300, 0, 0\] \(outer_radius 1 m\) reaches "
+     r"1e\+300 m from the origin; .*within 1000 m along each axis .*MAX_COURSE_EXTENT"),
+    ("race-course-file-gate-at-1e300", lambda f: gym.make("quadrace/Race-v0", course=f["far"]),
+     CourseError, r"course 'far': gates\[0\]\.position \[1e\+300, 0, 0\]"),
+    ("race-vector-gate-beyond-bound", lambda f: gym.make_vec(
+        "quadrace/Race-v0", num_envs=2,
+        course=course_from_dict(_course(gates=[dict(GATE, position=[0.0, 1500.0, 0.0])]))),
+     CourseError, r"gates\[0\]\.position \[0, 1500, 0\] \(outer_radius 1 m\) reaches 1501 m"),
+    ("race-gate-rim-beyond-bound", lambda f: gym.make("quadrace/Race-v0", course=course_from_dict(
+        _course(gates=[dict(GATE, outer_radius=2e3)]))), CourseError,
+     r"gates\[0\]\.position \[3, 0, 0\] \(outer_radius 2000 m\) reaches 2003 m"),
+    ("race-obstacle-beyond-bound", lambda f: gym.make("quadrace/Race-v0", course=course_from_dict(
+        _course(gates=[GATE], obstacles=[dict(OBSTACLE, radius=5e3)]))), CourseError,
+     r"obstacles\[0\]\.centre \[3, 1, -1\] \(radius 5000 m\) reaches 5003 m"),
+    ("race-start-beyond-bound", lambda f: gym.make("quadrace/Race-v0", course=course_from_dict(
+        _course(gates=[GATE], start={"position": [0.0, 0.0, -2e3]}))), CourseError,
+     r"start\.position \[0, 0, -2000\] reaches 2000 m"),
+    ("race-finish-nan", lambda f: gym.make("quadrace/Race-v0", course=dataclasses.replace(
+        course_from_dict(_course(gates=[GATE])), finish=Boundary(np.array([np.nan, 0.0, 0.0])))),
+     CourseError, r"finish\.position \[nan, 0, 0\] is not finite; give finite numbers"),
+    ("race-start-velocity-inf", lambda f: gym.make("quadrace/Race-v0", course=dataclasses.replace(
+        course_from_dict(_course(gates=[GATE])), start=Boundary(
+            np.zeros(3), np.vstack([[np.inf, 0.0, 0.0], np.full((3, 3), np.nan)])))),
+     CourseError, r"the start's velocity, acceleration, jerk or snap is infinite"),
+    ("track-gate-beyond-bound", lambda f: gym.make("quadrace/Track-v0", course=course_from_dict(
+        _course(gates=[dict(GATE, position=[3.0, 0.0, 5e3])]))), CourseError,
+     r"gates\[0\]\.position \[3, 0, 5000\] .*reaches 5001 m"),  # before any plan is made
+    ("track-reference-nan", lambda f: gym.make("quadrace/Track-v0", course="thesis-6.2",
+                                               reference=_hover_npz(f, [np.nan, 0.0, 0.0])),
+     ValueError, r"reference=.*hover\.npz' has non-finite samples in \['pos'"),
+    ("track-reference-far", lambda f: gym.make("quadrace/Track-v0", course="thesis-6.2",
+                                               reference=_hover_npz(f, [0.0, 5e3, 0.0])),
+     ValueError, r"hover\.npz' reaches 5000 m from the origin, beyond MAX_COURSE_EXTENT = 1000 m"),
+    ("train-resume-and-overwrite", lambda f: _fit(load_config("smoke"), f["a_run"], resume=True,
+                                                  overwrite=True),
+     RunError, r"--resume continues the run .*--overwrite starts one afresh .*give one of them"),
     # 7. env kwargs
     ("race-episode-seconds", lambda f: gym.make("quadrace/Race-v0", episode_seconds=0.001),
      ValueError, r"episode_seconds=0\.001 s is shorter than one control period \(1/control_hz"),
@@ -359,10 +455,19 @@ def _load_reference(path):
     return load_reference_file(path)
 
 
-def _fit(cfg, run_dir):
+def _fit(cfg, run_dir, **kw):
     from train.fit import fit
 
-    return fit(cfg, run_dir, progress_bar=False)
+    return fit(cfg, run_dir, progress_bar=False, **kw)
+
+
+def _hover_npz(f, position) -> Path:
+    """A 1 s hover reference at ``position`` (a planner ``.npz``)."""
+    path = _trajectory_npz(Path(f["tmp"]) / "hover.npz")
+    data = dict(np.load(path))
+    data["pos"] = np.tile(np.asarray(position, dtype=float), (len(data["t"]), 1))
+    np.savez(path, **data)
+    return path
 
 
 def _strings_npz(f) -> Path:
@@ -472,6 +577,9 @@ def test_valid_input_is_still_accepted(files, tmp_path):
     env = gym.make("quadrace/Race-v0", episode_seconds=0.01, render_mode=None)
     assert env.unwrapped.core.max_steps == 1
     assert len(course_from_dict(_gates(MAX_GATES)).gates) == MAX_GATES
+    edge = MAX_COURSE_EXTENT - GATE["outer_radius"]  # a rim exactly at the bound is accepted
+    far = course_from_dict(_course(gates=[GATE, dict(GATE, position=[edge, 0.0, 0.0])]))
+    assert gym.make("quadrace/Race-v0", course=far).unwrapped.core.n_gates == 2
     assert load_course(files["nogates"]).gates == ()
     # an output folder that does not exist yet is fine (it is made), as is an existing one
     from quadrace_env.io import check_output_dir, check_output_file
@@ -493,3 +601,360 @@ def test_a_bad_algo_kwarg_leaves_no_run_folder(tmp_path, capsys, typo):
     err = capsys.readouterr().err
     assert re.search(r"\[algo_kwargs\].*(n_step|net_arc)", err), err
     assert not (tmp_path / "runs").exists()
+
+
+# ------------------------------------------------------------------------------------------
+# run folders: the marker and the checkpoint scan (no training; stand-in checkpoint files)
+# ------------------------------------------------------------------------------------------
+def _fake_checkpoint(ck: Path, steps: int, *, files=("model.zip", "vecnormalize.pkl"),
+                     listed: bool = True) -> Path:
+    """A checkpoint folder as ``train.fit`` writes it, with stand-in (readable) files."""
+    import pickle
+    import zipfile
+
+    d = ck / f"step_{steps:09d}"
+    d.mkdir(parents=True)
+    for name in files:
+        if name.endswith(".zip"):
+            with zipfile.ZipFile(d / name, "w", zipfile.ZIP_DEFLATED) as z:
+                z.writestr("data", np.random.default_rng(steps).bytes(4000))  # incompressible
+        else:
+            (d / name).write_bytes(pickle.dumps({"obs_rms": list(range(100))}))
+    state = {"num_timesteps": steps, "wall_s": 1.0}
+    if listed:
+        state["files"] = list(files)
+    (d / "state.json").write_text(json.dumps(state))
+    return d
+
+
+def _damage(path: Path, how: str) -> None:
+    raw = path.read_bytes()
+    if how == "truncate":
+        path.write_bytes(raw[: len(raw) // 2])
+    elif how == "flip":  # inside the deflated data: the zip's CRC check catches it
+        path.write_bytes(_flip(raw, 1000))
+    elif how == "delete":
+        path.unlink()
+    else:
+        path.write_text("{not json")
+
+
+# (name, damage to the newest of step 1000 / 2000 / 3000, the checkpoint taken or an error)
+CHECKPOINT_CASES = [
+    ("all-complete", [], "step_000003000"),
+    ("model-truncated", [("model.zip", "truncate")], "step_000002000"),
+    ("model-bit-flipped", [("model.zip", "flip")], "step_000002000"),
+    ("model-missing", [("model.zip", "delete")], "step_000002000"),
+    ("normaliser-truncated", [("vecnormalize.pkl", "truncate")], "step_000002000"),
+    ("normaliser-missing", [("vecnormalize.pkl", "delete")], "step_000002000"),
+    ("state-corrupt", [("state.json", "garble")], "step_000002000"),
+    ("state-missing", [("state.json", "delete")], "step_000002000"),
+]
+
+
+@pytest.mark.parametrize("name, damage, expected", CHECKPOINT_CASES,
+                         ids=[c[0] for c in CHECKPOINT_CASES])
+@pytest.mark.parametrize("index", ["valid", "missing", "corrupt", "stale"])
+def test_resume_takes_the_newest_complete_checkpoint_whatever_the_index(
+        tmp_path, name, damage, expected, index):
+    """``latest.json`` is only an index: the scan finds the newest complete checkpoint."""
+    ck = tmp_path / "run" / "checkpoints"
+    for steps in (1000, 2000, 3000):
+        newest = _fake_checkpoint(ck, steps)
+    (ck / ".step_000004000.tmp-123").mkdir()  # a write killed before its rename: ignored
+    for file, how in damage:
+        _damage(newest / file, how)
+    pointer = ck / "latest.json"
+    if index == "valid":
+        pointer.write_text(json.dumps({"dir": newest.name, "num_timesteps": 3000}))
+    elif index == "corrupt":
+        pointer.write_text('{"dir": "step_0000')
+    elif index == "stale":
+        pointer.write_text(json.dumps({"dir": "step_000001000", "num_timesteps": 1000}))
+    before = {p: p.read_bytes() for p in ck.rglob("*") if p.is_file()}
+    assert find_checkpoint(tmp_path / "run", needs_normaliser=True).name == expected
+    assert {p: p.read_bytes() for p in ck.rglob("*") if p.is_file()} == before  # only read
+
+
+def test_no_complete_checkpoint_names_each_folders_problem(tmp_path):
+    ck = tmp_path / "run" / "checkpoints"
+    _damage(_fake_checkpoint(ck, 1000) / "model.zip", "truncate")
+    _damage(_fake_checkpoint(ck, 2000) / "state.json", "garble")
+    _fake_checkpoint(ck, 3000, files=("model.zip",), listed=False)  # pre-"files": needs a .pkl
+    with pytest.raises(RunError) as info:
+        find_checkpoint(tmp_path / "run", needs_normaliser=True)
+    msg = str(info.value)
+    assert re.search(r"no checkpoint to resume from \(step_000003000: vecnormalize\.pkl is "
+                     r"missing; step_000002000: state\.json cannot be loaded .*; step_000001000: "
+                     r"model\.zip cannot be loaded .*\); the run folder was left as it is: "
+                     r"restore a checkpoint, or pass --overwrite", msg), msg
+    # without a normaliser in the config, the checkpoint from before "files" is complete
+    assert find_checkpoint(tmp_path / "run").name == "step_000003000"
+
+
+# (name, meta.json text or None for none, what read_run_meta gives: "run", None or an error)
+META_CASES = [
+    ("schema-1", json.dumps(_run_meta()), "run"),
+    ("no-meta", None, None),
+    ("another-tools-meta", '{"tool": "other", "version": 3}', None),
+    ("a-json-list", "[1, 2]", None),
+    ("legacy-pretrained", json.dumps({"version": "0.1.0", "git_commit": "abc", "command": ["fit"],
+                                      "started": "Mon Dec 14 20:40:04 2026", "resumed": False}),
+     "run"),
+    ("corrupt", '{"schema": "quadrace-train-run", "sch', r"not a readable run marker"),
+    ("newer-schema", json.dumps(_run_meta(schema_version=99)),
+     r"schema_version 99 is not one this QuadRace reads \(<= 1\)"),
+    ("history-not-a-list", json.dumps(_run_meta(history={"a": 1})),
+     r"field 'history' must be a non-empty list of objects"),
+]
+
+
+@pytest.mark.parametrize("name, text, expected", META_CASES, ids=[c[0] for c in META_CASES])
+def test_a_run_folder_is_recognised_by_its_marker(tmp_path, name, text, expected):
+    if text is not None:
+        (tmp_path / "meta.json").write_text(text)
+    if expected is None or expected == "run":
+        meta = read_run_meta(tmp_path)
+        assert (meta is None) == (expected is None)
+        if meta is not None:  # a legacy marker reads as schema 1, with its start in the history
+            assert meta["schema"] == RUN_SCHEMA and meta["schema_version"] == 1
+            assert meta["history"][0]["started"] == meta["started"]
+            assert meta["history"][0]["resumed_from_step"] is None
+    else:
+        with pytest.raises(RunError, match=expected):
+            read_run_meta(tmp_path)
+
+
+def _snapshot(folder: Path) -> dict:
+    return {str(p.relative_to(folder)): (p.stat().st_size, p.stat().st_mtime_ns)
+            for p in sorted(folder.rglob("*"))}
+
+
+@pytest.mark.parametrize("name", ["track_residual", "race_dagger"])
+def test_fit_never_touches_a_shipped_pretrained_run(name, capsys):
+    """The README's retrain command used to replace the shipped model; now it needs --overwrite."""
+    run = ROOT / "train" / "pretrained" / name
+    before = _snapshot(run)
+    for extra in ([], ["--resume"]):
+        assert train_main(["fit", "--config", name, "--run-dir", str(run), "--no-progress",
+                           *extra]) == 1
+    err = capsys.readouterr().err
+    assert "pretrained run shipped with the package" in err and "no checkpoint to resume" in err
+    assert _snapshot(run) == before
+
+
+# ------------------------------------------------------------------------------------------
+# non-finite values at run time: the member ends with info["error"], nothing NaN comes out
+# ------------------------------------------------------------------------------------------
+def _set_state(col: int, value: float):
+    def inject(core, i, mp):
+        core.sim.y[i, col] = value
+    return inject
+
+
+def _bad_disturbance(which: str):
+    def inject(core, i, mp):
+        dist = core.sim.disturbance
+        original = getattr(dist, which)
+
+        def bad(t, s):
+            out = original(t, s)
+            out = np.array(np.broadcast_to(0.0 if out is None else out, (core.num, 3)))
+            out[i] = np.nan
+            return out
+
+        mp.setattr(dist, which, bad)
+    return inject
+
+
+def _bad_rotor_command(core, i, mp):
+    """A controller gone NaN: member ``i``'s rotor command (held or per physics step)."""
+    original = core.sim.advance
+
+    def poison(t):
+        t = np.array(t, dtype=float)
+        t[i] = np.nan
+        return t
+
+    def advance(thrusts):
+        if callable(thrusts):
+            return original(lambda s: poison(thrusts(s)))
+        return original(poison(thrusts))
+
+    mp.setattr(core.sim, "advance", advance)
+
+
+def _bad_observation(column: int):
+    def inject(core, i, mp):
+        original = core.observe
+        calls = []
+
+        def observe():
+            obs = original()
+            if not calls:  # once: the step's observation, not the next start's
+                obs[i, column] = np.nan
+                calls.append(1)
+            return obs
+
+        mp.setattr(core, "observe", observe)
+    return inject
+
+
+def _infinite_weight(key: str):
+    def inject(core, i, mp):
+        mp.setitem(core.weights, key, np.inf)
+    return inject
+
+
+RACE = ("quadrace/Race-v0", {})
+TRACK = ("quadrace/Track-v0", {"course": "thesis-6.2", "disturbance": "sine"})
+# (name, (env id, kwargs), injection, member only (else every member), regex of info["error"])
+FAULT_CASES = [
+    ("race-nan-velocity", RACE, _set_state(3, np.nan), True,
+     r"^non-finite state \(velocity\); non-finite observation \(velocity_in_gate\)"),
+    ("race-inf-position", RACE, _set_state(0, np.inf), True,
+     r"^non-finite state \(position\); non-finite observation \(position_in_gate\)"),
+    ("race-nan-body-rates", RACE, _set_state(16, np.nan), True,
+     r"^non-finite state \(body_rates\); non-finite observation \(body_rates\); non-finite "
+     r"reward \(rate\)$"),
+    ("track-nan-attitude", TRACK, _set_state(7, np.nan), True,
+     r"non-finite state \(attitude\); non-finite observation \(.*attitude_error"),
+    ("race-nan-disturbance-force", RACE, _bad_disturbance("force"), True,
+     r"^non-finite disturbance force$"),
+    ("track-nan-disturbance-moment", TRACK, _bad_disturbance("moment"), True,
+     r"^non-finite disturbance moment"),
+    ("race-nan-rotor-command", RACE, _bad_rotor_command, True, r"^non-finite rotor command$"),
+    ("race-ctbr-nan-rotor-command", ("quadrace/Race-v0", {"action_mode": "ctbr"}),
+     _bad_rotor_command, True, r"^non-finite rotor command$"),
+    ("track-nan-rotor-command", TRACK, _bad_rotor_command, True, r"^non-finite rotor command"),
+    ("race-nan-observation", RACE, _bad_observation(16), True,
+     r"^non-finite observation \(gate1_position\)$"),
+    ("track-nan-observation", TRACK, _bad_observation(23), True,
+     r"^non-finite observation \(disturbance_estimate\)$"),
+    ("race-infinite-reward", RACE, _infinite_weight("rate"), False,
+     r"^non-finite reward \(rate\)$"),
+    ("track-infinite-reward", TRACK, _infinite_weight("position"), False,
+     r"^non-finite reward \(position\)$"),
+]
+
+
+def _check_finite_outputs(obs, reward, space):
+    assert np.all(np.isfinite(obs)) and np.all(np.isfinite(reward))
+    assert np.all(obs >= space.low) and np.all(obs <= space.high)
+
+
+# an infinite reward weight (the constructor refuses one; injected) times zero warns in numpy
+NO_INF_TIMES_ZERO_WARNING = pytest.mark.filterwarnings(
+    "ignore:invalid value encountered in multiply:RuntimeWarning")
+
+
+@NO_INF_TIMES_ZERO_WARNING
+@pytest.mark.parametrize("name, env, inject, member_only, message", FAULT_CASES,
+                         ids=[c[0] for c in FAULT_CASES])
+def test_a_non_finite_value_ends_the_episode_with_an_error(name, env, inject, member_only,
+                                                           message, monkeypatch):
+    env_id, kwargs = env
+    single = gym.make(env_id, **kwargs)
+    obs, _ = single.reset(seed=0)
+    inject(single.unwrapped.core, 0, monkeypatch)
+    obs, reward, terminated, truncated, info = single.step(np.zeros(4, np.float32))
+    assert terminated and not truncated
+    assert re.search(message, info["error"]), info["error"]
+    _check_finite_outputs(obs, reward, single.observation_space)
+    assert single.observation_space.contains(obs)
+    assert all(np.isfinite(v) for v in info["reward_terms"].values())  # the terms sum to it
+    assert reward == pytest.approx(sum(info["reward_terms"].values()))
+    with pytest.raises(ResetNeededError):  # the episode is over
+        single.step(np.zeros(4, np.float32))
+
+
+@NO_INF_TIMES_ZERO_WARNING
+@pytest.mark.parametrize("name, env, inject, member_only, message", FAULT_CASES,
+                         ids=[c[0] for c in FAULT_CASES])
+def test_a_non_finite_value_ends_only_that_vector_member(name, env, inject, member_only,
+                                                         message, monkeypatch):
+    env_id, kwargs = env
+    venv = gym.make_vec(env_id, num_envs=3, vectorization_mode="vector_entry_point", **kwargs)
+    venv.reset(seed=0)
+    inject(venv.unwrapped.core, 1, monkeypatch)
+    obs, reward, terminated, truncated, info = venv.step(np.zeros((3, 4), np.float32))
+    expected = np.array([not member_only, True, not member_only])
+    np.testing.assert_array_equal(terminated, expected)
+    assert not truncated.any()
+    np.testing.assert_array_equal(info["_error"], expected)
+    final = info["final_info"]
+    assert re.search(message, final["error"][1]), final["error"][1]
+    assert final["error"][0] == ("" if member_only else final["error"][1])
+    _check_finite_outputs(obs, reward, venv.single_observation_space)  # the new starts
+    _check_finite_outputs(info["final_obs"], reward, venv.single_observation_space)
+    monkeypatch.undo()
+    obs, reward, terminated, truncated, info = venv.step(np.zeros((3, 4), np.float32))
+    assert not terminated.any() and "error" not in info  # the reset member flies on
+
+
+@pytest.mark.parametrize("num_envs", [None, 3], ids=["single", "vector"])
+def test_a_non_finite_start_is_refused_not_returned(num_envs, monkeypatch):
+    env = (gym.make("quadrace/Race-v0") if num_envs is None else
+           gym.make_vec("quadrace/Race-v0", num_envs=num_envs))
+    core = env.unwrapped.core
+    member = 0 if num_envs is None else 2
+    original = core.observe
+
+    def observe():
+        obs = original()
+        obs[member, 25] = np.inf
+        return obs
+
+    monkeypatch.setattr(core, "observe", observe)
+    with pytest.raises(RuntimeError, match=rf"the start observation of member\(s\) \[{member}\] "
+                                           r"is not finite \(gate2_position\)"):
+        env.reset(seed=0)
+
+
+# ------------------------------------------------------------------------------------------
+# Gymnasium's convention: an ended single env raises on step until reset
+# ------------------------------------------------------------------------------------------
+def _leave_the_box(env):
+    env.unwrapped.core.sim.y[0, 0] = env.unwrapped.core.gates.hi[0] + 1.0
+
+
+@pytest.mark.parametrize("env_id, kwargs", [RACE, TRACK], ids=["race", "track"])
+@pytest.mark.parametrize("end", ["terminated", "truncated"])
+def test_stepping_an_ended_single_env_raises_until_reset(env_id, kwargs, end):
+    env = gym.make(env_id, **kwargs, episode_seconds=0.02)  # truncated after 2 steps
+    cls = type(env.unwrapped).__name__
+    for _ in range(2):  # the same after a reset
+        env.reset(seed=0)
+        if end == "terminated":
+            _leave_the_box(env)
+        done, steps = False, 0
+        while not done:
+            _, _, terminated, truncated, info = env.step(np.zeros(4, np.float32))
+            done, steps = terminated or truncated, steps + 1
+        assert (terminated, truncated) == (end == "terminated", end == "truncated")
+        how = "terminated" if end == "terminated" else "was truncated"
+        for _ in range(2):  # it stays refused, and nothing is simulated meanwhile
+            with pytest.raises(ResetNeededError, match=rf"{cls}\.step\(\): the episode {how} "
+                               rf"at step {steps}; call reset\(\) before stepping again"):
+                env.step(np.zeros(4, np.float32))
+        assert int(env.unwrapped.core.sim.steps[0]) == steps
+    assert issubclass(ResetNeededError, gym.error.ResetNeeded)
+    assert issubclass(ResetNeededError, RuntimeError)
+
+
+def test_an_env_never_reset_refuses_to_step():
+    from quadrace_env.envs.race import RaceEnv
+
+    with pytest.raises(ResetNeededError, match=r"RaceEnv\.step\(\): the environment was never "
+                                               r"reset; call reset\(\)"):
+        RaceEnv().step(np.zeros(4, np.float32))
+
+
+def test_vector_envs_still_autoreset_ended_members():
+    venv = gym.make_vec("quadrace/Race-v0", num_envs=2, episode_seconds=0.02)
+    venv.reset(seed=0)
+    ends = 0
+    for _ in range(7):
+        _, _, terminated, truncated, _ = venv.step(np.zeros((2, 4), np.float32))
+        ends += int((terminated | truncated).sum())
+    assert ends == 6  # every member, every 2 steps (the 7th step is a new episode's first)

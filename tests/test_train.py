@@ -3,16 +3,19 @@
 from __future__ import annotations
 
 import json
+import re
+import shutil
 
 import numpy as np
 import pytest
 
+import train.fit as fit_module
 from planners.references import load_reference_file, shipped_reference_path
 from train.__main__ import main as train_main
 from train.config import ConfigError, TrainConfig, load_config
 from train.episodes import SB3Policy, ZeroPolicy, run_episodes
 from train.evaluate import evaluate_run, parse_seeds
-from train.fit import RunError, fit, load_run
+from train.fit import RUN_SCHEMA, RunError, fit, load_run
 
 
 def _smoke(**kw) -> TrainConfig:
@@ -32,6 +35,8 @@ def test_fit_writes_a_complete_run_folder(smoke_run):
         assert (smoke_run / name).is_file(), name
     meta = json.loads((smoke_run / "meta.json").read_text())
     assert meta["version"] and "git_commit" in meta
+    assert meta["schema"] == RUN_SCHEMA and meta["schema_version"] == 1  # the run's marker
+    assert [h["resumed_from_step"] for h in meta["history"]] == [None]
     metrics = json.loads((smoke_run / "metrics.json").read_text())
     assert metrics["num_timesteps"] == 2048
     assert [row["timesteps"] for row in metrics["learning_curve"]] == [1024, 2048, 2048]
@@ -240,3 +245,84 @@ def test_shipped_pretrained_racer_completes_thesis_8_1_and_its_table_meets_the_g
     # the same laps (to a control step or two: another CPU's float kernels may move the
     # finish crossing by a step)
     np.testing.assert_allclose(out["lap_time"], expected, atol=0.05)
+
+
+class _Killed(Exception):
+    """Stands in for a SIGKILL at a chosen point of a run."""
+
+
+def _kill_at_first_evaluation(monkeypatch):
+    """Make the first held-out evaluation kill the run (just after its checkpoint)."""
+
+    def killed(*args, **kwargs):
+        raise _Killed
+
+    monkeypatch.setattr(fit_module, "run_episodes", killed)
+
+
+def test_resume_after_a_kill_runs_the_skipped_evaluation_and_appends_to_the_history(
+        tmp_path, monkeypatch):
+    run = tmp_path / "k"
+    _kill_at_first_evaluation(monkeypatch)
+    with pytest.raises(_Killed):
+        fit(_smoke(), run, progress_bar=False)
+    monkeypatch.undo()
+    assert (run / "checkpoints" / "step_000001024").is_dir()
+    assert not (run / "metrics.json").exists()  # killed between the checkpoint and its evaluation
+    first = json.loads((run / "meta.json").read_text())
+    out = fit(_smoke(), run, resume=True, progress_bar=False)
+    # the evaluation due at step 1024 runs on resume (it used to be skipped)
+    assert [row["timesteps"] for row in out["learning_curve"]] == [1024, 2048, 2048]
+    meta = json.loads((run / "meta.json").read_text())
+    assert meta["started"] == first["started"] and meta["command"] == first["command"]
+    assert meta["history"][0] == first["history"][0]  # appended, not replaced
+    resumed = meta["history"][1]
+    assert (resumed["resumed_from_step"], resumed["checkpoint"],
+            resumed["evaluated_on_resume"]) == (1024, "step_000001024", True)
+
+
+def test_resume_rebuilds_a_corrupt_index_from_the_newest_complete_checkpoint(
+        smoke_run, tmp_path, capsys):
+    run = tmp_path / "copy"
+    shutil.copytree(smoke_run, run)
+    ck = run / "checkpoints"
+    assert sorted(p.name for p in ck.iterdir() if p.is_dir()) == ["step_000001024",
+                                                                  "step_000002048"]
+    (ck / "latest.json").write_text('{"dir": "step_0')
+    newest = ck / "step_000002048" / "model.zip"
+    newest.write_bytes(newest.read_bytes()[:1000])  # the newest checkpoint is damaged too
+    assert load_run(run, which="latest")[1].num_timesteps == 1024
+    out = fit(_smoke(), run, resume=True, progress_bar=False)
+    err = capsys.readouterr().err
+    assert re.search(r"latest\.json is corrupt .*rebuilt it from the checkpoint folders: "
+                     r"resuming from step_000001024", err), err
+    assert out["num_timesteps"] == 2048
+    # the rows after step 1024 (the discarded model's) are replaced by the resumed run's
+    assert [row["timesteps"] for row in out["learning_curve"]] == [1024, 2048, 2048]
+    assert json.loads((ck / "latest.json").read_text())["dir"] == "step_000002048"
+    history = json.loads((run / "meta.json").read_text())["history"]
+    assert [h["resumed_from_step"] for h in history] == [None, 1024]
+    assert history[1]["evaluated_on_resume"] is False  # step 1024's evaluation was recorded
+
+
+def test_overwrite_starts_afresh_and_keeps_files_that_are_not_fits(smoke_run, tmp_path,
+                                                                    monkeypatch):
+    run = tmp_path / "o"
+    shutil.copytree(smoke_run, run)
+    (run / "README.md").write_text("my notes\n")
+    argv = ["fit", "--config", "smoke", "--timesteps", "1024", "--run-dir", str(run),
+            "--no-progress"]
+    assert train_main(argv) == 1  # already a run: refused without --overwrite
+    assert sorted(p.name for p in (run / "checkpoints").iterdir() if p.is_dir())[-1] == \
+        "step_000002048"
+    _kill_at_first_evaluation(monkeypatch)
+    with pytest.raises(_Killed):
+        train_main(argv + ["--overwrite"])
+    assert (run / "README.md").read_text() == "my notes\n"
+    # the old run's outputs are gone: its checkpoint at 2048 would have been resumed from
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["latest.json",
+                                                                        "step_000001024"]
+    for name in ("best", "final", "metrics.json"):
+        assert not (run / name).exists(), name
+    meta = json.loads((run / "meta.json").read_text())
+    assert [h["resumed_from_step"] for h in meta["history"]] == [None]

@@ -1,7 +1,11 @@
 """Command line of the training layer.
 
 ``python -m train fit --env quadrace/Track-v0 --algo ppo|sac --config NAME_OR_TOML
-[--timesteps N] [--seed S] [--env-kwargs JSON] --run-dir runs/NAME [--resume]``
+[--timesteps N] [--seed S] [--env-kwargs JSON] --run-dir runs/NAME [--resume | --overwrite]``
+
+``fit`` starts only in a new or empty folder and ``--resume`` only in a run folder (one with
+fit's ``meta.json``); ``--overwrite`` starts afresh in any folder, removing fit's earlier
+outputs there first (shipped ``train/pretrained/*`` folders included).
 
 ``python -m train evaluate --run-dir runs/NAME [--episodes 20] [--seeds 1000-1019]
 [--disturbance wind --wind-speed 3 5 8] [--out DIR]``
@@ -32,7 +36,12 @@ def main(argv: list[str] | None = None) -> int:
     f.add_argument("--num-envs", type=at_least(1), default=None)
     f.add_argument("--env-kwargs", default=None, help="JSON object merged into env_kwargs")
     f.add_argument("--run-dir", required=True, type=output_dir, help="run folder (made if missing)")
-    f.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
+    again = f.add_mutually_exclusive_group()
+    again.add_argument("--resume", action="store_true",
+                       help="continue the run in --run-dir from its newest complete checkpoint")
+    again.add_argument("--overwrite", action="store_true",
+                       help="start afresh in a non-empty --run-dir: fit's earlier outputs there "
+                            "(checkpoints/, best/, final/, tb/, *.json) are removed first")
     f.add_argument("--no-progress", action="store_true", help="no progress bar")
     e = sub.add_parser("evaluate", help="compare a run's policy with SE(3) and LESO")
     e.add_argument("--run-dir", required=True)
@@ -56,7 +65,8 @@ def main(argv: list[str] | None = None) -> int:
             cfg = cfg.with_overrides(env=args.env, algo=args.algo, timesteps=args.timesteps,
                                      seed=args.seed, num_envs=args.num_envs, env_kwargs=extra)
             check_kwargs(cfg, source=f"config {args.config}")  # before any folder or env
-            fit(cfg, args.run_dir, resume=args.resume, progress_bar=not args.no_progress)
+            fit(cfg, args.run_dir, resume=args.resume, overwrite=args.overwrite,
+                progress_bar=not args.no_progress)
             return 0
         from train.evaluate import evaluate_run, parse_seeds
 

@@ -2,8 +2,9 @@
 
 A run folder (never inside the package) holds::
 
+    meta.json          the marker: schema, package version, git commit, and the history of
+                       every start and resume (see RUN_SCHEMA)
     config.json        the resolved config (file + command-line overrides)
-    meta.json          package version, git commit, command, start time
     checkpoints/       step_<N>/ {model.zip, vecnormalize.pkl, state.json}, latest.json
     best/              best model on the held-out seeds (+ its vecnormalize.pkl)
     final/             the model at the end of training
@@ -11,19 +12,32 @@ A run folder (never inside the package) holds::
     distill.json       with a [teacher]: the distillation's rounds (samples, fit error, laps)
     tb/                TensorBoard logs
 
-Checkpoints are written into a fresh folder that is renamed into place, and ``latest.json`` is
-replaced atomically, so a killed run always leaves a complete previous checkpoint. ``--resume``
-continues from ``latest.json``: the step count, the model and the normaliser statistics.
+A folder is a run by its ``meta.json`` (:func:`read_run_meta`); ``fit`` starts only in a new
+or empty folder and ``--resume`` only in a run, so nothing else is ever overwritten (shipped
+folders such as ``train/pretrained/*`` included) unless ``--overwrite`` is given, which first
+removes the outputs listed above and leaves any other file.
+
+Checkpoints are written into a fresh folder that is renamed into place, and every file is
+replaced atomically (temporary file + ``os.replace``), so a killed run always leaves a
+complete previous checkpoint. ``checkpoints/latest.json`` is only an index: ``--resume``
+continues from the newest *complete* checkpoint (every file its ``state.json`` lists there and
+readable, :func:`find_checkpoint`), rebuilding the index when it is missing, corrupt or out of
+date; it restores the step count, the model and the normaliser statistics, appends to
+``meta.json``'s history, and runs a held-out evaluation that fell due at or before the resumed
+step but was not recorded (a run killed between a checkpoint and its evaluation).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import pickle
+import re
 import shutil
 import subprocess
 import sys
 import time
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +46,22 @@ from quadrace_env.io import atomic_write_json, check_output_dir, read_json
 from train.config import ConfigError, TrainConfig, check_kwargs
 from train.episodes import SB3Policy, run_episodes, summarise
 
-__all__ = ["fit", "load_run", "RunError", "git_commit"]
+__all__ = ["fit", "load_run", "RunError", "git_commit", "read_run_meta", "find_checkpoint",
+           "RUN_SCHEMA", "RUN_SCHEMA_VERSION", "RUN_OUTPUTS"]
+
+#: ``meta.json``'s ``schema`` field, the marker of a run folder of ``train fit``. Schema 1 is
+#: ``{"schema", "schema_version": 1, "version", "git_commit", "command", "started", "history"}``:
+#: the top-level fields are those of the first start; ``history`` has one entry per start or
+#: resume, ``{"command", "started", "version", "git_commit", "resumed_from_step",
+#: "checkpoint", "evaluated_on_resume"}`` (the last three null / false for a fresh start).
+RUN_SCHEMA = "quadrace-train-run"
+RUN_SCHEMA_VERSION = 1
+#: what ``fit`` writes in a run folder: what ``--overwrite`` removes before a fresh start
+RUN_OUTPUTS = ("checkpoints", "best", "final", "tb", "metrics.json", "distill.json",
+               "config.json", "meta.json")
+#: the keys of the ``meta.json`` that fit wrote before ``schema`` (the shipped pretrained runs)
+_LEGACY_META = {"version", "git_commit", "command", "started", "resumed"}
+_PRETRAINED = Path(__file__).resolve().parent / "pretrained"
 
 
 class RunError(RuntimeError):
@@ -75,15 +104,20 @@ def _vecnormalize(venv):
 
 
 def _save_model_dir(target: Path, model, venv, state: dict) -> None:
-    """Write ``model.zip`` (+ normaliser, ``state.json``) into ``target`` atomically (rename)."""
+    """Write ``model.zip`` (+ normaliser, ``state.json``) into ``target`` atomically (rename).
+
+    ``state.json`` lists the folder's other files, so a scan can tell a complete checkpoint.
+    """
     tmp = target.parent / f".{target.name}.tmp-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     model.save(tmp / "model.zip")
+    files = ["model.zip"]
     vn = _vecnormalize(venv)
     if vn is not None:
         vn.save(str(tmp / "vecnormalize.pkl"))
-    atomic_write_json(tmp / "state.json", state)
+        files.append("vecnormalize.pkl")
+    atomic_write_json(tmp / "state.json", {**state, "files": files})  # last: the folder is whole
     old = target.parent / f".{target.name}.old-{os.getpid()}"
     if target.exists():
         target.rename(old)
@@ -103,8 +137,14 @@ def _checkpoint(run: Path, model, venv, t0_wall: float, keep: int = 2) -> Path:
     return ck / name
 
 
+def _rewards(rows: list) -> list[float]:
+    """The held-out episode rewards of learning-curve rows (None: non-finite, left out)."""
+    return [r["episode_reward"] for r in rows
+            if isinstance(r, dict) and isinstance(r.get("episode_reward"), int | float)]
+
+
 def _callbacks(cfg: TrainConfig, run: Path, venv, history: list, t_start: float,
-               wall_offset: float, start_steps: int):
+               wall_offset: float, start_steps: int, best: float):
     from stable_baselines3.common.callbacks import BaseCallback
 
     class Periodic(BaseCallback):
@@ -114,7 +154,7 @@ def _callbacks(cfg: TrainConfig, run: Path, venv, history: list, t_start: float,
             super().__init__()
             self.next_ck = (start_steps // cfg.checkpoint_every + 1) * cfg.checkpoint_every
             self.next_ev = (start_steps // cfg.eval_every + 1) * cfg.eval_every
-            self.best = max((h["episode_reward"] for h in history), default=-np.inf)
+            self.best = best  # the best held-out reward so far (best/ holds its model)
             self.opening: float | None = -1.0  # the curriculum's radius in the envs (-1: unset)
 
         def _on_step(self) -> bool:
@@ -148,7 +188,7 @@ def _callbacks(cfg: TrainConfig, run: Path, venv, history: list, t_start: float,
                 for k, v in row.items():
                     if k != "timesteps" and isinstance(v, float) and np.isfinite(v):
                         self.logger.record(f"heldout/{k}", v)
-            if row["episode_reward"] > self.best:
+            if row["episode_reward"] is not None and row["episode_reward"] > self.best:
                 self.best = row["episode_reward"]
                 _save_model_dir(run / "best", self.model, venv, row)
             atomic_write_json(run / "metrics.json", {"learning_curve": history})
@@ -156,19 +196,151 @@ def _callbacks(cfg: TrainConfig, run: Path, venv, history: list, t_start: float,
     return Periodic()
 
 
-def _latest(run: Path) -> Path:
+def _new_meta(history: list) -> dict:
+    """A schema-1 ``meta.json`` whose top-level fields are those of ``history[0]``."""
+    first = history[0]
+    return {"schema": RUN_SCHEMA, "schema_version": RUN_SCHEMA_VERSION,
+            **{k: first.get(k) for k in ("version", "git_commit", "command", "started")},
+            "history": history}
+
+
+def _history_entry(*, resumed_from: Path | None = None, steps: int | None = None,
+                   evaluated: bool = False) -> dict:
+    """This start's (or resume's) entry of ``meta.json``'s history."""
+    from quadrace_env import __version__
+
+    return {"command": sys.argv, "started": time.ctime(), "version": __version__,
+            "git_commit": git_commit(), "resumed_from_step": steps,
+            "checkpoint": None if resumed_from is None else resumed_from.name,
+            "evaluated_on_resume": evaluated}
+
+
+def read_run_meta(run: str | Path) -> dict | None:
+    """``run``'s ``meta.json`` in schema 1, or None when ``run`` is not a run of ``train fit``.
+
+    The marker is ``meta.json`` with ``"schema": RUN_SCHEMA``. A ``meta.json`` with exactly the
+    keys fit wrote before the schema (the shipped pretrained runs) is read as a run with one
+    start in its history; the next resume writes it back in schema 1. Any other ``meta.json``
+    (another tool's) is not a marker.
+
+    Raises:
+        RunError: ``meta.json`` is unreadable or corrupt, or a newer schema version.
+    """
+    path = Path(run) / "meta.json"
+    if not path.is_file():
+        return None
+    fix = (f"restore it to resume the run, or pass --overwrite to start a new run in "
+           f"{path.parent}")
+    try:
+        meta = json.loads(path.read_text())
+    except (ValueError, OSError) as exc:  # (a bad encoding is a ValueError too)
+        raise RunError(f"{path} is not a readable run marker ({type(exc).__name__}: {exc}); "
+                       f"{fix}") from None
+    if not isinstance(meta, dict):
+        return None
+    if meta.get("schema") == RUN_SCHEMA:
+        version = meta.get("schema_version")
+        if not isinstance(version, int) or version > RUN_SCHEMA_VERSION:
+            raise RunError(f"{path}: schema_version {version!r} is not one this QuadRace reads "
+                           f"(<= {RUN_SCHEMA_VERSION}); use the version that wrote it")
+        if not (isinstance(meta.get("history"), list) and meta["history"]
+                and all(isinstance(h, dict) for h in meta["history"])):
+            raise RunError(f"{path}: field 'history' must be a non-empty list of objects; {fix}")
+        return meta
+    if set(meta) == _LEGACY_META:
+        entry = {k: meta[k] for k in ("command", "started", "version", "git_commit")}
+        entry.update(resumed_from_step=None, checkpoint=None, evaluated_on_resume=False)
+        if meta["resumed"]:  # a resume that replaced the original start's record
+            entry["note"] = "a resume's record; the start before it was not kept"
+        return _new_meta([entry])
+    return None
+
+
+def _step_number(d: Path) -> int | None:
+    m = re.fullmatch(r"step_(\d+)", d.name)
+    return int(m.group(1)) if m and d.is_dir() else None
+
+
+def _file_problem(path: Path) -> str | None:
+    """Why a checkpoint file cannot be used (None: it is there and reads back)."""
+    if not path.is_file():
+        return f"{path.name} is missing"
+    try:
+        if path.suffix == ".zip":
+            with zipfile.ZipFile(path) as z:
+                bad = z.testzip()
+            if bad is not None:
+                return f"{path.name} cannot be loaded (member {bad!r} fails its CRC check)"
+        elif path.suffix == ".pkl":
+            with path.open("rb") as fh:
+                pickle.load(fh)  # noqa: S301 - the run's own normaliser, as resume loads it
+        elif path.suffix == ".json":
+            json.loads(path.read_text())
+    except Exception as exc:  # noqa: BLE001 - zip, pickle and JSON readers raise many types
+        return f"{path.name} cannot be loaded ({type(exc).__name__}: {exc})"
+    return None
+
+
+def _checkpoint_problem(d: Path, needs_normaliser: bool) -> str | None:
+    """Why checkpoint folder ``d`` is incomplete (None: complete, it can be resumed from).
+
+    Complete: ``state.json`` readable with an integer ``num_timesteps``, and every file it
+    lists (``model.zip``, plus ``vecnormalize.pkl`` when ``needs_normaliser`` for a
+    checkpoint written before ``state.json`` listed its files) there and readable.
+    """
+    problem = _file_problem(d / "state.json")
+    if problem is not None:
+        return problem
+    state = read_json(d / "state.json")
+    if not (isinstance(state, dict) and isinstance(state.get("num_timesteps"), int)):
+        return "state.json has no integer num_timesteps"
+    files = state.get("files", ["model.zip"] + (["vecnormalize.pkl"] if needs_normaliser else []))
+    if not (isinstance(files, list) and all(isinstance(f, str) and f == Path(f).name
+                                            for f in files)):
+        return f"state.json's files {files!r} is not a list of file names"
+    for name in files:
+        problem = _file_problem(d / name)
+        if problem is not None:
+            return problem
+    return None
+
+
+def find_checkpoint(run: str | Path, *, needs_normaliser: bool = False) -> Path:
+    """The newest complete checkpoint folder of ``run`` (``checkpoints/step_<N>``).
+
+    ``checkpoints/latest.json`` is only an index: the folders are scanned, most steps first,
+    and the first complete one (:func:`_checkpoint_problem`) is taken, whatever the index says.
+
+    Raises:
+        RunError: no complete checkpoint; the message names each folder's problem (nothing
+            in the run folder is changed).
+    """
+    ck = Path(run) / "checkpoints"
+    found = sorted((p for p in ck.glob("step_*") if _step_number(p) is not None),
+                   key=_step_number, reverse=True) if ck.is_dir() else []
+    problems = []
+    for d in found:
+        problem = _checkpoint_problem(d, needs_normaliser)
+        if problem is None:
+            return d
+        problems.append(f"{d.name}: {problem}")
+    what = "; ".join(problems) if problems else f"{ck} holds no step_<N> checkpoint folder"
+    raise RunError(f"{run}: no checkpoint to resume from ({what}); the run folder was left as "
+                   "it is: restore a checkpoint, or pass --overwrite to start the run afresh")
+
+
+def _index_problem(run: Path, d: Path) -> str | None:
+    """Why ``checkpoints/latest.json`` does not name checkpoint ``d`` (None: it does)."""
     pointer = run / "checkpoints" / "latest.json"
     if not pointer.is_file():
-        raise RunError(f"{run}: no checkpoint to resume from ({pointer} is missing); start "
-                       "without --resume")
+        return f"{pointer} is missing"
     try:
-        d = run / "checkpoints" / read_json(pointer)["dir"]
-    except (ValueError, KeyError, TypeError) as exc:
-        raise RunError(f"{pointer} is corrupt ({exc}); delete it to resume from an older "
-                       "checkpoint folder or start afresh") from None
-    if not (d / "model.zip").is_file():
-        raise RunError(f"checkpoint {d} has no model.zip; the run folder was left as it is")
-    return d
+        named = json.loads(pointer.read_text())["dir"]
+    except (ValueError, OSError, KeyError, TypeError) as exc:
+        return f"{pointer} is corrupt ({type(exc).__name__}: {exc})"
+    if named != d.name:
+        return f"{pointer} names {named!r}, not the newest complete checkpoint"
+    return None
 
 
 def load_run(run_dir: str | Path, *, which: str = "best"):
@@ -181,7 +353,7 @@ def load_run(run_dir: str | Path, *, which: str = "best"):
                        "`python -m train fit`")
     cfg = TrainConfig.from_dict(read_json(run / "config.json"), source=str(run / "config.json"))
     if which == "latest":
-        d = _latest(run)
+        d = find_checkpoint(run, needs_normaliser=cfg.normalize_obs or cfg.normalize_reward)
     else:
         d = run / which
         if not (d / "model.zip").is_file():
@@ -207,46 +379,117 @@ def load_run(run_dir: str | Path, *, which: str = "best"):
     return cfg, model, vn
 
 
-def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False,
+def _check_fresh(run: Path) -> None:
+    """Refuse a fresh start in a non-empty folder (``RunError`` saying what it holds)."""
+    if not run.is_dir() or not any(run.iterdir()):
+        return
+    if run.resolve().is_relative_to(_PRETRAINED):
+        raise RunError(f"{run} is a pretrained run shipped with the package; a fresh fit would "
+                       "replace its model and metrics: choose another --run-dir, or pass "
+                       "--overwrite to retrain it in place")
+    if read_run_meta(run) is not None:
+        raise RunError(f"{run} already holds a run (its meta.json); pass --resume to continue "
+                       "it, --overwrite to start it afresh, or choose another --run-dir")
+    raise RunError(f"{run} is not empty and is not a run folder of `python -m train fit` (no "
+                   "meta.json marker); choose a new or empty --run-dir, or pass --overwrite to "
+                   f"write the run there (fit's outputs {', '.join(RUN_OUTPUTS)} are replaced, "
+                   "other files kept)")
+
+
+def _remove_outputs(run: Path) -> None:
+    """``--overwrite``: remove what fit writes (:data:`RUN_OUTPUTS`), the marker last."""
+    for name in RUN_OUTPUTS:
+        path = run / name
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        elif path.exists() or path.is_symlink():
+            path.unlink()
+
+
+def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, overwrite: bool = False,
         progress_bar: bool = True) -> dict:
-    """Train ``cfg`` into ``run_dir`` (see the module docstring); returns the final metrics."""
+    """Train ``cfg`` into ``run_dir`` (see the module docstring); returns the final metrics.
+
+    A fresh start needs a new or empty ``run_dir`` unless ``overwrite``; ``resume`` continues
+    the run there from its newest complete checkpoint.
+
+    Raises:
+        RunError: ``run_dir`` cannot be used (inside the package, a file, not empty and not a
+            run, already a run, no complete checkpoint to resume from, ...); checked before any
+            environment is made, and nothing in the folder is changed.
+        ConfigError: ``cfg``'s kwargs are not the environment's or the algorithm's.
+    """
     from stable_baselines3.common.vec_env import VecNormalize
 
     run = Path(run_dir)
     pkg = Path(__file__).resolve().parent.parent
     if run.resolve().is_relative_to(pkg / "train") and "pretrained" not in run.parts:
         raise RunError(f"run_dir {run} is inside the package; write runs elsewhere (e.g. runs/)")
+    if resume and overwrite:
+        raise RunError("--resume continues the run in run_dir and --overwrite starts one afresh "
+                       "there; give one of them")
     try:  # before any environment is made or folder created
         check_output_dir(run, option="run_dir")
     except ValueError as exc:
         raise RunError(str(exc)) from None
     check_kwargs(cfg)
     history: list = []
+    best = -np.inf
     wall_offset = 0.0
+    eval_due = False
+    if resume:  # everything checked before any environment is made
+        meta = read_run_meta(run)
+        if meta is None:
+            raise RunError(f"{run}: not a run folder of `python -m train fit` (no meta.json "
+                           "marker), so there is nothing to resume; start without --resume")
+        if not (run / "config.json").is_file():
+            raise RunError(f"{run}: the run has no config.json; pass --overwrite to start it "
+                           "afresh")
+        stored = read_json(run / "config.json")
+        if not isinstance(stored, dict) or stored.get("env") != cfg.env or \
+                stored.get("algo") != cfg.algo:
+            stored = stored if isinstance(stored, dict) else {}
+            raise RunError(f"{run}: was trained with env={stored.get('env')!r}, "
+                           f"algo={stored.get('algo')!r}; resume with the same config")
+        d = find_checkpoint(run, needs_normaliser=cfg.normalize_obs or cfg.normalize_reward)
+    elif not overwrite:
+        _check_fresh(run)
     venv = _make_venv(cfg)
     algo = _algo_class(cfg.algo)
     if resume:
-        d = _latest(run)
-        stored = read_json(run / "config.json")
-        if stored.get("env") != cfg.env or stored.get("algo") != cfg.algo:
-            raise RunError(f"{run}: was trained with env={stored.get('env')!r}, "
-                           f"algo={stored.get('algo')!r}; resume with the same config")
         try:
             model = algo.load(d / "model.zip", env=venv, device="cpu")
         except Exception as exc:  # noqa: BLE001
+            venv.close()
             raise RunError(f"{d / 'model.zip'} cannot be loaded ({type(exc).__name__}); the run "
                            "folder was left as it is") from None
         if (d / "vecnormalize.pkl").is_file():
             inner = venv.venv if isinstance(venv, VecNormalize) else venv
             venv = VecNormalize.load(str(d / "vecnormalize.pkl"), inner)
             model.set_env(venv)
+        steps = int(model.num_timesteps)
         if (run / "metrics.json").is_file():
-            history = read_json(run / "metrics.json").get("learning_curve", [])
+            metrics = read_json(run / "metrics.json")
+            curve = metrics.get("learning_curve", []) if isinstance(metrics, dict) else []
+            curve = curve if isinstance(curve, list) else []
+            best = max(_rewards(curve), default=-np.inf)  # best/ may hold a later model
+            # rows after the checkpoint describe a model the resumed run no longer has
+            history = [r for r in curve if isinstance(r, dict)
+                       and isinstance(r.get("timesteps"), int) and r["timesteps"] <= steps]
         wall_offset = float(read_json(d / "state.json").get("wall_s", 0.0))
+        # the evaluation scheduled at or before the checkpoint, if a kill skipped it
+        due = steps // cfg.eval_every * cfg.eval_every
+        eval_due = (due > 0 and steps < cfg.timesteps
+                    and not any(r["timesteps"] >= due for r in history))
+        why = _index_problem(run, d)
+        if why is not None:  # latest.json is only an index: rebuilt from the scan
+            atomic_write_json(run / "checkpoints" / "latest.json",
+                              {"dir": d.name, "num_timesteps": steps})
+            print(f"{why}; rebuilt it from the checkpoint folders: resuming from {d.name}",
+                  file=sys.stderr)
+        meta["history"].append(_history_entry(resumed_from=d, steps=steps, evaluated=eval_due))
+        atomic_write_json(run / "meta.json", _new_meta(meta["history"]))
     else:
-        if (run / "checkpoints").exists():
-            raise RunError(f"{run} already holds a run; pass --resume to continue it or choose "
-                           "another --run-dir")
         tb = None
         try:
             import tensorboard  # noqa: F401
@@ -267,7 +510,10 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False,
             venv.close()
             raise RunError(f"teacher freeze_obs_stats={freeze!r}: give true (with "
                            "normalize_obs = true) or false")
+        if overwrite and run.is_dir():
+            _remove_outputs(run)
         run.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(run / "meta.json", _new_meta([_history_entry()]))  # the marker first
         if cfg.teacher:
             from train.teacher import DISTILL_KEYS, distill, freeze_obs_stats, make_teacher
 
@@ -283,17 +529,12 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False,
             record = {"behaviour_cloning": bc, "wall_s": round(wall_offset, 2)}
             atomic_write_json(run / "distill.json", record)
             print(json.dumps(record))
-    from quadrace_env import __version__
-
     atomic_write_json(run / "config.json", cfg.to_dict())
-    atomic_write_json(run / "meta.json", {"version": __version__, "git_commit": git_commit(),
-                                          "command": sys.argv, "started": time.ctime(),
-                                          "resumed": resume})
     t_start = time.perf_counter()
-    cb = _callbacks(cfg, run, venv, history, t_start, wall_offset, int(model.num_timesteps))
-    if cfg.teacher and not resume:
+    cb = _callbacks(cfg, run, venv, history, t_start, wall_offset, int(model.num_timesteps), best)
+    if (cfg.teacher and not resume) or eval_due:
         cb.init_callback(model)
-        cb.evaluate()  # the distilled policy, before any RL step
+        cb.evaluate()  # the distilled policy before any RL step, or the one a kill skipped
     remaining = cfg.timesteps - int(model.num_timesteps)
     if remaining > 0:
         model.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=False,

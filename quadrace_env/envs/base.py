@@ -20,6 +20,14 @@ environment seeded ``seed + i``, step by step (``tests/test_envs.py``).
 and thrust limit (domain randomisation), per-member episode clocks and the disturbance, advanced
 ``sim_hz / control_hz`` RK4 steps per control step with the disturbance re-evaluated at every
 step (as :func:`quadrace_env.simulate.simulate` does).
+
+Hostile values stop at the shells, in one place for both tasks: a course that is not finite or
+reaches beyond :data:`MAX_COURSE_EXTENT` is refused when the environment is built, and after
+every step a member whose state, observation or reward is not finite (or whose rotor command
+or disturbance was not) is terminated with ``info["error"]`` naming the cause
+(:func:`guarded_step`), so no NaN observation leaves an environment and no such episode runs on.
+A single environment whose episode ended raises :class:`ResetNeededError` on ``step`` until it
+is reset (a vector environment resets its members itself).
 """
 
 from __future__ import annotations
@@ -38,19 +46,23 @@ from gymnasium.vector.utils import batch_space
 from quadrace_env.course import Course, CourseError, load_course
 from quadrace_env.disturbances import BankedWind, NoDisturbance, Sinusoid, SquareWave
 from quadrace_env.dynamics import QuadState, pack_state, saturate, unpack_state
-from quadrace_env.integrator import rk4_step
+from quadrace_env.integrator import MAX_POSITION, rk4_step
 from quadrace_env.simulate import substeps
 from quadrace_env.vehicle import LAYOUT_NAMES, Vehicle, load_vehicle
 
 __all__ = [
     "ENV_DISTURBANCES",
+    "MAX_COURSE_EXTENT",
     "RANDOMIZABLE",
     "BatchedSim",
     "BatchedCore",
     "BatchedEnv",
     "BatchedVectorEnv",
     "EnvKwargError",
+    "ResetNeededError",
     "check_choice",
+    "check_course_extent",
+    "guarded_step",
     "episode_steps",
     "make_env_disturbance",
 ]
@@ -59,6 +71,23 @@ __all__ = [
 ENV_DISTURBANCES = ("none", "square", "sine", "wind")
 #: the keys of the ``domain_randomization`` kwarg
 RANDOMIZABLE = ("mass", "thrust_max", "wind_speed")
+#: how far (m, along any NED axis from the origin) an environment's course may reach: its start,
+#: finish, gate rims and obstacles. A tenth of the simulator's divergence bound
+#: (:data:`quadrace_env.integrator.MAX_POSITION`, 1e4 m), so that every vector between course
+#: points, or from a vehicle inside the course box to a gate, lies inside the observation
+#: bounds (1e4 m) and a vehicle far off the course leaves the box before it diverges.
+MAX_COURSE_EXTENT = MAX_POSITION / 10
+#: names of the packed state's slices (:mod:`quadrace_env.integrator`), for error messages
+_STATE_FIELDS = (("position", 0, 3), ("velocity", 3, 6), ("attitude", 6, 15),
+                 ("body_rates", 15, 18), ("rotor_thrusts", 18, 22))
+
+
+class ResetNeededError(gym.error.ResetNeeded, RuntimeError):
+    """``step`` on a single environment whose episode ended (or that was never reset).
+
+    Gymnasium's ``ResetNeeded`` (what its ``OrderEnforcing`` wrapper raises before the first
+    reset) and a ``RuntimeError``, as the vector environment's step-before-reset error.
+    """
 
 
 class EnvKwargError(TypeError, ValueError):
@@ -194,6 +223,8 @@ class BatchedSim:
         self.thrust_max = np.full(num, vehicle.thrust_max)
         self.steps = np.zeros(num, dtype=np.int64)
         self._zeros = np.zeros((num, 3))
+        #: after :meth:`advance`: None, or ``(N,)`` strings naming a non-finite input ("": none)
+        self.fault: np.ndarray | None = None
         disturbance.reset(np.random.default_rng(0), (num,))
 
     @property
@@ -232,22 +263,24 @@ class BatchedSim:
         """One control period; returns the ``(N,)`` mask of members that diverged (frozen).
 
         ``thrusts`` is the ``(N, 4)`` rotor command held over the period, or a callable
-        ``state -> (N, 4)`` evaluated at every physics step (an inner rate loop).
+        ``state -> (N, 4)`` evaluated at every physics step (an inner rate loop). A member
+        with a non-finite rotor command, or that diverged on a non-finite disturbance, counts
+        as diverged and has the cause named in :attr:`fault` (looked for only then, so it
+        costs nothing otherwise).
         """
         v = self.vehicle
         inv_m = 1.0 / self.mass
         hi = self.thrust_max[:, None]
-        held = None if callable(thrusts) else np.ascontiguousarray(
-            saturate(thrusts, vehicle=v, thrust_max=hi))
         diverged = np.zeros(self.num, dtype=bool)
+        self.fault = None
+        held = None if callable(thrusts) else self._command(thrusts, hi, diverged)
         t0 = self.time
         for j in range(self.n_sub):
             s = self.state
             t = t0 + j * self.dt_sim
             force = self.disturbance.force(t, s)
             moment = self.disturbance.moment(t, s)
-            cmd = held if held is not None else np.ascontiguousarray(
-                saturate(thrusts(s), vehicle=v, thrust_max=hi))
+            cmd = held if held is not None else self._command(thrusts(s), hi, diverged)
             new, bad = rk4_step(
                 self.y, cmd, np.ascontiguousarray(force, dtype=float),
                 self._zeros if moment is None else np.ascontiguousarray(moment, dtype=float),
@@ -255,9 +288,45 @@ class BatchedSim:
                 allocation=v.allocation, motor_time_constant=v.motor_time_constant,
                 gravity=v.gravity, freeze=True)
             diverged |= bad
+            if bad.any():
+                self._blame(bad, (("disturbance force", force), ("disturbance moment", moment)))
             self.y = new
         self.steps += 1
         return diverged
+
+    def _command(self, thrusts: np.ndarray, hi: np.ndarray, diverged: np.ndarray) -> np.ndarray:
+        """Saturated rotor command; a member's non-finite command ends that member only.
+
+        Such a member is marked in ``diverged`` and :attr:`fault` and holds hover thrust for the
+        rest of the period (the others fly on); found from ``saturate``'s own check, so the
+        finite case costs nothing extra.
+        """
+        try:
+            return np.ascontiguousarray(saturate(thrusts, vehicle=self.vehicle, thrust_max=hi))
+        except ValueError:
+            t = np.asarray(thrusts, dtype=float)
+            if t.shape != (self.num, 4):
+                raise
+            ok = np.isfinite(t).all(axis=1)
+            self._blame(~ok, (("rotor command", t),))
+            diverged |= ~ok
+            t = np.where(ok[:, None], t, self.vehicle.hover_thrust)
+            return np.ascontiguousarray(saturate(t, vehicle=self.vehicle, thrust_max=hi))
+
+    def _blame(self, bad: np.ndarray, inputs: tuple) -> None:
+        """Name in :attr:`fault` the first non-finite input of each member of ``bad``."""
+        for name, value in inputs:
+            if value is None:
+                continue
+            finite = np.isfinite(np.asarray(value, dtype=float))
+            ok = (finite.reshape(self.num, -1).all(axis=1) if finite.ndim >= 2
+                  else np.full(self.num, finite.all()))
+            hit = bad & ~ok
+            if hit.any():
+                if self.fault is None:
+                    self.fault = np.full(self.num, "", dtype=object)
+                hit &= self.fault == ""
+                self.fault[hit] = f"non-finite {name}"
 
 
 class BatchedCore(ABC):
@@ -266,11 +335,14 @@ class BatchedCore(ABC):
     Info dicts hold ``(N, ...)`` arrays (nested dicts allowed); a key ``k`` may come with a
     boolean mask ``_k`` saying for which members it is defined (``lap_time`` only on success).
 
-    Subclasses set ``observation_space``, ``action_space``, ``control_hz`` and implement
-    :meth:`reset`, :meth:`step`, :meth:`observe`; ``render_state`` feeds the renderer.
+    Subclasses set ``observation_space``, ``action_space``, ``control_hz``,
+    ``observation_layout`` (``(name, size)`` pairs, named in error messages) and implement
+    :meth:`reset`, :meth:`step`, :meth:`observe`; ``render_state`` feeds the renderer. The
+    shells step a core through :func:`guarded_step`, which ends non-finite members.
     """
 
     num: int
+    observation_layout: tuple[tuple[str, int], ...]
     observation_space: gym.spaces.Box
     action_space: gym.spaces.Box
     control_hz: float
@@ -288,6 +360,95 @@ class BatchedCore(ABC):
     @abstractmethod
     def observe(self) -> np.ndarray:
         """``(N, obs_dim)`` float32 observations."""
+
+
+def _names(layout: Sequence[tuple[str, int]], bad_columns: np.ndarray) -> list[str]:
+    """The names of ``layout``'s slices (``(name, size)`` in order) holding a bad column."""
+    out, start = [], 0
+    for name, size in layout:
+        if bad_columns[start:start + size].any():
+            out.append(name)
+        start += size
+    return out
+
+
+def guarded_step(core: BatchedCore, actions: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+    """``core.step(actions)`` then ``core.observe()``, ending the members that went non-finite.
+
+    A member whose state, observation or reward is not finite, or whose rotor command or
+    disturbance was not (:attr:`BatchedSim.fault`), is terminated (not truncated), with
+    ``info["error"]`` (mask ``info["_error"]``) naming the cause and the fields, e.g.
+    ``"non-finite observation (position_in_gate, gate1_position)"``. Its observation is made
+    finite (NaN entries 0, the rest clipped into the observation space) and its reward is the
+    sum of its finite reward terms (the non-finite ones, in ``info["reward_terms"]`` too, are
+    set to 0), so a learner never sees a NaN. The check is a sum per array: free unless a
+    value is bad.
+
+    Returns:
+        ``obs, reward, terminated, truncated, info`` as ``(N, ...)`` arrays.
+    """
+    reward, terminated, truncated, info = core.step(actions)
+    obs = core.observe()
+    y = core.sim.y
+    fault = core.sim.fault
+    with np.errstate(invalid="ignore", over="ignore"):
+        fine = np.isfinite(y.sum()) and np.isfinite(obs.sum()) and np.isfinite(reward.sum())
+    if fine and fault is None:
+        return obs, reward, terminated, truncated, info
+    bad_y, bad_obs, bad_reward = ~np.isfinite(y), ~np.isfinite(obs), ~np.isfinite(reward)
+    bad = bad_y.any(axis=1) | bad_obs.any(axis=1) | bad_reward
+    if fault is not None:
+        bad |= fault != ""
+    if not bad.any():  # a sum overflowed, no value is bad
+        return obs, reward, terminated, truncated, info
+    terms = info.get("reward_terms", {})
+    state_layout = [(n, b - a) for n, a, b in _STATE_FIELDS]
+    errors = np.full(core.num, "", dtype=object)
+    for i in np.flatnonzero(bad):  # the messages, for the bad members only
+        causes = [fault[i]] if fault is not None and fault[i] else []
+        state = _names(state_layout, bad_y[i])
+        if state:
+            causes.append(f"non-finite state ({', '.join(state)})")
+        observed = _names(core.observation_layout, bad_obs[i])
+        if observed:
+            causes.append(f"non-finite observation ({', '.join(observed)})")
+        if bad_reward[i]:
+            bad_terms = [k for k, v in terms.items() if not np.isfinite(v[i])]
+            causes.append(f"non-finite reward ({', '.join(bad_terms) or 'sum of the terms'})")
+        errors[i] = "; ".join(causes)
+    space = core.observation_space
+    obs[bad] = np.where(np.isnan(obs[bad]), 0.0, np.clip(obs[bad], space.low, space.high))
+    reward = np.array(reward, dtype=float)
+    for v in terms.values():
+        v[bad & ~np.isfinite(v)] = 0.0
+    if terms:
+        reward[bad] = sum(v[bad] for v in terms.values())
+    reward[bad & ~np.isfinite(reward)] = 0.0
+    terminated = terminated | bad
+    truncated = truncated & ~bad
+    info = dict(info, error=errors, _error=bad)
+    return obs, reward, terminated, truncated, info
+
+
+def _start_observation(core: BatchedCore, mask: np.ndarray) -> np.ndarray:
+    """``core.observe()`` after members ``mask`` were reset; a non-finite start raises.
+
+    Raises:
+        RuntimeError: a reset member's observation is not finite (the message names the
+            members and the observation fields): there is no valid episode to start.
+    """
+    obs = core.observe()
+    with np.errstate(invalid="ignore", over="ignore"):
+        fine = np.isfinite(obs[mask].sum())
+    if not fine:
+        bad = np.flatnonzero(mask & ~np.isfinite(obs).all(axis=1))
+        if bad.size:
+            fields = _names(core.observation_layout, (~np.isfinite(obs[bad])).any(axis=0))
+            raise RuntimeError(f"the start observation of member(s) {bad[:5].tolist()} is not "
+                               f"finite ({', '.join(fields)}); the course or reference gives no "
+                               "valid start state")
+    return obs
 
 
 def _member(info: dict, i: int) -> dict:
@@ -318,13 +479,53 @@ def _masked(info: dict, mask: np.ndarray) -> dict:
     return out
 
 
+def check_course_extent(course: Course) -> Course:
+    """``course`` if it is finite and within :data:`MAX_COURSE_EXTENT` of the origin.
+
+    Checked: the start and finish positions (and their derivatives: finite or NaN), each
+    gate's centre widened by its outer radius, each obstacle's centre widened by its radius
+    (the points of the course box).
+
+    Raises:
+        CourseError: a non-finite or absurd value, naming the course, the field and the bound.
+    """
+    points = [("start.position", course.start.position, None),
+              ("finish.position", course.finish.position, None)]
+    points += [(f"gates[{i}].position", g.position, ("outer_radius", g.outer_radius))
+               for i, g in enumerate(course.gates)]
+    points += [(f"obstacles[{i}].centre", o.centre, ("radius", o.radius))
+               for i, o in enumerate(course.obstacles)]
+    for name, end in (("start", course.start), ("finish", course.finish)):
+        if np.isinf(end.derivatives).any():
+            raise CourseError(f"course {course.name!r}: the {name}'s velocity, acceleration, jerk "
+                              "or snap is infinite; give finite numbers (NaN: a free axis)")
+    for field, centre, size in points:
+        c = np.asarray(centre, dtype=float)
+        with np.errstate(over="ignore", invalid="ignore"):
+            extent = np.abs(c).max() + (0.0 if size is None else float(size[1]))
+        shown = "[" + ", ".join(f"{x:g}" for x in c.ravel()) + "]"
+        if size is not None:
+            shown += f" ({size[0]} {float(size[1]):g} m)"
+        if not np.isfinite(extent):
+            raise CourseError(f"course {course.name!r}: {field} {shown} is not finite; give "
+                              "finite numbers")
+        if extent > MAX_COURSE_EXTENT:
+            raise CourseError(f"course {course.name!r}: {field} {shown} reaches {extent:.4g} m "
+                              f"from the origin; an environment's course must lie within "
+                              f"{MAX_COURSE_EXTENT:g} m along each axis "
+                              "(quadrace_env.envs.base.MAX_COURSE_EXTENT): move it nearer the "
+                              "origin")
+    return course
+
+
 def _load_course(course: str | Course) -> Course:
-    if isinstance(course, Course):
-        return course
-    try:
-        return load_course(course)
-    except (FileNotFoundError, CourseError) as exc:
-        raise ValueError(f"course={str(course)!r}: {exc}") from None
+    """A course by name, file or object, finite and within :data:`MAX_COURSE_EXTENT`."""
+    if not isinstance(course, Course):
+        try:
+            course = load_course(course)
+        except (FileNotFoundError, CourseError) as exc:
+            raise ValueError(f"course={str(course)!r}: {exc}") from None
+    return check_course_extent(course)
 
 
 class _Common:
@@ -384,7 +585,11 @@ def _close_renderer(env) -> None:
 
 
 class BatchedEnv(gym.Env):
-    """A single environment: the core with one member (see the module docstring)."""
+    """A single environment: the core with one member (see the module docstring).
+
+    Gymnasium's convention, enforced: ``step`` after the episode terminated or was truncated
+    (or before the first ``reset``) raises :class:`ResetNeededError` instead of simulating on.
+    """
 
     core_class: type[BatchedCore]
     metadata: dict[str, Any] = {"render_modes": ["human", "rgb_array"], "render_fps": 25}
@@ -398,6 +603,7 @@ class BatchedEnv(gym.Env):
         self.render_mode = render_mode
         self.metadata = dict(self.metadata, render_fps=int(round(min(self.core.control_hz, 50))))
         self._renderer = None
+        self._ended: str | None = "the environment was never reset"  # why step() must wait
 
     @property
     def state(self) -> QuadState:
@@ -408,18 +614,32 @@ class BatchedEnv(gym.Env):
         """Start a new episode (see the class docstring's Starting State)."""
         super().reset(seed=seed)
         info = self.core.reset(np.ones(1, dtype=bool), [self.np_random], options)
+        obs = _start_observation(self.core, np.ones(1, dtype=bool))
+        self._ended = None
         if self._renderer is not None:
             self._renderer.clear()
-        return self.core.observe()[0], _member(info, 0)
+        return obs[0], _member(info, 0)
 
     def step(self, action):
-        """Advance one control period."""
+        """Advance one control period.
+
+        Raises:
+            ResetNeededError: the episode has ended (or ``reset`` was never called).
+            ValueError: the action is not finite, has the wrong shape or is outside [-1, 1].
+        """
+        if self._ended is not None:
+            raise ResetNeededError(f"{type(self).__name__}.step(): {self._ended}; call reset() "
+                                   "before stepping again (Gymnasium's convention; a vector "
+                                   "environment resets its members itself)")
         a = _finite_actions(action, self.action_space.shape)
-        reward, terminated, truncated, info = self.core.step(a[None])
+        obs, reward, terminated, truncated, info = guarded_step(self.core, a[None])
+        if terminated[0] or truncated[0]:
+            how = "terminated" if terminated[0] else "was truncated"
+            self._ended = f"the episode {how} at step {int(self.core.sim.steps[0])}"
         if self.render_mode == "human":
             self.render()
-        return (self.core.observe()[0], float(reward[0]), bool(terminated[0]),
-                bool(truncated[0]), _member(info, 0))
+        return (obs[0], float(reward[0]), bool(terminated[0]), bool(truncated[0]),
+                _member(info, 0))
 
     def render(self):
         """``rgb_array``: an ``(H, W, 3)`` uint8 frame; ``human``: draw in a window."""
@@ -474,17 +694,16 @@ class BatchedVectorEnv(VectorEnv):
         self._rngs = self._member_rngs(seed)
         mask = np.ones(self.num_envs, dtype=bool)
         info = self.core.reset(mask, self._rngs, options)
-        return self.core.observe(), _masked(info, mask)
+        return _start_observation(self.core, mask), _masked(info, mask)
 
     def step(self, actions):
         """Advance every member; members that end are reset in the same call."""
         if self._rngs is None:
             raise RuntimeError("call reset() before step()")
         a = _finite_actions(actions, self.action_space.shape)
-        reward, terminated, truncated, info = self.core.step(a)
+        obs, reward, terminated, truncated, info = guarded_step(self.core, a)
         done = terminated | truncated
         every = np.ones(self.num_envs, dtype=bool)
-        obs = self.core.observe()
         infos = _masked(info, every)
         if done.any():
             infos["final_obs"] = np.where(done[:, None], obs, 0.0).astype(obs.dtype)
@@ -492,7 +711,7 @@ class BatchedVectorEnv(VectorEnv):
             infos["final_info"] = _masked(info, done)
             infos["_final_info"] = done
             reset_info = self.core.reset(done, self._rngs, None)
-            obs = self.core.observe()
+            obs = _start_observation(self.core, done)
             for k, v in reset_info.items():
                 if not isinstance(v, dict):
                     infos[k] = np.where(done, v, info[k]) if k in info else v

@@ -110,6 +110,8 @@ _OBSERVATION = BatchKernel("race.observe", _race_observation_serial, _race_obser
 class RaceCore(BatchedCore):
     """Batched state, observation, reward and termination of ``Race-v0`` (see :class:`RaceEnv`)."""
 
+    observation_layout = RACE_OBSERVATION
+
     def __init__(self, num: int, *, course="thesis-8.1", layout: str = "standard",
                  action_mode: str = "rotor_thrusts", disturbance: str = "none",
                  wind_speed: float = 5.0, disturbance_kwargs: dict | None = None,
@@ -560,12 +562,17 @@ class RaceEnv(BatchedEnv):
     and within ``finish_radius`` m of the finish; ``info["success"]``; ``info["lap_time"]``
     in s, present only then). Truncation: after ``max_episode_steps`` steps (default
     ``episode_seconds * control_hz``). Gate passages, misses and collisions are tested on the
-    chord between consecutive control instants (collisions every 5 cm along it).
+    chord between consecutive control instants (collisions every 5 cm along it). A non-finite
+    state, observation or reward (or rotor command or disturbance) also terminates, with
+    ``info["error"]`` naming the cause; that step's observation is made finite and its reward
+    is the sum of the finite terms (:func:`~quadrace_env.envs.base.guarded_step`). After the
+    episode ends, ``step`` raises :class:`~quadrace_env.envs.base.ResetNeededError` until
+    ``reset`` (Gymnasium's convention; :class:`RaceVectorEnv` resets members itself).
 
     ## Arguments
     | kwarg | default | meaning |
     |-------|---------|---------|
-    | ``course`` | ``"thesis-8.1"`` | shipped course name or TOML file |
+    | ``course`` | ``"thesis-8.1"`` | shipped course name or TOML file (within 1000 m of the origin) |
     | ``layout`` | ``"standard"`` | ``standard``, ``cross`` or ``h-shape`` |
     | ``action_mode`` | ``"rotor_thrusts"`` | ``rotor_thrusts``, ``ctbr`` or ``acceleration`` |
     | ``disturbance`` | ``"none"`` | ``none``, ``square`` (7.3.1), ``sine`` (7.40), ``wind`` (7.3.3) |

@@ -14,6 +14,7 @@ from controllers.se3 import Reference, reference_feedforward
 from controllers.tracking import make_controller
 from quadrace_env.dynamics import QuadState
 from quadrace_env.envs.base import (
+    MAX_COURSE_EXTENT,
     BatchedCore,
     BatchedEnv,
     BatchedVectorEnv,
@@ -75,6 +76,7 @@ def load_reference(course, *, layout: str, heading: str, reference=None,
                              "from `python -m planners plan` or leave it None to plan)")
         if is_reference_file(path):
             return load_reference_file(path, course=c)
+        _check_trajectory_file(path, reference)
         return load_trajectory(path)
     try:
         options = PlanOptions(layout=layout, heading=heading, **dict(plan_options or {}))
@@ -83,8 +85,41 @@ def load_reference(course, *, layout: str, heading: str, reference=None,
     return cached_plan(c, options)
 
 
+#: the fields of a planner ``.npz`` that the reference is interpolated from
+_TRAJECTORY_FIELDS = ("t", "pos", "vel", "acc", "jerk", "snap", "yaw", "yaw_rate", "yaw_acc")
+
+
+def _check_trajectory_file(path: Path, reference) -> None:
+    """Refuse a planner ``.npz`` whose samples are not finite (before the spline fit sees them)."""
+    from quadrace_env.io import read_npz
+
+    data = read_npz(path, what="trajectory file")
+    bad = [k for k in _TRAJECTORY_FIELDS if k in data and data[k].dtype.kind in "fiuc"
+           and not np.all(np.isfinite(data[k]))]
+    if bad:
+        raise ValueError(f"reference={str(reference)!r} has non-finite samples in {bad}; re-plan "
+                         "it (python -m planners plan) or give another reference")
+
+
+def _check_reference(points, reference) -> None:
+    """Refuse a reference whose samples are not finite or leave :data:`MAX_COURSE_EXTENT`."""
+    what = "the planned reference" if reference is None else f"reference={str(reference)!r}"
+    bad = [name for name, arr in zip(points._fields, points, strict=True)
+           if not np.all(np.isfinite(arr))]
+    if bad:
+        raise ValueError(f"{what} has non-finite samples in {bad}; re-plan it (python -m "
+                         "planners plan) or give another reference")
+    reach = float(np.abs(points.pos).max())
+    if reach > MAX_COURSE_EXTENT:
+        raise ValueError(f"{what} reaches {reach:.4g} m from the origin, beyond "
+                         f"MAX_COURSE_EXTENT = {MAX_COURSE_EXTENT:g} m (quadrace_env.envs.base); "
+                         "give a reference planned for this course")
+
+
 class TrackCore(BatchedCore):
     """Batched reference tracking with a base controller and a residual (see :class:`TrackEnv`)."""
+
+    observation_layout = TRACK_OBSERVATION
 
     def __init__(self, num: int, *, course="thesis-8.1", layout: str = "standard",
                  heading: str = "fixed", reference=None, plan_options: dict | None = None,
@@ -136,6 +171,7 @@ class TrackCore(BatchedCore):
         dt = 1.0 / self.control_hz
         t_ctrl = np.arange(self.n_ref + 1) * dt
         self.points = self.reference.evaluate(t_ctrl)
+        _check_reference(self.points, reference)
         self.mids = reference_feedforward(self.reference.evaluate(t_ctrl + 0.5 * dt), vehicle=v)
         # one row per control instant, so a batch of members at different instants is one gather
         self._point_table = np.column_stack(list(self.points))
@@ -378,12 +414,17 @@ class TrackEnv(BatchedEnv):
     obstacle entered, leaving the course box, divergence, or a position error above
     ``max_position_error`` m (``info["lost"]``). Truncation: ``max_episode_steps`` (default
     ``episode_seconds * control_hz``; without either, the reference's length, so the
-    reference's end terminates first).
+    reference's end terminates first). A non-finite state, observation or reward (or rotor
+    command or disturbance) also terminates, with ``info["error"]`` naming the cause; that
+    step's observation is made finite and its reward is the sum of the finite terms
+    (:func:`~quadrace_env.envs.base.guarded_step`). After the episode ends, ``step`` raises
+    :class:`~quadrace_env.envs.base.ResetNeededError` until ``reset`` (Gymnasium's convention;
+    :class:`TrackVectorEnv` resets members itself).
 
     ## Arguments
     | kwarg | default | meaning |
     |-------|---------|---------|
-    | ``course`` | ``"thesis-8.1"`` | shipped course name or TOML file |
+    | ``course`` | ``"thesis-8.1"`` | shipped course name or TOML file (within 1000 m of the origin) |
     | ``layout`` | ``"standard"`` | ``standard``, ``cross`` or ``h-shape`` |
     | ``heading`` | ``"fixed"`` | planner heading: ``fixed``, ``velocity``, ``optimised`` |
     | ``reference`` | ``None`` | planner ``.npz`` to fly instead of planning |
