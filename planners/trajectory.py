@@ -226,6 +226,10 @@ def load_trajectory(path: str | Path) -> SampledTrajectory:
         if arrays[k].shape[:1] != (n,):
             raise ValueError(f"{path}: field {k!r} must have {n} samples, got shape "
                              f"{arrays[k].shape}")
+    for k in ("t", "pos", "vel", "acc", "jerk", "snap", "yaw", "yaw_rate", "yaw_acc"):
+        if not np.all(np.isfinite(arrays[k])):
+            raise ValueError(f"{path}: field {k!r} has non-finite values (NaN or inf); re-plan "
+                             "the trajectory")
     if not np.all(np.diff(arrays["t"]) > 0):
         raise ValueError(f"{path}: field 't' must strictly increase")
     meta = npz_meta(data)

@@ -124,6 +124,17 @@ def test_load_rejects_bad_files(tmp_path):
         load_trajectory(tmp_path / "nope.npz")
 
 
+def test_load_refuses_non_finite_samples(single_gate_plan, tmp_path):
+    good = tmp_path / "good.npz"
+    single_gate_plan.trajectory.save(good)
+    data = dict(np.load(good))
+    data["acc"][3, 1] = np.nan
+    bad = tmp_path / "nan.npz"
+    np.savez(bad, **data)
+    with pytest.raises(ValueError, match="field 'acc' has non-finite values"):
+        load_trajectory(bad)
+
+
 def test_options_validated():
     with pytest.raises(ValueError, match="heading"):
         PlanOptions(heading="sideways")
