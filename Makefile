@@ -11,7 +11,8 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --upgrade pip
 	# CPU build of torch first, so stable-baselines3 does not pull a CUDA build.
 	$(PY) -m pip install torch==2.13.0
-	$(PY) -m pip install -e '.[dev]'
+	# the cluster extra (Ray), so that make test covers the Ray paths of quadrace_env.distributed
+	$(PY) -m pip install -e '.[dev,cluster]'
 	touch $(STAMP)
 
 setup: $(STAMP)

@@ -6,6 +6,13 @@ to what the doubling-and-refinement algorithm finds. Thesis (thesis-6.2, B-splin
 lambda(0) = 9.50, lambda(1) = 39.75, T = 24.63 s; exhaustive 10, 37, T = 23.50 s.
 
     python studies/boundary_search.py [--course thesis-6.2] [--max-lambda 100] [--plot FILE]
+        [--resume]
+
+The grid's rows (one ``lambda(0)`` each) are independent: each is searched on a planning context
+of its own, built from the course, options, vehicle and waypoints of the driver's, so
+``python -m studies run boundary_search --workers N`` searches N rows at once (Ray) with the
+same lap times. Finished rows are checkpointed atomically next to the plot (``FILE`` with
+``.json``); ``--resume`` skips them.
 """
 
 from __future__ import annotations
@@ -16,14 +23,32 @@ import time
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from planners.mapping import boundary_mapping
 from planners.planner import PlanOptions, _stage1, make_context
 from quadrace_env.course import load_course
+from quadrace_env.distributed import map_tasks
+from quadrace_env.io import atomic_write_json, read_json
 
 
-def main(argv=None) -> int:
+def grid_row(course, opt, vehicle, waypoints, lam0: float, grid: list[float]) -> list:
+    """Lap times of the boundary-only mappings ``(lam0, b)`` for ``b`` in ``grid``; None = infeasible.
+
+    A fresh context per row: ``set_boundary`` re-solves the path from the waypoints' own
+    parameters, so a row's times do not depend on the rows searched before it.
+    """
+    ctx = make_context(course, opt, vehicle=vehicle, waypoints=waypoints)
+    ctx.set_boundary(lam0, 1.0)
+    row = []
+    for b in grid:
+        ctx.set_boundary(lam0, b)
+        m = boundary_mapping(lam0, b, kind="bspline", n_values=2)
+        row.append(m.duration if ctx.feasibility(m).cost == 0 else None)
+    return row
+
+
+def main(argv=None, *, workers: int = 1, address: str | None = None) -> int:
+    """Run the study; ``workers``/``address`` as in :func:`quadrace_env.distributed.map_tasks`."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter,
                                  allow_abbrev=False)
     ap.add_argument("--course", default="thesis-6.2")
@@ -31,6 +56,8 @@ def main(argv=None) -> int:
     ap.add_argument("--max-lambda", type=int, default=60, help="grid 1..N (thesis: 100)")
     ap.add_argument("--path-kind", default="polynomial", choices=["polynomial", "piecewise"])
     ap.add_argument("--plot", type=Path, default=Path("outputs/studies/boundary_search.png"))
+    ap.add_argument("--resume", action="store_true",
+                    help="skip the grid rows saved next to --plot (FILE with .json)")
     args = ap.parse_args(argv)
     course = load_course(args.course)
     opt = PlanOptions.thesis(layout=args.layout, path_kind=args.path_kind)
@@ -45,17 +72,24 @@ def main(argv=None) -> int:
     alg = {"lambda0": l0, "lambda1": l1, "lap_time_s": stage.lap_time, "wall_time_s": t_alg,
            "evaluations": stage.evaluations}
     grid = np.arange(1, args.max_lambda + 1, dtype=float)
-    times = np.full((len(grid), len(grid)), np.nan)
-    ctx = context()
+    ckpt = args.plot.with_suffix(".json")
+    config = {"course": args.course, "layout": args.layout, "max_lambda": args.max_lambda,
+              "path_kind": args.path_kind}
+    rows: dict[int, list] = {}
+    if args.resume and ckpt.exists():
+        saved = read_json(ckpt)
+        if saved["config"] != config:
+            ap.error(f"{ckpt} was made with other settings {saved['config']}; use another --plot")
+        rows = {int(k): v for k, v in saved["rows"].items()}
+    todo = {i: (course, opt, base.vehicle, base.waypoints, float(a), grid.tolist())
+            for i, a in enumerate(grid) if i not in rows}
     t0 = time.perf_counter()
-    for i, a in enumerate(tqdm(grid, desc="lambda(0)")):
-        ctx.set_boundary(a, 1.0)
-        for j, b in enumerate(grid):
-            ctx.set_boundary(a, b)
-            m = boundary_mapping(a, b, kind="bspline", n_values=2)
-            if ctx.feasibility(m).cost == 0:
-                times[i, j] = m.duration
+    for i, row in map_tasks(grid_row, todo, workers=workers, address=address, desc="lambda(0)",
+                            done=len(grid) - len(todo)):
+        rows[i] = row
+        atomic_write_json(ckpt, {"config": config, "rows": {str(k): rows[k] for k in sorted(rows)}})
     t_grid = time.perf_counter() - t0
+    times = np.array([[np.nan if t is None else t for t in rows[i]] for i in range(len(grid))])
     if np.all(np.isnan(times)):
         print(json.dumps({"algorithm": alg, "exhaustive": None, "note": "no feasible grid pair"}))
         return 1

@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import time
 
@@ -99,7 +100,10 @@ def ex_5_3_3(seed: int = 7) -> dict:
     return out
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
+    """Print the four examples (no options; ``--help`` shows what they are)."""
+    argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter,
+                            allow_abbrev=False).parse_args(argv)
     for fn in (ex_5_1_4, ex_5_2_2, ex_5_2_3, ex_5_3_3):
         print(json.dumps(fn()))
     return 0

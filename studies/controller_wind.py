@@ -5,7 +5,12 @@ cached thesis-6.2 reference with SE(3), SE(3)+integral and LESO, plus still air 
 delayed case (5 mm position noise, 10 ms latency, 5 m/s wind). Prints the median and
 interquartile range of the rms and max position errors and the LESO/SE(3) ratios.
 
-    python studies/controller_wind.py [--seeds 20] [--speeds 3 5 8] [--out DIR]
+    python studies/controller_wind.py [--seeds 20] [--speeds 3 5 8] [--out DIR] [--resume]
+
+Every flight (case, seed, controller) is independent and seeded by its own seed, so
+``python -m studies run controller_wind --workers N`` flies them on N processes (Ray) with the
+same numbers. Each flight's metrics are checkpointed atomically in ``DIR/runs.json`` (keyed
+``case|seed|controller``); ``--resume`` skips the flights already there.
 """
 
 from __future__ import annotations
@@ -14,10 +19,10 @@ import argparse
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from controllers.__main__ import evaluate
-from quadrace_env.io import atomic_write_json
+from quadrace_env.distributed import map_tasks
+from quadrace_env.io import atomic_write_json, read_json
 
 CONTROLLERS = ("se3", "se3i", "leso")
 
@@ -32,26 +37,49 @@ def summarise(rows):
     return out
 
 
-def main(argv=None) -> int:
+def fly(course: str, controller: str, dist: str, speed: float, seed: int, noise: float,
+        lat: float) -> dict:
+    """One flight's metrics (``evaluate``'s dict; the wind field seeded by ``seed``)."""
+    res, _, _ = evaluate(course, controller, dist, wind_speed=max(speed, 1e-3), seed=seed,
+                         position_noise=noise, latency=lat)
+    return res
+
+
+def main(argv=None, *, workers: int = 1, address: str | None = None) -> int:
+    """Run the study; ``workers``/``address`` as in :func:`quadrace_env.distributed.map_tasks`."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter,
                                  allow_abbrev=False)
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--speeds", type=float, nargs="+", default=[3.0, 5.0, 8.0])
     ap.add_argument("--course", default="thesis-6.2")
     ap.add_argument("--out", type=Path, default=Path("outputs/studies/controller_wind"))
+    ap.add_argument("--resume", action="store_true", help="skip the flights saved in --out")
     args = ap.parse_args(argv)
     cases = [(f"wind {s:g} m/s", "wind", s, 0.0, 0.0) for s in args.speeds]
     cases += [("still air", "none", 0.0, 0.0, 0.0),
               ("wind 5 m/s + 5 mm noise + 10 ms latency", "wind", 5.0, 0.005, 0.01)]
-    table = {}
+    flights = {}
     for label, dist, speed, noise, lat in cases:
-        seeds = range(args.seeds) if dist == "wind" else range(1)
-        rows = {c: [] for c in CONTROLLERS}
-        for seed in tqdm(seeds, desc=label, leave=False):
+        for seed in range(args.seeds) if dist == "wind" else range(1):
             for c in CONTROLLERS:
-                res, _, _ = evaluate(args.course, c, dist, wind_speed=max(speed, 1e-3), seed=seed,
-                                     position_noise=noise, latency=lat)
-                rows[c].append(res)
+                flights[f"{label}|{seed}|{c}"] = (args.course, c, dist, speed, seed, noise, lat)
+    ckpt = args.out / "runs.json"
+    runs: dict[str, dict] = {}
+    if args.resume and ckpt.exists():
+        saved = read_json(ckpt)
+        if saved["course"] != args.course:
+            ap.error(f"{ckpt} was made on course {saved['course']}; use another --out")
+        runs = saved["runs"]
+    todo = {k: v for k, v in flights.items() if k not in runs}
+    for key, res in map_tasks(fly, todo, workers=workers, address=address, desc="flights",
+                              done=len(flights) - len(todo)):
+        runs[key] = res
+        atomic_write_json(ckpt, {"course": args.course,
+                                 "runs": {k: runs[k] for k in flights if k in runs}})
+    table = {}
+    for label, dist, _, _, _ in cases:
+        seeds = range(args.seeds) if dist == "wind" else range(1)
+        rows = {c: [runs[f"{label}|{seed}|{c}"] for seed in seeds] for c in CONTROLLERS}
         table[label] = {c: summarise(r) for c, r in rows.items()}
         s = table[label]
         print(f"\n{label} ({len(seeds)} seeds): median [IQR] of rms / max position error, m")
@@ -63,8 +91,8 @@ def main(argv=None) -> int:
         ratio = s["leso"]["rms_pos_error"]["median"] / s["se3"]["rms_pos_error"]["median"]
         mratio = s["leso"]["max_pos_error"]["median"] / s["se3"]["max_pos_error"]["median"]
         print(f"  leso/se3: rms {ratio:.3f}, max {mratio:.3f}")
-        atomic_write_json(args.out / "summary.json", table)
-    print(f"\nsaved {args.out / 'summary.json'}")
+    atomic_write_json(args.out / "summary.json", table)
+    print(f"\nsaved {ckpt} and {args.out / 'summary.json'}")
     return 0
 
 

@@ -10,7 +10,11 @@ does), plus the mean dense-check band violation; saves a JSON of every run and a
     python studies/heading_knots.py                    # 3 trajectories, under a minute
     python studies/heading_knots.py --trajectories 1000 --resume   # the thesis's study
 
-Results are checkpointed atomically after every trajectory; ``--resume`` continues a run.
+Results are checkpointed atomically after every trajectory (``runs.json``, keyed by trajectory
+index); ``--resume`` continues a run, skipping the trajectories already there. Trajectory ``i``
+draws its waypoints from its own seed, ``SeedSequence(seed).spawn(n)[i]``, so the numbers do not
+depend on how many run at once: ``python -m studies run heading_knots --workers N`` spreads the
+trajectories over N processes (Ray) and writes the same results (wall times aside).
 """
 
 from __future__ import annotations
@@ -20,12 +24,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from planners.errors import PlannerError
 from planners.heading import optimise_heading
 from planners.random_paths import random_planar_waypoints
 from planners.virtual import optimise_tau
+from quadrace_env.distributed import map_tasks
 from quadrace_env.io import atomic_write_json, read_json
 
 TOLS = [0.26, 0.35, 0.44, 0.52, 0.61]
@@ -38,6 +42,24 @@ def plan(rng: np.random.Generator):
         return optimise_tau(wp).path
     except PlannerError:
         return optimise_tau(wp, kind="piecewise").path
+
+
+def trajectory(index: int, seed: int, tols, knots, methods) -> list[dict]:
+    """Plan random trajectory ``index`` of the study seeded ``seed`` and solve all its headings.
+
+    Its seed is child ``index`` of ``SeedSequence(seed)`` (what ``.spawn(n)[index]`` gives for
+    any ``n > index``), so a trajectory's numbers do not depend on the others or on the worker.
+    """
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(index,)))
+    return run_one(plan(rng), tols, knots, methods)
+
+
+def load_runs(saved) -> dict[int, list]:
+    """The finished trajectories of a checkpoint: index -> rows (older files hold a list)."""
+    runs = saved["runs"]
+    if isinstance(runs, list):
+        return dict(enumerate(runs))
+    return {int(k): v for k, v in runs.items()}
 
 
 def run_one(path, tols, knots, methods):
@@ -129,7 +151,8 @@ def plot(table, tols, knots, methods, path: Path):
     plt.close(fig)
 
 
-def main(argv=None) -> int:
+def main(argv=None, *, workers: int = 1, address: str | None = None) -> int:
+    """Run the study; ``workers``/``address`` as in :func:`quadrace_env.distributed.map_tasks`."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter,
                                  allow_abbrev=False)
     ap.add_argument("--trajectories", type=int, default=3,
@@ -144,21 +167,20 @@ def main(argv=None) -> int:
     if args.trajectories < 1:
         ap.error("--trajectories must be >= 1")
     ckpt = args.out / "runs.json"
-    runs = []
+    config = {"seed": args.seed, "tols": args.tols, "knots": args.knots, "methods": args.methods}
+    runs: dict[int, list] = {}
     if args.resume and ckpt.exists():
         saved = read_json(ckpt)
-        if saved["config"] != {"seed": args.seed, "tols": args.tols, "knots": args.knots,
-                               "methods": args.methods}:
+        if saved["config"] != config:
             ap.error(f"{ckpt} was made with other settings {saved['config']}; use another --out")
-        runs = saved["runs"]
-    rng_seeds = np.random.SeedSequence(args.seed).spawn(args.trajectories)
-    config = {"seed": args.seed, "tols": args.tols, "knots": args.knots, "methods": args.methods}
-    for i in tqdm(range(args.trajectories), desc="trajectories", initial=0):
-        if i < len(runs):
-            continue
-        path = plan(np.random.default_rng(rng_seeds[i]))
-        runs.append(run_one(path, args.tols, args.knots, args.methods))
-        atomic_write_json(ckpt, {"config": config, "runs": runs})
+        runs = load_runs(saved)
+    todo = {i: (i, args.seed, args.tols, args.knots, args.methods)
+            for i in range(args.trajectories) if i not in runs}
+    for i, rows in map_tasks(trajectory, todo, workers=workers, address=address,
+                             desc="trajectories", done=args.trajectories - len(todo)):
+        runs[i] = rows
+        atomic_write_json(ckpt, {"config": config, "runs": {str(k): runs[k] for k in sorted(runs)}})
+    runs = [runs[k] for k in sorted(runs)]
     table = summarise(runs, args.tols, args.knots, args.methods)
     print(f"\n{len(runs)} trajectories, seed {args.seed}")
     print_table(table, args.tols, args.knots, args.methods)

@@ -4,7 +4,10 @@ Random trajectories (waypoints as in 5.3.4; velocity and acceleration boundary c
 applied with 50 % chance per end, uniform in eq. 6.12's bounds); stage 1 by the boundary
 algorithm, then stage 2 with 5, 10, 15, 20, 25 and 30 unique mapping values and stage 3 with 15.
 Prints the mean percentage decrease of the lap time against optimiser iteration (every 10th)
-and saves the curves and a plot. Checkpointed atomically per trajectory (``--resume``).
+and saves the curves and a plot. Checkpointed atomically per trajectory (``runs.json``, keyed by
+trajectory index; ``--resume`` skips those already there). Trajectory ``i`` draws from its own
+seed, ``SeedSequence(seed).spawn(n)[i]``, so ``python -m studies run mapping_values --workers N``
+spreads the trajectories over N processes (Ray) and gives the same numbers.
 
     python studies/mapping_values.py                       # 3 trajectories
     python studies/mapping_values.py --trajectories 50 --resume   # the thesis's study
@@ -17,7 +20,6 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from planners.errors import PlannerError
 from planners.mapping import boundary_mapping
@@ -26,6 +28,7 @@ from planners.random_paths import random_planar_waypoints
 from planners.virtual import optimise_tau, virtual_conditions
 from planners.wsa import centre_waypoints
 from quadrace_env.course import course_from_dict
+from quadrace_env.distributed import map_tasks
 from quadrace_env.io import atomic_write_json, read_json
 
 COUNTS = [5, 10, 15, 20, 25, 30]
@@ -70,6 +73,26 @@ def one(rng, counts, iters):
     return out
 
 
+def trajectory(index: int, seed: int, counts, iters) -> dict:
+    """Random trajectory ``index`` of the study seeded ``seed``; a planner failure is its result.
+
+    Its seed is child ``index`` of ``SeedSequence(seed)``, independent of the other trajectories.
+    """
+    try:
+        return one(np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(index,))),
+                   counts, iters)
+    except PlannerError as exc:
+        return {"error": str(exc)}
+
+
+def load_runs(saved) -> dict[int, dict]:
+    """The finished trajectories of a checkpoint: index -> result (older files hold a list)."""
+    runs = saved["runs"]
+    if isinstance(runs, list):
+        return dict(enumerate(runs))
+    return {int(k): v for k, v in runs.items()}
+
+
 def pct_curves(runs, key, iters):
     curves = []
     for r in runs:
@@ -81,7 +104,8 @@ def pct_curves(runs, key, iters):
     return np.mean(curves, axis=0) if curves else np.full(iters + 1, np.nan)
 
 
-def main(argv=None) -> int:
+def main(argv=None, *, workers: int = 1, address: str | None = None) -> int:
+    """Run the study; ``workers``/``address`` as in :func:`quadrace_env.distributed.map_tasks`."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter,
                                  allow_abbrev=False)
     ap.add_argument("--trajectories", type=int, default=3, help="thesis: 50")
@@ -91,16 +115,21 @@ def main(argv=None) -> int:
     ap.add_argument("--resume", action="store_true")
     args = ap.parse_args(argv)
     ckpt = args.out / "runs.json"
-    runs = read_json(ckpt)["runs"] if args.resume and ckpt.exists() else []
-    seeds = np.random.SeedSequence(args.seed).spawn(args.trajectories)
-    for i in tqdm(range(args.trajectories), desc="trajectories"):
-        if i < len(runs):
-            continue
-        try:
-            runs.append(one(np.random.default_rng(seeds[i]), COUNTS, args.iterations))
-        except PlannerError as exc:
-            runs.append({"error": str(exc)})
-        atomic_write_json(ckpt, {"seed": args.seed, "runs": runs})
+    runs: dict[int, dict] = {}
+    if args.resume and ckpt.exists():
+        saved = read_json(ckpt)
+        if saved["seed"] != args.seed or saved.get("iterations", args.iterations) != args.iterations:
+            ap.error(f"{ckpt} was made with seed {saved['seed']} and iterations "
+                     f"{saved.get('iterations')}; use another --out")
+        runs = load_runs(saved)
+    todo = {i: (i, args.seed, COUNTS, args.iterations)
+            for i in range(args.trajectories) if i not in runs}
+    for i, result in map_tasks(trajectory, todo, workers=workers, address=address,
+                               desc="trajectories", done=args.trajectories - len(todo)):
+        runs[i] = result
+        atomic_write_json(ckpt, {"seed": args.seed, "iterations": args.iterations,
+                                 "runs": {str(k): runs[k] for k in sorted(runs)}})
+    runs = [runs[k] for k in sorted(runs)]
     ok = [r for r in runs if "error" not in r]
     print(f"\n{len(ok)} of {len(runs)} trajectories planned (seed {args.seed})")
     print("mean % decrease of lap time, stage 2, by unique mapping values (rows: iteration)")
