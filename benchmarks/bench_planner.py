@@ -1,18 +1,20 @@
 """Planning wall time per case (median of repeats), lap time, and the time-optimal comparison.
 
-Run: ``python benchmarks/bench_planner.py [--repeats 3] [--cases ...] [--no-optimal]``, or
-``python benchmarks/bench_planner.py --suite [--method M] [--headings fixed optimised velocity]
-[--only NAME ...] [--fresh]``: every course of ``benchmarks/suite/`` (``make_suite.py``) planned
-once per heading, each row lap, stored limit, lap / limit, plan wall time, real-time factor
-(plan wall / lap), whether every stage's solver converged (else the stages that did not) and
-the 1 kHz re-check (:func:`planners.references.check_reference`); then the median and worst
-ratio and the worst real-time factor (the planner issue's goals: median <= 1.10, worst <= 1.15,
-factor <= 0.10). Rows go to ``suite/results-METHOD.json`` after every plan, atomically, and a
-re-run resumes from there unless ``--fresh``.
-For every fixed-heading case the time-optimal solver (needs ``casadi``; free heading unless
-``--optimal-heading fixed``) runs in the same process, warm-started by the plan; the table
-prints both lap times and both wall times with
-their ratios (the planner issue's goals: lap <= 1.15 x optimal, planning <= optimal / 10).
+Run: ``python benchmarks/bench_planner.py [--repeats 3] [--cases ...] [--no-optimal]``: for every
+fixed-heading case the time-optimal solver (needs ``casadi``; free heading unless
+``--optimal-heading fixed``) runs in the same process, warm-started by the plan, and the table
+prints both lap times and both wall times with their ratios.
+
+Or ``python benchmarks/bench_planner.py --suite [--method M] [--headings fixed optimised
+velocity] [--only NAME ...] [--fresh] [--workers N [--address auto|HOST:PORT]]``: every course of
+``benchmarks/suite/`` (``make_suite.py``) planned once per heading
+(:func:`planners.suite.suite_row`), each row lap, stored limit, lap / limit, plan wall time,
+real-time factor (plan wall / lap), whether every stage's solver converged (else the stages
+that did not) and the 1 kHz re-check; then the median and worst ratio and the worst real-time
+factor (the planner issue's goals: median <= 1.10, worst <= 1.15, factor <= 0.10). Rows go to
+``suite/results-METHOD.json`` as each plan ends, atomically, and a re-run resumes from there
+unless ``--fresh``. ``--workers N`` plans N rows at once on Ray
+(:func:`quadrace_env.distributed.map_tasks`; the wall times are then of shared cores).
 """
 
 from __future__ import annotations
@@ -39,31 +41,6 @@ CASES = {
 }
 
 
-def _suite_row(name: str, heading: str, method: str, budget: float) -> dict:
-    """Plan one suite course with one heading; the row of the suite table."""
-    from make_suite import course_file
-
-    from planners.references import check_reference
-
-    course = load_course(course_file(name))
-    row = {"course": name, "heading": heading, "method": method, "gates": len(course.gates),
-           "obstacles": len(course.obstacles)}
-    t0 = time.perf_counter()
-    try:
-        r = plan(course, PlanOptions(heading=heading, method=method, time_budget=budget))
-    except PlannerError as exc:
-        row.update(wall_s=round(time.perf_counter() - t0, 2), status=f"failed ({exc.status})",
-                   error=str(exc)[:300])
-        return row
-    wall = time.perf_counter() - t0
-    check = check_reference(r.trajectory, course)
-    row.update(lap_s=round(r.lap_time, 4), wall_s=round(wall, 2),
-               rtf=round(wall / r.lap_time, 3), converged=r.converged,
-               unconverged=[st.name for st in r.stages if not st.converged],
-               recheck="passed" if check["passed"] else "FAILED", status="planned")
-    return row
-
-
 def suite(args: argparse.Namespace) -> int:
     """``--suite``: the robustness suite table (see the module docstring)."""
     import json
@@ -72,7 +49,10 @@ def suite(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from make_suite import SUITE, THESIS
+    from make_suite import SUITE, THESIS, course_file
+
+    from planners.suite import suite_row
+    from quadrace_env.distributed import map_tasks
 
     store = SUITE / "limits.json"
     limits = json.loads(store.read_text()) if store.exists() else {}
@@ -81,17 +61,18 @@ def suite(args: argparse.Namespace) -> int:
     out = SUITE / f"results-{args.method}.json"
     rows = {} if args.fresh or not out.exists() else json.loads(out.read_text())
     todo = [(n, h) for n in names for h in args.headings]
+    tasks = {f"{n}/{h}": (course_file(n), n, h, args.method, args.time_budget)
+             for n, h in todo if f"{n}/{h}" not in rows}
+    for key, row in map_tasks(suite_row, tasks, workers=args.workers, address=args.address,
+                              desc="suite plans", done=len(todo) - len(tasks)):
+        rows[key] = row  # each row as it comes, atomically
+        tmp = out.with_name(out.name + f".tmp{os.getpid()}")
+        tmp.write_text(json.dumps(rows, indent=1, sort_keys=True) + "\n")
+        os.replace(tmp, out)
     print(f"{'course':<12}{'heading':<10}{'lap s':>8}{'limit s':>9}{'ratio':>7}{'wall s':>8}"
           f"{'RTF':>7}  {'converged':<22}{'1 kHz':<8}")
-    for i, (name, heading) in enumerate(todo, 1):
-        key = f"{name}/{heading}"
-        if key not in rows:
-            print(f"[{i}/{len(todo)}] {key} ...", file=sys.stderr, flush=True)
-            rows[key] = _suite_row(name, heading, args.method, args.time_budget)
-            tmp = out.with_name(out.name + f".tmp{os.getpid()}")
-            tmp.write_text(json.dumps(rows, indent=1, sort_keys=True) + "\n")
-            os.replace(tmp, out)
-        r = rows[key]
+    for name, heading in todo:
+        r = rows[f"{name}/{heading}"]
         if r["status"] != "planned":
             print(f"{name:<12}{heading:<10}{r['status']}: {r.get('error', '')[:90]}", flush=True)
             continue
@@ -128,6 +109,10 @@ def main() -> None:
     ap.add_argument("--only", nargs="+", default=None, help="suite course names")
     ap.add_argument("--time-budget", type=float, default=900.0, help="s per plan")
     ap.add_argument("--fresh", action="store_true", help="plan every row again")
+    ap.add_argument("--workers", type=int, default=1,
+                    help="--suite: plans at once (> 1: on Ray, pip install -e '.[cluster]')")
+    ap.add_argument("--address", default=None,
+                    help="--suite: a running Ray cluster, 'auto' or HOST:PORT")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
     ap.add_argument("--optimal-heading", choices=("free", "fixed"), default="free",
