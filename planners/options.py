@@ -216,7 +216,7 @@ class StageResult:
     wall_time: float
     evaluations: int
     message: str = ""
-    converged: bool = True
+    converged: bool = False  # only a solver's own report makes it True
     solver: str = ""
 
     def line(self) -> str:
