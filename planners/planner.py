@@ -306,10 +306,17 @@ def _plan_direct(ctx: _Context, t_start: float, given: PlanResult | None,
               min_planar_speed=opt.min_planar_speed, deadline=ctx.deadline)
     ctx.stage = "direct"
     res, note = _best_refinement(course, start, opt, kw)
+    converged = res.status.split(",")[0] in CONVERGED
+    if not converged and res.trajectory.duration > start.duration:
+        # IPOPT stopped short (an iteration limit, a restoration failure) at a point that
+        # passes the re-check but is slower than where it started: not a plan to return
+        raise PlannerError(f"the direct refinement ended {res.status.split(',')[0]} at a "
+                           f"{res.trajectory.duration:.2f}-s lap, slower than its "
+                           f"{start.duration:.2f}-s start; plan with method 'bspline' or "
+                           "another direct_intervals", status="unconverged")
     stages.append(StageResult("direct", res.trajectory.duration, time.perf_counter() - t0,
                               res.iterations, f"{res.status}, {res.solves} solves{note}",
-                              res.status.split(",")[0] in CONVERGED,
-                              "IPOPT tol 1e-6 (acceptable 1e-4)"))
+                              converged, "IPOPT tol 1e-6 (acceptable 1e-4)"))
     return PlanResult(res.trajectory, replace(ctx.waypoints, path=ctx.path), mapping,
                       list(stages), opt, time.perf_counter() - t_start, res.check)  # 1 kHz
 

@@ -241,6 +241,22 @@ def test_direct_plan_refines_a_given_start(single_gate_plan, monkeypatch):
         plan(course, PlanOptions(method="direct", direct_intervals=84), start=given)
     with pytest.raises(ValueError, match="start= is for method 'direct'"):
         plan(course, PlanOptions(**FAST), start=given)
+    # an unconverged refinement slower than its start is refused, a faster one is kept but
+    # reported as not converged
+    for lap, ok in ((10 * given.lap_time, False), (0.9 * given.lap_time, True)):
+        def stalled(course, start, *, intervals, lap=lap, **kw):
+            traj = types.SimpleNamespace(duration=lap)
+            return DirectResult(traj, "Maximum_Iterations_Exceeded", 500, 1, 0.0, 0.0,
+                                given.check)
+
+        monkeypatch.setattr(planner_mod, "refine_min_time", stalled)
+        if ok:
+            r = plan(course, PlanOptions(method="direct"), start=given)
+            assert not r.converged and not r.stages[-1].converged
+        else:
+            with pytest.raises(PlannerError, match="ended Maximum_Iterations_Exceeded") as info:
+                plan(course, PlanOptions(method="direct"), start=given)
+            assert info.value.status == "unconverged"
 
 
 def test_every_planning_entry_point_runs_with_one_blas_thread(monkeypatch):
