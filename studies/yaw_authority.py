@@ -67,14 +67,14 @@ def implied_scale(rows: list[dict], target: float) -> float | None:
     return None
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scales", type=positive_float, nargs="+", default=[1.0, 0.5, 0.25, 0.1, 0.05])
     ap.add_argument("--headings", nargs="+", default=["optimised", "velocity"],
                     choices=sorted(THESIS_ROWS))
     ap.add_argument("--out", type=Path, default=Path("outputs/studies/yaw_authority.json"))
     ap.add_argument("--resume", action="store_true")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     course = load_course("thesis-8.1")
     base = load_vehicle("standard")
     data = read_json(args.out) if args.resume and args.out.exists() else {}
