@@ -8,10 +8,12 @@
 
 plans (or loads from the cache) the reference — fixed heading, B-spline mapping, standard
 layout unless told otherwise; ``--plan-thrust-limit F`` plans with rotor limit ``F < 12 N`` so
-the controller keeps authority to reject disturbances — flies it and writes the metrics:
-``rms_pos_error``, ``max_pos_error`` (m), ``rms_pos_error_axes``, ``max_pos_error_axes``,
-``max_vel_error``, ``rms_estimate_error`` (null for se3), ``saturation_fraction``,
-``gates_passed``, ``crashed``, plus the lap time and settings.
+the controller keeps authority to reject disturbances — flies it and writes the metrics
+(every output replaced atomically; the printed JSON line names the files written, under
+``out``, ``log`` and ``plot``): ``rms_pos_error``, ``max_pos_error`` (m),
+``rms_pos_error_axes``, ``max_pos_error_axes``, ``max_vel_error``, ``rms_estimate_error`` (null
+for se3), ``saturation_fraction``, ``gates_passed``, ``crashed``, plus the lap time and
+settings.
 
 ``python -m controllers reproduce [--out DIR]`` runs both controllers under the three thesis
 disturbances on thesis-6.2 and prints the table.
@@ -26,14 +28,22 @@ from pathlib import Path
 
 import numpy as np
 
+from controllers.reproduce import OUTPUTS as REPRODUCE_OUTPUTS
 from controllers.tracking import CONTROLLER_NAMES, make_controller
 from planners.cache import cached_plan
 from planners.errors import PlannerError
 from planners.planner import PlanOptions
-from quadrace_env.cli import ArgumentParser, at_least, output_dir, output_file, report_errors
+from quadrace_env.cli import (
+    ArgumentParser,
+    at_least,
+    os_error_message,
+    output_dir_for,
+    output_file,
+    report_errors,
+)
 from quadrace_env.course import CourseError, load_course
 from quadrace_env.disturbances import DISTURBANCE_NAMES, MomentStep, make_disturbance
-from quadrace_env.io import atomic_write_json
+from quadrace_env.io import atomic_path, atomic_write_json
 from quadrace_env.simulate import simulate, tracking_metrics
 from quadrace_env.vehicle import LAYOUT_NAMES, load_vehicle
 
@@ -123,8 +133,8 @@ def plot_log(log, path: Path, title: str) -> None:
         ax.legend(fontsize=7)
     fig.suptitle(title)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    with atomic_path(path) as tmp:  # replaced whole or not at all
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
 
 
@@ -175,8 +185,8 @@ def _demo(args: argparse.Namespace) -> int:
     ax2.legend()
     fig.tight_layout()
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out / "flight.png", dpi=110)
+    with atomic_path(out / "flight.png") as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
     print(f"saved {out / 'flight.png'}")
     return 0
@@ -207,21 +217,24 @@ def main(argv: list[str] | None = None) -> int:
                    help="also save the flight as a flight-log .npz (python -m planners animate)")
     e.add_argument("--out", type=output_file(".json file"), required=True)
     r = sub.add_parser("reproduce", help="both controllers x the thesis's three disturbances")
-    r.add_argument("--out", type=output_dir, default="outputs/controllers")
+    r.add_argument("--out", type=output_dir_for(*REPRODUCE_OUTPUTS), default="outputs/controllers")
     d = sub.add_parser("demo", help="fly a planned course with SE(3) and LESO in wind")
     d.add_argument("--course", default="thesis-8.1")
     d.add_argument("--plan", default=None, help="planner .npz (default: plan and cache)")
     d.add_argument("--wind-speed", type=float, default=5.0)
     d.add_argument("--seed", type=at_least(0), default=0)
-    d.add_argument("--out", type=output_dir, default="outputs/demo")
+    d.add_argument("--out", type=output_dir_for("flight.png"), default="outputs/demo")
     args = ap.parse_args(argv)
     if args.command == "demo":
         return report_errors("demo", _demo, args)
     if args.command == "reproduce":
         from controllers.reproduce import reproduce
 
-        reproduce(args.out)
-        return 0
+        def run() -> int:
+            reproduce(args.out)  # prints what it saved
+            return 0
+
+        return report_errors("reproduce", run)
     try:
         res, log, _ = evaluate(args.course, args.controller, args.disturbance,
                                wind_speed=args.wind_speed, seed=args.seed, layout=args.layout,
@@ -233,15 +246,22 @@ def main(argv: list[str] | None = None) -> int:
     except (CourseError, PlannerError, ValueError) as exc:
         print(f"evaluate failed: {exc}", file=sys.stderr)
         return 1
-    atomic_write_json(args.out, res)
-    if args.log is not None:
-        log.save(args.log, meta={"course": res["course"], "layout": args.layout,
-                                 "controller": args.controller})
-    if args.plot is not None:
-        plot_log(log, args.plot, f"{args.controller} / {args.disturbance} on {res['course']}")
-    print(json.dumps({k: res[k] for k in ("rms_pos_error", "max_pos_error", "max_vel_error",
-                                          "rms_estimate_error", "saturation_fraction",
-                                          "gates_passed", "crashed")}))
+    try:  # each atomic: an earlier file is replaced whole or kept
+        atomic_write_json(args.out, res)
+        if args.log is not None:
+            log.save(args.log, meta={"course": res["course"], "layout": args.layout,
+                                     "controller": args.controller})
+        if args.plot is not None:
+            plot_log(log, args.plot, f"{args.controller} / {args.disturbance} on {res['course']}")
+    except OSError as exc:
+        print(f"evaluate failed: {os_error_message(exc)}", file=sys.stderr)
+        return 1
+    line = {k: res[k] for k in ("rms_pos_error", "max_pos_error", "max_vel_error",
+                                "rms_estimate_error", "saturation_fraction", "gates_passed",
+                                "crashed")}
+    line.update({k: str(v) for k, v in (("out", args.out), ("log", args.log),
+                                        ("plot", args.plot)) if v is not None})  # what it wrote
+    print(json.dumps(line))
     return 0
 
 

@@ -12,6 +12,10 @@ from pathlib import Path
 
 from quadrace_env.io import atomic_write_json
 
+#: the files :func:`reproduce` writes in its output folder
+OUTPUTS = ("reproduce.json",) + tuple(f"{dist}_{ctl}.png" for dist in ("square", "sine", "wind")
+                                      for ctl in ("se3", "leso"))
+
 
 def reproduce(out: Path) -> dict:
     """Run and print the table; save JSON and figures under ``out``."""

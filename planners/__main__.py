@@ -4,10 +4,11 @@
 --heading fixed|velocity|optimised [--heading-tol-deg 15] [--method bspline|polynomial|heuristic|direct]
 [--max-speed V] [--max-accel A] [--time-budget S] [--quiet] --out traj.npz``
 
-writes the trajectory ``.npz`` (see :mod:`planners.trajectory`) atomically and prints one JSON
-line: lap time, planning wall time, min/max rotor thrust, gates passed, stage times, whether
-every stage's solver converged. While it runs, one progress line per stage goes to stderr
-(``--quiet`` silences them). A failed plan (including one past ``--time-budget``) exits with
+writes the trajectory ``.npz`` (see :mod:`planners.trajectory`) atomically (an existing file
+is replaced whole, or kept when the write fails) and prints one JSON line: lap time, planning
+wall time, min/max rotor thrust, gates passed, stage times, whether every stage's solver
+converged, and the file written (``out``). While it runs, one progress line per stage goes to
+stderr (``--quiet`` silences them). A failed plan (including one past ``--time-budget``) exits with
 status 1 and a message naming the gate, obstacle, constraint or stage, and writes no file.
 
 ``python -m planners animate INPUT [INPUT ...] [--course NAME_OR_FILE] [--states speed,thrusts,...]
@@ -39,7 +40,9 @@ from planners.planner import PlanOptions, plan
 from quadrace_env.cli import (
     ArgumentParser,
     at_least,
+    os_error_message,
     output_dir,
+    output_dir_for,
     output_file,
     positive_float,
     report_errors,
@@ -93,7 +96,12 @@ def _plan_command(args: argparse.Namespace) -> int:
     gates = course.passages(pts).count
     meta = {"course": course.name, "layout": args.layout, "heading": args.heading,
             "method": args.method, "lap_time": result.lap_time}
-    traj.save(args.out, meta=meta)
+    try:
+        traj.save(args.out, meta=meta)  # atomic: the old file or the whole new one
+    except OSError as exc:
+        print(f"plan failed: {os_error_message(exc)}; the plan is lost, and any earlier file "
+              "there is kept", file=sys.stderr)
+        return 1
     line = {
         "lap_time_s": round(result.lap_time, 4),
         "planning_wall_time_s": round(result.wall_time, 3),
@@ -152,7 +160,12 @@ def _optimal_command(args: argparse.Namespace) -> int:
                         R=res.rotation, omega=res.omega,
                         meta=np.array(json.dumps({"course": course.name, "layout": args.layout,
                                                   "heading": args.heading, **line})))
-    atomic_write_bytes(args.out, buf.getvalue())
+    try:
+        atomic_write_bytes(args.out, buf.getvalue())
+    except OSError as exc:
+        print(f"optimal failed: {os_error_message(exc)}; any earlier file there is kept",
+              file=sys.stderr)
+        return 1
     line["out"] = str(args.out)
     print(json.dumps(line))
     return 0
@@ -161,6 +174,7 @@ def _optimal_command(args: argparse.Namespace) -> int:
 def _demo_command(args: argparse.Namespace) -> int:
     from planners.plotting import plot_plan
     from planners.references import shipped_reference
+    from quadrace_env.io import atomic_path
 
     course = load_course(args.course)
     traj = None if args.replan else shipped_reference(course, args.layout, "fixed")
@@ -188,8 +202,10 @@ def _demo_command(args: argparse.Namespace) -> int:
           f"{len(course.gates)}, collision free: {not course.in_collision(s['pos']).any()}")
     out = Path(args.out)
     traj.save(out / "plan.npz", meta={"course": course.name})
-    pic = plot_plan(course, s["t"], s["pos"], s["thrusts"], out / "plan.png",
-                    title=f"{course.name}: T = {traj.duration:.2f} s", waypoints=waypoints)
+    pic = out / "plan.png"
+    with atomic_path(pic) as tmp:
+        plot_plan(course, s["t"], s["pos"], s["thrusts"], tmp,
+                  title=f"{course.name}: T = {traj.duration:.2f} s", waypoints=waypoints)
     print(f"saved {out / 'plan.npz'} and {pic}")
     if shipped:
         print("(`python -m planners demo --replan` plans it here instead, and with method direct)")
@@ -219,17 +235,25 @@ def _references_command(args: argparse.Namespace) -> int:
 
 
 def _animate_command(args: argparse.Namespace) -> int:
-    from planners.analyser import AnalyserError, animate, load_track
+    from planners.analyser import AnalyserError, _writer_for, animate, load_track
+    from quadrace_env.io import atomic_path
 
     try:
+        _writer_for(args.out)  # the suffix and encoder, named as given (not the temporary's)
         tracks = [load_track(p) for p in args.inputs]
         states = tuple(s for s in args.states.split(",") if s) if args.states else ()
-        summary = animate(tracks, args.out, course=args.course, states=states,
-                          camera=args.camera, speed=args.speed, fps=args.fps,
-                          frames=args.frames, time=args.time, dpi=args.dpi)
+        with atomic_path(args.out) as tmp:  # the encoder writes a temporary file (same suffix)
+            summary = animate(tracks, tmp, course=args.course, states=states,
+                              camera=args.camera, speed=args.speed, fps=args.fps,
+                              frames=args.frames, time=args.time, dpi=args.dpi)
     except (AnalyserError, CourseError, ValueError) as exc:
         print(f"animate failed: {exc}", file=sys.stderr)
         return 1
+    except OSError as exc:
+        print(f"animate failed: {os_error_message(exc)}; any earlier file there is kept",
+              file=sys.stderr)
+        return 1
+    summary["out"] = str(args.out)
     print(json.dumps(summary))
     return 0
 
@@ -287,7 +311,8 @@ def main(argv: list[str] | None = None) -> int:
     d = sub.add_parser("demo", help="plan a thesis course, re-check it, save a picture")
     d.add_argument("--course", default="thesis-8.1")
     d.add_argument("--layout", default="standard", choices=LAYOUT_NAMES)
-    d.add_argument("--out", default="outputs/demo", type=output_dir, help="output folder")
+    d.add_argument("--out", default="outputs/demo", help="output folder",
+                   type=output_dir_for("plan.npz", "plan.png", "plan_direct.npz"))
     d.add_argument("--replan", action="store_true",
                    help="plan here (bspline and direct) instead of showing the shipped reference")
     rf = sub.add_parser("references", help="plan, re-check and save the shipped default "
@@ -300,7 +325,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="re-plan files that exist (default: keep valid ones, so it resumes)")
     r = sub.add_parser("reproduce", help="Table 8.2, Figure 8.10, 8.3 and the chapter-6 stages")
     r.add_argument("--quick", action="store_true", help="one case per table")
-    r.add_argument("--out", default="outputs/reproduce", type=output_dir, help="output folder")
+    r.add_argument("--out", default="outputs/reproduce", help="output folder",
+                   type=output_dir_for("reproduce.json", "thesis-8.1_plan.png",
+                                       "thesis-8.1_states.png"))
     a = sub.add_parser("animate", help="Quadrotor Trajectory Analyser (8.4): 3-D playback + "
                        "state plots to GIF/MP4/PNG")
     a.add_argument("inputs", nargs="+", help="planner .npz, flight log .npz or positions .npz; "
@@ -331,7 +358,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "reproduce":
         from planners.reproduce import main as reproduce_main
 
-        return reproduce_main(args)
+        return report_errors("reproduce", reproduce_main, args)
     if args.command == "plan":
         return _plan_command(args)
     if args.command == "demo":

@@ -2,8 +2,13 @@
 
 Planning takes seconds; environments and evaluations need the same reference many times. A plan
 is keyed by the course's content, the planner options and the toolkit version, stored as the
-planner's ``.npz`` under ``$QUADRACE_CACHE`` (default ``~/.cache/quadrace/plans``), written
-atomically, and loaded as a :class:`~planners.trajectory.SampledTrajectory`.
+planner's ``.npz`` under ``$QUADRACE_CACHE`` (default ``~/.cache/quadrace/plans``), and loaded
+as a :class:`~planners.trajectory.SampledTrajectory`.
+
+An entry is written atomically (a hidden temporary file renamed into place), so a plan killed
+at any moment leaves either no entry or a whole one, never a half-written file under the
+entry's name; an entry that does not read back whole (truncated, corrupt) is re-planned. A
+write that fails (a full disk, a read-only cache) is a warning, and the plan is used uncached.
 """
 
 from __future__ import annotations
@@ -11,19 +16,37 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
+import warnings
 from pathlib import Path
 
 from planners.planner import PlanOptions, plan
-from planners.trajectory import load_trajectory
+from planners.trajectory import SampledTrajectory, load_trajectory
 from quadrace_env.course import Course, course_digest, course_key, load_course
 
-__all__ = ["cache_dir", "cached_plan", "course_digest"]
+__all__ = ["cache_dir", "cached_plan", "course_digest", "entry_path"]
 
 
 def cache_dir() -> Path:
     """The cache folder (``$QUADRACE_CACHE`` or ``~/.cache/quadrace/plans``)."""
     root = os.environ.get("QUADRACE_CACHE")
     return Path(root) if root else Path.home() / ".cache" / "quadrace" / "plans"
+
+
+def entry_path(course: Course, options: PlanOptions) -> Path:
+    """Where the plan of ``course`` with ``options`` is cached.
+
+    The name starts with the course's name made safe for a file name (a name such as
+    ``"../x"`` stays in the cache folder) and ends with a digest of the course's content, the
+    options and the toolkit version.
+    """
+    from quadrace_env import __version__
+
+    key = hashlib.sha256(
+        (course_key(course) + json.dumps(options.as_task(), default=str) + __version__).encode()
+    ).hexdigest()[:20]
+    label = re.sub(r"[^A-Za-z0-9_.-]+", "_", course.name).lstrip(".")[:60] or "course"
+    return cache_dir() / f"{label}-{options.layout}-{options.heading}-{key}.npz"
 
 
 def cached_plan(course: str | Course, options: PlanOptions | None = None, *,
@@ -34,9 +57,10 @@ def cached_plan(course: str | Course, options: PlanOptions | None = None, *,
     ships with the package (:mod:`planners.references`), the same on every machine; anything
     else is planned here and cached as a :class:`~planners.trajectory.SampledTrajectory`.
     ``refresh`` re-plans (and skips the shipped reference).
-    """
-    from quadrace_env import __version__
 
+    Raises:
+        ValueError: the entry's path is a folder (the message says to remove it).
+    """
     c = course if isinstance(course, Course) else load_course(course)
     opt = options or PlanOptions()
     if not refresh:
@@ -45,10 +69,7 @@ def cached_plan(course: str | Course, options: PlanOptions | None = None, *,
         shipped = shipped_reference(c, opt.layout, opt.heading, opt)
         if shipped is not None:  # a shipped course and options: the pinned reference
             return shipped
-    key = hashlib.sha256(
-        (course_key(c) + json.dumps(opt.as_task(), default=str) + __version__).encode()
-    ).hexdigest()[:20]
-    path = cache_dir() / f"{c.name}-{opt.layout}-{opt.heading}-{key}.npz"
+    path = entry_path(c, opt)
     if path.is_dir():
         raise ValueError(f"plan cache entry {path} is a directory; remove it (or point "
                          "$QUADRACE_CACHE elsewhere)")
@@ -58,5 +79,13 @@ def cached_plan(course: str | Course, options: PlanOptions | None = None, *,
         except ValueError:  # truncated, corrupt or incomplete (read_npz reads it all)
             path.unlink(missing_ok=True)  # a corrupt cache entry is re-planned
     result = plan(c, opt)
-    result.trajectory.save(path, meta={"course": c.name, "options": opt.as_task()})
+    meta = {"course": c.name, "options": opt.as_task()}
+    try:
+        result.trajectory.save(path, meta=meta)
+    except OSError as exc:  # the plan is good; only the cache cannot keep it
+        warnings.warn(f"plan cache: cannot write {path} ({exc.strerror or exc}); the plan is "
+                      "used without caching it (free space, or point $QUADRACE_CACHE at a "
+                      "writable folder)", RuntimeWarning, stacklevel=2)
+        arrays = result.trajectory.sample(1e-3)  # what the entry would hold
+        return SampledTrajectory(arrays["t"], arrays, {**meta, "lap_time": result.lap_time})
     return load_trajectory(path)

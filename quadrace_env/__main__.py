@@ -2,22 +2,25 @@
 
 ``demo`` flies the thesis vehicle open loop for each layout: 1 s of hover, a +0.5 N-per-rotor
 collective step, then a roll-moment step; it prints the measured response next to the closed
-forms and saves ``DIR/step_response.png``.
+forms and saves ``DIR/step_response.png`` and ``DIR/step_response.json`` (each replaced
+atomically).
 """
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from quadrace_env.cli import ArgumentParser, output_dir
+from quadrace_env.cli import ArgumentParser, output_dir_for, report_errors
 from quadrace_env.dynamics import hover_state, rollout
-from quadrace_env.io import check_output_dir
+from quadrace_env.io import atomic_path, atomic_write_json, check_output_dir
 from quadrace_env.vehicle import LAYOUT_NAMES, load_vehicle
+
+#: the files ``demo`` writes in its output folder
+OUTPUTS = ("step_response.png", "step_response.json")
 
 
 def _step_response(layout: str, dt: float = 1e-3) -> dict:
@@ -75,14 +78,14 @@ def _plot(results: list[dict], path: Path) -> None:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
 
 
 def demo(out_dir: Path) -> int:
     """Run the step-response demo for every layout and save the picture."""
-    out_dir = check_output_dir(out_dir, option="out_dir")  # before the work, not after
+    out_dir = check_output_dir(out_dir, option="out_dir", files=OUTPUTS)  # before the work
     t0 = time.perf_counter()
     results = [_step_response(name) for name in LAYOUT_NAMES]
     print("QuadRace demo: thesis vehicle, open-loop hover and step responses (RK4, dt = 1 ms)")
@@ -98,7 +101,7 @@ def demo(out_dir: Path) -> int:
     picture = out_dir / "step_response.png"
     _plot(results, picture)
     summary = [{k: v for k, v in r.items() if not k.startswith("_")} for r in results]
-    (out_dir / "step_response.json").write_text(json.dumps(summary, indent=2))
+    atomic_write_json(out_dir / "step_response.json", summary)
     print(f"saved {picture} and {out_dir / 'step_response.json'} in {time.perf_counter() - t0:.1f} s")
     return 0
 
@@ -108,10 +111,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = ArgumentParser(prog="python -m quadrace_env", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     p_demo = sub.add_parser("demo", help="hover-and-step response of the thesis vehicle")
-    p_demo.add_argument("--out", type=output_dir, default="outputs/demo", help="output folder")
+    p_demo.add_argument("--out", type=output_dir_for(*OUTPUTS), default="outputs/demo",
+                        help="output folder")
     args = parser.parse_args(argv)
     if args.command == "demo":
-        return demo(args.out)
+        return report_errors("demo", demo, args.out)  # a full disk: one line, no traceback
     return 2  # pragma: no cover
 
 

@@ -5,6 +5,9 @@ are parsed — before any planning, flying or training — with exit status 2 an
 names the option and says what to give, e.g.
 ``argument --out: plan.npz/ is a directory; give a .npz file path``.
 
+The commands write every output atomically (:mod:`quadrace_env.io`: a temporary file renamed
+over the old one) and print the paths they wrote.
+
 Every parser of the toolkit is an :class:`ArgumentParser`: ``argparse``'s with
 ``allow_abbrev=False``, for its subcommands too, so a misspelt or shortened option (``--plan``
 for ``--plan-thrust-limit``) is an error rather than silently taken for a longer one.
@@ -28,7 +31,7 @@ from pathlib import Path
 from quadrace_env.io import check_output_dir, check_output_file
 
 __all__ = ["ArgumentParser", "at_least", "positive_float", "output_file", "output_dir",
-           "report_errors"]
+           "output_dir_for", "os_error_message", "report_errors"]
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -93,14 +96,42 @@ def output_dir(text: str) -> Path:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+def output_dir_for(*files: str) -> Callable[[str], Path]:
+    """:func:`output_dir` for a command that writes ``files`` there: none may be a folder.
+
+    Example: ``type=output_dir_for("step_response.png", "step_response.json")``.
+    """
+
+    def parse(text: str) -> Path:
+        try:
+            return check_output_dir(text, files=files)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    parse.__name__ = "folder path"
+    return parse
+
+
+def os_error_message(exc: OSError) -> str:
+    """``PATH: cause`` of a failed read or write (a full disk, a folder made read-only, ...)."""
+    where = exc.filename2 if exc.filename2 is not None else exc.filename  # a rename's target
+    cause = exc.strerror or str(exc) or type(exc).__name__
+    return f"{where}: {cause}" if where is not None else cause
+
+
 def report_errors(label: str, command: Callable[..., int], *args) -> int:
-    """Run ``command(*args)``; a ``ValueError`` is one ``label failed: ...`` line and status 1.
+    """Run ``command(*args)``; a ``ValueError`` or ``OSError`` is one line and status 1.
 
     The toolkit's errors (``CourseError``, ``PlannerError`` among them) are ``ValueError``s that
-    name what to change, so the command line prints them instead of a traceback.
+    name what to change, so the command line prints them instead of a traceback; an
+    ``OSError`` (a full disk, say) is printed as the path and the cause
+    (:func:`os_error_message`). Outputs are written atomically, so none is left half-written.
     """
     try:
         return command(*args)
     except ValueError as exc:
         print(f"{label} failed: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:
+        print(f"{label} failed: {os_error_message(exc)}", file=sys.stderr)
         return 1

@@ -1,5 +1,10 @@
 """Small I/O helpers: atomic writes so a killed job never leaves a half-written file.
 
+Every output is written to a temporary file beside it and renamed over it (``os.replace``):
+bytes with :func:`atomic_write_bytes`, JSON with :func:`atomic_write_json`, and anything a
+library writes by file name (matplotlib's ``savefig``, Pillow, an encoder) inside
+:func:`atomic_path`.
+
 Also the up-front checks of output paths (:func:`check_output_file`, :func:`check_output_dir`)
 that the command lines run before any long work, and :func:`read_npz`, which reads a whole
 ``.npz`` at once so that a truncated or corrupt archive is one ``ValueError`` naming the file.
@@ -12,11 +17,12 @@ import os
 import tempfile
 import zipfile
 import zlib
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-__all__ = ["atomic_write_bytes", "atomic_write_json", "read_json", "read_npz", "npz_meta",
+__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_json", "read_json", "read_npz", "npz_meta",
            "NpzContents", "NPZ_READ_ERRORS", "check_output_file", "check_output_dir"]
 
 #: what reading a damaged ``.npz`` raises, by layer: the zip container (truncated: no central
@@ -26,23 +32,53 @@ NPZ_READ_ERRORS = (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error
                    NotImplementedError)
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
+@contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """A temporary file beside ``path`` (same suffix) that replaces ``path`` when the block ends.
+
+    For writers that take a file name: the block writes the temporary file; when it ends
+    normally the file is flushed to disk and renamed over ``path``, and on any error (a full
+    disk included) it is removed, so ``path`` is either the old file or the whole new one.
+    An ``OSError`` is re-raised with ``path`` as its file name (and the cause's errno and text).
+    The suffix is kept so that writers that pick the format from it (``savefig``) still can.
+
+    Example:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> out = Path(tempfile.mkdtemp()) / "a.txt"
+        >>> with atomic_path(out) as tmp:
+        ...     _ = tmp.write_text("whole")
+        >>> out.read_text(), sorted(p.name for p in out.parent.iterdir())
+        ('whole', ['a.txt'])
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}",
+                                dir=path.parent)
+    os.close(fd)
+    tmp = Path(name)
     try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
+        yield tmp
+        with open(tmp, "rb+") as fh:
             os.fsync(fh.fileno())
         umask = os.umask(0)
         os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
+        os.chmod(tmp, 0o666 & ~umask)  # a new file's mode (mkstemp makes it 0600)
         os.replace(tmp, path)
+    except OSError as exc:  # named by the path the caller gave, not the temporary file's
+        tmp.unlink(missing_ok=True)
+        if exc.filename == str(path) and exc.filename2 is None:
+            raise
+        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from exc
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
 
 
 def atomic_write_json(path: str | Path, obj: Any) -> None:
@@ -169,12 +205,16 @@ def check_output_file(path: str | Path, *, option: str = "", kind: str = "file")
     return path
 
 
-def check_output_dir(path: str | Path, *, option: str = "") -> Path:
+def check_output_dir(path: str | Path, *, option: str = "", files: Sequence[str] = ()) -> Path:
     """Check, before any work, that ``path`` is or can be made a writable folder.
 
+    ``files`` are the names the command writes in it: none may be a folder there (the write
+    would fail after the work).
+
     Raises:
-        ValueError: ``path`` is an existing file, or the folder can neither be made nor
-            written (the message names ``option``, e.g. ``"--run-dir"``).
+        ValueError: ``path`` is an existing file, the folder can neither be made nor written,
+            or one of ``files`` is a folder in it (the message names ``option``, e.g.
+            ``"--run-dir"``, and the path).
     """
     path = Path(path)
     name = f"{option} {path}" if option else str(path)
@@ -182,4 +222,8 @@ def check_output_dir(path: str | Path, *, option: str = "") -> Path:
         raise ValueError(f"{name} is an existing file, not a folder; give a folder path (it is "
                          "created if missing)")
     _writable_folder(path, name, option or "folder")
+    for file in files:
+        if (path / file).is_dir():
+            raise ValueError(f"{name}: {path / file} is a directory, where this command writes "
+                             f"its file {file!r}; remove it or choose another {option or 'folder'}")
     return path

@@ -6,20 +6,32 @@ message, which must name the field or option and say what to give. A raw ``TypeE
 ``KeyError``, ``BadZipFile``, ``EOFError``, ``IsADirectoryError``, ``FileExistsError`` or numpy's
 internal messages fail the case, as a hang or a silently wrong result would.
 
-No case plans a real trajectory except the 2 m gateless hop (under a second); the plan cache
-is tested with a stand-in planner.
+Faults are injected too: every command's outputs in an unwritable folder, a full disk under
+each atomic write (the earlier file is kept whole), a SIGKILL between a checkpoint's write and
+its rename (the run resumes, losing no complete checkpoint), a failing checkpoint write (a
+clear error; the last complete checkpoint intact) and a plan killed before its cache entry's
+rename (no entry; the next call plans again). Generated inputs (hypothesis) are in
+tests/test_hostile_properties.py.
+
+No case plans a real trajectory except the 2 m gateless hop (under a second); the corrupt
+cache entries are tested with a stand-in planner. The training faults run a 128-step fit
+(marked slow: tens of seconds).
 """
 
 from __future__ import annotations
 
+import argparse
 import ast
 import dataclasses
+import errno
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import gymnasium as gym
@@ -27,6 +39,7 @@ import numpy as np
 import pytest
 
 import quadrace_env  # noqa: F401  (registers the ids)
+import quadrace_env.io as io_module
 from controllers.__main__ import main as controllers_main
 from planners.__main__ import main as planners_main
 from quadrace_env.__main__ import main as quadrace_main
@@ -41,6 +54,7 @@ from quadrace_env.course import (
 from quadrace_env.envs.__main__ import main as envs_main
 from quadrace_env.envs.base import MAX_COURSE_EXTENT, EnvKwargError, ResetNeededError
 from quadrace_env.io import read_npz
+from studies.__main__ import main as studies_main
 from train.__main__ import main as train_main
 from train.config import CONFIG_DIR, ConfigError, check_kwargs, load_config
 from train.evaluate import parse_seeds
@@ -54,6 +68,10 @@ START = {"position": [0.0, 0.0, 0.0]}
 FINISH = {"position": [0.0, 2.0, -1.0]}
 GATE = {"position": [3.0, 0.0, 0.0], "inner_radius": 0.35, "outer_radius": 1.0, "length": 0.5}
 OBSTACLE = {"centre": [3.0, 1.0, -1.0], "radius": 0.5}
+#: a 2.2 m gateless hop from rest to rest: plans in under a second
+HOP_TOML = ('name = "hop"\n[start]\nposition = [0.0, 0.0, 0.0]\nvelocity = [0.0, 0.0, 0.0]\n'
+            'acceleration = [0.0, 0.0, 0.0]\n[finish]\nposition = [0.0, 2.0, -1.0]\n'
+            'velocity = [0.0, 0.0, 0.0]\n')
 
 
 def _course(**kw) -> dict:
@@ -116,6 +134,15 @@ def files(tmp_path):
         (tmp_path / name).mkdir()
         (tmp_path / name / ("notes.txt" if meta is None else "meta.json")).write_text(meta or "x")
     (tmp_path / "a_run" / "config.json").write_text(json.dumps(load_config("smoke").to_dict()))
+    # a folder where every file a command writes in its output folder is a folder instead
+    for name in ("step_response.png", "track_env.png", "flight.png", "reproduce.json",
+                 "plan.npz", "evaluation.json"):
+        (tmp_path / "blocked" / name).mkdir(parents=True)
+    (tmp_path / "run_eval_file").mkdir()  # train evaluate's default output is a file there
+    (tmp_path / "run_eval_file" / "config.json").write_text((tmp_path / "a_run" / "config.json")
+                                                            .read_text())
+    (tmp_path / "run_eval_file" / "evaluation").write_text("x")
+    (tmp_path / "hop.toml").write_text(HOP_TOML)
     return {p.stem if p.is_file() else p.name: str(p) for p in tmp_path.iterdir()} | {
         "tmp": str(tmp_path), "dir": str(tmp_path / "a_dir"), "file": str(tmp_path / "a_file"),
         "missing": str(tmp_path / "missing.npz")}
@@ -135,6 +162,8 @@ CLI_CASES = [
      r"required: --run-dir|unrecognized arguments: --run"),
     ("abbrev-sr-rrt", planners_main, ["sr-examples", "--rrt", "3"],
      r"unrecognized arguments: --rrt 3"),
+    ("abbrev-studies-work", studies_main, ["run", "heading_knots", "--work", "2"],
+     r"unrecognized arguments: --work 2"),  # not --workers: it goes to the study, which refuses
     # 2. outputs checked before any work
     ("plan-out-is-a-directory", planners_main, ["plan", "--course", "thesis-8.1", "--out", "{dir}"],
      r"argument --out: .*a_dir is a directory; give a \.npz file path"),
@@ -157,6 +186,34 @@ CLI_CASES = [
      r"--run-dir: .*a_file is an existing file, not a folder"),
     ("train-evaluate-out-is-a-file", train_main,
      ["evaluate", "--run-dir", "{tmp}", "--out", "{file}"], r"--out: .*is an existing file"),
+    # 2b. the files a command writes in its output folder: none may be a folder there
+    ("quadrace-demo-output-is-a-directory", quadrace_main, ["demo", "--out", "{blocked}"],
+     r"--out: .*blocked/step_response\.png is a directory, where this command writes its file "
+     r"'step_response\.png'; remove it or choose another"),
+    ("envs-demo-output-is-a-directory", envs_main, ["demo", "--out", "{blocked}"],
+     r"--out: .*blocked/track_env\.png is a directory, where this command writes"),
+    ("controllers-demo-output-is-a-directory", controllers_main, ["demo", "--out", "{blocked}"],
+     r"--out: .*blocked/flight\.png is a directory"),
+    ("controllers-reproduce-output-is-a-directory", controllers_main,
+     ["reproduce", "--out", "{blocked}"], r"--out: .*blocked/reproduce\.json is a directory"),
+    ("planners-demo-output-is-a-directory", planners_main, ["demo", "--out", "{blocked}"],
+     r"--out: .*blocked/plan\.npz is a directory"),
+    ("planners-reproduce-output-is-a-directory", planners_main,
+     ["reproduce", "--out", "{blocked}"], r"--out: .*blocked/reproduce\.json is a directory"),
+    ("train-evaluate-output-is-a-directory", train_main,
+     ["evaluate", "--run-dir", "{tmp}", "--out", "{blocked}"],
+     r"--out: .*blocked/evaluation\.json is a directory"),
+    ("train-evaluate-default-out-is-a-file", train_main, ["evaluate", "--run-dir",
+                                                          "{run_eval_file}"],
+     r"--out .*run_eval_file/evaluation is an existing file, not a folder"),  # before load_run
+    ("evaluate-plot-is-a-directory", controllers_main,
+     ["evaluate", "--course", "thesis-8.1", "--controller", "se3", "--plot", "{dir}", "--out",
+      "{tmp}/r.json"], r"--plot: .*a_dir is a directory; give a \.png file path"),
+    ("evaluate-log-is-a-directory", controllers_main,
+     ["evaluate", "--course", "thesis-8.1", "--controller", "se3", "--log", "{dir}", "--out",
+      "{tmp}/r.json"], r"--log: .*a_dir is a directory; give a \.npz file path"),
+    ("animate-out-suffix", planners_main, ["animate", "{good}", "--out", "{tmp}/a.txt"],
+     r"--out must end in \.gif, \.mp4 or \.png \(got 'a\.txt'\)"),  # its name, not a temporary's
     ("plan-out-under-a-file", planners_main,
      ["plan", "--course", "thesis-8.1", "--out", "{file}/sub/x.npz"],
      r"--out: .*a_file is a file, so no folder can be made there"),
@@ -300,21 +357,238 @@ def test_unwritable_output_folder_is_a_clear_error(tmp_path, capsys):
         locked.chmod(0o700)
 
 
+class _LockedTempfile:
+    """``tempfile`` for quadrace_env.io, where no file can be made under ``locked``.
+
+    What a read-only folder does for a user who is not root (the tests may run as root, whom
+    no folder mode stops); the check of a writable folder is a temporary file made in it.
+    """
+
+    def __init__(self, real, locked: Path):
+        self._real, self._locked = real, str(locked)
+
+    def __getattr__(self, name):
+        return getattr(self._real, name)
+
+    def TemporaryFile(self, *args, dir=None, **kwargs):  # noqa: N802 - tempfile's name
+        if dir is not None and str(Path(dir).absolute()).startswith(self._locked):
+            raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(dir))
+        return self._real.TemporaryFile(*args, dir=dir, **kwargs)
+
+
+# (name, main, argv template): every output option of every command, pointed into a folder
+# that cannot be written ({locked}, which exists); each must stop while its arguments are parsed
+UNWRITABLE_CASES = [
+    ("plan-out", planners_main, ["plan", "--course", "thesis-8.1", "--out", "{locked}/x.npz"]),
+    ("optimal-out", planners_main, ["optimal", "--course", "thesis-8.1", "--out",
+                                    "{locked}/x.npz"]),
+    ("animate-out", planners_main, ["animate", "{good}", "--out", "{locked}/a.gif"]),
+    ("planners-demo-out", planners_main, ["demo", "--out", "{locked}/d"]),
+    ("references-out", planners_main, ["references", "--out", "{locked}/refs"]),
+    ("planners-reproduce-out", planners_main, ["reproduce", "--out", "{locked}"]),
+    ("evaluate-out", controllers_main, ["evaluate", "--course", "thesis-8.1", "--controller",
+                                        "se3", "--out", "{locked}/r.json"]),
+    ("evaluate-plot", controllers_main, ["evaluate", "--course", "thesis-8.1", "--controller",
+                                         "se3", "--plot", "{locked}/r.png", "--out",
+                                         "{tmp}/r.json"]),
+    ("evaluate-log", controllers_main, ["evaluate", "--course", "thesis-8.1", "--controller",
+                                        "se3", "--log", "{locked}/r.npz", "--out",
+                                        "{tmp}/r.json"]),
+    ("controllers-demo-out", controllers_main, ["demo", "--out", "{locked}"]),
+    ("controllers-reproduce-out", controllers_main, ["reproduce", "--out", "{locked}/r"]),
+    ("quadrace-demo-out", quadrace_main, ["demo", "--out", "{locked}"]),
+    ("envs-demo-out", envs_main, ["demo", "--out", "{locked}/e"]),
+    ("train-fit-run-dir", train_main, ["fit", "--config", "smoke", "--run-dir", "{locked}/r"]),
+    ("train-evaluate-out", train_main, ["evaluate", "--run-dir", "{tmp}", "--out",
+                                        "{locked}/e"]),
+]
+
+
+@pytest.mark.parametrize("name, main, argv", UNWRITABLE_CASES, ids=[c[0] for c in UNWRITABLE_CASES])
+def test_an_unwritable_output_is_refused_before_any_work(name, main, argv, files, monkeypatch,
+                                                         capsys):
+    locked = Path(files["tmp"]) / "locked"
+    locked.mkdir()
+    monkeypatch.setattr(io_module, "tempfile", _LockedTempfile(io_module.tempfile, locked))
+    t0 = time.perf_counter()
+    rc = _run_cli(main, [a.format(locked=locked, **files) for a in argv])
+    err = capsys.readouterr().err
+    assert rc == 2, f"{name}: exit status {rc}, stderr {err!r}"
+    assert re.search(r"cannot write in .*locked \(Permission denied\); choose a writable", err), err
+    assert not any(r in err for r in RAW), err
+    assert time.perf_counter() - t0 < 10  # refused while parsing, before any plan or flight
+    assert list(locked.iterdir()) == []
+
+
+class _FailingOs:
+    """``os`` for quadrace_env.io whose ``fsync`` fails with a full disk (ENOSPC).
+
+    Every atomic write of the toolkit (``atomic_path``, behind ``atomic_write_bytes`` and
+    ``atomic_write_json``) flushes its temporary file before the rename: failing there is a
+    disk that filled up during the write.
+    """
+
+    def __init__(self, real):
+        self._real = real
+
+    def __getattr__(self, name):
+        return getattr(self._real, name)
+
+    def fsync(self, fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+
+# (name, main, argv template, the files it writes in {out}): cheap runs of the commands that
+# write files, each of which must replace an existing output atomically and print its path
+REPLACE_CASES = [
+    ("plan", planners_main, ["plan", "--course", "{hop}", "--n-values", "8", "--quiet", "--out",
+                             "{out}/hop.npz"], ["hop.npz"]),
+    ("animate", planners_main, ["animate", "{good}", "--course", "thesis-8.1", "--out",
+                                "{out}/a.png"], ["a.png"]),
+    ("envs-demo", envs_main, ["demo", "--course", "thesis-5.2-single-gate", "--frames", "1",
+                              "--out", "{out}"], ["track_env.png", "track_env.gif",
+                                                  "track_env.json"]),
+    ("controllers-evaluate", controllers_main,
+     ["evaluate", "--course", "thesis-5.2-single-gate", "--controller", "se3", "--out",
+      "{out}/r.json", "--plot", "{out}/r.png", "--log", "{out}/r.npz"],
+     ["r.json", "r.npz", "r.png"]),
+]
+
+
+def _inodes(folder: Path) -> dict:
+    return {p.name: (p.stat().st_ino, p.read_bytes()) for p in folder.iterdir()}
+
+
+@pytest.mark.parametrize("fails", [False, True], ids=["replaced", "disk-full"])
+@pytest.mark.parametrize("name, main, argv, outputs", REPLACE_CASES,
+                         ids=[c[0] for c in REPLACE_CASES])
+def test_an_existing_output_is_replaced_atomically_and_named(name, main, argv, outputs, fails,
+                                                             files, monkeypatch, capsys):
+    """Replaced by a rename (a new inode), printed; a failed write keeps the old file whole."""
+    out = Path(files["tmp"]) / "out"
+    out.mkdir()
+    for file in outputs:
+        (out / file).write_bytes(b"an earlier output")
+    before = _inodes(out)
+    if fails:
+        monkeypatch.setattr(io_module, "os", _FailingOs(os))
+    rc = _run_cli(main, [a.format(out=out, **files) for a in argv])
+    printed = capsys.readouterr()
+    assert sorted(p.name for p in out.iterdir()) == sorted(outputs)  # no temporary file left
+    if fails:
+        assert rc == 1, printed.err
+        assert re.search(r"failed: .*out/[a-z_]+\.[a-z]+: No space left on device", printed.err), \
+            printed.err
+        assert not any(r in printed.err for r in RAW), printed.err
+        assert _inodes(out) == before  # every earlier output untouched
+        return
+    assert rc == 0, printed.err
+    after = _inodes(out)
+    for file in outputs:
+        assert after[file][1] != b"an earlier output", file
+        assert after[file][0] != before[file][0], f"{file} was rewritten in place, not renamed"
+        assert str(out / file) in printed.out, f"{file} not named in {printed.out!r}"
+
+
+def _abbreviation_offenders(source: str) -> list[int]:
+    """Lines of ``source`` that make a parser taking abbreviated options.
+
+    A call of argparse's ``ArgumentParser`` however it was imported (``argparse.X``, an
+    ``import argparse as ap`` alias, ``from argparse import ArgumentParser [as AP]``) without a
+    literal ``allow_abbrev=False``, and any call (``add_parser`` included) passing
+    ``allow_abbrev`` anything but a literal ``False`` outside a subclass's ``super().__init__``.
+    quadrace_env.cli's ``ArgumentParser`` (False by default) is not argparse's and passes.
+    """
+    tree = ast.parse(source)
+    modules, names = set(), set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            modules |= {a.asname or a.name for a in node.names if a.name == "argparse"}
+        elif isinstance(node, ast.ImportFrom) and node.module == "argparse":
+            names |= {a.asname or a.name for a in node.names if a.name == "ArgumentParser"}
+    lines = []
+    for node in ast.walk(tree):
+        if not isinstance(node, ast.Call):
+            continue
+        f = node.func
+        argparse_parser = ((isinstance(f, ast.Attribute) and f.attr == "ArgumentParser"
+                            and isinstance(f.value, ast.Name) and f.value.id in modules)
+                           or (isinstance(f, ast.Name) and f.id in names))
+        flag = [k.value for k in node.keywords if k.arg == "allow_abbrev"]
+        literal_false = bool(flag) and isinstance(flag[0], ast.Constant) and flag[0].value is False
+        super_init = (isinstance(f, ast.Attribute) and f.attr == "__init__"
+                      and isinstance(f.value, ast.Call) and isinstance(f.value.func, ast.Name)
+                      and f.value.func.id == "super")
+        if (argparse_parser and not literal_false) or (flag and not literal_false
+                                                       and not super_init):
+            lines.append(node.lineno)
+    return lines
+
+
+# (name, source, offending lines): the scan itself must catch each way of making a parser
+SCAN_CASES = [
+    ("attribute", "import argparse\nargparse.ArgumentParser(prog='x')\n", [2]),
+    ("module-alias", "import argparse as ap\nap.ArgumentParser()\n", [2]),
+    ("from-import", "from argparse import ArgumentParser\nArgumentParser(description='d')\n",
+     [2]),
+    ("from-import-alias", "from argparse import ArgumentParser as AP\nAP()\n", [2]),
+    ("splatted-kwargs", "import argparse\nargparse.ArgumentParser(**options)\n", [2]),
+    ("abbrev-true", "import argparse\nargparse.ArgumentParser(allow_abbrev=True)\n", [2]),
+    ("subparser-abbrev-true", "sub.add_parser('run', allow_abbrev=True)\n", [1]),
+    ("said-false", "import argparse\nargparse.ArgumentParser(allow_abbrev=False)\n", []),
+    ("toolkit-parser", "from quadrace_env.cli import ArgumentParser\nArgumentParser(prog='x')\n",
+     []),
+    ("toolkit-subclass", "import argparse\nclass P(argparse.ArgumentParser):\n    def __init__"
+     "(self, *a, allow_abbrev=False, **k):\n        super().__init__(*a, allow_abbrev="
+     "allow_abbrev, **k)\n", []),
+]
+
+
+@pytest.mark.parametrize("name, source, lines", SCAN_CASES, ids=[c[0] for c in SCAN_CASES])
+def test_the_abbreviation_scan_catches_every_way_of_making_a_parser(name, source, lines):
+    assert _abbreviation_offenders(source) == lines
+
+
 def test_every_parser_refuses_abbreviations():
-    """Every ``ArgumentParser`` of the toolkit is quadrace_env.cli's or says allow_abbrev=False."""
-    offenders = []
+    """Every parser of the toolkit's folders (studies' and benchmarks' scripts included)."""
+    offenders, scanned = [], set()
     for folder in ("quadrace_env", "planners", "controllers", "train", "studies", "benchmarks"):
         for path in (ROOT / folder).rglob("*.py"):
-            for node in ast.walk(ast.parse(path.read_text())):
-                if not (isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute)
-                        and node.func.attr == "ArgumentParser"
-                        and isinstance(node.func.value, ast.Name)
-                        and node.func.value.id == "argparse"):
-                    continue
-                if not any(k.arg == "allow_abbrev" and isinstance(k.value, ast.Constant)
-                           and k.value.value is False for k in node.keywords):
-                    offenders.append(f"{path.relative_to(ROOT)}:{node.lineno}")
+            source = path.read_text()
+            if "ArgumentParser" in source or "add_parser" in source:
+                scanned.add(str(path.relative_to(ROOT)))
+            offenders += [f"{path.relative_to(ROOT)}:{n}" for n in _abbreviation_offenders(source)]
     assert offenders == [], offenders
+    assert {"studies/__main__.py", "studies/heading_knots.py", "benchmarks/bench_planner.py",
+            "planners/__main__.py", "quadrace_env/cli.py"} <= scanned
+
+
+@pytest.mark.parametrize("main", [planners_main, controllers_main, quadrace_main, envs_main,
+                                  train_main, studies_main],
+                         ids=["planners", "controllers", "quadrace_env", "envs", "train", "studies"])
+def test_every_command_lines_parsers_refuse_abbreviations_when_run(main, monkeypatch, capsys):
+    """The parsers each command builds (subcommands too), caught as they parse ``--help``."""
+    seen = []
+    for method in ("parse_args", "parse_known_args"):
+        original = getattr(argparse.ArgumentParser, method)
+
+        def spy(self, *args, _original=original, **kwargs):
+            seen.append(self)
+            return _original(self, *args, **kwargs)
+
+        monkeypatch.setattr(argparse.ArgumentParser, method, spy)
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    capsys.readouterr()
+    parsers, todo = [], list(seen)
+    while todo:  # the parsers and their subcommands' parsers
+        ap = todo.pop()
+        parsers.append(ap)
+        for action in ap._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                todo += list(action.choices.values())
+    assert len(parsers) >= 2  # the command and at least one subcommand
+    assert [ap.prog for ap in parsers if ap.allow_abbrev] == []
 
 
 # ------------------------------------------------------------------------------------------
@@ -835,6 +1109,11 @@ FAULT_CASES = [
      r"^non-finite reward \(rate\)$"),
     ("track-infinite-reward", TRACK, _infinite_weight("position"), False,
      r"^non-finite reward \(position\)$"),
+    # finite, but past the observation space's bounds (1e3 m/s; Track 2e3 m/s): ended too
+    ("race-velocity-beyond-the-space", RACE, _set_state(3, 5e3), True,
+     r"^observation outside the observation space \(velocity_in_gate"),
+    ("track-velocity-beyond-the-space", TRACK, _set_state(3, 5e3), True,
+     r"^observation outside the observation space \(.*velocity"),
 ]
 
 
@@ -958,3 +1237,262 @@ def test_vector_envs_still_autoreset_ended_members():
         _, _, terminated, truncated, _ = venv.step(np.zeros((2, 4), np.float32))
         ends += int((terminated | truncated).sum())
     assert ends == 6  # every member, every 2 steps (the 7th step is a new episode's first)
+
+
+# ------------------------------------------------------------------------------------------
+# fault injection: a killed or failing write leaves a run that resumes, and no cache entry
+# ------------------------------------------------------------------------------------------
+#: a training run of seconds: checkpoints at steps 32, 64, 96 and 128 (twice: the last one is
+#: rewritten at the end), one held-out evaluation, at the end; a rollout is 32 steps, so a
+#: resume from any checkpoint ends at 128 (SB3 finishes the rollout it is in)
+TINY_CONFIG = """\
+env = "quadrace/Track-v0"
+algo = "ppo"
+timesteps = 128
+seed = 0
+num_envs = 2
+normalize_obs = true
+normalize_reward = true
+checkpoint_every = 32
+eval_every = 1000000
+eval_seeds = [900, 901]
+
+[env_kwargs]
+course = "thesis-6.2"
+base_controller = "leso"
+disturbance = "wind"
+episode_seconds = 0.3
+
+[algo_kwargs]
+n_steps = 16
+batch_size = 32
+n_epochs = 1
+policy_kwargs = { net_arch = [8] }
+"""
+
+#: ``python -c`` script: ``train fit`` (argv[3:]) that SIGKILLs itself at the argv[2]-th
+#: checkpoint rename of kind argv[1]: ``tmp-to-target``, just before the finished temporary
+#: folder is renamed into place; ``target-to-old``, just after an existing checkpoint was moved
+#: aside to be replaced (so before the new one is in place)
+_KILL_FIT = r"""
+import os, signal, sys
+from pathlib import Path
+
+kind, at = sys.argv[1], int(sys.argv[2])
+seen = []
+rename = Path.rename
+
+def killing_rename(self, target):
+    target = Path(target)
+    if kind == "tmp-to-target" and ".tmp-" in self.name and target.name.startswith("step_"):
+        seen.append(self.name)
+        if len(seen) == at:
+            os.kill(os.getpid(), signal.SIGKILL)
+    out = rename(self, target)
+    if kind == "target-to-old" and self.name.startswith("step_") and ".old-" in target.name:
+        seen.append(self.name)
+        if len(seen) == at:
+            os.kill(os.getpid(), signal.SIGKILL)
+    return out
+
+Path.rename = killing_rename
+from train.__main__ import main
+sys.exit(main(sys.argv[3:]))
+"""
+
+
+def _fit_argv(cfg: Path, run: Path, *extra: str) -> list[str]:
+    return ["fit", "--config", str(cfg), "--run-dir", str(run), "--no-progress", *extra]
+
+
+def _steps(run: Path) -> int:
+    return json.loads((run / "metrics.json").read_text())["num_timesteps"]
+
+
+# (name, rename killed, at which one, what the kill leaves, the step the resume starts from)
+SIGKILL_CASES = [
+    ("between-write-and-rename", "tmp-to-target", 2,
+     [".step_000000064.tmp-", "step_000000032"], 32),
+    ("between-the-two-renames", "target-to-old", 1,  # the last checkpoint, rewritten at the end
+     [".step_000000128.old-", ".step_000000128.tmp-", "step_000000096"], 128),
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, kind, at, left, resumed_from", SIGKILL_CASES,
+                         ids=[c[0] for c in SIGKILL_CASES])
+def test_a_sigkill_during_a_checkpoint_leaves_a_resumable_run(name, kind, at, left, resumed_from,
+                                                              tmp_path, capsys):
+    cfg, run = tmp_path / "tiny.toml", tmp_path / "run"
+    cfg.write_text(TINY_CONFIG)
+    killed = subprocess.run([sys.executable, "-c", _KILL_FIT, kind, str(at),
+                             *_fit_argv(cfg, run)], capture_output=True, text=True, timeout=300,
+                            cwd=ROOT)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr
+    names = sorted(p.name for p in (run / "checkpoints").iterdir())
+    for prefix in left:
+        assert any(n.startswith(prefix) for n in names), (prefix, names)
+    assert not (run / "final").exists()
+    assert train_main(_fit_argv(cfg, run, "--resume")) == 0
+    err = capsys.readouterr().err
+    assert "left by a killed write" in err, err
+    assert _steps(run) == 128
+    history = json.loads((run / "meta.json").read_text())["history"]
+    assert [h["resumed_from_step"] for h in history] == [None, resumed_from]  # no step lost
+    leftovers = [p.name for p in run.rglob(".*") if ".tmp" in p.name or ".old-" in p.name]
+    assert leftovers == []
+    assert find_checkpoint(run).name == "step_000000128"
+
+
+def _fail_at(monkeypatch, name: str, at: int) -> None:
+    """Make the ``at``-th write of a file called ``name`` run out of disk half-way."""
+    seen = []
+    if name == "model.zip":  # SB3's own writer (model.save), into the checkpoint's folder
+        import stable_baselines3.common.base_class as base_class
+
+        original = base_class.save_to_zip_file
+
+        def save(path, *args, **kwargs):
+            if ".step_" in str(path):
+                seen.append(path)
+                if len(seen) == at:
+                    Path(path).write_bytes(b"PK\x03\x04 half a zip")
+                    raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+            return original(path, *args, **kwargs)
+
+        monkeypatch.setattr(base_class, "save_to_zip_file", save)
+        return
+    original = Path.write_bytes
+    stem, suffix = name.split(".")
+
+    def write_bytes(self, data):  # the temporary file of an atomic write of `name`
+        if self.name.startswith(f".{stem}.") and self.name.endswith(f".tmp.{suffix}"):
+            seen.append(self)
+            if len(seen) == at:
+                original(self, data[: len(data) // 2])
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return original(self, data)
+
+    monkeypatch.setattr(Path, "write_bytes", write_bytes)
+
+
+# (name, the file whose write fails, at which write, the path the error names, the newest
+# complete checkpoint it leaves)
+DISK_FULL_CASES = [
+    ("checkpoint-model", "model.zip", 2, "checkpoints/step_000000064", "step_000000032"),
+    ("checkpoint-state", "state.json", 2, "checkpoints/step_000000064", "step_000000032"),
+    ("checkpoint-index", "latest.json", 2, "checkpoints/latest.json", "step_000000064"),
+    ("metrics", "metrics.json", 1, "metrics.json", "step_000000128"),
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, file, at, where, kept", DISK_FULL_CASES,
+                         ids=[c[0] for c in DISK_FULL_CASES])
+def test_a_failing_write_keeps_the_last_checkpoint_and_is_a_clear_error(
+        name, file, at, where, kept, tmp_path, monkeypatch, capsys):
+    cfg, run = tmp_path / "tiny.toml", tmp_path / "run"
+    cfg.write_text(TINY_CONFIG)
+    _fail_at(monkeypatch, file, at)
+    assert train_main(_fit_argv(cfg, run)) == 1
+    monkeypatch.undo()
+    err = capsys.readouterr().err
+    assert re.search(rf"^fit failed: {re.escape(str(run / where))}: cannot write \(No space left "
+                     rf"on device\); training stopped and the newest complete checkpoint, {kept}, "
+                     r"is intact: free space .* --resume$", err.strip()), err
+    assert "Traceback" not in err
+    assert find_checkpoint(run, needs_normaliser=True).name == kept
+    assert [p.name for p in run.rglob(".*")] == []  # the failed write's temporary files are gone
+    assert train_main(_fit_argv(cfg, run, "--resume")) == 0
+    assert _steps(run) == 128
+
+
+#: ``python -c`` script: ``cached_plan`` of the course file argv[1] that SIGKILLs itself just
+#: before the cache entry's rename (the temporary file whole, the entry not yet there)
+_KILL_PLAN = r"""
+import os, signal, sys
+from pathlib import Path
+
+rename = os.replace
+
+def killing_replace(src, dst, *args, **kwargs):
+    if Path(dst).parent == Path(os.environ["QUADRACE_CACHE"]) and str(dst).endswith(".npz"):
+        os.kill(os.getpid(), signal.SIGKILL)
+    return rename(src, dst, *args, **kwargs)
+
+os.replace = killing_replace
+from planners.cache import cached_plan
+from planners.planner import PlanOptions
+cached_plan(sys.argv[1], PlanOptions(n_values=8, samples=200, path_rounds=1, max_iter=60))
+"""
+FAST_PLAN = {"n_values": 8, "samples": 200, "path_rounds": 1, "max_iter": 60}
+
+
+def _counting_plans(monkeypatch) -> list:
+    import planners.cache as cache
+
+    calls, original = [], cache.plan
+
+    def counted(course, options):
+        calls.append(course.name)
+        return original(course, options)
+
+    monkeypatch.setattr(cache, "plan", counted)
+    return calls
+
+
+def test_a_killed_plan_leaves_no_cache_entry_and_the_next_call_replans(files, tmp_path,
+                                                                     monkeypatch):
+    from planners.cache import cached_plan, entry_path
+    from planners.planner import PlanOptions
+
+    monkeypatch.setenv("QUADRACE_CACHE", str(tmp_path / "cache"))
+    killed = subprocess.run([sys.executable, "-c", _KILL_PLAN, files["hop"]], capture_output=True,
+                            text=True, timeout=120, cwd=ROOT)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr
+    course, options = load_course(files["hop"]), PlanOptions(**FAST_PLAN)
+    entry = entry_path(course, options)
+    assert not entry.exists()
+    left = [p.name for p in (tmp_path / "cache").iterdir()]
+    assert len(left) == 1 and left[0].startswith(".") and left[0].endswith(".tmp.npz"), left
+    calls = _counting_plans(monkeypatch)
+    traj = cached_plan(course, options)
+    assert calls == ["hop"] and entry.is_file()  # planned again, not taken from the temporary
+    assert 0.5 < traj.duration < 5.0
+    cached_plan(course, options)
+    assert calls == ["hop"]  # and now reused
+
+
+def test_a_failing_cache_write_warns_and_uses_the_plan(files, tmp_path, monkeypatch):
+    from planners.cache import cached_plan, entry_path
+    from planners.planner import PlanOptions
+    from planners.trajectory import SampledTrajectory
+
+    monkeypatch.setenv("QUADRACE_CACHE", str(tmp_path / "cache"))
+    course, options = load_course(files["hop"]), PlanOptions(**FAST_PLAN)
+    calls = _counting_plans(monkeypatch)
+    monkeypatch.setattr(io_module, "os", _FailingOs(os))
+    with pytest.warns(RuntimeWarning, match=r"plan cache: cannot write .*hop-standard-fixed-.*"
+                                            r"\.npz \(No space left on device\); the plan is used "
+                                            r"without caching it"):
+        traj = cached_plan(course, options)
+    monkeypatch.setattr(io_module, "os", os)
+    assert isinstance(traj, SampledTrajectory) and 0.5 < traj.duration < 5.0
+    assert list((tmp_path / "cache").iterdir()) == []  # no entry, no temporary file
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        again = cached_plan(course, options)  # the disk has room again: planned and cached
+    assert calls == ["hop", "hop"] and entry_path(course, options).is_file()
+    t = np.linspace(0.0, traj.duration, 50)
+    np.testing.assert_array_equal(again.evaluate(t).pos, traj.evaluate(t).pos)  # the same plan
+
+
+def test_a_course_name_cannot_put_a_cache_entry_outside_the_cache(tmp_path, monkeypatch):
+    from planners.cache import entry_path
+    from planners.planner import PlanOptions
+
+    monkeypatch.setenv("QUADRACE_CACHE", str(tmp_path / "cache"))
+    for name in ("../../escape", "/abs/path", "..", "a\x00b", ""):
+        course = dataclasses.replace(course_from_dict(_course(gates=[GATE])), name=name)
+        path = entry_path(course, PlanOptions())
+        assert path.parent == tmp_path / "cache" and not path.name.startswith("."), (name, path)

@@ -17,8 +17,9 @@ import argparse
 import json
 import sys
 
-from quadrace_env.cli import ArgumentParser, at_least, output_dir
+from quadrace_env.cli import ArgumentParser, at_least, os_error_message, output_dir, output_dir_for
 from train.config import ConfigError, check_kwargs, load_config
+from train.evaluate import OUTPUTS as EVALUATION_OUTPUTS
 from train.fit import RunError
 
 
@@ -51,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--disturbance", default=None, choices=["none", "square", "sine", "wind"])
     e.add_argument("--wind-speed", type=float, nargs="+", default=None)
     e.add_argument("--model", default="best", choices=["best", "final", "latest"])
-    e.add_argument("--out", type=output_dir, default=None,
+    e.add_argument("--out", type=output_dir_for(*EVALUATION_OUTPUTS), default=None,
                    help="output folder (default RUN_DIR/evaluation)")
     args = ap.parse_args(argv)
     try:
@@ -76,6 +77,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     except (ConfigError, RunError, ValueError, json.JSONDecodeError) as exc:
         print(f"{args.command} failed: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:  # a write that fit does not name itself (evaluate's outputs)
+        print(f"{args.command} failed: {os_error_message(exc)}", file=sys.stderr)
         return 1
 
 

@@ -22,11 +22,14 @@ from pathlib import Path
 
 import numpy as np
 
-from quadrace_env.io import atomic_write_bytes, atomic_write_json
+from quadrace_env.io import atomic_write_bytes, atomic_write_json, check_output_dir
 from train.episodes import SB3Policy, ZeroPolicy, run_episodes, summarise
 from train.fit import load_run
 
-__all__ = ["evaluate_run", "parse_seeds", "TABLE_METRICS"]
+__all__ = ["evaluate_run", "parse_seeds", "TABLE_METRICS", "OUTPUTS"]
+
+#: the files :func:`evaluate_run` writes in its output folder (each replaced atomically)
+OUTPUTS = ("evaluation.json", "evaluation.csv", "evaluation.png")
 
 TABLE_METRICS = ("rms_pos_error", "max_pos_error", "gates_passed_mean", "crash_rate",
                  "completion_rate", "lap_time")
@@ -75,12 +78,19 @@ def _baseline_kwargs(kw: dict, race: bool) -> dict:
 def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | None = None,
                  wind_speeds: list[float] | None = None, out: str | Path | None = None,
                  which: str = "best", plot: bool = True) -> dict:
-    """Evaluate a run against the SE(3) and LESO baselines (see the module docstring)."""
+    """Evaluate a run against the SE(3) and LESO baselines (see the module docstring).
+
+    Raises:
+        ValueError: no seeds, or ``out`` (default ``RUN_DIR/evaluation``) cannot take the
+            outputs (a file, unwritable, one of :data:`OUTPUTS` a folder): checked before any
+            episode is flown.
+    """
     if not seeds:
         raise ValueError("seeds: give at least one episode seed")
+    out = Path(out) if out is not None else Path(run_dir) / "evaluation"
+    check_output_dir(out, option="--out", files=OUTPUTS if plot else OUTPUTS[:2])
     cfg, model, vn = load_run(run_dir, which=which)
     race = cfg.env.startswith("quadrace/Race")
-    out = Path(out) if out is not None else Path(run_dir) / "evaluation"
     policy = SB3Policy(model, vn)
     conditions = wind_speeds or [cfg.env_kwargs.get("wind_speed")]
     results: dict = {}
@@ -128,8 +138,11 @@ def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | No
             lines.append(f"{cond:12s}{name:12s}" + "".join(f"{v:18.4g}" for v in vals))
     atomic_write_bytes(out / "evaluation.csv", buf.getvalue().encode())
     print("\n".join(lines))
+    written = [out / name for name in OUTPUTS[:2]]
     if plot:
         _boxplot(results, out / "evaluation.png")
+        written.append(out / "evaluation.png")
+    print("saved " + ", ".join(map(str, written)))
     return payload
 
 

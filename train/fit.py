@@ -19,7 +19,10 @@ removes the outputs listed above and leaves any other file.
 
 Checkpoints are written into a fresh folder that is renamed into place, and every file is
 replaced atomically (temporary file + ``os.replace``), so a killed run always leaves a
-complete previous checkpoint. ``checkpoints/latest.json`` is only an index: ``--resume``
+complete previous checkpoint. A write that fails (a full disk) stops the run with a
+:class:`RunError` naming the path, the cause and the newest complete checkpoint, which is left
+intact, and removes its temporary files. ``--resume`` first tidies what a killed write left
+(:func:`tidy_interrupted_writes`); ``checkpoints/latest.json`` is only an index: it
 continues from the newest *complete* checkpoint (every file its ``state.json`` lists there and
 readable, :func:`find_checkpoint`), rebuilding the index when it is missing, corrupt or out of
 date; it restores the step count, the model and the normaliser statistics, appends to
@@ -38,6 +41,8 @@ import subprocess
 import sys
 import time
 import zipfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -47,7 +52,7 @@ from train.config import ConfigError, TrainConfig, check_kwargs
 from train.episodes import SB3Policy, run_episodes, summarise
 
 __all__ = ["fit", "load_run", "RunError", "git_commit", "read_run_meta", "find_checkpoint",
-           "RUN_SCHEMA", "RUN_SCHEMA_VERSION", "RUN_OUTPUTS"]
+           "tidy_interrupted_writes", "RUN_SCHEMA", "RUN_SCHEMA_VERSION", "RUN_OUTPUTS"]
 
 #: ``meta.json``'s ``schema`` field, the marker of a run folder of ``train fit``. Schema 1 is
 #: ``{"schema", "schema_version": 1, "version", "git_commit", "command", "started", "history"}``:
@@ -107,34 +112,100 @@ def _save_model_dir(target: Path, model, venv, state: dict) -> None:
     """Write ``model.zip`` (+ normaliser, ``state.json``) into ``target`` atomically (rename).
 
     ``state.json`` lists the folder's other files, so a scan can tell a complete checkpoint.
+    The files go into ``.<name>.tmp-<pid>``, which replaces ``target`` by two renames (the old
+    folder to ``.<name>.old-<pid>``, then the new one into place); a kill between them leaves
+    both, for :func:`tidy_interrupted_writes`. A failed write (``OSError``) removes the
+    temporary folder, puts the old one back, and re-raises: ``target`` is as it was.
     """
     tmp = target.parent / f".{target.name}.tmp-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    model.save(tmp / "model.zip")
-    files = ["model.zip"]
-    vn = _vecnormalize(venv)
-    if vn is not None:
-        vn.save(str(tmp / "vecnormalize.pkl"))
-        files.append("vecnormalize.pkl")
-    atomic_write_json(tmp / "state.json", {**state, "files": files})  # last: the folder is whole
     old = target.parent / f".{target.name}.old-{os.getpid()}"
-    if target.exists():
-        target.rename(old)
-    tmp.rename(target)
+    try:
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        model.save(tmp / "model.zip")
+        files = ["model.zip"]
+        vn = _vecnormalize(venv)
+        if vn is not None:
+            vn.save(str(tmp / "vecnormalize.pkl"))
+            files.append("vecnormalize.pkl")
+        atomic_write_json(tmp / "state.json", {**state, "files": files})  # last: it is whole
+        if target.exists():
+            target.rename(old)
+        tmp.rename(target)
+    except OSError:
+        if old.exists() and not target.exists():
+            old.rename(target)
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     shutil.rmtree(old, ignore_errors=True)
+
+
+@contextmanager
+def _writing(run: Path, path: Path) -> Iterator[None]:
+    """Turn a failed write of ``path`` (``OSError``: a full disk, ...) into a clear RunError.
+
+    The message names the path, the cause and the newest complete checkpoint (left intact by
+    the atomic writes), and says how to go on.
+    """
+    try:
+        yield
+    except OSError as exc:
+        cause = exc.strerror or str(exc) or type(exc).__name__
+        try:
+            kept = f"the newest complete checkpoint, {find_checkpoint(run).name}, is intact"
+        except RunError:
+            kept = "no complete checkpoint was written before it"
+        raise RunError(f"{path}: cannot write ({cause}); training stopped and {kept}: free "
+                       "space (or make the folder writable) and continue with --resume") from None
+
+
+def tidy_interrupted_writes(run: str | Path) -> list[str]:
+    """Clear what a killed run left half-done in ``run``; returns one line per fix.
+
+    ``.<name>.old-<pid>`` folders (a kill between :func:`_save_model_dir`'s two renames) are
+    renamed back when ``<name>`` is missing, else removed; ``.<name>.tmp-<pid>`` folders and
+    ``.<name>.<random>.tmp<.suffix>`` files (writes killed before their rename; never read)
+    are removed. Run folders are written by one ``fit`` at a time, so no live write is hit.
+    """
+    run = Path(run)
+    done = []
+    for folder in (run, run / "checkpoints"):
+        if not folder.is_dir():
+            continue
+        for p in sorted(folder.iterdir()):
+            old = re.fullmatch(r"\.(.+)\.old-\d+", p.name)
+            if old and p.is_dir() and not (folder / old.group(1)).exists():
+                p.rename(folder / old.group(1))
+                done.append(f"restored {folder / old.group(1)} from {p.name} (a kill between the "
+                            "two renames that replace it)")
+            elif (old and p.is_dir()) or (re.fullmatch(r"\..+\.tmp-\d+", p.name) and p.is_dir()):
+                shutil.rmtree(p)
+                done.append(f"removed {p} (left by a killed write)")
+            elif re.fullmatch(r"\..+\.tmp(\.\w+)?", p.name) and p.is_file():
+                p.unlink()
+                done.append(f"removed {p} (left by a killed write)")
+    return done
 
 
 def _checkpoint(run: Path, model, venv, t0_wall: float, keep: int = 2) -> Path:
     ck = run / "checkpoints"
-    ck.mkdir(parents=True, exist_ok=True)
     name = f"step_{model.num_timesteps:09d}"
-    _save_model_dir(ck / name, model, venv, {"num_timesteps": int(model.num_timesteps),
-                                             "wall_s": time.perf_counter() - t0_wall})
-    atomic_write_json(ck / "latest.json", {"dir": name, "num_timesteps": int(model.num_timesteps)})
+    with _writing(run, ck / name):
+        ck.mkdir(parents=True, exist_ok=True)
+        _save_model_dir(ck / name, model, venv, {"num_timesteps": int(model.num_timesteps),
+                                                 "wall_s": time.perf_counter() - t0_wall})
+    with _writing(run, ck / "latest.json"):
+        atomic_write_json(ck / "latest.json", {"dir": name,
+                                               "num_timesteps": int(model.num_timesteps)})
     for old in sorted(p for p in ck.glob("step_*") if p.is_dir())[:-keep]:
         shutil.rmtree(old, ignore_errors=True)
     return ck / name
+
+
+def _write_json(run: Path, path: Path, obj) -> None:
+    """:func:`atomic_write_json`, a failure being :func:`_writing`'s RunError."""
+    with _writing(run, path):
+        atomic_write_json(path, obj)
 
 
 def _rewards(rows: list) -> list[float]:
@@ -190,8 +261,9 @@ def _callbacks(cfg: TrainConfig, run: Path, venv, history: list, t_start: float,
                         self.logger.record(f"heldout/{k}", v)
             if row["episode_reward"] is not None and row["episode_reward"] > self.best:
                 self.best = row["episode_reward"]
-                _save_model_dir(run / "best", self.model, venv, row)
-            atomic_write_json(run / "metrics.json", {"learning_curve": history})
+                with _writing(run, run / "best"):
+                    _save_model_dir(run / "best", self.model, venv, row)
+            _write_json(run, run / "metrics.json", {"learning_curve": history})
 
     return Periodic()
 
@@ -416,7 +488,10 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, overwrit
     Raises:
         RunError: ``run_dir`` cannot be used (inside the package, a file, not empty and not a
             run, already a run, no complete checkpoint to resume from, ...); checked before any
-            environment is made, and nothing in the folder is changed.
+            environment is made, and nothing in the folder is changed (but for what
+            :func:`tidy_interrupted_writes` clears on a resume). Later, a write that fails
+            (a full disk): the message names the path, the cause and the newest complete
+            checkpoint, which is intact.
         ConfigError: ``cfg``'s kwargs are not the environment's or the algorithm's.
     """
     from stable_baselines3.common.vec_env import VecNormalize
@@ -451,6 +526,9 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, overwrit
             stored = stored if isinstance(stored, dict) else {}
             raise RunError(f"{run}: was trained with env={stored.get('env')!r}, "
                            f"algo={stored.get('algo')!r}; resume with the same config")
+        with _writing(run, run):  # what a killed write left: put back or removed, then scan
+            for line in tidy_interrupted_writes(run):
+                print(line, file=sys.stderr)
         d = find_checkpoint(run, needs_normaliser=cfg.normalize_obs or cfg.normalize_reward)
     elif not overwrite:
         _check_fresh(run)
@@ -483,12 +561,12 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, overwrit
                     and not any(r["timesteps"] >= due for r in history))
         why = _index_problem(run, d)
         if why is not None:  # latest.json is only an index: rebuilt from the scan
-            atomic_write_json(run / "checkpoints" / "latest.json",
-                              {"dir": d.name, "num_timesteps": steps})
+            _write_json(run, run / "checkpoints" / "latest.json",
+                        {"dir": d.name, "num_timesteps": steps})
             print(f"{why}; rebuilt it from the checkpoint folders: resuming from {d.name}",
                   file=sys.stderr)
         meta["history"].append(_history_entry(resumed_from=d, steps=steps, evaluated=eval_due))
-        atomic_write_json(run / "meta.json", _new_meta(meta["history"]))
+        _write_json(run, run / "meta.json", _new_meta(meta["history"]))
     else:
         tb = None
         try:
@@ -510,10 +588,11 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, overwrit
             venv.close()
             raise RunError(f"teacher freeze_obs_stats={freeze!r}: give true (with "
                            "normalize_obs = true) or false")
-        if overwrite and run.is_dir():
-            _remove_outputs(run)
-        run.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(run / "meta.json", _new_meta([_history_entry()]))  # the marker first
+        with _writing(run, run):
+            if overwrite and run.is_dir():
+                _remove_outputs(run)
+            run.mkdir(parents=True, exist_ok=True)
+        _write_json(run, run / "meta.json", _new_meta([_history_entry()]))  # the marker first
         if cfg.teacher:
             from train.teacher import DISTILL_KEYS, distill, freeze_obs_stats, make_teacher
 
@@ -527,9 +606,9 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, overwrit
                 freeze_obs_stats(venv)
             wall_offset = time.perf_counter() - t_bc
             record = {"behaviour_cloning": bc, "wall_s": round(wall_offset, 2)}
-            atomic_write_json(run / "distill.json", record)
+            _write_json(run, run / "distill.json", record)
             print(json.dumps(record))
-    atomic_write_json(run / "config.json", cfg.to_dict())
+    _write_json(run, run / "config.json", cfg.to_dict())
     t_start = time.perf_counter()
     cb = _callbacks(cfg, run, venv, history, t_start, wall_offset, int(model.num_timesteps), best)
     if (cfg.teacher and not resume) or eval_due:
@@ -543,11 +622,12 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, overwrit
         cb.init_callback(model)
     _checkpoint(run, model, venv, t_start - wall_offset)
     cb.evaluate()
-    _save_model_dir(run / "final", model, venv, {"num_timesteps": int(model.num_timesteps)})
+    with _writing(run, run / "final"):
+        _save_model_dir(run / "final", model, venv, {"num_timesteps": int(model.num_timesteps)})
     result = {"learning_curve": history, "num_timesteps": int(model.num_timesteps),
               "train_wall_s": round(time.perf_counter() - t_start + wall_offset, 2),
               "final": history[-1] if history else None}
-    atomic_write_json(run / "metrics.json", result)
+    _write_json(run, run / "metrics.json", result)
     print(json.dumps({"run_dir": str(run), "num_timesteps": result["num_timesteps"],
                       "train_wall_s": result["train_wall_s"], "final": result["final"]}))
     venv.close()

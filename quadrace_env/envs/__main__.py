@@ -16,8 +16,11 @@ import gymnasium as gym
 import numpy as np
 
 import quadrace_env  # noqa: F401  (registers the ids)
-from quadrace_env.cli import ArgumentParser, at_least, output_dir, report_errors
-from quadrace_env.io import atomic_write_json
+from quadrace_env.cli import ArgumentParser, at_least, output_dir_for, report_errors
+from quadrace_env.io import atomic_path, atomic_write_json
+
+#: the files ``demo`` writes in its output folder (each replaced atomically)
+OUTPUTS = ("track_env.png", "track_env.gif", "track_env.json")
 
 
 def demo(args: argparse.Namespace) -> int:
@@ -54,13 +57,14 @@ def demo(args: argparse.Namespace) -> int:
           f"error {100 * result['rms_pos_error_m']:.1f} cm, max {100 * result['max_pos_error_m']:.1f}"
           f" cm, gates passed {result['gates_passed']}/{result['gates']}")
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     from PIL import Image
 
-    Image.fromarray(frames[len(frames) // 2]).save(out / "track_env.png")
+    with atomic_path(out / "track_env.png") as tmp:
+        Image.fromarray(frames[len(frames) // 2]).save(tmp, format="PNG")
     imgs = [Image.fromarray(f) for f in frames]
-    imgs[0].save(out / "track_env.gif", save_all=True, append_images=imgs[1:], duration=120,
-                 loop=0)
+    with atomic_path(out / "track_env.gif") as tmp:
+        imgs[0].save(tmp, format="GIF", save_all=True, append_images=imgs[1:], duration=120,
+                     loop=0)
     atomic_write_json(out / "track_env.json", result)
     print(f"  saved {out / 'track_env.png'}, {out / 'track_env.gif'} ({len(frames)} frames), "
           f"{out / 'track_env.json'}")
@@ -78,7 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--wind-speed", type=float, default=5.0)
     d.add_argument("--seed", type=at_least(0), default=0)
     d.add_argument("--frames", type=at_least(1), default=30, help="animation frames")
-    d.add_argument("--out", type=output_dir, default="outputs/demo", help="output folder")
+    d.add_argument("--out", type=output_dir_for(*OUTPUTS), default="outputs/demo",
+                   help="output folder")
     args = ap.parse_args(argv)
     return report_errors("demo", demo, args)  # a bad --plan or --course, named by the env
 

@@ -24,8 +24,11 @@ step (as :func:`quadrace_env.simulate.simulate` does).
 Hostile values stop at the shells, in one place for both tasks: a course that is not finite or
 reaches beyond :data:`MAX_COURSE_EXTENT` is refused when the environment is built, and after
 every step a member whose state, observation or reward is not finite (or whose rotor command
-or disturbance was not) is terminated with ``info["error"]`` naming the cause
-(:func:`guarded_step`), so no NaN observation leaves an environment and no such episode runs on.
+or disturbance was not), or whose observation left the observation space, is terminated with
+``info["error"]`` naming the cause (:func:`guarded_step`), so no NaN or out-of-space
+observation leaves an environment and no such episode runs on. Kwargs of the wrong type are
+refused naming the kwarg (:class:`EnvKwargError`), and so are rates, distances and speeds past
+the bounds stated here and in the environments' docstrings (:data:`MAX_SIM_HZ`, ...).
 A single environment whose episode ended raises :class:`ResetNeededError` on ``step`` until it
 is reset (a vector environment resets its members itself).
 """
@@ -33,8 +36,9 @@ is reset (a vector environment resets its members itself).
 from __future__ import annotations
 
 import inspect
+import numbers
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -42,6 +46,7 @@ import numpy as np
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
+from numba import njit
 
 from quadrace_env.course import Course, CourseError, load_course
 from quadrace_env.disturbances import BankedWind, NoDisturbance, Sinusoid, SquareWave
@@ -53,6 +58,9 @@ from quadrace_env.vehicle import LAYOUT_NAMES, Vehicle, load_vehicle
 __all__ = [
     "ENV_DISTURBANCES",
     "MAX_COURSE_EXTENT",
+    "MAX_CONTROL_HZ",
+    "MAX_SIM_HZ",
+    "MAX_SUBSTEPS",
     "RANDOMIZABLE",
     "BatchedSim",
     "BatchedCore",
@@ -62,6 +70,7 @@ __all__ = [
     "ResetNeededError",
     "check_choice",
     "check_course_extent",
+    "check_distance",
     "guarded_step",
     "episode_steps",
     "make_env_disturbance",
@@ -77,6 +86,14 @@ RANDOMIZABLE = ("mass", "thrust_max", "wind_speed")
 #: points, or from a vehicle inside the course box to a gate, lies inside the observation
 #: bounds (1e4 m) and a vehicle far off the course leaves the box before it diverges.
 MAX_COURSE_EXTENT = MAX_POSITION / 10
+#: highest physics rate ``sim_hz``, Hz (200 times the default 500 Hz)
+MAX_SIM_HZ = 1e5
+#: highest control rate ``control_hz``, Hz (100 times the default): Track-v0 tabulates its
+#: reference at every control instant
+MAX_CONTROL_HZ = 1e4
+#: most physics steps per control step (``sim_hz / control_hz``; default 5): with the rates
+#: above, the bound on one ``step``'s work, so that no pair of rates makes it run for hours
+MAX_SUBSTEPS = 1000
 #: names of the packed state's slices (:mod:`quadrace_env.integrator`), for error messages
 _STATE_FIELDS = (("position", 0, 3), ("velocity", 3, 6), ("attitude", 6, 15),
                  ("body_rates", 15, 18), ("rotor_thrusts", 18, 22))
@@ -91,7 +108,7 @@ class ResetNeededError(gym.error.ResetNeeded, RuntimeError):
 
 
 class EnvKwargError(TypeError, ValueError):
-    """An unknown environment kwarg; the message lists the allowed ones.
+    """An unknown environment kwarg (the message lists the allowed ones), or one of the wrong type.
 
     A ``TypeError``, as Python's own unexpected-keyword error, and a ``ValueError``, as the
     environments' other bad-kwarg errors (which the command lines report).
@@ -104,13 +121,51 @@ def core_kwargs(core_class: type) -> tuple[str, ...]:
     return tuple(p.name for p in params if p.kind is p.KEYWORD_ONLY and p.name != "render_modes")
 
 
+def _is_real(v: Any) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool | np.bool_)
+
+
+def _is_integer(v: Any) -> bool:
+    return isinstance(v, numbers.Integral) and not isinstance(v, bool | np.bool_)
+
+
+#: the checks of a core's annotated kwargs, by annotation: (test, what to give)
+_KWARG_TYPES: dict[str, tuple[Callable[[Any], bool], str]] = {
+    "float": (_is_real, "a number"),
+    "int": (_is_integer, "an integer"),
+    "bool": (lambda v: isinstance(v, bool | np.bool_), "True or False"),
+    "str": (lambda v: isinstance(v, str), "a string"),
+    "dict": (lambda v: isinstance(v, Mapping), "a table (dict)"),
+}
+
+
 def _check_kwargs(env_class: type, kwargs: dict, extra: tuple[str, ...] = ()) -> None:
-    """``EnvKwargError`` naming each unknown kwarg of ``env_class`` and listing the allowed."""
+    """Refuse unknown kwargs of ``env_class`` and kwargs of the wrong type (``EnvKwargError``).
+
+    The message of an unknown kwarg lists the allowed ones. A kwarg the core annotates as
+    ``float``, ``int``, ``bool``, ``str`` or ``dict`` (``| None`` allowed) must be one: a
+    string, a list or ``True`` where a number is due names the kwarg here, instead of a
+    ``float()`` error without it (or a silent ``True == 1``).
+    """
     allowed = core_kwargs(env_class.core_class) + extra
     unknown = sorted(set(kwargs) - set(allowed))
     if unknown:
         raise EnvKwargError(f"{env_class.__name__}: unknown kwarg(s) {unknown}; allowed: "
                             f"{', '.join(sorted(allowed))}")
+    params = inspect.signature(env_class.core_class.__init__).parameters
+    for key, value in kwargs.items():
+        if key not in params:
+            continue
+        note = params[key].annotation
+        note = note if isinstance(note, str) else getattr(note, "__name__", "")
+        kinds = [k.strip() for k in note.split("|")]
+        if value is None and "None" in kinds:
+            continue
+        checks = [_KWARG_TYPES[k] for k in kinds if k in _KWARG_TYPES]
+        if checks and not any(test(value) for test, _ in checks):
+            want = " or ".join([w for _, w in checks] + (["None"] if "None" in kinds else []))
+            raise EnvKwargError(f"{env_class.__name__}: {key} must be {want} (got "
+                                f"{type(value).__name__} {value!r:.60})")
 
 
 def episode_steps(max_episode_steps: int | None, episode_seconds: float | None,
@@ -154,6 +209,30 @@ def check_positive(kwarg: str, value: Any) -> float:
     return v
 
 
+def check_distance(kwarg: str, value: Any, *, positive: bool = False,
+                   signed: bool = False) -> float:
+    """``float(value)``: a distance in m, finite, within :data:`MAX_COURSE_EXTENT` in size.
+
+    ``positive``: > 0 (else >= 0); ``signed``: any sign. Starts, margins and offsets beyond
+    the bound would put a vehicle or a target outside the observation bounds.
+
+    Raises:
+        ValueError: naming the kwarg, the value and the allowed range.
+    """
+    v = float(value)  # a number: the shells checked the kwarg's type
+    most = MAX_COURSE_EXTENT
+    if signed:
+        ok, span = abs(v) <= most, f"[-{most:g}, {most:g}]"
+    elif positive:
+        ok, span = 0.0 < v <= most, f"(0, {most:g}]"
+    else:
+        ok, span = 0.0 <= v <= most, f"[0, {most:g}]"
+    if not ok:  # (NaN compares false)
+        raise ValueError(f"{kwarg} must be a distance in {span} m (got {value!r}; the bound is "
+                         "quadrace_env.envs.base.MAX_COURSE_EXTENT)")
+    return v
+
+
 def _range(kwarg: str, value: Any) -> tuple[float, float]:
     try:
         lo, hi = (float(v) for v in value)
@@ -177,19 +256,40 @@ def make_env_disturbance(name: str, *, wind_speed: float, speed_range=None,
         if name == "sine":
             return Sinusoid(**params)
         return BankedWind(wind_speed, speed_range=speed_range, **params)
-    except TypeError as exc:
+    except (TypeError, ValueError) as exc:  # an unknown key, or a value float() refuses
         raise ValueError(f"disturbance_kwargs {params} do not fit disturbance={name!r}: "
                          f"{exc}") from None
 
 
-def _finite_actions(actions: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
-    a = np.asarray(actions, dtype=float)
+def _finite_actions(actions: np.ndarray, shape: tuple[int, ...], *, batched: bool = False
+                    ) -> np.ndarray:
+    """``actions`` as floats, if real, finite, of ``shape`` and in [-1, 1].
+
+    Raises:
+        TypeError: not an array of real numbers (strings, complex numbers, objects, booleans,
+            ragged lists): nothing is coerced, so a ``"0.5"`` or the real part of ``0.5+1j``
+            is not flown silently.
+        ValueError: another shape, a NaN or infinite entry, or an entry outside [-1, 1]
+            (``batched``: the message names the members).
+    """
+    try:
+        a = np.asarray(actions)
+    except (TypeError, ValueError):  # ragged nesting, or an object numpy cannot take
+        a = np.empty(0, dtype=object)
+    if a.dtype.kind not in "iuf":
+        raise TypeError(f"action must be real numbers (floats in [-1, 1]); got an array of dtype "
+                        f"{a.dtype} from {type(actions).__name__} {actions!r:.60}")
+    a = a.astype(float, copy=False)
     if a.shape != shape:
         raise ValueError(f"action must have shape {shape} (got {a.shape})")
     if not np.all(np.isfinite(a)):
-        bad = np.flatnonzero(~np.all(np.isfinite(a.reshape(shape[0], -1)), axis=-1))
-        raise ValueError(f"action is NaN or infinite for env index {bad[:5].tolist()}; actions "
-                         "must be finite numbers in [-1, 1]")
+        if batched:
+            bad = np.flatnonzero(~np.all(np.isfinite(a.reshape(shape[0], -1)), axis=-1))
+            where = f"for env index {bad[:5].tolist()}"
+        else:
+            where = f"at entry {np.flatnonzero(~np.isfinite(a))[:5].tolist()}"
+        raise ValueError(f"action is NaN or infinite {where}; actions must be finite numbers "
+                         "in [-1, 1]")
     if np.any(np.abs(a) > 1.0 + 1e-6):
         raise ValueError(f"action outside [-1, 1] (max |a| = {np.abs(a).max():.3g}); actions are "
                          "normalised, scale them into the action space")
@@ -372,6 +472,21 @@ def _names(layout: Sequence[tuple[str, int]], bad_columns: np.ndarray) -> list[s
     return out
 
 
+@njit(cache=True)
+def _inside(obs: np.ndarray, low: np.ndarray, high: np.ndarray) -> bool:  # pragma: no cover
+    """Every entry of ``obs`` ``(N, D)`` finite and within ``[low, high]`` ``(D,)``.
+
+    One compiled pass that stops at the first bad entry (a NaN compares false): the common
+    case of :func:`guarded_step` costs well under a microsecond for one member.
+    """
+    for i in range(obs.shape[0]):
+        for j in range(obs.shape[1]):
+            v = obs[i, j]
+            if not (low[j] <= v <= high[j]):
+                return False
+    return True
+
+
 def guarded_step(core: BatchedCore, actions: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
     """``core.step(actions)`` then ``core.observe()``, ending the members that went non-finite.
@@ -382,8 +497,10 @@ def guarded_step(core: BatchedCore, actions: np.ndarray
     ``"non-finite observation (position_in_gate, gate1_position)"``. Its observation is made
     finite (NaN entries 0, the rest clipped into the observation space) and its reward is the
     sum of its finite reward terms (the non-finite ones, in ``info["reward_terms"]`` too, are
-    set to 0), so a learner never sees a NaN. The check is a sum per array: free unless a
-    value is bad.
+    set to 0), so a learner never sees a NaN. A member whose (finite) observation left the
+    observation space ends the same way (``"observation outside the observation space
+    (velocity_in_gate)"``): a vehicle pushed past the bounds the spaces state. The check is a
+    sum per array and one compiled pass over the observations: free unless a value is bad.
 
     Returns:
         ``obs, reward, terminated, truncated, info`` as ``(N, ...)`` arrays.
@@ -392,12 +509,14 @@ def guarded_step(core: BatchedCore, actions: np.ndarray
     obs = core.observe()
     y = core.sim.y
     fault = core.sim.fault
+    space = core.observation_space
     with np.errstate(invalid="ignore", over="ignore"):
-        fine = np.isfinite(y.sum()) and np.isfinite(obs.sum()) and np.isfinite(reward.sum())
-    if fine and fault is None:
+        fine = np.isfinite(y.sum()) and np.isfinite(reward.sum())
+    if fine and fault is None and _inside(obs, space.low, space.high):
         return obs, reward, terminated, truncated, info
     bad_y, bad_obs, bad_reward = ~np.isfinite(y), ~np.isfinite(obs), ~np.isfinite(reward)
-    bad = bad_y.any(axis=1) | bad_obs.any(axis=1) | bad_reward
+    outside = ~bad_obs & ((obs < space.low) | (obs > space.high))
+    bad = bad_y.any(axis=1) | bad_obs.any(axis=1) | outside.any(axis=1) | bad_reward
     if fault is not None:
         bad |= fault != ""
     if not bad.any():  # a sum overflowed, no value is bad
@@ -413,11 +532,13 @@ def guarded_step(core: BatchedCore, actions: np.ndarray
         observed = _names(core.observation_layout, bad_obs[i])
         if observed:
             causes.append(f"non-finite observation ({', '.join(observed)})")
+        beyond = _names(core.observation_layout, outside[i])
+        if beyond:
+            causes.append(f"observation outside the observation space ({', '.join(beyond)})")
         if bad_reward[i]:
             bad_terms = [k for k, v in terms.items() if not np.isfinite(v[i])]
             causes.append(f"non-finite reward ({', '.join(bad_terms) or 'sum of the terms'})")
         errors[i] = "; ".join(causes)
-    space = core.observation_space
     obs[bad] = np.where(np.isnan(obs[bad]), 0.0, np.clip(obs[bad], space.low, space.high))
     reward = np.array(reward, dtype=float)
     for v in terms.values():
@@ -439,6 +560,7 @@ def _start_observation(core: BatchedCore, mask: np.ndarray) -> np.ndarray:
             members and the observation fields): there is no valid episode to start.
     """
     obs = core.observe()
+    space = core.observation_space
     with np.errstate(invalid="ignore", over="ignore"):
         fine = np.isfinite(obs[mask].sum())
     if not fine:
@@ -448,6 +570,13 @@ def _start_observation(core: BatchedCore, mask: np.ndarray) -> np.ndarray:
             raise RuntimeError(f"the start observation of member(s) {bad[:5].tolist()} is not "
                                f"finite ({', '.join(fields)}); the course or reference gives no "
                                "valid start state")
+    outside = mask[:, None] & ((obs < space.low) | (obs > space.high))
+    if outside.any():
+        bad = np.flatnonzero(outside.any(axis=1))
+        fields = _names(core.observation_layout, outside.any(axis=0))
+        raise RuntimeError(f"the start observation of member(s) {bad[:5].tolist()} is outside "
+                           f"the observation space ({', '.join(fields)}); the course or "
+                           "reference gives no valid start state")
     return obs
 
 
@@ -539,6 +668,17 @@ class _Common:
         self.vehicle = load_vehicle(layout)
         self.control_hz = check_positive("control_hz", control_hz)
         self.sim_hz = check_positive("sim_hz", sim_hz)
+        for key, value, most in (("control_hz", self.control_hz, MAX_CONTROL_HZ),
+                                 ("sim_hz", self.sim_hz, MAX_SIM_HZ)):
+            if value > most:
+                raise ValueError(f"{key}={value:g} Hz is above MAX_{key[:-3].upper()}_HZ = "
+                                 f"{most:g} Hz (quadrace_env.envs.base); give a lower rate")
+        with np.errstate(over="ignore"):
+            ratio = np.float64(self.sim_hz) / self.control_hz  # inf for a subnormal control_hz
+        if ratio > MAX_SUBSTEPS + 0.5:
+            raise ValueError(f"sim_hz / control_hz = {ratio:g} physics steps per control step is "
+                             f"above MAX_SUBSTEPS = {MAX_SUBSTEPS} (quadrace_env.envs.base); "
+                             "raise control_hz or lower sim_hz")
         substeps(self.sim_hz, self.control_hz)
         rnd = dict(domain_randomization or {})
         for key in rnd:
@@ -700,7 +840,7 @@ class BatchedVectorEnv(VectorEnv):
         """Advance every member; members that end are reset in the same call."""
         if self._rngs is None:
             raise RuntimeError("call reset() before step()")
-        a = _finite_actions(actions, self.action_space.shape)
+        a = _finite_actions(actions, self.action_space.shape, batched=True)
         obs, reward, terminated, truncated, info = guarded_step(self.core, a)
         done = terminated | truncated
         every = np.ones(self.num_envs, dtype=bool)

@@ -19,6 +19,7 @@ from quadrace_env.envs.base import (
     BatchedVectorEnv,
     _Common,
     check_choice,
+    check_distance,
     check_positive,
     episode_steps,
 )
@@ -27,9 +28,15 @@ from quadrace_env.kernels import BatchKernel
 from quadrace_env.rotations import euler_to_matrix
 
 __all__ = ["RaceCore", "RaceEnv", "RaceVectorEnv", "ACTION_MODES", "ACCELERATION_CLIPS",
-           "RACE_OBSERVATION"]
+           "MAX_REPLAY_RECORDS", "MAX_START_SPEED", "RACE_OBSERVATION"]
 
 ACTION_MODES = ("rotor_thrusts", "ctbr", "acceleration")
+#: top speed of a random start (``start_speed``), m/s: a tenth of the velocity observations
+#: bound, so that a start is inside the observation space
+MAX_START_SPEED = 100.0
+#: most replay-start records (``replay_capacity`` x gates; 256 x 5 by default): the buffers
+#: are allocated when the environment is built, 208 bytes a record
+MAX_REPLAY_RECORDS = 1_000_000
 #: how an acceleration command is made reachable (see RaceCore.feasible_acceleration)
 ACCELERATION_CLIPS = ("vertical_first", "direction")
 
@@ -147,9 +154,7 @@ class RaceCore(BatchedCore):
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"{k}_weight must be a finite number >= 0 (got {v})")
         self.finish_radius = check_positive("finish_radius", finish_radius)
-        self.start_noise = float(start_noise)
-        if not (np.isfinite(self.start_noise) and self.start_noise >= 0):
-            raise ValueError(f"start_noise must be >= 0 m (got {start_noise!r})")
+        self.start_noise = check_distance("start_noise", start_noise)
         self.random_start = float(random_start)
         if not (np.isfinite(self.random_start) and 0.0 <= self.random_start <= 1.0):
             raise ValueError(f"random_start must be a probability in [0, 1] (got {random_start!r})")
@@ -161,9 +166,15 @@ class RaceCore(BatchedCore):
                              f"random_start={random_start!r})")
         if not (isinstance(replay_capacity, (int, np.integer)) and replay_capacity >= 1):
             raise ValueError(f"replay_capacity must be an integer >= 1 (got {replay_capacity!r})")
+        if int(replay_capacity) * len(self.course.gates) > MAX_REPLAY_RECORDS:
+            raise ValueError(f"replay_capacity={replay_capacity!r} records per gate x "
+                             f"{len(self.course.gates)} gates is above MAX_REPLAY_RECORDS = "
+                             f"{MAX_REPLAY_RECORDS} (quadrace_env.envs.race; each record is a "
+                             "state and an action); give a smaller replay_capacity")
         self.start_speed = float(start_speed)
-        if not (np.isfinite(self.start_speed) and self.start_speed >= 0):
-            raise ValueError(f"start_speed must be >= 0 m/s (got {start_speed!r})")
+        if not (np.isfinite(self.start_speed) and 0 <= self.start_speed <= MAX_START_SPEED):
+            raise ValueError(f"start_speed must be in [0, {MAX_START_SPEED:g}] m/s "
+                             f"(MAX_START_SPEED; got {start_speed!r})")
         self.max_body_rate = check_positive("max_body_rate", max_body_rate)
         self.rate_gain = check_positive("rate_gain", rate_gain)
         self.max_accel = check_positive("max_accel", max_accel)
@@ -182,23 +193,20 @@ class RaceCore(BatchedCore):
         if not self.course.gates:
             raise ValueError(f"course {self.course.name!r} has no gates; Race-v0 needs at least one")
         self.gates = CourseMonitor(self.course, num,
-                                   margin=check_positive("bounds_margin", bounds_margin))
+                                   margin=check_distance("bounds_margin", bounds_margin,
+                                                         positive=True))
         self.n_gates = self.gates.n_gates
         self.centres, self.rotations = self.gates.centres, self.gates.rotations
         self.lo, self.hi = self.gates.lo, self.gates.hi
         if not isinstance(miss_terminates, (bool, np.bool_)):
             raise ValueError(f"miss_terminates must be True or False (got {miss_terminates!r})")
         self.miss_terminates = bool(miss_terminates)
-        offset = float(target_offset)
-        if not np.isfinite(offset):
-            raise ValueError(f"target_offset must be a finite distance in m (got {target_offset!r})")
+        offset = check_distance("target_offset", target_offset, signed=True)
         # progress targets: each gate's centre moved `offset` m along its passing direction
         self.targets = self.centres.copy()
         self.targets[:-1] += offset * self.rotations[:-1, :, 0]
-        self.approach_distance = float(approach_distance)
-        if not (np.isfinite(self.approach_distance) and self.approach_distance >= 0):
-            raise ValueError("approach_distance must be a distance >= 0 m (0: no approach "
-                             f"funnel; got {approach_distance!r})")
+        self.approach_distance = check_distance("approach_distance (0: no approach funnel)",
+                                                approach_distance)
         self.approach_radius = check_positive("approach_radius", approach_radius)
         # approach points, approach_distance m before each gate centre (the finish: itself)
         self.approach_points = self.targets.copy()
@@ -563,9 +571,10 @@ class RaceEnv(BatchedEnv):
     in s, present only then). Truncation: after ``max_episode_steps`` steps (default
     ``episode_seconds * control_hz``). Gate passages, misses and collisions are tested on the
     chord between consecutive control instants (collisions every 5 cm along it). A non-finite
-    state, observation or reward (or rotor command or disturbance) also terminates, with
-    ``info["error"]`` naming the cause; that step's observation is made finite and its reward
-    is the sum of the finite terms (:func:`~quadrace_env.envs.base.guarded_step`). After the
+    state, observation or reward (or rotor command or disturbance), or an observation outside
+    the observation space, also terminates, with ``info["error"]`` naming the cause; that
+    step's observation is made finite and clipped into the space, and its reward is the sum of
+    the finite terms (:func:`~quadrace_env.envs.base.guarded_step`). After the
     episode ends, ``step`` raises :class:`~quadrace_env.envs.base.ResetNeededError` until
     ``reset`` (Gymnasium's convention; :class:`RaceVectorEnv` resets members itself).
 
@@ -578,21 +587,21 @@ class RaceEnv(BatchedEnv):
     | ``disturbance`` | ``"none"`` | ``none``, ``square`` (7.3.1), ``sine`` (7.40), ``wind`` (7.3.3) |
     | ``wind_speed`` | ``5.0`` | mean wind speed, m/s |
     | ``disturbance_kwargs`` | ``None`` | parameters of the disturbance class |
-    | ``control_hz`` / ``sim_hz`` | ``100`` / ``500`` | control and physics rates, Hz |
+    | ``control_hz`` / ``sim_hz`` | ``100`` / ``500`` | Hz (<= 1e4, 1e5; ratio <= 1000) |
     | ``episode_seconds`` | ``30`` | episode length before truncation, s |
     | ``domain_randomization`` | ``None`` | ranges: ``mass``, ``thrust_max`` (scales), ``wind_speed`` (m/s) |
     | ``progress_weight``, ``gate_weight`` | 1, 10 | reward weights |
     | ``crash_weight``, ``rate_weight`` | 10, 1e-3 | reward weights |
     | ``time_weight`` | 0 | reward per second of flight (negative) |
     | ``finish_radius`` | ``1.0`` | m |
-    | ``target_offset`` | ``0`` | progress target beyond each gate centre, m |
+    | ``target_offset`` | ``0`` | progress target beyond each gate centre, m (within ±1000) |
     | ``approach_distance``, ``approach_radius`` | ``0``, ``1`` | approach funnel: length, mouth radius, m |
     | ``miss_terminates`` | ``False`` | a missed gate ends the episode as a crash |
-    | ``start_noise`` | ``0.1`` | m |
+    | ``start_noise`` | ``0.1`` | m (<= 1000) |
     | ``max_body_rate``, ``rate_gain`` | ``8``, ``20`` | ctbr: rate scale (rad/s), loop gain (1/s) |
     | ``max_accel``, ``thrust_share`` | ``6``, ``0.95`` | acceleration: scale (m/s^2), thrust cap |
     | ``acceleration_clip`` | ``"vertical_first"`` | acceleration: ``vertical_first`` or ``direction`` |
-    | ``random_start``, ``start_speed`` | ``0``, ``2.0`` | P(start behind a random gate), top speed m/s |
+    | ``random_start``, ``start_speed`` | ``0``, ``2.0`` | P(start behind a random gate), top m/s (<= 100) |
     | ``replay_start``, ``replay_capacity`` | ``0``, ``256`` | P(start from a passage), records per gate |
     | ``render_mode`` | ``None`` | ``rgb_array`` or ``human`` |
 

@@ -20,6 +20,7 @@ from quadrace_env.envs.base import (
     BatchedVectorEnv,
     _Common,
     check_choice,
+    check_distance,
     check_positive,
     episode_steps,
 )
@@ -152,7 +153,10 @@ class TrackCore(BatchedCore):
                              "use base_controller='se3' or 'leso' (or residual_mode='wrench')")
         if residual_scale is None:
             residual_scale = RESIDUAL_SCALES[self.residual_mode]
-        scale = np.asarray(residual_scale, dtype=float)
+        try:
+            scale = np.asarray(residual_scale, dtype=float)
+        except (TypeError, ValueError):  # strings, tables: the message below
+            scale = np.full(1, np.nan)
         if scale.shape != (4,) or not np.all(np.isfinite(scale)) or np.any(scale < 0):
             raise ValueError("residual_scale must be 4 finite numbers >= 0 (wrench: collective "
                              "N and moments N m; force: force N and yaw moment N m) (got "
@@ -193,13 +197,12 @@ class TrackCore(BatchedCore):
             if not (np.isfinite(val) and val >= 0):
                 raise ValueError(f"{k}_weight must be a finite number >= 0 (got {val})")
         self.max_error = check_positive("max_position_error", max_position_error)
-        self.start_noise = float(start_noise)
-        if not (np.isfinite(self.start_noise) and self.start_noise >= 0):
-            raise ValueError(f"start_noise must be >= 0 m (got {start_noise!r})")
+        self.start_noise = check_distance("start_noise", start_noise)
         self.sim = common.make_sim(num)
         self.controller = None if self.base_name == "none" else make_controller(self.base_name, v)
         self.gates = CourseMonitor(self.course, num,
-                                   margin=check_positive("bounds_margin", bounds_margin))
+                                   margin=check_distance("bounds_margin", bounds_margin,
+                                                         positive=True))
         self.wrench_scale = np.array([v.mass * v.gravity, 0.5, 0.5, 0.1])
         self.base_wrench = np.zeros((num, 4))
         self.base_wrench[:, 0] = v.mass * v.gravity
@@ -415,8 +418,9 @@ class TrackEnv(BatchedEnv):
     ``max_position_error`` m (``info["lost"]``). Truncation: ``max_episode_steps`` (default
     ``episode_seconds * control_hz``; without either, the reference's length, so the
     reference's end terminates first). A non-finite state, observation or reward (or rotor
-    command or disturbance) also terminates, with ``info["error"]`` naming the cause; that
-    step's observation is made finite and its reward is the sum of the finite terms
+    command or disturbance), or an observation outside the observation space, also
+    terminates, with ``info["error"]`` naming the cause; that step's observation is made
+    finite and clipped into the space, and its reward is the sum of the finite terms
     (:func:`~quadrace_env.envs.base.guarded_step`). After the episode ends, ``step`` raises
     :class:`~quadrace_env.envs.base.ResetNeededError` until ``reset`` (Gymnasium's convention;
     :class:`TrackVectorEnv` resets members itself).
@@ -434,7 +438,7 @@ class TrackEnv(BatchedEnv):
     | ``residual_scale`` | by mode | per unit action (see Action Space) |
     | ``disturbance`` | ``"wind"`` | ``none``, ``square``, ``sine``, ``wind`` |
     | ``wind_speed`` | ``5.0`` | mean wind speed, m/s |
-    | ``control_hz`` / ``sim_hz`` | ``100`` / ``500`` | Hz |
+    | ``control_hz`` / ``sim_hz`` | ``100`` / ``500`` | Hz (<= 1e4, 1e5; ratio <= 1000) |
     | ``domain_randomization`` | ``None`` | ranges: ``mass``, ``thrust_max`` (scales), ``wind_speed`` (m/s) |
     | ``*_weight`` | see Rewards | reward weights |
     | ``max_position_error`` | ``2.0`` | m |
