@@ -9,6 +9,12 @@ An entry is written atomically (a hidden temporary file renamed into place), so 
 at any moment leaves either no entry or a whole one, never a half-written file under the
 entry's name; an entry that does not read back whole (truncated, corrupt) is re-planned. A
 write that fails (a full disk, a read-only cache) is a warning, and the plan is used uncached.
+
+A write killed between its temporary file and the rename (a SIGKILL, a power cut) leaves the
+hidden temporary file (``.<entry>.<random>.tmp.npz``). It is never read: entry names never start
+with a dot, and a lookup opens only its entry's exact name. Each plan that misses the cache
+removes those older than :data:`~quadrace_env.io.STALE_AFTER_S` (an hour untouched: a live
+write by another process, a Ray worker sharing the cache, renames its file within seconds).
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from pathlib import Path
 from planners.planner import PlanOptions, plan
 from planners.trajectory import SampledTrajectory, load_trajectory
 from quadrace_env.course import Course, course_digest, course_key, load_course
+from quadrace_env.io import remove_stale_temporaries
 
 __all__ = ["cache_dir", "cached_plan", "course_digest", "entry_path"]
 
@@ -78,6 +85,7 @@ def cached_plan(course: str | Course, options: PlanOptions | None = None, *,
             return load_trajectory(path)
         except ValueError:  # truncated, corrupt or incomplete (read_npz reads it all)
             path.unlink(missing_ok=True)  # a corrupt cache entry is re-planned
+    remove_stale_temporaries(path.parent)  # what killed writes left (never read)
     result = plan(c, opt)
     meta = {"course": c.name, "options": opt.as_task()}
     try:

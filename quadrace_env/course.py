@@ -356,11 +356,20 @@ def available_courses() -> list[str]:
     return sorted(p.name[: -len(".toml")] for p in _COURSES.iterdir() if p.name.endswith(".toml"))
 
 
+def _is_real(x: Any) -> bool:
+    """A real number as a course file holds one: int or float (numpy's too), not bool or str."""
+    return isinstance(x, int | float | np.integer | np.floating) and not isinstance(x, bool | np.bool_)
+
+
 def _vector(value: Any, where: str, *, allow_nan: bool) -> np.ndarray:
+    numeric = (value.dtype.kind in "iuf" if isinstance(value, np.ndarray)
+               else isinstance(value, list | tuple) and all(map(_is_real, value)))
+    if not numeric:  # numpy would read "1" or true as a number
+        raise CourseError(f"{where}: must be a list of 3 numbers (got {value!r:.60})")
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as exc:
-        raise CourseError(f"{where}: must be a list of 3 numbers (got {value!r})") from exc
+        raise CourseError(f"{where}: must be a list of 3 numbers (got {value!r:.60})") from exc
     if arr.shape != (3,):
         raise CourseError(f"{where}: must have exactly 3 entries [x, y, z] (got {value!r})")
     if np.any(np.isinf(arr)) or (not allow_nan and np.any(np.isnan(arr))):
@@ -372,12 +381,7 @@ def _vector(value: Any, where: str, *, allow_nan: bool) -> np.ndarray:
 
 
 def _number(value: Any, where: str) -> float:
-    if (
-        isinstance(value, bool)
-        or not isinstance(value, int | float)
-        or not math.isfinite(value)
-        or value <= 0
-    ):
+    if not _is_real(value) or not math.isfinite(value) or value <= 0:
         raise CourseError(f"{where}: must be a finite number > 0 m (got {value!r})")
     return float(value)
 
@@ -471,14 +475,19 @@ def course_from_dict(data: dict, *, source: str = "<dict>") -> Course:
         )
     name = data.get("name", Path(source).stem)
     if not isinstance(name, str):
-        raise CourseError(f"{source}: name must be a string")
+        raise CourseError(f"{source}: name must be a string (got {type(name).__name__} "
+                          f"{name!r:.40})")
+    description = data.get("description", "")
+    if not isinstance(description, str):
+        raise CourseError(f"{source}: description must be a string (got "
+                          f"{type(description).__name__} {description!r:.40})")
     return Course(
         name=name,
         start=start,
         finish=finish,
         gates=tuple(gates),
         obstacles=tuple(obstacles),
-        description=str(data.get("description", "")),
+        description=description,
         source=source,
     )
 

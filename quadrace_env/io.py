@@ -6,15 +6,20 @@ library writes by file name (matplotlib's ``savefig``, Pillow, an encoder) insid
 :func:`atomic_path`.
 
 Also the up-front checks of output paths (:func:`check_output_file`, :func:`check_output_dir`)
-that the command lines run before any long work, and :func:`read_npz`, which reads a whole
-``.npz`` at once so that a truncated or corrupt archive is one ``ValueError`` naming the file.
+that the command lines run before any long work, :func:`read_npz`, which reads a whole
+``.npz`` at once so that a truncated or corrupt archive is one ``ValueError`` naming the file,
+:func:`save_figure` (a matplotlib figure saved through :func:`atomic_path`) and
+:func:`remove_stale_temporaries`, which clears the temporary files of writes killed before
+their rename (a SIGKILL leaves one behind; no reader ever takes it for the file itself).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import tempfile
+import time
 import zipfile
 import zlib
 from collections.abc import Iterator, Mapping, Sequence
@@ -23,7 +28,13 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_json", "read_json", "read_npz", "npz_meta",
-           "NpzContents", "NPZ_READ_ERRORS", "check_output_file", "check_output_dir"]
+           "NpzContents", "NPZ_READ_ERRORS", "check_output_file", "check_output_dir", "save_figure",
+           "is_temporary", "remove_stale_temporaries", "STALE_AFTER_S"]
+
+#: how long (seconds since its last change) a temporary file of :func:`atomic_path` must have
+#: lain untouched before :func:`remove_stale_temporaries` takes it for a killed write's: a live
+#: write renames its file within seconds, so an hour leaves every live one alone
+STALE_AFTER_S = 3600.0
 
 #: what reading a damaged ``.npz`` raises, by layer: the zip container (truncated: no central
 #: directory; a flipped bit: bad CRC), the deflate stream, a member cut short (numpy's header
@@ -73,6 +84,54 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def is_temporary(path: str | Path) -> bool:
+    """Whether ``path``'s name is one :func:`atomic_path` gives its temporary files.
+
+    ``.<stem>.<random>.tmp<.suffix>``: hidden, so no name a writer is asked for (the plan
+    cache's entries, a run's files) is ever one.
+    """
+    return re.fullmatch(r"\..+\.tmp(\.\w+)?", Path(path).name) is not None
+
+
+def remove_stale_temporaries(folder: str | Path, *, older_than: float = STALE_AFTER_S
+                             ) -> list[Path]:
+    """Remove the temporary files of writes killed before their rename; returns those removed.
+
+    A file of ``folder`` (not its subfolders) counts when its name is :func:`atomic_path`'s
+    (:func:`is_temporary`) and it is unchanged for ``older_than`` seconds, so that a folder
+    several processes write at once (the plan cache) keeps every live write's file. A file that
+    vanishes meanwhile (another process's cleanup) or cannot be removed is skipped.
+    """
+    folder = Path(folder)
+    now = time.time()
+    removed = []
+    try:
+        entries = list(folder.iterdir())
+    except OSError:  # missing, or unreadable: nothing of ours to clean
+        return removed
+    for p in entries:
+        if not is_temporary(p):
+            continue
+        try:
+            if p.is_file() and now - p.stat().st_mtime >= older_than:
+                p.unlink()
+                removed.append(p)
+        except OSError:
+            continue
+    return removed
+
+
+def save_figure(fig: Any, path: str | Path, **kwargs: Any) -> Path:
+    """``fig.savefig`` (matplotlib) to ``path`` atomically; ``kwargs`` go to ``savefig``.
+
+    The format follows ``path``'s suffix (the temporary file keeps it); returns ``path``.
+    """
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, **kwargs)
+    return path
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:

@@ -628,6 +628,24 @@ API_CASES = [
      r"gates must be an array of tables"),
     ("course-obstacles-table", lambda f: course_from_dict(_course(obstacles=OBSTACLE)),
      CourseError, r"obstacles must be an array of tables .*got dict"),
+    ("course-position-strings", lambda f: course_from_dict(_course(
+        start={"position": ["1", "2", "3"]})), CourseError,
+     r"start\.position: must be a list of 3 numbers \(got \['1', '2', '3'\]\)"),
+    ("course-gate-position-bools", lambda f: course_from_dict(_course(
+        gates=[dict(GATE, position=[True, 0.0, 0.0])])), CourseError,
+     r"gates\[0\]\.position: must be a list of 3 numbers \(got \[True"),
+    ("course-velocity-string-nan", lambda f: course_from_dict(_course(
+        start={"position": [0.0, 0.0, 0.0], "velocity": ["nan", 0.0, 0.0]})), CourseError,
+     r"start\.velocity: must be a list of 3 numbers"),
+    ("course-obstacle-centre-strings", lambda f: course_from_dict(_course(
+        obstacles=[dict(OBSTACLE, centre=["3", "1", "-1"])])), CourseError,
+     r"obstacles\[0\]\.centre: must be a list of 3 numbers"),
+    ("course-description-int", lambda f: course_from_dict(_course(description=5)), CourseError,
+     r"description must be a string \(got int 5\)"),
+    ("course-description-table", lambda f: course_from_dict(_course(description={"a": 1})),
+     CourseError, r"description must be a string \(got dict"),
+    ("course-name-list", lambda f: course_from_dict(_course(name=["x"])), CourseError,
+     r"name must be a string \(got list"),
     ("course-not-a-table", lambda f: course_from_dict([1, 2]), CourseError,
      r"a course must be a table \(got list\)"),
     ("course-200k-gates", lambda f: course_from_dict(_gates(200_000)), CourseError,
@@ -1453,14 +1471,45 @@ def test_a_killed_plan_leaves_no_cache_entry_and_the_next_call_replans(files, tm
     course, options = load_course(files["hop"]), PlanOptions(**FAST_PLAN)
     entry = entry_path(course, options)
     assert not entry.exists()
-    left = [p.name for p in (tmp_path / "cache").iterdir()]
-    assert len(left) == 1 and left[0].startswith(".") and left[0].endswith(".tmp.npz"), left
+    left = list((tmp_path / "cache").iterdir())
+    assert len(left) == 1 and left[0].name.startswith(".") and left[0].name.endswith(".tmp.npz")
+    an_hour_ago = time.time() - io_module.STALE_AFTER_S - 1
+    os.utime(left[0], (an_hour_ago, an_hour_ago))  # the killed write's file, long untouched
+    live = tmp_path / "cache" / f".{entry.stem}.live.tmp.npz"  # another process writing now
+    live.write_bytes(b"half")
     calls = _counting_plans(monkeypatch)
     traj = cached_plan(course, options)
     assert calls == ["hop"] and entry.is_file()  # planned again, not taken from the temporary
     assert 0.5 < traj.duration < 5.0
+    assert sorted((tmp_path / "cache").iterdir()) == sorted([entry, live])  # the stale one gone
     cached_plan(course, options)
     assert calls == ["hop"]  # and now reused
+
+
+# (name, file name, seconds since its last change, removed): only atomic_path's temporary
+# files, and only those a live write cannot own any more
+STALE_CASES = [
+    ("stale-temporary", ".plan-x.k2j4.tmp.npz", 7200, True),
+    ("stale-temporary-no-suffix", ".notes.a1b2.tmp", 7200, True),
+    ("live-temporary", ".plan-x.k2j4.tmp.npz", 5, False),
+    ("an-entry", "plan-x.npz", 7200, False),
+    ("hidden-not-temporary", ".keep", 7200, False),
+    ("tmp-in-the-middle", ".plan.tmp.npz.bak", 7200, False),
+]
+
+
+@pytest.mark.parametrize("name, file, age, removed", STALE_CASES, ids=[c[0] for c in STALE_CASES])
+def test_only_stale_temporary_files_are_removed(tmp_path, name, file, age, removed):
+    path = tmp_path / file
+    path.write_bytes(b"x")
+    os.utime(path, (time.time() - age, time.time() - age))
+    assert io_module.remove_stale_temporaries(tmp_path) == ([path] if removed else [])
+    assert path.exists() != removed
+    folder = tmp_path / ".a_folder.k2j4.tmp"  # a folder is never removed
+    folder.mkdir()
+    os.utime(folder, (time.time() - 7200, time.time() - 7200))
+    assert io_module.remove_stale_temporaries(tmp_path) == [] and folder.is_dir()
+    assert io_module.remove_stale_temporaries(tmp_path / "missing") == []  # nothing to clean
 
 
 def test_a_failing_cache_write_warns_and_uses_the_plan(files, tmp_path, monkeypatch):
