@@ -5,13 +5,13 @@ Run: ``python benchmarks/bench_controllers.py [--seconds 1.0]``.
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import numpy as np
 
 from controllers.tracking import make_controller
 from planners.trajectory import TrajectoryPoint
+from quadrace_env.cli import ArgumentParser, positive_float
 from quadrace_env.dynamics import hover_state
 from quadrace_env.vehicle import load_vehicle
 
@@ -33,10 +33,11 @@ def bench(name: str, batch: int, seconds: float) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, allow_abbrev=False)
-    ap.add_argument("--seconds", type=float, default=1.0)
-    args = ap.parse_args()
+def main(argv: list[str] | None = None) -> None:
+    ap = ArgumentParser(description=__doc__)
+    ap.add_argument("--seconds", type=positive_float, default=1.0,
+                    help="time per controller and batch size (finite, > 0)")
+    args = ap.parse_args(argv)
     print(f"{'controller':<12}{'batch':>7}{'updates/s':>12}{'vehicle-updates/s':>19}")
     for name in ("se3", "se3i", "leso"):
         for b in (1, 1024):

@@ -6,13 +6,13 @@ Prints one table and the machine it ran on.
 
 from __future__ import annotations
 
-import argparse
 import os
 import platform
 import time
 
 import numpy as np
 
+from quadrace_env.cli import ArgumentParser, at_least, positive_float
 from quadrace_env.dynamics import hover_state, step
 from quadrace_env.vehicle import load_vehicle
 
@@ -46,11 +46,12 @@ def bench(batch: int, seconds: float, dt: float = 2e-3) -> tuple[float, int]:
             return n / elapsed, n
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, allow_abbrev=False)
-    ap.add_argument("--seconds", type=float, default=1.0, help="time per batch size")
-    ap.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024, 16384])
-    args = ap.parse_args()
+def main(argv: list[str] | None = None) -> None:
+    ap = ArgumentParser(description=__doc__)
+    ap.add_argument("--seconds", type=positive_float, default=1.0,
+                    help="time per batch size (finite, > 0)")
+    ap.add_argument("--batches", type=at_least(1), nargs="+", default=[1, 64, 1024, 16384])
+    args = ap.parse_args(argv)
     print(f"machine: {machine()}")
     print(f"{'batch':>7} {'steps/s':>12} {'vehicle-steps/s':>16} {'us/step':>10}")
     for b in args.batches:

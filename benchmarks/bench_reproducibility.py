@@ -26,6 +26,15 @@ from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
 from planners.reproduce import STAGES_6_2, TABLE_8_2
+from quadrace_env.cli import (
+    ArgumentParser,
+    at_least,
+    output_dir_for,
+    output_file,
+    positive_float,
+    report_errors,
+)
+from quadrace_env.io import atomic_write_json, read_json
 
 GOAL = 0.005  # largest spread of a row's laps
 
@@ -141,33 +150,44 @@ def _update_docs(path: Path, table: str) -> None:
     atomic_write_bytes(path, text.encode())
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter,
-                                 allow_abbrev=False)
+def main(argv: list[str] | None = None) -> int:
+    ap = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--rows", nargs="+", default=list(ROWS), choices=list(ROWS))
     ap.add_argument("--kernels", nargs="+", default=None,
                     help="OPENBLAS_CORETYPE values (default: every one this machine accepts)")
-    ap.add_argument("--threads", nargs="+", type=int, default=[1, 2])
+    ap.add_argument("--threads", nargs="+", type=at_least(1), default=[1, 2])
     ap.add_argument("--quick", action="store_true",
                     help=f"kernels {', '.join(QUICK_KERNELS)} only (those accepted)")
-    ap.add_argument("--jobs", type=int, default=2, help="subprocesses at once")
-    ap.add_argument("--timeout", type=float, default=900.0, help="per plan, s")
-    ap.add_argument("--out", default="outputs/repro")
+    ap.add_argument("--jobs", type=at_least(1), default=2, help="subprocesses at once")
+    ap.add_argument("--timeout", type=positive_float, default=900.0, help="per plan, s")
+    ap.add_argument("--out", type=output_dir_for("reproducibility.json"), default="outputs/repro",
+                    help="folder of reproducibility.json (replaced; --resume keeps its plans)")
     ap.add_argument("--resume", action="store_true",
                     help="keep the finished plans of OUT/reproducibility.json, run the rest")
-    ap.add_argument("--update-docs", default=None, metavar="FILE",
+    ap.add_argument("--update-docs", type=output_file(".md file"), default=None, metavar="FILE",
                     help="write the table into FILE's marked section (docs/results.md)")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     if args.worker:
         print(json.dumps(worker(args.worker)))
         return 0
-    if args.jobs < 1 or any(t < 1 for t in args.threads):
-        ap.error("--jobs and --threads must be >= 1")
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        ap.error(f"--out {out} is a file; give a folder")
+    out = args.out
+    saved = out / "reproducibility.json"
+    if args.update_docs is not None and args.update_docs.exists():
+        try:  # read now, not after the hours of planning
+            args.update_docs.read_text()
+        except (OSError, UnicodeDecodeError) as exc:
+            ap.error(f"--update-docs {args.update_docs}: cannot be read as text ({exc})")
+    if saved.exists() and not args.resume:  # make repro starts afresh: say so before the work
+        print(f"note: {saved} (an earlier run) is replaced as the plans finish; --resume keeps "
+              "its finished plans", flush=True)
+    earlier_runs: dict = {}
+    if args.resume and saved.is_file():  # keep the finished plans of an earlier run
+        earlier = read_json(saved)
+        earlier_runs = earlier.get("runs") if isinstance(earlier, dict) else None
+        if not isinstance(earlier_runs, dict):
+            raise ValueError(f"{saved}: not a reproducibility.json (no 'runs' table); choose "
+                             "another --out, or start afresh without --resume")
     accepted = accepted_kernels(args.kernels or (QUICK_KERNELS if args.quick else CANDIDATES))
     kernels = list(accepted)
     if not kernels:
@@ -178,14 +198,11 @@ def main() -> int:
           + ", ".join(f"{k} -> {v}" for k, v in accepted.items()) + f"; threads {args.threads}; "
           f"{len(args.rows)} rows x {len(configs)} configurations, {args.jobs} at once",
           flush=True)
-    from quadrace_env.io import atomic_write_json, read_json
 
     results: dict = {row: {} for row in args.rows}
-    saved = out / "reproducibility.json"
-    if args.resume and saved.is_file():  # keep the finished plans of an earlier run
-        for row, runs in read_json(saved).get("runs", {}).items():
-            if row in results:
-                results[row] = {c: r for c, r in runs.items() if r.get("ok")}
+    for row, runs in earlier_runs.items():
+        if row in results and isinstance(runs, dict):
+            results[row] = {c: r for c, r in runs.items() if isinstance(r, dict) and r.get("ok")}
     tasks = [(row, k, t) for row in args.rows for k, t in configs
              if f"{k}/{t}" not in results[row]]
     print(f"{len(tasks)} plans to run ({sum(map(len, results.values()))} kept)", flush=True)
@@ -235,7 +252,7 @@ def main() -> int:
     atomic_write_json(saved,
                       {"kernels": accepted, "threads": args.threads, "goal": GOAL,
                        "summary": summary, "runs": results})
-    print(f"wrote {out / 'reproducibility.json'}")
+    print(f"wrote {saved}")
     if args.update_docs:
         header = ("Kernels (OPENBLAS_CORETYPE -> kernel): "
                   + ", ".join(f"{k} -> {v}" for k, v in accepted.items())
@@ -247,4 +264,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(report_errors("bench_reproducibility", main))

@@ -12,7 +12,8 @@ The grid's rows (one ``lambda(0)`` each) are independent: each is searched on a 
 of its own, built from the course, options, vehicle and waypoints of the driver's, so
 ``python -m studies run boundary_search --workers N`` searches N rows at once (Ray) with the
 same lap times. Finished rows are checkpointed atomically next to the plot (``FILE`` with
-``.json``); ``--resume`` skips them.
+``.json``); ``--resume`` skips them, and a start without it over an earlier checkpoint is refused
+unless ``--overwrite``.
 """
 
 from __future__ import annotations
@@ -26,9 +27,11 @@ import numpy as np
 
 from planners.mapping import boundary_mapping
 from planners.planner import PlanOptions, _stage1, make_context
+from quadrace_env.cli import ArgumentParser, at_least, output_file, report_errors
 from quadrace_env.course import load_course
 from quadrace_env.distributed import map_tasks
-from quadrace_env.io import atomic_write_json, read_json
+from quadrace_env.io import atomic_write_json, save_figure
+from studies import add_restart_options, resumed_checkpoint
 
 
 def grid_row(course, opt, vehicle, waypoints, lam0: float, grid: list[float]) -> list:
@@ -47,18 +50,33 @@ def grid_row(course, opt, vehicle, waypoints, lam0: float, grid: list[float]) ->
     return row
 
 
+#: the picture formats --plot may end in (matplotlib picks the format by the suffix)
+PLOT_SUFFIXES = (".png", ".pdf", ".svg")
+
+
 def main(argv=None, *, workers: int = 1, address: str | None = None) -> int:
     """Run the study; ``workers``/``address`` as in :func:`quadrace_env.distributed.map_tasks`."""
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter,
-                                 allow_abbrev=False)
+    ap = ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--course", default="thesis-6.2")
     ap.add_argument("--layout", default="standard")
-    ap.add_argument("--max-lambda", type=int, default=60, help="grid 1..N (thesis: 100)")
+    ap.add_argument("--max-lambda", type=at_least(1), default=60, help="grid 1..N (thesis: 100)")
     ap.add_argument("--path-kind", default="polynomial", choices=["polynomial", "piecewise"])
-    ap.add_argument("--plot", type=Path, default=Path("outputs/studies/boundary_search.png"))
-    ap.add_argument("--resume", action="store_true",
-                    help="skip the grid rows saved next to --plot (FILE with .json)")
+    ap.add_argument("--plot", type=output_file(".png file"),
+                    default=Path("outputs/studies/boundary_search.png"),
+                    help="the picture; the grid's checkpoint is kept beside it (FILE with .json)")
+    add_restart_options(ap, "--plot's .json")
     args = ap.parse_args(argv)
+    if args.plot.suffix.lower() not in PLOT_SUFFIXES:
+        ap.error(f"--plot must end in {', '.join(PLOT_SUFFIXES)} (got {args.plot.name!r})")
+    ckpt = args.plot.with_suffix(".json")
+    config = {"course": args.course, "layout": args.layout, "max_lambda": args.max_lambda,
+              "path_kind": args.path_kind}
+    rows: dict[int, list] = {}
+    saved = resumed_checkpoint(ckpt, args, ("config", "rows"), option="--plot")
+    if saved is not None:  # checked before the algorithm's own search
+        if saved["config"] != config:
+            ap.error(f"{ckpt} was made with other settings {saved['config']}; use another --plot")
+        rows = {int(k): v for k, v in saved["rows"].items()}
     course = load_course(args.course)
     opt = PlanOptions.thesis(layout=args.layout, path_kind=args.path_kind)
     base = make_context(course, opt)
@@ -72,15 +90,6 @@ def main(argv=None, *, workers: int = 1, address: str | None = None) -> int:
     alg = {"lambda0": l0, "lambda1": l1, "lap_time_s": stage.lap_time, "wall_time_s": t_alg,
            "evaluations": stage.evaluations}
     grid = np.arange(1, args.max_lambda + 1, dtype=float)
-    ckpt = args.plot.with_suffix(".json")
-    config = {"course": args.course, "layout": args.layout, "max_lambda": args.max_lambda,
-              "path_kind": args.path_kind}
-    rows: dict[int, list] = {}
-    if args.resume and ckpt.exists():
-        saved = read_json(ckpt)
-        if saved["config"] != config:
-            ap.error(f"{ckpt} was made with other settings {saved['config']}; use another --plot")
-        rows = {int(k): v for k, v in saved["rows"].items()}
     todo = {i: (course, opt, base.vehicle, base.waypoints, float(a), grid.tolist())
             for i, a in enumerate(grid) if i not in rows}
     t0 = time.perf_counter()
@@ -92,6 +101,7 @@ def main(argv=None, *, workers: int = 1, address: str | None = None) -> int:
     times = np.array([[np.nan if t is None else t for t in rows[i]] for i in range(len(grid))])
     if np.all(np.isnan(times)):
         print(json.dumps({"algorithm": alg, "exhaustive": None, "note": "no feasible grid pair"}))
+        print(f"saved {ckpt}")
         return 1
     i, j = np.unravel_index(np.nanargmin(times), times.shape)
     best = {"lambda0": grid[i], "lambda1": grid[j], "lap_time_s": float(times[i, j]),
@@ -109,11 +119,11 @@ def main(argv=None, *, workers: int = 1, address: str | None = None) -> int:
     ax.plot(grid[i], grid[j], "wo", label="exhaustive optimum")
     ax.set(xlabel="lambda(0)", ylabel="lambda(1)", title=f"{args.course}: feasible boundary values")
     ax.legend()
-    args.plot.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.plot, dpi=110)
-    print(f"saved {args.plot}")
+    save_figure(fig, args.plot, dpi=110)
+    plt.close(fig)
+    print(f"saved {ckpt} and {args.plot}")
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(report_errors("boundary_search", main))

@@ -10,21 +10,26 @@ interquartile range of the rms and max position errors and the LESO/SE(3) ratios
 Every flight (case, seed, controller) is independent and seeded by its own seed, so
 ``python -m studies run controller_wind --workers N`` flies them on N processes (Ray) with the
 same numbers. Each flight's metrics are checkpointed atomically in ``DIR/runs.json`` (keyed
-``case|seed|controller``); ``--resume`` skips the flights already there.
+``case|seed|controller``); ``--resume`` skips the flights already there (a start without it over
+an earlier run's checkpoint is refused unless ``--overwrite``).
 """
 
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import numpy as np
 
 from controllers.__main__ import evaluate
+from quadrace_env.cli import ArgumentParser, at_least, positive_float, report_errors
+from quadrace_env.course import load_course
 from quadrace_env.distributed import map_tasks
-from quadrace_env.io import atomic_write_json, read_json
+from quadrace_env.io import atomic_write_json
+from studies import add_output_options, resumed_checkpoint
 
 CONTROLLERS = ("se3", "se3i", "leso")
+#: what the study writes in --out
+OUTPUTS = ("runs.json", "summary.json")
 
 
 def summarise(rows):
@@ -47,14 +52,14 @@ def fly(course: str, controller: str, dist: str, speed: float, seed: int, noise:
 
 def main(argv=None, *, workers: int = 1, address: str | None = None) -> int:
     """Run the study; ``workers``/``address`` as in :func:`quadrace_env.distributed.map_tasks`."""
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter,
-                                 allow_abbrev=False)
-    ap.add_argument("--seeds", type=int, default=20)
-    ap.add_argument("--speeds", type=float, nargs="+", default=[3.0, 5.0, 8.0])
+    ap = ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--seeds", type=at_least(1), default=20)
+    ap.add_argument("--speeds", type=positive_float, nargs="+", default=[3.0, 5.0, 8.0],
+                    help="mean wind speeds, m/s (> 0; still air is always flown)")
     ap.add_argument("--course", default="thesis-6.2")
-    ap.add_argument("--out", type=Path, default=Path("outputs/studies/controller_wind"))
-    ap.add_argument("--resume", action="store_true", help="skip the flights saved in --out")
+    add_output_options(ap, "outputs/studies/controller_wind", OUTPUTS)
     args = ap.parse_args(argv)
+    load_course(args.course)  # a bad course stops here, not in the first flight
     cases = [(f"wind {s:g} m/s", "wind", s, 0.0, 0.0) for s in args.speeds]
     cases += [("still air", "none", 0.0, 0.0, 0.0),
               ("wind 5 m/s + 5 mm noise + 10 ms latency", "wind", 5.0, 0.005, 0.01)]
@@ -65,8 +70,8 @@ def main(argv=None, *, workers: int = 1, address: str | None = None) -> int:
                 flights[f"{label}|{seed}|{c}"] = (args.course, c, dist, speed, seed, noise, lat)
     ckpt = args.out / "runs.json"
     runs: dict[str, dict] = {}
-    if args.resume and ckpt.exists():
-        saved = read_json(ckpt)
+    saved = resumed_checkpoint(ckpt, args, ("course", "runs"))
+    if saved is not None:
         if saved["course"] != args.course:
             ap.error(f"{ckpt} was made on course {saved['course']}; use another --out")
         runs = saved["runs"]
@@ -97,4 +102,4 @@ def main(argv=None, *, workers: int = 1, address: str | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(report_errors("controller_wind", main))

@@ -9,9 +9,11 @@ does), plus the mean dense-check band violation; saves a JSON of every run and a
 
     python studies/heading_knots.py                    # 3 trajectories, under a minute
     python studies/heading_knots.py --trajectories 1000 --resume   # the thesis's study
+    python studies/heading_knots.py --overwrite        # afresh, over an earlier run in --out
 
 Results are checkpointed atomically after every trajectory (``runs.json``, keyed by trajectory
-index); ``--resume`` continues a run, skipping the trajectories already there. Trajectory ``i``
+index); ``--resume`` continues a run, skipping the trajectories already there (a start without
+it over an earlier run's checkpoint is refused unless ``--overwrite``). Trajectory ``i``
 draws its waypoints from its own seed, ``SeedSequence(seed).spawn(n)[i]``, so the numbers do not
 depend on how many run at once: ``python -m studies run heading_knots --workers N`` spreads the
 trajectories over N processes (Ray) and writes the same results (wall times aside).
@@ -29,8 +31,10 @@ from planners.errors import PlannerError
 from planners.heading import optimise_heading
 from planners.random_paths import random_planar_waypoints
 from planners.virtual import optimise_tau
+from quadrace_env.cli import ArgumentParser, at_least, positive_float, report_errors
 from quadrace_env.distributed import map_tasks
-from quadrace_env.io import atomic_write_json, read_json
+from quadrace_env.io import atomic_write_json, save_figure
+from studies import add_output_options, resumed_checkpoint
 
 TOLS = [0.26, 0.35, 0.44, 0.52, 0.61]
 KNOTS = [10, 15, 20, 25, 30]
@@ -126,12 +130,10 @@ def print_table(table, tols, knots, methods):
                 print(f"{tol:<12}{vals}")
 
 
-def plot(table, tols, knots, methods, path: Path):
-    import matplotlib
+def plot(table, tols, knots, methods, path: Path) -> None:
+    from planners.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     fig, axes = plt.subplots(len(methods), 2, figsize=(11, 3.6 * len(methods)), squeeze=False)
     for i, method in enumerate(methods):
         for k in knots:
@@ -147,30 +149,32 @@ def plot(table, tols, knots, methods, path: Path):
             ax.grid(alpha=0.3)
             ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, dpi=110)
     plt.close(fig)
+
+
+#: what the study writes in --out
+OUTPUTS = ("runs.json", "summary.json", "heading_knots.png")
 
 
 def main(argv=None, *, workers: int = 1, address: str | None = None) -> int:
     """Run the study; ``workers``/``address`` as in :func:`quadrace_env.distributed.map_tasks`."""
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter,
-                                 allow_abbrev=False)
-    ap.add_argument("--trajectories", type=int, default=3,
+    ap = ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--trajectories", type=at_least(1), default=3,
                     help="number of random trajectories (1000 = thesis)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--tols", type=float, nargs="+", default=TOLS)
-    ap.add_argument("--knots", type=int, nargs="+", default=KNOTS)
+    ap.add_argument("--seed", type=at_least(0), default=0)
+    ap.add_argument("--tols", type=positive_float, nargs="+", default=TOLS,
+                    help="heading tolerances theta_tol, rad")
+    ap.add_argument("--knots", type=at_least(2), nargs="+", default=KNOTS,
+                    help="unique knot counts")
     ap.add_argument("--methods", nargs="+", default=["penalty", "qp"], choices=["penalty", "qp"])
-    ap.add_argument("--out", type=Path, default=Path("outputs/studies/heading_knots"))
-    ap.add_argument("--resume", action="store_true", help="continue the run saved in --out")
+    add_output_options(ap, "outputs/studies/heading_knots", OUTPUTS)
     args = ap.parse_args(argv)
-    if args.trajectories < 1:
-        ap.error("--trajectories must be >= 1")
     ckpt = args.out / "runs.json"
     config = {"seed": args.seed, "tols": args.tols, "knots": args.knots, "methods": args.methods}
     runs: dict[int, list] = {}
-    if args.resume and ckpt.exists():
-        saved = read_json(ckpt)
+    saved = resumed_checkpoint(ckpt, args, ("config", "runs"))
+    if saved is not None:
         if saved["config"] != config:
             ap.error(f"{ckpt} was made with other settings {saved['config']}; use another --out")
         runs = load_runs(saved)
@@ -193,4 +197,4 @@ def main(argv=None, *, workers: int = 1, address: str | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(report_errors("heading_knots", main))

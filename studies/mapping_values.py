@@ -5,7 +5,8 @@ applied with 50 % chance per end, uniform in eq. 6.12's bounds); stage 1 by the 
 algorithm, then stage 2 with 5, 10, 15, 20, 25 and 30 unique mapping values and stage 3 with 15.
 Prints the mean percentage decrease of the lap time against optimiser iteration (every 10th)
 and saves the curves and a plot. Checkpointed atomically per trajectory (``runs.json``, keyed by
-trajectory index; ``--resume`` skips those already there). Trajectory ``i`` draws from its own
+trajectory index; ``--resume`` skips those already there, and a start without it over an earlier
+run's checkpoint is refused unless ``--overwrite``). Trajectory ``i`` draws from its own
 seed, ``SeedSequence(seed).spawn(n)[i]``, so ``python -m studies run mapping_values --workers N``
 spreads the trajectories over N processes (Ray) and gives the same numbers.
 
@@ -17,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 
@@ -27,9 +27,11 @@ from planners.planner import PlanOptions, _optimise, _stage1, make_context
 from planners.random_paths import random_planar_waypoints
 from planners.virtual import optimise_tau, virtual_conditions
 from planners.wsa import centre_waypoints
+from quadrace_env.cli import ArgumentParser, at_least, report_errors
 from quadrace_env.course import course_from_dict
 from quadrace_env.distributed import map_tasks
-from quadrace_env.io import atomic_write_json, read_json
+from quadrace_env.io import atomic_write_json, save_figure
+from studies import add_output_options, resumed_checkpoint
 
 COUNTS = [5, 10, 15, 20, 25, 30]
 
@@ -104,20 +106,22 @@ def pct_curves(runs, key, iters):
     return np.mean(curves, axis=0) if curves else np.full(iters + 1, np.nan)
 
 
+#: what the study writes in --out
+OUTPUTS = ("runs.json", "summary.json", "mapping_values.png")
+
+
 def main(argv=None, *, workers: int = 1, address: str | None = None) -> int:
     """Run the study; ``workers``/``address`` as in :func:`quadrace_env.distributed.map_tasks`."""
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter,
-                                 allow_abbrev=False)
-    ap.add_argument("--trajectories", type=int, default=3, help="thesis: 50")
-    ap.add_argument("--iterations", type=int, default=100)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", type=Path, default=Path("outputs/studies/mapping_values"))
-    ap.add_argument("--resume", action="store_true")
+    ap = ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--trajectories", type=at_least(1), default=3, help="thesis: 50")
+    ap.add_argument("--iterations", type=at_least(1), default=100)
+    ap.add_argument("--seed", type=at_least(0), default=0)
+    add_output_options(ap, "outputs/studies/mapping_values", OUTPUTS)
     args = ap.parse_args(argv)
     ckpt = args.out / "runs.json"
     runs: dict[int, dict] = {}
-    if args.resume and ckpt.exists():
-        saved = read_json(ckpt)
+    saved = resumed_checkpoint(ckpt, args, ("seed", "runs"))
+    if saved is not None:
         if saved["seed"] != args.seed or saved.get("iterations", args.iterations) != args.iterations:
             ap.error(f"{ckpt} was made with seed {saved['seed']} and iterations "
                      f"{saved.get('iterations')}; use another --out")
@@ -152,10 +156,11 @@ def main(argv=None, *, workers: int = 1, address: str | None = None) -> int:
         ax.grid(alpha=0.3)
         ax.legend()
     fig.tight_layout()
-    fig.savefig(args.out / "mapping_values.png", dpi=110)
+    save_figure(fig, args.out / "mapping_values.png", dpi=110)
+    plt.close(fig)
     print(f"saved {ckpt}, {args.out / 'summary.json'} and {args.out / 'mapping_values.png'}")
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(report_errors("mapping_values", main))

@@ -11,19 +11,18 @@ the teacher and retrains on the aggregate (the most recent ``--max-samples``). E
 is evaluated on its own seeds: completion rate, gates passed, lap time (planner + LESO: 14.96 s).
 
     python studies/race_dagger.py [--iterations 20] [--look 3] [--envs 32] [--seed 0]
-        [--out outputs/studies/race_dagger]
+        [--out outputs/studies/race_dagger] [--overwrite]
 
 Writes ``metrics.json`` (one row per iteration, with wall time) and ``policy.pt``
-(weights + observation normalisation) atomically after every iteration.
+(weights + observation normalisation) atomically after every iteration; an earlier run's are
+replaced only with ``--overwrite``.
 """
 
 from __future__ import annotations
 
-import argparse
 import io
 import json
 import time
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -33,8 +32,13 @@ import quadrace_env  # noqa: F401
 from controllers.tracking import LESOController
 from planners.cache import cached_plan
 from planners.planner import PlanOptions
+from quadrace_env.cli import ArgumentParser, at_least, report_errors
 from quadrace_env.dynamics import QuadState
 from quadrace_env.io import atomic_write_bytes, atomic_write_json
+from studies import add_output_options
+
+#: what the study writes in --out (each replaced atomically after every iteration)
+OUTPUTS = ("metrics.json", "policy.pt")
 
 
 class Teacher:
@@ -77,15 +81,19 @@ class Teacher:
 
 def main(argv: list[str] | None = None) -> dict:
     """Run the experiment (see the module docstring)."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
-    ap.add_argument("--iterations", type=int, default=20)
-    ap.add_argument("--look", type=int, default=3)
-    ap.add_argument("--envs", type=int, default=32)
-    ap.add_argument("--seed", type=int, default=0)
+    ap = ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--iterations", type=at_least(1), default=20)
+    ap.add_argument("--look", type=at_least(0), default=3)
+    ap.add_argument("--envs", type=at_least(1), default=32)
+    ap.add_argument("--seed", type=at_least(0), default=0)
     ap.add_argument("--course", default="thesis-8.1")
-    ap.add_argument("--max-samples", type=int, default=600_000)
-    ap.add_argument("--out", default="outputs/studies/race_dagger")
+    ap.add_argument("--max-samples", type=at_least(1), default=600_000)
+    add_output_options(ap, "outputs/studies/race_dagger", OUTPUTS, resumable=False)
     args = ap.parse_args(argv)
+    earlier = [f for f in OUTPUTS if (args.out / f).exists()]
+    if earlier and not args.overwrite:  # another run's policy, before the minutes of work
+        raise ValueError(f"{args.out} holds an earlier run ({', '.join(earlier)}); pass "
+                         "--overwrite to replace it, or choose another --out")
     torch.manual_seed(args.seed)
     n, dt, horizon = args.envs, 0.01, 2000
     env = gym.make_vec("quadrace/Race-v0", num_envs=n, vectorization_mode="vector_entry_point",
@@ -154,7 +162,7 @@ def main(argv: list[str] | None = None) -> dict:
         return {"completion_rate": float(success.mean()), "gates_passed_mean": float(gates.mean()),
                 "lap_time_median": None if np.all(np.isnan(lap)) else float(np.nanmedian(lap))}
 
-    out = Path(args.out)
+    out = args.out
     t0 = time.perf_counter()
     x, y = rollout(1.0, args.seed)
     rows = []
@@ -164,14 +172,16 @@ def main(argv: list[str] | None = None) -> dict:
                **evaluate(50_000 + it), "wall_s": round(time.perf_counter() - t0, 1)}
         rows.append(row)
         print(json.dumps(row), flush=True)
-        atomic_write_json(out / "metrics.json", {"rows": rows, "args": vars(args)})
+        atomic_write_json(out / "metrics.json", {"rows": rows,
+                                                 "args": {**vars(args), "out": str(out)}})
         buf = io.BytesIO()
         torch.save({"state_dict": net.state_dict(), **norm}, buf)
         atomic_write_bytes(out / "policy.pt", buf.getvalue())
         xn, yn = rollout(0.5 ** (it + 1), args.seed + 100 + it)
         x, y = np.concatenate([x, xn])[-args.max_samples:], np.concatenate([y, yn])[-args.max_samples:]
+    print(f"saved {out / 'metrics.json'} and {out / 'policy.pt'}")
     return {"rows": rows}
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(report_errors("race_dagger", lambda: main() and 0))

@@ -14,13 +14,13 @@ the unit-speed condition of eq. 3.69; draws whose parameters make a curve singul
 
 from __future__ import annotations
 
-import argparse
 import json
-from pathlib import Path
 
 import numpy as np
 
 from planners.subriemannian import CurveError, multiple_velocity_curve, single_velocity_curve
+from quadrace_env.cli import ArgumentParser, at_least, output_dir_for, report_errors
+from quadrace_env.io import save_figure
 
 
 def single(n: int, rng: np.random.Generator) -> np.ndarray:
@@ -61,10 +61,11 @@ def multiple(n: int, rng: np.random.Generator) -> np.ndarray:
 
 def main(argv: list[str] | None = None) -> dict:
     """Run both Monte Carlo sets, print their extents and save the figure."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0], allow_abbrev=False)
-    ap.add_argument("--n", type=int, default=1000)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default="outputs/studies")
+    ap = ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=at_least(1), default=1000, help="curves per set")
+    ap.add_argument("--seed", type=at_least(0), default=0)
+    ap.add_argument("--out", type=output_dir_for("reachable_sets.png"), default="outputs/studies",
+                    help="output folder: reachable_sets.png (replaced)")
     args = ap.parse_args(argv)
     rng = np.random.default_rng(args.seed)
     sets = {"single": single(args.n, rng), "multiple": multiple(args.n, rng)}
@@ -85,13 +86,11 @@ def main(argv: list[str] | None = None) -> dict:
             ax.plot(p[:, 0], p[:, 1], p[:, 2], lw=0.4, alpha=0.5)
         ax.set(title=f"{name} velocity reachable set (T = 1, unit speed)", xlabel="x1^s",
                ylabel="x2^s", zlabel="x3^s")
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out / "reachable_sets.png", dpi=100)
+    picture = save_figure(fig, args.out / "reachable_sets.png", dpi=100)
     plt.close(fig)
-    print(f"saved {out / 'reachable_sets.png'}")
+    print(f"saved {picture}")
     return summary
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(report_errors("reachable_sets", lambda: main() and 0))

@@ -16,7 +16,8 @@ the thesis's row: the yaw authority the thesis's lap implies, as ``J_33`` and as
     python studies/yaw_authority.py [--scales 1 0.5 0.25 0.1 0.05] [--headings optimised velocity]
         [--out outputs/studies/yaw_authority.json] [--resume]
 
-Each plan is written to the JSON as it finishes (atomically); ``--resume`` skips those there.
+Each plan is written to the JSON as it finishes (atomically); ``--resume`` skips those there,
+and a start without it over an earlier file is refused unless ``--overwrite``.
 """
 
 from __future__ import annotations
@@ -32,10 +33,11 @@ from scipy.optimize import linprog
 from planners.errors import PlannerError
 from planners.planner import PlanOptions, plan
 from planners.references import check_reference
-from quadrace_env.cli import ArgumentParser, positive_float
+from quadrace_env.cli import ArgumentParser, output_file, positive_float, report_errors
 from quadrace_env.course import load_course
-from quadrace_env.io import atomic_write_json, read_json
+from quadrace_env.io import atomic_write_json
 from quadrace_env.vehicle import Vehicle, load_vehicle
+from studies import add_restart_options, resumed_checkpoint
 
 #: Table 8.2, thesis-8.1 standard layout
 THESIS_ROWS = {"optimised": 19.55, "velocity": 24.03}
@@ -72,13 +74,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scales", type=positive_float, nargs="+", default=[1.0, 0.5, 0.25, 0.1, 0.05])
     ap.add_argument("--headings", nargs="+", default=["optimised", "velocity"],
                     choices=sorted(THESIS_ROWS))
-    ap.add_argument("--out", type=Path, default=Path("outputs/studies/yaw_authority.json"))
-    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--out", type=output_file(".json file"),
+                    default=Path("outputs/studies/yaw_authority.json"),
+                    help="the results, rewritten after every plan")
+    add_restart_options(ap, "--out")
     args = ap.parse_args(argv)
+    data = resumed_checkpoint(args.out, args, ("rows",)) or {}
+    rows = data.setdefault("rows", [])
+    if not isinstance(rows, list) or not all(isinstance(r, dict) and {"heading", "scale"} <= set(r)
+                                             for r in rows):
+        raise ValueError(f"{args.out}: 'rows' must be a list of plans (heading, scale, ...); "
+                         "choose another --out, or "
+                         "--overwrite to start afresh there")
     course = load_course("thesis-8.1")
     base = load_vehicle("standard")
-    data = read_json(args.out) if args.resume and args.out.exists() else {}
-    rows = data.setdefault("rows", [])
     data["hover_yaw_authority_rad_s2"] = hover_yaw_authority(base)
     print(f"hover yaw authority: {data['hover_yaw_authority_rad_s2']:.4f} rad/s^2 "
           f"(c_kf {base.torque_coefficient:g} m, J_33 {base.inertia[2, 2]:g} kg m^2)")
@@ -97,7 +106,6 @@ def main(argv: list[str] | None = None) -> int:
             except PlannerError as exc:
                 row.update(lap_s=None, error=f"{exc.status}: {exc}")
             rows.append(row)
-            args.out.parent.mkdir(parents=True, exist_ok=True)
             atomic_write_json(args.out, data)
             lap = f"{row['lap_s']:.2f} s" if row.get("lap_s") else row["error"][:60]
             print(f"{heading:<10} J_33 x {s:<6g} authority {row['hover_yaw_authority_rad_s2']:.3f}"
@@ -110,8 +118,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{heading}: the thesis's {target} s needs J_33 x {s:.3g} = {s * base.inertia[2, 2]:.4g}"
               f" kg m^2, or c_kf x {1 / s:.3g} = {base.torque_coefficient / s:.4g} m (yaw authority "
               f"{data['hover_yaw_authority_rad_s2'] / s:.3f} rad/s^2)")
+    atomic_write_json(args.out, data)  # a resume that planned nothing still writes its file
+    print(f"saved {args.out}")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(report_errors("yaw_authority", main))

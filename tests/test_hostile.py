@@ -24,6 +24,7 @@ import argparse
 import ast
 import dataclasses
 import errno
+import importlib.util
 import json
 import os
 import re
@@ -43,6 +44,7 @@ import quadrace_env.io as io_module
 from controllers.__main__ import main as controllers_main
 from planners.__main__ import main as planners_main
 from quadrace_env.__main__ import main as quadrace_main
+from quadrace_env.cli import report_errors
 from quadrace_env.course import (
     MAX_GATES,
     MAX_OBSTACLES,
@@ -136,8 +138,20 @@ def files(tmp_path):
     (tmp_path / "a_run" / "config.json").write_text(json.dumps(load_config("smoke").to_dict()))
     # a folder where every file a command writes in its output folder is a folder instead
     for name in ("step_response.png", "track_env.png", "flight.png", "reproduce.json",
-                 "plan.npz", "evaluation.json"):
+                 "plan.npz", "evaluation.json", "runs.json", "reachable_sets.png", "policy.pt",
+                 "reproducibility.json"):
         (tmp_path / "blocked" / name).mkdir(parents=True)
+    # study outputs: an earlier run's checkpoint, a corrupt one, one of another shape
+    for name, text in (("a_study", json.dumps({"config": {}, "runs": {}})),
+                       ("corrupt_study", '{"config": '), ("list_study", "[]")):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "runs.json").write_text(text)
+    (tmp_path / "a_study" / "policy.pt").write_text("an earlier policy")
+    (tmp_path / "list_study" / "reproducibility.json").write_text("[]")
+    (tmp_path / "plans.json").write_text(json.dumps({"rows": [{"heading": "velocity",
+                                                               "scale": 1.0}]}))
+    (tmp_path / "bad_rows.json").write_text(json.dumps({"rows": 5}))
+    (tmp_path / "grid.json").write_text(json.dumps({"config": {}, "rows": {}}))
     (tmp_path / "run_eval_file").mkdir()  # train evaluate's default output is a file there
     (tmp_path / "run_eval_file" / "config.json").write_text((tmp_path / "a_run" / "config.json")
                                                             .read_text())
@@ -313,7 +327,108 @@ CLI_CASES = [
     ("plan-course-is-a-directory", planners_main, ["plan", "--course", "{dir}", "--out",
                                                    "{tmp}/x.npz"],
      r"course '.*a_dir' is a directory; give a course TOML file"),
+    # 10. the studies: outputs checked before any work, an earlier run never overwritten
+    ("study-out-is-a-file", studies_main, ["run", "heading_knots", "--out", "{file}"],
+     r"--out: .*a_file is an existing file, not a folder"),
+    ("study-checkpoint-is-a-directory", studies_main, ["run", "mapping_values", "--out",
+                                                       "{blocked}"],
+     r"--out: .*blocked/runs\.json is a directory, where this command writes its file"),
+    ("study-over-an-earlier-run", studies_main, ["run", "heading_knots", "--out", "{a_study}"],
+     r"a_study/runs\.json holds an earlier run; pass --resume to continue it, --overwrite to "
+     r"start afresh"),
+    ("study-over-an-earlier-run-wind", studies_main, ["run", "controller_wind", "--out",
+                                                      "{a_study}"],
+     r"a_study/runs\.json holds an earlier run; pass --resume"),
+    ("study-resume-and-overwrite", studies_main, ["run", "heading_knots", "--out", "{a_study}",
+                                                  "--resume", "--overwrite"],
+     r"argument --overwrite: not allowed with argument --resume"),
+    ("study-resume-corrupt", studies_main, ["run", "heading_knots", "--out", "{corrupt_study}",
+                                            "--resume"],
+     r"corrupt_study/runs\.json: corrupt JSON"),
+    ("study-resume-not-a-checkpoint", studies_main, ["run", "mapping_values", "--out",
+                                                     "{list_study}", "--resume"],
+     r"list_study/runs\.json is not this study's checkpoint \(no seed, runs\)"),
+    ("study-resume-other-settings", studies_main, ["run", "heading_knots", "--out", "{a_study}",
+                                                   "--resume"],
+     r"a_study/runs\.json was made with other settings \{\}; use another --out"),
+    ("study-trajectories-zero", studies_main, ["run", "heading_knots", "--trajectories", "0"],
+     r"--trajectories: must be an integer >= 1 \(got 0\)"),
+    ("study-seed-negative", studies_main, ["run", "mapping_values", "--seed", "-1"],
+     r"--seed: must be an integer >= 0 \(got -1\)"),  # was SeedSequence's error, mid-run
+    ("study-tolerance-zero", studies_main, ["run", "heading_knots", "--tols", "0.3", "0"],
+     r"--tols: must be a finite number > 0 \(got 0\)"),  # every heading failed, silently
+    ("study-knots-one", studies_main, ["run", "heading_knots", "--knots", "1"],
+     r"--knots: must be an integer >= 2 \(got 1\)"),
+    ("study-iterations-zero", studies_main, ["run", "mapping_values", "--iterations", "0"],
+     r"--iterations: must be an integer >= 1"),
+    ("study-wind-negative", studies_main, ["run", "controller_wind", "--speeds", "-3"],
+     r"--speeds: must be a finite number > 0 \(got -3\)"),  # was flown at 0.001 m/s, silently
+    ("study-wind-seeds-zero", studies_main, ["run", "controller_wind", "--seeds", "0"],
+     r"--seeds: must be an integer >= 1"),
+    ("study-wind-missing-course", studies_main, ["run", "controller_wind", "--course",
+                                                 "{tmp}/nope.toml", "--out", "{tmp}/cw"],
+     r"controller_wind failed: course file .*nope\.toml' does not exist"),
+    ("study-grid-plot-suffix", studies_main, ["run", "boundary_search", "--plot", "{tmp}/g.json"],
+     r"--plot must end in \.png, \.pdf, \.svg \(got 'g\.json'\)"),  # was its own checkpoint
+    ("study-grid-plot-is-a-directory", studies_main, ["run", "boundary_search", "--plot",
+                                                      "{dir}"],
+     r"--plot: .*a_dir is a directory; give a \.png file path"),
+    ("study-grid-over-an-earlier-run", studies_main, ["run", "boundary_search", "--plot",
+                                                      "{tmp}/grid.png"],
+     r"grid\.json holds an earlier run; pass --resume .* or choose another --plot"),
+    ("study-grid-size-zero", studies_main, ["run", "boundary_search", "--max-lambda", "0"],
+     r"--max-lambda: must be an integer >= 1"),
+    ("study-curves-zero", studies_main, ["run", "reachable_sets", "--n", "0"],
+     r"--n: must be an integer >= 1 \(got 0\)"),  # was an IndexError
+    ("study-curves-out-blocked", studies_main, ["run", "reachable_sets", "--out", "{blocked}"],
+     r"blocked/reachable_sets\.png is a directory"),
+    ("study-yaw-out-is-a-directory", studies_main, ["run", "yaw_authority", "--out", "{dir}"],
+     r"--out: .*a_dir is a directory; give a \.json file path"),
+    ("study-yaw-over-an-earlier-run", studies_main, ["run", "yaw_authority", "--out",
+                                                     "{plans}"],
+     r"plans\.json holds an earlier run; pass --resume"),
+    ("study-yaw-resume-bad-rows", studies_main, ["run", "yaw_authority", "--out", "{bad_rows}",
+                                                 "--resume"],
+     r"bad_rows\.json: 'rows' must be a list of plans"),  # was a TypeError
+    ("study-dagger-over-an-earlier-run", studies_main, ["run", "race_dagger", "--out",
+                                                        "{a_study}"],
+     r"a_study holds an earlier run \(policy\.pt\); pass --overwrite to replace it"),
+    ("study-dagger-envs-zero", studies_main, ["run", "race_dagger", "--envs", "0"],
+     r"--envs: must be an integer >= 1"),
+    ("study-dagger-out-blocked", studies_main, ["run", "race_dagger", "--out", "{blocked}"],
+     r"blocked/policy\.pt is a directory"),
+    # 11. the benchmarks' scripts
+    ("bench-controllers-seconds-inf", lambda a: _bench("bench_controllers").main(a),
+     ["--seconds", "inf"], r"--seconds: must be a finite number > 0 \(got inf\)"),  # hung
+    ("bench-dynamics-batch-zero", lambda a: _bench("bench_dynamics").main(a), ["--batches", "0"],
+     r"--batches: must be an integer >= 1 \(got 0\)"),
+    ("bench-dynamics-seconds-nan", lambda a: _bench("bench_dynamics").main(a),
+     ["--seconds", "nan"], r"--seconds: must be a finite number > 0"),
+    ("bench-repro-out-blocked", lambda a: _bench("bench_reproducibility").main(a),
+     ["--out", "{blocked}"], r"blocked/reproducibility\.json is a directory"),
+    ("bench-repro-docs-is-a-directory", lambda a: _bench("bench_reproducibility").main(a),
+     ["--update-docs", "{dir}"], r"--update-docs: .*a_dir is a directory; give a \.md file"),
+    ("bench-repro-docs-not-text", lambda a: _bench("bench_reproducibility").main(a),
+     ["--update-docs", "{garbage}"], r"--update-docs .*garbage\.toml: cannot be read as text"),
+    ("bench-repro-jobs-zero", lambda a: _bench("bench_reproducibility").main(a),
+     ["--jobs", "0"], r"--jobs: must be an integer >= 1"),
+    ("bench-repro-timeout-nan", lambda a: _bench("bench_reproducibility").main(a),
+     ["--timeout", "nan"], r"--timeout: must be a finite number > 0"),
+    ("bench-repro-resume-not-a-checkpoint",
+     lambda a: report_errors("bench_reproducibility", _bench("bench_reproducibility").main, a),
+     ["--out", "{list_study}", "--resume", "--kernels", "Nope"],
+     r"list_study/reproducibility\.json: not a reproducibility\.json \(no 'runs' table\)"),
 ]
+
+
+def _bench(name: str):
+    """The module of ``benchmarks/<name>.py`` (a folder of scripts, not a package)."""
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        sys.modules[name] = module
+    return sys.modules[name]
 
 
 def _run_cli(main, argv):
@@ -401,6 +516,13 @@ UNWRITABLE_CASES = [
     ("train-fit-run-dir", train_main, ["fit", "--config", "smoke", "--run-dir", "{locked}/r"]),
     ("train-evaluate-out", train_main, ["evaluate", "--run-dir", "{tmp}", "--out",
                                         "{locked}/e"]),
+    ("study-out", studies_main, ["run", "controller_wind", "--out", "{locked}/w"]),
+    ("study-plot", studies_main, ["run", "boundary_search", "--plot", "{locked}/g.png"]),
+    ("study-json-out", studies_main, ["run", "yaw_authority", "--out", "{locked}/y.json"]),
+    ("bench-repro-out", lambda a: _bench("bench_reproducibility").main(a),
+     ["--out", "{locked}/r"]),
+    ("bench-repro-docs", lambda a: _bench("bench_reproducibility").main(a),
+     ["--update-docs", "{locked}/results.md"]),
 ]
 
 
@@ -452,6 +574,12 @@ REPLACE_CASES = [
      ["evaluate", "--course", "thesis-5.2-single-gate", "--controller", "se3", "--out",
       "{out}/r.json", "--plot", "{out}/r.png", "--log", "{out}/r.npz"],
      ["r.json", "r.npz", "r.png"]),
+    ("study-heading-knots", studies_main,  # --overwrite: its runs.json is an earlier run's
+     ["run", "heading_knots", "--trajectories", "1", "--tols", "0.35", "--knots", "10", "15",
+      "--methods", "qp", "--out", "{out}", "--overwrite"],
+     ["runs.json", "summary.json", "heading_knots.png"]),
+    ("study-reachable-sets", studies_main, ["run", "reachable_sets", "--n", "3", "--out", "{out}"],
+     ["reachable_sets.png"]),
 ]
 
 
