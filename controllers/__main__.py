@@ -39,6 +39,7 @@ from quadrace_env.cli import (
     os_error_message,
     output_dir_for,
     output_file,
+    positive_float,
     report_errors,
 )
 from quadrace_env.course import CourseError, load_course
@@ -152,6 +153,10 @@ def _demo(args: argparse.Namespace) -> int:
             ref = load_trajectory(args.plan)
         except ValueError as exc:
             raise ValueError(f"--plan: {exc} (leave --plan out to fly the cached plan)") from None
+        planned_for = getattr(ref, "meta", {}).get("course")
+        if isinstance(planned_for, str) and planned_for != course.name:  # flown past no gate
+            raise ValueError(f"--plan {args.plan} was planned for course {planned_for!r}, not "
+                             f"--course {course.name!r}; give the course it was planned for")
     vehicle = load_vehicle("standard")
     print(f"flying {course.name} (lap {ref.duration:.2f} s) in {args.wind_speed:g} m/s "
           "turbulent wind, 100 Hz control, 500 Hz simulation:")
@@ -192,6 +197,25 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+#: the longest measurement delay ``--latency`` takes, s (a delay buffer of that many steps)
+MAX_LATENCY_S = 1.0
+#: the formats ``--plot`` may end in (matplotlib picks the format by the suffix)
+PLOT_SUFFIXES = (".png", ".pdf", ".svg")
+
+
+def _check_evaluate_args(ap: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """What the option types let through, refused before the flight (``ap.error``, status 2)."""
+    moment = args.moment_disturbance or ()
+    if not all(np.isfinite(moment)):
+        ap.error(f"--moment-disturbance must be finite numbers, N m (got {list(moment)})")
+    if not (np.isfinite(args.position_noise) and args.position_noise >= 0):
+        ap.error(f"--position-noise must be a finite number >= 0 m (got {args.position_noise})")
+    if not 0 <= args.latency <= MAX_LATENCY_S:  # NaN fails too
+        ap.error(f"--latency must be in [0, {MAX_LATENCY_S:g}] s (got {args.latency})")
+    if args.plot is not None and args.plot.suffix.lower() not in PLOT_SUFFIXES:
+        ap.error(f"--plot must end in {', '.join(PLOT_SUFFIXES)} (got {args.plot.name!r})")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
     ap = ArgumentParser(prog="python -m controllers", description=__doc__,
@@ -221,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
     d = sub.add_parser("demo", help="fly a planned course with SE(3) and LESO in wind")
     d.add_argument("--course", default="thesis-8.1")
     d.add_argument("--plan", default=None, help="planner .npz (default: plan and cache)")
-    d.add_argument("--wind-speed", type=float, default=5.0)
+    d.add_argument("--wind-speed", type=positive_float, default=5.0, help="mean wind, m/s")
     d.add_argument("--seed", type=at_least(0), default=0)
     d.add_argument("--out", type=output_dir_for("flight.png"), default="outputs/demo")
     args = ap.parse_args(argv)
@@ -235,6 +259,7 @@ def main(argv: list[str] | None = None) -> int:
             return 0
 
         return report_errors("reproduce", run)
+    _check_evaluate_args(e, args)
     try:
         res, log, _ = evaluate(args.course, args.controller, args.disturbance,
                                wind_speed=args.wind_speed, seed=args.seed, layout=args.layout,

@@ -241,6 +241,14 @@ def _animate_command(args: argparse.Namespace) -> int:
     try:
         _writer_for(args.out)  # the suffix and encoder, named as given (not the temporary's)
         tracks = [load_track(p) for p in args.inputs]
+        if args.time is not None:  # a snapshot outside the input was drawn at its end, silently
+            span = float(tracks[0].t[-1] - tracks[0].t[0])
+            if args.out.suffix.lower() != ".png":
+                raise ValueError("--time picks the instant of a .png snapshot; give --out "
+                                 "FILE.png, or leave --time out to animate the whole input")
+            if not 0.0 <= args.time <= span:
+                raise ValueError(f"--time {args.time:g} s is outside the first input "
+                                 f"({args.inputs[0]}: 0 to {span:.4g} s)")
         states = tuple(s for s in args.states.split(",") if s) if args.states else ()
         with atomic_path(args.out) as tmp:  # the encoder writes a temporary file (same suffix)
             summary = animate(tracks, tmp, course=args.course, states=states,
@@ -256,6 +264,17 @@ def _animate_command(args: argparse.Namespace) -> int:
     summary["out"] = str(args.out)
     print(json.dumps(summary))
     return 0
+
+
+def finite_float(text: str) -> float:
+    """An option's type: a finite number of either sign (a position, an angle, an instant)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number (got {text!r})") from None
+    if not np.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number (got {text})")
+    return value
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -302,9 +321,9 @@ def main(argv: list[str] | None = None) -> int:
     o.add_argument("--nodes", type=at_least(1), default=20,
                    help="shooting intervals between gates")
     o.add_argument("--warm-start", default=None, help="planner .npz (default: plan one)")
-    o.add_argument("--ground", type=float, default=None, help="x3 <= ground (NED), m")
-    o.add_argument("--max-rate", type=float, default=None, help="body-rate bound, rad/s")
-    o.add_argument("--starts", type=float, nargs="+", default=None,
+    o.add_argument("--ground", type=finite_float, default=None, help="x3 <= ground (NED), m")
+    o.add_argument("--max-rate", type=positive_float, default=None, help="body-rate bound, rad/s")
+    o.add_argument("--starts", type=finite_float, nargs="+", default=None,
                    help="initial headings (deg) of the multi-start; the best verified wins "
                         "(default 0 90 180 270; 0 for the velocity heading)")
     o.add_argument("--out", required=True, type=output_file(".npz file"))
@@ -340,7 +359,8 @@ def main(argv: list[str] | None = None) -> int:
     a.add_argument("--speed", type=positive_float, default=1.0, help="playback speed")
     a.add_argument("--fps", type=positive_float, default=10.0)
     a.add_argument("--frames", type=at_least(1), default=None, help="cap on the number of frames")
-    a.add_argument("--time", type=float, default=None, help="instant of a .png snapshot, s")
+    a.add_argument("--time", type=finite_float, default=None,
+                   help="instant of a .png snapshot, s from the first input's start")
     a.add_argument("--dpi", type=at_least(1), default=72)
     a.add_argument("--out", required=True, type=output_file(".gif, .mp4 or .png file"),
                    help="FILE.gif, FILE.mp4 or FILE.png")

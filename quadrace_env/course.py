@@ -501,6 +501,9 @@ def load_course(name_or_path: str | Path) -> Course:
             gate/obstacle index and the field).
     """
     text = str(name_or_path)
+    if not text.strip():  # Path("") is the current folder: "is a directory" would mislead
+        raise CourseError(f"course name is empty; give a shipped name {available_courses()} or "
+                          "a course TOML file")
     path = Path(text)
     shipped = _COURSES / f"{text}.toml"
     if path.is_file():

@@ -10,7 +10,9 @@ that the command lines run before any long work, :func:`read_npz`, which reads a
 ``.npz`` at once so that a truncated or corrupt archive is one ``ValueError`` naming the file,
 :func:`save_figure` (a matplotlib figure saved through :func:`atomic_path`) and
 :func:`remove_stale_temporaries`, which clears the temporary files of writes killed before
-their rename (a SIGKILL leaves one behind; no reader ever takes it for the file itself).
+their rename (a SIGKILL leaves one behind; no reader ever takes it for the file itself), and
+:func:`resume_checkpoint`, which a resumable command (the studies) calls before any work so that
+a fresh start never overwrites an earlier run's checkpoint unasked.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from typing import Any
 
 __all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_json", "read_json", "read_npz", "npz_meta",
            "NpzContents", "NPZ_READ_ERRORS", "check_output_file", "check_output_dir", "save_figure",
-           "is_temporary", "remove_stale_temporaries", "STALE_AFTER_S"]
+           "is_temporary", "remove_stale_temporaries", "STALE_AFTER_S", "resume_checkpoint"]
 
 #: how long (seconds since its last change) a temporary file of :func:`atomic_path` must have
 #: lain untouched before :func:`remove_stale_temporaries` takes it for a killed write's: a live
@@ -286,3 +288,37 @@ def check_output_dir(path: str | Path, *, option: str = "", files: Sequence[str]
             raise ValueError(f"{name}: {path / file} is a directory, where this command writes "
                              f"its file {file!r}; remove it or choose another {option or 'folder'}")
     return path
+
+
+def resume_checkpoint(path: str | Path, *, resume: bool, overwrite: bool = False,
+                      keys: Sequence[str] = (), option: str = "--out") -> dict | None:
+    """The checkpoint at ``path`` to resume from, or None to start afresh; call before any work.
+
+    With ``resume`` the file (when there is one) must be a JSON object holding ``keys``.
+    Without it an existing checkpoint is refused unless ``overwrite``: a fresh start would
+    replace the earlier run's items with the new run's first one (hours of work, say).
+
+    Raises:
+        ValueError: ``path`` is a folder, or the checkpoint is corrupt, not the command's
+            (a key missing) or would be overwritten; the message names the file and says
+            which option to give (``option`` names the one that chose the path).
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{path} is a directory, where the checkpoint goes; remove it or "
+                         f"choose another {option}")
+    if not path.exists():
+        return None
+    if not resume:
+        if overwrite:
+            print(f"note: --overwrite: {path} (an earlier run) is replaced as this one goes",
+                  flush=True)
+            return None
+        raise ValueError(f"{path} holds an earlier run; pass --resume to continue it, "
+                         f"--overwrite to start afresh (replacing it), or choose another {option}")
+    saved = read_json(path)
+    missing = [k for k in keys if not isinstance(saved, dict) or k not in saved]
+    if missing:
+        raise ValueError(f"{path} is not this command's checkpoint (no {', '.join(missing)}); "
+                         f"choose another {option}, or --overwrite to start afresh there")
+    return saved

@@ -30,8 +30,7 @@ from planners.planner import PlanOptions, _stage1, make_context
 from quadrace_env.cli import ArgumentParser, at_least, output_file, report_errors
 from quadrace_env.course import load_course
 from quadrace_env.distributed import map_tasks
-from quadrace_env.io import atomic_write_json, save_figure
-from studies import add_restart_options, resumed_checkpoint
+from quadrace_env.io import atomic_write_json, resume_checkpoint, save_figure
 
 
 def grid_row(course, opt, vehicle, waypoints, lam0: float, grid: list[float]) -> list:
@@ -64,7 +63,10 @@ def main(argv=None, *, workers: int = 1, address: str | None = None) -> int:
     ap.add_argument("--plot", type=output_file(".png file"),
                     default=Path("outputs/studies/boundary_search.png"),
                     help="the picture; the grid's checkpoint is kept beside it (FILE with .json)")
-    add_restart_options(ap, "--plot's .json")
+    again = ap.add_mutually_exclusive_group()  # continue an earlier run, or replace it
+    again.add_argument("--resume", action="store_true", help="continue the run saved in --plot's .json")
+    again.add_argument("--overwrite", action="store_true",
+                       help="start afresh where --plot's .json holds an earlier run (replaced)")
     args = ap.parse_args(argv)
     if args.plot.suffix.lower() not in PLOT_SUFFIXES:
         ap.error(f"--plot must end in {', '.join(PLOT_SUFFIXES)} (got {args.plot.name!r})")
@@ -72,7 +74,8 @@ def main(argv=None, *, workers: int = 1, address: str | None = None) -> int:
     config = {"course": args.course, "layout": args.layout, "max_lambda": args.max_lambda,
               "path_kind": args.path_kind}
     rows: dict[int, list] = {}
-    saved = resumed_checkpoint(ckpt, args, ("config", "rows"), option="--plot")
+    saved = resume_checkpoint(ckpt, resume=args.resume, overwrite=args.overwrite,
+                              keys=("config", "rows"), option="--plot")
     if saved is not None:  # checked before the algorithm's own search
         if saved["config"] != config:
             ap.error(f"{ckpt} was made with other settings {saved['config']}; use another --plot")

@@ -31,10 +31,9 @@ from planners.errors import PlannerError
 from planners.heading import optimise_heading
 from planners.random_paths import random_planar_waypoints
 from planners.virtual import optimise_tau
-from quadrace_env.cli import ArgumentParser, at_least, positive_float, report_errors
+from quadrace_env.cli import ArgumentParser, at_least, output_dir_for, positive_float, report_errors
 from quadrace_env.distributed import map_tasks
-from quadrace_env.io import atomic_write_json, save_figure
-from studies import add_output_options, resumed_checkpoint
+from quadrace_env.io import atomic_write_json, resume_checkpoint, save_figure
 
 TOLS = [0.26, 0.35, 0.44, 0.52, 0.61]
 KNOTS = [10, 15, 20, 25, 30]
@@ -168,12 +167,18 @@ def main(argv=None, *, workers: int = 1, address: str | None = None) -> int:
     ap.add_argument("--knots", type=at_least(2), nargs="+", default=KNOTS,
                     help="unique knot counts")
     ap.add_argument("--methods", nargs="+", default=["penalty", "qp"], choices=["penalty", "qp"])
-    add_output_options(ap, "outputs/studies/heading_knots", OUTPUTS)
+    ap.add_argument("--out", type=output_dir_for(*OUTPUTS), default=Path("outputs/studies/heading_knots"),
+                    help="output folder: " + ", ".join(OUTPUTS))
+    again = ap.add_mutually_exclusive_group()  # continue an earlier run, or replace it
+    again.add_argument("--resume", action="store_true", help="continue the run saved in --out")
+    again.add_argument("--overwrite", action="store_true",
+                       help="start afresh where --out holds an earlier run (replaced)")
     args = ap.parse_args(argv)
     ckpt = args.out / "runs.json"
     config = {"seed": args.seed, "tols": args.tols, "knots": args.knots, "methods": args.methods}
     runs: dict[int, list] = {}
-    saved = resumed_checkpoint(ckpt, args, ("config", "runs"))
+    saved = resume_checkpoint(ckpt, resume=args.resume, overwrite=args.overwrite,
+                              keys=("config", "runs"))
     if saved is not None:
         if saved["config"] != config:
             ap.error(f"{ckpt} was made with other settings {saved['config']}; use another --out")

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 
@@ -27,11 +28,10 @@ from planners.planner import PlanOptions, _optimise, _stage1, make_context
 from planners.random_paths import random_planar_waypoints
 from planners.virtual import optimise_tau, virtual_conditions
 from planners.wsa import centre_waypoints
-from quadrace_env.cli import ArgumentParser, at_least, report_errors
+from quadrace_env.cli import ArgumentParser, at_least, output_dir_for, report_errors
 from quadrace_env.course import course_from_dict
 from quadrace_env.distributed import map_tasks
-from quadrace_env.io import atomic_write_json, save_figure
-from studies import add_output_options, resumed_checkpoint
+from quadrace_env.io import atomic_write_json, resume_checkpoint, save_figure
 
 COUNTS = [5, 10, 15, 20, 25, 30]
 
@@ -116,11 +116,17 @@ def main(argv=None, *, workers: int = 1, address: str | None = None) -> int:
     ap.add_argument("--trajectories", type=at_least(1), default=3, help="thesis: 50")
     ap.add_argument("--iterations", type=at_least(1), default=100)
     ap.add_argument("--seed", type=at_least(0), default=0)
-    add_output_options(ap, "outputs/studies/mapping_values", OUTPUTS)
+    ap.add_argument("--out", type=output_dir_for(*OUTPUTS), default=Path("outputs/studies/mapping_values"),
+                    help="output folder: " + ", ".join(OUTPUTS))
+    again = ap.add_mutually_exclusive_group()  # continue an earlier run, or replace it
+    again.add_argument("--resume", action="store_true", help="continue the run saved in --out")
+    again.add_argument("--overwrite", action="store_true",
+                       help="start afresh where --out holds an earlier run (replaced)")
     args = ap.parse_args(argv)
     ckpt = args.out / "runs.json"
     runs: dict[int, dict] = {}
-    saved = resumed_checkpoint(ckpt, args, ("seed", "runs"))
+    saved = resume_checkpoint(ckpt, resume=args.resume, overwrite=args.overwrite,
+                              keys=("seed", "runs"))
     if saved is not None:
         if saved["seed"] != args.seed or saved.get("iterations", args.iterations) != args.iterations:
             ap.error(f"{ckpt} was made with seed {saved['seed']} and iterations "

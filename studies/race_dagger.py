@@ -23,6 +23,7 @@ from __future__ import annotations
 import io
 import json
 import time
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -32,10 +33,9 @@ import quadrace_env  # noqa: F401
 from controllers.tracking import LESOController
 from planners.cache import cached_plan
 from planners.planner import PlanOptions
-from quadrace_env.cli import ArgumentParser, at_least, report_errors
+from quadrace_env.cli import ArgumentParser, at_least, output_dir_for, report_errors
 from quadrace_env.dynamics import QuadState
 from quadrace_env.io import atomic_write_bytes, atomic_write_json
-from studies import add_output_options
 
 #: what the study writes in --out (each replaced atomically after every iteration)
 OUTPUTS = ("metrics.json", "policy.pt")
@@ -88,7 +88,11 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--seed", type=at_least(0), default=0)
     ap.add_argument("--course", default="thesis-8.1")
     ap.add_argument("--max-samples", type=at_least(1), default=600_000)
-    add_output_options(ap, "outputs/studies/race_dagger", OUTPUTS, resumable=False)
+    ap.add_argument("--out", type=output_dir_for(*OUTPUTS),
+                    default=Path("outputs/studies/race_dagger"),
+                    help="output folder: " + ", ".join(OUTPUTS))
+    ap.add_argument("--overwrite", action="store_true",
+                    help="replace the outputs of an earlier run in --out")
     args = ap.parse_args(argv)
     earlier = [f for f in OUTPUTS if (args.out / f).exists()]
     if earlier and not args.overwrite:  # another run's policy, before the minutes of work

@@ -35,9 +35,8 @@ from planners.planner import PlanOptions, plan
 from planners.references import check_reference
 from quadrace_env.cli import ArgumentParser, output_file, positive_float, report_errors
 from quadrace_env.course import load_course
-from quadrace_env.io import atomic_write_json
+from quadrace_env.io import atomic_write_json, resume_checkpoint
 from quadrace_env.vehicle import Vehicle, load_vehicle
-from studies import add_restart_options, resumed_checkpoint
 
 #: Table 8.2, thesis-8.1 standard layout
 THESIS_ROWS = {"optimised": 19.55, "velocity": 24.03}
@@ -77,9 +76,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=output_file(".json file"),
                     default=Path("outputs/studies/yaw_authority.json"),
                     help="the results, rewritten after every plan")
-    add_restart_options(ap, "--out")
+    again = ap.add_mutually_exclusive_group()  # continue an earlier run, or replace it
+    again.add_argument("--resume", action="store_true", help="continue the run saved in --out")
+    again.add_argument("--overwrite", action="store_true",
+                       help="start afresh where --out holds an earlier run (replaced)")
     args = ap.parse_args(argv)
-    data = resumed_checkpoint(args.out, args, ("rows",)) or {}
+    data = resume_checkpoint(args.out, resume=args.resume, overwrite=args.overwrite,
+                             keys=("rows",)) or {}
     rows = data.setdefault("rows", [])
     if not isinstance(rows, list) or not all(isinstance(r, dict) and {"heading", "scale"} <= set(r)
                                              for r in rows):

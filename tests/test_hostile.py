@@ -327,6 +327,53 @@ CLI_CASES = [
     ("plan-course-is-a-directory", planners_main, ["plan", "--course", "{dir}", "--out",
                                                    "{tmp}/x.npz"],
      r"course '.*a_dir' is a directory; give a course TOML file"),
+    # 6b. numbers the option types let through (a NaN, a latency of years, a time off the input)
+    ("optimal-ground-nan", planners_main, ["optimal", "--course", "thesis-8.1", "--ground", "nan",
+                                           "--out", "{tmp}/o.npz"],
+     r"--ground: must be a finite number \(got nan\)"),  # was a CasADi RuntimeError traceback
+    ("optimal-max-rate-zero", planners_main, ["optimal", "--course", "thesis-8.1", "--max-rate",
+                                              "0", "--out", "{tmp}/o.npz"],
+     r"--max-rate: must be a finite number > 0"),  # was 160 s of IPOPT to its iteration limit
+    ("optimal-starts-nan", planners_main, ["optimal", "--course", "thesis-8.1", "--starts", "0",
+                                           "nan", "--out", "{tmp}/o.npz"],
+     r"--starts: must be a finite number \(got nan\)"),  # was scipy's "zero norm quaternions"
+    ("animate-time-nan", planners_main, ["animate", "{good}", "--time", "nan", "--out",
+                                         "{tmp}/a.png"], r"--time: must be a finite number"),
+    ("animate-time-beyond-the-input", planners_main,
+     ["animate", "{good}", "--course", "thesis-8.1", "--time", "99", "--out", "{tmp}/a.png"],
+     r"--time 99 s is outside the first input \(.*good\.npz: 0 to 1 s\)"),  # drawn at its end
+    ("animate-time-negative", planners_main,
+     ["animate", "{good}", "--course", "thesis-8.1", "--time", "-5", "--out", "{tmp}/a.png"],
+     r"--time -5 s is outside the first input"),
+    ("animate-time-with-a-gif", planners_main,
+     ["animate", "{good}", "--course", "thesis-8.1", "--time", "0.5", "--out", "{tmp}/a.gif"],
+     r"--time picks the instant of a \.png snapshot"),  # was ignored
+    ("plan-course-empty", planners_main, ["plan", "--course", "", "--out", "{tmp}/x.npz"],
+     r"course name is empty; give a shipped name"),  # was "course '' is a directory"
+    ("evaluate-noise-nan", controllers_main,
+     ["evaluate", "--course", "thesis-6.2", "--controller", "se3", "--position-noise", "nan",
+      "--out", "{tmp}/r.json"],
+     r"--position-noise must be a finite number >= 0 m \(got nan\)"),  # "wrench contains NaN"
+    ("evaluate-latency-nan", controllers_main,
+     ["evaluate", "--course", "thesis-6.2", "--controller", "se3", "--latency", "nan", "--out",
+      "{tmp}/r.json"], r"--latency must be in \[0, 1\] s \(got nan\)"),  # "float NaN to integer"
+    ("evaluate-latency-huge", controllers_main,
+     ["evaluate", "--course", "thesis-6.2", "--controller", "se3", "--latency", "1e9", "--out",
+      "{tmp}/r.json"], r"--latency must be in \[0, 1\] s"),  # was a MemoryError traceback
+    ("evaluate-moment-nan", controllers_main,
+     ["evaluate", "--course", "thesis-6.2", "--controller", "leso", "--moment-disturbance", "nan",
+      "0", "0", "--out", "{tmp}/r.json"],
+     r"--moment-disturbance must be finite numbers, N m \(got \[nan, 0\.0, 0\.0\]\)"),  # flown to a crash
+    ("evaluate-plot-suffix", controllers_main,
+     ["evaluate", "--course", "thesis-6.2", "--controller", "se3", "--plot", "{tmp}/r.txt",
+      "--out", "{tmp}/r.json"],
+     r"--plot must end in \.png, \.pdf, \.svg \(got 'r\.txt'\)"),  # matplotlib's, after flying
+    ("controllers-demo-wind-nan", controllers_main, ["demo", "--wind-speed", "nan", "--out",
+                                                     "{tmp}/d"],
+     r"--wind-speed: must be a finite number > 0"),
+    ("controllers-demo-plan-of-another-course", controllers_main,
+     ["demo", "--course", "thesis-6.2", "--plan", "{good}", "--out", "{tmp}/d"],
+     r"--plan .*good\.npz was planned for course 'hostile', not --course 'thesis-6\.2'"),  # flown
     # 10. the studies: outputs checked before any work, an earlier run never overwritten
     ("study-out-is-a-file", studies_main, ["run", "heading_knots", "--out", "{file}"],
      r"--out: .*a_file is an existing file, not a folder"),
@@ -347,7 +394,7 @@ CLI_CASES = [
      r"corrupt_study/runs\.json: corrupt JSON"),
     ("study-resume-not-a-checkpoint", studies_main, ["run", "mapping_values", "--out",
                                                      "{list_study}", "--resume"],
-     r"list_study/runs\.json is not this study's checkpoint \(no seed, runs\)"),
+     r"list_study/runs\.json is not this command's checkpoint \(no seed, runs\)"),
     ("study-resume-other-settings", studies_main, ["run", "heading_knots", "--out", "{a_study}",
                                                    "--resume"],
      r"a_study/runs\.json was made with other settings \{\}; use another --out"),
@@ -419,6 +466,20 @@ CLI_CASES = [
      ["--out", "{list_study}", "--resume", "--kernels", "Nope"],
      r"list_study/reproducibility\.json: not a reproducibility\.json \(no 'runs' table\)"),
 ]
+
+
+def test_every_study_runs_as_a_script_of_its_own():
+    """``python studies/NAME.py`` (the README's commands): ``studies`` is not an installed
+    package, so no study may import from it (its folder, not the root, is on ``sys.path``)."""
+    for path in sorted((ROOT / "studies").glob("*.py")):
+        if path.stem in ("__init__", "__main__"):
+            continue
+        tree = ast.parse(path.read_text())
+        imported = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import)
+                    for a in n.names}
+        imported |= {n.module.split(".")[0] for n in ast.walk(tree)
+                     if isinstance(n, ast.ImportFrom) and n.module and n.level == 0}
+        assert "studies" not in imported, path.name
 
 
 def _bench(name: str):
