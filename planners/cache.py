@@ -91,7 +91,9 @@ def cached_plan(course: str | Course, options: PlanOptions | None = None, *,
     try:
         result.trajectory.save(path, meta=meta)
     except OSError as exc:  # the plan is good; only the cache cannot keep it
-        warnings.warn(f"plan cache: cannot write {path} ({exc.strerror or exc}); the plan is "
+        cause = (f"{path.parent} is a file, not a folder" if path.parent.is_file()
+                 else exc.strerror or exc)  # mkdir's "File exists" would not say which
+        warnings.warn(f"plan cache: cannot write {path} ({cause}); the plan is "
                       "used without caching it (free space, or point $QUADRACE_CACHE at a "
                       "writable folder)", RuntimeWarning, stacklevel=2)
         arrays = result.trajectory.sample(1e-3)  # what the entry would hold

@@ -254,7 +254,8 @@ def check_output_file(path: str | Path, *, option: str = "", kind: str = "file")
     """Check, before any work, that ``path`` can be written as a file; returns it as a ``Path``.
 
     Raises:
-        ValueError: ``path`` is a directory, or its folder can neither be made nor written
+        ValueError: ``path`` is a directory or another non-regular file (``/dev/null``: the
+            atomic rename would replace the device), or its folder can neither be made nor written
             (the message names ``option``, e.g. ``"--out"``, and says what to give instead;
             ``kind``: e.g. ``".npz file"``).
     """
@@ -262,6 +263,9 @@ def check_output_file(path: str | Path, *, option: str = "", kind: str = "file")
     name = f"{option} {path}" if option else str(path)
     if path.is_dir():
         raise ValueError(f"{name} is a directory; give a {kind} path")
+    if path.exists() and not path.is_file():  # the rename would replace a device or a pipe
+        raise ValueError(f"{name} is not a regular file (a device, pipe or socket); give a "
+                         f"{kind} path")
     _writable_folder(path.parent, name, option or "path")
     return path
 
@@ -309,6 +313,7 @@ def resume_checkpoint(path: str | Path, *, resume: bool, overwrite: bool = False
                          f"choose another {option}")
     if not path.exists():
         return None
+    remove_stale_temporaries(path.parent)  # a killed write's temporary files (never read)
     if not resume:
         if overwrite:
             print(f"note: --overwrite: {path} (an earlier run) is replaced as this one goes",

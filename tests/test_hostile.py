@@ -226,6 +226,12 @@ CLI_CASES = [
     ("evaluate-log-is-a-directory", controllers_main,
      ["evaluate", "--course", "thesis-8.1", "--controller", "se3", "--log", "{dir}", "--out",
       "{tmp}/r.json"], r"--log: .*a_dir is a directory; give a \.npz file path"),
+    ("plan-out-is-a-device", planners_main, ["plan", "--course", "thesis-8.1", "--out",
+                                             os.devnull],  # as root the rename replaced it
+     r"--out: /dev/null is not a regular file \(a device, pipe or socket\); give a \.npz file"),
+    ("evaluate-log-is-a-device", controllers_main,
+     ["evaluate", "--course", "thesis-8.1", "--controller", "se3", "--log", os.devnull, "--out",
+      "{tmp}/r.json"], r"--log: /dev/null is not a regular file"),
     ("animate-out-suffix", planners_main, ["animate", "{good}", "--out", "{tmp}/a.txt"],
      r"--out must end in \.gif, \.mp4 or \.png \(got 'a\.txt'\)"),  # its name, not a temporary's
     ("plan-out-under-a-file", planners_main,
@@ -466,6 +472,19 @@ CLI_CASES = [
      ["--out", "{list_study}", "--resume", "--kernels", "Nope"],
      r"list_study/reproducibility\.json: not a reproducibility\.json \(no 'runs' table\)"),
 ]
+
+
+def test_a_resumed_checkpoint_clears_what_a_killed_write_left(tmp_path, capsys):
+    ckpt = tmp_path / "runs.json"
+    ckpt.write_text(json.dumps({"config": {}, "runs": {}}))
+    stale = tmp_path / ".runs.k2j4.tmp.json"  # a kill between the write and its rename
+    stale.write_text('{"config": {}, "ru')
+    os.utime(stale, (time.time() - 7200, time.time() - 7200))
+    assert io_module.resume_checkpoint(ckpt, resume=True, keys=("runs",)) == {"config": {},
+                                                                             "runs": {}}
+    assert sorted(tmp_path.iterdir()) == [ckpt]
+    assert io_module.resume_checkpoint(ckpt, resume=False, overwrite=True) is None
+    assert f"note: --overwrite: {ckpt} (an earlier run) is replaced" in capsys.readouterr().out
 
 
 def test_every_study_runs_as_a_script_of_its_own():
@@ -1723,6 +1742,17 @@ def test_a_failing_cache_write_warns_and_uses_the_plan(files, tmp_path, monkeypa
     assert calls == ["hop", "hop"] and entry_path(course, options).is_file()
     t = np.linspace(0.0, traj.duration, 50)
     np.testing.assert_array_equal(again.evaluate(t).pos, traj.evaluate(t).pos)  # the same plan
+
+
+def test_a_cache_folder_that_is_a_file_is_named_in_the_warning(files, tmp_path, monkeypatch):
+    from planners.cache import cached_plan
+    from planners.planner import PlanOptions
+
+    monkeypatch.setenv("QUADRACE_CACHE", files["file"])  # was "(File exists)"
+    with pytest.warns(RuntimeWarning, match=r"plan cache: cannot write .*a_file/hop-.*\.npz "
+                                            r"\(.*a_file is a file, not a folder\)"):
+        traj = cached_plan(load_course(files["hop"]), PlanOptions(**FAST_PLAN))
+    assert 0.5 < traj.duration < 5.0 and Path(files["file"]).read_text() == "x"
 
 
 def test_a_course_name_cannot_put_a_cache_entry_outside_the_cache(tmp_path, monkeypatch):
