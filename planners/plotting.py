@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from quadrace_env.course import Course, Gate
+from quadrace_env.io import save_figure
 
 __all__ = ["pyplot", "draw_gate", "draw_course", "draw_vehicle", "plot_state", "plot_plan",
            "ROTOR_COLORS", "AXIS_COLORS"]
@@ -116,7 +117,11 @@ def plot_state(ax, name: str, t: np.ndarray, values: np.ndarray, labels: list[st
 def plot_plan(course: Course, t: np.ndarray, pos: np.ndarray, thrusts: np.ndarray,
               path: str | Path, *, title: str = "", limits: tuple[float, float] = (0.0, 12.0),
               waypoints: np.ndarray | None = None) -> Path:
-    """Course + path in 3-D beside the rotor thrusts against time; saved as ``path``."""
+    """Course + path in 3-D beside the rotor thrusts against time; saved as ``path``.
+
+    The picture is written atomically (:func:`quadrace_env.io.save_figure`), its folder made
+    when missing; returns ``path``.
+    """
     plt = pyplot()
     fig = plt.figure(figsize=(13, 5))
     ax = fig.add_subplot(1, 2, 1, projection="3d")
@@ -131,8 +136,7 @@ def plot_plan(course: Course, t: np.ndarray, pos: np.ndarray, thrusts: np.ndarra
                "N", limits=limits)
     ax2.set_title("rotor thrusts (inverse dynamics)")
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    try:
+        return save_figure(fig, path, dpi=110)  # atomic: a killed save leaves the old picture
+    finally:
+        plt.close(fig)

@@ -29,7 +29,7 @@ import numpy as np
 from planners.errors import PlannerError
 from planners.planner import PlanOptions, plan
 from quadrace_env.course import load_course
-from quadrace_env.io import atomic_write_json
+from quadrace_env.io import atomic_write_json, save_figure
 
 TABLE_8_2 = {
     ("standard", "fixed"): 15.18, ("cross", "fixed"): 15.00, ("h-shape", "fixed"): 15.08,
@@ -197,8 +197,10 @@ def _figures(result, out: Path) -> None:
     for ax in axes:
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(out / "thesis-8.1_states.png", dpi=110)
-    plt.close(fig)
+    try:
+        save_figure(fig, out / "thesis-8.1_states.png", dpi=110)  # atomic, as every output
+    finally:
+        plt.close(fig)
 
 
 def main(args) -> int:

@@ -698,6 +698,68 @@ def test_an_existing_output_is_replaced_atomically_and_named(name, main, argv, o
         assert str(out / file) in printed.out, f"{file} not named in {printed.out!r}"
 
 
+# ------------------------------------------------------------------------------------------
+# pictures saved by library functions (no command prints them): replaced by a rename, and a
+# failed save keeps the earlier picture whole; stand-in data, no planning
+# ------------------------------------------------------------------------------------------
+def _samples(n: int = 21) -> dict:
+    """What ``Trajectory.sample`` returns, for a 1 s straight line (stand-in data)."""
+    t = np.linspace(0.0, 1.0, n)
+    pos = np.outer(t, [2.0, 0.0, -1.0])
+    return {"t": t, "pos": pos, "vel": np.gradient(pos, t, axis=0), "acc": np.zeros((n, 3)),
+            "thrusts": np.full((n, 4), 2.7)}
+
+
+def _plot_plan(out: Path) -> None:
+    from planners.plotting import plot_plan
+
+    s = _samples()
+    plot_plan(load_course("thesis-5.2-single-gate"), s["t"], s["pos"], s["thrusts"],
+              out / "plan.png", waypoints=s["pos"][::5])
+
+
+def _reproduce_figures(out: Path) -> None:
+    from types import SimpleNamespace
+
+    from planners.reproduce import _figures
+
+    s = _samples()
+    traj = SimpleNamespace(course=load_course("thesis-5.2-single-gate"), sample=lambda dt: s)
+    _figures(SimpleNamespace(trajectory=traj, lap_time=1.0, mapping=SimpleNamespace(
+        spline=lambda tau: 1.0 + tau), waypoints=SimpleNamespace(positions=s["pos"][::5])), out)
+
+
+# (name, function of the output folder, the pictures it saves there)
+FIGURE_CASES = [
+    ("planners-plot-plan", _plot_plan, ["plan.png"]),
+    ("planners-reproduce-figures", _reproduce_figures,
+     ["thesis-8.1_plan.png", "thesis-8.1_states.png"]),
+]
+
+
+@pytest.mark.parametrize("fails", [False, True], ids=["replaced", "disk-full"])
+@pytest.mark.parametrize("name, save, outputs", FIGURE_CASES, ids=[c[0] for c in FIGURE_CASES])
+def test_a_saved_picture_is_replaced_atomically(name, save, outputs, fails, tmp_path,
+                                                monkeypatch):
+    """Through ``io.save_figure``: a new inode, never a half-written or emptied picture."""
+    for file in outputs:
+        (tmp_path / file).write_bytes(b"an earlier picture")
+    before = _inodes(tmp_path)
+    if fails:
+        monkeypatch.setattr(io_module, "os", _FailingOs(os))
+        with pytest.raises(OSError, match=r"No space left on device") as exc:
+            save(tmp_path)
+        assert Path(exc.value.filename).name in outputs  # the picture's path, not the temporary
+        assert _inodes(tmp_path) == before
+        return
+    save(tmp_path)
+    after = _inodes(tmp_path)
+    assert sorted(after) == sorted(outputs)  # no temporary file left
+    for file in outputs:
+        assert after[file][1].startswith(b"\x89PNG"), file
+        assert after[file][0] != before[file][0], f"{file} was rewritten in place, not renamed"
+
+
 def _abbreviation_offenders(source: str) -> list[int]:
     """Lines of ``source`` that make a parser taking abbreviated options.
 
