@@ -10,6 +10,10 @@ The studies' Monte Carlo loops (and anything else that loops over independent it
 * ``address="auto"`` or ``"HOST:PORT"``: an existing Ray cluster (``ray start --head``), with at
   most ``workers`` tasks running at once; the toolkit's packages are shipped to it
   (``runtime_env`` ``py_modules``), so the nodes need only its dependencies installed.
+  ``HOST:PORT`` (and Ray Client's ``ray://HOST[:PORT]``) is probed first, a TCP connection
+  within :data:`ADDRESS_TIMEOUT_S`, so that no cluster there is a ``ConnectionError`` at once
+  rather than minutes of Ray's connection retries; ``auto`` is left to Ray (the cluster this
+  node belongs to: ``RAY_ADDRESS``, else the latest ``ray start`` here).
 
 Why the results are the same for any worker count: every task draws its randomness from its
 own arguments (a seed) and runs with one BLAS thread (:mod:`threadpoolctl`) here as on a worker
@@ -28,6 +32,8 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import re
+import socket
 import sysconfig
 from collections.abc import Callable, Hashable, Iterator, Mapping
 from functools import partial
@@ -36,21 +42,35 @@ from typing import Any
 
 from tqdm import tqdm
 
-__all__ = ["CLUSTER_EXTRA", "map_tasks", "check_workers", "require_ray"]
+__all__ = ["CLUSTER_EXTRA", "ADDRESS_TIMEOUT_S", "map_tasks", "check_workers",
+           "check_address", "require_ray"]
 
 #: how to install Ray, named in the error raised without it
 CLUSTER_EXTRA = "pip install -e '.[cluster]'"
+
+#: how long (seconds) :func:`check_address` waits for a TCP connection to a cluster's HOST:PORT;
+#: a head node on a network answers in milliseconds
+ADDRESS_TIMEOUT_S = 5.0
+
+#: the port of Ray Client (``ray://HOST``) when the address names none
+RAY_CLIENT_PORT = 10001
+
 
 #: the toolkit's own packages, shipped to a cluster given by address (with the task's package)
 _SHIPPED = ("quadrace_env", "planners", "controllers")
 
 
-def check_workers(workers: int, address: str | None = None) -> None:
+def check_workers(workers: int, address: str | None = None, *,
+                  timeout: float = ADDRESS_TIMEOUT_S) -> None:
     """Check a worker count and cluster address; import Ray when they need it.
 
+    A ``HOST:PORT`` address is probed (:func:`check_address`, at most ``timeout`` seconds).
+
     Raises:
-        ValueError: ``workers`` is not an integer >= 1, or ``address`` is an empty string.
+        ValueError: ``workers`` is not an integer >= 1, or ``address`` is an empty string or
+            not ``HOST:PORT`` (a port from 1 to 65535).
         ImportError: Ray is needed (``workers > 1`` or an ``address``) but not installed.
+        ConnectionError: nothing answers at ``address`` (its message says how to start Ray).
     """
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be an integer >= 1 (got {workers!r})")
@@ -59,6 +79,80 @@ def check_workers(workers: int, address: str | None = None) -> None:
                          "to start Ray on this machine")
     if workers > 1 or address is not None:
         require_ray()
+    if address is not None:
+        check_address(address, timeout=timeout)
+
+
+#: HOST (a name, IPv4, or ``[IPv6]``) and an optional ``:PORT``, as Ray writes addresses
+_HOST_PORT = re.compile(r"(?P<host>\[[0-9A-Fa-f:.]+\]|[^\s:/\[\]]+)(?::(?P<port>\d+))?")
+
+
+def _host_port(address: str) -> tuple[str, int] | None:
+    """``(HOST, PORT)`` of ``HOST:PORT``, ``[IPv6]:PORT`` or ``ray://HOST[:PORT]``.
+
+    ``None`` for what Ray resolves itself: ``auto``, ``local`` and other client schemes
+    (``NAME://...``).
+
+    Raises:
+        ValueError: not one of those forms, or the port is not an integer from 1 to 65535.
+    """
+    text = address.strip()
+    if text in ("auto", "local") or ("://" in text and not text.startswith("ray://")):
+        return None
+    client = text.startswith("ray://")
+    match = _HOST_PORT.fullmatch(text.removeprefix("ray://").rstrip("/"))
+    port = None if match is None else match["port"] or (str(RAY_CLIENT_PORT) if client else None)
+    if port is None or not 1 <= int(port) <= 65535:
+        raise ValueError(f"--address must be 'auto' or HOST:PORT with a port from 1 to 65535, "
+                         f"as `ray start --head` prints it (got {address!r}); or leave --address "
+                         "out to start Ray on this machine")
+    return match["host"].strip("[]"), int(port)
+
+
+def check_address(address: str, *, timeout: float = ADDRESS_TIMEOUT_S) -> None:
+    """Check that something answers at a cluster's ``HOST:PORT`` before Ray connects to it.
+
+    ``ray.init`` retries a dead address for minutes and may end without a clear error; a TCP
+    connection to the head's port (its GCS, or Ray Client's for ``ray://``) tried for at most
+    ``timeout`` seconds tells at once. ``auto`` and ``local`` are Ray's to resolve and are not
+    probed (``auto`` finds the cluster this node belongs to, or Ray says there is none).
+
+    Raises:
+        ValueError: ``address`` is not ``HOST:PORT`` (see :func:`_host_port`).
+        ConnectionError: the host is unknown, or nothing accepts a connection at the port
+            within ``timeout``; the message names ``--address`` and how to start a cluster.
+
+    Example:
+        >>> check_address("auto")  # Ray's to resolve: nothing probed
+        >>> check_address("127.0.0.1")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: --address must be 'auto' or HOST:PORT with a port from 1 to 65535, ...
+    """
+    parsed = _host_port(address)
+    if parsed is None:
+        return
+    host, port = parsed
+    if address.strip().startswith("ray://"):
+        start = f"`ray start --head --ray-client-server-port={port}`"
+    else:
+        start = (f"`ray start --head --port={port}` (other nodes join with `ray start "
+                 f"--address={address.strip()}`)")
+    fix = f"start one there with {start}, or leave --address out to start Ray on this machine"
+    try:
+        socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except OSError as exc:  # socket.gaierror: no such host
+        raise ConnectionError(f"--address {address}: unknown host {host!r} "
+                              f"({exc.strerror or exc}); give the head node's name or IP, "
+                              f"or leave --address out to start Ray on this machine") from None
+    try:
+        with socket.create_connection((host, port), timeout=timeout):
+            pass
+    except OSError as exc:  # refused, unreachable, or no answer within the timeout
+        cause = (f"no answer within {timeout:g} s" if isinstance(exc, TimeoutError)
+                 else exc.strerror or str(exc) or type(exc).__name__)
+        raise ConnectionError(f"--address {address}: no Ray cluster answers there ({cause}); "
+                              f"{fix}") from None
 
 
 def require_ray():
@@ -95,6 +189,8 @@ def map_tasks(fn: Callable[..., Any], tasks: Mapping[Hashable, tuple], *, worker
     Raises:
         ValueError: a bad ``workers`` or ``address`` (see :func:`check_workers`).
         ImportError: Ray is needed but not installed (the message names the extra).
+        ConnectionError: no Ray cluster at ``address`` (probed here for ``HOST:PORT``; for
+            ``auto``, when the first result is asked for).
     """
     check_workers(workers, address)  # here, not at the first result: a bad call fails at once
     return _results(fn, tasks, workers, address, desc, done, max_retries, progress)
@@ -180,7 +276,13 @@ def _map_ray(fn, tasks, workers, address, max_retries, bar):
             ray.init(address="local", num_cpus=workers, include_dashboard=False,
                      logging_level="WARNING", runtime_env=_runtime_env(fn, None))
         else:
-            ray.init(address=address, logging_level="WARNING", runtime_env=_runtime_env(fn, address))
+            try:
+                ray.init(address=address, logging_level="WARNING",
+                         runtime_env=_runtime_env(fn, address))
+            except ConnectionError as exc:  # `auto` with no cluster, say: name the option
+                raise ConnectionError(f"--address {address}: {exc} Start one with `ray start "
+                                      "--head`, or leave --address out to start Ray on this "
+                                      "machine") from exc
     pending: dict = {}
     try:
         remote = ray.remote(num_cpus=1, max_retries=max_retries, retry_exceptions=False)(_call)

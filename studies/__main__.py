@@ -7,7 +7,8 @@
 
 ``--workers 1`` (the default) runs the study in this process, without Ray. ``--workers N``
 starts Ray on this machine with N CPUs, unless ``--address`` names a running cluster
-(``auto``, or ``HOST:PORT`` of ``ray start --head``), where N tasks run at once. Options after
+(``auto``, or ``HOST:PORT`` of ``ray start --head``, probed first: nothing answering there stops
+the command at once), where N tasks run at once. Options after
 NAME that are not ``--workers``/``--address`` go to the study. Run from the checkout's root.
 
 Studies whose items are independent (the parallel ones below) draw each item's randomness from
@@ -89,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     elif parallel:
         try:
             check_workers(args.workers, args.address)
-        except (ImportError, ValueError) as exc:
+        except (ImportError, ValueError, ConnectionError) as exc:  # before any work
             print(f"studies run {args.name}: {exc}", file=sys.stderr)
             return 1
     elif args.workers > 1 or args.address is not None:

@@ -10,7 +10,8 @@ Faults are injected too: every command's outputs in an unwritable folder, a full
 each atomic write (the earlier file is kept whole), a SIGKILL between a checkpoint's write and
 its rename (the run resumes, losing no complete checkpoint), a failing checkpoint write (a
 clear error; the last complete checkpoint intact) and a plan killed before its cache entry's
-rename (no entry; the next call plans again). Generated inputs (hypothesis) are in
+rename (no entry; the next call plans again). A Ray cluster address where nothing answers
+fails in seconds, before Ray's minutes of connection retries. Generated inputs (hypothesis) are in
 tests/test_hostile_properties.py.
 
 No case plans a real trajectory except the 2 m gateless hop (under a second); the corrupt
@@ -758,6 +759,135 @@ def test_a_saved_picture_is_replaced_atomically(name, save, outputs, fails, tmp_
     for file in outputs:
         assert after[file][1].startswith(b"\x89PNG"), file
         assert after[file][0] != before[file][0], f"{file} was rewritten in place, not renamed"
+
+
+# ------------------------------------------------------------------------------------------
+# a Ray cluster address: probed (a TCP connection, seconds) before Ray's minutes of retries
+# ------------------------------------------------------------------------------------------
+#: (name, --address, error, regex): each must fail at once, without Ray started
+ADDRESS_CASES = [
+    ("no-cluster", "127.0.0.1:1", ConnectionError,
+     r"^--address 127\.0\.0\.1:1: no Ray cluster answers there \(Connection refused\); start one "
+     r"there with `ray start --head --port=1` \(other nodes join with `ray start "
+     r"--address=127\.0\.0\.1:1`\), or leave --address out to start Ray on this machine$"),
+    ("no-client-server", "ray://127.0.0.1:1", ConnectionError,
+     r"no Ray cluster answers there .*`ray start --head --ray-client-server-port=1`"),
+    ("no-port", "127.0.0.1", ValueError,
+     r"--address must be 'auto' or HOST:PORT with a port from 1 to 65535.*got '127\.0\.0\.1'"),
+    ("port-zero", "127.0.0.1:0", ValueError, r"port from 1 to 65535.*got '127\.0\.0\.1:0'"),
+    ("port-too-big", "127.0.0.1:70000", ValueError, r"port from 1 to 65535"),
+    ("port-not-a-number", "head:port", ValueError, r"HOST:PORT.*got 'head:port'"),
+    ("space-in-host", "a b:6379", ValueError, r"HOST:PORT.*got 'a b:6379'"),
+]
+
+
+@pytest.mark.parametrize("name, address, error, message", ADDRESS_CASES,
+                         ids=[c[0] for c in ADDRESS_CASES])
+def test_a_bad_cluster_address_is_a_clear_error_at_once(name, address, error, message):
+    from quadrace_env.distributed import check_address
+
+    start = time.perf_counter()
+    with pytest.raises(error, match=message):
+        check_address(address)
+    assert time.perf_counter() - start < 2.0  # a refused port answers in microseconds
+
+
+#: (name, what fails in ``socket``, its error, regex): a probe that hangs or finds no host
+ADDRESS_FAULT_CASES = [
+    ("no-answer", "create_connection", TimeoutError("timed out"),
+     r"--address head:6379: no Ray cluster answers there \(no answer within 5 s\); start one "
+     r"there with `ray start --head --port=6379`"),
+    ("unknown-host", "getaddrinfo", OSError(-2, "Name or service not known"),
+     r"--address head:6379: unknown host 'head' \(Name or service not known\); give the head "
+     r"node's name or IP, or leave --address out"),
+]
+
+
+@pytest.mark.parametrize("name, where, fault, message", ADDRESS_FAULT_CASES,
+                         ids=[c[0] for c in ADDRESS_FAULT_CASES])
+def test_an_unreachable_cluster_host_is_named(name, where, fault, message, monkeypatch):
+    import socket
+
+    from quadrace_env.distributed import check_address
+
+    def fail(*args, **kwargs):
+        raise fault
+
+    if where == "create_connection":  # the host resolves; its port never answers
+        monkeypatch.setattr(socket, "getaddrinfo", lambda *a, **k: [])
+    monkeypatch.setattr(socket, where, fail)
+    with pytest.raises(ConnectionError, match=message):
+        check_address("head:6379")
+
+
+#: (--address, the (host, port) probed; None: Ray resolves it, nothing probed)
+ADDRESS_FORMS = [("127.0.0.1:6379", ("127.0.0.1", 6379)), ("head-node:6380", ("head-node", 6380)),
+                 ("[::1]:6379", ("::1", 6379)), ("ray://head:10002", ("head", 10002)),
+                 ("ray://head", ("head", 10001)), ("auto", None), ("local", None),
+                 ("anyscale://cluster", None)]
+
+
+@pytest.mark.parametrize("address, probed", ADDRESS_FORMS, ids=[a for a, _ in ADDRESS_FORMS])
+def test_an_address_ray_accepts_is_probed_where_it_names_a_port(address, probed, monkeypatch):
+    import socket
+
+    from quadrace_env.distributed import check_address
+
+    seen = []
+
+    class Connection:
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+    monkeypatch.setattr(socket, "getaddrinfo", lambda *a, **k: [])
+    monkeypatch.setattr(socket, "create_connection",
+                        lambda where, timeout: seen.append(where) or Connection())
+    check_address(address)
+    assert seen == ([] if probed is None else [probed])
+
+
+def test_a_listening_address_passes_the_probe():
+    import socket
+
+    from quadrace_env.distributed import check_address
+
+    with socket.create_server(("127.0.0.1", 0)) as server:
+        check_address(f"127.0.0.1:{server.getsockname()[1]}", timeout=2.0)
+
+
+@pytest.mark.parametrize("address", ["127.0.0.1:1", "127.0.0.1"])
+def test_a_dead_cluster_address_stops_the_study_before_ray_starts(address, tmp_path, capsys):
+    """What hung for 2 minutes in Ray's retries: now one line, status 1, in seconds."""
+    ray = pytest.importorskip("ray")
+    start = time.perf_counter()
+    rc = studies_main(["run", "heading_knots", "--workers", "2", "--address", address,
+                       "--trajectories", "1", "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert rc == 1, err
+    assert re.match(rf"studies run heading_knots: --address (must be|{re.escape(address)}: no Ray)",
+                    err), err
+    assert "leave --address out" in err and not any(r in err for r in RAW), err
+    assert time.perf_counter() - start < 10.0  # the import of Ray included, on a loaded machine
+    assert not ray.is_initialized() and not (tmp_path / "out").exists()
+
+
+def test_auto_without_a_cluster_names_the_option_and_the_fix(monkeypatch):
+    """``auto`` is Ray's to resolve (no probe); its "no running instance" says what to do."""
+    ray = pytest.importorskip("ray")
+    from quadrace_env.distributed import map_tasks
+
+    def no_cluster(*args, **kwargs):
+        raise ConnectionError("Could not find any running Ray instance.")
+
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", no_cluster)
+    results = map_tasks(divmod, {0: (7, 2)}, workers=2, address="auto", progress=False)
+    with pytest.raises(ConnectionError, match=r"^--address auto: Could not find any running Ray "
+                       r"instance\. Start one with `ray start --head`, or leave --address out"):
+        next(results)
 
 
 def _abbreviation_offenders(source: str) -> list[int]:
