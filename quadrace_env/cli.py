@@ -25,13 +25,14 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from quadrace_env.io import check_output_dir, check_output_file
 
 __all__ = ["ArgumentParser", "at_least", "positive_float", "output_file", "output_dir",
-           "output_dir_for", "os_error_message", "report_errors"]
+           "output_dir_for", "add_resume_options", "add_run_folder", "os_error_message",
+           "report_errors"]
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -110,6 +111,45 @@ def output_dir_for(*files: str) -> Callable[[str], Path]:
 
     parse.__name__ = "folder path"
     return parse
+
+
+def add_resume_options(ap: argparse.ArgumentParser, *, saved_in: str = "--out") -> None:
+    """Add ``--resume`` and ``--overwrite``, exclusive, to a command that checkpoints its run.
+
+    ``--resume`` continues the run saved in ``saved_in`` (an option, or words naming where the
+    checkpoint is: ``"--plot's .json"``); ``--overwrite`` starts afresh over it. The command
+    passes both to :func:`quadrace_env.io.resume_checkpoint` before any work, which refuses a
+    fresh start over an earlier run when neither is given.
+
+    Example:
+        >>> ap = ArgumentParser(prog="study")
+        >>> add_resume_options(ap)
+        >>> vars(ap.parse_args(["--resume"]))
+        {'resume': True, 'overwrite': False}
+    """
+    again = ap.add_mutually_exclusive_group()  # continue an earlier run, or replace it
+    again.add_argument("--resume", action="store_true", help=f"continue the run saved in {saved_in}")
+    again.add_argument("--overwrite", action="store_true",
+                       help=f"start afresh where {saved_in} holds an earlier run (replaced)")
+
+
+def add_run_folder(ap: argparse.ArgumentParser, default: str | Path, files: Sequence[str]) -> None:
+    """Add ``--out``, a resumable command's output folder holding ``files``, and its restarts.
+
+    ``--out`` is checked while parsing (:func:`output_dir_for`: none of ``files`` may be a
+    folder) and defaults to ``default``; ``--resume`` / ``--overwrite`` are
+    :func:`add_resume_options`' about the run saved there.
+
+    Example:
+        >>> ap = ArgumentParser(prog="study")
+        >>> add_run_folder(ap, "outputs/study", ["runs.json", "summary.json"])
+        >>> args = ap.parse_args(["--overwrite"])
+        >>> args.out.as_posix(), args.resume, args.overwrite
+        ('outputs/study', False, True)
+    """
+    ap.add_argument("--out", type=output_dir_for(*files), default=Path(default),
+                    help="output folder: " + ", ".join(files))
+    add_resume_options(ap)
 
 
 def os_error_message(exc: OSError) -> str:

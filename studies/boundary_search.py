@@ -27,7 +27,7 @@ import numpy as np
 
 from planners.mapping import boundary_mapping
 from planners.planner import PlanOptions, _stage1, make_context
-from quadrace_env.cli import ArgumentParser, at_least, output_file, report_errors
+from quadrace_env.cli import ArgumentParser, add_resume_options, at_least, output_file, report_errors
 from quadrace_env.course import load_course
 from quadrace_env.distributed import map_tasks
 from quadrace_env.io import atomic_write_json, resume_checkpoint, save_figure
@@ -63,10 +63,7 @@ def main(argv=None, *, workers: int = 1, address: str | None = None) -> int:
     ap.add_argument("--plot", type=output_file(".png file"),
                     default=Path("outputs/studies/boundary_search.png"),
                     help="the picture; the grid's checkpoint is kept beside it (FILE with .json)")
-    again = ap.add_mutually_exclusive_group()  # continue an earlier run, or replace it
-    again.add_argument("--resume", action="store_true", help="continue the run saved in --plot's .json")
-    again.add_argument("--overwrite", action="store_true",
-                       help="start afresh where --plot's .json holds an earlier run (replaced)")
+    add_resume_options(ap, saved_in="--plot's .json")
     args = ap.parse_args(argv)
     if args.plot.suffix.lower() not in PLOT_SUFFIXES:
         ap.error(f"--plot must end in {', '.join(PLOT_SUFFIXES)} (got {args.plot.name!r})")

@@ -17,12 +17,11 @@ an earlier run's checkpoint is refused unless ``--overwrite``).
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import numpy as np
 
 from controllers.__main__ import evaluate
-from quadrace_env.cli import ArgumentParser, at_least, output_dir_for, positive_float, report_errors
+from quadrace_env.cli import ArgumentParser, add_run_folder, at_least, positive_float, report_errors
 from quadrace_env.course import load_course
 from quadrace_env.distributed import map_tasks
 from quadrace_env.io import atomic_write_json, resume_checkpoint
@@ -57,12 +56,7 @@ def main(argv=None, *, workers: int = 1, address: str | None = None) -> int:
     ap.add_argument("--speeds", type=positive_float, nargs="+", default=[3.0, 5.0, 8.0],
                     help="mean wind speeds, m/s (> 0; still air is always flown)")
     ap.add_argument("--course", default="thesis-6.2")
-    ap.add_argument("--out", type=output_dir_for(*OUTPUTS), default=Path("outputs/studies/controller_wind"),
-                    help="output folder: " + ", ".join(OUTPUTS))
-    again = ap.add_mutually_exclusive_group()  # continue an earlier run, or replace it
-    again.add_argument("--resume", action="store_true", help="continue the run saved in --out")
-    again.add_argument("--overwrite", action="store_true",
-                       help="start afresh where --out holds an earlier run (replaced)")
+    add_run_folder(ap, "outputs/studies/controller_wind", OUTPUTS)
     args = ap.parse_args(argv)
     load_course(args.course)  # a bad course stops here, not in the first flight
     cases = [(f"wind {s:g} m/s", "wind", s, 0.0, 0.0) for s in args.speeds]

@@ -31,7 +31,7 @@ from planners.errors import PlannerError
 from planners.heading import optimise_heading
 from planners.random_paths import random_planar_waypoints
 from planners.virtual import optimise_tau
-from quadrace_env.cli import ArgumentParser, at_least, output_dir_for, positive_float, report_errors
+from quadrace_env.cli import ArgumentParser, add_run_folder, at_least, positive_float, report_errors
 from quadrace_env.distributed import map_tasks
 from quadrace_env.io import atomic_write_json, resume_checkpoint, save_figure
 
@@ -167,12 +167,7 @@ def main(argv=None, *, workers: int = 1, address: str | None = None) -> int:
     ap.add_argument("--knots", type=at_least(2), nargs="+", default=KNOTS,
                     help="unique knot counts")
     ap.add_argument("--methods", nargs="+", default=["penalty", "qp"], choices=["penalty", "qp"])
-    ap.add_argument("--out", type=output_dir_for(*OUTPUTS), default=Path("outputs/studies/heading_knots"),
-                    help="output folder: " + ", ".join(OUTPUTS))
-    again = ap.add_mutually_exclusive_group()  # continue an earlier run, or replace it
-    again.add_argument("--resume", action="store_true", help="continue the run saved in --out")
-    again.add_argument("--overwrite", action="store_true",
-                       help="start afresh where --out holds an earlier run (replaced)")
+    add_run_folder(ap, "outputs/studies/heading_knots", OUTPUTS)
     args = ap.parse_args(argv)
     ckpt = args.out / "runs.json"
     config = {"seed": args.seed, "tols": args.tols, "knots": args.knots, "methods": args.methods}

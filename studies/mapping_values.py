@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 
@@ -28,7 +27,7 @@ from planners.planner import PlanOptions, _optimise, _stage1, make_context
 from planners.random_paths import random_planar_waypoints
 from planners.virtual import optimise_tau, virtual_conditions
 from planners.wsa import centre_waypoints
-from quadrace_env.cli import ArgumentParser, at_least, output_dir_for, report_errors
+from quadrace_env.cli import ArgumentParser, add_run_folder, at_least, report_errors
 from quadrace_env.course import course_from_dict
 from quadrace_env.distributed import map_tasks
 from quadrace_env.io import atomic_write_json, resume_checkpoint, save_figure
@@ -116,12 +115,7 @@ def main(argv=None, *, workers: int = 1, address: str | None = None) -> int:
     ap.add_argument("--trajectories", type=at_least(1), default=3, help="thesis: 50")
     ap.add_argument("--iterations", type=at_least(1), default=100)
     ap.add_argument("--seed", type=at_least(0), default=0)
-    ap.add_argument("--out", type=output_dir_for(*OUTPUTS), default=Path("outputs/studies/mapping_values"),
-                    help="output folder: " + ", ".join(OUTPUTS))
-    again = ap.add_mutually_exclusive_group()  # continue an earlier run, or replace it
-    again.add_argument("--resume", action="store_true", help="continue the run saved in --out")
-    again.add_argument("--overwrite", action="store_true",
-                       help="start afresh where --out holds an earlier run (replaced)")
+    add_run_folder(ap, "outputs/studies/mapping_values", OUTPUTS)
     args = ap.parse_args(argv)
     ckpt = args.out / "runs.json"
     runs: dict[int, dict] = {}

@@ -33,7 +33,7 @@ from scipy.optimize import linprog
 from planners.errors import PlannerError
 from planners.planner import PlanOptions, plan
 from planners.references import check_reference
-from quadrace_env.cli import ArgumentParser, output_file, positive_float, report_errors
+from quadrace_env.cli import ArgumentParser, add_resume_options, output_file, positive_float, report_errors
 from quadrace_env.course import load_course
 from quadrace_env.io import atomic_write_json, resume_checkpoint
 from quadrace_env.vehicle import Vehicle, load_vehicle
@@ -76,10 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=output_file(".json file"),
                     default=Path("outputs/studies/yaw_authority.json"),
                     help="the results, rewritten after every plan")
-    again = ap.add_mutually_exclusive_group()  # continue an earlier run, or replace it
-    again.add_argument("--resume", action="store_true", help="continue the run saved in --out")
-    again.add_argument("--overwrite", action="store_true",
-                       help="start afresh where --out holds an earlier run (replaced)")
+    add_resume_options(ap)
     args = ap.parse_args(argv)
     data = resume_checkpoint(args.out, resume=args.resume, overwrite=args.overwrite,
                              keys=("rows",)) or {}

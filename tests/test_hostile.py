@@ -890,6 +890,25 @@ def test_auto_without_a_cluster_names_the_option_and_the_fix(monkeypatch):
         next(results)
 
 
+# ------------------------------------------------------------------------------------------
+# the resumable studies share one --resume / --overwrite (quadrace_env.cli.add_resume_options)
+# ------------------------------------------------------------------------------------------
+#: (study, where its checkpoint is, as its --help says)
+RESTART_CASES = [("heading_knots", "--out"), ("mapping_values", "--out"),
+                 ("controller_wind", "--out"), ("yaw_authority", "--out"),
+                 ("boundary_search", "--plot's .json")]
+
+
+@pytest.mark.parametrize("study, saved_in", RESTART_CASES, ids=[c[0] for c in RESTART_CASES])
+def test_every_resumable_study_refuses_resume_with_overwrite(study, saved_in, capsys):
+    assert _run_cli(studies_main, ["run", study, "--resume", "--overwrite"]) == 2
+    assert "argument --overwrite: not allowed with argument --resume" in capsys.readouterr().err
+    assert _run_cli(studies_main, ["run", study, "--help"]) == 0
+    out = " ".join(capsys.readouterr().out.split())
+    assert f"continue the run saved in {saved_in}" in out, out
+    assert f"start afresh where {saved_in} holds an earlier run (replaced)" in out, out
+
+
 def _abbreviation_offenders(source: str) -> list[int]:
     """Lines of ``source`` that make a parser taking abbreviated options.
 
