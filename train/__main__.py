@@ -8,7 +8,12 @@ fit's ``meta.json``); ``--overwrite`` starts afresh in any folder, removing fit'
 outputs there first (shipped ``train/pretrained/*`` folders included).
 
 ``python -m train evaluate --run-dir runs/NAME [--episodes 20] [--seeds 1000-1019]
-[--disturbance wind --wind-speed 3 5 8] [--out DIR]``
+[--disturbance wind --wind-speed 3 5 8] [--out DIR] [--workers N [--address auto|HOST:PORT]]
+[--seeds-per-task K]``: the episodes on N Ray workers (``--workers 1``, the default: serially
+here, without Ray; the same numbers either way).
+
+``python -m train sweep --spec sweeps/NAME.toml [--out DIR] [--workers N] [--address ...]
+[--resume] [--dry-run]``: a grid or random search of ``fit`` on Ray Tune (:mod:`train.sweep`).
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from quadrace_env.cli import ArgumentParser, at_least, os_error_message, output_dir, output_dir_for
 from train.config import ConfigError, check_kwargs, load_config
@@ -54,8 +60,39 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--model", default="best", choices=["best", "final", "latest"])
     e.add_argument("--out", type=output_dir_for(*EVALUATION_OUTPUTS), default=None,
                    help="output folder (default RUN_DIR/evaluation)")
+    e.add_argument("--workers", type=at_least(1), default=1,
+                   help="tasks at once; 1 = serially in this process without Ray (default 1)")
+    e.add_argument("--address", default=None,
+                   help="a running Ray cluster: 'auto' or HOST:PORT (default: start Ray here "
+                        "when --workers > 1)")
+    e.add_argument("--seeds-per-task", type=at_least(1), default=None,
+                   help="seeds flown together in one task (default: all; the same value gives "
+                        "the same numbers for any --workers)")
+    e.add_argument("--no-progress", action="store_true", help="no progress bar")
+    w = sub.add_parser("sweep", help="a grid or random search of fit on Ray Tune")
+    w.add_argument("--spec", required=True, help="sweeps/NAME.toml, or a shipped sweep's NAME")
+    w.add_argument("--out", type=output_dir, default=None,
+                   help="output folder: the trials' run folders, Tune's state and the summary "
+                        "(default runs/sweeps/NAME)")
+    w.add_argument("--workers", type=at_least(1), default=None,
+                   help="trials at once (default: the spec's workers)")
+    w.add_argument("--address", default=None,
+                   help="a running Ray cluster: 'auto' or HOST:PORT (default: start Ray here)")
+    w.add_argument("--resume", action="store_true",
+                   help="continue the sweep in --out: finished trials are not run again")
+    w.add_argument("--dry-run", action="store_true", help="list the trials and stop")
     args = ap.parse_args(argv)
     try:
+        if args.command == "sweep":
+            from train.sweep import load_spec, run_sweep, trial_table
+
+            spec = load_spec(args.spec)
+            if args.dry_run:
+                print("\n".join(trial_table(spec)))
+                return 0
+            out = args.out if args.out is not None else Path("runs") / "sweeps" / spec.name
+            run_sweep(spec, out, workers=args.workers, address=args.address, resume=args.resume)
+            return 0
         if args.command == "fit":
             from train.fit import fit
 
@@ -73,9 +110,10 @@ def main(argv: list[str] | None = None) -> int:
 
         evaluate_run(args.run_dir, seeds=parse_seeds(args.seeds, args.episodes),
                      disturbance=args.disturbance, wind_speeds=args.wind_speed, out=args.out,
-                     which=args.model)
+                     which=args.model, workers=args.workers, address=args.address,
+                     seeds_per_task=args.seeds_per_task, progress=not args.no_progress)
         return 0
-    except (ConfigError, RunError, ValueError, json.JSONDecodeError) as exc:
+    except (ConfigError, RunError, ValueError, ImportError, json.JSONDecodeError) as exc:
         print(f"{args.command} failed: {exc}", file=sys.stderr)
         return 1
     except OSError as exc:  # a write that fit does not name itself (evaluate's outputs)

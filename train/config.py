@@ -168,14 +168,19 @@ def load_config(name_or_path: str | Path) -> TrainConfig:
             raise ConfigError(f"config {str(name_or_path)!r}: not a file and not a shipped config;"
                               f" shipped: {names}")
         path = shipped
-    try:
-        data = tomllib.loads(path.read_bytes().decode("utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"config {path}: not valid TOML ({exc})") from None
-    except OSError as exc:
-        raise ConfigError(f"config {path}: cannot be read ({exc.strerror or exc})") from None
+    data = read_toml(path, f"config {path}")
     data.setdefault("name", path.stem)
     return TrainConfig.from_dict(data, source=str(path))
+
+
+def read_toml(path: Path, what: str, error: type[ConfigError] = ConfigError) -> dict:
+    """The TOML file ``path`` as a dict; ``error`` (its message starting ``what``) if it is not."""
+    try:
+        return tomllib.loads(path.read_bytes().decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise error(f"{what}: not valid TOML ({exc})") from None
+    except OSError as exc:
+        raise error(f"{what}: cannot be read ({exc.strerror or exc})") from None
 
 
 def _unknown(keys, allowed, where: str, what: str) -> None:

@@ -12,21 +12,35 @@ and reports per controller the medians (and interquartile ranges) of the rms and
 error, gates passed, crash rate and, for racing, lap time and completion rate, with the
 per-episode values. It prints a table and writes ``evaluation.json``, ``evaluation.csv`` and a
 box plot per metric ``evaluation.png`` into ``--out`` (default ``RUN_DIR/evaluation``).
+
+The episodes are independent tasks of :func:`quadrace_env.distributed.map_tasks`: one per
+condition, controller and group of ``seeds_per_task`` seeds (default: all seeds in one group,
+one vector env). ``workers=1`` flies them in this process; ``workers=N`` on N Ray workers on
+this machine, or on a cluster given by ``address``. A task is the env id, its kwargs and its
+seeds, and the policy's ``model.zip`` and ``vecnormalize.pkl`` as bytes (:class:`PolicyFiles`,
+sent once per evaluation), so the nodes need no copy of the run folder. Every task flies with
+one BLAS and one torch thread, so the JSON is the same for any worker count; the grouping of
+seeds does change the last digits (a batch of N members is not N batches of one for the
+policy's matrix products), so compare runs with the same ``seeds_per_task``.
 """
 
 from __future__ import annotations
 
 import csv
 import io
+import pickle
+from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
+from quadrace_env.distributed import check_workers, map_tasks
 from quadrace_env.io import atomic_write_bytes, atomic_write_json, check_output_dir
 from train.episodes import SB3Policy, ZeroPolicy, run_episodes, summarise
-from train.fit import load_run
+from train.fit import _algo_class, load_run, run_model_dir
 
-__all__ = ["evaluate_run", "parse_seeds", "TABLE_METRICS", "OUTPUTS"]
+__all__ = ["evaluate_run", "parse_seeds", "PolicyFiles", "TABLE_METRICS", "OUTPUTS"]
 
 #: the files :func:`evaluate_run` writes in its output folder (each replaced atomically)
 OUTPUTS = ("evaluation.json", "evaluation.csv", "evaluation.png")
@@ -75,25 +89,97 @@ def _baseline_kwargs(kw: dict, race: bool) -> dict:
     return {k: v for k, v in kw.items() if k in keep}
 
 
+@dataclass(frozen=True)
+class PolicyFiles:
+    """A run's model as bytes: what an evaluation sends to its workers (see the module docstring).
+
+    Attributes:
+        algo: ``ppo`` or ``sac``.
+        model_zip: the SB3 ``model.zip``.
+        vecnormalize_pkl: the ``VecNormalize`` statistics (``vecnormalize.pkl``), or None.
+    """
+
+    algo: str
+    model_zip: bytes
+    vecnormalize_pkl: bytes | None = None
+
+    @classmethod
+    def read(cls, algo: str, folder: Path) -> PolicyFiles:
+        """The model of ``folder`` (``model.zip`` and, when there, ``vecnormalize.pkl``)."""
+        vn = folder / "vecnormalize.pkl"
+        return cls(algo, (folder / "model.zip").read_bytes(),
+                   vn.read_bytes() if vn.is_file() else None)
+
+    def policy(self) -> SB3Policy:
+        """The deterministic policy, observations normalised as in training (as :func:`load_run`)."""
+        model = _algo_class(self.algo).load(io.BytesIO(self.model_zip), device="cpu")
+        vn = None
+        if self.vecnormalize_pkl is not None:
+            vn = pickle.loads(self.vecnormalize_pkl)  # noqa: S301 - the run's own normaliser
+            vn.training = False
+            vn.norm_reward = False
+        return SB3Policy(model, vn)
+
+
+def fly(files: PolicyFiles, use_policy: bool, env_id: str, env_kwargs: dict,
+        seeds: list[int]) -> dict[str, np.ndarray]:
+    """One evaluation task: :func:`run_episodes` on ``seeds`` of a policy or a zero action.
+
+    ``use_policy``: the policy in ``files``; else a zero action (the base controller alone).
+    With one torch thread (as on a one-CPU Ray worker), so the numbers do not depend on where
+    the task runs; :func:`quadrace_env.distributed.map_tasks` limits BLAS to one thread.
+    """
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return run_episodes(files.policy() if use_policy else ZeroPolicy(), env_id, env_kwargs,
+                            seeds)
+    finally:
+        torch.set_num_threads(threads)
+
+
 def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | None = None,
                  wind_speeds: list[float] | None = None, out: str | Path | None = None,
-                 which: str = "best", plot: bool = True) -> dict:
+                 which: str = "best", plot: bool = True, workers: int = 1,
+                 address: str | None = None, seeds_per_task: int | None = None,
+                 progress: bool = True) -> dict:
     """Evaluate a run against the SE(3) and LESO baselines (see the module docstring).
 
+    Args:
+        run_dir: the run folder (``config.json`` and the model).
+        seeds: the episode seeds (the same for every controller and condition).
+        disturbance: the disturbance flown (default: the run's).
+        wind_speeds: one condition per mean wind speed, m/s (default: the run's).
+        out: the output folder (default ``RUN_DIR/evaluation``).
+        which: the model, ``best``, ``final`` or ``latest`` (checkpoint).
+        plot: write the box plot too.
+        workers: tasks at once; 1 flies them in this process without Ray.
+        address: a running Ray cluster (``"auto"`` or ``"HOST:PORT"``); None starts Ray on
+            this machine when ``workers > 1``.
+        seeds_per_task: seeds flown together in one task (one vector env); None: all of them.
+        progress: show a progress bar over the tasks.
+
     Raises:
-        ValueError: no seeds, or ``out`` (default ``RUN_DIR/evaluation``) cannot take the
-            outputs (a file, unwritable, one of :data:`OUTPUTS` a folder): checked before any
-            episode is flown.
+        ValueError: no seeds, a bad ``workers``, ``address`` or ``seeds_per_task``, or ``out``
+            (default ``RUN_DIR/evaluation``) cannot take the outputs (a file, unwritable, one
+            of :data:`OUTPUTS` a folder): checked before any episode is flown.
+        ImportError: Ray is needed but not installed (the message names the ``cluster`` extra).
     """
     if not seeds:
         raise ValueError("seeds: give at least one episode seed")
+    if seeds_per_task is not None and (not isinstance(seeds_per_task, int) or seeds_per_task < 1):
+        raise ValueError(f"--seeds-per-task must be an integer >= 1 (got {seeds_per_task!r})")
+    check_workers(workers, address)
     out = Path(out) if out is not None else Path(run_dir) / "evaluation"
     check_output_dir(out, option="--out", files=OUTPUTS if plot else OUTPUTS[:2])
-    cfg, model, vn = load_run(run_dir, which=which)
+    cfg, _, _ = load_run(run_dir, which=which)  # checks that the model loads, here
     race = cfg.env.startswith("quadrace/Race")
-    policy = SB3Policy(model, vn)
     conditions = wind_speeds or [cfg.env_kwargs.get("wind_speed")]
-    results: dict = {}
+    size = seeds_per_task or len(seeds)
+    groups = [list(seeds[i:i + size]) for i in range(0, len(seeds), size)]
+    tasks: dict = {}
     for speed in conditions:
         kw = dict(cfg.evaluation_kwargs)
         if disturbance is not None:
@@ -102,14 +188,22 @@ def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | No
             kw["wind_speed"] = float(speed)
         kw.pop("domain_randomization", None)  # evaluate at the stated condition
         base_kw = _baseline_kwargs(kw, race)
-        rows = {}
-        for name in ("se3", "leso"):
-            rows[name] = summarise(run_episodes(ZeroPolicy(), "quadrace/Track-v0",
-                                                dict(base_kw, base_controller=name), seeds))
-            # (a zero action is the base controller alone in either residual mode)
-        rows["policy"] = summarise(run_episodes(policy, cfg.env, kw, seeds))
         key = "default" if speed is None else f"wind_{float(speed):g}"
-        results[key] = rows
+        for g, group in enumerate(groups):
+            for name in ("se3", "leso"):  # a zero action: the base alone in either residual mode
+                tasks[key, name, g] = (False, "quadrace/Track-v0",
+                                       dict(base_kw, base_controller=name), group)
+            tasks[key, "policy", g] = (True, cfg.env, kw, group)
+    files = PolicyFiles.read(cfg.algo, run_model_dir(run_dir, which=which)[1])
+    # (the model goes with the function: Ray stores it once, not once per task)
+    done = dict(map_tasks(partial(fly, files), tasks, workers=workers, address=address,
+                          desc="evaluate", progress=progress))
+    results: dict = {}
+    for key, name, _ in tasks:  # in order: condition, controller, then the seed groups
+        rows = results.setdefault(key, {})
+        if name not in rows:
+            parts = [done[key, name, g] for g in range(len(groups))]
+            rows[name] = summarise({m: np.concatenate([p[m] for p in parts]) for m in parts[0]})
     if len(results) == 1:
         payload = dict(next(iter(results.values())))
     else:
@@ -124,7 +218,7 @@ def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | No
             payload[name].update(summarise(pooled))
     payload["meta"] = {"run_dir": str(run_dir), "env": cfg.env, "seeds": seeds,
                        "disturbance": disturbance or cfg.env_kwargs.get("disturbance"),
-                       "wind_speeds": conditions, "model": which}
+                       "wind_speeds": conditions, "model": which, "seeds_per_task": size}
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "evaluation.json", payload)
     buf = io.StringIO()

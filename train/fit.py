@@ -41,7 +41,7 @@ import subprocess
 import sys
 import time
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -51,7 +51,7 @@ from quadrace_env.io import atomic_write_json, check_output_dir, read_json
 from train.config import ConfigError, TrainConfig, check_kwargs
 from train.episodes import SB3Policy, run_episodes, summarise
 
-__all__ = ["fit", "load_run", "RunError", "git_commit", "read_run_meta", "find_checkpoint",
+__all__ = ["fit", "load_run", "run_model_dir", "RunError", "git_commit", "read_run_meta", "find_checkpoint",
            "tidy_interrupted_writes", "RUN_SCHEMA", "RUN_SCHEMA_VERSION", "RUN_OUTPUTS"]
 
 #: ``meta.json``'s ``schema`` field, the marker of a run folder of ``train fit``. Schema 1 is
@@ -215,7 +215,7 @@ def _rewards(rows: list) -> list[float]:
 
 
 def _callbacks(cfg: TrainConfig, run: Path, venv, history: list, t_start: float,
-               wall_offset: float, start_steps: int, best: float):
+               wall_offset: float, start_steps: int, best: float, on_evaluation=None):
     from stable_baselines3.common.callbacks import BaseCallback
 
     class Periodic(BaseCallback):
@@ -264,6 +264,8 @@ def _callbacks(cfg: TrainConfig, run: Path, venv, history: list, t_start: float,
                 with _writing(run, run / "best"):
                     _save_model_dir(run / "best", self.model, venv, row)
             _write_json(run, run / "metrics.json", {"learning_curve": history})
+            if on_evaluation is not None:  # last: the run folder already holds the row
+                on_evaluation(row)
 
     return Periodic()
 
@@ -415,23 +417,35 @@ def _index_problem(run: Path, d: Path) -> str | None:
     return None
 
 
-def load_run(run_dir: str | Path, *, which: str = "best"):
-    """``(config, model, vecnormalize or None)`` of a run (``best``, ``final`` or ``latest``)."""
-    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+def run_model_dir(run_dir: str | Path, *, which: str = "best") -> tuple[TrainConfig, Path]:
+    """``(config, folder of model.zip)`` of a run's ``best``, ``final`` or ``latest`` model.
 
+    ``best`` falls back to ``final`` (a run whose held-out reward never improved); ``latest``
+    is the newest complete checkpoint.
+
+    Raises:
+        RunError: not a run folder (no ``config.json``), or no such model.
+    """
     run = Path(run_dir)
     if not (run / "config.json").is_file():
         raise RunError(f"{run}: not a run folder (no config.json); train one with "
                        "`python -m train fit`")
     cfg = TrainConfig.from_dict(read_json(run / "config.json"), source=str(run / "config.json"))
     if which == "latest":
-        d = find_checkpoint(run, needs_normaliser=cfg.normalize_obs or cfg.normalize_reward)
-    else:
-        d = run / which
-        if not (d / "model.zip").is_file():
-            d = run / "final" if which == "best" else d
-        if not (d / "model.zip").is_file():
-            raise RunError(f"{run}: no {which} model ({d / 'model.zip'} is missing)")
+        return cfg, find_checkpoint(run, needs_normaliser=cfg.normalize_obs or cfg.normalize_reward)
+    d = run / which
+    if not (d / "model.zip").is_file():
+        d = run / "final" if which == "best" else d
+    if not (d / "model.zip").is_file():
+        raise RunError(f"{run}: no {which} model ({d / 'model.zip'} is missing)")
+    return cfg, d
+
+
+def load_run(run_dir: str | Path, *, which: str = "best"):
+    """``(config, model, vecnormalize or None)`` of a run (``best``, ``final`` or ``latest``)."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    cfg, d = run_model_dir(run_dir, which=which)
     try:
         model = _algo_class(cfg.algo).load(d / "model.zip", device="cpu")
     except Exception as exc:  # noqa: BLE001 - SB3 raises many types for a bad zip
@@ -479,11 +493,13 @@ def _remove_outputs(run: Path) -> None:
 
 
 def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, overwrite: bool = False,
-        progress_bar: bool = True) -> dict:
+        progress_bar: bool = True, on_evaluation: Callable[[dict], None] | None = None) -> dict:
     """Train ``cfg`` into ``run_dir`` (see the module docstring); returns the final metrics.
 
     A fresh start needs a new or empty ``run_dir`` unless ``overwrite``; ``resume`` continues
-    the run there from its newest complete checkpoint.
+    the run there from its newest complete checkpoint. ``on_evaluation`` is called with each
+    row of the learning curve once it is in ``metrics.json`` (on a resume, first with the rows
+    kept from before it): a sweep reports them to Ray Tune.
 
     Raises:
         RunError: ``run_dir`` cannot be used (inside the package, a file, not empty and not a
@@ -610,7 +626,10 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, overwrit
             print(json.dumps(record))
     _write_json(run, run / "config.json", cfg.to_dict())
     t_start = time.perf_counter()
-    cb = _callbacks(cfg, run, venv, history, t_start, wall_offset, int(model.num_timesteps), best)
+    cb = _callbacks(cfg, run, venv, history, t_start, wall_offset, int(model.num_timesteps), best,
+                    on_evaluation)
+    for row in history if on_evaluation is not None else ():  # the rows kept on a resume
+        on_evaluation(row)
     if (cfg.teacher and not resume) or eval_due:
         cb.init_callback(model)
         cb.evaluate()  # the distilled policy before any RL step, or the one a kill skipped
