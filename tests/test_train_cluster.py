@@ -215,3 +215,17 @@ def test_a_killed_sweep_resumes_without_rerunning_finished_trials(tmp_path, loca
 
     cfg, model, _ = load_run(second, which="final")
     assert cfg.algo_kwargs["learning_rate"] == 1e-3 and model.num_timesteps == 512
+
+
+def test_a_used_folder_or_another_spec_is_refused_before_ray_starts(tmp_path, capsys):
+    spec, out = _spec(tmp_path), tmp_path / "out"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine\n")
+    assert train_main(["sweep", "--spec", str(spec), "--out", str(out)]) == 1
+    assert "is not empty; pass --resume" in capsys.readouterr().err
+    assert train_main(["sweep", "--spec", str(spec), "--out", str(out), "--resume"]) == 1
+    assert "no sweep.json, so there is no sweep to resume" in capsys.readouterr().err
+    (out / "sweep.json").write_text(json.dumps({"trials": []}))
+    assert train_main(["sweep", "--spec", str(spec), "--out", str(out), "--resume"]) == 1
+    assert "the spec changed since the sweep started" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "sweep.json"]

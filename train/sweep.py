@@ -35,6 +35,9 @@ is what ASHA stops on. At the end ``OUT/summary.json``, ``summary.md`` (a table 
 and of the points over their seeds, ranked by ``metric``) and ``summary.png`` (the learning
 curves) are written atomically, from the run folders.
 
+A trial whose worker dies (or that raises) is started again, up to twice, and continues from
+its newest complete checkpoint (Tune's ``FailureConfig(max_failures=2)``).
+
 ``--resume`` continues a killed sweep: Tune's restore (``Tuner.restore``) runs only the trials
 that had not finished, and each of those continues from its run folder's newest complete
 checkpoint (``fit --resume``); a trial whose run folder is complete is not trained again.
@@ -498,8 +501,8 @@ def run_sweep(spec: SweepSpec, out: str | Path, *, workers: int | None = None,
                 tune_config=tune.TuneConfig(max_concurrent_trials=workers, scheduler=scheduler,
                                             trial_dirname_creator=_trial_dirname),
                 run_config=tune.RunConfig(name=spec.name, storage_path=str(storage), verbose=0,
-                                          log_to_file=True,
-                                          callbacks=[progress]))
+                                          log_to_file=True, callbacks=[progress],
+                                          failure_config=tune.FailureConfig(max_failures=2)))
         grid = tuner.fit()
         errors = {r.config["trial"]["name"]: f"{type(r.error).__name__}: {r.error}"
                   for r in grid if r.error is not None and r.config}
