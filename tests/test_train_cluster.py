@@ -210,11 +210,17 @@ def test_a_killed_sweep_resumes_without_rerunning_finished_trials(tmp_path, loca
         r["final"] for r in summary["trials"])  # mode = max (episode_reward)
     for name in ("summary.md", "summary.png"):
         assert (out / name).stat().st_size > 0
-    # a trial is an ordinary run folder of train fit
-    from train.fit import load_run
+    # a trial is an ordinary run folder of train fit, with the numbers of a serial fit
+    from train.config import TrainConfig
+    from train.fit import fit, load_run
 
     cfg, model, _ = load_run(second, which="final")
     assert cfg.algo_kwargs["learning_rate"] == 1e-3 and model.num_timesteps == 512
+    cfg = TrainConfig.from_dict(json.loads((first / "config.json").read_text()))
+    serial = fit(cfg, tmp_path / "serial", progress_bar=False)["learning_curve"]
+    on_ray = json.loads(finished)["learning_curve"]
+    assert [{k: v for k, v in r.items() if k != "wall_s"} for r in serial] == \
+        [{k: v for k, v in r.items() if k != "wall_s"} for r in on_ray]
 
 
 def test_a_used_folder_or_another_spec_is_refused_before_ray_starts(tmp_path, capsys):
