@@ -15,19 +15,64 @@ Usage, in the module that defines the variants::
     out = _STEP.select(n)(...)
 
 Every :class:`BatchKernel` is listed in :data:`KERNELS` (by name), which the tests walk.
+
+How the threads wait is the other half of the policy (:func:`configure_threading`, run when
+this module is imported). numba's default threading layer here is OpenMP (GNU libgomp), whose
+idle threads spin by default: on a 2-core machine with another busy process, a spinning
+thread holds the core the thread doing the work needs, and a threaded RK4 step of 512 members
+took 15 ms instead of 0.1 ms (``benchmarks/bench_envs.py --load``). So, unless the user chose
+(``OMP_WAIT_POLICY`` or ``NUMBA_THREADING_LAYER`` set), idle OpenMP threads sleep
+(``OMP_WAIT_POLICY=PASSIVE``, which libgomp reads when it is loaded, and which child processes
+inherit); where libgomp was already loaded before this module (``import torch`` first: torch
+ships its own), it is too late for that, and numba's own ``workqueue`` layer (whose threads
+sleep) is chosen instead.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["PARALLEL_THRESHOLD", "BatchKernel", "KERNELS"]
+import numba
+
+__all__ = ["PARALLEL_THRESHOLD", "BatchKernel", "KERNELS", "configure_threading"]
 
 #: batches of at least this many members run the threaded variant (a 2-core machine under
 #: load: the threaded RK4 step pays off from a few hundred members on)
 PARALLEL_THRESHOLD = 512
+
+
+def _libgomp_loaded() -> bool:
+    """Whether a GNU OpenMP runtime is mapped into this process already (Linux; else False)."""
+    try:
+        with open("/proc/self/maps") as fh:
+            return any("libgomp" in line for line in fh)
+    except OSError:
+        return False
+
+
+def configure_threading() -> str:
+    """Make numba's idle threads sleep instead of spin (see the module docstring).
+
+    Returns what was done: ``"user"`` (``OMP_WAIT_POLICY`` or ``NUMBA_THREADING_LAYER`` was
+    set, or the layer was chosen in ``numba.config``: left alone), ``"passive"``
+    (``OMP_WAIT_POLICY=PASSIVE`` set for the OpenMP runtime numba will load) or
+    ``"workqueue"`` (an OpenMP runtime was loaded already; numba's workqueue layer chosen).
+    """
+    if ("OMP_WAIT_POLICY" in os.environ or "NUMBA_THREADING_LAYER" in os.environ
+            or numba.config.THREADING_LAYER != "default"):
+        return "user"
+    if _libgomp_loaded():
+        numba.config.THREADING_LAYER = "workqueue"
+        return "workqueue"
+    os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
+    return "passive"
+
+
+#: what :func:`configure_threading` did when the package was imported
+THREADING = configure_threading()
 
 #: every batch kernel of the package, by name (filled as the defining modules are imported)
 KERNELS: dict[str, BatchKernel] = {}

@@ -11,6 +11,7 @@ import importlib
 import pkgutil
 
 import gymnasium as gym
+import numba
 import numpy as np
 import pytest
 from numba.core.registry import CPUDispatcher
@@ -162,3 +163,19 @@ def test_environment_calls_pick_by_batch_size(monkeypatch):
         venv.step(np.zeros((n, 4), dtype=np.float32))
         assert {name for name, _, _ in picked} == set(kernels.KERNELS)
         assert all(m == n and par == (n >= kernels.PARALLEL_THRESHOLD) for _, m, par in picked)
+
+
+def test_idle_threads_sleep_unless_the_user_chose(monkeypatch):
+    """OMP_WAIT_POLICY=PASSIVE before libgomp loads; the workqueue layer once it is loaded."""
+    assert kernels.THREADING in ("user", "passive", "workqueue")
+    environ: dict[str, str] = {}  # a bare environment, not this process's
+    monkeypatch.setattr(kernels.os, "environ", environ)
+    monkeypatch.setattr(numba.config, "THREADING_LAYER", "default")
+    monkeypatch.setattr(kernels, "_libgomp_loaded", lambda: True)
+    assert kernels.configure_threading() == "workqueue"  # too late for OpenMP's own setting
+    assert numba.config.THREADING_LAYER == "workqueue"
+    monkeypatch.setattr(numba.config, "THREADING_LAYER", "default")
+    monkeypatch.setattr(kernels, "_libgomp_loaded", lambda: False)
+    assert kernels.configure_threading() == "passive"
+    assert environ == {"OMP_WAIT_POLICY": "PASSIVE"}
+    assert kernels.configure_threading() == "user"  # set now: left alone
