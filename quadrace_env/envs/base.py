@@ -461,6 +461,14 @@ class BatchedCore(ABC):
     def observe(self) -> np.ndarray:
         """``(N, obs_dim)`` float32 observations."""
 
+    def observe_members(self, members: np.ndarray) -> np.ndarray:
+        """``(K, obs_dim)`` observations of members ``members`` (``(K,)`` indices) only.
+
+        The start observations after an autoreset, so that a reset costs what is reset; the
+        cores compute just those rows (this default slices the whole batch's).
+        """
+        return self.observe()[members]
+
 
 def _names(layout: Sequence[tuple[str, int]], bad_columns: np.ndarray) -> list[str]:
     """The names of ``layout``'s slices (``(name, size)`` in order) holding a bad column."""
@@ -552,30 +560,41 @@ def guarded_step(core: BatchedCore, actions: np.ndarray
     return obs, reward, terminated, truncated, info
 
 
-def _start_observation(core: BatchedCore, mask: np.ndarray) -> np.ndarray:
-    """``core.observe()`` after members ``mask`` were reset; a non-finite start raises.
+def _start_observation(core: BatchedCore, mask: np.ndarray,
+                       obs: np.ndarray | None = None) -> np.ndarray:
+    """The observations after members ``mask`` were reset; a non-finite start raises.
+
+    Without ``obs``: ``core.observe()``, the whole batch. With ``obs`` (the step's
+    observations): only the reset members' rows are computed
+    (:meth:`BatchedCore.observe_members`) and written into it.
 
     Raises:
         RuntimeError: a reset member's observation is not finite (the message names the
             members and the observation fields): there is no valid episode to start.
     """
-    obs = core.observe()
+    idx = np.flatnonzero(mask)
+    if obs is None:
+        obs = core.observe()
+        rows = obs[idx]
+    else:
+        rows = core.observe_members(idx)
+        obs[idx] = rows
     space = core.observation_space
     with np.errstate(invalid="ignore", over="ignore"):
-        fine = np.isfinite(obs[mask].sum())
+        fine = np.isfinite(rows.sum())
     if not fine:
-        bad = np.flatnonzero(mask & ~np.isfinite(obs).all(axis=1))
-        if bad.size:
-            fields = _names(core.observation_layout, (~np.isfinite(obs[bad])).any(axis=0))
-            raise RuntimeError(f"the start observation of member(s) {bad[:5].tolist()} is not "
-                               f"finite ({', '.join(fields)}); the course or reference gives no "
-                               "valid start state")
-    outside = mask[:, None] & ((obs < space.low) | (obs > space.high))
+        bad = ~np.isfinite(rows).all(axis=1)
+        if bad.any():
+            fields = _names(core.observation_layout, (~np.isfinite(rows[bad])).any(axis=0))
+            raise RuntimeError(f"the start observation of member(s) {idx[bad][:5].tolist()} is "
+                               f"not finite ({', '.join(fields)}); the course or reference gives "
+                               "no valid start state")
+    outside = (rows < space.low) | (rows > space.high)
     if outside.any():
-        bad = np.flatnonzero(outside.any(axis=1))
+        bad = outside.any(axis=1)
         fields = _names(core.observation_layout, outside.any(axis=0))
-        raise RuntimeError(f"the start observation of member(s) {bad[:5].tolist()} is outside "
-                           f"the observation space ({', '.join(fields)}); the course or "
+        raise RuntimeError(f"the start observation of member(s) {idx[bad][:5].tolist()} is "
+                           f"outside the observation space ({', '.join(fields)}); the course or "
                            "reference gives no valid start state")
     return obs
 
@@ -851,7 +870,7 @@ class BatchedVectorEnv(VectorEnv):
             infos["final_info"] = _masked(info, done)
             infos["_final_info"] = done
             reset_info = self.core.reset(done, self._rngs, None)
-            obs = _start_observation(self.core, done)
+            obs = _start_observation(self.core, done, obs)
             for k, v in reset_info.items():
                 if not isinstance(v, dict):
                     infos[k] = np.where(done, v, info[k]) if k in info else v

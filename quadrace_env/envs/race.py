@@ -467,9 +467,17 @@ class RaceCore(BatchedCore):
 
     def observe(self) -> np.ndarray:
         """``(N, 37)`` float32 observations (layout in :data:`RACE_OBSERVATION`)."""
-        obs = np.empty((self.num, _OBS_DIM), dtype=np.float32)
-        _OBSERVATION.select(self.num)(self.sim.y, self.next_gate, self.centres, self.rotations,
-                                      self.prev_action, self.n_gates, obs)
+        return self._observe(self.sim.y, self.next_gate, self.prev_action)
+
+    def observe_members(self, members: np.ndarray) -> np.ndarray:
+        """``(K, 37)`` observations of members ``members`` only (the start after a reset)."""
+        return self._observe(self.sim.y[members], self.next_gate[members],
+                             self.prev_action[members])
+
+    def _observe(self, y: np.ndarray, gate: np.ndarray, prev_action: np.ndarray) -> np.ndarray:
+        obs = np.empty((y.shape[0], _OBS_DIM), dtype=np.float32)
+        _OBSERVATION.select(y.shape[0])(y, gate, self.centres, self.rotations, prev_action,
+                                        self.n_gates, obs)
         return obs
 
     # --- what the renderer draws ----------------------------------------------------------

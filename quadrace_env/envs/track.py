@@ -200,6 +200,9 @@ class TrackCore(BatchedCore):
         self.start_noise = check_distance("start_noise", start_noise)
         self.sim = common.make_sim(num)
         self.controller = None if self.base_name == "none" else make_controller(self.base_name, v)
+        # the same controller for the members being reset (see _refresh_started)
+        self.start_controller = (None if self.base_name == "none"
+                                 else make_controller(self.base_name, v))
         self.gates = CourseMonitor(self.course, num,
                                    margin=check_distance("bounds_margin", bounds_margin,
                                                          positive=True))
@@ -216,7 +219,7 @@ class TrackCore(BatchedCore):
         self.action_space = spaces.Box(-1.0, 1.0, (4,), np.float32)
         self.trail: deque = deque(maxlen=5000)
         self._cached_errors = None
-        self._refresh(np.ones(num, dtype=bool))
+        self._refresh()
 
     def _point(self, k: np.ndarray):
         """Reference points at instants ``k`` (``(N,)``)."""
@@ -229,7 +232,7 @@ class TrackCore(BatchedCore):
         r = np.take(self._mid_table, k, axis=0)
         return Reference(r[:, 0:3], r[:, 3:6], r[:, 6:9], r[:, 9], r[:, 10:13], r[:, 13:16])
 
-    def _refresh(self, mask: np.ndarray) -> None:
+    def _refresh(self) -> None:
         """Base command and estimate at the members' current instant (for the observation)."""
         k = np.minimum(self.sim.steps, self.n_ref)
         if self.controller is not None:
@@ -238,6 +241,24 @@ class TrackCore(BatchedCore):
             self.base_wrench = np.asarray(req.wrench)
             self.d_hat = (np.zeros((self.num, 3)) if req.d_hat is None
                           else np.asarray(req.d_hat) / self.vehicle.mass)
+
+    def _refresh_started(self, idx: np.ndarray) -> None:
+        """:meth:`_refresh` for members ``idx`` just reset, computing their rows only.
+
+        A reset member's controller state is a fresh start at its measured state (the
+        observers' ``reset``), so its base command is that of a fresh controller started at
+        the same state: one is started for these members alone (``self.start_controller``),
+        and a reset costs what is reset.
+        """
+        if self.controller is None:
+            return
+        state = QuadState(*(a[idx] for a in self.sim.state))
+        k = np.minimum(self.sim.steps[idx], self.n_ref)
+        self.start_controller.reset(state)
+        req = self.start_controller.request(state, self._point(k), 1.0 / self.control_hz,
+                                            feedforward=self._mid(k))
+        self.base_wrench[idx] = req.wrench
+        self.d_hat[idx] = 0.0 if req.d_hat is None else np.asarray(req.d_hat) / self.vehicle.mass
 
     def reset(self, mask, rngs, options):
         """Members ``mask`` start on the reference's initial state (see :class:`TrackEnv`)."""
@@ -257,7 +278,10 @@ class TrackCore(BatchedCore):
         self.gates.next_gate[idx] = 0
         self.prev_action[idx] = 0.0
         self.last_thrusts[idx] = self.ref_thrust[0]
-        self._refresh(mask)
+        if k == self.num:
+            self._refresh()
+        else:
+            self._refresh_started(idx)
         self._cached_errors = None
         if mask[0]:
             self.trail.clear()
@@ -309,7 +333,7 @@ class TrackCore(BatchedCore):
         self.prev_action = np.array(actions, dtype=float)
         terminated = crash | finished
         truncated = (self.sim.steps >= self.max_steps) & ~terminated
-        self._refresh(np.ones(self.num, dtype=bool))
+        self._refresh()
         self.trail.append(p1[0].copy())
         info = {
             "reward_terms": terms,
@@ -325,8 +349,8 @@ class TrackCore(BatchedCore):
         }
         return reward, terminated, truncated, info
 
-    def _errors(self, k: np.ndarray) -> dict:
-        y = self.sim.y
+    def _errors(self, k: np.ndarray, members: np.ndarray | None = None) -> dict:
+        y = self.sim.y if members is None else self.sim.y[members]
         rot = y[:, 6:15].reshape(-1, 3, 3)
         rd = self.ref_rot[k]
         rt = np.swapaxes(rot, 1, 2)
@@ -340,10 +364,18 @@ class TrackCore(BatchedCore):
         """``(N, 29)`` float32 observations (layout in :data:`TRACK_OBSERVATION`)."""
         k = np.minimum(self.sim.steps, self.n_ref)
         e = self._cached_errors if self._cached_errors is not None else self._errors(k)
+        return self._observe(k, e, slice(None))
+
+    def observe_members(self, members: np.ndarray) -> np.ndarray:
+        """``(K, 29)`` observations of members ``members`` only (the start after a reset)."""
+        k = np.minimum(self.sim.steps[members], self.n_ref)
+        return self._observe(k, self._errors(k, members), members)
+
+    def _observe(self, k: np.ndarray, e: dict, rows) -> np.ndarray:
         obs = np.concatenate([
             e["pos"], e["vel"], e["rot"], e["omega"], self.points.acc[k], self.ref_omega[k],
-            np.clip(self.base_wrench / self.wrench_scale, -_BIG, _BIG),
-            np.clip(self.d_hat, -_BIG, _BIG), self.prev_action], axis=1)
+            np.clip(self.base_wrench[rows] / self.wrench_scale, -_BIG, _BIG),
+            np.clip(self.d_hat[rows], -_BIG, _BIG), self.prev_action[rows]], axis=1)
         return obs.astype(np.float32)
 
     def render_state(self) -> dict:
