@@ -98,12 +98,9 @@ def _project(y, rm, tmp):  # pragma: no cover - compiled
 
 
 @njit(cache=True, inline="always")
-def _rk4_member(b, y, cmd, frc, mom, inv_m, dt, jm, jinv, alloc, tau, g, out, work,
-                mats, bad, freeze):  # pragma: no cover - compiled
-    k = work[b, :4]
-    z = work[b, 4]
-    rm = mats[b, 0]
-    tmp = mats[b, 1]
+def _rk4_member(b, y, cmd, frc, mom, inv_m, dt, jm, jinv, alloc, tau, g, out, k, z, rm, tmp,
+                bad, freeze):  # pragma: no cover - compiled
+    """Member ``b``: ``k`` ``(4, 22)``, ``z`` ``(22,)``, ``rm``, ``tmp`` ``(3, 3)`` scratch."""
     yb = y[b]
     _deriv(yb, cmd[b], frc[b], mom[b], inv_m[b], jm, jinv, alloc, tau, g, k[0])
     for i in range(_NY):
@@ -136,16 +133,23 @@ def _rk4_member(b, y, cmd, frc, mom, inv_m, dt, jm, jinv, alloc, tau, g, out, wo
                 ob[i] = yb[i]
 
 
+#: members per chunk of the threaded variant: each chunk allocates its scratch once (a few
+#: hundred bytes), instead of an ``(N, 5, 22)`` scratch array per call (14 MB at 16384)
+_CHUNK = 256
+
+
 # serial and threaded variants, picked by batch size (quadrace_env.kernels)
 @njit(cache=True)
 def _rk4_serial(y, cmd, frc, mom, inv_m, dt, jm, jinv, alloc, tau, g, freeze):  # pragma: no cover
     n = y.shape[0]
     out = np.empty_like(y)
-    work = np.empty((n, 5, _NY))
-    mats = np.empty((n, 2, 3, 3))
     bad = np.zeros(n, dtype=np.bool_)
+    k = np.empty((4, _NY))
+    z = np.empty(_NY)
+    rm = np.empty((3, 3))
+    tmp = np.empty((3, 3))
     for b in range(n):
-        _rk4_member(b, y, cmd, frc, mom, inv_m, dt, jm, jinv, alloc, tau, g, out, work, mats,
+        _rk4_member(b, y, cmd, frc, mom, inv_m, dt, jm, jinv, alloc, tau, g, out, k, z, rm, tmp,
                     bad, freeze)
     return out, bad
 
@@ -154,12 +158,15 @@ def _rk4_serial(y, cmd, frc, mom, inv_m, dt, jm, jinv, alloc, tau, g, freeze):  
 def _rk4_parallel(y, cmd, frc, mom, inv_m, dt, jm, jinv, alloc, tau, g, freeze):  # pragma: no cover
     n = y.shape[0]
     out = np.empty_like(y)
-    work = np.empty((n, 5, _NY))
-    mats = np.empty((n, 2, 3, 3))
     bad = np.zeros(n, dtype=np.bool_)
-    for b in prange(n):
-        _rk4_member(b, y, cmd, frc, mom, inv_m, dt, jm, jinv, alloc, tau, g, out, work, mats,
-                    bad, freeze)
+    for c in prange((n + _CHUNK - 1) // _CHUNK):
+        k = np.empty((4, _NY))
+        z = np.empty(_NY)
+        rm = np.empty((3, 3))
+        tmp = np.empty((3, 3))
+        for b in range(c * _CHUNK, min(n, (c + 1) * _CHUNK)):
+            _rk4_member(b, y, cmd, frc, mom, inv_m, dt, jm, jinv, alloc, tau, g, out, k, z, rm,
+                        tmp, bad, freeze)
     return out, bad
 
 

@@ -59,33 +59,55 @@ def _events_member(b, p0, p1, next_gate, centres, rotations, inner, outer, lengt
             else:
                 missed[b] = True
     # collision regions along the chord p0 -> p1, sampled every <= CHORD_STEP m (a slow
-    # control rate at speed would otherwise step over a 0.5 m gate wall)
-    seg = np.sqrt((p1[b, 0] - p0[b, 0]) ** 2 + (p1[b, 1] - p0[b, 1]) ** 2
-                  + (p1[b, 2] - p0[b, 2]) ** 2)
+    # control rate at speed would otherwise step over a 0.5 m gate wall); a gate or obstacle
+    # whose bounding sphere the whole chord misses (by more than 1 um, far above round-off)
+    # is skipped, so only the near ones are sampled
+    d0 = p1[b, 0] - p0[b, 0]
+    d1 = p1[b, 1] - p0[b, 1]
+    d2 = p1[b, 2] - p0[b, 2]
+    dd = d0 * d0 + d1 * d1 + d2 * d2
+    seg = np.sqrt(dd)
     n_sub = max(1, int(np.ceil(seg / chord_step)))
     hit = False
-    for j in range(1, n_sub + 1):
-        f = j / n_sub
-        q0 = p0[b, 0] + f * (p1[b, 0] - p0[b, 0])
-        q1 = p0[b, 1] + f * (p1[b, 1] - p0[b, 1])
-        q2 = p0[b, 2] + f * (p1[b, 2] - p0[b, 2])
-        for k in range(n_gates):
-            r = rotations[k]
-            d0 = q0 - centres[k, 0]
-            d1 = q1 - centres[k, 1]
-            d2 = q2 - centres[k, 2]
-            ax = d0 * r[0, 0] + d1 * r[1, 0] + d2 * r[2, 0]
-            y = d0 * r[0, 1] + d1 * r[1, 1] + d2 * r[2, 1]
-            z = d0 * r[0, 2] + d1 * r[1, 2] + d2 * r[2, 2]
-            rad = np.hypot(y, z)
-            if abs(ax) <= 0.5 * length[k] and rad >= inner[k] and rad <= outer[k]:
-                hit = True
-        for k in range(obs_c.shape[0]):
-            d0 = q0 - obs_c[k, 0]
-            d1 = q1 - obs_c[k, 1]
-            d2 = q2 - obs_c[k, 2]
-            if np.sqrt(d0 * d0 + d1 * d1 + d2 * d2) <= obs_r[k]:
-                hit = True
+    for k in range(n_gates + obs_c.shape[0]):
+        gate = k < n_gates
+        if gate:
+            c0, c1, c2 = centres[k, 0], centres[k, 1], centres[k, 2]
+            reach = np.sqrt(0.25 * length[k] * length[k] + outer[k] * outer[k]) + 1e-6
+        else:
+            c0, c1, c2 = obs_c[k - n_gates, 0], obs_c[k - n_gates, 1], obs_c[k - n_gates, 2]
+            reach = obs_r[k - n_gates] + 1e-6
+        s = 0.0
+        if dd > 0.0:
+            s = min(1.0, max(0.0, ((c0 - p0[b, 0]) * d0 + (c1 - p0[b, 1]) * d1
+                                   + (c2 - p0[b, 2]) * d2) / dd))
+        e0 = p0[b, 0] + s * d0 - c0
+        e1 = p0[b, 1] + s * d1 - c1
+        e2 = p0[b, 2] + s * d2 - c2
+        if e0 * e0 + e1 * e1 + e2 * e2 > reach * reach:
+            continue
+        for j in range(1, n_sub + 1):
+            f = j / n_sub
+            q0 = p0[b, 0] + f * (p1[b, 0] - p0[b, 0])
+            q1 = p0[b, 1] + f * (p1[b, 1] - p0[b, 1])
+            q2 = p0[b, 2] + f * (p1[b, 2] - p0[b, 2])
+            if gate:
+                r = rotations[k]
+                u0 = q0 - centres[k, 0]
+                u1 = q1 - centres[k, 1]
+                u2 = q2 - centres[k, 2]
+                ax = u0 * r[0, 0] + u1 * r[1, 0] + u2 * r[2, 0]
+                y = u0 * r[0, 1] + u1 * r[1, 1] + u2 * r[2, 1]
+                z = u0 * r[0, 2] + u1 * r[1, 2] + u2 * r[2, 2]
+                rad = np.hypot(y, z)
+                if abs(ax) <= 0.5 * length[k] and rad >= inner[k] and rad <= outer[k]:
+                    hit = True
+            else:
+                u0 = q0 - obs_c[k - n_gates, 0]
+                u1 = q1 - obs_c[k - n_gates, 1]
+                u2 = q2 - obs_c[k - n_gates, 2]
+                if np.sqrt(u0 * u0 + u1 * u1 + u2 * u2) <= obs_r[k - n_gates]:
+                    hit = True
     collision[b] = hit
     out = False
     for j in range(3):

@@ -214,6 +214,8 @@ class RaceCore(BatchedCore):
                                      - self.approach_distance * self.rotations[:-1, :, 0])
         d0 = self.centres[0] - self.course.start.position
         self.start_yaw = float(np.arctan2(d0[1], d0[0]))
+        # the course start's attitude, computed once (a reset computes only random starts')
+        self.start_rotation = euler_to_matrix(np.array([0.0, 0.0, self.start_yaw]))
         self.prev_dist = np.zeros(num)
         self.prev_action = np.zeros((num, 4))
         self.last_thrusts = np.zeros((num, 4))
@@ -272,7 +274,11 @@ class RaceCore(BatchedCore):
                 d = self.centres[gk] - pos[j]
                 yaw[j] = np.arctan2(d[1], d[0])
                 first[j] = gk
-        rot = euler_to_matrix(np.stack([np.zeros(k), np.zeros(k), yaw], axis=-1))  # one call
+        rot = np.broadcast_to(self.start_rotation, (k, 3, 3)).copy()
+        turned = np.flatnonzero(yaw != self.start_yaw)  # random starts face their own gate
+        if turned.size:
+            rot[turned] = euler_to_matrix(np.stack([np.zeros(turned.size),
+                                                    np.zeros(turned.size), yaw[turned]], axis=-1))
         hover = np.full((k, 4), self.vehicle.hover_thrust)
         self.sim.reset(mask, rngs, QuadState(pos, vel, rot, np.zeros((k, 3)), hover))
         self.prev_action[idx] = 0.0
