@@ -75,6 +75,10 @@ def kaimal_spectrum(f: np.ndarray, component: str, *, mean_speed: float, height:
     return u_star**2 * a * n / (1.0 + b * n) ** (5.0 / 3.0) / np.maximum(f, 1e-12)
 
 
+#: frequencies per block of :class:`TurbulentWindField`'s coherence factorisation
+_FREQ_BLOCK = 256
+
+
 class TurbulentWindField:
     """Frozen, spatially correlated turbulence around a mean wind (see module docstring).
 
@@ -119,15 +123,23 @@ class TurbulentWindField:
         freqs = np.fft.rfftfreq(self.n_t, dt)[1:]
         self.freqs = freqs
         series = []
+        ridge = 1e-10 * np.eye(len(pts))[None]
         for comp, c_decay in zip("uvw", coherence_decay, strict=True):
             s = kaimal_spectrum(freqs, comp, mean_speed=mean_speed, height=height,
                                 u_star=self.u_star)
-            coh = np.exp(-c_decay * dist[None] * freqs[:, None, None] / mean_speed)
-            chol = np.linalg.cholesky(coh + 1e-10 * np.eye(len(pts))[None])
             phases = np.exp(2j * np.pi * rng.random((len(freqs), len(pts))))
+            # the coherence factor per frequency, in blocks of _FREQ_BLOCK frequencies: the
+            # same per-frequency arithmetic without a (frequencies, nodes, nodes) array per
+            # component (120 MB of temporaries at the defaults, most of Track-v0's peak memory)
+            mixed = np.empty_like(phases)
+            for a in range(0, len(freqs), _FREQ_BLOCK):
+                f = freqs[a:a + _FREQ_BLOCK]
+                coh = np.exp(-c_decay * dist[None] * f[:, None, None] / mean_speed)
+                chol = np.linalg.cholesky(coh + ridge)
+                mixed[a:a + _FREQ_BLOCK] = (chol @ phases[a:a + _FREQ_BLOCK, :, None])[..., 0]
             # amplitude so that the one-sided PSD of the series is S(f): |X_k| = sqrt(S df / 2) N
             df = freqs[1] - freqs[0] if len(freqs) > 1 else 1.0 / (self.n_t * dt)
-            amp = np.sqrt(s * df / 2.0)[:, None] * (chol @ phases[..., None])[..., 0]
+            amp = np.sqrt(s * df / 2.0)[:, None] * mixed
             spec = np.zeros((self.n_t // 2 + 1, len(pts)), dtype=complex)
             spec[1:] = amp * self.n_t
             x = np.fft.irfft(spec, n=self.n_t, axis=0)
@@ -228,6 +240,11 @@ def _sample(bank: np.ndarray, member, t, pos: np.ndarray, field: TurbulentWindFi
     return out.reshape(lead + (3,))
 
 
+#: the banks drawn in this process (WindFieldBank), by their arguments; at most _MAX_BANKS
+_BANKS: dict[tuple, tuple] = {}
+_MAX_BANKS = 4
+
+
 class WindFieldBank:
     """``size`` independent :class:`TurbulentWindField` realisations sampled by many vehicles.
 
@@ -250,9 +267,23 @@ class WindFieldBank:
     def __init__(self, mean_speed: float, *, size: int, rng: np.random.Generator, **field_kw):
         if size < 1:
             raise ValueError(f"wind bank size must be >= 1 (got {size})")
-        fields = [TurbulentWindField(mean_speed, rng=rng, **field_kw) for _ in range(size)]
-        self.field = fields[0]
-        self.series = np.stack([f.series for f in fields])  # (K, T, ny, nz, 3)
+        # a bank is a function of its arguments and the generator's state: drawn once per
+        # process (seconds at the defaults), then shared read-only, the generator left in the
+        # state the draw leaves it in
+        key = (float(mean_speed), int(size), repr(rng.bit_generator.state),
+               repr(sorted(field_kw.items())))
+        drawn = _BANKS.get(key)
+        if drawn is None:
+            fields = [TurbulentWindField(mean_speed, rng=rng, **field_kw) for _ in range(size)]
+            series = np.stack([f.series for f in fields])  # (K, T, ny, nz, 3)
+            series.flags.writeable = False
+            drawn = (fields[0], series, rng.bit_generator.state)
+            while len(_BANKS) >= _MAX_BANKS:
+                _BANKS.pop(next(iter(_BANKS)))
+            _BANKS[key] = drawn
+        else:
+            rng.bit_generator.state = drawn[2]
+        self.field, self.series = drawn[0], drawn[1]
         self.size = size
         self.mean_speed = float(mean_speed)
         self.period = self.field.n_t * self.field.dt
