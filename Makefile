@@ -13,6 +13,9 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install torch==2.13.0
 	# the cluster extra (Ray), so that make test covers the Ray paths of quadrace_env.distributed
 	$(PY) -m pip install -e '.[dev,cluster]'
+	# compile the environments' numba kernels into numba's cache (the first env step of a fresh
+	# process then loads them instead of compiling for seconds)
+	$(PY) -m quadrace_env.envs warm
 	touch $(STAMP)
 
 setup: $(STAMP)

@@ -1,8 +1,13 @@
-"""Command line: ``python -m quadrace_env.envs demo [--plan PLAN.npz] [--out DIR]``.
+"""Command line: ``python -m quadrace_env.envs demo [--plan PLAN.npz] [--out DIR]`` and ``warm``.
 
 ``demo`` flies the planned thesis-8.1 lap in ``quadrace/Track-v0`` with the LESO base controller
 in turbulent wind (zero residual), prints the lap time, the tracking error and the gates passed,
 and saves a rendered frame ``DIR/track_env.png`` and a short animation ``DIR/track_env.gif``.
+
+``warm`` compiles every numba kernel the environments use, in both variants (serial and
+threaded, :mod:`quadrace_env.kernels`), into numba's on-disk cache, so that the first
+``make`` + ``reset`` + ``step`` of a fresh process loads them instead of compiling them
+(seconds each); ``make setup`` runs it once after installing.
 """
 
 from __future__ import annotations
@@ -72,6 +77,23 @@ def demo(args: argparse.Namespace) -> int:
     return 0 if result["success"] else 1
 
 
+def warm(args: argparse.Namespace) -> int:
+    """Make, reset and step both environments at 1 and PARALLEL_THRESHOLD members."""
+    from quadrace_env.kernels import PARALLEL_THRESHOLD
+
+    t0 = time.perf_counter()
+    for env_id, kw in (("quadrace/Race-v0", {"disturbance": "wind"}),
+                       ("quadrace/Track-v0", {"disturbance": "wind"})):
+        for n in (1, PARALLEL_THRESHOLD):
+            env = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point",
+                               **kw)
+            env.reset(seed=0)
+            env.step(np.zeros((n, 4), np.float32))
+            env.close()
+    print(f"numba kernels compiled and cached ({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
     ap = ArgumentParser(prog="python -m quadrace_env.envs", description=__doc__)
@@ -84,7 +106,10 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--frames", type=at_least(1), default=30, help="animation frames")
     d.add_argument("--out", type=output_dir_for(*OUTPUTS), default="outputs/demo",
                    help="output folder")
+    sub.add_parser("warm", help="compile the environments' numba kernels into the cache")
     args = ap.parse_args(argv)
+    if args.command == "warm":
+        return warm(args)
     return report_errors("demo", demo, args)  # a bad --plan or --course, named by the env
 
 
