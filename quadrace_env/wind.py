@@ -79,6 +79,45 @@ def kaimal_spectrum(f: np.ndarray, component: str, *, mean_speed: float, height:
 _FREQ_BLOCK = 256
 
 
+def _draw_series(fields: list, rng: np.random.Generator) -> None:
+    """Draw the series of ``fields`` (same geometry, drawn as that many constructor calls).
+
+    Per field, in turn, the random phases of u, v and w are drawn from ``rng`` (what the
+    constructor draws, in its order); then per component the coherence is factorised per
+    frequency, in blocks of :data:`_FREQ_BLOCK` frequencies (no (frequencies, nodes, nodes)
+    array per component: 120 MB at the defaults), once for every field, and each field's phases
+    are mixed by it in place.
+    """
+    f0 = fields[0]
+    freqs, dist, n_t = f0.freqs, f0._dist, f0.n_t
+    n_pts = dist.shape[0]
+    mixed = [[np.exp(2j * np.pi * rng.random((len(freqs), n_pts))) for _ in "uvw"]
+             for _ in fields]
+    ridge = 1e-10 * np.eye(n_pts)[None]
+    for c, c_decay in enumerate(f0._coherence_decay):
+        for a in range(0, len(freqs), _FREQ_BLOCK):
+            f = freqs[a:a + _FREQ_BLOCK]
+            coh = np.exp(-c_decay * dist[None] * f[:, None, None] / f0.mean_speed)
+            chol = np.linalg.cholesky(coh + ridge)
+            for m in mixed:
+                m[c][a:a + _FREQ_BLOCK] = (chol @ m[c][a:a + _FREQ_BLOCK, :, None])[..., 0]
+    # amplitude so that the one-sided PSD of the series is S(f): |X_k| = sqrt(S df / 2) N
+    df = freqs[1] - freqs[0] if len(freqs) > 1 else 1.0 / (n_t * f0.dt)
+    nodes = len(f0.grid)
+    for field, m in zip(fields, mixed, strict=True):
+        series = []
+        for c, comp in enumerate("uvw"):
+            s = kaimal_spectrum(freqs, comp, mean_speed=f0.mean_speed, height=f0.height,
+                                u_star=f0.u_star)
+            amp = np.sqrt(s * df / 2.0)[:, None] * m[c]
+            spec = np.zeros((n_t // 2 + 1, n_pts), dtype=complex)
+            spec[1:] = amp * n_t
+            x = np.fft.irfft(spec, n=n_t, axis=0)
+            series.append(x.reshape(n_t, nodes, nodes))
+        field.series = np.stack(series, axis=-1)  # (T, ny, nz, 3) turbulence u, v, w
+        field._bank = field.series[None]
+
+
 class TurbulentWindField:
     """Frozen, spatially correlated turbulence around a mean wind (see module docstring).
 
@@ -99,7 +138,8 @@ class TurbulentWindField:
                  direction: tuple[float, float, float] = (1.0, 0.0, 0.0), height: float = 10.0,
                  roughness: float = 0.03, extent: float = 15.0, nodes: int = 7,
                  duration: float = 120.0, dt: float = 0.05,
-                 coherence_decay: tuple[float, float, float] = (10.0, 6.5, 3.0)):
+                 coherence_decay: tuple[float, float, float] = (10.0, 6.5, 3.0),
+                 _defer: bool = False):
         if not mean_speed > 0:
             raise ValueError(f"mean_speed must be > 0 m/s (got {mean_speed})")
         if nodes < 2 or extent <= 0 or duration <= 0 or dt <= 0:
@@ -122,30 +162,22 @@ class TurbulentWindField:
         dist = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=-1)
         freqs = np.fft.rfftfreq(self.n_t, dt)[1:]
         self.freqs = freqs
-        series = []
-        ridge = 1e-10 * np.eye(len(pts))[None]
-        for comp, c_decay in zip("uvw", coherence_decay, strict=True):
-            s = kaimal_spectrum(freqs, comp, mean_speed=mean_speed, height=height,
-                                u_star=self.u_star)
-            phases = np.exp(2j * np.pi * rng.random((len(freqs), len(pts))))
-            # the coherence factor per frequency, in blocks of _FREQ_BLOCK frequencies: the
-            # same per-frequency arithmetic without a (frequencies, nodes, nodes) array per
-            # component (120 MB of temporaries at the defaults, most of Track-v0's peak memory)
-            mixed = np.empty_like(phases)
-            for a in range(0, len(freqs), _FREQ_BLOCK):
-                f = freqs[a:a + _FREQ_BLOCK]
-                coh = np.exp(-c_decay * dist[None] * f[:, None, None] / mean_speed)
-                chol = np.linalg.cholesky(coh + ridge)
-                mixed[a:a + _FREQ_BLOCK] = (chol @ phases[a:a + _FREQ_BLOCK, :, None])[..., 0]
-            # amplitude so that the one-sided PSD of the series is S(f): |X_k| = sqrt(S df / 2) N
-            df = freqs[1] - freqs[0] if len(freqs) > 1 else 1.0 / (self.n_t * dt)
-            amp = np.sqrt(s * df / 2.0)[:, None] * mixed
-            spec = np.zeros((self.n_t // 2 + 1, len(pts)), dtype=complex)
-            spec[1:] = amp * self.n_t
-            x = np.fft.irfft(spec, n=self.n_t, axis=0)
-            series.append(x.reshape(self.n_t, nodes, nodes))
-        self.series = np.stack(series, axis=-1)  # (T, ny, nz, 3) turbulence u, v, w
-        self._bank = self.series[None]
+        self._dist = dist
+        self._coherence_decay = tuple(coherence_decay)
+        if not _defer:
+            _draw_series([self], rng)
+
+    @classmethod
+    def draw(cls, size: int, mean_speed: float, *, rng: np.random.Generator,
+             **kw) -> list[TurbulentWindField]:
+        """``size`` fields drawn from ``rng`` in turn, equal to ``size`` constructor calls.
+
+        The coherence factors depend on the geometry alone, not on the draw, so they are
+        computed once for all ``size`` fields (the constructor's main cost).
+        """
+        fields = [cls(mean_speed, rng=rng, _defer=True, **kw) for _ in range(size)]
+        _draw_series(fields, rng)
+        return fields
 
     def target_std(self) -> np.ndarray:
         """Standard deviations implied by the spectra over the resolved band (m/s)."""
@@ -274,7 +306,7 @@ class WindFieldBank:
                repr(sorted(field_kw.items())))
         drawn = _BANKS.get(key)
         if drawn is None:
-            fields = [TurbulentWindField(mean_speed, rng=rng, **field_kw) for _ in range(size)]
+            fields = TurbulentWindField.draw(size, mean_speed, rng=rng, **field_kw)
             series = np.stack([f.series for f in fields])  # (K, T, ny, nz, 3)
             series.flags.writeable = False
             drawn = (fields[0], series, rng.bit_generator.state)
