@@ -281,7 +281,7 @@ class WindFieldBank:
     """``size`` independent :class:`TurbulentWindField` realisations sampled by many vehicles.
 
     A batch of thousands of vehicles cannot each own a field (megabytes apiece), and drawing a
-    field costs tens of milliseconds, too slow for an environment's ``reset``. The bank draws
+    field costs a quarter of a second or more, too slow for an environment's ``reset``. The bank draws
     ``size`` fields once from ``rng``; each vehicle then samples realisation ``index`` from time
     ``offset`` on, at its own mean speed ``U_i``. A different speed is exact for the Kaimal
     family by Taylor's frozen-turbulence scaling: with ``s = U_i / U_0``,
