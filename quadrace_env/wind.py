@@ -75,6 +75,49 @@ def kaimal_spectrum(f: np.ndarray, component: str, *, mean_speed: float, height:
     return u_star**2 * a * n / (1.0 + b * n) ** (5.0 / 3.0) / np.maximum(f, 1e-12)
 
 
+#: frequencies per block of :class:`TurbulentWindField`'s coherence factorisation
+_FREQ_BLOCK = 256
+
+
+def _draw_series(fields: list, rng: np.random.Generator) -> None:
+    """Draw the series of ``fields`` (same geometry, drawn as that many constructor calls).
+
+    Per field, in turn, the random phases of u, v and w are drawn from ``rng`` (what the
+    constructor draws, in its order); then per component the coherence is factorised per
+    frequency, in blocks of :data:`_FREQ_BLOCK` frequencies (no (frequencies, nodes, nodes)
+    array per component: 120 MB at the defaults), once for every field, and each field's phases
+    are mixed by it in place.
+    """
+    f0 = fields[0]
+    freqs, dist, n_t = f0.freqs, f0._dist, f0.n_t
+    n_pts = dist.shape[0]
+    mixed = [[np.exp(2j * np.pi * rng.random((len(freqs), n_pts))) for _ in "uvw"]
+             for _ in fields]
+    ridge = 1e-10 * np.eye(n_pts)[None]
+    for c, c_decay in enumerate(f0._coherence_decay):
+        for a in range(0, len(freqs), _FREQ_BLOCK):
+            f = freqs[a:a + _FREQ_BLOCK]
+            coh = np.exp(-c_decay * dist[None] * f[:, None, None] / f0.mean_speed)
+            chol = np.linalg.cholesky(coh + ridge)
+            for m in mixed:
+                m[c][a:a + _FREQ_BLOCK] = (chol @ m[c][a:a + _FREQ_BLOCK, :, None])[..., 0]
+    # amplitude so that the one-sided PSD of the series is S(f): |X_k| = sqrt(S df / 2) N
+    df = freqs[1] - freqs[0] if len(freqs) > 1 else 1.0 / (n_t * f0.dt)
+    nodes = len(f0.grid)
+    for field, m in zip(fields, mixed, strict=True):
+        series = []
+        for c, comp in enumerate("uvw"):
+            s = kaimal_spectrum(freqs, comp, mean_speed=f0.mean_speed, height=f0.height,
+                                u_star=f0.u_star)
+            amp = np.sqrt(s * df / 2.0)[:, None] * m[c]
+            spec = np.zeros((n_t // 2 + 1, n_pts), dtype=complex)
+            spec[1:] = amp * n_t
+            x = np.fft.irfft(spec, n=n_t, axis=0)
+            series.append(x.reshape(n_t, nodes, nodes))
+        field.series = np.stack(series, axis=-1)  # (T, ny, nz, 3) turbulence u, v, w
+        field._bank = field.series[None]
+
+
 class TurbulentWindField:
     """Frozen, spatially correlated turbulence around a mean wind (see module docstring).
 
@@ -95,7 +138,8 @@ class TurbulentWindField:
                  direction: tuple[float, float, float] = (1.0, 0.0, 0.0), height: float = 10.0,
                  roughness: float = 0.03, extent: float = 15.0, nodes: int = 7,
                  duration: float = 120.0, dt: float = 0.05,
-                 coherence_decay: tuple[float, float, float] = (10.0, 6.5, 3.0)):
+                 coherence_decay: tuple[float, float, float] = (10.0, 6.5, 3.0),
+                 _defer: bool = False):
         if not mean_speed > 0:
             raise ValueError(f"mean_speed must be > 0 m/s (got {mean_speed})")
         if nodes < 2 or extent <= 0 or duration <= 0 or dt <= 0:
@@ -118,22 +162,22 @@ class TurbulentWindField:
         dist = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=-1)
         freqs = np.fft.rfftfreq(self.n_t, dt)[1:]
         self.freqs = freqs
-        series = []
-        for comp, c_decay in zip("uvw", coherence_decay, strict=True):
-            s = kaimal_spectrum(freqs, comp, mean_speed=mean_speed, height=height,
-                                u_star=self.u_star)
-            coh = np.exp(-c_decay * dist[None] * freqs[:, None, None] / mean_speed)
-            chol = np.linalg.cholesky(coh + 1e-10 * np.eye(len(pts))[None])
-            phases = np.exp(2j * np.pi * rng.random((len(freqs), len(pts))))
-            # amplitude so that the one-sided PSD of the series is S(f): |X_k| = sqrt(S df / 2) N
-            df = freqs[1] - freqs[0] if len(freqs) > 1 else 1.0 / (self.n_t * dt)
-            amp = np.sqrt(s * df / 2.0)[:, None] * (chol @ phases[..., None])[..., 0]
-            spec = np.zeros((self.n_t // 2 + 1, len(pts)), dtype=complex)
-            spec[1:] = amp * self.n_t
-            x = np.fft.irfft(spec, n=self.n_t, axis=0)
-            series.append(x.reshape(self.n_t, nodes, nodes))
-        self.series = np.stack(series, axis=-1)  # (T, ny, nz, 3) turbulence u, v, w
-        self._bank = self.series[None]
+        self._dist = dist
+        self._coherence_decay = tuple(coherence_decay)
+        if not _defer:
+            _draw_series([self], rng)
+
+    @classmethod
+    def draw(cls, size: int, mean_speed: float, *, rng: np.random.Generator,
+             **kw) -> list[TurbulentWindField]:
+        """``size`` fields drawn from ``rng`` in turn, equal to ``size`` constructor calls.
+
+        The coherence factors depend on the geometry alone, not on the draw, so they are
+        computed once for all ``size`` fields (the constructor's main cost).
+        """
+        fields = [cls(mean_speed, rng=rng, _defer=True, **kw) for _ in range(size)]
+        _draw_series(fields, rng)
+        return fields
 
     def target_std(self) -> np.ndarray:
         """Standard deviations implied by the spectra over the resolved band (m/s)."""
@@ -228,11 +272,16 @@ def _sample(bank: np.ndarray, member, t, pos: np.ndarray, field: TurbulentWindFi
     return out.reshape(lead + (3,))
 
 
+#: the banks drawn in this process (WindFieldBank), by their arguments; at most _MAX_BANKS
+_BANKS: dict[tuple, tuple] = {}
+_MAX_BANKS = 4
+
+
 class WindFieldBank:
     """``size`` independent :class:`TurbulentWindField` realisations sampled by many vehicles.
 
     A batch of thousands of vehicles cannot each own a field (megabytes apiece), and drawing a
-    field costs tens of milliseconds, too slow for an environment's ``reset``. The bank draws
+    field costs a quarter of a second or more, too slow for an environment's ``reset``. The bank draws
     ``size`` fields once from ``rng``; each vehicle then samples realisation ``index`` from time
     ``offset`` on, at its own mean speed ``U_i``. A different speed is exact for the Kaimal
     family by Taylor's frozen-turbulence scaling: with ``s = U_i / U_0``,
@@ -250,9 +299,23 @@ class WindFieldBank:
     def __init__(self, mean_speed: float, *, size: int, rng: np.random.Generator, **field_kw):
         if size < 1:
             raise ValueError(f"wind bank size must be >= 1 (got {size})")
-        fields = [TurbulentWindField(mean_speed, rng=rng, **field_kw) for _ in range(size)]
-        self.field = fields[0]
-        self.series = np.stack([f.series for f in fields])  # (K, T, ny, nz, 3)
+        # a bank is a function of its arguments and the generator's state: drawn once per
+        # process (seconds at the defaults), then shared read-only, the generator left in the
+        # state the draw leaves it in
+        key = (float(mean_speed), int(size), repr(rng.bit_generator.state),
+               repr(sorted(field_kw.items())))
+        drawn = _BANKS.get(key)
+        if drawn is None:
+            fields = TurbulentWindField.draw(size, mean_speed, rng=rng, **field_kw)
+            series = np.stack([f.series for f in fields])  # (K, T, ny, nz, 3)
+            series.flags.writeable = False
+            drawn = (fields[0], series, rng.bit_generator.state)
+            while len(_BANKS) >= _MAX_BANKS:
+                _BANKS.pop(next(iter(_BANKS)))
+            _BANKS[key] = drawn
+        else:
+            rng.bit_generator.state = drawn[2]
+        self.field, self.series = drawn[0], drawn[1]
         self.size = size
         self.mean_speed = float(mean_speed)
         self.period = self.field.n_t * self.field.dt
