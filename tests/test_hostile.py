@@ -301,6 +301,9 @@ CLI_CASES = [
     ("train-env-kwargs-json-typo", train_main,
      ["fit", "--config", "smoke", "--env-kwargs", '{{"corse": "thesis-8.1"}}', "--run-dir",
       "{tmp}/r"], r"\[env_kwargs\]: unknown key\(s\) \['corse'\]"),
+    ("train-env-kwargs-not-json", train_main,
+     ["fit", "--config", "smoke", "--env-kwargs", "{{nope", "--run-dir", "{tmp}/r"],
+     r"--env-kwargs '\{nope' is not JSON \(Expecting property name"),
     # 8. run folders: fit starts only in a new or empty folder, --resume only in a run
     ("train-fit-non-empty-folder", train_main,
      ["fit", "--config", "smoke", "--run-dir", "{stray_dir}"],
@@ -1144,7 +1147,11 @@ API_CASES = [
     ("train-seeds-empty", lambda f: parse_seeds(",", 3), ValueError,
      r"--seeds ',': give at least one seed"),
     ("train-episodes-zero", lambda f: parse_seeds(None, 0), ValueError,
-     r"--episodes must be an integer >= 1 \(got 0\)"),
+     r"--episodes must be an integer in \[1, 100000\] \(got 0\)"),
+    ("train-episodes-huge", lambda f: parse_seeds(None, 10**12), ValueError,
+     r"--episodes must be an integer in \[1, 100000\]"),
+    ("train-seeds-huge-range", lambda f: parse_seeds("0-1000000000000", 3), ValueError,
+     r"names 1000000000001 seeds; at most 100000 per evaluation"),
 ]
 
 

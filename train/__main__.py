@@ -97,7 +97,12 @@ def main(argv: list[str] | None = None) -> int:
             from train.fit import fit
 
             cfg = load_config(args.config)
-            extra = json.loads(args.env_kwargs) if args.env_kwargs else None
+            try:
+                extra = json.loads(args.env_kwargs) if args.env_kwargs else None
+            except json.JSONDecodeError as exc:
+                raise ConfigError(f"--env-kwargs {args.env_kwargs!r} is not JSON ({exc.msg} at "
+                                  f"character {exc.pos}); give an object, e.g. "
+                                  "'{\"wind_speed\": 5}'") from None
             if extra is not None and not isinstance(extra, dict):
                 raise ConfigError("--env-kwargs must be a JSON object")
             cfg = cfg.with_overrides(env=args.env, algo=args.algo, timesteps=args.timesteps,

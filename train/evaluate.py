@@ -49,26 +49,37 @@ TABLE_METRICS = ("rms_pos_error", "max_pos_error", "gates_passed_mean", "crash_r
                  "completion_rate", "lap_time")
 
 
+#: most episodes one evaluation flies (a million seeds would take days and their list GBs)
+MAX_EPISODES = 100_000
+
+
 def parse_seeds(text: str | None, episodes: int, start: int = 1000) -> list[int]:
     """``"1000-1019"`` (inclusive) or ``"1,5,9"``; default ``start .. start + episodes - 1``.
 
     Raises:
-        ValueError: ``episodes < 1`` (without ``text``), or ``text`` is malformed, names no
-            seed or a negative one (the message names ``--episodes`` / ``--seeds``).
+        ValueError: ``episodes < 1`` or above :data:`MAX_EPISODES` (without ``text``), or
+            ``text`` is malformed, names no seed, a negative one or more than
+            :data:`MAX_EPISODES` (the message names ``--episodes`` / ``--seeds``).
     """
     if not text:
-        if not (isinstance(episodes, int) and episodes >= 1):
-            raise ValueError(f"--episodes must be an integer >= 1 (got {episodes!r})")
+        if not (isinstance(episodes, int) and 1 <= episodes <= MAX_EPISODES):
+            raise ValueError(f"--episodes must be an integer in [1, {MAX_EPISODES}] (got "
+                             f"{episodes!r})")
         return list(range(start, start + episodes))
     try:
         if "-" in text:
             a, b = (int(x) for x in text.split("-", 1))
             if b < a:
                 raise ValueError
+            if b - a + 1 > MAX_EPISODES:
+                raise ValueError(f"--seeds {text!r} names {b - a + 1} seeds; at most "
+                                 f"{MAX_EPISODES} per evaluation: split the range")
             seeds = list(range(a, b + 1))
         else:
             seeds = [int(x) for x in text.split(",") if x]
-    except ValueError:
+    except ValueError as exc:
+        if "at most" in str(exc):
+            raise
         raise ValueError(f"--seeds {text!r}: give FIRST-LAST (inclusive) or a comma list") from None
     if not seeds or min(seeds) < 0:
         raise ValueError(f"--seeds {text!r}: give at least one seed, each >= 0 (FIRST-LAST or a "
