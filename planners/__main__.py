@@ -234,6 +234,21 @@ def _references_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bank_command(args: argparse.Namespace) -> int:
+    from planners.bank import build_bank, parse_course_kwargs, parse_seed_range
+
+    seeds = parse_seed_range(args.seeds)
+    kwargs = parse_course_kwargs(args.course_kwargs)
+    options = PlanOptions(layout=args.layout, heading=args.heading)
+    root = args.out
+    print(f"bank: {len(seeds)} course seeds {seeds.start}-{seeds.stop - 1}, course kwargs "
+          f"{kwargs}, {args.layout}/{args.heading}, in {root or 'the plan cache'}", flush=True)
+    counts = build_bank(seeds, course_kwargs=kwargs, options=options, root=root,
+                        log=lambda line: print(line, flush=True))
+    print(f"bank: {counts['planned']} planned, {counts['skipped']} banked already")
+    return 0
+
+
 def _animate_command(args: argparse.Namespace) -> int:
     from planners.analyser import AnalyserError, _writer_for, animate, load_track
     from quadrace_env.io import atomic_path
@@ -342,6 +357,16 @@ def main(argv: list[str] | None = None) -> int:
                     help="names (course-layout-heading) or prefixes to (re-)make")
     rf.add_argument("--refresh", action="store_true",
                     help="re-plan files that exist (default: keep valid ones, so it resumes)")
+    bk = sub.add_parser("bank", help="pre-plan the references of procedural course seeds "
+                        "(Track-v0 course='random'); resumes: banked seeds are skipped")
+    bk.add_argument("--seeds", default="0-999", help="course seeds FIRST-LAST (default 0-999)")
+    bk.add_argument("--course-kwargs", default=None,
+                    help="JSON object of random_course kwargs (gates, obstacles, "
+                         "hairpin_chance, max_tilt_deg), as the env's course_kwargs")
+    bk.add_argument("--layout", default="standard", choices=LAYOUT_NAMES)
+    bk.add_argument("--heading", default="fixed", choices=["fixed", "velocity", "optimised"])
+    bk.add_argument("--out", default=None, type=output_dir,
+                    help="bank folder (default: the plan cache, $QUADRACE_CACHE)")
     r = sub.add_parser("reproduce", help="Table 8.2, Figure 8.10, 8.3 and the chapter-6 stages")
     r.add_argument("--quick", action="store_true", help="one case per table")
     r.add_argument("--out", default="outputs/reproduce", help="output folder",
@@ -387,6 +412,8 @@ def main(argv: list[str] | None = None) -> int:
         return report_errors("references", _references_command, args)
     if args.command == "optimal":
         return _optimal_command(args)
+    if args.command == "bank":
+        return report_errors("bank", _bank_command, args)
     return 2  # pragma: no cover
 
 

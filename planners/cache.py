@@ -40,12 +40,13 @@ def cache_dir() -> Path:
     return Path(root) if root else Path.home() / ".cache" / "quadrace" / "plans"
 
 
-def entry_path(course: Course, options: PlanOptions) -> Path:
+def entry_path(course: Course, options: PlanOptions, *, root: str | Path | None = None) -> Path:
     """Where the plan of ``course`` with ``options`` is cached.
 
     The name starts with the course's name made safe for a file name (a name such as
     ``"../x"`` stays in the cache folder) and ends with a digest of the course's content, the
-    options and the toolkit version.
+    options and the toolkit version. ``root``: another folder than :func:`cache_dir` (a
+    reference bank's, :mod:`planners.bank`).
     """
     from quadrace_env import __version__
 
@@ -53,17 +54,19 @@ def entry_path(course: Course, options: PlanOptions) -> Path:
         (course_key(course) + json.dumps(options.as_task(), default=str) + __version__).encode()
     ).hexdigest()[:20]
     label = re.sub(r"[^A-Za-z0-9_.-]+", "_", course.name).lstrip(".")[:60] or "course"
-    return cache_dir() / f"{label}-{options.layout}-{options.heading}-{key}.npz"
+    folder = cache_dir() if root is None else Path(root)
+    return folder / f"{label}-{options.layout}-{options.heading}-{key}.npz"
 
 
 def cached_plan(course: str | Course, options: PlanOptions | None = None, *,
-                refresh: bool = False):
+                refresh: bool = False, root: str | Path | None = None):
     """Plan ``course`` with ``options`` once and reuse the saved trajectory afterwards.
 
     A shipped course (unchanged) with the options of a shipped reference gets the reference that
     ships with the package (:mod:`planners.references`), the same on every machine; anything
     else is planned here and cached as a :class:`~planners.trajectory.SampledTrajectory`.
-    ``refresh`` re-plans (and skips the shipped reference).
+    ``refresh`` re-plans (and skips the shipped reference); ``root`` caches in that folder
+    instead of :func:`cache_dir`.
 
     Raises:
         ValueError: the entry's path is a folder (the message says to remove it).
@@ -76,7 +79,7 @@ def cached_plan(course: str | Course, options: PlanOptions | None = None, *,
         shipped = shipped_reference(c, opt.layout, opt.heading, opt)
         if shipped is not None:  # a shipped course and options: the pinned reference
             return shipped
-    path = entry_path(c, opt)
+    path = entry_path(c, opt, root=root)
     if path.is_dir():
         raise ValueError(f"plan cache entry {path} is a directory; remove it (or point "
                          "$QUADRACE_CACHE elsewhere)")

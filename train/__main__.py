@@ -9,7 +9,8 @@ outputs there first (shipped ``train/pretrained/*`` folders included).
 
 ``python -m train evaluate --run-dir runs/NAME [--episodes 20] [--seeds 1000-1019]
 [--disturbance wind --wind-speed 3 5 8] [--out DIR] [--workers N [--address auto|HOST:PORT]]
-[--seeds-per-task K]``: the episodes on N Ray workers (``--workers 1``, the default: serially
+[--seeds-per-task K] [--course NAME|FILE|random [--course-seeds A-B] [--course-kwargs JSON]]``:
+the episodes on N Ray workers (``--workers 1``, the default: serially
 here, without Ray; the same numbers either way).
 
 ``python -m train sweep --spec sweeps/NAME.toml [--out DIR] [--workers N] [--address ...]
@@ -69,6 +70,14 @@ def main(argv: list[str] | None = None) -> int:
                    help="seeds flown together in one task (default: all; the same value gives "
                         "the same numbers for any --workers)")
     e.add_argument("--no-progress", action="store_true", help="no progress bar")
+    e.add_argument("--course", default=None,
+                   help="course flown: a shipped name, a TOML file or random (default: the run's)")
+    e.add_argument("--course-seeds", default=None,
+                   help="with --course random: procedural course seeds FIRST-LAST, each flown "
+                        "on every episode seed")
+    e.add_argument("--course-kwargs", default=None,
+                   help="with --course random: JSON object of random_course kwargs (default: "
+                        "the run's course_kwargs)")
     w = sub.add_parser("sweep", help="a grid or random search of fit on Ray Tune")
     w.add_argument("--spec", required=True, help="sweeps/NAME.toml, or a shipped sweep's NAME")
     w.add_argument("--out", type=output_dir, default=None,
@@ -111,12 +120,16 @@ def main(argv: list[str] | None = None) -> int:
             fit(cfg, args.run_dir, resume=args.resume, overwrite=args.overwrite,
                 progress_bar=not args.no_progress)
             return 0
+        from planners.bank import parse_course_kwargs
         from train.evaluate import evaluate_run, parse_seeds
 
+        kwargs = (None if args.course_kwargs is None
+                  else parse_course_kwargs(args.course_kwargs))
         evaluate_run(args.run_dir, seeds=parse_seeds(args.seeds, args.episodes),
                      disturbance=args.disturbance, wind_speeds=args.wind_speed, out=args.out,
                      which=args.model, workers=args.workers, address=args.address,
-                     seeds_per_task=args.seeds_per_task, progress=not args.no_progress)
+                     seeds_per_task=args.seeds_per_task, progress=not args.no_progress,
+                     course=args.course, course_seeds=args.course_seeds, course_kwargs=kwargs)
         return 0
     except (ConfigError, RunError, ValueError, ImportError, json.JSONDecodeError) as exc:
         print(f"{args.command} failed: {exc}", file=sys.stderr)

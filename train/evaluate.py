@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from quadrace_env.distributed import check_workers, map_tasks
+from quadrace_env.envs.courses import evaluation_courses
 from quadrace_env.io import atomic_write_bytes, atomic_write_json, check_output_dir
 from train.episodes import SB3Policy, ZeroPolicy, run_episodes, summarise
 from train.fit import _algo_class, load_run, run_model_dir
@@ -96,8 +97,18 @@ def _baseline_kwargs(kw: dict, race: bool) -> dict:
     """
     if not race:
         return dict(kw)
-    keep = ("course", "layout", "disturbance", "wind_speed", "disturbance_kwargs")
+    keep = ("course", "course_kwargs", "course_seeds", "layout", "disturbance", "wind_speed",
+            "disturbance_kwargs")
     return {k: v for k, v in kw.items() if k in keep}
+
+
+def _with_course(kw: dict, course_kw: dict) -> dict:
+    """``kw`` flying the course of ``course_kw`` (``{}``: its own course, unchanged)."""
+    if not course_kw:
+        return kw
+    drop = ("course", "course_kwargs", "course_seeds", "reference")  # a file is one course's
+    out = {k: v for k, v in kw.items() if k not in drop}
+    return dict(out, **course_kw)
 
 
 @dataclass(frozen=True)
@@ -155,7 +166,8 @@ def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | No
                  wind_speeds: list[float] | None = None, out: str | Path | None = None,
                  which: str = "best", plot: bool = True, workers: int = 1,
                  address: str | None = None, seeds_per_task: int | None = None,
-                 progress: bool = True) -> dict:
+                 progress: bool = True, course: str | None = None,
+                 course_seeds: str | None = None, course_kwargs: dict | None = None) -> dict:
     """Evaluate a run against the SE(3) and LESO baselines (see the module docstring).
 
     Args:
@@ -171,6 +183,12 @@ def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | No
             this machine when ``workers > 1``.
         seeds_per_task: seeds flown together in one task (one vector env); None: all of them.
         progress: show a progress bar over the tasks.
+        course: the course flown (default: the run's): a shipped name, a TOML file or
+            ``"random"``. See :func:`quadrace_env.envs.courses.evaluation_courses`.
+        course_seeds: with ``course="random"``, ``"A-B"``: every episode seed is flown on each
+            of those procedural courses, pooled per condition.
+        course_kwargs: with ``course="random"``, the ``random_course`` kwargs (default the
+            run's ``course_kwargs``).
 
     Raises:
         ValueError: no seeds, a bad ``workers``, ``address`` or ``seeds_per_task``, or ``out``
@@ -186,10 +204,15 @@ def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | No
     out = Path(out) if out is not None else Path(run_dir) / "evaluation"
     check_output_dir(out, option="--out", files=OUTPUTS if plot else OUTPUTS[:2])
     cfg, _, _ = load_run(run_dir, which=which)  # checks that the model loads, here
+    if course_kwargs is None:
+        course_kwargs = cfg.env_kwargs.get("course_kwargs")
+    courses = evaluation_courses(course, course_seeds, course_kwargs)
     race = cfg.env.startswith("quadrace/Race")
     conditions = wind_speeds or [cfg.env_kwargs.get("wind_speed")]
     size = seeds_per_task or len(seeds)
-    groups = [list(seeds[i:i + size]) for i in range(0, len(seeds), size)]
+    # each course (its env kwargs) times each group of seeds, pooled per condition
+    groups = [(c, list(seeds[i:i + size])) for c in courses
+              for i in range(0, len(seeds), size)]
     tasks: dict = {}
     for speed in conditions:
         kw = dict(cfg.evaluation_kwargs)
@@ -198,13 +221,14 @@ def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | No
         if speed is not None:
             kw["wind_speed"] = float(speed)
         kw.pop("domain_randomization", None)  # evaluate at the stated condition
-        base_kw = _baseline_kwargs(kw, race)
         key = "default" if speed is None else f"wind_{float(speed):g}"
-        for g, group in enumerate(groups):
+        for g, (course_kw, group) in enumerate(groups):
+            ckw = _with_course(kw, course_kw)
+            base_kw = _baseline_kwargs(ckw, race)
             for name in ("se3", "leso"):  # a zero action: the base alone in either residual mode
                 tasks[key, name, g] = (False, "quadrace/Track-v0",
                                        dict(base_kw, base_controller=name), group)
-            tasks[key, "policy", g] = (True, cfg.env, kw, group)
+            tasks[key, "policy", g] = (True, cfg.env, ckw, group)
     files = PolicyFiles.read(cfg.algo, run_model_dir(run_dir, which=which)[1])
     # (the model goes with the function: Ray stores it once, not once per task)
     done = dict(map_tasks(partial(fly, files), tasks, workers=workers, address=address,
@@ -229,7 +253,9 @@ def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | No
             payload[name].update(summarise(pooled))
     payload["meta"] = {"run_dir": str(run_dir), "env": cfg.env, "seeds": seeds,
                        "disturbance": disturbance or cfg.env_kwargs.get("disturbance"),
-                       "wind_speeds": conditions, "model": which, "seeds_per_task": size}
+                       "wind_speeds": conditions, "model": which, "seeds_per_task": size,
+                       "course": course or cfg.env_kwargs.get("course"),
+                       "course_seeds": course_seeds}
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "evaluation.json", payload)
     buf = io.StringIO()

@@ -680,7 +680,19 @@ class _Common:
     """Validation of the kwargs every environment takes (see the environments' docstrings)."""
 
     def __init__(self, *, course, layout, disturbance, wind_speed, disturbance_kwargs,
-                 control_hz, sim_hz, domain_randomization, render_mode, render_modes):
+                 control_hz, sim_hz, domain_randomization, render_mode, render_modes,
+                 course_kwargs=None, course_seeds=None):
+        from quadrace_env.envs.courses import RANDOM, check_course_seeds, make_random_course
+
+        self.random_course = isinstance(course, str) and course == RANDOM
+        if not self.random_course and (course_kwargs is not None or course_seeds is not None):
+            raise ValueError("course_kwargs and course_seeds apply to course='random' only (got "
+                             f"course={getattr(course, 'name', course)!r}); drop them or pass "
+                             "course='random'")
+        self.course_kwargs = dict(course_kwargs or {})
+        self.course_seeds = check_course_seeds(course_seeds)
+        if self.random_course:  # the first seed's course: checks course_kwargs now
+            course = make_random_course(self.course_seeds[0], self.course_kwargs)
         self.course = _load_course(course)
         check_choice("layout", layout, LAYOUT_NAMES)
         self.layout = layout

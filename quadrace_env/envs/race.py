@@ -23,6 +23,7 @@ from quadrace_env.envs.base import (
     check_positive,
     episode_steps,
 )
+from quadrace_env.envs.courses import course_table, draw_course_seeds
 from quadrace_env.envs.events import CourseMonitor
 from quadrace_env.kernels import BatchKernel
 from quadrace_env.rotations import euler_to_matrix
@@ -119,7 +120,8 @@ class RaceCore(BatchedCore):
 
     observation_layout = RACE_OBSERVATION
 
-    def __init__(self, num: int, *, course="thesis-8.1", layout: str = "standard",
+    def __init__(self, num: int, *, course="thesis-8.1", course_kwargs: dict | None = None,
+                 course_seeds=None, layout: str = "standard",
                  action_mode: str = "rotor_thrusts", disturbance: str = "none",
                  wind_speed: float = 5.0, disturbance_kwargs: dict | None = None,
                  control_hz: float = 100.0, sim_hz: float = 500.0, episode_seconds: float = 30.0,
@@ -140,7 +142,8 @@ class RaceCore(BatchedCore):
                          wind_speed=wind_speed, disturbance_kwargs=disturbance_kwargs,
                          control_hz=control_hz, sim_hz=sim_hz,
                          domain_randomization=domain_randomization, render_mode=render_mode,
-                         render_modes=render_modes)
+                         render_modes=render_modes, course_kwargs=course_kwargs,
+                         course_seeds=course_seeds)
         self.num = num
         self.course = common.course
         self.vehicle = common.vehicle
@@ -166,6 +169,9 @@ class RaceCore(BatchedCore):
                              f"random_start={random_start!r})")
         if not (isinstance(replay_capacity, (int, np.integer)) and replay_capacity >= 1):
             raise ValueError(f"replay_capacity must be an integer >= 1 (got {replay_capacity!r})")
+        if common.random_course and self.replay_start > 0:
+            raise ValueError("replay_start needs a fixed course (its records are per gate); "
+                             "with course='random' leave replay_start=0")
         if int(replay_capacity) * len(self.course.gates) > MAX_REPLAY_RECORDS:
             raise ValueError(f"replay_capacity={replay_capacity!r} records per gate x "
                              f"{len(self.course.gates)} gates is above MAX_REPLAY_RECORDS = "
@@ -192,30 +198,24 @@ class RaceCore(BatchedCore):
         self.sim = common.make_sim(num)
         if not self.course.gates:
             raise ValueError(f"course {self.course.name!r} has no gates; Race-v0 needs at least one")
-        self.gates = CourseMonitor(self.course, num,
-                                   margin=check_distance("bounds_margin", bounds_margin,
-                                                         positive=True))
+        margin = check_distance("bounds_margin", bounds_margin, positive=True)
+        self.gates = CourseMonitor(self.course, num, margin=margin)
         self.n_gates = self.gates.n_gates
         self.centres, self.rotations = self.gates.centres, self.gates.rotations
         self.lo, self.hi = self.gates.lo, self.gates.hi
+        # course="random": every member on its own course (quadrace_env.envs.courses)
+        self.table, self.course_seed = course_table(common, num, margin)
+        self.course_seeds = common.course_seeds
+        self.gates = self.gates if self.table is None else self.table
         if not isinstance(miss_terminates, (bool, np.bool_)):
             raise ValueError(f"miss_terminates must be True or False (got {miss_terminates!r})")
         self.miss_terminates = bool(miss_terminates)
-        offset = check_distance("target_offset", target_offset, signed=True)
-        # progress targets: each gate's centre moved `offset` m along its passing direction
-        self.targets = self.centres.copy()
-        self.targets[:-1] += offset * self.rotations[:-1, :, 0]
+        self.target_offset = check_distance("target_offset", target_offset, signed=True)
         self.approach_distance = check_distance("approach_distance (0: no approach funnel)",
                                                 approach_distance)
         self.approach_radius = check_positive("approach_radius", approach_radius)
-        # approach points, approach_distance m before each gate centre (the finish: itself)
-        self.approach_points = self.targets.copy()
-        self.approach_points[:-1] = (self.centres[:-1]
-                                     - self.approach_distance * self.rotations[:-1, :, 0])
-        d0 = self.centres[0] - self.course.start.position
-        self.start_yaw = float(np.arctan2(d0[1], d0[0]))
-        # the course start's attitude, computed once (a reset computes only random starts')
-        self.start_rotation = euler_to_matrix(np.array([0.0, 0.0, self.start_yaw]))
+        self.opening = None
+        self._derive()
         self.prev_dist = np.zeros(num)
         self.prev_action = np.zeros((num, 4))
         self.last_thrusts = np.zeros((num, 4))
@@ -229,6 +229,45 @@ class RaceCore(BatchedCore):
         self.replay_actions = np.zeros((self.n_gates, int(replay_capacity), 4))
         self.replay_count = np.zeros(self.n_gates, dtype=np.int64)
 
+    def _derive(self) -> None:
+        """Progress targets, approach points and start poses of the course(s), computed once.
+
+        Fixed course: ``(G + 1, ...)`` arrays indexed by gate; ``course="random"``: the
+        :class:`~quadrace_env.envs.courses.CourseTable`'s padded ``(S, G + 1, ...)`` arrays,
+        indexed ``[slot, gate]`` (see :meth:`_at`); re-derived when a course is added.
+        """
+        src = self.gates if self.table is None else self.table
+        centres, rotations = src.centres, src.rotations
+        n = np.atleast_1d(np.asarray(src.n_gates))
+        gate_no = np.arange(centres.shape[-2])
+        real = (gate_no < n[:, None]).reshape(centres.shape[:-1])  # gates, not the finish
+        axis = rotations[..., :, 0]
+        # progress targets: each gate's centre moved `offset` m along its passing direction
+        self.targets = centres + np.where(real[..., None], self.target_offset * axis, 0.0)
+        # approach points, approach_distance m before each gate centre (the finish: itself)
+        self.approach_points = np.where(real[..., None],
+                                        centres - self.approach_distance * axis, self.targets)
+        courses = [self.course] if self.table is None else self.table.courses
+        starts = np.array([c.start.position for c in courses])
+        d0 = centres.reshape(-1, *centres.shape[-2:])[:, 0] - starts
+        yaw = np.arctan2(d0[:, 1], d0[:, 0])
+        # the course start's attitude, computed once (a reset computes only random starts')
+        rot = euler_to_matrix(np.stack([np.zeros_like(yaw), np.zeros_like(yaw), yaw], axis=-1))
+        if self.table is None:
+            self.start_position, self.start_yaw, self.start_rotation = starts[0], float(yaw[0]), rot[0]
+        else:
+            self.start_position, self.start_yaw, self.start_rotation = starts, yaw, rot
+
+    def _at(self, arr: np.ndarray, gate, members=slice(None)) -> np.ndarray:
+        """``arr[gate]`` (fixed course) or ``arr[slot, gate]`` of ``members`` (random courses)."""
+        if self.table is None:
+            return arr[gate]
+        return arr[self.table.slot[members], gate]
+
+    def _member_n_gates(self, members=slice(None)):
+        """Each member's gate count (an int for a fixed course)."""
+        return self.n_gates if self.table is None else self.table.n_gates[self.table.slot[members]]
+
     @property
     def next_gate(self) -> np.ndarray:
         """``(N,)`` index of each member's next gate (``n_gates``: the finish)."""
@@ -241,17 +280,23 @@ class RaceCore(BatchedCore):
         Draws per member (from ``rngs[i]``): the start offset (uniform in a cube of half-side
         ``start_noise``); then, only when ``random_start > 0``, whether this episode starts
         behind a random gate instead (see :class:`RaceEnv`'s Starting State); then the
-        disturbance and domain-randomisation draws.
+        disturbance and domain-randomisation draws. With ``course="random"`` the course seed
+        is drawn first (:mod:`quadrace_env.envs.courses`; ``options["course_seed"]`` picks it).
         """
         idx = np.flatnonzero(mask)
         k = idx.size  # start states for the reset members only (row j: member idx[j])
+        if self.table is not None:
+            self._draw_courses(idx, rngs, options)
+        start_pos = self._start(self.start_position, idx) * np.ones((k, 1))
+        start_yaw = self._start(np.asarray(self.start_yaw), idx) * np.ones(k)
+        n_gates = self._member_n_gates(idx) * np.ones(k, dtype=np.int64)
         pos = np.zeros((k, 3))
         vel = np.zeros((k, 3))
-        yaw = np.full(k, self.start_yaw)
+        yaw = start_yaw.copy()
         first = np.zeros(k, dtype=np.int64)
         replayed: list[tuple[int, int, int]] = []  # (member, gate passed, buffer slot)
         for j, i in enumerate(idx):
-            pos[j] = self.course.start.position + rngs[i].uniform(-1.0, 1.0, 3) * self.start_noise
+            pos[j] = start_pos[j] + rngs[i].uniform(-1.0, 1.0, 3) * self.start_noise
             if self.replay_start > 0 and self.replay_count.any():
                 u = rngs[i].random()
                 if u < self.replay_start:
@@ -266,16 +311,16 @@ class RaceCore(BatchedCore):
             else:
                 take_random = self.random_start > 0 and rngs[i].random() < self.random_start
             if take_random:
-                gk = int(rngs[i].integers(1, self.n_gates + 1))  # the gate (or finish) to fly to
-                axis = self.rotations[gk - 1][:, 0]  # passing direction of the gate just passed
-                pos[j] += self.centres[gk - 1] + axis * rngs[i].uniform(0.6, 2.0) \
-                    - self.course.start.position
+                gk = int(rngs[i].integers(1, n_gates[j] + 1))  # the gate (or finish) to fly to
+                centres = self._start(self.gates.centres, i)
+                axis = self._start(self.gates.rotations, i)[gk - 1][:, 0]  # of the gate passed
+                pos[j] += centres[gk - 1] + axis * rngs[i].uniform(0.6, 2.0) - start_pos[j]
                 vel[j] = axis * rngs[i].uniform(0.0, self.start_speed)
-                d = self.centres[gk] - pos[j]
+                d = centres[gk] - pos[j]
                 yaw[j] = np.arctan2(d[1], d[0])
                 first[j] = gk
-        rot = np.broadcast_to(self.start_rotation, (k, 3, 3)).copy()
-        turned = np.flatnonzero(yaw != self.start_yaw)  # random starts face their own gate
+        rot = np.broadcast_to(self._start(self.start_rotation, idx), (k, 3, 3)).copy()
+        turned = np.flatnonzero(yaw != start_yaw)  # random starts face their own gate
         if turned.size:
             rot[turned] = euler_to_matrix(np.stack([np.zeros(turned.size),
                                                     np.zeros(turned.size), yaw[turned]], axis=-1))
@@ -286,14 +331,34 @@ class RaceCore(BatchedCore):
             self.sim.y[i] = self.replay_states[g, slot]
             self.prev_action[i] = self.replay_actions[g, slot]
         self.gates.next_gate[idx] = first
-        self.prev_dist[idx] = self.potential(self.sim.y[idx, 0:3], first)
+        self.prev_dist[idx] = self.potential(self.sim.y[idx, 0:3], first, idx)
         self.last_thrusts[idx] = self.vehicle.hover_thrust
         if mask[0]:
             self.trail.clear()
             self.trail.append(self.sim.y[0, 0:3].copy())
-        return {"gates_passed": self.next_gate.copy()}
+        info = {"gates_passed": self.next_gate.copy()}
+        if self.table is not None:
+            info["course_seed"] = self.course_seed.copy()
+        return info
 
-    def potential(self, p: np.ndarray, gate: np.ndarray) -> np.ndarray:
+    def _start(self, arr: np.ndarray, members):
+        """A per-course array for ``members``: itself (fixed course) or ``arr[slot[members]]``."""
+        return arr if self.table is None else arr[self.table.slot[members]]
+
+    def _draw_courses(self, idx: np.ndarray, rngs, options) -> None:
+        """Members ``idx`` draw their course seeds and take those courses' slots."""
+        seeds = draw_course_seeds(idx, rngs, options, self.course_seeds)
+        before = len(self.table.courses)
+        for i, seed in zip(idx, seeds, strict=True):
+            self.table.slot[i] = self.table.slot_of(int(seed))
+        self.course_seed[idx] = seeds
+        if len(self.table.courses) != before:
+            self._derive()
+            if self.opening is not None:
+                self.set_opening(self.opening)
+        self.course = self.table.courses[self.table.slot[0]]
+
+    def potential(self, p: np.ndarray, gate: np.ndarray, members=slice(None)) -> np.ndarray:
         """``(N,)`` distance to go, m: the progress reward is its decrease over a step.
 
         Without an approach funnel (``approach_distance = 0``) the distance from ``p`` to the
@@ -304,21 +369,21 @@ class RaceCore(BatchedCore):
         of position is used before and after each step, so flying in and out of the funnel
         earns nothing.
         """
-        to_target = np.linalg.norm(p - self.targets[gate], axis=-1)
+        to_target = np.linalg.norm(p - self._at(self.targets, gate, members), axis=-1)
         a = self.approach_distance
         if a == 0.0:
             return to_target
-        d = p - self.centres[gate]
-        axis = self.rotations[gate][:, :, 0]
+        d = p - self._at(self.gates.centres, gate, members)
+        axis = self._at(self.gates.rotations, gate, members)[:, :, 0]
         ax = np.einsum("ni,ni->n", d, axis)
         lat = np.linalg.norm(d - ax[:, None] * axis, axis=-1)
-        inner = np.minimum(self.gates.inner[gate], self.approach_radius)
+        inner = np.minimum(self._at(self.gates.inner, gate, members), self.approach_radius)
         inside = ((ax >= -a) & (ax <= 0.0)
                   & (lat <= inner + (self.approach_radius - inner) * (-ax / a)))
-        pre = self.approach_points[gate]
+        pre = self._at(self.approach_points, gate, members)
         around = (np.linalg.norm(p - pre, axis=-1)
-                  + np.linalg.norm(pre - self.targets[gate], axis=-1))
-        return np.where(inside | (gate == self.n_gates), to_target, around)
+                  + np.linalg.norm(pre - self._at(self.targets, gate, members), axis=-1))
+        return np.where(inside | (gate == self._member_n_gates(members)), to_target, around)
 
     def set_opening(self, radius: float | None) -> None:
         """A training curriculum: every gate's opening widened to at least ``radius`` m.
@@ -326,14 +391,20 @@ class RaceCore(BatchedCore):
         The pass test and the collision tube's inner wall use ``max(own, radius)`` (the tube
         vanishes where that reaches the outer radius); ``None`` restores the course's gates.
         """
-        own = np.array([g.inner_radius for g in self.course.gates])
-        if radius is None:
-            self.gates.inner[:-1] = own
-            return
-        r = float(radius)
-        if not (np.isfinite(r) and r > 0):
-            raise ValueError(f"opening radius must be a positive number of m (got {radius!r})")
-        self.gates.inner[:-1] = np.maximum(own, r)
+        if radius is not None:
+            r = float(radius)
+            if not (np.isfinite(r) and r > 0):
+                raise ValueError(f"opening radius must be a positive number of m (got "
+                                 f"{radius!r})")
+        self.opening = radius
+        courses = [self.course] if self.table is None else self.table.courses
+        monitors = [self.gates] if self.table is None else self.table.monitors
+        for course, mon in zip(courses, monitors, strict=True):
+            own = np.array([g.inner_radius for g in course.gates])
+            mon.inner[:-1] = own if radius is None else np.maximum(own, float(radius))
+        if self.table is not None:
+            for s, mon in enumerate(monitors):
+                self.table.inner[s, :mon.inner.size] = mon.inner
 
     def _rate_loop(self, actions: np.ndarray):
         v = self.vehicle
@@ -424,9 +495,11 @@ class RaceCore(BatchedCore):
         dist_new = dist_old.copy()  # differs only where a gate was passed this step
         moved = np.flatnonzero(self.next_gate != g)
         if moved.size:
-            dist_new[moved] = self.potential(p1[moved], self.next_gate[moved])
-        success = ((self.next_gate == self.n_gates)
-                   & (np.linalg.norm(p1 - self.targets[-1], axis=-1) < self.finish_radius))
+            dist_new[moved] = self.potential(p1[moved], self.next_gate[moved], moved)
+        n_gates = self._member_n_gates()
+        finish = self._at(self.targets, n_gates)
+        success = ((self.next_gate == n_gates)
+                   & (np.linalg.norm(p1 - finish, axis=-1) < self.finish_radius))
         missed = self.gates.missed.copy()
         crash = (collision | out | diverged | (missed & self.miss_terminates)) & ~success
         w = self.weights
@@ -478,12 +551,25 @@ class RaceCore(BatchedCore):
     def observe_members(self, members: np.ndarray) -> np.ndarray:
         """``(K, 37)`` observations of members ``members`` only (the start after a reset)."""
         return self._observe(self.sim.y[members], self.next_gate[members],
-                             self.prev_action[members])
+                             self.prev_action[members], members)
 
-    def _observe(self, y: np.ndarray, gate: np.ndarray, prev_action: np.ndarray) -> np.ndarray:
+    def _observe(self, y: np.ndarray, gate: np.ndarray, prev_action: np.ndarray,
+                 members=None) -> np.ndarray:
         obs = np.empty((y.shape[0], _OBS_DIM), dtype=np.float32)
-        _OBSERVATION.select(y.shape[0])(y, gate, self.centres, self.rotations, prev_action,
-                                        self.n_gates, obs)
+        if self.table is None:
+            _OBSERVATION.select(y.shape[0])(y, gate, self.centres, self.rotations, prev_action,
+                                            self.n_gates, obs)
+            return obs
+        slot = self.table.slot if members is None else self.table.slot[members]
+        for s in np.unique(slot):  # one kernel call per course flown (members grouped)
+            rows = np.flatnonzero(slot == s)
+            mon = self.table.monitors[s]
+            part = np.empty((rows.size, _OBS_DIM), dtype=np.float32)
+            _OBSERVATION.select(rows.size)(np.ascontiguousarray(y[rows]), gate[rows],
+                                           mon.centres, mon.rotations,
+                                           np.ascontiguousarray(prev_action[rows]),
+                                           mon.n_gates, part)
+            obs[rows] = part
         return obs
 
     # --- what the renderer draws ----------------------------------------------------------

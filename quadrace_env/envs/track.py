@@ -24,6 +24,7 @@ from quadrace_env.envs.base import (
     check_positive,
     episode_steps,
 )
+from quadrace_env.envs.courses import course_table, draw_course_seeds
 from quadrace_env.envs.events import CourseMonitor
 from quadrace_env.flatness import inverse_dynamics
 from quadrace_env.rotations import vee
@@ -122,7 +123,8 @@ class TrackCore(BatchedCore):
 
     observation_layout = TRACK_OBSERVATION
 
-    def __init__(self, num: int, *, course="thesis-8.1", layout: str = "standard",
+    def __init__(self, num: int, *, course="thesis-8.1", course_kwargs: dict | None = None,
+                 course_seeds=None, layout: str = "standard",
                  heading: str = "fixed", reference=None, plan_options: dict | None = None,
                  base_controller: str = "leso", residual_mode: str = "wrench",
                  residual_scale=None,
@@ -140,7 +142,8 @@ class TrackCore(BatchedCore):
                          wind_speed=wind_speed, disturbance_kwargs=disturbance_kwargs,
                          control_hz=control_hz, sim_hz=sim_hz,
                          domain_randomization=domain_randomization, render_mode=render_mode,
-                         render_modes=render_modes)
+                         render_modes=render_modes, course_kwargs=course_kwargs,
+                         course_seeds=course_seeds)
         self.num = num
         self.course = common.course
         self.vehicle = v = common.vehicle
@@ -162,33 +165,22 @@ class TrackCore(BatchedCore):
                              "N and moments N m; force: force N and yaw moment N m) (got "
                              f"{residual_scale!r})")
         self.residual_scale = scale
+        if common.random_course and reference is not None:
+            raise ValueError("reference= is one course's file; with course='random' leave it "
+                             "None: each course's reference comes from the reference bank "
+                             "(pre-plan it with python -m planners bank)")
+        self.layout, self.heading, self.plan_options = layout, heading, plan_options
         self.reference = load_reference(self.course, layout=layout, heading=heading,
                                         reference=reference, plan_options=plan_options)
-        self.duration = float(self.reference.duration)
-        self.n_ref = int(np.floor(self.duration * self.control_hz + 1e-9))
-        if self.n_ref < 1:
-            raise ValueError(f"the reference lasts {self.duration} s, shorter than one control "
-                             f"period at control_hz={control_hz}")
-        self.max_steps = (self.n_ref if max_episode_steps is None and episode_seconds is None
+        # per-course reference tables, a slot each (course="random": the CourseTable's slots)
+        self._slots: list[dict] = []
+        self._add_reference(self.reference, reference)
+        self._ref_steps = max_episode_steps is None and episode_seconds is None
+        self.max_steps = (self.n_ref if self._ref_steps
                           else episode_steps(max_episode_steps, episode_seconds,
                                              self.control_hz))
-        dt = 1.0 / self.control_hz
-        t_ctrl = np.arange(self.n_ref + 1) * dt
-        self.points = self.reference.evaluate(t_ctrl)
-        _check_reference(self.points, reference)
-        self.mids = reference_feedforward(self.reference.evaluate(t_ctrl + 0.5 * dt), vehicle=v)
-        # one row per control instant, so a batch of members at different instants is one gather
-        self._point_table = np.column_stack(list(self.points))
-        self._mid_table = np.column_stack([self.mids.pos, self.mids.vel, self.mids.acc,
-                                           self.mids.yaw, self.mids.omega, self.mids.omega_dot])
-        flat = inverse_dynamics(self.points.acc, self.points.jerk, self.points.snap,
-                                self.points.yaw, self.points.yaw_rate, self.points.yaw_acc,
-                                vehicle=v, on_singular="nan")
-        self.ref_rot = np.nan_to_num(flat.rot)
-        self.ref_omega = np.nan_to_num(flat.omega)
-        self.ref_thrust = np.clip(np.nan_to_num(flat.thrusts, nan=v.hover_thrust),
-                                  v.thrust_min, v.thrust_max)
-        self.path = self.reference.evaluate(np.linspace(0.0, self.duration, 400)).pos
+        self.rslot = np.zeros(num, dtype=np.int64)
+        self.n_ref_m = np.full(num, self.n_ref, dtype=np.int64)
         self.weights = {k: float(val) for k, val in (
             ("position", position_weight), ("velocity", velocity_weight),
             ("attitude", attitude_weight), ("rate", rate_weight), ("effort", effort_weight),
@@ -203,9 +195,11 @@ class TrackCore(BatchedCore):
         # the same controller for the members being reset (see _refresh_started)
         self.start_controller = (None if self.base_name == "none"
                                  else make_controller(self.base_name, v))
-        self.gates = CourseMonitor(self.course, num,
-                                   margin=check_distance("bounds_margin", bounds_margin,
-                                                         positive=True))
+        margin = check_distance("bounds_margin", bounds_margin, positive=True)
+        self.gates = CourseMonitor(self.course, num, margin=margin)
+        self.table, self.course_seed = course_table(common, num, margin)
+        self.course_seeds = common.course_seeds
+        self.gates = self.gates if self.table is None else self.table
         self.wrench_scale = np.array([v.mass * v.gravity, 0.5, 0.5, 0.1])
         self.base_wrench = np.zeros((num, 4))
         self.base_wrench[:, 0] = v.mass * v.gravity
@@ -221,20 +215,96 @@ class TrackCore(BatchedCore):
         self._cached_errors = None
         self._refresh()
 
-    def _point(self, k: np.ndarray):
-        """Reference points at instants ``k`` (``(N,)``)."""
-        r = np.take(self._point_table, k, axis=0)
+    def _add_reference(self, ref, reference_arg=None) -> int:
+        """Tabulate ``ref`` at the control instants in a new slot; returns the slot.
+
+        The tables of all slots are stacked ``(S, L, ...)``, padded to the longest reference
+        with its last row (an instant is clipped to its own reference's end), so a batch of
+        members on different references at different instants is one gather ``[slot, k]``.
+        """
+        v = self.vehicle
+        duration = float(ref.duration)
+        n_ref = int(np.floor(duration * self.control_hz + 1e-9))
+        if n_ref < 1:
+            raise ValueError(f"the reference lasts {duration} s, shorter than one control "
+                             f"period at control_hz={self.control_hz:g}")
+        dt = 1.0 / self.control_hz
+        t_ctrl = np.arange(n_ref + 1) * dt
+        points = ref.evaluate(t_ctrl)
+        _check_reference(points, reference_arg)
+        mids = reference_feedforward(ref.evaluate(t_ctrl + 0.5 * dt), vehicle=v)
+        flat = inverse_dynamics(points.acc, points.jerk, points.snap, points.yaw,
+                                points.yaw_rate, points.yaw_acc, vehicle=v, on_singular="nan")
+        slot = {
+            "reference": ref, "duration": duration, "n_ref": n_ref, "points": points,
+            # one row per control instant
+            "point": np.column_stack(list(points)),
+            "mid": np.column_stack([mids.pos, mids.vel, mids.acc, mids.yaw, mids.omega,
+                                    mids.omega_dot]),
+            "rot": np.nan_to_num(flat.rot),
+            "omega": np.nan_to_num(flat.omega),
+            "thrust": np.clip(np.nan_to_num(flat.thrusts, nan=v.hover_thrust), v.thrust_min,
+                              v.thrust_max),
+            "path": ref.evaluate(np.linspace(0.0, duration, 400)).pos,
+        }
+        self._slots.append(slot)
+        length = max(sl["n_ref"] for sl in self._slots) + 1
+
+        def stack(key):
+            out = np.empty((len(self._slots), length) + slot[key].shape[1:])
+            for s, sl in enumerate(self._slots):
+                a = sl[key]
+                out[s, :a.shape[0]] = a
+                out[s, a.shape[0]:] = a[-1]
+            return out
+
+        self._point_table, self._mid_table = stack("point"), stack("mid")
+        self.ref_rot, self.ref_omega, self.ref_thrust = stack("rot"), stack("omega"), stack("thrust")
+        self._n_ref = np.array([sl["n_ref"] for sl in self._slots], dtype=np.int64)
+        if len(self._slots) == 1:
+            self._show(0)
+        return len(self._slots) - 1
+
+    def _show(self, s: int) -> None:
+        """Set the single-reference attributes (``reference``, ``points``, ...) to slot ``s``."""
+        sl = self._slots[s]
+        self.reference, self.duration, self.n_ref = sl["reference"], sl["duration"], sl["n_ref"]
+        self.points, self.path = sl["points"], sl["path"]
+
+    def _point(self, k: np.ndarray, members=slice(None)):
+        """Reference points at instants ``k`` (``(N,)``, or of ``members``)."""
+        r = self._point_table[self.rslot[members], k]
         return type(self.points)(r[:, 0:3], r[:, 3:6], r[:, 6:9], r[:, 9:12], r[:, 12:15],
                                  r[:, 15], r[:, 16], r[:, 17])
 
-    def _mid(self, k: np.ndarray) -> Reference:
+    def _mid(self, k: np.ndarray, members=slice(None)) -> Reference:
         """Precomputed feed-forward half a control period after instants ``k``."""
-        r = np.take(self._mid_table, k, axis=0)
+        r = self._mid_table[self.rslot[members], k]
         return Reference(r[:, 0:3], r[:, 3:6], r[:, 6:9], r[:, 9], r[:, 10:13], r[:, 13:16])
+
+    def _draw_courses(self, idx: np.ndarray, rngs, options) -> None:
+        """Members ``idx`` draw their course seeds; a new seed's reference comes from the bank."""
+        from planners.bank import bank_reference
+        from planners.planner import PlanOptions
+
+        seeds = draw_course_seeds(idx, rngs, options, self.course_seeds)
+        for i, seed in zip(idx, seeds, strict=True):
+            s = self.table.slot_of(int(seed))
+            if s == len(self._slots):  # a course met for the first time: its banked plan
+                opt = PlanOptions(layout=self.layout, heading=self.heading,
+                                  **dict(self.plan_options or {}))
+                self._add_reference(bank_reference(int(seed), options=opt,
+                                                   course_kwargs=self.table.course_kwargs))
+            self.table.slot[i] = s
+        self.course_seed[idx] = seeds
+        self.rslot[idx] = self.table.slot[idx]
+        self.n_ref_m[idx] = self._n_ref[self.rslot[idx]]
+        self.course = self.table.courses[self.table.slot[0]]
+        self._show(int(self.rslot[0]))
 
     def _refresh(self) -> None:
         """Base command and estimate at the members' current instant (for the observation)."""
-        k = np.minimum(self.sim.steps, self.n_ref)
+        k = np.minimum(self.sim.steps, self.n_ref_m)
         if self.controller is not None:
             req = self.controller.request(self.sim.state, self._point(k), 1.0 / self.control_hz,
                                           feedforward=self._mid(k))
@@ -253,10 +323,10 @@ class TrackCore(BatchedCore):
         if self.controller is None:
             return
         state = QuadState(*(a[idx] for a in self.sim.state))
-        k = np.minimum(self.sim.steps[idx], self.n_ref)
+        k = np.minimum(self.sim.steps[idx], self.n_ref_m[idx])
         self.start_controller.reset(state)
-        req = self.start_controller.request(state, self._point(k), 1.0 / self.control_hz,
-                                            feedforward=self._mid(k))
+        req = self.start_controller.request(state, self._point(k, idx), 1.0 / self.control_hz,
+                                            feedforward=self._mid(k, idx))
         self.base_wrench[idx] = req.wrench
         self.d_hat[idx] = 0.0 if req.d_hat is None else np.asarray(req.d_hat) / self.vehicle.mass
 
@@ -264,20 +334,21 @@ class TrackCore(BatchedCore):
         """Members ``mask`` start on the reference's initial state (see :class:`TrackEnv`)."""
         idx = np.flatnonzero(mask)
         k = idx.size  # start states for the reset members only (row j: member idx[j])
-        pos = np.broadcast_to(self.points.pos[0], (k, 3)).copy()
+        if self.table is not None:
+            self._draw_courses(idx, rngs, options)
+        s = self.rslot[idx]
+        pos = self._point_table[s, 0, 0:3].copy()
         if self.start_noise > 0:  # no draw otherwise: the zero-action loop equals simulate()'s
             for j, i in enumerate(idx):
                 pos[j] = pos[j] + rngs[i].uniform(-1.0, 1.0, 3) * self.start_noise
-        state = QuadState(pos, np.broadcast_to(self.points.vel[0], (k, 3)),
-                          np.broadcast_to(self.ref_rot[0], (k, 3, 3)),
-                          np.broadcast_to(self.ref_omega[0], (k, 3)),
-                          np.broadcast_to(self.ref_thrust[0], (k, 4)))
+        state = QuadState(pos, self._point_table[s, 0, 3:6], self.ref_rot[s, 0],
+                          self.ref_omega[s, 0], self.ref_thrust[s, 0])
         self.sim.reset(mask, rngs, state)
         if self.controller is not None:
             self.controller.reset(self.sim.state, mask)
         self.gates.next_gate[idx] = 0
         self.prev_action[idx] = 0.0
-        self.last_thrusts[idx] = self.ref_thrust[0]
+        self.last_thrusts[idx] = self.ref_thrust[s, 0]
         if k == self.num:
             self._refresh()
         else:
@@ -286,13 +357,16 @@ class TrackCore(BatchedCore):
         if mask[0]:
             self.trail.clear()
             self.trail.append(self.sim.y[0, 0:3].copy())
-        return {"gates_passed": self.gates.next_gate.copy()}
+        info = {"gates_passed": self.gates.next_gate.copy()}
+        if self.table is not None:
+            info["course_seed"] = self.course_seed.copy()
+        return info
 
     def step(self, actions):
         """Base wrench + scaled residual, mixed, held over one control period."""
         v = self.vehicle
         dt = 1.0 / self.control_hz
-        k = np.minimum(self.sim.steps, self.n_ref)
+        k = np.minimum(self.sim.steps, self.n_ref_m)
         state = QuadState(*(np.array(a) for a in self.sim.state))
         point = self._point(k)
         residual = actions * self.residual_scale
@@ -313,12 +387,12 @@ class TrackCore(BatchedCore):
         diverged = self.sim.advance(thrusts)
         p1 = self.sim.y[:, 0:3]
         passed, collision, out_box = self.gates.update(p0, p1)
-        k1 = np.minimum(self.sim.steps, self.n_ref)
+        k1 = np.minimum(self.sim.steps, self.n_ref_m)
         e = self._errors(k1)
         self._cached_errors = e
         pos_err = np.linalg.norm(e["pos"], axis=-1)
         lost = pos_err > self.max_error
-        finished = self.sim.steps >= self.n_ref
+        finished = self.sim.steps >= self.n_ref_m
         crash = collision | out_box | diverged | lost
         w = self.weights
         terms = {
@@ -332,7 +406,8 @@ class TrackCore(BatchedCore):
         reward = sum(terms.values())
         self.prev_action = np.array(actions, dtype=float)
         terminated = crash | finished
-        truncated = (self.sim.steps >= self.max_steps) & ~terminated
+        max_steps = self.n_ref_m if self._ref_steps else self.max_steps
+        truncated = (self.sim.steps >= max_steps) & ~terminated
         self._refresh()
         self.trail.append(p1[0].copy())
         info = {
@@ -351,29 +426,33 @@ class TrackCore(BatchedCore):
 
     def _errors(self, k: np.ndarray, members: np.ndarray | None = None) -> dict:
         y = self.sim.y if members is None else self.sim.y[members]
+        s = self.rslot if members is None else self.rslot[members]
         rot = y[:, 6:15].reshape(-1, 3, 3)
-        rd = self.ref_rot[k]
+        rd = self.ref_rot[s, k]
+        point = self._point_table[s, k]
         rt = np.swapaxes(rot, 1, 2)
         rdt = np.swapaxes(rd, 1, 2)
         e_rot = 0.5 * vee(rdt @ rot - rt @ rd)
-        w_d = np.einsum("nij,nj->ni", rt @ rd, self.ref_omega[k])
-        return {"pos": y[:, 0:3] - self.points.pos[k], "vel": y[:, 3:6] - self.points.vel[k],
+        w_d = np.einsum("nij,nj->ni", rt @ rd, self.ref_omega[s, k])
+        return {"pos": y[:, 0:3] - point[:, 0:3], "vel": y[:, 3:6] - point[:, 3:6],
                 "rot": e_rot, "omega": y[:, 15:18] - w_d}
 
     def observe(self) -> np.ndarray:
         """``(N, 29)`` float32 observations (layout in :data:`TRACK_OBSERVATION`)."""
-        k = np.minimum(self.sim.steps, self.n_ref)
+        k = np.minimum(self.sim.steps, self.n_ref_m)
         e = self._cached_errors if self._cached_errors is not None else self._errors(k)
         return self._observe(k, e, slice(None))
 
     def observe_members(self, members: np.ndarray) -> np.ndarray:
         """``(K, 29)`` observations of members ``members`` only (the start after a reset)."""
-        k = np.minimum(self.sim.steps[members], self.n_ref)
+        k = np.minimum(self.sim.steps[members], self.n_ref_m[members])
         return self._observe(k, self._errors(k, members), members)
 
     def _observe(self, k: np.ndarray, e: dict, rows) -> np.ndarray:
+        s = self.rslot[rows]
         obs = np.concatenate([
-            e["pos"], e["vel"], e["rot"], e["omega"], self.points.acc[k], self.ref_omega[k],
+            e["pos"], e["vel"], e["rot"], e["omega"], self._point_table[s, k, 6:9],
+            self.ref_omega[s, k],
             np.clip(self.base_wrench[rows] / self.wrench_scale, -_BIG, _BIG),
             np.clip(self.d_hat[rows], -_BIG, _BIG), self.prev_action[rows]], axis=1)
         return obs.astype(np.float32)

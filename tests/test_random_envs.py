@@ -1,0 +1,125 @@
+"""course="random" in Race-v0 and Track-v0, and the reference bank (issue #33, items 1-2).
+
+Planning is kept tiny: 4-gate courses and the fast PlanOptions of tests/test_planner.py, in a
+plan cache of the test's own (``$QUADRACE_CACHE``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import planners.cache
+import quadrace_env  # noqa: F401  (registers the envs)
+from planners.__main__ import main as planners_main
+from planners.bank import build_bank, is_banked, parse_seed_range
+from planners.planner import PlanOptions
+from quadrace_env.course import random_course
+
+FAST = dict(n_values=8, samples=200, path_rounds=1, max_iter=60)
+KW = {"gates": 4}
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("QUADRACE_CACHE", str(tmp_path / "plans"))
+    return tmp_path / "plans"
+
+
+def test_race_random_course_per_member_from_its_seed():
+    default = gym.make("quadrace/Race-v0")
+    env = gym.make("quadrace/Race-v0", course="random", course_kwargs=KW, course_seeds=(0, 4))
+    assert env.observation_space == default.observation_space
+    assert env.action_space == default.action_space
+    venv = gym.make_vec("quadrace/Race-v0", num_envs=4, course="random", course_kwargs=KW,
+                        course_seeds=(0, 4))
+    obs_v, info_v = venv.reset(seed=10)
+    for i in range(4):  # member i equals a single env seeded 10 + i, course included
+        obs, info = env.reset(seed=10 + i)
+        assert info["course_seed"] == info_v["course_seed"][i]
+        np.testing.assert_array_equal(obs, obs_v[i])
+        core = env.unwrapped.core
+        expected = random_course(int(info["course_seed"]), **KW)
+        np.testing.assert_array_equal(core.course.gates[0].position, expected.gates[0].position)
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        obs_v, *_ = venv.step(rng.uniform(-1, 1, (4, 4)).astype(np.float32))
+        assert np.isfinite(obs_v).all()
+    _, info = venv.reset(seed=0, options={"course_seed": 3})
+    assert (info["course_seed"] == 3).all()
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [
+    ({"course": "random", "course_kwargs": {"gate": 4}}, "course_kwargs: unknown"),
+    ({"course": "random", "course_kwargs": {"gates": 0}}, "course_kwargs"),
+    ({"course": "random", "course_seeds": (5, 2)}, "course_seeds"),
+    ({"course_kwargs": KW}, "course='random' only"),
+    ({"course": "random", "replay_start": 0.5}, "replay_start needs a fixed course"),
+])
+def test_bad_random_course_kwargs_name_the_kwarg(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        gym.make("quadrace/Race-v0", **kwargs)
+
+
+def test_track_random_courses_fly_banked_references(cache, monkeypatch):
+    kwargs = dict(course="random", course_kwargs=KW, course_seeds=(0, 1), plan_options=FAST)
+    venv = gym.make_vec("quadrace/Track-v0", num_envs=2, **kwargs)
+    obs, info = venv.reset(seed=0, options={"course_seed": [0, 1]})
+    assert obs.shape == (2, 29)
+    core = venv.unwrapped.core
+    assert list(info["course_seed"]) == [0, 1] and core._n_ref.size == 2
+    options = PlanOptions(**FAST)
+    assert all(is_banked(s, course_kwargs=KW, options=options) for s in (0, 1))
+
+    def no_plan(*a, **k):
+        raise AssertionError("a banked course was planned again")
+
+    monkeypatch.setattr(planners.cache, "plan", no_plan)
+    env = gym.make("quadrace/Track-v0", **kwargs)  # both courses from the bank, none planned
+    _, info = env.reset(seed=3, options={"course_seed": 1})
+    ended = False
+    for _ in range(int(core._n_ref.max()) + 2):  # zero residual: LESO flies the lap
+        _, _, terminated, truncated, info = env.step(np.zeros(4, np.float32))
+        if terminated or truncated:
+            ended = True
+            break
+    assert ended and info["success"], info
+
+
+def test_bank_plans_once_and_resumes(cache, tmp_path, monkeypatch, capsys):
+    lines = []
+    counts = build_bank([0], course_kwargs=KW, options=PlanOptions(**FAST),
+                        root=tmp_path / "bank", log=lines.append)
+    assert counts == {"planned": 1, "skipped": 0} and "planned" in lines[0]
+    counts = build_bank([0], course_kwargs=KW, options=PlanOptions(**FAST),
+                        root=tmp_path / "bank", log=lines.append)
+    assert counts == {"planned": 0, "skipped": 1} and "skipped" in lines[1]
+    real = planners.cache.plan
+    monkeypatch.setattr(planners.cache, "plan",
+                        lambda c, opt: real(c, dataclasses.replace(opt, **FAST)))
+    out = str(tmp_path / "cli")
+    args = ["bank", "--seeds", "2-2", "--course-kwargs", '{"gates": 4}', "--out", out]
+    assert planners_main(args) == 0
+    assert planners_main(args) == 0
+    text = capsys.readouterr().out
+    assert "1 planned, 0 banked already" in text and "0 planned, 1 banked already" in text
+
+
+@pytest.mark.parametrize(("args", "match"), [
+    (["--seeds", "9-3"], "--seeds '9-3'"),
+    (["--seeds", "x"], "FIRST-LAST"),
+    (["--course-kwargs", "{gates"], "is not JSON"),
+    (["--course-kwargs", "[4]"], "not a JSON object"),
+    (["--course-kwargs", '{"gate": 4}'], "course kwargs"),
+])
+def test_bank_bad_options_are_one_line(args, match, capsys, cache):
+    assert planners_main(["bank", *args]) == 1
+    assert match in capsys.readouterr().err
+
+
+def test_parse_seed_range():
+    assert parse_seed_range("3-5") == range(3, 6)
+    assert parse_seed_range("7") == range(7, 8)
