@@ -15,6 +15,12 @@ the controller keeps authority to reject disturbances — flies it and writes th
 for se3), ``saturation_fraction``, ``gates_passed``, ``crashed``, plus the lap time and
 settings.
 
+``--course random --course-seeds A-B [--course-kwargs JSON]`` flies each procedural course
+(:func:`quadrace_env.course.random_course`; its reference from the reference bank, the plan
+cache that ``python -m planners bank`` fills) and writes ``{"courses": [one result per seed],
+...}`` with the medians over the courses of ``rms_pos_error`` and ``max_pos_error`` and the
+number crashed (``--log`` and ``--plot`` take one course: ``--course-seeds A-A``).
+
 ``python -m controllers reproduce [--out DIR]`` runs both controllers under the three thesis
 disturbances on thesis-6.2 and prints the table.
 """
@@ -42,7 +48,7 @@ from quadrace_env.cli import (
     positive_float,
     report_errors,
 )
-from quadrace_env.course import CourseError, load_course
+from quadrace_env.course import Course, CourseError, load_course
 from quadrace_env.disturbances import DISTURBANCE_NAMES, MomentStep, make_disturbance
 from quadrace_env.io import atomic_path, atomic_write_json
 from quadrace_env.simulate import simulate, tracking_metrics
@@ -59,7 +65,7 @@ def _json(v):
     return v
 
 
-def evaluate(course_name: str, controller: str, disturbance: str, *, wind_speed: float = 5.0,
+def evaluate(course_name: str | Course, controller: str, disturbance: str, *, wind_speed: float = 5.0,
              seed: int = 0, layout: str = "standard", heading: str = "fixed",
              plan_thrust_limit: float | None = None, position_noise: float = 0.0,
              latency: float = 0.0, sim_hz: float = 500.0, control_hz: float = 100.0,
@@ -69,7 +75,7 @@ def evaluate(course_name: str, controller: str, disturbance: str, *, wind_speed:
     ``moment_disturbance`` adds a body moment step (N m, from t = 1 s) to the disturbance, for
     evaluating the rotational observer (``rotational_observer=True``, LESO only).
     """
-    course = load_course(course_name)
+    course = course_name if isinstance(course_name, Course) else load_course(course_name)
     ref = cached_plan(course, PlanOptions(layout=layout, heading=heading,
                                           thrust_max=plan_thrust_limit))
     vehicle = load_vehicle(layout)
@@ -216,6 +222,39 @@ def _check_evaluate_args(ap: argparse.ArgumentParser, args: argparse.Namespace) 
         ap.error(f"--plot must end in {', '.join(PLOT_SUFFIXES)} (got {args.plot.name!r})")
 
 
+def _courses(args: argparse.Namespace) -> list:
+    """The courses ``evaluate`` flies: ``--course``, or the ``--course-seeds`` of ``random``."""
+    from planners.bank import parse_course_kwargs
+    from quadrace_env.envs.courses import evaluation_courses, make_random_course
+
+    if args.course_kwargs is not None and args.course != "random":
+        raise ValueError("--course-kwargs shapes procedural courses; give --course random with "
+                         "it (or drop --course-kwargs)")
+    kwargs = parse_course_kwargs(args.course_kwargs)
+    entries = evaluation_courses(args.course, args.course_seeds, kwargs)
+    if args.course != "random":
+        return [args.course]
+    if len(entries) > 1 and (args.log is not None or args.plot is not None):
+        raise ValueError(f"--log and --plot save one flight; --course-seeds "
+                         f"{args.course_seeds!r} names {len(entries)} courses: give one "
+                         "(--course-seeds A-A) or drop --log/--plot")
+    return [make_random_course(e["course_seeds"][0], kwargs) for e in entries]
+
+
+def _pooled(results: list[dict], args: argparse.Namespace) -> dict:
+    """The result of ``--course random``: each course's, and medians over the courses."""
+    out = {"courses": results, "course_seeds": args.course_seeds,
+           "course_kwargs": json.loads(args.course_kwargs or "{}"), "course": "random"}
+    for k in ("rms_pos_error", "max_pos_error", "max_vel_error", "saturation_fraction"):
+        vals = [r[k] for r in results if r.get(k) is not None]
+        out[k] = _json(float(np.median(vals))) if vals else None
+    est = [r["rms_estimate_error"] for r in results if r.get("rms_estimate_error") is not None]
+    out["rms_estimate_error"] = float(np.median(est)) if est else None
+    out["gates_passed"] = [r["gates_passed"] for r in results]
+    out["crashed"] = int(sum(bool(r["crashed"]) for r in results))
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
     ap = ArgumentParser(prog="python -m controllers", description=__doc__,
@@ -240,6 +279,10 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--log", type=output_file(".npz file"), default=None,
                    help="also save the flight as a flight-log .npz (python -m planners animate)")
     e.add_argument("--out", type=output_file(".json file"), required=True)
+    e.add_argument("--course-seeds", default=None,
+                   help="with --course random: procedural course seeds FIRST-LAST")
+    e.add_argument("--course-kwargs", default=None,
+                   help="with --course random: JSON object of random_course kwargs")
     r = sub.add_parser("reproduce", help="both controllers x the thesis's three disturbances")
     r.add_argument("--out", type=output_dir_for(*REPRODUCE_OUTPUTS), default="outputs/controllers")
     d = sub.add_parser("demo", help="fly a planned course with SE(3) and LESO in wind")
@@ -261,16 +304,23 @@ def main(argv: list[str] | None = None) -> int:
         return report_errors("reproduce", run)
     _check_evaluate_args(e, args)
     try:
-        res, log, _ = evaluate(args.course, args.controller, args.disturbance,
-                               wind_speed=args.wind_speed, seed=args.seed, layout=args.layout,
-                               heading=args.heading, plan_thrust_limit=args.plan_thrust_limit,
-                               position_noise=args.position_noise, latency=args.latency,
-                               rotational_observer=args.rotational_observer,
-                               moment_disturbance=(tuple(args.moment_disturbance)
-                                                   if args.moment_disturbance else None))
+        courses = _courses(args)
+        results = []
+        for course in courses:
+            res, log, _ = evaluate(course, args.controller, args.disturbance,
+                                   wind_speed=args.wind_speed, seed=args.seed,
+                                   layout=args.layout, heading=args.heading,
+                                   plan_thrust_limit=args.plan_thrust_limit,
+                                   position_noise=args.position_noise, latency=args.latency,
+                                   rotational_observer=args.rotational_observer,
+                                   moment_disturbance=(tuple(args.moment_disturbance)
+                                                       if args.moment_disturbance else None))
+            results.append(res)
     except (CourseError, PlannerError, ValueError) as exc:
         print(f"evaluate failed: {exc}", file=sys.stderr)
         return 1
+    if args.course == "random":
+        res = _pooled(results, args)
     try:  # each atomic: an earlier file is replaced whole or kept
         atomic_write_json(args.out, res)
         if args.log is not None:

@@ -7,6 +7,7 @@ plan cache of the test's own (``$QUADRACE_CACHE``).
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import gymnasium as gym
 import numpy as np
@@ -123,3 +124,47 @@ def test_bank_bad_options_are_one_line(args, match, capsys, cache):
 def test_parse_seed_range():
     assert parse_seed_range("3-5") == range(3, 6)
     assert parse_seed_range("7") == range(7, 8)
+
+
+def _fast_plans(monkeypatch):
+    real = planners.cache.plan
+    monkeypatch.setattr(planners.cache, "plan",
+                        lambda c, opt: real(c, dataclasses.replace(opt, **FAST)))
+
+
+def test_controllers_evaluate_random_courses(cache, tmp_path, monkeypatch, capsys):
+    from controllers.__main__ import main as controllers_main
+
+    _fast_plans(monkeypatch)
+    out = tmp_path / "r.json"
+    base = ["evaluate", "--course", "random", "--controller", "leso", "--out", str(out)]
+    assert controllers_main([*base, "--course-seeds", "0-1", "--course-kwargs",
+                             '{"gates": 4}']) == 0
+    res = json.loads(out.read_text())
+    assert [r["course"] for r in res["courses"]] == ["random-0", "random-1"]
+    assert res["crashed"] == 0 and res["rms_pos_error"] > 0
+
+
+@pytest.mark.parametrize(("args", "match"), [
+    (["--course", "random"], "--course random needs --course-seeds"),
+    (["--course", "thesis-8.1", "--course-seeds", "0-1"], "give --course random"),
+    (["--course", "thesis-8.1", "--course-kwargs", "{}"], "give --course random"),
+    (["--course", "random", "--course-seeds", "0-1", "--log", "f.npz"], "save one flight"),
+    (["--course", "random", "--course-seeds", "1-0"], "--course-seeds '1-0'"),
+])
+def test_controllers_evaluate_bad_course_options(args, match, tmp_path, capsys):
+    from controllers.__main__ import main as controllers_main
+
+    argv = ["evaluate", "--controller", "leso", "--out", str(tmp_path / "r.json"), *args]
+    assert controllers_main(argv) == 1
+    assert match in capsys.readouterr().err
+
+
+def test_train_evaluate_course_options_are_checked(capsys):
+    from train.__main__ import main as train_main
+
+    run = ["evaluate", "--run-dir", "train/pretrained/track_residual", "--episodes", "1"]
+    assert train_main([*run, "--course", "random"]) == 1
+    assert "--course random needs --course-seeds" in capsys.readouterr().err
+    assert train_main([*run, "--course", "nope"]) == 1
+    assert "--course 'nope'" in capsys.readouterr().err

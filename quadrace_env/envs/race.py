@@ -681,7 +681,9 @@ class RaceEnv(BatchedEnv):
     ## Arguments
     | kwarg | default | meaning |
     |-------|---------|---------|
-    | ``course`` | ``"thesis-8.1"`` | shipped course name or TOML file (within 1000 m of the origin) |
+    | ``course`` | ``"thesis-8.1"`` | shipped course name or TOML file (<= 1000 m from origin); ``"random"`` |
+    | ``course_kwargs`` | ``None`` | ``"random"``: ``random_course`` kwargs (``gates``, ``obstacles``, ...) |
+    | ``course_seeds`` | ``None`` | ``"random"``: inclusive seed range per episode, ``(0, 999)`` |
     | ``layout`` | ``"standard"`` | ``standard``, ``cross`` or ``h-shape`` |
     | ``action_mode`` | ``"rotor_thrusts"`` | ``rotor_thrusts``, ``ctbr`` or ``acceleration`` |
     | ``disturbance`` | ``"none"`` | ``none``, ``square`` (7.3.1), ``sine`` (7.40), ``wind`` (7.3.3) |

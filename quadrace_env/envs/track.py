@@ -539,7 +539,9 @@ class TrackEnv(BatchedEnv):
     ## Arguments
     | kwarg | default | meaning |
     |-------|---------|---------|
-    | ``course`` | ``"thesis-8.1"`` | shipped course name or TOML file (within 1000 m of the origin) |
+    | ``course`` | ``"thesis-8.1"`` | shipped course name or TOML file (<= 1000 m from origin); ``"random"`` |
+    | ``course_kwargs`` | ``None`` | ``"random"``: ``random_course`` kwargs (``gates``, ``obstacles``, ...) |
+    | ``course_seeds`` | ``None`` | ``"random"``: inclusive seed range per episode, ``(0, 999)`` |
     | ``layout`` | ``"standard"`` | ``standard``, ``cross`` or ``h-shape`` |
     | ``heading`` | ``"fixed"`` | planner heading: ``fixed``, ``velocity``, ``optimised`` |
     | ``reference`` | ``None`` | planner ``.npz`` to fly instead of planning |
