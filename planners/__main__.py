@@ -239,7 +239,12 @@ def _bank_command(args: argparse.Namespace) -> int:
 
     seeds = parse_seed_range(args.seeds)
     kwargs = parse_course_kwargs(args.course_kwargs)
-    options = PlanOptions(layout=args.layout, heading=args.heading)
+    extra = parse_course_kwargs(args.plan_options, option="--plan-options")
+    try:
+        options = PlanOptions(layout=args.layout, heading=args.heading, **extra)
+    except TypeError as exc:
+        raise ValueError(f"--plan-options {args.plan_options!r}: {exc}; give PlanOptions "
+                         "fields, as Track-v0's plan_options") from None
     root = args.out
     print(f"bank: {len(seeds)} course seeds {seeds.start}-{seeds.stop - 1}, course kwargs "
           f"{kwargs}, {args.layout}/{args.heading}, in {root or 'the plan cache'}", flush=True)
@@ -365,6 +370,9 @@ def main(argv: list[str] | None = None) -> int:
                          "hairpin_chance, max_tilt_deg), as the env's course_kwargs")
     bk.add_argument("--layout", default="standard", choices=LAYOUT_NAMES)
     bk.add_argument("--heading", default="fixed", choices=["fixed", "velocity", "optimised"])
+    bk.add_argument("--plan-options", default=None,
+                    help="JSON object of PlanOptions fields, as Track-v0's plan_options (the "
+                         "bank is shared only with envs planning with the same options)")
     bk.add_argument("--out", default=None, type=output_dir,
                     help="bank folder (default: the plan cache, $QUADRACE_CACHE)")
     r = sub.add_parser("reproduce", help="Table 8.2, Figure 8.10, 8.3 and the chapter-6 stages")

@@ -10,7 +10,8 @@ names another.
 
 Planning takes 10-30 s a course here; pre-plan a bank with::
 
-    python -m planners bank --seeds 0-999 [--course-kwargs '{"gates": 6}'] [--out DIR]
+    python -m planners bank --seeds 0-999 [--course-kwargs '{"gates": 6}'] \
+        [--plan-options '{"n_values": 8}'] [--out DIR]
 
 which prints a line per seed and skips the seeds whose entry exists (so it resumes).
 """
@@ -54,7 +55,7 @@ def parse_seed_range(text: str, option: str = "--seeds") -> range:
 
 
 def parse_course_kwargs(text: str | None, option: str = "--course-kwargs") -> dict:
-    """A JSON object of :func:`~quadrace_env.course.random_course` kwargs (``None``: ``{}``).
+    """A JSON object given to ``option`` (``None``: ``{}``): course kwargs, plan options.
 
     Raises:
         ValueError: not JSON, not an object (naming ``option``).

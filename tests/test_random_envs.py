@@ -115,6 +115,8 @@ def test_bank_plans_once_and_resumes(cache, tmp_path, monkeypatch, capsys):
     (["--course-kwargs", "{gates"], "is not JSON"),
     (["--course-kwargs", "[4]"], "not a JSON object"),
     (["--course-kwargs", '{"gate": 4}'], "course kwargs"),
+    (["--plan-options", '{"nope": 1}'], "--plan-options"),
+    (["--plan-options", "[1]"], "--plan-options"),
 ])
 def test_bank_bad_options_are_one_line(args, match, capsys, cache):
     assert planners_main(["bank", *args]) == 1
