@@ -3,8 +3,11 @@
 :class:`_Context` holds the course, the options, the waypoints, the virtual path and heading
 with their derivatives on the feasibility grid, and the time budget; it evaluates a mapping's
 feasibility there. The constraint rows (rotor thrusts, speed and acceleration bounds) and their
-Jacobian with respect to the mapping values (central differences, batched: the mapping is linear
-in its values) live here too, next to the grid they are built on.
+exact Jacobian with respect to the mapping values (the per-sample CasADi Jacobian times the
+mapping's basis, which is linear in its values) live here too, next to the grid they are built
+on, exact also in the boundary values that scale eq. 6.9's path conditions (fixed heading).
+The waypoint-parameter stage's path columns (:func:`planners.stages._optimise_path`) are
+central differences, batched by :func:`_batched_rows`.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from planners.mapping import (
     time_derivatives,
 )
 from planners.options import PlanOptions
+from planners.symbolic import SAMPLE_ROWS, sample_function
 from planners.virtual import VirtualPath, optimise_tau, solve_path, virtual_conditions
 from planners.wsa import WaypointSet, check_obstacles, select_waypoints
 from quadrace_env.course import Course
@@ -52,6 +56,7 @@ class _Context:
     heading: HeadingProfile | None = None
     ders: tuple[np.ndarray, np.ndarray] | None = None
     depends_on_lambda: bool = False
+    path_owns_ends: bool = False  # the path stage's path: boundary values no longer re-solve it
     evaluations: int = 0
     deadline: float = np.inf  # time.perf_counter() value of the end of the time budget
     stage: str = "setup"  # the stage running, named when the budget runs out
@@ -83,7 +88,13 @@ class _Context:
                 virtual_conditions(self.course.finish.derivatives, lam1))
 
     def set_boundary(self, lam0: float, lam1: float, *, reoptimise: bool = True) -> None:
-        """Re-solve the virtual path for new boundary mapping values (eq. 6.9) if needed."""
+        """Re-solve the virtual path for new boundary mapping values (eq. 6.9) if needed.
+
+        Not a path of the path stage (``path_owns_ends``): it meets the conditions itself.
+        """
+        if self.path_owns_ends and self.path is not None:
+            self.lam = (lam0, lam1)
+            return
         if self.path is not None and (not self.depends_on_lambda or (lam0, lam1) == self.lam):
             return
         start, end = self.conditions(lam0, lam1)
@@ -195,43 +206,75 @@ def _mapped_thrusts(ctx: _Context, lam: np.ndarray, path_ders: np.ndarray,
 
 
 def _value_jacobian(ctx: _Context, kind: str, values: np.ndarray, cols: np.ndarray,
-                    tau: np.ndarray, ders: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
-    """``(rows, len(cols))`` central differences of the rows in the mapping values ``cols``.
+                    tau: np.ndarray, ders: tuple[np.ndarray, np.ndarray], *,
+                    moving: np.ndarray | None = None) -> np.ndarray:
+    """``(rows, len(cols))``: the exact Jacobian of the rows in the mapping values ``cols``.
 
-    The path stays fixed. A value moves ``lambda`` only on its basis function's support, so
-    each column is evaluated on its support alone (elsewhere its rows are the unperturbed
-    ones and their differences exactly zero); all columns share one batched pass per side,
-    padded to the widest support.
+    ``lambda``'s derivatives are linear in the values (the basis), so a column is the
+    per-sample Jacobian of thrusts and time derivatives in ``lambda`` (CasADi,
+    :func:`planners.symbolic.sample_function`) times the basis. A column marked ``moving`` is a
+    boundary value that also scales eq. 6.9's path conditions: the path solve is linear in its
+    conditions, so the path's derivative is the path solved through zero waypoints with the
+    conditions' derivative, and the column adds the per-sample Jacobian in the path's
+    derivatives times it (a fixed heading only: a velocity heading would move with the path).
+    Rows that read as violated for a non-finite value (:func:`_limit_rows`) are constant: 0.
     """
     basis, _ = ctx.basis(kind, len(values), tau)  # (4, N, n_values)
-    n_cols = len(cols)
-    lam_0 = np.einsum("rnj,j->rn", basis, values)
-    thr_0, x_0 = _mapped_thrusts(ctx, lam_0, *ders)
-    support = np.any(basis[:, :, cols] != 0.0, axis=0).T  # (C, N)
-    width = max(1, int(support.sum(axis=1).max()))
-    idx = np.zeros((n_cols, width), dtype=int)
-    for c in range(n_cols):
-        on = np.flatnonzero(support[c])
-        if on.size:
-            idx[c] = np.r_[on, np.full(width - on.size, on[0])]
-    rows_c = np.arange(n_cols)[:, None]
-    base = [np.repeat(a[None], n_cols, axis=0) for a in (thr_0, x_0[1], x_0[2], lam_0[0])]
-    path_ders = (ders[0][:, idx], ders[1][:, idx])
+    out, d_lam, d_pl = _sample_rows(ctx, basis, values, ders)  # (16, N), (16, N, 4), (16, N, 16)
+    d = np.einsum("knr,rnc->knc", d_lam, basis[:, :, cols])  # (16, N, C)
+    n = len(tau)
+    for c in np.flatnonzero(np.zeros(len(cols), bool) if moving is None else moving):
+        d_path = _condition_derivative(ctx, int(cols[c]), tau)  # (4, N, 3): orders 1..4
+        d[:, :, c] += np.einsum("knra,rna->kn", d_pl[:, :, :12].reshape(16, n, 4, 3), d_path)
+    d_thrust = d[SAMPLE_ROWS["thrusts"]].transpose(1, 0, 2).reshape(4 * n, len(cols))
+    jac = [-d_thrust, d_thrust]
+    inside = (tau >= ctx.limits.interval[0]) & (tau <= ctx.limits.interval[1])
+    for bound, name in ((ctx.limits.max_speed, "velocity"), (ctx.limits.max_accel,
+                                                             "acceleration")):
+        if bound is not None:
+            vec, dvec = out[SAMPLE_ROWS[name]][:, inside], d[SAMPLE_ROWS[name]][:, inside]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                norm = np.linalg.norm(vec, axis=0)[:, None]
+                jac.append(-np.einsum("an,anc->nc", vec, dvec) / norm)
+    jac.append(basis[0][:, cols])
+    jac = np.concatenate(jac, axis=0)
+    return np.where(np.isfinite(jac), jac, 0.0)
 
-    def rows_at(moved: np.ndarray) -> np.ndarray:
-        perturbed = np.repeat(values[None], n_cols, axis=0)
-        perturbed[np.arange(n_cols), cols] = moved
-        lam = np.einsum("rcwj,cj->rcw", basis[:, idx, :], perturbed)  # (4, C, W)
-        thr, x = _mapped_thrusts(ctx, lam, *path_ders)  # (C, W, 4)
-        ctx.evaluations += n_cols
-        full = [a.copy() for a in base]  # off its support a column's rows are the base rows
-        for a, part in zip(full, (thr, x[1], x[2], lam[0]), strict=True):
-            a[rows_c, idx] = part
-        return _limit_rows(*full, tau, ctx.limits)
 
+def _condition_derivative(ctx: _Context, col: int, tau: np.ndarray) -> np.ndarray:
+    """``(4, N, 3)``: d/d(boundary value) of the path's derivatives (orders 1-4) on ``tau``.
+
+    ``col`` 0 is ``lambda(0)``, else ``lambda(1)``; the conditions are ``x^(r) lambda^r``.
+    """
+    path = ctx.path
+    first = col == 0
+    cond = (ctx.course.start if first else ctx.course.finish).derivatives
+    lam = ctx.lam[0] if first else ctx.lam[1]
+    r = np.arange(1, cond.shape[0] + 1)[:, None]
+    d_cond = cond * r * lam ** (r - 1)
+
+    def zero(c):
+        return np.where(np.isfinite(c), 0.0, np.nan)
+
+    start, end = (d_cond, zero(path.end)) if first else (zero(path.start), d_cond)
+    d_path = solve_path(np.zeros_like(path.waypoints), path.tau, start, end,
+                        kind=ctx.options.path_kind, check_condition=False)
+    return d_path.derivatives(tau, 4)[1:5]
+
+
+def _sample_rows(ctx: _Context, basis: np.ndarray, values: np.ndarray,
+                 ders: tuple[np.ndarray, np.ndarray]
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`planners.symbolic.sample_function` and its Jacobians on the grid."""
+    lam = np.einsum("rnj,j->rn", basis, values)
+    n = lam.shape[1]
+    fun, jac, jac_pl = sample_function(ctx.vehicle, n)
+    p = ders[0][1:5].transpose(0, 2, 1).reshape(12, n)
+    args = (p, ders[1], lam)
     ctx.evaluations += 1
-    hi, lo = values[cols] + _FD_STEP, values[cols] - _FD_STEP
-    return ((rows_at(hi) - rows_at(lo)) / (hi - lo)[:, None]).T
+    out = np.asarray(fun(*args))
+    d_pl = np.asarray(jac_pl(*args)).reshape(16, n, 16)
+    return out, d_pl[:, :, 12:], d_pl
 
 
 def _fd_columns(fun, x: np.ndarray, cols: np.ndarray, upper: np.ndarray | None = None,

@@ -70,6 +70,7 @@ from scipy.interpolate import BSpline, make_lsq_spline
 from planners.errors import BudgetExceeded, PlannerError, require_casadi
 from planners.feasibility import Feasibility, Limits, States, check_states
 from planners.heading import hold_angle, velocity_angle_rates
+from planners.symbolic import thrust_function
 from planners.threads import single_threaded
 from planners.trajectory import TrajectoryBase, TrajectoryPoint
 from quadrace_env.course import Course
@@ -244,66 +245,6 @@ def _basis(knots: np.ndarray, s: np.ndarray, order: int) -> np.ndarray:
     return np.nan_to_num(spl.derivative(order)(s) if order else spl(s))
 
 
-def _thrust_function(ca, vehicle: Vehicle, yaw: float | str | None):
-    """CasADi ``(a, j, s[, psi | v]) -> rotor thrusts`` for one sample (3-vectors in, 4 out).
-
-    The same map as :func:`quadrace_env.flatness.inverse_dynamics`: ``b3`` the unit of
-    ``g e3 - a``, ``b2`` the unit of ``b3 x b1d``, ``b1 = b2 x b3``, ``Omega = vee(R^T R')``,
-    ``Omega' = vee(R^T R'')``, ``M = J Omega' + Omega x J Omega``. With a fixed ``yaw``
-    ``b1d`` is constant; with ``yaw=None`` a fourth input ``psi = (psi, psi', psi'')`` gives
-    ``b1d = (cos psi, sin psi, 0)`` and its derivatives; with ``yaw="velocity"`` the fourth
-    input is the velocity ``v`` and ``b1d`` is the unit of its planar part (eq. 5.17's heading
-    ``atan2(v2, v1)`` without the angle, its derivatives from the planar acceleration and
-    jerk).
-    """
-    a, j, sn = ca.SX.sym("a", 3), ca.SX.sym("j", 3), ca.SX.sym("s", 3)
-
-    def unit(u, du, ddu):
-        n = ca.norm_2(u)
-        e = u / n
-        dn = ca.dot(e, du)
-        de = (du - e * dn) / n
-        ddn = ca.dot(de, du) + ca.dot(e, ddu)
-        dde = (ddu - 2 * de * dn - e * ddn) / n
-        return e, de, dde, n
-
-    g = ca.DM([0.0, 0.0, vehicle.gravity])
-    b3, db3, ddb3, norm = unit(g - a, -j, -sn)
-    if yaw == "velocity":
-        v = ca.SX.sym("v", 3)
-        planar = ca.DM([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.0]])
-        h, dh, ddh, _ = unit(planar @ v, planar @ a, planar @ j)
-        inputs = [a, j, sn, v]
-    elif yaw is None:
-        psi = ca.SX.sym("psi", 3)
-        c, si = ca.cos(psi[0]), ca.sin(psi[0])
-        h = ca.vertcat(c, si, 0.0)
-        hp = ca.vertcat(-si, c, 0.0)
-        dh = hp * psi[1]
-        ddh = hp * psi[2] - h * psi[1] ** 2
-        inputs = [a, j, sn, psi]
-    else:
-        h = ca.DM([np.cos(yaw), np.sin(yaw), 0.0])
-        dh = ddh = ca.DM.zeros(3)
-        inputs = [a, j, sn]
-    b2, db2, ddb2, _ = unit(ca.cross(b3, h), ca.cross(db3, h) + ca.cross(b3, dh),
-                            ca.cross(ddb3, h) + 2 * ca.cross(db3, dh) + ca.cross(b3, ddh))
-    b1 = ca.cross(b2, b3)
-    db1 = ca.cross(db2, b3) + ca.cross(b2, db3)
-    ddb1 = ca.cross(ddb2, b3) + 2 * ca.cross(db2, db3) + ca.cross(b2, ddb3)
-    rot = ca.horzcat(b1, b2, b3)
-    w_hat = rot.T @ ca.horzcat(db1, db2, db3)
-    wd_hat = rot.T @ ca.horzcat(ddb1, ddb2, ddb3)
-    def vee(m):  # the skew part (R^T R'' = hat(Omega') + hat(Omega)^2, the square symmetric)
-        return 0.5 * ca.vertcat(m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1])
-
-    omega, omega_dot = vee(w_hat), vee(wd_hat)
-    jm = ca.DM(vehicle.inertia)
-    moment = jm @ omega_dot + ca.cross(omega, jm @ omega)
-    wrench = ca.vertcat(vehicle.mass * norm, moment)
-    return ca.Function("thrusts", inputs, [ca.DM(vehicle.allocation_inv) @ wrench])
-
-
 def _legs(course: Course, start, tt: np.ndarray, pos: np.ndarray) -> np.ndarray:
     """Leg boundaries: 0, the start trajectory's gate-plane crossing times, its duration."""
     res = course.passages(pos)
@@ -418,7 +359,7 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
         if mode == "optimised":
             leg["h0"] = make_lsq_spline((ts - ta) / (tb - ta), pt.yaw, knots, k=DEGREE).c
         legs.append(leg)
-    thr_fn = _thrust_function(ca, vehicle, {"fixed": yaw, "optimised": None}.get(mode, mode))
+    thr_fn = thrust_function(ca, vehicle, {"fixed": yaw, "optimised": None}.get(mode, mode))
     limits = Limits.for_vehicle(vehicle, max_speed=max_speed, max_accel=max_accel)
     x0 = np.concatenate([np.concatenate([leg["c0"].T.ravel() for leg in legs]),
                          *[leg["h0"] for leg in legs if "h0" in leg],

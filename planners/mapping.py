@@ -249,25 +249,34 @@ def time_derivatives(p: np.ndarray, lam: np.ndarray) -> np.ndarray:
     p = np.asarray(p, dtype=float)
     lam = np.asarray(lam, dtype=float)
     extra = (None,) * (p.ndim - 1 - lam.ndim + 1)
-    l0, l1, l2, l3 = (lam[i][(...,) + extra] for i in range(4))
+    ders = chain_rule(list(p), [lam[i][(...,) + extra] for i in range(4)])
+    return np.stack(np.broadcast_arrays(*ders))
+
+
+def chain_rule(p: list, lam: list) -> list:
+    """Eqs. 6.3-6.7 on any arithmetic type (numpy arrays, CasADi expressions).
+
+    ``p[r]`` is ``d^r P / dtau^r`` for ``r = 0..R`` (``R <= 4``) and ``lam`` holds ``lambda``
+    and its first three derivatives, broadcastable against them; returns the time derivatives
+    ``x, dx/dt, ..., d^R x/dt^R``. The numpy feasibility and the CasADi path stage
+    (:mod:`planners.path_nlp`) share it.
+    """
+    l0, l1, l2, l3 = lam
     u = 1.0 / l0
     u1 = -l1 * u**2
     u2 = -l2 * u**2 + 2.0 * l1**2 * u**3
     u3 = -l3 * u**2 + 6.0 * l1 * l2 * u**3 - 6.0 * l1**3 * u**4
-    r = p.shape[0] - 1
-    out = np.empty_like(p)
-    out[0] = p[0]
+    r = len(p) - 1
+    out = [p[0]]
     if r >= 1:
-        out[1] = u * p[1]
+        out.append(u * p[1])
     if r >= 2:
-        out[2] = u * u1 * p[1] + u**2 * p[2]
+        out.append(u * u1 * p[1] + u**2 * p[2])
     if r >= 3:
-        out[3] = u * (u1**2 + u * u2) * p[1] + 3 * u**2 * u1 * p[2] + u**3 * p[3]
+        out.append(u * (u1**2 + u * u2) * p[1] + 3 * u**2 * u1 * p[2] + u**3 * p[3])
     if r >= 4:
-        out[4] = u * (
-            (u1**3 + 4 * u * u1 * u2 + u**2 * u3) * p[1]
-            + (7 * u * u1**2 + 4 * u**2 * u2) * p[2]
-            + 6 * u**2 * u1 * p[3]
-            + u**3 * p[4]
-        )
+        out.append(u * ((u1**3 + 4 * u * u1 * u2 + u**2 * u3) * p[1]
+                        + (7 * u * u1**2 + 4 * u**2 * u2) * p[2]
+                        + 6 * u**2 * u1 * p[3]
+                        + u**3 * p[4]))
     return out

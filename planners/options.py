@@ -26,6 +26,7 @@ __all__ = ["PlanOptions", "PlanResult", "StageResult"]
 
 _FEAS_TOL = 1e-6  # N (or m/s, m/s^2): solver tolerance on the constraints
 _MARGIN = 5e-3  # N kept inside the thrust limits while optimising
+_ADDED = {"path_variables": "tau"}  # fields added after the shipped references, their defaults
 
 
 def _counts(value) -> tuple:
@@ -82,9 +83,15 @@ class PlanOptions:
         j_feasibility: ``j_f`` of eq. 6.10 (penalty solver).
         stage3: run stage 3.
         optimise_path: beyond the thesis, a last stage that optimises the mapping values and
-            the waypoint parameters tau_i together for lap time (the path shape follows), kept
-            only when the new path stays collision free and passes every gate.
-        path_rounds: repetitions of that stage (each restarts SLSQP from the last optimum).
+            the path together for lap time, kept only when the new path stays collision free,
+            passes every gate (and, for ``path_variables="coefficients"``, the 1 kHz re-check).
+        path_rounds: repetitions of that stage (each starts from the last optimum).
+        path_variables: what that stage moves: ``"tau"``, the waypoint parameters (SLSQP; the
+            path re-solved through the WSA's waypoints; central differences in those columns),
+            or ``"coefficients"``, the path's B-spline coefficients (:mod:`planners.path_nlp`:
+            IPOPT with exact derivatives, gates and spheres as constraints; faster laps, e.g.
+            thesis-8.1 12.35 s and thesis-6.2 11.32 s against 14.94 and 12.19 s, but 2-10x the
+            wall time and on 9-gate courses often not converged: ``docs/results.md``).
         boundary_step_tol: relative bisection step ending stage 1.
         boundary_thrust_tol: stage 1 also ends when the peak thrust is this close to the limit, N.
         heuristic_step: smallest reduction of the heuristic method (thesis: 0.1).
@@ -117,6 +124,7 @@ class PlanOptions:
     stage3: bool = True
     optimise_path: bool = True
     path_rounds: int = 2
+    path_variables: Literal["tau", "coefficients"] = "tau"
     boundary_step_tol: float = 0.01
     boundary_thrust_tol: float = 0.05
     heuristic_step: float = 0.1
@@ -130,6 +138,7 @@ class PlanOptions:
             "method": ("bspline", "polynomial", "heuristic", "direct"),
             "solver": ("slsqp", "penalty"),
             "path_kind": ("polynomial", "piecewise"),
+            "path_variables": ("tau", "coefficients"),
         }
         for key, allowed in choices.items():
             if getattr(self, key) not in allowed:
@@ -173,9 +182,12 @@ class PlanOptions:
     def as_task(self) -> dict:
         """The fields that decide the plan (all but ``time_budget``), by name.
 
-        They are the plan cache's key and the options a reference file records.
+        They are the plan cache's key and the options a reference file records. A field added
+        after references were shipped (:data:`_ADDED`) appears only away from its default, the
+        behaviour before it existed, so the shipped files' keys stay theirs.
         """
-        return {f.name: getattr(self, f.name) for f in fields(self) if f.compare}
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.compare
+                and not (f.name in _ADDED and getattr(self, f.name) == _ADDED[f.name])}
 
     @property
     def intervals(self) -> tuple[int, ...]:

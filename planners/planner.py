@@ -25,14 +25,14 @@ and, for the last two, the optimiser (``solver``):
 * ``"penalty"`` — the thesis's scalarised cost ``J_m = j_T T + j_f J_f^2`` (eq. 6.10) minimised
   by a derivative-free search (Powell, standing in for ``patternsearch``).
 * ``"slsqp"`` (default) — minimise ``T`` subject to every rotor thrust (and speed/acceleration
-  bound) on the grid as a hard inequality constraint. ``T`` is linear in the mapping values (its
-  gradient is exact); the constraint Jacobian is central differences (forward ones, SLSQP's
-  default, were accurate to ~1e-4 and let round-off pick where the line search stopped), with
-  every mapping-value column in one batched pass per side (the mapping is linear in its values, so the
-  perturbed ``lambda``s are one matrix product, and each column is evaluated only on its basis
-  function's support, where its rows can change) and one path solve per column only for the
-  columns that move the path (waypoint parameters; boundary values where eq. 6.9 scales the
-  conditions), whose rotor thrusts then share one batched pass too.
+  bound) on the grid as a hard inequality constraint. ``T`` is linear in the mapping values and
+  so is ``lambda``: the rows' Jacobian is exact, the per-sample CasADi Jacobian of thrusts and
+  time derivatives in ``lambda`` times the mapping's basis (:func:`planners.context._value_jacobian`).
+
+Beyond the thesis, a last stage (``optimise_path``) optimises the mapping values and the path
+together: the waypoint parameters (:func:`planners.stages._optimise_path`, the default) or the
+path's B-spline coefficients (``path_variables="coefficients"``, :mod:`planners.path_nlp`,
+IPOPT with exact derivatives).
 """
 from __future__ import annotations
 
@@ -49,6 +49,7 @@ from planners.mapping import (
     boundary_mapping,
 )
 from planners.options import PlanOptions, PlanResult, StageResult, _Stages
+from planners.path_nlp import optimise_path
 from planners.stages import _heuristic, _optimise, _optimise_path, _stage1
 from planners.threads import single_threaded
 from planners.trajectory import MappedTrajectory
@@ -121,8 +122,11 @@ def _plan_staged(ctx: _Context, t_start: float, stages: _Stages) -> PlanResult:
             else:
                 values, s3 = _optimise(ctx, values, np.ones(len(values), dtype=bool), kind, "all")
             stages.append(s3)
-        for _ in range(opt.path_rounds if opt.optimise_path and opt.method != "heuristic" else 0):
-            values, s4 = _optimise_path(ctx, values, kind)
+        # the coefficients' stage ends converged: a second round would start at its optimum
+        rounds = 1 if opt.path_variables == "coefficients" else opt.path_rounds
+        for _ in range(rounds if opt.optimise_path and opt.method != "heuristic" else 0):
+            stage = optimise_path if opt.path_variables == "coefficients" else _optimise_path
+            values, s4 = stage(ctx, values, kind)
             stages.append(s4)
             if "rejected" in s4.message:
                 break
@@ -160,15 +164,21 @@ def _plan_staged(ctx: _Context, t_start: float, stages: _Stages) -> PlanResult:
         mapping = ctx.mapping(kind, values)
     else:
         feas, bad = _check(ctx, mapping)
-        scale = 1.0
+        scale, factor = 1.0, np.ones(len(values))
+        # the path stage's path meets its boundary conditions at its boundary values (when
+        # they scale the conditions, eq. 6.9): stretch the interior values only then
+        hold = ctx.path_owns_ends and ctx.depends_on_lambda
         while bad.size and scale < 1.5:
             scale *= 1.005
-            ctx.set_boundary(values[0] * scale, values[-1] * scale)
-            mapping = ctx.mapping(kind, values * scale)
+            factor = np.full(len(values), scale)
+            if hold:
+                factor[[0, -1]] = 1.0
+            ctx.set_boundary(values[0] * factor[0], values[-1] * factor[-1])
+            mapping = ctx.mapping(kind, values * factor)
             feas, bad = _check(ctx, mapping)
         if bad.size:
             raise PlannerError("the 1 kHz feasibility re-check keeps failing", status="infeasible")
-        values = values * scale
+        values = values * factor
     pos = feas.states.x[0]  # the same 1 kHz samples: gates in order, no gate ring or sphere
     hits = np.flatnonzero(course.obstacle_collisions(pos).any(axis=0))
     if hits.size or course.gate_collisions(pos).any() or (

@@ -1,9 +1,12 @@
 """The thesis's planning stages (6.2): boundary values, mapping values, mapping and path together.
 
 :func:`_stage1` is the doubling-and-refinement search of Figure 6.2; :func:`_optimise` the
-interior and all-value stages (SLSQP with hard constraints or the thesis's penalty cost);
-:func:`_optimise_path` the joint mapping-value and waypoint-parameter stage (beyond the
-thesis); :func:`_heuristic` the node-by-node reduction of 6.2.3.1. Each returns a
+interior and all-value stages (SLSQP with hard constraints and the exact constraint Jacobian,
+or the thesis's penalty cost); :func:`_optimise_path` the joint mapping-value and
+waypoint-parameter stage (beyond the thesis; the waypoint-parameter columns of its Jacobian are
+central differences, as a path solve's derivative in its knots is not at hand; the exact
+alternative that moves the path's coefficients instead is :mod:`planners.path_nlp`);
+:func:`_heuristic` the node-by-node reduction of 6.2.3.1. Each returns a
 :class:`~planners.options.StageResult` with its solver's convergence status.
 """
 
@@ -118,9 +121,10 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
     n_eval0 = ctx.evaluations
     values = np.array(values, dtype=float)
     moves_boundary = bool(free[0] or free[-1]) and ctx.depends_on_lambda
-    if moves_boundary and opt.heading == "optimised":
-        # re-optimising the heading spline inside every cost evaluation is too slow: keep the
-        # boundary values (and so the path and its heading) fixed in that case
+    if moves_boundary and (opt.heading == "optimised" or ctx.path_owns_ends):
+        # re-optimising the heading spline inside every cost evaluation is too slow, and a
+        # path from the path stage meets the boundary conditions at its own boundary values
+        # (re-solving it would replace it): keep them (and so the path) fixed in those cases
         free = free.copy()
         free[0] = free[-1] = False
     tau = ctx.tau if tau_extra is None else np.union1d(ctx.tau, tau_extra)
@@ -171,12 +175,15 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
             if min(v[0], v[-1]) <= 0:
                 return _fd_columns(cons, x, np.arange(len(x)))
             jac = np.empty((n_rows, len(x)))
-            if moving.any():
-                jac[:, moving] = _fd_columns(cons, x, np.flatnonzero(moving))
-                ctx.set_boundary(v[0], v[-1], reoptimise=False)  # back to x's path
+            exact = ~moving if opt.heading == "velocity" else np.ones(len(x), dtype=bool)
+            if not exact.all():  # the velocity heading moves with the path: differences
+                jac[:, ~exact] = _fd_columns(cons, x, np.flatnonzero(~exact))
+            if moves_boundary:
+                ctx.set_boundary(v[0], v[-1], reoptimise=False)  # x's path
             ders = ctx.ders if tau_extra is None else (ctx.path.derivatives(tau, 4),
                                                        ctx.heading.derivatives(tau, 2))
-            jac[:, ~moving] = _value_jacobian(ctx, kind, v, idx[~moving], tau, ders)
+            jac[:, exact] = _value_jacobian(ctx, kind, v, idx[exact], tau, ders,
+                                            moving=moving[exact])
             return jac
 
         weights = ctx.basis(kind, len(values), ctx.tau)[1][free]  # T = w @ values

@@ -13,7 +13,6 @@ from planners.direct import (
     _pinned_fit,
     _recheck,
     _settle,
-    _thrust_function,
     heading_violation,
     refine_min_time,
 )
@@ -21,6 +20,7 @@ from planners.errors import PlannerError
 from planners.feasibility import Limits
 from planners.optimal import solve_time_optimal
 from planners.planner import PlanOptions, plan
+from planners.symbolic import thrust_function as _thrust_function
 from planners.trajectory import load_trajectory
 from quadrace_env.course import load_course
 from quadrace_env.flatness import inverse_dynamics

@@ -47,16 +47,17 @@ def test_plan_is_feasible_collision_free_and_passes(single_gate_plan):
     assert r.lap_time == pytest.approx(r.mapping.duration)
 
 
-def test_batched_constraint_rows_and_jacobian_equal_the_single_ones():
-    # the planner's one-pass finite differences (mapping linear in its values) against
-    # scipy's per-column central differences of the single-vector constraint rows
+def test_exact_value_jacobian_and_casadi_samples_equal_numpy():
+    # the CasADi per-sample map (thrusts, time derivatives) equals the numpy feasibility, and
+    # the exact Jacobian of the rows in the mapping values equals scipy's central differences
     from scipy.optimize._numdiff import approx_derivative
 
-    from planners.context import _FD_STEP, _batched_rows, _constraints, _value_jacobian
+    from planners.context import _constraints, _sample_rows, _value_jacobian
     from planners.mapping import make_mapping
     from planners.stages import _stage1
 
-    ctx = make_context(load_course("thesis-6.2"), PlanOptions(samples=120))
+    ctx = make_context(load_course("thesis-6.2"), PlanOptions(samples=120, max_speed=9.0,
+                                                              max_accel=14.0))
     lam0, lam1, _ = _stage1(ctx)
     rng = np.random.default_rng(0)
     values = np.linspace(lam0, lam1, 10) * rng.uniform(1.0, 1.3, 10)
@@ -66,29 +67,32 @@ def test_batched_constraint_rows_and_jacobian_equal_the_single_ones():
         m = make_mapping("bspline", v)
         return _constraints(ctx.feasibility(m), m, ctx.limits)
 
-    lam = np.stack([make_mapping("bspline", v).derivatives(ctx.tau, 3)
-                    for v in (values, 1.1 * values)], axis=1)
-    batch = _batched_rows(ctx, lam, ctx.tau, *ctx.ders)
-    np.testing.assert_allclose(batch, np.stack([rows(values), rows(1.1 * values)]),
-                               rtol=1e-10, atol=1e-9)
-    # one path per mapping (the waypoint-parameter columns): equal to each path's own rows
-    first = ctx.ders
-    tau_i = ctx.path.tau.copy()
-    tau_i[1:-1] += 0.2 * np.diff(tau_i)[1:]  # each 20 % towards the next
-    ctx.set_path(solve_path(ctx.waypoints.positions, tau_i, *ctx.conditions(lam0, lam1),
-                            kind=ctx.options.path_kind))
-    per_path = _batched_rows(ctx, lam, ctx.tau, *(np.stack([a, b], axis=1)
-                                                   for a, b in zip(first, ctx.ders, strict=True)))
-    np.testing.assert_allclose(per_path[1], rows(1.1 * values), rtol=1e-10, atol=1e-9)
-    assert np.abs(per_path[0] - batch[0]).max() == 0.0
-    assert np.abs(per_path[1] - batch[1]).max() > 1e-3  # the second path really differs
+    feas = ctx.feasibility(make_mapping("bspline", values))
+    out = _sample_rows(ctx, ctx.basis("bspline", 10, ctx.tau)[0], values, ctx.ders)[0]
+    np.testing.assert_allclose(out[:4].T, feas.thrusts, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(out[4:16].reshape(4, 3, -1).transpose(0, 2, 1),
+                               feas.states.x[1:], rtol=1e-9, atol=1e-9)
     cols = np.arange(1, 9)
     jac = _value_jacobian(ctx, "bspline", values, cols, ctx.tau, ctx.ders)
     ref = approx_derivative(lambda x: rows(np.r_[values[0], x, values[-1]]), values[cols],
-                            method="3-point", abs_step=_FD_STEP)
+                            method="3-point", abs_step=float(np.finfo(float).eps ** (1 / 3)))
     scale = np.abs(ref).max()
     assert scale > 0.1
     np.testing.assert_allclose(jac, ref, atol=1e-5 * scale)
+    # the boundary values also scale the path's conditions (eq. 6.9; thesis-6.2 starts moving)
+    assert ctx.depends_on_lambda
+
+    def rows_moved(v):
+        ctx.set_boundary(v[0], v[-1], reoptimise=False)
+        return rows(v)
+
+    ends = np.array([0, 9])
+    ref = approx_derivative(lambda x: rows_moved(np.r_[x[0], values[1:9], x[1]]), values[ends],
+                            method="3-point", abs_step=1e-5)
+    rows_moved(values)
+    jac = _value_jacobian(ctx, "bspline", values, ends, ctx.tau, ctx.ders,
+                          moving=np.array([True, True]))
+    np.testing.assert_allclose(jac, ref, atol=1e-6 * np.abs(ref).max())
 
 
 def test_time_domain_boundary_conditions_thesis_6_2():
@@ -331,3 +335,20 @@ def test_an_unbounded_lap_is_refused_not_planned_at_zero_seconds(thesis):
     with pytest.raises(PlannerError, match="no lower bound") as info:
         plan(course_from_dict(data), PlanOptions.thesis(**FAST))
     assert info.value.status == "unbounded"
+
+
+def test_coefficient_path_stage_is_exact_converged_and_avoids_the_sphere():
+    # the path stage on the path's B-spline coefficients (planners.path_nlp): IPOPT reports
+    # convergence, the new path still avoids the sphere and passes both gates at 1 kHz
+    from tests.test_wsa import _sphere_course, on_the_path
+
+    course = _sphere_course(on_the_path())
+    r = plan(course, PlanOptions(**dict(FAST, max_iter=200), path_variables="coefficients"))
+    (stage,) = [s for s in r.stages if s.name == "path"]
+    assert stage.solver.startswith("IPOPT") and stage.converged, stage.line()
+    assert "rejected" not in stage.message
+    before = [s for s in r.stages if s.name == "all"][-1].lap_time
+    assert r.lap_time < before
+    f, p = recheck(r.trajectory, load_vehicle("standard"), course)
+    assert f.min() >= 0.0 and f.max() <= 12.0 + 1e-9
+    assert not course.in_collision(p.pos).any() and course.passages(p.pos).count == 2
