@@ -247,6 +247,11 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
                               ctx.evaluations - n_eval0, msg, bool(res.success), solver)
 
 
+#: the path stage's fallback iterate may miss a row by this much (N, or m/s, m/s^2): the values'
+#: restore that follows puts it back inside
+ITERATE_SLACK = 0.05
+
+
 def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
                    ) -> tuple[np.ndarray, StageResult]:
     """Mapping values and interior waypoint parameters together, minimising T (SLSQP)."""
@@ -349,14 +354,29 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
         return jac
 
     weights = np.r_[ctx.basis(kind, nv, ctx.tau)[1], np.zeros(nt)]  # T = w @ values
+    best = {"x": None, "lap": np.inf}  # the fastest iterate nearly inside every row
+
+    def record(xk):
+        xk = np.array(xk)
+        if order_rows(xk)[1] and fun(xk) < best["lap"] and cons(xk).min() >= -ITERATE_SLACK:
+            best.update(x=xk, lap=fun(xk))
+
     res = minimize(fun, x0, method="SLSQP", jac=lambda x: weights,
                    bounds=[(1e-3, None)] * nv + [(gap, 1.0 - gap)] * nt,
                    constraints=[{"type": "ineq", "fun": cons, "jac": cjac}],
-                   options={"maxiter": opt.max_iter, "ftol": 1e-9})
+                   options={"maxiter": opt.max_iter, "ftol": 1e-9}, callback=record)
     msg = str(res.message)
+    x_end = res.x
+    if best["x"] is not None and not (order_rows(x_end)[1]
+                                      and cons(x_end).min() >= -ITERATE_SLACK):
+        # SLSQP stopped outside its constraints (a failed line search can end there, where
+        # round-off picks): take its fastest iterate nearly inside them (the restore below
+        # makes it feasible) instead
+        x_end = best["x"]
+        msg += f" (ended outside the constraints: its fastest feasible iterate, {best['lap']:.3f} s)"
     accepted = False
     try:
-        v = use(res.x)
+        v = use(x_end)
         if keep_heading is not None:  # re-fit the heading band to the new path
             ctx.set_path(ctx.path)
         pts = ctx.path(np.linspace(0.0, 1.0, 4001))
