@@ -99,7 +99,10 @@ def _sides(path: VirtualPath, gate, tau: np.ndarray) -> dict[str, tuple[np.ndarr
 
 
 class _Problem:
-    """Rows and exact Jacobians of the joint problem; ``x = (values, free coefficients by axis)``."""
+    """The problem's data: its grid and bases, each gate's and sphere's samples, the start.
+
+    ``x = (values, free coefficients by axis)``; :func:`_ipopt` builds the NLP from it.
+    """
 
     def __init__(self, ctx: _Context, kind: str, values: np.ndarray, path: VirtualPath,
                  is_gate: np.ndarray, cuts: dict | None = None):
@@ -117,7 +120,7 @@ class _Problem:
         lim = ctx.limits
         self.inside = (tau >= lim.interval[0]) & (tau <= lim.interval[1])
         course = ctx.course
-        # linear position rows: (basis rows, kind, data) per gate / sphere
+        # per gate: the crossing's basis rows (position, velocity) and the sampled sides
         self.gates = []
         for g, (gate, tg) in enumerate(zip(course.gates, path.tau[is_gate], strict=True)):
             tube = _tube_tau(path, gate, tg)
