@@ -85,6 +85,8 @@ def _plan_command(args: argparse.Namespace) -> int:
             kw["min_planar_speed"] = args.min_planar_speed
         if args.time_budget is not None:
             kw["time_budget"] = args.time_budget
+        if args.path_variables is not None:
+            kw["path_variables"] = args.path_variables
         options = PlanOptions.thesis(**kw) if args.thesis else PlanOptions(**kw)
         result = plan(course, options, progress=None if args.quiet else _progress)
     except (CourseError, PlannerError, ValueError) as exc:
@@ -323,6 +325,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="plan with a rotor limit below the vehicle's (N)")
     p.add_argument("--thesis", action="store_true",
                    help="the thesis's pipeline (penalty cost, 12 values, no path stage)")
+    p.add_argument("--path-variables", choices=["tau", "coefficients"], default=None,
+                   help="what the path stage moves: the waypoint parameters (tau, default) or "
+                        "the path's B-spline coefficients (exact derivatives, IPOPT; faster "
+                        "laps, 2-10x the wall time)")
     p.add_argument("--time-budget", type=positive_float, default=None,
                    help="seconds the plan may take (default 900); past it the plan fails "
                         "naming the stage")
