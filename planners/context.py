@@ -220,10 +220,12 @@ def _value_jacobian(ctx: _Context, kind: str, values: np.ndarray, cols: np.ndarr
     Rows that read as violated for a non-finite value (:func:`_limit_rows`) are constant: 0.
     """
     basis, _ = ctx.basis(kind, len(values), tau)  # (4, N, n_values)
-    out, d_lam, d_pl = _sample_rows(ctx, basis, values, ders)  # (16, N), (16, N, 4), (16, N, 16)
+    moved = np.flatnonzero(np.zeros(len(cols), bool) if moving is None else moving)
+    # (16, N), (16, N, 4), and (16, N, 16) in the path's derivatives too where a column needs it
+    out, d_lam, d_pl = _sample_rows(ctx, basis, values, ders, path=moved.size > 0)
     d = np.einsum("knr,rnc->knc", d_lam, basis[:, :, cols])  # (16, N, C)
     n = len(tau)
-    for c in np.flatnonzero(np.zeros(len(cols), bool) if moving is None else moving):
+    for c in moved:
         d_path = _condition_derivative(ctx, int(cols[c]), tau)  # (4, N, 3): orders 1..4
         d[:, :, c] += np.einsum("knra,rna->kn", d_pl[:, :, :12].reshape(16, n, 4, 3), d_path)
     d_thrust = d[SAMPLE_ROWS["thrusts"]].transpose(1, 0, 2).reshape(4 * n, len(cols))
@@ -263,9 +265,13 @@ def _condition_derivative(ctx: _Context, col: int, tau: np.ndarray) -> np.ndarra
 
 
 def _sample_rows(ctx: _Context, basis: np.ndarray, values: np.ndarray,
-                 ders: tuple[np.ndarray, np.ndarray]
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`planners.symbolic.sample_function` and its Jacobians on the grid."""
+                 ders: tuple[np.ndarray, np.ndarray], *, path: bool = False
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """:func:`planners.symbolic.sample_function` and its Jacobian in ``lambda`` on the grid.
+
+    With ``path`` also the Jacobian in the path's derivatives and ``lambda`` (about 3x the
+    cost: the stages' inner loop asks for it only for a boundary column), else None.
+    """
     lam = np.einsum("rnj,j->rn", basis, values)
     n = lam.shape[1]
     fun, jac, jac_pl = sample_function(ctx.vehicle, n)
@@ -273,6 +279,8 @@ def _sample_rows(ctx: _Context, basis: np.ndarray, values: np.ndarray,
     args = (p, ders[1], lam)
     ctx.evaluations += 1
     out = np.asarray(fun(*args))
+    if not path:
+        return out, np.asarray(jac(*args)).reshape(16, n, 4), None
     d_pl = np.asarray(jac_pl(*args)).reshape(16, n, 16)
     return out, d_pl[:, :, 12:], d_pl
 

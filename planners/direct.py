@@ -70,7 +70,7 @@ from scipy.interpolate import BSpline, make_lsq_spline
 from planners.errors import BudgetExceeded, PlannerError, require_casadi
 from planners.feasibility import Feasibility, Limits, States, check_states
 from planners.heading import hold_angle, velocity_angle_rates
-from planners.symbolic import thrust_function
+from planners.symbolic import sparse_dm, thrust_function
 from planners.threads import single_threaded
 from planners.trajectory import TrajectoryBase, TrajectoryPoint
 from quadrace_env.course import Course
@@ -500,7 +500,7 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
         c, u = ca.SX.sym(f"c{i}", n, 3), ca.SX.sym(f"u{i}")
         cs.append(c)
         us.append(u)
-        bases = [_sparse(ca, _basis(leg["knots"], leg["s"], r)) for r in range(5)]
+        bases = [sparse_dm(_basis(leg["knots"], leg["s"], r)) for r in range(5)]
         vel, acc, jerk, snap = ((bases[r] @ c).T * u**r for r in (1, 2, 3, 4))
         extra = []
         if mode == "optimised":
@@ -520,7 +520,7 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
                 add(row, 0.0, np.inf)
         if mode == "velocity":  # the floor between the thrust samples
             dense = np.linspace(0.0, 1.0, (len(leg["knots"]) - 2 * DEGREE - 1) * FLOOR_SAMPLES + 1)
-            v_d = (_sparse(ca, _basis(leg["knots"], dense, 1)) @ c).T * u
+            v_d = (sparse_dm(_basis(leg["knots"], dense, 1)) @ c).T * u
             add(heading_rows(v_d, None, _floor(cone, i, dense, leg["T0"])[None, :])[0], 0.0,
                 np.inf)
             # consecutive planar velocities less than TURN_STEP apart, so the velocity cannot
@@ -646,13 +646,6 @@ def _pinned_fit(knots: np.ndarray, s: np.ndarray, pos: np.ndarray, x0: np.ndarra
     ctrl[DEGREE:] = np.linalg.lstsq(b[:, DEGREE:], pos - b[:, :DEGREE].sum(1)[:, None] * x0,
                                     rcond=None)[0]
     return BSpline(knots, ctrl, DEGREE)
-
-
-def _sparse(ca, a: np.ndarray):
-    """A dense numpy matrix as a CasADi sparse constant (B-spline bases are banded)."""
-    from scipy.sparse import csc_matrix
-
-    return ca.DM(csc_matrix(np.where(np.abs(a) > 0, a, 0.0)))
 
 
 def _piecewise(legs: list[dict], parts, vehicle: Vehicle, yaw: float, course: Course,

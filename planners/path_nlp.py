@@ -34,13 +34,12 @@ from dataclasses import replace
 
 import numpy as np
 from scipy.interpolate import BSpline
-from scipy.sparse import csc_matrix
 
 from planners.context import _check, _Context
 from planners.errors import require_casadi
 from planners.options import StageResult, _accept_tol
 from planners.stages import _optimise
-from planners.symbolic import SAMPLE_ROWS, sample_function
+from planners.symbolic import SAMPLE_ROWS, sample_function, sparse_dm
 from planners.virtual import VirtualPath, _grams
 
 __all__ = ["optimise_path"]
@@ -291,8 +290,7 @@ def optimise_path(ctx: _Context, values: np.ndarray, kind: str
     return result(new_values, msg, converged)
 
 
-def _ipopt(prob: _Problem, values: np.ndarray, deadline: float, extra: dict | None = None
-           ) -> tuple[np.ndarray, dict]:
+def _ipopt(prob: _Problem, values: np.ndarray, deadline: float) -> tuple[np.ndarray, dict]:
     """The problem in CasADi, solved by IPOPT; the solution's ``x`` and the solver's stats.
 
     Lifted: the per-sample path derivatives and ``lambda`` are variables tied to the
@@ -326,8 +324,8 @@ def _ipopt(prob: _Problem, values: np.ndarray, deadline: float, extra: dict | No
         lbg.append(np.broadcast_to(lo, expr.shape[0]))
         ubg.append(np.broadcast_to(hi, expr.shape[0]))
 
-    p_lin = ca.vertcat(*[(_sp(prob.d[r]) @ c).T for r in range(4)])  # (12, N) rows r*3 + a
-    l_lin = ca.vertcat(*[(_sp(prob.basis[r]) @ v).T for r in range(4)])
+    p_lin = ca.vertcat(*[(sparse_dm(prob.d[r]) @ c).T for r in range(4)])  # (12, N) rows r*3 + a
+    l_lin = ca.vertcat(*[(sparse_dm(prob.basis[r]) @ v).T for r in range(4)])
     add(p_var - ca.diag(ca.DM(1.0 / p_scale)) @ p_lin, 0.0, 0.0)
     add(l_var - ca.diag(ca.DM(1.0 / l_scale)) @ l_lin, 0.0, 0.0)
     out = prob.funs[0](p_sym, ca.DM(prob.heading), l_sym)
@@ -353,7 +351,7 @@ def _ipopt(prob: _Problem, values: np.ndarray, deadline: float, extra: dict | No
         add(ca.sumsqr(loc[1:]), 0.0, r_in2)
         add((rot.T @ vel)[0] - MIN_CROSSING_COS * ca.sqrt(ca.sumsqr(vel) + 1e-12), 0.0, np.inf)
         for kd, (rows, sign) in near.items():
-            loc_s = rot.T @ ((_sp(rows) @ c).T - ca.repmat(centre, 1, len(rows)))  # (3, S)
+            loc_s = rot.T @ ((sparse_dm(rows) @ c).T - ca.repmat(centre, 1, len(rows)))  # (3, S)
             if kd == "tube":
                 add(ca.sum1(loc_s[1:, :] ** 2), 0.0, r_in2)
             elif kd == "slab":
@@ -361,12 +359,11 @@ def _ipopt(prob: _Problem, values: np.ndarray, deadline: float, extra: dict | No
             else:
                 add(ca.sum1(loc_s[1:, :] ** 2), (gate.outer_radius + GATE_MARGIN) ** 2, np.inf)
     for sph, rows in prob.spheres:
-        rel = _sp(rows) @ c - ca.repmat(ca.DM(sph.centre).T, len(rows), 1)
+        rel = sparse_dm(rows) @ c - ca.repmat(ca.DM(sph.centre).T, len(rows), 1)
         add(ca.sum2(rel**2), (sph.radius + OBSTACLE_MARGIN) ** 2, np.inf)
-    f = ca.dot(ca.DM(prob.weights), v) + prob.reg * ca.sum1(ca.diag(c.T @ _sp(prob.gram) @ c))
+    f = ca.dot(ca.DM(prob.weights), v) + prob.reg * ca.sum1(ca.diag(c.T @ sparse_dm(prob.gram) @ c))
     ipopt = {"print_level": 0, "tol": IPOPT_TOL, "max_iter": _max_iter(prob.ctx), "sb": "yes",
              "mu_init": MU_INIT}
-    ipopt.update(extra or {})
     if np.isfinite(deadline):
         ipopt["max_wall_time"] = max(deadline - time.perf_counter(), 1.0)
     xx = ca.vertcat(x, ca.vec(p_var), ca.vec(l_var))
@@ -379,9 +376,3 @@ def _ipopt(prob: _Problem, values: np.ndarray, deadline: float, extra: dict | No
                  lbg=np.concatenate(lbg), ubg=np.concatenate(ubg))
     stats = solver.stats()
     return np.asarray(sol["x"]).ravel()[:nx], stats
-
-
-def _sp(a: np.ndarray):
-    """A CasADi matrix of ``a`` that stores its non-zeros only."""
-    ca = require_casadi()
-    return ca.DM(csc_matrix(np.where(np.abs(a) > 0, a, 0.0)))

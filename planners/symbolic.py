@@ -16,7 +16,7 @@ from planners.errors import require_casadi
 from planners.mapping import chain_rule
 from quadrace_env.vehicle import Vehicle
 
-__all__ = ["thrust_function", "sample_function", "SAMPLE_ROWS"]
+__all__ = ["thrust_function", "sample_function", "sparse_dm", "SAMPLE_ROWS"]
 
 #: rows of :func:`sample_function`'s output: the rotor thrusts, then velocity, acceleration,
 #: jerk and snap (time domain, 3 each)
@@ -24,6 +24,17 @@ SAMPLE_ROWS = {"thrusts": slice(0, 4), "velocity": slice(4, 7), "acceleration": 
                "jerk": slice(10, 13), "snap": slice(13, 16)}
 
 _SAMPLE_CACHE: dict = {}
+
+
+def sparse_dm(a: np.ndarray):
+    """A CasADi matrix of ``a`` that stores its non-zeros only.
+
+    A dense one makes every row of a product depend on every variable, and the Hessian dense.
+    """
+    from scipy.sparse import csc_matrix
+
+    ca = require_casadi()
+    return ca.DM(csc_matrix(np.where(np.abs(a) > 0, a, 0.0)))
 
 
 def sample_function(vehicle: Vehicle, n: int = 1):
