@@ -73,6 +73,10 @@ def _times(t) -> np.ndarray:
 
 
 class _Base:
+    #: force and moment depend on neither time nor state, so a simulator may hold them over a
+    #: control period and integrate its substeps in one call (``integrator.rk4_step(steps=)``)
+    steady = False
+
     def reset(self, rng: np.random.Generator, batch_shape: tuple[int, ...]) -> None:
         self.batch_shape = batch_shape
 
@@ -85,6 +89,8 @@ class _Base:
 
 class NoDisturbance(_Base):
     """Still air."""
+
+    steady = True
 
     def force(self, t: float, state: QuadState) -> np.ndarray:
         """Zero."""

@@ -98,26 +98,27 @@ def _project(y, rm, tmp):  # pragma: no cover - compiled
 
 
 @njit(cache=True, inline="always")
-def _rk4_member(b, y, cmd, frc, mom, inv_m, dt, jm, jinv, alloc, tau, g, out, k, z, rm, tmp,
-                bad, freeze):  # pragma: no cover - compiled
-    """Member ``b``: ``k`` ``(4, 22)``, ``z`` ``(22,)``, ``rm``, ``tmp`` ``(3, 3)`` scratch."""
-    yb = y[b]
-    _deriv(yb, cmd[b], frc[b], mom[b], inv_m[b], jm, jinv, alloc, tau, g, k[0])
+def _rk4_row(yb, cb, fb, mb, inv_m, dt, jm, jinv, alloc, tau, g, ob, k, z, rm, tmp
+             ):  # pragma: no cover - compiled
+    """One RK4 step of one member, ``yb`` -> ``ob``; whether ``ob`` is finite and in bounds.
+
+    ``k`` ``(4, 22)``, ``z`` ``(22,)``, ``rm``, ``tmp`` ``(3, 3)`` are scratch.
+    """
+    _deriv(yb, cb, fb, mb, inv_m, jm, jinv, alloc, tau, g, k[0])
     for i in range(_NY):
         z[i] = yb[i] + 0.5 * dt * k[0, i]
-    _deriv(z, cmd[b], frc[b], mom[b], inv_m[b], jm, jinv, alloc, tau, g, k[1])
+    _deriv(z, cb, fb, mb, inv_m, jm, jinv, alloc, tau, g, k[1])
     for i in range(_NY):
         z[i] = yb[i] + 0.5 * dt * k[1, i]
-    _deriv(z, cmd[b], frc[b], mom[b], inv_m[b], jm, jinv, alloc, tau, g, k[2])
+    _deriv(z, cb, fb, mb, inv_m, jm, jinv, alloc, tau, g, k[2])
     for i in range(_NY):
         z[i] = yb[i] + dt * k[2, i]
-    _deriv(z, cmd[b], frc[b], mom[b], inv_m[b], jm, jinv, alloc, tau, g, k[3])
-    ob = out[b]
+    _deriv(z, cb, fb, mb, inv_m, jm, jinv, alloc, tau, g, k[3])
     for i in range(_NY):
         ob[i] = yb[i] + (dt / 6.0) * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
     if tau <= 0.0:
         for i in range(4):
-            ob[18 + i] = cmd[b, i]
+            ob[18 + i] = cb[i]
     _project(ob, rm, tmp)
     ok = True
     for i in range(_NY):
@@ -126,11 +127,32 @@ def _rk4_member(b, y, cmd, frc, mom, inv_m, dt, jm, jinv, alloc, tau, g, out, k,
     for i in range(3):
         if abs(ob[i]) > MAX_POSITION or abs(ob[3 + i]) > MAX_SPEED or abs(ob[15 + i]) > MAX_RATE:
             ok = False
-    if not ok:
-        bad[b] = True
-        if freeze:
-            for i in range(_NY):
-                ob[i] = yb[i]
+    return ok
+
+
+@njit(cache=True, inline="always")
+def _rk4_member(b, y, cmd, frc, mom, inv_m, dt, steps, jm, jinv, alloc, tau, g, out, bad, freeze,
+                k, z, rm, tmp, cur):  # pragma: no cover - compiled
+    """Member ``b``: ``steps`` RK4 steps with its inputs held, from ``y[b]`` into ``out[b]``.
+
+    The state stays in the ``(22,)`` scratch ``cur`` between steps, so the substeps of a
+    control period cost one read and one write of the batch. A member that diverges is marked
+    in ``bad``; with ``freeze`` it keeps its last finite state and stops (its inputs are held,
+    so every later step would diverge the same way).
+    """
+    cb, fb, mb, im = cmd[b], frc[b], mom[b], inv_m[b]
+    ob = out[b]
+    for i in range(_NY):
+        cur[i] = y[b, i]
+    for _ in range(steps):
+        if not _rk4_row(cur, cb, fb, mb, im, dt, jm, jinv, alloc, tau, g, ob, k, z, rm, tmp):
+            bad[b] = True
+            if freeze:
+                for i in range(_NY):
+                    ob[i] = cur[i]
+                return
+        for i in range(_NY):
+            cur[i] = ob[i]
 
 
 #: members per chunk of the threaded variant: each chunk allocates its scratch once (a few
@@ -140,33 +162,37 @@ _CHUNK = 256
 
 # serial and threaded variants, picked by batch size (quadrace_env.kernels)
 @njit(cache=True)
-def _rk4_serial(y, cmd, frc, mom, inv_m, dt, jm, jinv, alloc, tau, g, freeze):  # pragma: no cover
+def _rk4_serial(y, cmd, frc, mom, inv_m, dt, steps, jm, jinv, alloc, tau, g, freeze
+                ):  # pragma: no cover - compiled
     n = y.shape[0]
     out = np.empty_like(y)
     bad = np.zeros(n, dtype=np.bool_)
     k = np.empty((4, _NY))
     z = np.empty(_NY)
+    cur = np.empty(_NY)
     rm = np.empty((3, 3))
     tmp = np.empty((3, 3))
     for b in range(n):
-        _rk4_member(b, y, cmd, frc, mom, inv_m, dt, jm, jinv, alloc, tau, g, out, k, z, rm, tmp,
-                    bad, freeze)
+        _rk4_member(b, y, cmd, frc, mom, inv_m, dt, steps, jm, jinv, alloc, tau, g, out, bad,
+                    freeze, k, z, rm, tmp, cur)
     return out, bad
 
 
 @njit(cache=True, parallel=True)
-def _rk4_parallel(y, cmd, frc, mom, inv_m, dt, jm, jinv, alloc, tau, g, freeze):  # pragma: no cover
+def _rk4_parallel(y, cmd, frc, mom, inv_m, dt, steps, jm, jinv, alloc, tau, g, freeze
+                  ):  # pragma: no cover - compiled
     n = y.shape[0]
     out = np.empty_like(y)
     bad = np.zeros(n, dtype=np.bool_)
     for c in prange((n + _CHUNK - 1) // _CHUNK):
         k = np.empty((4, _NY))
         z = np.empty(_NY)
+        cur = np.empty(_NY)
         rm = np.empty((3, 3))
         tmp = np.empty((3, 3))
         for b in range(c * _CHUNK, min(n, (c + 1) * _CHUNK)):
-            _rk4_member(b, y, cmd, frc, mom, inv_m, dt, jm, jinv, alloc, tau, g, out, k, z, rm,
-                        tmp, bad, freeze)
+            _rk4_member(b, y, cmd, frc, mom, inv_m, dt, steps, jm, jinv, alloc, tau, g, out, bad,
+                        freeze, k, z, rm, tmp, cur)
     return out, bad
 
 
@@ -176,8 +202,12 @@ _RK4 = BatchKernel("integrator.rk4_step", _rk4_serial, _rk4_parallel)
 def rk4_step(y: np.ndarray, cmd: np.ndarray, force: np.ndarray, moment: np.ndarray,
              inv_mass: np.ndarray, dt: float, *, inertia: np.ndarray, inertia_inv: np.ndarray,
              allocation: np.ndarray, motor_time_constant: float, gravity: float,
-             freeze: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """Advance packed states ``y`` (``(N, 22)``) by one RK4 step of ``dt`` seconds.
+             freeze: bool = False, steps: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Advance packed states ``y`` (``(N, 22)``) by ``steps`` RK4 steps of ``dt`` seconds.
+
+    The inputs are held over the steps; ``steps=n`` is ``n`` calls with ``steps=1`` (the same
+    arithmetic, so the same numbers), without the batch's round trips through memory between
+    them: a control period of an env with a steady disturbance is one call.
 
     Args:
         y: packed states (see module docstring), float64, C-contiguous.
@@ -192,11 +222,15 @@ def rk4_step(y: np.ndarray, cmd: np.ndarray, force: np.ndarray, moment: np.ndarr
         motor_time_constant: first-order rotor lag, s (0 for none).
         gravity: m/s^2.
         freeze: members whose new state diverges (non-finite, or beyond :data:`MAX_POSITION`,
-            :data:`MAX_SPEED`, :data:`MAX_RATE`) keep their old state.
+            :data:`MAX_SPEED`, :data:`MAX_RATE`) keep their last state that did not (and take
+            no further steps).
+        steps: RK4 steps, at least 1.
 
     Returns:
         The new ``(N, 22)`` packed states and the ``(N,)`` boolean mask of diverged members.
     """
-    return _RK4.select(y.shape[0])(y, cmd, force, moment, inv_mass, float(dt), inertia,
-                                   inertia_inv, allocation, float(motor_time_constant),
+    if steps < 1:
+        raise ValueError(f"steps={steps}: the number of RK4 steps must be at least 1")
+    return _RK4.select(y.shape[0])(y, cmd, force, moment, inv_mass, float(dt), int(steps),
+                                   inertia, inertia_inv, allocation, float(motor_time_constant),
                                    float(gravity), bool(freeze))

@@ -225,3 +225,31 @@ def test_per_member_mass_and_thrust_limit():
             np.testing.assert_array_equal(x, y)
     with pytest.raises(ValueError, match="mass of shape"):
         step(s, cmd, 0.01, vehicle=v, mass=np.ones(2))
+
+
+@pytest.mark.parametrize("n", [5, 700])  # 700: the threaded kernel
+def test_fused_steps_equal_repeated_single_steps(vehicle, n):
+    """``rk4_step(steps=k)`` is ``k`` calls of one step, to the bit, freezing included."""
+    from quadrace_env.dynamics import pack_state
+    from quadrace_env.integrator import rk4_step
+
+    rng = np.random.default_rng(3)
+    s = random_state(rng, (n,), vehicle)
+    y = np.ascontiguousarray(pack_state(s._replace(rotor=rng.uniform(2.0, 11.0, (n, 4)))))
+    y[0, 0], y[0, 3] = 1e4 - 0.5, 100.0  # past the position bound at the third step: frozen
+    cmd = rng.uniform(0.0, 12.0, (n, 4))
+    force, moment = rng.normal(size=(n, 3)), 0.1 * rng.normal(size=(n, 3))
+    kw = dict(inertia=vehicle.inertia, inertia_inv=vehicle.inertia_inv,
+              allocation=vehicle.allocation, motor_time_constant=0.02,
+              gravity=vehicle.gravity, freeze=True)
+    inv_m = np.full(n, 1.0 / vehicle.mass)
+    fused, bad = rk4_step(y, cmd, force, moment, inv_m, 0.002, steps=5, **kw)
+    ref, ref_bad = y, np.zeros(n, dtype=bool)
+    for _ in range(5):
+        ref, b = rk4_step(ref, cmd, force, moment, inv_m, 0.002, **kw)
+        ref_bad |= b
+    assert ref_bad[0] and not ref_bad[1:].any()
+    np.testing.assert_array_equal(bad, ref_bad)
+    np.testing.assert_array_equal(fused, ref)
+    with pytest.raises(ValueError, match="at least 1"):
+        rk4_step(y, cmd, force, moment, inv_m, 0.002, steps=0, **kw)

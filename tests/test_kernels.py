@@ -39,7 +39,7 @@ def _rk4_args(rng):
     y[:3, 15] = 2e3  # members beyond the rate bound: frozen
     cmd = rng.uniform(0.0, 12.0, (N, 4))
     return (y, cmd, rng.normal(size=(N, 3)), 0.1 * rng.normal(size=(N, 3)),
-            1.0 / rng.uniform(4.0, 5.0, N), 0.002, v.inertia, v.inertia_inv, v.allocation,
+            1.0 / rng.uniform(4.0, 5.0, N), 0.002, 3, v.inertia, v.inertia_inv, v.allocation,
             0.02, v.gravity, True)
 
 

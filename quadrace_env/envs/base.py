@@ -374,8 +374,10 @@ class BatchedSim:
         diverged = np.zeros(self.num, dtype=bool)
         self.fault = None
         held = None if callable(thrusts) else self._command(thrusts, hi, diverged)
+        # a held command in a steady disturbance: the whole period is one kernel call
+        fused = held is not None and getattr(self.disturbance, "steady", False)
         t0 = self.time
-        for j in range(self.n_sub):
+        for j in range(1 if fused else self.n_sub):
             s = self.state
             t = t0 + j * self.dt_sim
             force = self.disturbance.force(t, s)
@@ -386,7 +388,7 @@ class BatchedSim:
                 self._zeros if moment is None else np.ascontiguousarray(moment, dtype=float),
                 inv_m, self.dt_sim, inertia=v.inertia, inertia_inv=v.inertia_inv,
                 allocation=v.allocation, motor_time_constant=v.motor_time_constant,
-                gravity=v.gravity, freeze=True)
+                gravity=v.gravity, freeze=True, steps=self.n_sub if fused else 1)
             diverged |= bad
             if bad.any():
                 self._blame(bad, (("disturbance force", force), ("disturbance moment", moment)))
@@ -877,7 +879,7 @@ class BatchedVectorEnv(VectorEnv):
         every = np.ones(self.num_envs, dtype=bool)
         infos = _masked(info, every)
         if done.any():
-            infos["final_obs"] = np.where(done[:, None], obs, 0.0).astype(obs.dtype)
+            infos["final_obs"] = np.where(done[:, None], obs, obs.dtype.type(0))
             infos["_final_obs"] = done
             infos["final_info"] = _masked(info, done)
             infos["_final_info"] = done
