@@ -58,10 +58,12 @@ def suite(args: argparse.Namespace) -> int:
     limits = json.loads(store.read_text()) if store.exists() else {}
     names = [n for n in [*THESIS, *sorted(p.stem for p in (SUITE / "courses").glob("*.toml"))]
              if args.only is None or n in args.only]
-    out = SUITE / f"results-{args.method}.json"
+    suffix = "" if args.path_variables == "tau" else f"-{args.path_variables}"
+    out = SUITE / f"results-{args.method}{suffix}.json"
     rows = {} if args.fresh or not out.exists() else json.loads(out.read_text())
     todo = [(n, h) for n in names for h in args.headings]
-    tasks = {f"{n}/{h}": (course_file(n), n, h, args.method, args.time_budget)
+    tasks = {f"{n}/{h}": (course_file(n), n, h, args.method, args.time_budget,
+                          args.path_variables)
              for n, h in todo if f"{n}/{h}" not in rows}
     for key, row in map_tasks(suite_row, tasks, workers=args.workers, address=args.address,
                               desc="suite plans", done=len(todo) - len(tasks)):
@@ -107,6 +109,9 @@ def main() -> None:
     ap.add_argument("--headings", nargs="+", default=["fixed"],
                     choices=("fixed", "optimised", "velocity"))
     ap.add_argument("--only", nargs="+", default=None, help="suite course names")
+    ap.add_argument("--path-variables", default="tau", choices=("tau", "coefficients"),
+                    help="--suite: what the path stage moves (rows go to "
+                         "results-METHOD-coefficients.json for coefficients)")
     ap.add_argument("--time-budget", type=float, default=900.0, help="s per plan")
     ap.add_argument("--fresh", action="store_true", help="plan every row again")
     ap.add_argument("--workers", type=int, default=1,

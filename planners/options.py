@@ -89,9 +89,10 @@ class PlanOptions:
         path_variables: what that stage moves: ``"tau"``, the waypoint parameters (SLSQP; the
             path re-solved through the WSA's waypoints; central differences in those columns),
             or ``"coefficients"``, the path's B-spline coefficients (:mod:`planners.path_nlp`:
-            IPOPT with exact derivatives, gates and spheres as constraints; faster laps, e.g.
-            thesis-8.1 12.35 s and thesis-6.2 11.32 s against 14.94 and 12.19 s, but 2-10x the
-            wall time and on 9-gate courses often not converged: ``docs/results.md``).
+            IPOPT with exact derivatives, gates and spheres as constraints; faster laps but
+            2-10x the wall time, ``docs/results.md``). A coefficients stage that is rejected
+            (not converged, or its lap fails a check) is followed by the waypoint-parameter
+            rounds, so the plan is never the worse for it.
         boundary_step_tol: relative bisection step ending stage 1.
         boundary_thrust_tol: stage 1 also ends when the peak thrust is this close to the limit, N.
         heuristic_step: smallest reduction of the heuristic method (thesis: 0.1).

@@ -122,18 +122,25 @@ def _plan_staged(ctx: _Context, t_start: float, stages: _Stages) -> PlanResult:
             else:
                 values, s3 = _optimise(ctx, values, np.ones(len(values), dtype=bool), kind, "all")
             stages.append(s3)
-        # the coefficients' stage ends converged: a second round would start at its optimum
-        rounds = 1 if opt.path_variables == "coefficients" else opt.path_rounds
-        for _ in range(rounds if opt.optimise_path and opt.method != "heuristic" else 0):
-            stage = optimise_path if opt.path_variables == "coefficients" else _optimise_path
-            values, s4 = stage(ctx, values, kind)
+        # the coefficients' stage ends converged (a second round would start at its optimum);
+        # rejected, it leaves the path as it was and the waypoint-parameter rounds follow
+        exact = opt.path_variables == "coefficients"
+        rounds = (int(exact) + opt.path_rounds
+                  if opt.optimise_path and opt.method != "heuristic" else 0)
+        for k in range(rounds):
+            on_coefficients = exact and k == 0
+            values, s4 = (optimise_path if on_coefficients else _optimise_path)(ctx, values, kind)
             stages.append(s4)
             if "rejected" in s4.message:
+                if on_coefficients:
+                    continue
                 break
-            if opt.heading == "optimised" and "rejected" not in s4.message:
+            if opt.heading == "optimised":
                 values, s5 = _optimise(ctx, values, np.ones(len(values), dtype=bool), kind,
                                        "heading-refit")
                 stages.append(s5)
+            if on_coefficients:
+                break
         # Figure 5.3: the path moved with the boundary values; re-check the gates and obstacles
         if not path_collisions(ctx.path, course).any():
             break

@@ -18,14 +18,16 @@ from quadrace_env.course import load_course
 __all__ = ["suite_row"]
 
 
-def suite_row(course_file: str, name: str, heading: str, method: str, budget: float) -> dict:
+def suite_row(course_file: str, name: str, heading: str, method: str, budget: float,
+              path_variables: str = "tau") -> dict:
     """Plan ``course_file`` once; lap, wall time, real-time factor, convergence, re-check."""
     course = load_course(course_file)
     row = {"course": name, "heading": heading, "method": method, "gates": len(course.gates),
-           "obstacles": len(course.obstacles)}
+           "obstacles": len(course.obstacles), "path_variables": path_variables}
     t0 = time.perf_counter()
     try:
-        r = plan(course, PlanOptions(heading=heading, method=method, time_budget=budget))
+        r = plan(course, PlanOptions(heading=heading, method=method, time_budget=budget,
+                                     path_variables=path_variables))
     except PlannerError as exc:
         row.update(wall_s=round(time.perf_counter() - t0, 2), status=f"failed ({exc.status})",
                    error=str(exc)[:300])

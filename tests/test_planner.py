@@ -352,3 +352,24 @@ def test_coefficient_path_stage_is_exact_converged_and_avoids_the_sphere():
     f, p = recheck(r.trajectory, load_vehicle("standard"), course)
     assert f.min() >= 0.0 and f.max() <= 12.0 + 1e-9
     assert not course.in_collision(p.pos).any() and course.passages(p.pos).count == 2
+
+
+def test_rejected_coefficient_stage_is_followed_by_the_waypoint_parameter_stage(monkeypatch):
+    # a coefficients stage that is rejected keeps the path; the default path stage then runs,
+    # so asking for the exact stage never costs the lap the default would have planned
+    import planners.planner as planner_module
+    from planners.options import StageResult
+
+    def rejected(ctx, values, kind):
+        return values, StageResult("path", ctx.mapping(kind, values).duration, 0.0, 0,
+                                   "Infeasible_Problem_Detected (rejected: kept the previous "
+                                   "path)", False, "IPOPT")
+
+    monkeypatch.setattr(planner_module, "optimise_path", rejected)
+    course = load_course("thesis-8.1")
+    r = plan(course, PlanOptions(**FAST, path_variables="coefficients"))
+    d = plan(course, PlanOptions(**FAST))
+    names = [(s.name, s.solver.split()[0]) for s in r.stages]
+    assert names[3] == ("path", "IPOPT") and names[4][0] == "path"
+    assert names[4][1] != "IPOPT" and len(names) == 5
+    assert not r.converged and r.lap_time == pytest.approx(d.lap_time, rel=1e-12)
