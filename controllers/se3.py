@@ -146,7 +146,7 @@ def attitude_command(
     rot = state.rot
     f = -np.sum(a * rot[..., :, 2], axis=-1)
     rt_rc = np.swapaxes(rot, -1, -2) @ rc
-    e_r = 0.5 * vee(np.swapaxes(rc, -1, -2) @ rot - np.swapaxes(rot, -1, -2) @ rc)
+    e_r = 0.5 * vee(np.swapaxes(rt_rc, -1, -2) - rt_rc)  # R_c^T R = (R^T R_c)^T
     w_d = (rt_rc @ ref.omega[..., None])[..., 0]
     return AttitudeCommand(f, rc, e_r, rt_rc, w_d)
 

@@ -430,10 +430,9 @@ class TrackCore(BatchedCore):
         rot = y[:, 6:15].reshape(-1, 3, 3)
         rd = self.ref_rot[s, k]
         point = self._point_table[s, k]
-        rt = np.swapaxes(rot, 1, 2)
-        rdt = np.swapaxes(rd, 1, 2)
-        e_rot = 0.5 * vee(rdt @ rot - rt @ rd)
-        w_d = np.einsum("nij,nj->ni", rt @ rd, self.ref_omega[s, k])
+        rt_rd = np.swapaxes(rot, 1, 2) @ rd
+        e_rot = 0.5 * vee(np.swapaxes(rt_rd, 1, 2) - rt_rd)  # R_d^T R = (R^T R_d)^T
+        w_d = np.einsum("nij,nj->ni", rt_rd, self.ref_omega[s, k])
         return {"pos": y[:, 0:3] - point[:, 0:3], "vel": y[:, 3:6] - point[:, 3:6],
                 "rot": e_rot, "omega": y[:, 15:18] - w_d}
 
