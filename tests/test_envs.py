@@ -551,6 +551,37 @@ def test_sb3_adapter_matches_dummy_vec_env():
             assert_same_arithmetic(ia["position_error"], ib["position_error"])
 
 
+def _same_info(a, b):
+    assert a.keys() == b.keys()
+    for k in a:
+        if isinstance(a[k], dict):
+            _same_info(a[k], b[k])
+        else:
+            assert type(a[k]) is type(b[k]), k
+            assert_same_arithmetic(np.asarray(a[k]), np.asarray(b[k]))
+
+
+@pytest.mark.parametrize("env_id", ["quadrace/Race-v0", "quadrace/Track-v0"])
+def test_column_wise_member_infos_equal_the_per_member_ones(env_id):
+    # the SB3 adapter builds every env's info a column at a time (base._members): the same
+    # dicts, masked keys left out, nested reward terms included, as _member per env
+    from quadrace_env.envs.base import _member, _members
+
+    kw = dict(TRACK, disturbance="wind") if "Track" in env_id else {}
+    env = gym.make_vec(env_id, num_envs=24, vectorization_mode="vector_entry_point",
+                       max_episode_steps=9, **kw)
+    env.reset(seed=3)
+    rng = np.random.default_rng(0)
+    masked = 0
+    for _ in range(12):
+        _, _, _, _, info = env.step(rng.uniform(-1, 1, (24, 4)).astype(np.float32))
+        rows = _members(info, 24)
+        for i in range(24):
+            _same_info(rows[i], _member(info, i))
+        masked += sum(len(r) < len(rows[0]) for r in rows) + ("_final_info" in info)
+    assert masked  # masked-out keys occurred
+
+
 @pytest.mark.parametrize("base,controller", [("leso", LESOController), ("se3", SE3Controller)])
 @pytest.mark.parametrize("dist", ["sine", "wind"])
 def test_zero_residual_reproduces_the_closed_loop_simulation(base, controller, dist):

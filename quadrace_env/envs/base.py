@@ -617,6 +617,33 @@ def _member(info: dict, i: int) -> dict:
     return out
 
 
+def _members(info: dict, n: int) -> list[dict]:
+    """``[_member(info, i) for i in range(n)]``, built a column at a time.
+
+    What SB3's adapter pays every step for every env: one ``tolist`` per key and one
+    ``dict(zip(...))`` per member, instead of a Python loop over keys for each member.
+    """
+    keys, cols, masks = [], [], []
+    for k, v in info.items():
+        if k.startswith("_"):
+            continue
+        keys.append(k)
+        if isinstance(v, dict):
+            cols.append(_members(v, n))
+        elif isinstance(v, np.ndarray) and v.ndim == 1:
+            cols.append(v.tolist())  # Python scalars, as ``_member``'s ``.item()``
+        else:
+            cols.append(list(v))  # rows of an (N, ...) array: views, as ``v[i]``
+        masks.append(info.get("_" + k))
+    rows = [dict(zip(keys, r, strict=True)) for r in zip(*cols, strict=True)] if keys else [
+        {} for _ in range(n)]
+    for k, m in zip(keys, masks, strict=True):
+        if m is not None:
+            for i in np.flatnonzero(~np.asarray(m, dtype=bool)):
+                del rows[i][k]
+    return rows
+
+
 def _masked(info: dict, mask: np.ndarray) -> dict:
     """Gymnasium's vector info layout: ``key`` arrays with ``_key`` masks (own masks kept)."""
     out = {}

@@ -23,9 +23,12 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnv
 
-from quadrace_env.envs.base import BatchedVectorEnv, _member
+from quadrace_env.envs.base import BatchedVectorEnv, _member, _members
 
 __all__ = ["SB3VecEnv", "make_sb3_vec_env"]
+
+#: the vector env's keys for ended episodes, which SB3's contract carries otherwise
+_FINAL = ("final_obs", "_final_obs", "final_info", "_final_info")
 
 
 class SB3VecEnv(VecEnv):
@@ -61,15 +64,14 @@ class SB3VecEnv(VecEnv):
         obs, reward, terminated, truncated, infos = self.venv.step(self._actions)
         dones = terminated | truncated
         final_info = infos.get("final_info")
-        out = []
-        for i in range(self.num_envs):
-            d = _member(final_info, i) if dones[i] and final_info is not None else _member(infos, i)
-            d.pop("final_obs", None)
-            d.pop("final_info", None)
-            d["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
-            if dones[i]:
-                d["terminal_observation"] = infos["final_obs"][i]
-            out.append(d)
+        out = _members({k: v for k, v in infos.items()
+                        if k not in _FINAL}, self.num_envs)
+        for i in np.flatnonzero(dones):  # an ended episode's info is its last step's
+            if final_info is not None:
+                out[i] = _member(final_info, i)
+            out[i]["terminal_observation"] = infos["final_obs"][i]
+        for d, t in zip(out, (truncated & ~terminated).tolist(), strict=True):
+            d["TimeLimit.truncated"] = t
         return obs, reward.astype(np.float32), dones, out
 
     def close(self) -> None:
