@@ -301,6 +301,22 @@ class BankedWind(_Base):
         """Drag of eq. 7.41 from the relative air velocity."""
         return drag_force(state.vel, self.wind_velocity(t, state.pos), self.drag)
 
+    def integrator_drag(self):
+        """This drag as :class:`quadrace_env.integrator.WindDrag` (1-D batches).
+
+        For ``integrator.rk4_drag_steps``: a control period's substeps in one call.
+        """
+        from quadrace_env.integrator import WindDrag
+
+        if self.index is None:
+            raise RuntimeError("call reset(rng, batch_shape) before using the wind")
+        f, g, d = self.bank.field, self.bank.field.grid, self.drag
+        return WindDrag(self.bank.series, np.ascontiguousarray(self.index, dtype=np.int64),
+                        np.ascontiguousarray(self.scale, dtype=float),
+                        np.ascontiguousarray(self.offset, dtype=float), f.e_u, f.e_v, f.e_w,
+                        float(f.mean_speed), float(f.dt), int(f.n_t), float(g[0]),
+                        float(g[1] - g[0]), len(g), -0.5 * d.rho * d.cd * d.area)
+
 
 def make_disturbance(name: str, *, wind_speed: float = 5.0, **kw) -> Disturbance:
     """Disturbance by name: ``none``, ``square``, ``sine``, ``wind`` (field), ``dryden``, ``gust``."""

@@ -21,12 +21,15 @@ row-major (6-14), body rates (15-17), rotor thrusts (18-21).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit, prange
 
 from quadrace_env.kernels import BatchKernel
+from quadrace_env.wind import _sample_at
 
-__all__ = ["rk4_step", "MAX_POSITION", "MAX_SPEED", "MAX_RATE"]
+__all__ = ["rk4_step", "rk4_drag_steps", "WindDrag", "MAX_POSITION", "MAX_SPEED", "MAX_RATE"]
 
 #: divergence bounds: a state beyond them (or non-finite) counts as diverged (m, m/s, rad/s)
 MAX_POSITION, MAX_SPEED, MAX_RATE = 1e4, 1e3, 1e3
@@ -234,3 +237,123 @@ def rk4_step(y: np.ndarray, cmd: np.ndarray, force: np.ndarray, moment: np.ndarr
     return _RK4.select(y.shape[0])(y, cmd, force, moment, inv_mass, float(dt), int(steps),
                                    inertia, inertia_inv, allocation, float(motor_time_constant),
                                    float(gravity), bool(freeze))
+
+
+class WindDrag(NamedTuple):
+    """Drag (eq. 7.41) in banked wind, as ``disturbances.BankedWind`` computes it.
+
+    In the form :func:`rk4_drag_steps` reads: per member the realisation ``index``, speed
+    ``scale`` and ``offset``; the bank's series and geometry; ``coef = -rho C_d A / 2``.
+    """
+
+    series: np.ndarray
+    index: np.ndarray
+    scale: np.ndarray
+    offset: np.ndarray
+    e_u: np.ndarray
+    e_v: np.ndarray
+    e_w: np.ndarray
+    mean_speed: float
+    dt: float
+    n_t: int
+    g0: float
+    dg: float
+    n_g: int
+    coef: float
+
+
+@njit(cache=True, inline="always")
+def _drag_member(b, y, cmd, inv_m, dt, steps, t0, w, jm, jinv, alloc, tau, g, out, bad, freeze,
+                 k, z, rm, tmp, cur, frc, mom, turb):  # pragma: no cover - compiled
+    """Member ``b``: ``steps`` RK4 steps, the drag recomputed at the start of each.
+
+    The arithmetic of ``BankedWind.force`` then :func:`rk4_step`, step by step, freezing
+    included (a frozen member tries the next step from its frozen state, as the loop does).
+    """
+    cb, im = cmd[b], inv_m[b]
+    s = w.scale[b]
+    ob = out[b]
+    for i in range(_NY):
+        cur[i] = y[b, i]
+    for j in range(steps):
+        t = t0[b] + j * dt
+        _sample_at(w.series, w.index[b], s * t + w.offset[b], cur[0], cur[1], cur[2], w.e_u,
+                   w.e_v, w.e_w, w.mean_speed, w.dt, w.n_t, w.g0, w.dg, w.n_g, turb)
+        for c in range(3):
+            wind = s * ((w.mean_speed + turb[0]) * w.e_u[c] + turb[1] * w.e_v[c]
+                        + turb[2] * w.e_w[c])
+            rel = cur[3 + c] - wind
+            frc[c] = w.coef * rel * abs(rel)
+        if _rk4_row(cur, cb, frc, mom, im, dt, jm, jinv, alloc, tau, g, ob, k, z, rm, tmp):
+            for i in range(_NY):
+                cur[i] = ob[i]
+        else:
+            bad[b] = True
+            if not freeze:
+                for i in range(_NY):
+                    cur[i] = ob[i]
+    for i in range(_NY):
+        ob[i] = cur[i]
+
+
+@njit(cache=True)
+def _drag_serial(y, cmd, inv_m, dt, steps, t0, w, jm, jinv, alloc, tau, g, freeze
+                 ):  # pragma: no cover - compiled
+    n = y.shape[0]
+    out = np.empty_like(y)
+    bad = np.zeros(n, dtype=np.bool_)
+    k = np.empty((4, _NY))
+    z = np.empty(_NY)
+    cur = np.empty(_NY)
+    rm = np.empty((3, 3))
+    tmp = np.empty((3, 3))
+    frc = np.empty(3)
+    mom = np.zeros(3)
+    turb = np.empty(3)
+    for b in range(n):
+        _drag_member(b, y, cmd, inv_m, dt, steps, t0, w, jm, jinv, alloc, tau, g, out, bad,
+                     freeze, k, z, rm, tmp, cur, frc, mom, turb)
+    return out, bad
+
+
+@njit(cache=True, parallel=True)
+def _drag_parallel(y, cmd, inv_m, dt, steps, t0, w, jm, jinv, alloc, tau, g, freeze
+                   ):  # pragma: no cover - compiled
+    n = y.shape[0]
+    out = np.empty_like(y)
+    bad = np.zeros(n, dtype=np.bool_)
+    for c in prange((n + _CHUNK - 1) // _CHUNK):
+        k = np.empty((4, _NY))
+        z = np.empty(_NY)
+        cur = np.empty(_NY)
+        rm = np.empty((3, 3))
+        tmp = np.empty((3, 3))
+        frc = np.empty(3)
+        mom = np.zeros(3)
+        turb = np.empty(3)
+        for b in range(c * _CHUNK, min(n, (c + 1) * _CHUNK)):
+            _drag_member(b, y, cmd, inv_m, dt, steps, t0, w, jm, jinv, alloc, tau, g, out, bad,
+                         freeze, k, z, rm, tmp, cur, frc, mom, turb)
+    return out, bad
+
+
+_DRAG = BatchKernel("integrator.rk4_drag_steps", _drag_serial, _drag_parallel)
+
+
+def rk4_drag_steps(y: np.ndarray, cmd: np.ndarray, inv_mass: np.ndarray, dt: float,
+                   t0: np.ndarray, wind: WindDrag, *, steps: int, inertia: np.ndarray,
+                   inertia_inv: np.ndarray, allocation: np.ndarray, motor_time_constant: float,
+                   gravity: float, freeze: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """``steps`` RK4 steps of ``dt`` in banked wind, the drag re-sampled before each step.
+
+    The same numbers as ``steps`` calls of :func:`rk4_step`, each with the force
+    ``BankedWind.force(t0 + j dt, state)`` (``tests/test_dynamics.py``), in one pass over the
+    batch: each member's wind cells stay in cache across its steps. ``t0`` is ``(N,)``, the
+    members' clocks at the first step; the other arguments are :func:`rk4_step`'s.
+    """
+    if steps < 1:
+        raise ValueError(f"steps={steps}: the number of RK4 steps must be at least 1")
+    return _DRAG.select(y.shape[0])(y, cmd, inv_mass, float(dt), int(steps),
+                                    np.ascontiguousarray(t0, dtype=float), wind, inertia,
+                                    inertia_inv, allocation, float(motor_time_constant),
+                                    float(gravity), bool(freeze))

@@ -207,20 +207,19 @@ def _grid_cell(x, g0, dg, n):  # pragma: no cover - compiled
 
 
 @njit(cache=True, inline="always")
-def _sample_member(b, bank, member, t, pos, e_u, e_v, e_w, speed, dt, n_t, g0, dg, n_g, out
-                   ):  # pragma: no cover - compiled
-    p0, p1, p2 = pos[b, 0], pos[b, 1], pos[b, 2]
+def _sample_at(bank, k, tb, p0, p1, p2, e_u, e_v, e_w, speed, dt, n_t, g0, dg, n_g, o
+               ):  # pragma: no cover - compiled
+    """Realisation ``k`` of ``bank`` at series time ``tb`` and position ``p`` into ``o`` (3,)."""
     along = p0 * e_u[0] + p1 * e_u[1] + p2 * e_u[2]
     cy = p0 * e_v[0] + p1 * e_v[1] + p2 * e_v[2]
     up = p0 * e_w[0] + p1 * e_w[1] + p2 * e_w[2]
-    tt = (t[b] - along / speed) / dt
+    tt = (tb - along / speed) / dt
     f0 = np.floor(tt)
     ft = tt - f0
     i0 = int(f0) % n_t
     i1 = (i0 + 1) % n_t
     jy, fy = _grid_cell(cy, g0, dg, n_g)
     jz, fz = _grid_cell(up, g0, dg, n_g)
-    k = member[b]
     for c in range(3):
         acc = 0.0
         for it, wt in ((i0, 1.0 - ft), (i1, ft)):
@@ -228,7 +227,14 @@ def _sample_member(b, bank, member, t, pos, e_u, e_v, e_w, speed, dt, n_t, g0, d
                                        + fz * bank[k, it, jy, jz + 1, c])
                          + fy * ((1.0 - fz) * bank[k, it, jy + 1, jz, c]
                                  + fz * bank[k, it, jy + 1, jz + 1, c]))
-        out[b, c] = acc
+        o[c] = acc
+
+
+@njit(cache=True, inline="always")
+def _sample_member(b, bank, member, t, pos, e_u, e_v, e_w, speed, dt, n_t, g0, dg, n_g, out
+                   ):  # pragma: no cover - compiled
+    _sample_at(bank, member[b], t[b], pos[b, 0], pos[b, 1], pos[b, 2], e_u, e_v, e_w, speed, dt,
+               n_t, g0, dg, n_g, out[b])
 
 
 @njit(cache=True)

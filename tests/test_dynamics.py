@@ -253,3 +253,36 @@ def test_fused_steps_equal_repeated_single_steps(vehicle, n):
     np.testing.assert_array_equal(fused, ref)
     with pytest.raises(ValueError, match="at least 1"):
         rk4_step(y, cmd, force, moment, inv_m, 0.002, steps=0, **kw)
+
+
+@pytest.mark.parametrize("n", [5, 700])  # 700: the threaded kernel
+def test_fused_drag_steps_equal_the_disturbance_loop(vehicle, n):
+    """``rk4_drag_steps`` is the loop of ``BankedWind.force`` then one ``rk4_step``, to the
+    bit, a member frozen part-way included."""
+    from quadrace_env.disturbances import BankedWind
+    from quadrace_env.dynamics import pack_state, unpack_state
+    from quadrace_env.integrator import rk4_drag_steps, rk4_step
+
+    rng = np.random.default_rng(5)
+    wind = BankedWind(6.0, speed_range=(3.0, 9.0), bank_size=2)
+    wind.reset(np.random.default_rng(1), (n,))
+    s = random_state(rng, (n,), vehicle)
+    y = np.ascontiguousarray(pack_state(s._replace(rotor=rng.uniform(2.0, 11.0, (n, 4)))))
+    y[:, 3:6] *= 5.0
+    y[0, 0], y[0, 3] = 1e4 - 0.5, 100.0  # past the position bound at the third step
+    cmd = rng.uniform(0.0, 12.0, (n, 4))
+    t0 = rng.uniform(0.0, 30.0, n)
+    kw = dict(inertia=vehicle.inertia, inertia_inv=vehicle.inertia_inv,
+              allocation=vehicle.allocation, motor_time_constant=0.02,
+              gravity=vehicle.gravity, freeze=True)
+    inv_m = 1.0 / rng.uniform(4.0, 5.0, n)
+    fused, bad = rk4_drag_steps(y, cmd, inv_m, 0.002, t0, wind.integrator_drag(), steps=5, **kw)
+    ref, ref_bad = y, np.zeros(n, dtype=bool)
+    for j in range(5):
+        force = wind.force(t0 + j * 0.002, unpack_state(ref))
+        ref, b = rk4_step(ref, cmd, np.ascontiguousarray(force), np.zeros((n, 3)), inv_m, 0.002,
+                          **kw)
+        ref_bad |= b
+    assert ref_bad[0] and not ref_bad[1:].any()
+    np.testing.assert_array_equal(bad, ref_bad)
+    np.testing.assert_array_equal(fused, ref)

@@ -79,8 +79,19 @@ def _sample_args(rng):
 
 
 #: inputs of every registered kernel (each a fresh set of arrays: some kernels write in place)
-ARGS = {"integrator.rk4_step": _rk4_args, "race.observe": _observation_args,
-        "events.update": _events_args, "wind.sample": _sample_args}
+def _drag_args(rng):
+    from quadrace_env.disturbances import BankedWind
+
+    y, cmd, _, _, inv_m, dt, _, jm, jinv, alloc, tau, g, freeze = _rk4_args(rng)
+    wind = BankedWind(5.0, speed_range=(3.0, 8.0), bank_size=2)
+    wind.reset(np.random.default_rng(0), (N,))
+    return (y, cmd, inv_m, dt, 3, rng.uniform(0.0, 20.0, N), wind.integrator_drag(), jm, jinv,
+            alloc, tau, g, freeze)
+
+
+ARGS = {"integrator.rk4_step": _rk4_args, "integrator.rk4_drag_steps": _drag_args,
+        "race.observe": _observation_args, "events.update": _events_args,
+        "wind.sample": _sample_args}
 
 
 def _package_dispatchers():
@@ -122,7 +133,7 @@ def test_serial_and_parallel_variants_agree_exactly(name):
     ret_p = () if ret_p is None else ret_p if isinstance(ret_p, tuple) else (ret_p,)
     for a, b in zip(ret_s, ret_p, strict=True):
         np.testing.assert_array_equal(a, b)
-    if name == "integrator.rk4_step":
+    if name.startswith("integrator."):
         assert ret_s[1][:3].all() and not ret_s[1][3:].any()  # the frozen path ran too
     if name == "events.update":
         assert arr_s[-4].any() and arr_s[-3].any()  # passages and collisions both occur
@@ -153,14 +164,18 @@ def test_environment_calls_pick_by_batch_size(monkeypatch):
             picked.append((self.kernel.name, n, variant is self.kernel.parallel))
             return variant
 
-    for mod, attr in ((integrator, "_RK4"), (race, "_OBSERVATION"), (events, "_EVENTS"),
-                      (wind, "_SAMPLE")):
+    for mod, attr in ((integrator, "_RK4"), (integrator, "_DRAG"), (race, "_OBSERVATION"),
+                      (events, "_EVENTS"), (wind, "_SAMPLE")):
         monkeypatch.setattr(mod, attr, Spy(getattr(mod, attr)))
     for n in (3, kernels.PARALLEL_THRESHOLD):
         picked.clear()
-        venv = gym.make_vec("quadrace/Race-v0", num_envs=n, disturbance="wind")
-        venv.reset(seed=0)
-        venv.step(np.zeros((n, 4), dtype=np.float32))
+        # held rotor commands: the period in one drag kernel call; the rate loop's commands
+        # change every physics step: the wind sampled and one RK4 step at a time
+        for mode in ("rotor_thrusts", "ctbr"):
+            venv = gym.make_vec("quadrace/Race-v0", num_envs=n, disturbance="wind",
+                                action_mode=mode)
+            venv.reset(seed=0)
+            venv.step(np.zeros((n, 4), dtype=np.float32))
         assert {name for name, _, _ in picked} == set(kernels.KERNELS)
         assert all(m == n and par == (n >= kernels.PARALLEL_THRESHOLD) for _, m, par in picked)
 

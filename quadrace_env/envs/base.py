@@ -51,7 +51,7 @@ from numba import njit
 from quadrace_env.course import Course, CourseError, load_course
 from quadrace_env.disturbances import BankedWind, NoDisturbance, Sinusoid, SquareWave
 from quadrace_env.dynamics import QuadState, pack_state, saturate, unpack_state
-from quadrace_env.integrator import MAX_POSITION, rk4_step
+from quadrace_env.integrator import MAX_POSITION, rk4_drag_steps, rk4_step
 from quadrace_env.simulate import substeps
 from quadrace_env.vehicle import LAYOUT_NAMES, Vehicle, load_vehicle
 
@@ -374,9 +374,17 @@ class BatchedSim:
         diverged = np.zeros(self.num, dtype=bool)
         self.fault = None
         held = None if callable(thrusts) else self._command(thrusts, hi, diverged)
+        t0 = self.time
+        drag = getattr(self.disturbance, "integrator_drag", None)
+        if held is not None and drag is not None:  # banked wind: the period in one call
+            self.y, bad = rk4_drag_steps(
+                self.y, held, inv_m, self.dt_sim, t0, drag(), steps=self.n_sub,
+                inertia=v.inertia, inertia_inv=v.inertia_inv, allocation=v.allocation,
+                motor_time_constant=v.motor_time_constant, gravity=v.gravity, freeze=True)
+            self.steps += 1
+            return diverged | bad
         # a held command in a steady disturbance: the whole period is one kernel call
         fused = held is not None and getattr(self.disturbance, "steady", False)
-        t0 = self.time
         for j in range(1 if fused else self.n_sub):
             s = self.state
             t = t0 + j * self.dt_sim
