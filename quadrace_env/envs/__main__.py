@@ -82,7 +82,9 @@ def warm(args: argparse.Namespace) -> int:
     from quadrace_env.kernels import PARALLEL_THRESHOLD
 
     t0 = time.perf_counter()
-    for env_id, kw in (("quadrace/Race-v0", {"disturbance": "wind"}),
+    # still air and wind, held commands and the rate loop: every kernel the envs call
+    for env_id, kw in (("quadrace/Race-v0", {}),
+                       ("quadrace/Race-v0", {"disturbance": "wind", "action_mode": "ctbr"}),
                        ("quadrace/Track-v0", {"disturbance": "wind"})):
         for n in (1, PARALLEL_THRESHOLD):
             env = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point",
