@@ -125,6 +125,11 @@ def main() -> None:
                          "fixed-heading plans)")
     ap.add_argument("--no-optimal", action="store_true")
     args = ap.parse_args()
+    if args.path_variables != "tau" and not args.suite:
+        ap.error("--path-variables applies to --suite only (the cases fix their options)")
+    if args.path_variables != "tau" and args.method in ("heuristic", "direct"):
+        ap.error(f"--path-variables {args.path_variables}: method {args.method!r} has no path "
+                 "stage; use bspline or polynomial")
     if args.suite:
         raise SystemExit(suite(args))
     print(f"{'case':<26}{'lap s':>8}{'median wall s':>15}{'min':>7}{'max':>7}"

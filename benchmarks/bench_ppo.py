@@ -41,7 +41,6 @@ TRACK_KW = {"course": "thesis-8.1", "base_controller": "leso", "disturbance": "w
             "wind_speed": 5.0}
 #: the env kwargs of each id (as bench_envs.py: Race-v0's defaults, Track-v0 in 5 m/s wind)
 ENV_KW = {"Race-v0": {}, "Track-v0": TRACK_KW}
-SHARES = ("env", "policy", "update", "other")
 
 
 class Clock:

@@ -146,6 +146,10 @@ class PlanOptions:
                 raise ValueError(f"{key} must be one of {allowed} (got {getattr(self, key)!r})")
         if self.n_values < 2:
             raise ValueError(f"n_values must be >= 2 (got {self.n_values})")
+        if not (isinstance(self.path_rounds, (int, np.integer)) and not isinstance(
+                self.path_rounds, bool) and self.path_rounds >= 0):
+            raise ValueError(f"path_rounds must be an integer >= 0 (0: no waypoint-parameter "
+                             f"path stage; got {self.path_rounds!r})")
         if not 0 < self.heading_tol <= np.pi:
             raise ValueError(f"heading_tol must be in (0, pi] rad (got {self.heading_tol})")
         if not (np.isfinite(self.min_planar_speed) and self.min_planar_speed >= 0.0):

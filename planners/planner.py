@@ -132,8 +132,8 @@ def _plan_staged(ctx: _Context, t_start: float, stages: _Stages) -> PlanResult:
             values, s4 = (optimise_path if on_coefficients else _optimise_path)(ctx, values, kind)
             stages.append(s4)
             if "rejected" in s4.message:
-                if on_coefficients:
-                    continue
+                if on_coefficients and time.perf_counter() < ctx.deadline:
+                    continue  # the waypoint-parameter rounds, unless the budget is spent
                 break
             if opt.heading == "optimised":
                 values, s5 = _optimise(ctx, values, np.ones(len(values), dtype=bool), kind,

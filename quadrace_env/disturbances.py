@@ -29,6 +29,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from quadrace_env.dynamics import QuadState
+from quadrace_env.integrator import WindDrag
 from quadrace_env.wind import (
     DragParameters,
     DrydenGust,
@@ -73,10 +74,6 @@ def _times(t) -> np.ndarray:
 
 
 class _Base:
-    #: force and moment depend on neither time nor state, so a simulator may hold them over a
-    #: control period and integrate its substeps in one call (``integrator.rk4_step(steps=)``)
-    steady = False
-
     def reset(self, rng: np.random.Generator, batch_shape: tuple[int, ...]) -> None:
         self.batch_shape = batch_shape
 
@@ -89,8 +86,6 @@ class _Base:
 
 class NoDisturbance(_Base):
     """Still air."""
-
-    steady = True
 
     def force(self, t: float, state: QuadState) -> np.ndarray:
         """Zero."""
@@ -301,13 +296,11 @@ class BankedWind(_Base):
         """Drag of eq. 7.41 from the relative air velocity."""
         return drag_force(state.vel, self.wind_velocity(t, state.pos), self.drag)
 
-    def integrator_drag(self):
+    def integrator_drag(self) -> WindDrag:
         """This drag as :class:`quadrace_env.integrator.WindDrag` (1-D batches).
 
         For ``integrator.rk4_drag_steps``: a control period's substeps in one call.
         """
-        from quadrace_env.integrator import WindDrag
-
         if self.index is None:
             raise RuntimeError("call reset(rng, batch_shape) before using the wind")
         f, g, d = self.bank.field, self.bank.field.grid, self.drag

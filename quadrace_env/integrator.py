@@ -27,7 +27,7 @@ import numpy as np
 from numba import njit, prange
 
 from quadrace_env.kernels import BatchKernel
-from quadrace_env.wind import _sample_at
+from quadrace_env.wind import sample_point
 
 __all__ = ["rk4_step", "rk4_drag_steps", "WindDrag", "MAX_POSITION", "MAX_SPEED", "MAX_RATE"]
 
@@ -201,6 +201,34 @@ def _rk4_parallel(y, cmd, frc, mom, inv_m, dt, steps, jm, jinv, alloc, tau, g, f
 
 _RK4 = BatchKernel("integrator.rk4_step", _rk4_serial, _rk4_parallel)
 
+#: the most RK4 steps one call takes (a control period is a handful)
+MAX_STEPS = 100_000
+
+
+def _check_steps(steps) -> int:
+    """``steps`` as an int in ``[1, MAX_STEPS]``, else a ValueError naming it."""
+    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or not (
+            1 <= steps <= MAX_STEPS):
+        raise ValueError(f"steps={steps!r}: the number of RK4 steps must be an integer in "
+                         f"[1, {MAX_STEPS}]")
+    return int(steps)
+
+
+def _check_shapes(y: np.ndarray, **rows) -> int:
+    """The batch size of ``y`` ``(N, 22)``, each of ``rows`` checked against it.
+
+    ``rows``: ``name=(array, trailing shape)``, each must be ``(N,) + trailing``, else a
+    ValueError naming it (the compiled kernels do not bounds-check).
+    """
+    if y.ndim != 2 or y.shape[1] != _NY:
+        raise ValueError(f"y has shape {y.shape}; packed states are (N, {_NY})")
+    n = y.shape[0]
+    for name, (arr, trailing) in rows.items():
+        if np.shape(arr) != (n,) + trailing:
+            raise ValueError(f"{name} has shape {np.shape(arr)}; expected {(n,) + trailing}, one "
+                             f"row per member of y")
+    return n
+
 
 def rk4_step(y: np.ndarray, cmd: np.ndarray, force: np.ndarray, moment: np.ndarray,
              inv_mass: np.ndarray, dt: float, *, inertia: np.ndarray, inertia_inv: np.ndarray,
@@ -232,9 +260,10 @@ def rk4_step(y: np.ndarray, cmd: np.ndarray, force: np.ndarray, moment: np.ndarr
     Returns:
         The new ``(N, 22)`` packed states and the ``(N,)`` boolean mask of diverged members.
     """
-    if steps < 1:
-        raise ValueError(f"steps={steps}: the number of RK4 steps must be at least 1")
-    return _RK4.select(y.shape[0])(y, cmd, force, moment, inv_mass, float(dt), int(steps),
+    steps = _check_steps(steps)
+    n = _check_shapes(y, cmd=(cmd, (4,)), force=(force, (3,)), moment=(moment, (3,)),
+                      inv_mass=(inv_mass, ()))
+    return _RK4.select(n)(y, cmd, force, moment, inv_mass, float(dt), steps,
                                    inertia, inertia_inv, allocation, float(motor_time_constant),
                                    float(gravity), bool(freeze))
 
@@ -277,7 +306,7 @@ def _drag_member(b, y, cmd, inv_m, dt, steps, t0, w, jm, jinv, alloc, tau, g, ou
         cur[i] = y[b, i]
     for j in range(steps):
         t = t0[b] + j * dt
-        _sample_at(w.series, w.index[b], s * t + w.offset[b], cur[0], cur[1], cur[2], w.e_u,
+        sample_point(w.series, w.index[b], s * t + w.offset[b], cur[0], cur[1], cur[2], w.e_u,
                    w.e_v, w.e_w, w.mean_speed, w.dt, w.n_t, w.g0, w.dg, w.n_g, turb)
         for c in range(3):
             wind = s * ((w.mean_speed + turb[0]) * w.e_u[c] + turb[1] * w.e_v[c]
@@ -351,9 +380,9 @@ def rk4_drag_steps(y: np.ndarray, cmd: np.ndarray, inv_mass: np.ndarray, dt: flo
     batch: each member's wind cells stay in cache across its steps. ``t0`` is ``(N,)``, the
     members' clocks at the first step; the other arguments are :func:`rk4_step`'s.
     """
-    if steps < 1:
-        raise ValueError(f"steps={steps}: the number of RK4 steps must be at least 1")
-    return _DRAG.select(y.shape[0])(y, cmd, inv_mass, float(dt), int(steps),
-                                    np.ascontiguousarray(t0, dtype=float), wind, inertia,
-                                    inertia_inv, allocation, float(motor_time_constant),
-                                    float(gravity), bool(freeze))
+    steps = _check_steps(steps)
+    n = _check_shapes(y, cmd=(cmd, (4,)), inv_mass=(inv_mass, ()), t0=(t0, ()),
+                      **{f"wind.{k}": (getattr(wind, k), ()) for k in ("index", "scale", "offset")})
+    return _DRAG.select(n)(y, cmd, inv_mass, float(dt), steps,
+                           np.ascontiguousarray(t0, dtype=float), wind, inertia, inertia_inv,
+                           allocation, float(motor_time_constant), float(gravity), bool(freeze))

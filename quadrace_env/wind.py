@@ -207,7 +207,7 @@ def _grid_cell(x, g0, dg, n):  # pragma: no cover - compiled
 
 
 @njit(cache=True, inline="always")
-def _sample_at(bank, k, tb, p0, p1, p2, e_u, e_v, e_w, speed, dt, n_t, g0, dg, n_g, o
+def sample_point(bank, k, tb, p0, p1, p2, e_u, e_v, e_w, speed, dt, n_t, g0, dg, n_g, o
                ):  # pragma: no cover - compiled
     """Realisation ``k`` of ``bank`` at series time ``tb`` and position ``p`` into ``o`` (3,)."""
     along = p0 * e_u[0] + p1 * e_u[1] + p2 * e_u[2]
@@ -233,8 +233,8 @@ def _sample_at(bank, k, tb, p0, p1, p2, e_u, e_v, e_w, speed, dt, n_t, g0, dg, n
 @njit(cache=True, inline="always")
 def _sample_member(b, bank, member, t, pos, e_u, e_v, e_w, speed, dt, n_t, g0, dg, n_g, out
                    ):  # pragma: no cover - compiled
-    _sample_at(bank, member[b], t[b], pos[b, 0], pos[b, 1], pos[b, 2], e_u, e_v, e_w, speed, dt,
-               n_t, g0, dg, n_g, out[b])
+    sample_point(bank, member[b], t[b], pos[b, 0], pos[b, 1], pos[b, 2], e_u, e_v, e_w, speed,
+                 dt, n_t, g0, dg, n_g, out[b])
 
 
 @njit(cache=True)

@@ -251,8 +251,11 @@ def test_fused_steps_equal_repeated_single_steps(vehicle, n):
     assert ref_bad[0] and not ref_bad[1:].any()
     np.testing.assert_array_equal(bad, ref_bad)
     np.testing.assert_array_equal(fused, ref)
-    with pytest.raises(ValueError, match="at least 1"):
-        rk4_step(y, cmd, force, moment, inv_m, 0.002, steps=0, **kw)
+    for bad in (0, -1, 2.5, True, None, "2", 10**9):
+        with pytest.raises(ValueError, match="steps=.*must be an integer in"):
+            rk4_step(y, cmd, force, moment, inv_m, 0.002, steps=bad, **kw)
+    with pytest.raises(ValueError, match="force has shape"):
+        rk4_step(y, cmd, force[:2], moment, inv_m, 0.002, **kw)
 
 
 @pytest.mark.parametrize("n", [5, 700])  # 700: the threaded kernel

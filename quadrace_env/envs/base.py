@@ -325,6 +325,11 @@ class BatchedSim:
         self._zeros = np.zeros((num, 3))
         #: after :meth:`advance`: None, or ``(N,)`` strings naming a non-finite input ("": none)
         self.fault: np.ndarray | None = None
+        # how a held command's period is integrated, fixed here by the disturbance's exact
+        # type (a subclass may override ``force``): "steady" (still air: one kernel call),
+        # "drag" (banked wind: one call that samples the wind before each step) or "loop"
+        self._period = {NoDisturbance: "steady", BankedWind: "drag"}.get(type(disturbance),
+                                                                          "loop")
         disturbance.reset(np.random.default_rng(0), (num,))
 
     @property
@@ -375,16 +380,17 @@ class BatchedSim:
         self.fault = None
         held = None if callable(thrusts) else self._command(thrusts, hi, diverged)
         t0 = self.time
-        drag = getattr(self.disturbance, "integrator_drag", None)
-        if held is not None and drag is not None:  # banked wind: the period in one call
+        if held is not None and self._period == "drag":  # banked wind: the period in one call
             self.y, bad = rk4_drag_steps(
-                self.y, held, inv_m, self.dt_sim, t0, drag(), steps=self.n_sub,
-                inertia=v.inertia, inertia_inv=v.inertia_inv, allocation=v.allocation,
-                motor_time_constant=v.motor_time_constant, gravity=v.gravity, freeze=True)
+                self.y, held, inv_m, self.dt_sim, t0, self.disturbance.integrator_drag(),
+                steps=self.n_sub, inertia=v.inertia, inertia_inv=v.inertia_inv,
+                allocation=v.allocation, motor_time_constant=v.motor_time_constant,
+                gravity=v.gravity, freeze=True)
+            if bad.any():  # name a non-finite drag as the stepped loop does
+                self._blame(bad, (("disturbance force", self.disturbance.force(t0, self.state)),))
             self.steps += 1
             return diverged | bad
-        # a held command in a steady disturbance: the whole period is one kernel call
-        fused = held is not None and getattr(self.disturbance, "steady", False)
+        fused = held is not None and self._period == "steady"
         for j in range(1 if fused else self.n_sub):
             s = self.state
             t = t0 + j * self.dt_sim
