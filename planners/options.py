@@ -12,13 +12,13 @@ from typing import Literal
 
 import numpy as np
 
-from planners.direct import SplineTrajectory
 from planners.feasibility import (
     Feasibility,
 )
 from planners.mapping import (
     Mapping,
 )
+from planners.spline_trajectory import SplineTrajectory
 from planners.trajectory import MappedTrajectory
 from planners.wsa import WaypointSet
 
@@ -258,7 +258,7 @@ class PlanResult:
 
     Attributes:
         trajectory: the :class:`~planners.trajectory.MappedTrajectory` (method ``direct``:
-            a :class:`~planners.direct.SplineTrajectory`).
+            a :class:`~planners.spline_trajectory.SplineTrajectory`).
         waypoints: the final :class:`~planners.wsa.WaypointSet`.
         mapping: the final mapping function (method ``direct``: the start trajectory's).
         stages: per-stage results (each with its solver's convergence status).

@@ -152,7 +152,7 @@ def save_reference(traj: Trajectory, path: str | Path, *, meta: dict | None = No
         ValueError: a trajectory this format cannot hold exactly (a polynomial-kind path, or a
             vehicle that is not the shipped one of its layout).
     """
-    from planners.direct import SplineTrajectory
+    from planners.spline_trajectory import SplineTrajectory
 
     vehicle = traj.vehicle
     if vehicle_digest(vehicle) != vehicle_digest(load_vehicle(vehicle.layout.name)):
@@ -255,7 +255,7 @@ def load_reference_file(path: str | Path, *, course: Course | None = None) -> Tr
 
 def _build(data, path: Path, meta: dict, vehicle: Vehicle, course: Course | None) -> Trajectory:
     """The trajectory of an opened reference file (a missing field raises ``KeyError``)."""
-    from planners.direct import SplineTrajectory
+    from planners.spline_trajectory import SplineTrajectory
 
     kind = str(data["kind"])
     if kind == "mapped":

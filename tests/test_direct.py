@@ -7,19 +7,14 @@ import numpy as np
 import pytest
 from scipy.interpolate import BSpline, make_lsq_spline
 
-from planners.direct import (
-    DEGREE,
-    SplineTrajectory,
-    _pinned_fit,
-    _recheck,
-    _settle,
-    heading_violation,
-    refine_min_time,
-)
+from planners.direct import refine_min_time
+from planners.direct_nlp import DEGREE, _pinned_fit
+from planners.direct_recheck import _recheck, _settle, heading_violation
 from planners.errors import PlannerError
 from planners.feasibility import Limits
 from planners.optimal import solve_time_optimal
 from planners.planner import PlanOptions, plan
+from planners.spline_trajectory import SplineTrajectory
 from planners.symbolic import thrust_function as _thrust_function
 from planners.trajectory import load_trajectory
 from quadrace_env.course import load_course

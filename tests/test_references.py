@@ -78,7 +78,7 @@ def test_reference_file_round_trip_is_exact(tmp_path):
     opt = shipped_reference(c81, "standard", "optimised")
     again = load_reference_file(save_reference(opt, tmp_path / "opt.npz"), course=c81)
     _assert_same_trajectory(opt, again, opt.duration)
-    from planners.direct import SplineTrajectory
+    from planners.spline_trajectory import SplineTrajectory
 
     knots = np.r_[np.zeros(6), 0.5, np.ones(6)]
     legs = SplineTrajectory(
@@ -93,7 +93,7 @@ def test_reference_file_round_trip_is_exact(tmp_path):
 def test_a_reference_file_keeps_its_vehicle_and_is_refused_on_another(tmp_path):
     from dataclasses import replace
 
-    from planners.direct import SplineTrajectory
+    from planners.spline_trajectory import SplineTrajectory
 
     knots = np.r_[np.zeros(6), np.ones(6)]
     legs = SplineTrajectory((BSpline(knots, np.linspace([0, 0, 0], [3, 1, -1], 6), 5),),
