@@ -277,6 +277,13 @@ def optimise_path(ctx: _Context, values: np.ndarray, kind: str
                 new_values, feasible = np.where(hold, new_values, new_values * hi), True
                 m = ctx.mapping(kind, new_values)
                 solver += f"; values x{hi:.4f} (the least uniform stretch that passes)"
+            else:  # say what the stretched lap still violates, and where
+                mm = ctx.mapping(kind, np.where(hold, new_values, new_values * hi))
+                feas, bad = _check(ctx, mm)
+                solver += (f"; stretched x{hi:g} still over at {bad.size} re-check samples "
+                           f"(tau {bad.min():.3f}-{bad.max():.3f}, worst thrust "
+                           f"{feas.thrust_violation.max():+.3g} N)" if bad.size else
+                           f"; stretched x{hi:g} still over the limits on the grid")
         accepted = feasible and m.duration < ctx.mapping(kind, values).duration
         msg += f" [feasible={feasible} T={m.duration:.3f}]"
     else:
