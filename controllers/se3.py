@@ -29,7 +29,7 @@ import numpy as np
 
 from quadrace_env.dynamics import QuadState
 from quadrace_env.flatness import inverse_dynamics
-from quadrace_env.rotations import cross, hat, vee
+from quadrace_env.rotations import cross, dot, hat, norm, vee
 from quadrace_env.vehicle import Vehicle
 
 __all__ = ["SE3Gains", "load_gains", "se3_wrench", "attitude_command", "AttitudeCommand",
@@ -136,15 +136,14 @@ def attitude_command(
         a = a - disturbance
     if extra_force is not None:
         a = a + extra_force
-    norm = np.linalg.norm(a, axis=-1, keepdims=True)
-    b3c = -a / np.maximum(norm, 1e-9)
+    b3c = -a / np.maximum(norm(a)[..., None], 1e-9)
     b1d = np.stack([np.cos(ref.yaw), np.sin(ref.yaw), np.zeros_like(ref.yaw)], axis=-1)
     c = cross(b3c, b1d)
-    b2c = c / np.maximum(np.linalg.norm(c, axis=-1, keepdims=True), 1e-9)
+    b2c = c / np.maximum(norm(c)[..., None], 1e-9)
     b1c = cross(b2c, b3c)
     rc = np.stack([b1c, b2c, b3c], axis=-1)
     rot = state.rot
-    f = -np.sum(a * rot[..., :, 2], axis=-1)
+    f = -dot(a, rot[..., :, 2])
     rt_rc = np.swapaxes(rot, -1, -2) @ rc
     e_r = 0.5 * vee(np.swapaxes(rt_rc, -1, -2) - rt_rc)  # R_c^T R = (R^T R_c)^T
     w_d = (rt_rc @ ref.omega[..., None])[..., 0]

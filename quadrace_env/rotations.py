@@ -17,6 +17,8 @@ from scipy.spatial.transform import Rotation
 
 __all__ = [
     "cross",
+    "dot",
+    "norm",
     "hat",
     "vee",
     "euler_to_matrix",
@@ -35,6 +37,19 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
     b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
     return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
+def dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a . b`` over the last axis (``(..., 3)`` -> ``(...)``), as ``np.sum(a * b, axis=-1)``.
+
+    Summed in the same order, elementwise: numpy reduces a short last axis slowly.
+    """
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def norm(a: np.ndarray) -> np.ndarray:
+    """``||a||`` over the last axis (``(..., 3)`` -> ``(...)``), as ``np.linalg.norm(a, axis=-1)``."""
+    return np.sqrt(dot(a, a))
 
 
 def hat(w: np.ndarray) -> np.ndarray:

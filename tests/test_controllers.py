@@ -341,3 +341,21 @@ def test_flight_into_a_sphere_is_a_crash():
     miss = simulate(Hover(), SE3Controller(V), vehicle=V, duration=1.0,
                     course=course([2.0, 0.0, 0.0]))
     assert bool(hit.crashed) and not bool(miss.crashed)
+
+
+def test_elementwise_reductions_equal_numpys_to_the_bit():
+    # rotations.norm / dot and the mixer's rotor maxima replace numpy's slow reductions over a
+    # short last axis in the controllers' hot path; they must give the same numbers
+    from controllers.mixer import _last_max, _last_min
+    from quadrace_env.rotations import dot, norm
+
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(4000, 3)) * rng.lognormal(0.0, 5.0, (4000, 1))
+    b = rng.normal(size=(2, 2000, 3))
+    x = rng.normal(size=(4000, 4))
+    x[0, 2] = np.nan
+    np.testing.assert_array_equal(norm(a), np.linalg.norm(a, axis=-1))
+    np.testing.assert_array_equal(dot(a.reshape(2, 2000, 3), b), np.sum(a.reshape(b.shape) * b,
+                                                                          axis=-1))
+    np.testing.assert_array_equal(_last_max(x), x.max(axis=-1))
+    np.testing.assert_array_equal(_last_min(x), x.min(axis=-1))

@@ -27,7 +27,7 @@ from quadrace_env.envs.base import (
 from quadrace_env.envs.courses import course_table, draw_course_seeds
 from quadrace_env.envs.events import CourseMonitor
 from quadrace_env.flatness import inverse_dynamics
-from quadrace_env.rotations import vee
+from quadrace_env.rotations import norm, vee
 
 __all__ = ["TrackCore", "TrackEnv", "TrackVectorEnv", "BASE_CONTROLLERS", "TRACK_OBSERVATION",
            "load_reference"]
@@ -390,7 +390,7 @@ class TrackCore(BatchedCore):
         k1 = np.minimum(self.sim.steps, self.n_ref_m)
         e = self._errors(k1)
         self._cached_errors = e
-        pos_err = np.linalg.norm(e["pos"], axis=-1)
+        pos_err = norm(e["pos"])
         lost = pos_err > self.max_error
         finished = self.sim.steps >= self.n_ref_m
         crash = collision | out_box | diverged | lost
