@@ -26,7 +26,7 @@ from quadrace_env.envs.base import (
 from quadrace_env.envs.courses import course_table, draw_course_seeds
 from quadrace_env.envs.events import CourseMonitor
 from quadrace_env.kernels import BatchKernel
-from quadrace_env.rotations import euler_to_matrix
+from quadrace_env.rotations import euler_to_matrix, norm
 
 __all__ = ["RaceCore", "RaceEnv", "RaceVectorEnv", "ACTION_MODES", "ACCELERATION_CLIPS",
            "MAX_REPLAY_RECORDS", "MAX_START_SPEED", "RACE_OBSERVATION"]
@@ -369,20 +369,20 @@ class RaceCore(BatchedCore):
         of position is used before and after each step, so flying in and out of the funnel
         earns nothing.
         """
-        to_target = np.linalg.norm(p - self._at(self.targets, gate, members), axis=-1)
+        to_target = norm(p - self._at(self.targets, gate, members))
         a = self.approach_distance
         if a == 0.0:
             return to_target
         d = p - self._at(self.gates.centres, gate, members)
         axis = self._at(self.gates.rotations, gate, members)[:, :, 0]
         ax = np.einsum("ni,ni->n", d, axis)
-        lat = np.linalg.norm(d - ax[:, None] * axis, axis=-1)
+        lat = norm(d - ax[:, None] * axis)
         inner = np.minimum(self._at(self.gates.inner, gate, members), self.approach_radius)
         inside = ((ax >= -a) & (ax <= 0.0)
                   & (lat <= inner + (self.approach_radius - inner) * (-ax / a)))
         pre = self._at(self.approach_points, gate, members)
-        around = (np.linalg.norm(p - pre, axis=-1)
-                  + np.linalg.norm(pre - self._at(self.targets, gate, members), axis=-1))
+        around = (norm(p - pre)
+                  + norm(pre - self._at(self.targets, gate, members)))
         return np.where(inside | (gate == self._member_n_gates(members)), to_target, around)
 
     def set_opening(self, radius: float | None) -> None:
@@ -469,8 +469,8 @@ class RaceCore(BatchedCore):
         fz = np.clip(m * (acc[:, 2] - g), -cap, 0.0)
         fh = m * acc[:, :2]
         room = np.sqrt(np.maximum(cap ** 2 - fz ** 2, 0.0))
-        norm = np.linalg.norm(fh, axis=-1)
-        scale = np.where(norm > room, room / np.maximum(norm, 1e-12), 1.0)
+        planar = np.linalg.norm(fh, axis=-1)
+        scale = np.where(planar > room, room / np.maximum(planar, 1e-12), 1.0)
         out = np.empty_like(acc)
         out[:, :2] = fh * scale[:, None] / m
         out[:, 2] = fz / m + g
@@ -499,7 +499,7 @@ class RaceCore(BatchedCore):
         n_gates = self._member_n_gates()
         finish = self._at(self.targets, n_gates)
         success = ((self.next_gate == n_gates)
-                   & (np.linalg.norm(p1 - finish, axis=-1) < self.finish_radius))
+                   & (norm(p1 - finish) < self.finish_radius))
         missed = self.gates.missed.copy()
         crash = (collision | out | diverged | (missed & self.miss_terminates)) & ~success
         w = self.weights
