@@ -449,12 +449,16 @@ class TrackCore(BatchedCore):
 
     def _observe(self, k: np.ndarray, e: dict, rows) -> np.ndarray:
         s = self.rslot[rows]
-        obs = np.concatenate([
-            e["pos"], e["vel"], e["rot"], e["omega"], self._point_table[s, k, 6:9],
-            self.ref_omega[s, k],
-            np.clip(self.base_wrench[rows] / self.wrench_scale, -_BIG, _BIG),
-            np.clip(self.d_hat[rows], -_BIG, _BIG), self.prev_action[rows]], axis=1)
-        return obs.astype(np.float32)
+        parts = (e["pos"], e["vel"], e["rot"], e["omega"], self._point_table[s, k, 6:9],
+                 self.ref_omega[s, k],
+                 np.clip(self.base_wrench[rows] / self.wrench_scale, -_BIG, _BIG),
+                 np.clip(self.d_hat[rows], -_BIG, _BIG), self.prev_action[rows])
+        obs = np.empty((len(parts[0]), _OBS_DIM), dtype=np.float32)
+        start = 0
+        for (_, size), part in zip(TRACK_OBSERVATION, parts, strict=True):
+            obs[:, start:start + size] = part  # rounded to float32 as it is written
+            start += size
+        return obs
 
     def render_state(self) -> dict:
         """Member 0's pose, thrusts, trails and tracking error for :mod:`.render`."""
