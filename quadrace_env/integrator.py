@@ -163,6 +163,17 @@ def _rk4_member(b, y, cmd, frc, mom, inv_m, dt, steps, jm, jinv, alloc, tau, g, 
 _CHUNK = 256
 
 
+@njit(cache=True, inline="always")
+def _scratch():  # pragma: no cover - compiled
+    """One member's scratch, allocated once per chunk of members.
+
+    ``k`` (4, 22), ``z``, ``cur`` (22,), ``rm``, ``tmp`` (3, 3); for the drag kernel also
+    ``frc`` (3,), ``mom`` (zeros, 3) and ``turb`` (3,).
+    """
+    return (np.empty((4, _NY)), np.empty(_NY), np.empty(_NY), np.empty((3, 3)),
+            np.empty((3, 3)), np.empty(3), np.zeros(3), np.empty(3))
+
+
 # serial and threaded variants, picked by batch size (quadrace_env.kernels)
 @njit(cache=True)
 def _rk4_serial(y, cmd, frc, mom, inv_m, dt, steps, jm, jinv, alloc, tau, g, freeze
@@ -170,11 +181,7 @@ def _rk4_serial(y, cmd, frc, mom, inv_m, dt, steps, jm, jinv, alloc, tau, g, fre
     n = y.shape[0]
     out = np.empty_like(y)
     bad = np.zeros(n, dtype=np.bool_)
-    k = np.empty((4, _NY))
-    z = np.empty(_NY)
-    cur = np.empty(_NY)
-    rm = np.empty((3, 3))
-    tmp = np.empty((3, 3))
+    k, z, cur, rm, tmp, _, _, _ = _scratch()
     for b in range(n):
         _rk4_member(b, y, cmd, frc, mom, inv_m, dt, steps, jm, jinv, alloc, tau, g, out, bad,
                     freeze, k, z, rm, tmp, cur)
@@ -188,11 +195,7 @@ def _rk4_parallel(y, cmd, frc, mom, inv_m, dt, steps, jm, jinv, alloc, tau, g, f
     out = np.empty_like(y)
     bad = np.zeros(n, dtype=np.bool_)
     for c in prange((n + _CHUNK - 1) // _CHUNK):
-        k = np.empty((4, _NY))
-        z = np.empty(_NY)
-        cur = np.empty(_NY)
-        rm = np.empty((3, 3))
-        tmp = np.empty((3, 3))
+        k, z, cur, rm, tmp, _, _, _ = _scratch()
         for b in range(c * _CHUNK, min(n, (c + 1) * _CHUNK)):
             _rk4_member(b, y, cmd, frc, mom, inv_m, dt, steps, jm, jinv, alloc, tau, g, out, bad,
                         freeze, k, z, rm, tmp, cur)
@@ -263,9 +266,9 @@ def rk4_step(y: np.ndarray, cmd: np.ndarray, force: np.ndarray, moment: np.ndarr
     steps = _check_steps(steps)
     n = _check_shapes(y, cmd=(cmd, (4,)), force=(force, (3,)), moment=(moment, (3,)),
                       inv_mass=(inv_mass, ()))
-    return _RK4.select(n)(y, cmd, force, moment, inv_mass, float(dt), steps,
-                                   inertia, inertia_inv, allocation, float(motor_time_constant),
-                                   float(gravity), bool(freeze))
+    return _RK4.select(n)(y, cmd, force, moment, inv_mass, float(dt), steps, inertia,
+                          inertia_inv, allocation, float(motor_time_constant), float(gravity),
+                          bool(freeze))
 
 
 class WindDrag(NamedTuple):
@@ -307,7 +310,7 @@ def _drag_member(b, y, cmd, inv_m, dt, steps, t0, w, jm, jinv, alloc, tau, g, ou
     for j in range(steps):
         t = t0[b] + j * dt
         sample_point(w.series, w.index[b], s * t + w.offset[b], cur[0], cur[1], cur[2], w.e_u,
-                   w.e_v, w.e_w, w.mean_speed, w.dt, w.n_t, w.g0, w.dg, w.n_g, turb)
+                     w.e_v, w.e_w, w.mean_speed, w.dt, w.n_t, w.g0, w.dg, w.n_g, turb)
         for c in range(3):
             wind = s * ((w.mean_speed + turb[0]) * w.e_u[c] + turb[1] * w.e_v[c]
                         + turb[2] * w.e_w[c])
@@ -331,14 +334,7 @@ def _drag_serial(y, cmd, inv_m, dt, steps, t0, w, jm, jinv, alloc, tau, g, freez
     n = y.shape[0]
     out = np.empty_like(y)
     bad = np.zeros(n, dtype=np.bool_)
-    k = np.empty((4, _NY))
-    z = np.empty(_NY)
-    cur = np.empty(_NY)
-    rm = np.empty((3, 3))
-    tmp = np.empty((3, 3))
-    frc = np.empty(3)
-    mom = np.zeros(3)
-    turb = np.empty(3)
+    k, z, cur, rm, tmp, frc, mom, turb = _scratch()
     for b in range(n):
         _drag_member(b, y, cmd, inv_m, dt, steps, t0, w, jm, jinv, alloc, tau, g, out, bad,
                      freeze, k, z, rm, tmp, cur, frc, mom, turb)
@@ -352,14 +348,7 @@ def _drag_parallel(y, cmd, inv_m, dt, steps, t0, w, jm, jinv, alloc, tau, g, fre
     out = np.empty_like(y)
     bad = np.zeros(n, dtype=np.bool_)
     for c in prange((n + _CHUNK - 1) // _CHUNK):
-        k = np.empty((4, _NY))
-        z = np.empty(_NY)
-        cur = np.empty(_NY)
-        rm = np.empty((3, 3))
-        tmp = np.empty((3, 3))
-        frc = np.empty(3)
-        mom = np.zeros(3)
-        turb = np.empty(3)
+        k, z, cur, rm, tmp, frc, mom, turb = _scratch()
         for b in range(c * _CHUNK, min(n, (c + 1) * _CHUNK)):
             _drag_member(b, y, cmd, inv_m, dt, steps, t0, w, jm, jinv, alloc, tau, g, out, bad,
                          freeze, k, z, rm, tmp, cur, frc, mom, turb)
