@@ -6,8 +6,8 @@ feasibility there. The constraint rows (rotor thrusts, speed and acceleration bo
 exact Jacobian with respect to the mapping values (the per-sample CasADi Jacobian times the
 mapping's basis, which is linear in its values) live here too, next to the grid they are built
 on, exact also in the boundary values that scale eq. 6.9's path conditions (fixed heading).
-The waypoint-parameter stage's path columns (:func:`planners.stages._optimise_path`) are
-central differences, batched by :func:`_batched_rows`.
+The waypoint-parameter stage's path columns (:func:`planners.stages._optimise_path`) take the
+path solve's exact derivative (:mod:`planners.path_sensitivity`).
 """
 
 from __future__ import annotations
@@ -22,15 +22,12 @@ from planners.feasibility import (
     Feasibility,
     Limits,
     evaluate,
-    mapped_derivatives,
-    rotor_thrusts,
 )
 from planners.heading import HeadingProfile, fixed_heading, optimise_heading, velocity_heading
 from planners.mapping import (
     Mapping,
     make_mapping,
     mapping_basis,
-    time_derivatives,
 )
 from planners.options import PlanOptions
 from planners.symbolic import SAMPLE_ROWS, sample_function
@@ -178,37 +175,11 @@ def _limit_rows(thrusts: np.ndarray, vel: np.ndarray, acc: np.ndarray, lam: np.n
 _FD_STEP = float(np.finfo(float).eps ** (1 / 3))
 
 
-def _batched_rows(ctx: _Context, lam: np.ndarray, tau: np.ndarray, path_ders: np.ndarray,
-                  heading_ders: np.ndarray) -> np.ndarray:
-    """``(K, rows)`` constraint rows of ``K`` mappings in one batched pass.
-
-    ``lam`` is ``(4, K, N)`` (``lambda`` and its derivatives on ``tau``); the derivatives are
-    one path's (``(5, N, 3)`` and ``(3, N)``) or one per mapping (``(5, K, N, 3)``,
-    ``(3, K, N)``). Equal to :func:`_constraints` of each mapping's feasibility.
-    """
-    thrusts, x = _mapped_thrusts(ctx, lam, path_ders, heading_ders)
-    ctx.evaluations += lam.shape[1]
-    return _limit_rows(thrusts, x[1], x[2], lam[0], tau, ctx.limits)
-
-
-def _mapped_thrusts(ctx: _Context, lam: np.ndarray, path_ders: np.ndarray,
-                    heading_ders: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rotor thrusts and time-domain path derivatives of mapped virtual derivatives.
-
-    ``path_ders`` ``(5, N, 3)`` (one path, ``lam`` ``(4, N)`` or ``(4, K, N)``) or with the
-    batch axis of ``lam`` after the first (``(5, K, N, 3)``, one path per mapping).
-    """
-    if path_ders.ndim == 3:
-        x, yaw = mapped_derivatives(path_ders, heading_ders, lam)
-    else:
-        x, yaw = time_derivatives(path_ders, lam), time_derivatives(heading_ders, lam)
-    return rotor_thrusts(x, yaw, vehicle=ctx.vehicle), x
-
-
 def _value_jacobian(ctx: _Context, kind: str, values: np.ndarray, cols: np.ndarray,
                     tau: np.ndarray, ders: tuple[np.ndarray, np.ndarray], *,
-                    moving: np.ndarray | None = None) -> np.ndarray:
-    """``(rows, len(cols))``: the exact Jacobian of the rows in the mapping values ``cols``.
+                    moving: np.ndarray | None = None, boundary: tuple[float, float] | None = None,
+                    d_paths: np.ndarray | None = None) -> np.ndarray:
+    """``(rows, len(cols) [+ C])``: the exact Jacobian of the rows in the mapping values ``cols``.
 
     ``lambda``'s derivatives are linear in the values (the basis), so a column is the
     per-sample Jacobian of thrusts and time derivatives in ``lambda`` (CasADi,
@@ -216,19 +187,29 @@ def _value_jacobian(ctx: _Context, kind: str, values: np.ndarray, cols: np.ndarr
     boundary value that also scales eq. 6.9's path conditions: the path solve is linear in its
     conditions, so the path's derivative is the path solved through zero waypoints with the
     conditions' derivative, and the column adds the per-sample Jacobian in the path's
-    derivatives times it (a fixed heading only: a velocity heading would move with the path).
+    derivatives times it (a fixed heading only: a velocity heading would move with the path);
+    ``boundary`` is the path's ``(lambda(0), lambda(1))`` there (default ``ctx.lam``).
+    ``d_paths`` ``(C, 4, N, 3)`` adds ``C`` columns after those, each a move of the path's
+    derivatives (orders 1-4) on ``tau`` with the values held: the waypoint parameters'
+    (:func:`planners.path_sensitivity.tau_derivatives`), for a heading that does not move.
     Rows that read as violated for a non-finite value (:func:`_limit_rows`) are constant: 0.
     """
     basis, _ = ctx.basis(kind, len(values), tau)  # (4, N, n_values)
     moved = np.flatnonzero(np.zeros(len(cols), bool) if moving is None else moving)
     # (16, N), (16, N, 4), and (16, N, 16) in the path's derivatives too where a column needs it
-    out, d_lam, d_pl = _sample_rows(ctx, basis, values, ders, path=moved.size > 0)
+    out, d_lam, d_pl = _sample_rows(ctx, basis, values, ders,
+                                    path=moved.size > 0 or d_paths is not None)
     d = np.einsum("knr,rnc->knc", d_lam, basis[:, :, cols])  # (16, N, C)
     n = len(tau)
+    d_pos = None if d_pl is None else d_pl[:, :, :12].reshape(16, n, 4, 3)
     for c in moved:
-        d_path = _condition_derivative(ctx, int(cols[c]), tau)  # (4, N, 3): orders 1..4
-        d[:, :, c] += np.einsum("knra,rna->kn", d_pl[:, :, :12].reshape(16, n, 4, 3), d_path)
-    d_thrust = d[SAMPLE_ROWS["thrusts"]].transpose(1, 0, 2).reshape(4 * n, len(cols))
+        d_path = _condition_derivative(ctx, int(cols[c]), tau, boundary)  # (4, N, 3)
+        d[:, :, c] += np.einsum("knra,rna->kn", d_pos, d_path)
+    lam_rows = basis[0][:, cols]
+    if d_paths is not None:
+        d = np.concatenate([d, np.einsum("knra,crna->knc", d_pos, d_paths)], axis=2)
+        lam_rows = np.concatenate([lam_rows, np.zeros((n, len(d_paths)))], axis=1)
+    d_thrust = d[SAMPLE_ROWS["thrusts"]].transpose(1, 0, 2).reshape(4 * n, d.shape[2])
     jac = [-d_thrust, d_thrust]
     inside = (tau >= ctx.limits.interval[0]) & (tau <= ctx.limits.interval[1])
     for bound, name in ((ctx.limits.max_speed, "velocity"), (ctx.limits.max_accel,
@@ -238,20 +219,22 @@ def _value_jacobian(ctx: _Context, kind: str, values: np.ndarray, cols: np.ndarr
             with np.errstate(invalid="ignore", divide="ignore"):
                 norm = np.linalg.norm(vec, axis=0)[:, None]
                 jac.append(-np.einsum("an,anc->nc", vec, dvec) / norm)
-    jac.append(basis[0][:, cols])
+    jac.append(lam_rows)
     jac = np.concatenate(jac, axis=0)
     return np.where(np.isfinite(jac), jac, 0.0)
 
 
-def _condition_derivative(ctx: _Context, col: int, tau: np.ndarray) -> np.ndarray:
+def _condition_derivative(ctx: _Context, col: int, tau: np.ndarray,
+                          boundary: tuple[float, float] | None = None) -> np.ndarray:
     """``(4, N, 3)``: d/d(boundary value) of the path's derivatives (orders 1-4) on ``tau``.
 
-    ``col`` 0 is ``lambda(0)``, else ``lambda(1)``; the conditions are ``x^(r) lambda^r``.
+    ``col`` 0 is ``lambda(0)``, else ``lambda(1)``; the conditions are ``x^(r) lambda^r``, at
+    the path's ``boundary`` values (default ``ctx.lam``).
     """
     path = ctx.path
     first = col == 0
     cond = (ctx.course.start if first else ctx.course.finish).derivatives
-    lam = ctx.lam[0] if first else ctx.lam[1]
+    lam = (ctx.lam if boundary is None else boundary)[0 if first else 1]
     r = np.arange(1, cond.shape[0] + 1)[:, None]
     d_cond = cond * r * lam ** (r - 1)
 

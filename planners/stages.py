@@ -3,9 +3,9 @@
 :func:`_stage1` is the doubling-and-refinement search of Figure 6.2; :func:`_optimise` the
 interior and all-value stages (SLSQP with hard constraints and the exact constraint Jacobian,
 or the thesis's penalty cost); :func:`_optimise_path` the joint mapping-value and
-waypoint-parameter stage (beyond the thesis; the waypoint-parameter columns of its Jacobian are
-central differences, as a path solve's derivative in its knots is not at hand; the exact
-alternative that moves the path's coefficients instead is :mod:`planners.path_nlp`);
+waypoint-parameter stage (beyond the thesis; the waypoint-parameter columns of its Jacobian
+differentiate the path solve, :mod:`planners.path_sensitivity`; the alternative that moves the
+path's coefficients instead is :mod:`planners.path_nlp`);
 :func:`_heuristic` the node-by-node reduction of 6.2.3.1. Each returns a
 :class:`~planners.options.StageResult` with its solver's convergence status.
 """
@@ -18,11 +18,9 @@ import numpy as np
 from scipy.optimize import minimize
 
 from planners.context import (
-    _batched_rows,
     _constraints,
     _Context,
     _fd_columns,
-    _fd_points,
     _value_jacobian,
 )
 from planners.errors import PlannerError
@@ -31,7 +29,39 @@ from planners.mapping import (
     make_mapping,
 )
 from planners.options import StageResult, _accept_tol
+from planners.path_sensitivity import tau_derivatives
 from planners.virtual import solve_path
+
+#: restarts of the waypoint-parameter stage's SLSQP after a failed line search, and the least
+#: relative shortening of the lap that earns another
+PATH_RESTARTS = 6
+PATH_RESTART_GAIN = 1e-6
+
+
+def _straight_and_free(ctx: _Context) -> bool:
+    """Whether the path is a straight line at constant virtual speed with nothing to bound it.
+
+    That is: no interior waypoint, a constant heading, no speed bound, and end conditions such a
+    line meets (no velocity, higher orders zero).
+
+    Both path kinds then solve to that line exactly (it has no snap and the least ``int |P'|^2``),
+    so no thrust limit bounds the lap; decided from the data, not from the solve's round-off
+    (the piecewise solve leaves ~1e-5 relative curvature, enough to fake a finite lap).
+    """
+    if len(ctx.path.tau) > 2 or ctx.limits.max_speed is not None:
+        return False
+    ends = np.stack([ctx.course.start.derivatives, ctx.course.finish.derivatives])
+    higher = ends[:, 1:]
+    if np.isfinite(ends[:, 0]).any() or np.any(higher[np.isfinite(higher)] != 0.0):
+        return False
+    return bool(np.ptp(ctx.ders[1][0]) == 0.0)
+
+
+def _unbounded(why: str) -> PlannerError:
+    return PlannerError(
+        f"stage 1: the lap has no lower bound ({why}): with free start/finish derivatives the "
+        "path needs no thrust change at any speed; give the start a velocity (e.g. velocity = "
+        "[0, 0, 0] in [start]), a gate to pass or a speed bound", status="unbounded")
 
 
 def _stage1(ctx: _Context) -> tuple[float, float, StageResult]:
@@ -45,6 +75,10 @@ def _stage1(ctx: _Context) -> tuple[float, float, StageResult]:
     bad = [0.0, 0.0]  # largest value known infeasible on that half (0: none)
     good: list[float | None] = [None, None]
     kind = "polynomial" if opt.method in ("polynomial", "heuristic") else "bspline"
+    ctx.set_boundary(1.0, 1.0)
+    if _straight_and_free(ctx):
+        raise _unbounded("the path is a straight line flown at constant virtual speed and "
+                         "nothing bounds its speed")
     for _ in range(80):
         ctx.set_boundary(lam[0], lam[1])
         m = boundary_mapping(lam[0], lam[1], kind=kind, grade=ctx.grade, n_values=2)
@@ -81,11 +115,7 @@ def _stage1(ctx: _Context) -> tuple[float, float, StageResult]:
             status="infeasible",
         )
     if min(good) < 1e-6:
-        raise PlannerError(
-            f"stage 1: the lap has no lower bound (lambda fell to {min(good):.3g} and every "
-            "value stayed feasible): with free start/finish derivatives the path needs no "
-            "thrust change at any speed; give the start a velocity (e.g. velocity = [0, 0, 0] "
-            "in [start]) or a gate to pass", status="unbounded")
+        raise _unbounded(f"lambda fell to {min(good):.3g} and every value stayed feasible")
     lam = [good[0], good[1]]
     # the halves interact: make sure the pair is feasible as a whole
     for _ in range(80):  # up to 1.1^80 ~ 2000x
@@ -300,57 +330,37 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
     x0 = np.concatenate([values, tau0[1:-1]])
     m0 = ctx.mapping(kind, values)
     n_rows = len(_constraints(ctx.feasibility(m0), m0, ctx.limits))
-    upper = np.r_[np.full(nv, np.inf), np.full(nt, 1.0 - gap)]
-    lower = np.r_[np.full(nv, 1e-3), np.full(nt, gap)]
-    # the waypoint parameters (and, where the boundary conditions scale with them, the
-    # boundary values) move the path: one call per column; the other values share one pass
-    path_cols = np.r_[[0, nv - 1] if ctx.depends_on_lambda else [], nv + np.arange(nt)]
-    path_cols = path_cols.astype(int)
-    if path_cols.size == 0:  # no gate and fixed boundary values: the path cannot move
+    if nt == 0 and not ctx.depends_on_lambda:  # no gate and fixed boundary values
         return values, StageResult("path", m0.duration, time.perf_counter() - t0,
                                    ctx.evaluations - n_eval0,
                                    "skipped: a course without gates has no interior waypoint to "
                                    "move (rejected: kept the path)", True, "none")
-    value_cols = np.setdiff1d(np.arange(nv), path_cols)
-
-    def rows_of(points: list[np.ndarray]) -> np.ndarray:
-        """``(len(points), rows)``: a path solve per point, their thrusts in one batched pass."""
-        ders, lams, orders, invalid = [], [], [], []
-        for xj in points:
-            order, ok = order_rows(xj)
-            if ok:
-                try:
-                    use(xj)
-                except (PlannerError, ValueError):
-                    ok = False
-            orders.append(order)
-            invalid.append(not ok)
-            ders.append(ctx.ders)  # an invalid point's rows are overwritten below
-            lams.append(ctx.mapping(kind, xj[:nv]).derivatives(ctx.tau, 3) if ok
-                        else np.ones((4, len(ctx.tau))))
-        rows = _batched_rows(ctx, np.stack(lams, axis=1), ctx.tau,
-                             np.stack([d[0] for d in ders], axis=1),
-                             np.stack([d[1] for d in ders], axis=1))
-        g = np.concatenate([rows, np.stack(orders)], axis=1)
-        g[np.asarray(invalid), :n_rows] = -1.0  # as cons reads an invalid point
-        return g
-
-    def path_jacobian(x):
-        """Central differences in the path columns (:func:`_fd_points`)."""
-        pairs = _fd_points(x, path_cols, upper, lower)
-        steps = np.array([p[j] - m[j] for j, (p, m) in zip(path_cols, pairs, strict=True)])
-        g_plus, g_minus = rows_of([p for p, _ in pairs]), rows_of([m for _, m in pairs])
-        return ((g_plus - g_minus) / steps[:, None]).T
+    # the ordering rows are linear in the waypoint parameters: t_1 - 0, t_2 - t_1, ..., 1 - t_nt
+    order_jac = np.zeros((nt + 1, nv + nt))
+    order_jac[np.arange(nt), nv + np.arange(nt)] = 1.0
+    order_jac[np.arange(1, nt + 1), nv + np.arange(nt)] = -1.0
+    moving = np.zeros(nv, dtype=bool)
+    moving[[0, -1]] = ctx.depends_on_lambda  # boundary values that scale eq. 6.9's conditions
+    exact = keep_heading is not None or opt.heading == "fixed"  # else the heading moves too
+    upper = np.r_[np.full(nv, np.inf), np.full(nt, 1.0 - gap)]
+    lower = np.r_[np.full(nv, 1e-3), np.full(nt, gap)]
 
     def cjac(x):
-        g0 = cons(x)
-        if np.all(g0[:n_rows] == -1.0):  # an invalid point (see cons): plain differences
+        """Exact: the values' columns, the waypoint parameters' through the path solve."""
+        order, ok = order_rows(x)
+        jac = np.zeros((n_rows + nt + 1, nv + nt))
+        jac[n_rows:] = order_jac
+        if not ok:  # an invalid point's rows are constant (see cons)
+            return jac
+        try:
+            v = use(x)
+        except (PlannerError, ValueError):
+            return jac
+        if not exact:  # a velocity heading moves with the path: differences
             return _fd_columns(cons, x, np.arange(len(x)), upper, lower)
-        jac = np.zeros((len(g0), len(x)))
-        jac[:, path_cols] = path_jacobian(x)
-        use(x)  # back to x's path
-        jac[:n_rows, value_cols] = _value_jacobian(ctx, kind, x[:nv], value_cols, ctx.tau,
-                                                   ctx.ders)
+        d_paths = tau_derivatives(ctx.path, ctx.tau)[:, 1:5]
+        jac[:n_rows] = _value_jacobian(ctx, kind, v, np.arange(nv), ctx.tau, ctx.ders,
+                                       moving=moving, boundary=(v[0], v[-1]), d_paths=d_paths)
         return jac
 
     weights = np.r_[ctx.basis(kind, nv, ctx.tau)[1], np.zeros(nt)]  # T = w @ values
@@ -361,40 +371,68 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
         if order_rows(xk)[1] and fun(xk) < best["lap"] and cons(xk).min() >= -ITERATE_SLACK:
             best.update(x=xk, lap=fun(xk))
 
-    res = minimize(fun, x0, method="SLSQP", jac=lambda x: weights,
-                   bounds=[(1e-3, None)] * nv + [(gap, 1.0 - gap)] * nt,
-                   constraints=[{"type": "ineq", "fun": cons, "jac": cjac}],
-                   options={"maxiter": opt.max_iter, "ftol": 1e-9}, callback=record)
-    msg = str(res.message)
-    x_end = res.x
-    if best["x"] is not None and not (order_rows(x_end)[1]
-                                      and cons(x_end).min() >= -ITERATE_SLACK):
-        # SLSQP stopped outside its constraints (a failed line search can end there, where
-        # round-off picks): take its fastest iterate nearly inside them (the restore below
-        # makes it feasible) instead
-        x_end = best["x"]
-        msg += f" (ended outside the constraints: its fastest feasible iterate, {best['lap']:.3f} s)"
-    accepted = False
-    try:
-        v = use(x_end)
-        if keep_heading is not None:  # re-fit the heading band to the new path
-            ctx.set_path(ctx.path)
-        pts = ctx.path(np.linspace(0.0, 1.0, 4001))
-        collision_free = not ctx.course.in_collision(pts).any()
-        passes = ctx.course.passages(pts).count == len(ctx.course.gates)
-        if collision_free and passes:
+    # SLSQP's line search fails on this stage far from its optimum (its BFGS estimate of the
+    # Lagrangian's curvature in the waypoint parameters goes stale); a restart from where it
+    # stopped, with a fresh estimate, goes on. Restarts end at convergence, when a restart no
+    # longer shortens the lap, or after PATH_RESTARTS. Near the optimum the iterates stay
+    # ~1e-6 N outside the rows, too far for SLSQP's own test; a last run from the restored
+    # (feasible) point then passes it.
+    counts = {"iterations": 0, "runs": 0}
+
+    def search(x_run):
+        """Restarted SLSQP from ``x_run``: its result and the point to settle (see above)."""
+        laps = []
+        while True:
+            res = minimize(fun, x_run, method="SLSQP", jac=lambda x: weights,
+                           bounds=[(1e-3, None)] * nv + [(gap, 1.0 - gap)] * nt,
+                           constraints=[{"type": "ineq", "fun": cons, "jac": cjac}],
+                           options={"maxiter": opt.max_iter, "ftol": 1e-9}, callback=record)
+            counts["iterations"] += res.nit
+            counts["runs"] += 1
+            laps.append(float(res.fun))
+            if (res.status != 8 or len(laps) > PATH_RESTARTS
+                    or (len(laps) > 1 and laps[-2] - laps[-1] <= PATH_RESTART_GAIN * laps[-1])):
+                break
+            x_run = res.x
+        x_end, note = res.x, ""
+        if best["x"] is not None and not (order_rows(x_end)[1]
+                                          and cons(x_end).min() >= -ITERATE_SLACK):
+            # SLSQP stopped outside its constraints (a failed line search can end there, where
+            # round-off picks): take its fastest iterate nearly inside them (the restore below
+            # makes it feasible) instead
+            x_end = best["x"]
+            note = f" (ended outside the constraints: its fastest feasible iterate, {best['lap']:.3f} s)"
+        return res, x_end, note
+
+    def settle(x_end):
+        """The path at ``x_end`` checked and its values made feasible: (values, feasible, note)."""
+        try:
+            v = use(x_end)
+            if keep_heading is not None:  # re-fit the heading band to the new path
+                ctx.set_path(ctx.path)
+            pts = ctx.path(np.linspace(0.0, 1.0, 4001))
+            collision_free = not ctx.course.in_collision(pts).any()
+            passes = ctx.course.passages(pts).count == len(ctx.course.gates)
+            if not (collision_free and passes):
+                return v, False, f" [collision_free={collision_free} gates_passed={passes}]"
             # SLSQP may stop marginally infeasible: restore feasibility on the new path with a
             # values-only solve, then compare lap times
             ctx.lam = (v[0], v[-1])
             v, _ = _optimise(ctx, v, np.ones(nv, dtype=bool), kind, "restore", start_any=True)
             m = ctx.mapping(kind, v)
             feasible = ctx.feasibility(m).cost <= _accept_tol(opt)
-            accepted = feasible and m.duration < fun(x0)
-            msg += f" [feasible={feasible} T={m.duration:.3f}]"
-        else:
-            msg += f" [collision_free={collision_free} gates_passed={passes}]"
-    except (PlannerError, ValueError) as exc:
-        msg += f" [{exc}]"
+            return v, feasible, f" [feasible={feasible} T={m.duration:.3f}]"
+        except (PlannerError, ValueError) as exc:
+            return None, False, f" [{exc}]"
+
+    res, x_end, note = search(x0)
+    v, feasible, settled = settle(x_end)
+    msg = str(res.message) + note + settled
+    if feasible and not res.success:
+        res, x_end, note = search(np.r_[v, x_end[nv:]])
+        v, feasible, settled = settle(x_end)
+        msg += f"; from the restored point: {res.message}{note}{settled}"
+    accepted = feasible and ctx.mapping(kind, v).duration < fun(x0)
     if accepted:
         values = v
     else:
@@ -403,7 +441,10 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
     return values, StageResult("path", ctx.mapping(kind, values).duration,
                                time.perf_counter() - t0, ctx.evaluations - n_eval0, msg,
                                bool(res.success),
-                               f"SLSQP ftol 1e-9, {res.nit}/{opt.max_iter} iterations")
+                               f"SLSQP ftol 1e-9, {counts['iterations']} iterations in "
+                               f"{counts['runs']} runs of at most {opt.max_iter}, "
+                               + ("exact Jacobian" if exact else
+                                  "central-difference Jacobian (velocity heading)"))
 
 
 def _heuristic(ctx: _Context, values: np.ndarray, name: str, first: bool

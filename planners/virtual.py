@@ -293,20 +293,26 @@ def _boundary_row(basis: str, deg: int, order: int, t: float) -> np.ndarray:
     return out
 
 
+def _polynomial_system(wp, tau, start, end, basis, axis: int) -> tuple[np.ndarray, np.ndarray]:
+    """``M_a`` and ``c_a`` of eq. 5.3 for one axis: the waypoints' rows first, then the ends'."""
+    extra = _condition_rows(tau, start, end, axis)
+    n = len(tau) + len(extra)
+    deg = n - 1
+    m = np.empty((n, deg + 1))
+    m[: len(tau)] = _BASES[basis].vander(_map(tau, basis), deg)
+    rhs = np.empty(n)
+    rhs[: len(tau)] = wp[:, axis]
+    for k, (t, order, value) in enumerate(extra):
+        m[len(tau) + k] = _boundary_row(basis, deg, order, t)
+        rhs[len(tau) + k] = value
+    return m, rhs
+
+
 def _solve_polynomial(wp, tau, start, end, basis, max_condition, check) -> VirtualPath:
     coefs, conds = [], []
     for a in range(3):
-        extra = _condition_rows(tau, start, end, a)
-        n = len(tau) + len(extra)
-        deg = n - 1
-        ops = _BASES[basis]
-        m = np.empty((n, deg + 1))
-        m[: len(tau)] = ops.vander(_map(tau, basis), deg)
-        rhs = np.empty(n)
-        rhs[: len(tau)] = wp[:, a]
-        for k, (t, order, value) in enumerate(extra):
-            m[len(tau) + k] = _boundary_row(basis, deg, order, t)
-            rhs[len(tau) + k] = value
+        m, rhs = _polynomial_system(wp, tau, start, end, basis, a)
+        n = len(rhs)
         cond = float(np.linalg.cond(m)) if check else float("nan")
         if check and (not np.isfinite(cond) or cond > max_condition):
             raise PlannerError(
@@ -367,6 +373,20 @@ def _grams_cached(key: bytes, orders: tuple[int, ...]) -> list[np.ndarray]:
     return out
 
 
+@lru_cache(maxsize=64)
+def velocity_weight(n_waypoints: int) -> float:
+    """The velocity-energy term's weight against the snap energy in the piecewise solve.
+
+    ``1e-9`` of the ratio of the two Gram matrices' largest entries on evenly spaced waypoint
+    parameters: relative to the snap term whatever the scale of ``tau``, and the same for every
+    ``tau`` of one waypoint count, so the path is a smooth function of ``tau``
+    (:mod:`planners.path_sensitivity` differentiates it) where a weight taken from the actual
+    Gram matrices would follow their largest entry from one piece to another.
+    """
+    h_snap, h_vel = _grams(_spline_knots(np.linspace(0.0, 1.0, n_waypoints)), (MAX_ORDER, 1))
+    return 1e-9 * float(np.abs(h_snap).max() / np.abs(h_vel).max())
+
+
 def _solve_piecewise(wp, tau, start, end, max_condition, check) -> VirtualPath:
     k = _SPLINE_DEGREE
     knots = _spline_knots(tau)
@@ -375,7 +395,7 @@ def _solve_piecewise(wp, tau, start, end, max_condition, check) -> VirtualPath:
     basis = BSpline(knots, eye, k)
     h_snap, h_vel = _grams(knots, (MAX_ORDER, 1))
     # a tiny velocity-energy term keeps the reduced Hessian definite where snap alone is flat
-    h = h_snap / np.abs(h_snap).max() + 1e-9 * h_vel / np.abs(h_vel).max()
+    h = (h_snap + velocity_weight(len(tau)) * h_vel) / np.abs(h_snap).max()
     pos_rows = basis(tau)
     boundary_rows = {(t, o): basis(np.array([t]), nu=o)[0]
                      for t in (0.0, 1.0) for o in range(1, MAX_ORDER + 1)}
@@ -465,7 +485,10 @@ def optimise_tau(
     """Choose the interior waypoint parameters minimising ``J`` (eq. 5.4) under eq. 5.5.
 
     SLSQP on the interior parameters with the ordering as linear inequality constraints
-    ``tau_{i+1} - tau_i >= min_gap`` (the thesis's ``L_w Xi_w <= b_w``, eq. 5.6). The start is
+    ``tau_{i+1} - tau_i >= min_gap`` (the thesis's ``L_w Xi_w <= b_w``, eq. 5.6), on ``log J``
+    with its exact gradient (:func:`planners.path_sensitivity.cost_gradient`): ``J`` falls by
+    orders of magnitude from a poor start, and on ``J`` itself the line search stalled at the
+    iteration limit in a local minimum that the BLAS kernel chose. The start is
     ``tau0`` when given (warm start, as the time-mapping loop does); a cold start tries uniform
     and chord-length spacing and keeps the better optimum.
     """
@@ -482,17 +505,33 @@ def optimise_tau(
     def full(x: np.ndarray) -> np.ndarray:
         return np.concatenate([[0.0], x, [1.0]])
 
+    last: dict = {}
+
+    def path_at(x: np.ndarray) -> VirtualPath | None:
+        """The path at ``x`` (the last one kept: the gradient follows its cost), or None."""
+        if last.get("x") is None or not np.array_equal(last["x"], x):
+            t = full(x)
+            path = None
+            if np.all(np.diff(t) > 0):
+                try:
+                    path = solve_path(wp, t, start, end, kind=kind, basis=basis,
+                                      check_condition=False)
+                except PlannerError:
+                    pass
+            last.update(x=np.array(x), path=path)
+        return last["path"]
+
     def cost(x: np.ndarray) -> float:
         nonlocal evals
         evals += 1
-        t = full(x)
-        if np.any(np.diff(t) <= 0):
-            return 1e30
-        try:
-            return solve_path(wp, t, start, end, kind=kind, basis=basis,
-                              check_condition=False).cost
-        except PlannerError:
-            return 1e30
+        path = path_at(x)
+        return 1e30 if path is None else path.cost
+
+    def log_gradient(x: np.ndarray) -> np.ndarray:
+        from planners.path_sensitivity import cost_gradient
+
+        path = path_at(x)
+        return np.zeros(len(x)) if path is None else cost_gradient(path) / path.cost
 
     first = solve_path(wp, tau0, start, end, kind=kind, basis=basis)
     if w == 2:
@@ -507,7 +546,6 @@ def optimise_tau(
             lw[i, i - 1] = -1.0
     bw = np.full(n + 1, min_gap)
     bw[-1] = min_gap - 1.0
-    scale = max(first.cost, 1e-12)
     starts = [tau0]
     if cold:
         # the cost has local minima (the thesis saw gradient methods stick): a cold start also
@@ -520,9 +558,10 @@ def optimise_tau(
     best = None
     for s0 in starts:
         res = minimize(
-            lambda x: cost(x) / scale,
+            lambda x: np.log(cost(x)),
             s0[1:-1],
             method="SLSQP",
+            jac=log_gradient,
             constraints=[{"type": "ineq", "fun": lambda x: lw @ x - bw, "jac": lambda x: lw}],
             bounds=[(min_gap, 1.0 - min_gap)] * n,
             options={"ftol": tol, "maxiter": max_iter},

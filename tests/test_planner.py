@@ -1,6 +1,7 @@
 import json
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -327,14 +328,16 @@ def test_plan_goes_round_a_sphere_and_refuses_one_over_a_gate():
 
 @pytest.mark.parametrize("thesis", [True, False])
 def test_an_unbounded_lap_is_refused_not_planned_at_zero_seconds(thesis):
+    """A straight line with free ends: both path kinds, whatever the solve's round-off."""
     data = {"name": "gateless", "start": {"position": [0.0, 0.0, 0.0]},
             "finish": {"position": [10.0, 0.0, -1.0]}}
-    if not thesis:  # the snap-minimal piecewise path bends: a real lap, never 0 s
-        assert plan(course_from_dict(data), PlanOptions(**FAST)).lap_time > 0.5
-        return
+    options = PlanOptions.thesis(**FAST) if thesis else PlanOptions(**FAST)
     with pytest.raises(PlannerError, match="no lower bound") as info:
-        plan(course_from_dict(data), PlanOptions.thesis(**FAST))
+        plan(course_from_dict(data), options)
     assert info.value.status == "unbounded"
+    # a speed bound bounds it: the lap is at least the length over the bound
+    r = plan(course_from_dict(data), replace(options, max_speed=5.0))
+    assert r.lap_time >= np.hypot(10.0, 1.0) / 5.0 - 1e-9
 
 
 def test_coefficient_path_stage_is_exact_converged_and_avoids_the_sphere():
