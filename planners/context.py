@@ -30,6 +30,7 @@ from planners.mapping import (
     mapping_basis,
 )
 from planners.options import PlanOptions
+from planners.path_sensitivity import velocity_heading_derivatives
 from planners.symbolic import SAMPLE_ROWS, sample_function
 from planners.virtual import VirtualPath, optimise_tau, solve_path, virtual_conditions
 from planners.wsa import WaypointSet, check_obstacles, select_waypoints
@@ -169,16 +170,11 @@ def _limit_rows(thrusts: np.ndarray, vel: np.ndarray, acc: np.ndarray, lam: np.n
     return np.where(np.isfinite(out), out, -1e6)
 
 
-#: central-difference step of the constraint Jacobians (error ~ eps^(2/3), against ~ eps^(1/2)
-#: for SLSQP's own forward differences: those left ~1e-4 relative error in the path columns,
-#: and where the path stages' line search then stopped was round-off's choice)
-_FD_STEP = float(np.finfo(float).eps ** (1 / 3))
-
-
 def _value_jacobian(ctx: _Context, kind: str, values: np.ndarray, cols: np.ndarray,
                     tau: np.ndarray, ders: tuple[np.ndarray, np.ndarray], *,
                     moving: np.ndarray | None = None, boundary: tuple[float, float] | None = None,
-                    d_paths: np.ndarray | None = None) -> np.ndarray:
+                    d_paths: np.ndarray | None = None, d_headings: np.ndarray | None = None
+                    ) -> np.ndarray:
     """``(rows, len(cols) [+ C])``: the exact Jacobian of the rows in the mapping values ``cols``.
 
     ``lambda``'s derivatives are linear in the values (the basis), so a column is the
@@ -187,27 +183,38 @@ def _value_jacobian(ctx: _Context, kind: str, values: np.ndarray, cols: np.ndarr
     boundary value that also scales eq. 6.9's path conditions: the path solve is linear in its
     conditions, so the path's derivative is the path solved through zero waypoints with the
     conditions' derivative, and the column adds the per-sample Jacobian in the path's
-    derivatives times it (a fixed heading only: a velocity heading would move with the path);
-    ``boundary`` is the path's ``(lambda(0), lambda(1))`` there (default ``ctx.lam``).
+    derivatives times it (and in the heading's, for a velocity heading, which follows the path:
+    :func:`planners.path_sensitivity.velocity_heading_derivatives`); ``boundary`` is the
+    path's ``(lambda(0), lambda(1))`` there (default ``ctx.lam``).
     ``d_paths`` ``(C, 4, N, 3)`` adds ``C`` columns after those, each a move of the path's
     derivatives (orders 1-4) on ``tau`` with the values held: the waypoint parameters'
-    (:func:`planners.path_sensitivity.tau_derivatives`), for a heading that does not move.
+    (:func:`planners.path_sensitivity.tau_derivatives`), with ``d_headings`` ``(C, 3, N)``
+    the heading's move (orders 0-2) where it follows the path.
     Rows that read as violated for a non-finite value (:func:`_limit_rows`) are constant: 0.
     """
     basis, _ = ctx.basis(kind, len(values), tau)  # (4, N, n_values)
     moved = np.flatnonzero(np.zeros(len(cols), bool) if moving is None else moving)
+    follows = ctx.options.heading == "velocity"
     # (16, N), (16, N, 4), and (16, N, 16) in the path's derivatives too where a column needs it
-    out, d_lam, d_pl = _sample_rows(ctx, basis, values, ders,
-                                    path=moved.size > 0 or d_paths is not None)
+    out, d_lam, d_pl, d_h = _sample_rows(ctx, basis, values, ders,
+                                         path=moved.size > 0 or d_paths is not None,
+                                         heading=follows and (moved.size > 0
+                                                              or d_headings is not None))
     d = np.einsum("knr,rnc->knc", d_lam, basis[:, :, cols])  # (16, N, C)
     n = len(tau)
     d_pos = None if d_pl is None else d_pl[:, :, :12].reshape(16, n, 4, 3)
     for c in moved:
-        d_path = _condition_derivative(ctx, int(cols[c]), tau, boundary)  # (4, N, 3)
-        d[:, :, c] += np.einsum("knra,rna->kn", d_pos, d_path)
+        d_path = _condition_path(ctx, int(cols[c]), boundary)
+        d[:, :, c] += np.einsum("knra,rna->kn", d_pos, d_path.derivatives(tau, 4)[1:5])
+        if follows:
+            d_head = velocity_heading_derivatives(ctx.path, tau, lambda s, p=d_path: p(s, 1)[None])
+            d[:, :, c] += np.einsum("knh,hn->kn", d_h, d_head[0])
     lam_rows = basis[0][:, cols]
     if d_paths is not None:
-        d = np.concatenate([d, np.einsum("knra,crna->knc", d_pos, d_paths)], axis=2)
+        d_extra = np.einsum("knra,crna->knc", d_pos, d_paths)
+        if d_headings is not None:
+            d_extra += np.einsum("knh,chn->knc", d_h, d_headings)
+        d = np.concatenate([d, d_extra], axis=2)
         lam_rows = np.concatenate([lam_rows, np.zeros((n, len(d_paths)))], axis=1)
     d_thrust = d[SAMPLE_ROWS["thrusts"]].transpose(1, 0, 2).reshape(4 * n, d.shape[2])
     jac = [-d_thrust, d_thrust]
@@ -224,12 +231,12 @@ def _value_jacobian(ctx: _Context, kind: str, values: np.ndarray, cols: np.ndarr
     return np.where(np.isfinite(jac), jac, 0.0)
 
 
-def _condition_derivative(ctx: _Context, col: int, tau: np.ndarray,
-                          boundary: tuple[float, float] | None = None) -> np.ndarray:
-    """``(4, N, 3)``: d/d(boundary value) of the path's derivatives (orders 1-4) on ``tau``.
+def _condition_path(ctx: _Context, col: int, boundary: tuple[float, float] | None = None
+                    ) -> VirtualPath:
+    """d/d(boundary value) of the path: the solve through zero waypoints, conditions' derivative.
 
-    ``col`` 0 is ``lambda(0)``, else ``lambda(1)``; the conditions are ``x^(r) lambda^r``, at
-    the path's ``boundary`` values (default ``ctx.lam``).
+    The solve is linear in its conditions. ``col`` 0 is ``lambda(0)``, else ``lambda(1)``; the
+    conditions are ``x^(r) lambda^r``, at the path's ``boundary`` values (default ``ctx.lam``).
     """
     path = ctx.path
     first = col == 0
@@ -242,60 +249,32 @@ def _condition_derivative(ctx: _Context, col: int, tau: np.ndarray,
         return np.where(np.isfinite(c), 0.0, np.nan)
 
     start, end = (d_cond, zero(path.end)) if first else (zero(path.start), d_cond)
-    d_path = solve_path(np.zeros_like(path.waypoints), path.tau, start, end,
-                        kind=ctx.options.path_kind, check_condition=False)
-    return d_path.derivatives(tau, 4)[1:5]
+    return solve_path(np.zeros_like(path.waypoints), path.tau, start, end,
+                      kind=ctx.options.path_kind, check_condition=False)
 
 
 def _sample_rows(ctx: _Context, basis: np.ndarray, values: np.ndarray,
-                 ders: tuple[np.ndarray, np.ndarray], *, path: bool = False
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+                 ders: tuple[np.ndarray, np.ndarray], *, path: bool = False,
+                 heading: bool = False
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
     """:func:`planners.symbolic.sample_function` and its Jacobian in ``lambda`` on the grid.
 
     With ``path`` also the Jacobian in the path's derivatives and ``lambda`` (about 3x the
-    cost: the stages' inner loop asks for it only for a boundary column), else None.
+    cost: the stages' inner loop asks for it only where the path moves), else None; with
+    ``heading`` the one in the heading's ``(16, N, 3)``, else None.
     """
     lam = np.einsum("rnj,j->rn", basis, values)
     n = lam.shape[1]
-    fun, jac, jac_pl = sample_function(ctx.vehicle, n)
+    fun, jac, jac_pl, jac_h = sample_function(ctx.vehicle, n)
     p = ders[0][1:5].transpose(0, 2, 1).reshape(12, n)
     args = (p, ders[1], lam)
     ctx.evaluations += 1
     out = np.asarray(fun(*args))
+    d_h = np.asarray(jac_h(*args)).reshape(16, n, 3) if heading else None
     if not path:
-        return out, np.asarray(jac(*args)).reshape(16, n, 4), None
+        return out, np.asarray(jac(*args)).reshape(16, n, 4), None, d_h
     d_pl = np.asarray(jac_pl(*args)).reshape(16, n, 16)
-    return out, d_pl[:, :, 12:], d_pl
-
-
-def _fd_columns(fun, x: np.ndarray, cols: np.ndarray, upper: np.ndarray | None = None,
-                lower: np.ndarray | None = None) -> np.ndarray:
-    """Central differences of ``fun`` in ``x[cols]``, two calls per column.
-
-    For the columns that move the path (see :func:`_fd_points`).
-    """
-    pairs = _fd_points(x, cols, upper, lower)
-    return np.stack([(fun(p) - fun(m)) / (p[j] - m[j]) for j, (p, m) in zip(cols, pairs,
-                                                                             strict=True)],
-                    axis=1)
-
-
-def _fd_points(x: np.ndarray, cols: np.ndarray, upper: np.ndarray | None = None,
-               lower: np.ndarray | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Central-difference pairs ``(x + h e_j, x - h e_j)`` for each ``j`` in ``cols``.
-
-    Where ``x + h`` would pass ``upper`` the pair is ``(x, x - h e_j)`` (backwards), where
-    ``x - h`` would pass ``lower`` it is ``(x + h e_j, x)`` (forwards).
-    """
-    out = []
-    for j in cols:
-        plus, minus = x.copy(), x.copy()
-        if upper is None or x[j] + _FD_STEP <= upper[j]:
-            plus[j] = x[j] + _FD_STEP
-        if lower is None or x[j] - _FD_STEP >= lower[j] or plus[j] == x[j]:
-            minus[j] = x[j] - _FD_STEP
-        out.append((plus, minus))
-    return out
+    return out, d_pl[:, :, 12:], d_pl, d_h
 
 
 def _check(ctx: _Context, mapping: Mapping) -> tuple[Feasibility, np.ndarray]:

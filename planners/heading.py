@@ -46,6 +46,8 @@ __all__ = [
     "fixed_heading",
     "velocity_angle",
     "hold_angle",
+    "hold_index",
+    "velocity_samples",
     "velocity_angle_rates",
     "velocity_heading",
     "optimise_heading",
@@ -94,25 +96,36 @@ def fixed_heading(yaw: float = 0.0) -> HeadingProfile:
 
 def velocity_angle(path: VirtualPath, tau: np.ndarray, *, rel_eps: float = 1e-6) -> np.ndarray:
     """Unwrapped planar velocity angle (eq. 5.17) on ``tau`` with the zero-velocity rule."""
+    where, moving = velocity_samples(path, tau, rel_eps=rel_eps)
+    v = path(where, 1)
+    return hold_angle(np.arctan2(v[..., 1], v[..., 0]), moving)
+
+
+def velocity_samples(path: VirtualPath, tau: np.ndarray, *, rel_eps: float = 1e-6
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Where :func:`velocity_angle` reads the velocity for each ``tau``, and whether it moves.
+
+    At rest (typically tau = 0 or 1) the direction of motion is still defined as a limit: it is
+    read just inside the domain. This keeps theta smooth where holding the neighbouring sample
+    (5.3.1's rule, :func:`hold_angle`, for what stays at rest) would leave a kink.
+    """
+    tau = np.asarray(tau, dtype=float)
+    where = tau.copy()
     v = path(tau, 1)
     speed = np.hypot(v[..., 0], v[..., 1])
-    ang = np.arctan2(v[..., 1], v[..., 0])
     thresh = rel_eps * max(float(speed.max()), 1e-300)
     moving = speed > thresh
     if not moving.any():
-        return np.zeros_like(tau)
-    # At rest (typically tau = 0 or 1) the direction of motion is still defined as a limit:
-    # take it just inside the domain. This keeps theta smooth where holding the neighbouring
-    # sample (5.3.1's rule, the fallback below) would leave a kink.
+        return where, moving
     for i in np.flatnonzero(~moving):
         step = 1e-4 if tau[i] < 0.5 else -1e-4
         for k in range(1, 4):
             vk = path(np.array([tau[i] + k * step]), 1)[0]
             if np.hypot(vk[0], vk[1]) > thresh:
-                ang[i] = np.arctan2(vk[1], vk[0])
+                where[i] = tau[i] + k * step
                 moving[i] = True
                 break
-    return hold_angle(ang, moving)
+    return where, moving
 
 
 def hold_angle(ang: np.ndarray, moving: np.ndarray) -> np.ndarray:
@@ -123,10 +136,15 @@ def hold_angle(ang: np.ndarray, moving: np.ndarray) -> np.ndarray:
     """
     if not moving.any():
         return np.zeros_like(ang)
-    idx = np.where(moving, np.arange(len(ang)), -1)
+    return np.unwrap(ang[hold_index(moving)])
+
+
+def hold_index(moving: np.ndarray) -> np.ndarray:
+    """The sample each one takes its angle from in :func:`hold_angle` (itself where moving)."""
+    idx = np.where(moving, np.arange(len(moving)), -1)
     idx = np.maximum.accumulate(idx)  # previous moving sample
     idx[idx < 0] = int(np.argmax(moving))  # none before: the next one
-    return np.unwrap(ang[idx])
+    return idx
 
 
 def velocity_angle_rates(vel: np.ndarray, acc: np.ndarray, jerk: np.ndarray,

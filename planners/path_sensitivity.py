@@ -20,12 +20,15 @@ matrices depend smoothly on ``tau``, so implicit differentiation gives the deriv
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import lru_cache
 
 import numpy as np
+from scipy.interpolate import make_interp_spline
 from scipy.sparse import coo_matrix
 from scipy.sparse.linalg import splu
 
+from planners.heading import hold_index, velocity_samples
 from planners.virtual import (
     _BASES,
     _KNOTS_PER_SEGMENT,
@@ -39,7 +42,7 @@ from planners.virtual import (
     velocity_weight,
 )
 
-__all__ = ["cost_gradient", "tau_derivatives"]
+__all__ = ["cost_gradient", "tau_derivatives", "velocity_heading_derivatives"]
 
 _DEG = _SPLINE_DEGREE
 _PIECES = _KNOTS_PER_SEGMENT + 1  # pieces per segment between two waypoints
@@ -57,6 +60,33 @@ def tau_derivatives(path: VirtualPath, t: np.ndarray, max_order: int = MAX_ORDER
     if max_order > 5:
         raise ValueError(f"max_order must be at most 5 for the piecewise kind (got {max_order})")
     return _piecewise(path, t, max_order)
+
+
+def velocity_heading_derivatives(path: VirtualPath, t: np.ndarray,
+                                 d_velocity: Callable[[np.ndarray], np.ndarray] | None = None,
+                                 samples: int = 2001) -> np.ndarray:
+    """``(C, 3, N)``: the moves of the velocity heading (orders 0-2 on ``t``) with the path's.
+
+    :func:`planners.heading.velocity_heading`, under ``C`` moves of the path.
+    ``d_velocity(s)`` gives the moves' ``d P'(s)`` ``(C, S, 3)`` (default: the interior waypoint
+    parameters', :func:`tau_derivatives`). The heading interpolates the planar velocity angle
+    on ``samples`` points (linear in those angles), each angle ``atan2(v_y, v_x)`` moving by
+    ``cross(v, dv) / |v|^2`` where it is read (:func:`planners.heading.velocity_samples`), a
+    held sample as the one it holds.
+    """
+    tau = np.linspace(0.0, 1.0, samples)
+    where, moving = velocity_samples(path, tau)
+    if d_velocity is None:
+        def d_velocity(s):
+            return tau_derivatives(path, s, max_order=1)[:, 1]
+    dv = d_velocity(where)
+    if not moving.any():
+        return np.zeros((dv.shape[0], 3, len(t)))
+    v = path(where, 1)
+    sp2 = np.where(moving, v[:, 0] ** 2 + v[:, 1] ** 2, 1.0)
+    d_angle = (v[:, 0] * dv[..., 1] - v[:, 1] * dv[..., 0]) / sp2
+    spline = make_interp_spline(tau, d_angle[:, hold_index(moving)].T, k=5)
+    return np.stack([spline(t, nu).T for nu in range(3)], axis=1)
 
 
 def cost_gradient(path: VirtualPath) -> np.ndarray:

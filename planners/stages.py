@@ -20,7 +20,6 @@ from scipy.optimize import minimize
 from planners.context import (
     _constraints,
     _Context,
-    _fd_columns,
     _value_jacobian,
 )
 from planners.errors import PlannerError
@@ -29,7 +28,7 @@ from planners.mapping import (
     make_mapping,
 )
 from planners.options import StageResult, _accept_tol
-from planners.path_sensitivity import tau_derivatives
+from planners.path_sensitivity import tau_derivatives, velocity_heading_derivatives
 from planners.virtual import solve_path
 
 #: restarts of the waypoint-parameter stage's SLSQP after a failed line search, and the least
@@ -196,25 +195,18 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
                                status="infeasible")
         n_rows = len(_constraints(f_start, m_start, ctx.limits))
         idx = np.flatnonzero(free)
-        # columns that move the boundary values re-solve the path: one call each; the others
-        # share one batched pass
+        # columns that move the boundary values also move the path (and a velocity heading)
         moving = moves_boundary & ((idx == 0) | (idx == len(values) - 1))
 
         def cjac(x):
             v = build(x)
-            if min(v[0], v[-1]) <= 0:
-                return _fd_columns(cons, x, np.arange(len(x)))
-            jac = np.empty((n_rows, len(x)))
-            exact = ~moving if opt.heading == "velocity" else np.ones(len(x), dtype=bool)
-            if not exact.all():  # the velocity heading moves with the path: differences
-                jac[:, ~exact] = _fd_columns(cons, x, np.flatnonzero(~exact))
+            if min(v[0], v[-1]) <= 0:  # an invalid point's rows are constant (see cons)
+                return np.zeros((n_rows, len(x)))
             if moves_boundary:
                 ctx.set_boundary(v[0], v[-1], reoptimise=False)  # x's path
             ders = ctx.ders if tau_extra is None else (ctx.path.derivatives(tau, 4),
                                                        ctx.heading.derivatives(tau, 2))
-            jac[:, exact] = _value_jacobian(ctx, kind, v, idx[exact], tau, ders,
-                                            moving=moving[exact])
-            return jac
+            return _value_jacobian(ctx, kind, v, idx, tau, ders, moving=moving)
 
         weights = ctx.basis(kind, len(values), ctx.tau)[1][free]  # T = w @ values
         res = minimize(fun, x0, method="SLSQP", jac=lambda x: weights,
@@ -341,9 +333,6 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
     order_jac[np.arange(1, nt + 1), nv + np.arange(nt)] = -1.0
     moving = np.zeros(nv, dtype=bool)
     moving[[0, -1]] = ctx.depends_on_lambda  # boundary values that scale eq. 6.9's conditions
-    exact = keep_heading is not None or opt.heading == "fixed"  # else the heading moves too
-    upper = np.r_[np.full(nv, np.inf), np.full(nt, 1.0 - gap)]
-    lower = np.r_[np.full(nv, 1e-3), np.full(nt, gap)]
 
     def cjac(x):
         """Exact: the values' columns, the waypoint parameters' through the path solve."""
@@ -356,11 +345,12 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
             v = use(x)
         except (PlannerError, ValueError):
             return jac
-        if not exact:  # a velocity heading moves with the path: differences
-            return _fd_columns(cons, x, np.arange(len(x)), upper, lower)
         d_paths = tau_derivatives(ctx.path, ctx.tau)[:, 1:5]
+        d_headings = (velocity_heading_derivatives(ctx.path, ctx.tau)
+                      if opt.heading == "velocity" else None)
         jac[:n_rows] = _value_jacobian(ctx, kind, v, np.arange(nv), ctx.tau, ctx.ders,
-                                       moving=moving, boundary=(v[0], v[-1]), d_paths=d_paths)
+                                       moving=moving, boundary=(v[0], v[-1]), d_paths=d_paths,
+                                       d_headings=d_headings)
         return jac
 
     weights = np.r_[ctx.basis(kind, nv, ctx.tau)[1], np.zeros(nt)]  # T = w @ values
@@ -443,8 +433,7 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
                                bool(res.success),
                                f"SLSQP ftol 1e-9, {counts['iterations']} iterations in "
                                f"{counts['runs']} runs of at most {opt.max_iter}, "
-                               + ("exact Jacobian" if exact else
-                                  "central-difference Jacobian (velocity heading)"))
+                               + "exact Jacobian")
 
 
 def _heuristic(ctx: _Context, values: np.ndarray, name: str, first: bool

@@ -42,8 +42,8 @@ def sample_function(vehicle: Vehicle, n: int = 1):
 
     ``p`` is ``(12,)``: the virtual path's derivatives of orders 1-4 (3 each, in order), ``h``
     ``(3,)`` the heading and its first two tau-derivatives, ``l`` ``(4,)`` ``lambda`` and its
-    first three; the output's rows are :data:`SAMPLE_ROWS`. Returns ``(f, df/dl, df/d(p, l))``
-    (``(16, 4)`` and ``(16, 16)`` per sample), mapped over
+    first three; the output's rows are :data:`SAMPLE_ROWS`. Returns ``(f, df/dl, df/d(p, l),
+    df/dh)`` (``(16, 4)``, ``(16, 16)`` and ``(16, 3)`` per sample), mapped over
     ``n`` samples (inputs and outputs side by side in columns), cached per vehicle and ``n``.
     """
     key = (vehicle.mass, vehicle.gravity, np.asarray(vehicle.inertia, float).tobytes(),
@@ -59,7 +59,8 @@ def sample_function(vehicle: Vehicle, n: int = 1):
         _SAMPLE_CACHE[key] = (
             ca.Function("sample", [p, h, lam], [out]),
             ca.Function("sample_dl", [p, h, lam], [ca.jacobian(out, lam)]),
-            ca.Function("sample_dpl", [p, h, lam], [ca.jacobian(out, ca.vertcat(p, lam))]))
+            ca.Function("sample_dpl", [p, h, lam], [ca.jacobian(out, ca.vertcat(p, lam))]),
+            ca.Function("sample_dh", [p, h, lam], [ca.jacobian(out, h)]))
     if (key, n) not in _SAMPLE_CACHE:
         if len(_SAMPLE_CACHE) > 32:
             _SAMPLE_CACHE.clear()

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from planners.path_sensitivity import cost_gradient, tau_derivatives
+from planners.heading import velocity_heading
+from planners.path_sensitivity import cost_gradient, tau_derivatives, velocity_heading_derivatives
 from planners.virtual import solve_path
 from tests.test_virtual import END, START, WP
 from tests.test_virtual import TAU_THESIS as TAU
@@ -56,3 +57,14 @@ def test_max_order_is_checked():
     path = solve_path(WP, TAU, START, END, kind="piecewise")
     with pytest.raises(ValueError, match="max_order"):
         tau_derivatives(path, GRID, max_order=6)
+
+
+@pytest.mark.parametrize("kind", ["polynomial", "piecewise"])
+def test_velocity_heading_moves_match_central_differences(kind):
+    """The velocity heading (orders 0-2) under the waypoint parameters' moves."""
+    path = solve_path(WP, TAU, START, END, kind=kind)
+    exact = velocity_heading_derivatives(path, GRID)
+    fd = _differences(kind, lambda p: velocity_heading(p).derivatives(GRID, 2))
+    for r in range(3):
+        np.testing.assert_allclose(exact[:, r], fd[:, r], rtol=0,
+                                   atol=1e-5 * np.abs(fd[:, r]).max())
