@@ -32,7 +32,8 @@ from planners.heading import (
     velocity_angle,
     velocity_heading,
 )
-from planners.virtual import TauResult, VirtualPath, optimise_tau, solve_path, virtual_conditions
+from planners.tau import TauResult, optimise_tau
+from planners.virtual import VirtualPath, solve_path, virtual_conditions
 from planners.wsa import WaypointSet, centre_waypoints, select_waypoints, simple_waypoints
 
 __all__ = [

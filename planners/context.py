@@ -32,7 +32,8 @@ from planners.mapping import (
 from planners.options import PlanOptions
 from planners.path_sensitivity import velocity_heading_derivatives
 from planners.symbolic import SAMPLE_ROWS, sample_function
-from planners.virtual import VirtualPath, optimise_tau, solve_path, virtual_conditions
+from planners.tau import optimise_tau
+from planners.virtual import VirtualPath, solve_path, virtual_conditions
 from planners.wsa import WaypointSet, check_obstacles, select_waypoints
 from quadrace_env.course import Course
 from quadrace_env.vehicle import Vehicle, load_vehicle

@@ -32,8 +32,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from planners.errors import PlannerError
+from planners.tau import optimise_tau
 from planners.threads import single_threaded
-from planners.virtual import Basis, Kind, VirtualPath, optimise_tau
+from planners.virtual import Basis, Kind, VirtualPath
 from quadrace_env.course import Course
 
 __all__ = ["WaypointSet", "select_waypoints", "simple_waypoints", "centre_waypoints",

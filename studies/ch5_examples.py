@@ -20,7 +20,8 @@ import numpy as np
 
 from planners.heading import optimise_heading
 from planners.random_paths import random_planar_waypoints
-from planners.virtual import optimise_tau, solve_path
+from planners.tau import optimise_tau
+from planners.virtual import solve_path
 from planners.wsa import centre_waypoints, select_waypoints, simple_waypoints
 from quadrace_env.course import load_course
 

@@ -30,7 +30,7 @@ import numpy as np
 from planners.errors import PlannerError
 from planners.heading import optimise_heading
 from planners.random_paths import random_planar_waypoints
-from planners.virtual import optimise_tau
+from planners.tau import optimise_tau
 from quadrace_env.cli import ArgumentParser, add_run_folder, at_least, positive_float, report_errors
 from quadrace_env.distributed import map_tasks
 from quadrace_env.io import atomic_write_json, resume_checkpoint, save_figure

@@ -25,7 +25,8 @@ from planners.errors import PlannerError
 from planners.mapping import boundary_mapping
 from planners.planner import PlanOptions, _optimise, _stage1, make_context
 from planners.random_paths import random_planar_waypoints
-from planners.virtual import optimise_tau, virtual_conditions
+from planners.tau import optimise_tau
+from planners.virtual import virtual_conditions
 from planners.wsa import centre_waypoints
 from quadrace_env.cli import ArgumentParser, add_run_folder, at_least, report_errors
 from quadrace_env.course import course_from_dict

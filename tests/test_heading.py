@@ -12,7 +12,8 @@ from planners.heading import (
     velocity_heading,
 )
 from planners.random_paths import random_planar_waypoints
-from planners.virtual import optimise_tau, solve_path
+from planners.tau import optimise_tau
+from planners.virtual import solve_path
 
 TOL = 0.2618
 

@@ -273,8 +273,8 @@ def test_every_planning_entry_point_runs_with_one_blas_thread(monkeypatch):
     from planners.direct import refine_min_time
     from planners.heading import optimise_heading
     from planners.optimal import solve_multistart, solve_time_optimal
+    from planners.tau import optimise_tau
     from planners.threads import _casadi_openblas
-    from planners.virtual import optimise_tau
     from planners.wsa import centre_waypoints, select_waypoints, simple_waypoints
 
     seen = []

@@ -4,7 +4,8 @@ from scipy.integrate import simpson
 
 from planners.errors import PlannerError
 from planners.random_paths import random_planar_waypoints
-from planners.virtual import optimise_tau, solve_path, virtual_conditions
+from planners.tau import optimise_tau
+from planners.virtual import solve_path, virtual_conditions
 
 # Thesis 5.1.4 (Tables 5.1, 5.2): a planar example
 WP = np.array([[0, 5, 0], [0, 4, 0], [1, 3, 0], [4, 6, 0], [5, 5, 0.0]])
