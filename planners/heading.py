@@ -96,14 +96,13 @@ def fixed_heading(yaw: float = 0.0) -> HeadingProfile:
 
 def velocity_angle(path: VirtualPath, tau: np.ndarray, *, rel_eps: float = 1e-6) -> np.ndarray:
     """Unwrapped planar velocity angle (eq. 5.17) on ``tau`` with the zero-velocity rule."""
-    where, moving = velocity_samples(path, tau, rel_eps=rel_eps)
-    v = path(where, 1)
+    _, v, moving = velocity_samples(path, tau, rel_eps=rel_eps)
     return hold_angle(np.arctan2(v[..., 1], v[..., 0]), moving)
 
 
 def velocity_samples(path: VirtualPath, tau: np.ndarray, *, rel_eps: float = 1e-6
-                     ) -> tuple[np.ndarray, np.ndarray]:
-    """Where :func:`velocity_angle` reads the velocity for each ``tau``, and whether it moves.
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(where, velocity, moving)``: where :func:`velocity_angle` reads each ``tau``'s velocity.
 
     At rest (typically tau = 0 or 1) the direction of motion is still defined as a limit: it is
     read just inside the domain. This keeps theta smooth where holding the neighbouring sample
@@ -116,16 +115,16 @@ def velocity_samples(path: VirtualPath, tau: np.ndarray, *, rel_eps: float = 1e-
     thresh = rel_eps * max(float(speed.max()), 1e-300)
     moving = speed > thresh
     if not moving.any():
-        return where, moving
+        return where, v, moving
     for i in np.flatnonzero(~moving):
         step = 1e-4 if tau[i] < 0.5 else -1e-4
         for k in range(1, 4):
             vk = path(np.array([tau[i] + k * step]), 1)[0]
             if np.hypot(vk[0], vk[1]) > thresh:
-                where[i] = tau[i] + k * step
+                where[i], v[i] = tau[i] + k * step, vk
                 moving[i] = True
                 break
-    return where, moving
+    return where, v, moving
 
 
 def hold_angle(ang: np.ndarray, moving: np.ndarray) -> np.ndarray:

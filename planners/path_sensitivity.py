@@ -75,14 +75,13 @@ def velocity_heading_derivatives(path: VirtualPath, t: np.ndarray,
     held sample as the one it holds.
     """
     tau = np.linspace(0.0, 1.0, samples)
-    where, moving = velocity_samples(path, tau)
+    where, v, moving = velocity_samples(path, tau)
     if d_velocity is None:
         def d_velocity(s):
             return tau_derivatives(path, s, max_order=1)[:, 1]
     dv = d_velocity(where)
     if not moving.any():
         return np.zeros((dv.shape[0], 3, len(t)))
-    v = path(where, 1)
     sp2 = np.where(moving, v[:, 0] ** 2 + v[:, 1] ** 2, 1.0)
     d_angle = (v[:, 0] * dv[..., 1] - v[:, 1] * dv[..., 0]) / sp2
     spline = make_interp_spline(tau, d_angle[:, hold_index(moving)].T, k=5)

@@ -417,11 +417,15 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
 
     res, x_end, note = search(x0)
     v, feasible, settled = settle(x_end)
-    msg = str(res.message) + note + settled
-    if feasible and not res.success:
-        res, x_end, note = search(np.r_[v, x_end[nv:]])
-        v, feasible, settled = settle(x_end)
-        msg += f"; from the restored point: {res.message}{note}{settled}"
+    msg, converged = str(res.message) + note + settled, bool(res.success)
+    if feasible and not converged:
+        res2, x_end2, note = search(np.r_[v, x_end[nv:]])
+        v2, feasible2, settled = settle(x_end2)
+        msg += f"; from the restored point: {res2.message}{note}{settled}"
+        if feasible2:
+            v, converged = v2, bool(res2.success)
+        else:  # back to the first run's settled point
+            v, feasible, _ = settle(x_end)
     accepted = feasible and ctx.mapping(kind, v).duration < fun(x0)
     if accepted:
         values = v
@@ -430,7 +434,7 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
         msg += " (rejected: kept the previous path)"
     return values, StageResult("path", ctx.mapping(kind, values).duration,
                                time.perf_counter() - t0, ctx.evaluations - n_eval0, msg,
-                               bool(res.success),
+                               converged,
                                f"SLSQP ftol 1e-9, {counts['iterations']} iterations in "
                                f"{counts['runs']} runs of at most {opt.max_iter}, "
                                + "exact Jacobian")
