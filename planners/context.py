@@ -208,7 +208,8 @@ def _value_jacobian(ctx: _Context, kind: str, values: np.ndarray, cols: np.ndarr
         d_path = _condition_path(ctx, int(cols[c]), boundary)
         d[:, :, c] += np.einsum("knra,rna->kn", d_pos, d_path.derivatives(tau, 4)[1:5])
         if follows:
-            d_head = velocity_heading_derivatives(ctx.path, tau, lambda s, p=d_path: p(s, 1)[None])
+            d_head = velocity_heading_derivatives(
+                ctx.path, tau, lambda s, r, p=d_path: p.derivatives(s, r)[None])
             d[:, :, c] += np.einsum("knh,hn->kn", d_h, d_head[0])
     lam_rows = basis[0][:, cols]
     if d_paths is not None:

@@ -7,9 +7,11 @@ Three modes, each a :class:`HeadingProfile` giving ``theta`` and its tau-derivat
 ``fixed``
     A constant yaw (default 0, i.e. ``b1d = [1, 0, 0]``).
 ``velocity``
-    The planar velocity angle ``atan2(v2, v1)`` (eq. 5.17), unwrapped; where the planar speed is
-    zero the previous non-zero angle is held, or the next one where none came before (5.3.1).
-    Derivatives come from a quintic interpolating spline through dense samples.
+    The planar velocity angle ``atan2(v2, v1)`` (eq. 5.17), unwrapped. At a start or finish at
+    rest it is the limit direction, from the velocity's Taylor series (:func:`velocity_samples`);
+    where the planar speed is otherwise zero the previous non-zero angle is held, or the next
+    one where none came before (5.3.1). Derivatives come from a quintic interpolating spline
+    through dense samples.
 ``optimised``
     A clamped B-spline of order ``n = 7`` (degree 6: smooth to the fourth derivative) that stays
     within ``+-theta_tol`` of the unwrapped velocity angle (eqs. 5.19-5.20) and minimises
@@ -30,6 +32,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from math import factorial
 from typing import Literal
 
 import numpy as np
@@ -48,6 +51,8 @@ __all__ = [
     "hold_angle",
     "hold_index",
     "velocity_samples",
+    "motion_directions",
+    "rest_orders",
     "velocity_angle_rates",
     "velocity_heading",
     "optimise_heading",
@@ -96,35 +101,81 @@ def fixed_heading(yaw: float = 0.0) -> HeadingProfile:
 
 def velocity_angle(path: VirtualPath, tau: np.ndarray, *, rel_eps: float = 1e-6) -> np.ndarray:
     """Unwrapped planar velocity angle (eq. 5.17) on ``tau`` with the zero-velocity rule."""
-    _, v, moving = velocity_samples(path, tau, rel_eps=rel_eps)
-    return hold_angle(np.arctan2(v[..., 1], v[..., 0]), moving)
+    u, moving = velocity_samples(path, tau, rel_eps=rel_eps)
+    return hold_angle(np.arctan2(u[..., 1], u[..., 0]), moving)
+
+
+REST_WINDOW = 0.005  # tau this close to a rest end reads its direction from the Taylor series
 
 
 def velocity_samples(path: VirtualPath, tau: np.ndarray, *, rel_eps: float = 1e-6
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(where, velocity, moving)``: where :func:`velocity_angle` reads each ``tau``'s velocity.
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """``(directions, moving)``: a vector along the planar velocity at each ``tau``.
 
-    At rest (typically tau = 0 or 1) the direction of motion is still defined as a limit: it is
-    read just inside the domain. This keeps theta smooth where holding the neighbouring sample
-    (5.3.1's rule, :func:`hold_angle`, for what stays at rest) would leave a kink.
+    Near an end where the conditions pin the first ``m`` planar orders to zero (a start at
+    rest), the velocity is of size ``s^m`` and below ``s ~ 1e-3`` mostly round-off of the
+    solve, so its angle there would follow the BLAS kernel. Within :data:`REST_WINDOW` of such
+    an end the vector is the velocity's exact Taylor series over ``s^m / m!`` with the pinned
+    terms left out (:func:`motion_directions`): the same direction, defined at rest too (the
+    first free derivative's) and smooth in the path. ``moving`` is False where even that
+    vector is round-off (5.3.1's rule, :func:`hold_angle`, then holds a neighbour's angle).
     """
     tau = np.asarray(tau, dtype=float)
-    where = tau.copy()
-    v = path(tau, 1)
-    speed = np.hypot(v[..., 0], v[..., 1])
-    thresh = rel_eps * max(float(speed.max()), 1e-300)
-    moving = speed > thresh
-    if not moving.any():
-        return where, v, moving
-    for i in np.flatnonzero(~moving):
-        step = 1e-4 if tau[i] < 0.5 else -1e-4
-        for k in range(1, 4):
-            vk = path(np.array([tau[i] + k * step]), 1)[0]
-            if np.hypot(vk[0], vk[1]) > thresh:
-                where[i], v[i] = tau[i] + k * step, vk
-                moving[i] = True
-                break
-    return where, v, moving
+    u = motion_directions(path, tau)
+    size = np.hypot(u[..., 0], u[..., 1])
+    moving = np.zeros(tau.shape, bool)
+    near = np.zeros(tau.shape, bool)
+    for _, _, _, idx in _rest_windows(path, tau):
+        moving[idx] = size[idx] > rel_eps * max(float(size[idx].max()), 1e-300)
+        near[idx] = True
+    far = ~near
+    if far.any():
+        moving[far] = size[far] > rel_eps * max(float(size[far].max()), 1e-300)
+    return u, moving
+
+
+def motion_directions(path: VirtualPath, tau: np.ndarray, derivatives=None) -> np.ndarray:
+    """``(..., N, 3)``: :func:`velocity_samples`'s direction vectors, linear in the path.
+
+    ``derivatives(s, r)`` gives ``P, ..., P^(r)`` on ``s`` ``(..., r + 1, len(s), 3)``
+    (default: ``path``'s own); a move of the path's derivatives gives the vectors' move.
+    Away from a rest end the vector is ``P'``; within the window of an end ``t0`` with ``m``
+    pinned orders it is ``sign^m sum_{k > m} sigma^(k-1-m) m! / (k-1)! P^(k)(t0)``,
+    ``sigma = tau - t0`` (exact: the window lies in one polynomial piece).
+    """
+    tau = np.asarray(tau, dtype=float)
+    if derivatives is None:
+        def derivatives(s, r):
+            return path.derivatives(s, r)
+    u = np.array(derivatives(tau, 1)[..., 1, :, :])
+    for t0, m, top, idx in _rest_windows(path, tau):
+        d = derivatives(np.array([t0]), top)[..., m + 1:, 0, :]  # (..., top - m, 3)
+        k = np.arange(m + 1, top + 1)
+        sigma = tau[idx][:, None] - t0
+        fact = np.array([factorial(m) / factorial(j - 1) for j in k])
+        coef = sigma ** (k - 1 - m) * fact * (1.0 if t0 == 0.0 else -1.0) ** m
+        u[..., idx, :] = np.einsum("nk,...ka->...na", coef, d)
+    return u
+
+
+def rest_orders(path: VirtualPath) -> tuple[int, int]:
+    """How many leading orders (1, 2, ...) the conditions pin to zero in the plane, per end."""
+    def count(cond):
+        pinned = np.all(cond[:, :2] == 0.0, axis=1)  # NaN (free) is not pinned
+        return int(np.argmin(pinned)) if not pinned.all() else len(pinned)
+    return count(path.start), count(path.end)
+
+
+def _rest_windows(path: VirtualPath, tau: np.ndarray):
+    """``(t0, m, top, indices)`` per rest end: its pinned orders, the path's degree, samples."""
+    top = max(path.degrees)
+    width = min(REST_WINDOW, *path.end_pieces)  # inside the end pieces: the series is exact
+    out = []
+    for t0, m in zip((0.0, 1.0), rest_orders(path), strict=True):
+        idx = np.flatnonzero(np.abs(tau - t0) <= width)
+        if m > 0 and idx.size:
+            out.append((t0, m, top, idx))
+    return out
 
 
 def hold_angle(ang: np.ndarray, moving: np.ndarray) -> np.ndarray:

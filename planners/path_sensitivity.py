@@ -28,7 +28,7 @@ from scipy.interpolate import make_interp_spline
 from scipy.sparse import coo_matrix
 from scipy.sparse.linalg import splu
 
-from planners.heading import hold_index, velocity_samples
+from planners.heading import hold_index, motion_directions, velocity_samples
 from planners.virtual import (
     _BASES,
     _KNOTS_PER_SEGMENT,
@@ -51,39 +51,41 @@ _PIECES = _KNOTS_PER_SEGMENT + 1  # pieces per segment between two waypoints
 def tau_derivatives(path: VirtualPath, t: np.ndarray, max_order: int = MAX_ORDER) -> np.ndarray:
     """``(W - 2, max_order + 1, N, 3)``: ``d P^(r)(t_n) / d tau_j`` for the interior ``tau_j``.
 
-    ``t`` is held fixed (the feasibility grid); ``max_order`` at most 5 for the piecewise kind
-    (its fifth derivative is the last one continuous across every break).
+    ``t`` is held fixed (the feasibility grid). For the piecewise kind ``max_order`` is at most
+    7, the degree; orders 6 and 7 jump at the breaks (a break reads the piece after it).
     """
     t = np.asarray(t, dtype=float)
     if path.kind == "polynomial":
         return _polynomial(path, t, max_order)
-    if max_order > 5:
-        raise ValueError(f"max_order must be at most 5 for the piecewise kind (got {max_order})")
+    if max_order > _DEG:
+        raise ValueError(f"max_order must be at most {_DEG} for the piecewise kind "
+                         f"(got {max_order})")
     return _piecewise(path, t, max_order)
 
 
 def velocity_heading_derivatives(path: VirtualPath, t: np.ndarray,
-                                 d_velocity: Callable[[np.ndarray], np.ndarray] | None = None,
-                                 samples: int = 2001) -> np.ndarray:
+                                 d_derivatives: Callable[[np.ndarray, int], np.ndarray]
+                                 | None = None, samples: int = 2001) -> np.ndarray:
     """``(C, 3, N)``: the moves of the velocity heading (orders 0-2 on ``t``) with the path's.
 
     :func:`planners.heading.velocity_heading`, under ``C`` moves of the path.
-    ``d_velocity(s)`` gives the moves' ``d P'(s)`` ``(C, S, 3)`` (default: the interior waypoint
-    parameters', :func:`tau_derivatives`). The heading interpolates the planar velocity angle
-    on ``samples`` points (linear in those angles), each angle ``atan2(v_y, v_x)`` moving by
-    ``cross(v, dv) / |v|^2`` where it is read (:func:`planners.heading.velocity_samples`), a
-    held sample as the one it holds.
+    ``d_derivatives(s, r)`` gives the moves of ``P, ..., P^(r)`` on ``s`` ``(C, r + 1, S, 3)``
+    (default: the interior waypoint parameters', :func:`tau_derivatives`). The heading
+    interpolates the planar direction angles on ``samples`` points (linear in those angles),
+    each ``atan2(u_y, u_x)`` moving by ``cross(u, du) / |u|^2`` with ``u`` the direction vector
+    of :func:`planners.heading.velocity_samples` (the velocity, or its Taylor series near a
+    rest end) and ``du`` its move; a held sample moves as the one it holds.
     """
     tau = np.linspace(0.0, 1.0, samples)
-    where, v, moving = velocity_samples(path, tau)
-    if d_velocity is None:
-        def d_velocity(s):
-            return tau_derivatives(path, s, max_order=1)[:, 1]
-    dv = d_velocity(where)
+    u, moving = velocity_samples(path, tau)
+    if d_derivatives is None:
+        def d_derivatives(s, r):
+            return tau_derivatives(path, s, max_order=r)
+    du = motion_directions(path, tau, d_derivatives)  # (C, S, 3)
     if not moving.any():
-        return np.zeros((dv.shape[0], 3, len(t)))
-    sp2 = np.where(moving, v[:, 0] ** 2 + v[:, 1] ** 2, 1.0)
-    d_angle = (v[:, 0] * dv[..., 1] - v[:, 1] * dv[..., 0]) / sp2
+        return np.zeros((du.shape[0], 3, len(t)))
+    sp2 = np.where(moving, u[:, 0] ** 2 + u[:, 1] ** 2, 1.0)
+    d_angle = (u[:, 0] * du[..., 1] - u[:, 1] * du[..., 0]) / sp2
     spline = make_interp_spline(tau, d_angle[:, hold_index(moving)].T, k=5)
     return np.stack([spline(t, nu).T for nu in range(3)], axis=1)
 

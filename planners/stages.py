@@ -36,6 +36,10 @@ from planners.virtual import solve_path
 PATH_RESTARTS = 6
 PATH_RESTART_GAIN = 1e-6
 
+#: the path stage's fallback iterate may miss a row by this much (N, or m/s, m/s^2): the values'
+#: restore that follows puts it back inside
+ITERATE_SLACK = 0.05
+
 
 def _straight_and_free(ctx: _Context) -> bool:
     """Whether the path is a straight line at constant virtual speed with nothing to bound it.
@@ -174,9 +178,15 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
 
     x0 = values[free]
 
+    best = {"x": None, "lap": np.inf}  # the fastest iterate inside every row
+
     def record(xk, *_):
+        xk = np.array(xk)
         if history is not None:
-            history.append(ctx.mapping(kind, build(np.asarray(xk))).duration)
+            history.append(ctx.mapping(kind, build(xk)).duration)
+        m_k, f_k = feas_of(xk)
+        if m_k is not None and m_k.duration < best["lap"] and f_k.cost <= _accept_tol(opt):
+            best.update(x=xk, lap=m_k.duration)
 
     if opt.solver == "slsqp":
         def fun(x):
@@ -209,13 +219,32 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
             return _value_jacobian(ctx, kind, v, idx, tau, ders, moving=moving)
 
         weights = ctx.basis(kind, len(values), ctx.tau)[1][free]  # T = w @ values
-        res = minimize(fun, x0, method="SLSQP", jac=lambda x: weights,
-                       bounds=[(1e-3, None)] * int(free.sum()),
-                       constraints=[{"type": "ineq", "fun": cons, "jac": cjac}],
-                       options={"maxiter": opt.max_iter, "ftol": 1e-9}, callback=record)
+        # as in the path stage, a failed line search (8) or an incompatible linearisation (4)
+        # far from the optimum is a stale BFGS estimate: restart where it stopped while that
+        # shortens the lap
+        laps, runs, iterations, x_run = [], 0, 0, x0
+        while True:
+            res = minimize(fun, x_run, method="SLSQP", jac=lambda x: weights,
+                           bounds=[(1e-3, None)] * int(free.sum()),
+                           constraints=[{"type": "ineq", "fun": cons, "jac": cjac}],
+                           options={"maxiter": opt.max_iter, "ftol": 1e-9}, callback=record)
+            runs, iterations = runs + 1, iterations + res.nit
+            laps.append(min(float(res.fun), best["lap"]))
+            if (res.status not in (4, 8) or runs > PATH_RESTARTS
+                    or (runs > 1 and laps[-2] - laps[-1] <= PATH_RESTART_GAIN * laps[-1])):
+                break
+            m_r, f_r = feas_of(res.x)
+            inside = m_r is not None and f_r.cost <= ITERATE_SLACK
+            x_run = res.x if inside or best["x"] is None else best["x"]
         x = res.x
         msg = str(res.message)
-        solver = f"SLSQP ftol 1e-9, {res.nit}/{opt.max_iter} iterations"
+        solver = (f"SLSQP ftol 1e-9, {iterations} iterations in {runs} runs of at most "
+                  f"{opt.max_iter}")
+        converged = bool(res.success)
+        m_x, f_x = feas_of(x)
+        if best["x"] is not None and not (m_x is not None and f_x.cost <= _accept_tol(opt)):
+            x, converged = best["x"], False  # not the point SLSQP converged to
+            msg += f" (ended outside the constraints: its fastest feasible iterate, {best['lap']:.3f} s)"
     else:
         def jm(x):
             m, feas = feas_of(x)
@@ -230,7 +259,7 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
                                 "xtol": 1e-4, "ftol": 1e-9},
                        callback=record)
         x = res.x
-        msg = str(res.message)
+        msg, converged = str(res.message), bool(res.success)
         solver = f"Powell xtol 1e-4 ftol 1e-9, {res.nit}/{opt.max_iter} iterations"
         # the penalty optimum may violate the limits slightly (5.3.2, 6.2.1): stretch it in
         # time, free values only, by the smallest factor that makes it feasible again
@@ -261,17 +290,14 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
         final = build(x)
     else:
         final = values
+        converged = converged and ok_c  # an infeasible optimum is not a converged stage
         msg += " (kept the start: the optimum was not better)"
     if moves_boundary:
         ctx.set_boundary(final[0], final[-1], reoptimise=False)
     m = ctx.mapping(kind, final)
     return final, StageResult(name, m.duration, time.perf_counter() - t0,
-                              ctx.evaluations - n_eval0, msg, bool(res.success), solver)
+                              ctx.evaluations - n_eval0, msg, converged, solver)
 
-
-#: the path stage's fallback iterate may miss a row by this much (N, or m/s, m/s^2): the values'
-#: restore that follows puts it back inside
-ITERATE_SLACK = 0.05
 
 
 def _optimise_path(ctx: _Context, values: np.ndarray, kind: str

@@ -133,6 +133,15 @@ class VirtualPath:
             return (_SPLINE_DEGREE,) * 3
         return tuple(len(c[0]) - 1 for c in self._coefs)
 
+    @property
+    def end_pieces(self) -> tuple[float, float]:
+        """Lengths in tau of the first and the last polynomial piece."""
+        if self.kind == "polynomial":
+            return 1.0, 1.0
+        pieces = _KNOTS_PER_SEGMENT + 1
+        return (float(self.tau[1] - self.tau[0]) / pieces,
+                float(self.tau[-1] - self.tau[-2]) / pieces)
+
     def derivatives(self, tau: np.ndarray | float, max_order: int = MAX_ORDER) -> np.ndarray:
         """``(max_order + 1,) + shape(tau) + (3,)``: ``P, P', ..., P^(max_order)`` at ``tau``."""
         t = np.asarray(tau, dtype=float)
@@ -145,6 +154,8 @@ class VirtualPath:
         ops = _BASES[self.basis]
         x = _map(t, self.basis)
         for a, ders in enumerate(self._coefs):
+            if max_order >= len(ders):  # beyond the stored orders (a rest end's Taylor series)
+                ders = _derivative_coefs(ders[0], self.basis, max_order)
             for r in range(max_order + 1):
                 out[r, ..., a] = ops.val(x, ders[r])
         return out

@@ -57,6 +57,10 @@ def test_zero_velocity_rule():
     # neighbours (5.3.1's hold-the-neighbour rule is the fallback)
     assert abs(th[0] - th[1]) < 1e-2
     assert abs(th[-1] - th[-2]) < 1e-2
+    # at rest with four orders pinned the direction is the fifth derivative's (its limit)
+    p5 = p.derivatives(np.array([0.0, 1.0]), 5)[5]
+    gap = th[[0, -1]] - np.arctan2(p5[:, 1], p5[:, 0])
+    np.testing.assert_allclose(np.angle(np.exp(1j * gap)), 0.0, atol=1e-9)
     prof = velocity_heading(p)
     np.testing.assert_allclose(prof(tau[5:-5]), th[5:-5], atol=1e-3)
 

@@ -12,7 +12,7 @@ from tests.test_virtual import TAU_THESIS as TAU
 GRID = np.linspace(0.0, 1.0, 97)  # breaks of the piecewise kind fall between and on samples
 
 
-def _differences(kind, fun, h=1e-4):
+def _differences(kind, fun, h=1e-4, start=START, end=END):
     """Fourth-order central differences of ``fun(path)`` in each interior ``tau_j``."""
     out = []
     for j in range(1, len(TAU) - 1):
@@ -20,7 +20,7 @@ def _differences(kind, fun, h=1e-4):
         for k in (-2, -1, 1, 2):
             tau = TAU.copy()
             tau[j] += k * h
-            f[k] = fun(solve_path(WP, tau, START, END, kind=kind))
+            f[k] = fun(solve_path(WP, tau, start, end, kind=kind))
         out.append((8 * (f[1] - f[-1]) - (f[2] - f[-2])) / (12 * h))
     return np.stack(out)
 
@@ -56,7 +56,7 @@ def test_cost_gradient_matches_central_differences(kind):
 def test_max_order_is_checked():
     path = solve_path(WP, TAU, START, END, kind="piecewise")
     with pytest.raises(ValueError, match="max_order"):
-        tau_derivatives(path, GRID, max_order=6)
+        tau_derivatives(path, GRID, max_order=8)
 
 
 @pytest.mark.parametrize("kind", ["polynomial", "piecewise"])
@@ -68,3 +68,17 @@ def test_velocity_heading_moves_match_central_differences(kind):
     for r in range(3):
         np.testing.assert_allclose(exact[:, r], fd[:, r], rtol=0,
                                    atol=1e-5 * np.abs(fd[:, r]).max())
+
+
+@pytest.mark.parametrize("kind", ["polynomial", "piecewise"])
+def test_velocity_heading_moves_at_rest_match_central_differences(kind):
+    """From rest (four planar orders pinned to zero) the heading's moves are smooth up to
+    tau = 0: the direction there comes from the velocity's Taylor series, not from a velocity
+    of size tau^4 that is mostly round-off (central differences at tau = 0 did not converge)."""
+    rest = np.zeros((4, 3))
+    path = solve_path(WP, TAU, rest, END, kind=kind)
+    exact = velocity_heading_derivatives(path, GRID)
+    fd = _differences(kind, lambda p: velocity_heading(p).derivatives(GRID, 2), start=rest)
+    for r, tol in enumerate((1e-5, 1e-4, 1e-3)):
+        np.testing.assert_allclose(exact[:, r], fd[:, r], rtol=0,
+                                   atol=tol * np.abs(fd[:, r]).max())

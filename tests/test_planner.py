@@ -376,3 +376,27 @@ def test_rejected_coefficient_stage_is_followed_by_the_waypoint_parameter_stage(
     assert names[3] == ("path", "IPOPT") and names[4][0] == "path"
     assert names[4][1] != "IPOPT" and len(names) == 5
     assert not r.converged and r.lap_time == pytest.approx(d.lap_time, rel=1e-12)
+
+
+def test_a_values_stage_that_leaves_its_rows_restarts_and_keeps_a_feasible_iterate():
+    """thesis-8.1 with the velocity heading: the interior stage's SLSQP steps far outside the
+    thrust rows (1/lambda^2) and stops "Inequality constraints incompatible"; it used to keep
+    its 171 s start. Restarted from its fastest feasible iterate it goes on, and a point that is
+    not SLSQP's own converged one is never reported as converged."""
+    from planners.mapping import boundary_mapping
+    from planners.options import _accept_tol
+    from planners.stages import _optimise, _stage1
+
+    opt = PlanOptions(heading="velocity")
+    ctx = make_context(load_course("thesis-8.1"), opt)
+    lam0, lam1, s1 = _stage1(ctx)
+    values = boundary_mapping(lam0, lam1, kind="bspline", grade=ctx.grade,
+                              n_values=opt.n_values).values
+    free = np.ones(len(values), dtype=bool)
+    free[[0, -1]] = False
+    out, s2 = _optimise(ctx, values, free, "bspline", "interior")
+    assert s2.lap_time < 0.6 * s1.lap_time
+    m = ctx.mapping("bspline", out)
+    assert ctx.feasibility(m).cost <= _accept_tol(opt)
+    if "fastest feasible iterate" in s2.message or "kept the start" in s2.message:
+        assert not s2.converged
