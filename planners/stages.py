@@ -17,7 +17,9 @@ import time
 import numpy as np
 from scipy.optimize import minimize
 
+from planners.clearance import Clearance
 from planners.context import (
+    _condition_path,
     _constraints,
     _Context,
     _value_jacobian,
@@ -39,6 +41,7 @@ PATH_RESTART_GAIN = 1e-6
 #: the path stage's fallback iterate may miss a row by this much (N, or m/s, m/s^2): the values'
 #: restore that follows puts it back inside
 ITERATE_SLACK = 0.05
+CUT_ROUNDS = 2  # path-stage runs again with the rows where its result entered a ring or sphere
 
 
 def _straight_and_free(ctx: _Context) -> bool:
@@ -302,7 +305,12 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
 
 def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
                    ) -> tuple[np.ndarray, StageResult]:
-    """Mapping values and interior waypoint parameters together, minimising T (SLSQP)."""
+    """Mapping values and interior waypoint parameters together, minimising T (SLSQP).
+
+    The rows: the thrusts (and speed, acceleration bounds) on the grid, the parameters' order,
+    and :class:`planners.clearance.Clearance` out of the rings and spheres; where the result
+    still enters one between the samples, those samples join (at most :data:`CUT_ROUNDS`).
+    """
     t0 = time.perf_counter()
     ctx.stage = "path"
     n_eval0 = ctx.evaluations
@@ -336,18 +344,22 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
 
     def cons(x):
         order, ok = order_rows(x)
+        invalid = np.concatenate([-np.ones(n_rows + len(clear["rows"])), order])
         if not ok:
-            return np.concatenate([-np.ones(n_rows), order])
+            return invalid
         try:
             v = use(x)
         except (PlannerError, ValueError):
-            return np.concatenate([-np.ones(n_rows), order])
+            return invalid
         m = ctx.mapping(kind, v)
-        return np.concatenate([_constraints(ctx.feasibility(m), m, ctx.limits), order])
+        return np.concatenate([_constraints(ctx.feasibility(m), m, ctx.limits),
+                               clear["rows"].rows(ctx.path), order])
 
     x0 = np.concatenate([values, tau0[1:-1]])
     m0 = ctx.mapping(kind, values)
     n_rows = len(_constraints(ctx.feasibility(m0), m0, ctx.limits))
+    # the gates' rings and the spheres, on the side the starting path keeps (cut rounds add more)
+    clear = {"rows": Clearance.around(base_path, ctx.course)}
     if nt == 0 and not ctx.depends_on_lambda:  # no gate and fixed boundary values
         return values, StageResult("path", m0.duration, time.perf_counter() - t0,
                                    ctx.evaluations - n_eval0,
@@ -363,8 +375,10 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
     def cjac(x):
         """Exact: the values' columns, the waypoint parameters' through the path solve."""
         order, ok = order_rows(x)
-        jac = np.zeros((n_rows + nt + 1, nv + nt))
-        jac[n_rows:] = order_jac
+        rows = clear["rows"]
+        n_clear = len(rows)
+        jac = np.zeros((n_rows + n_clear + nt + 1, nv + nt))
+        jac[n_rows + n_clear:] = order_jac
         if not ok:  # an invalid point's rows are constant (see cons)
             return jac
         try:
@@ -377,6 +391,13 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
         jac[:n_rows] = _value_jacobian(ctx, kind, v, np.arange(nv), ctx.tau, ctx.ders,
                                        moving=moving, boundary=(v[0], v[-1]), d_paths=d_paths,
                                        d_headings=d_headings)
+        if n_clear:
+            at = slice(n_rows, n_rows + n_clear)
+            jac[at, nv:] = rows.jacobian(ctx.path)
+            s_clear = rows.samples(ctx.path)
+            for c in np.flatnonzero(moving):  # a boundary value moves the path too
+                d_path = _condition_path(ctx, int(c), (v[0], v[-1]))
+                jac[at, c] = rows.moves(ctx.path(s_clear), d_path(s_clear)[None])[0]
         return jac
 
     weights = np.r_[ctx.basis(kind, nv, ctx.tau)[1], np.zeros(nt)]  # T = w @ values
@@ -398,6 +419,7 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
     def search(x_run):
         """Restarted SLSQP from ``x_run``: its result and the point to settle (see above)."""
         laps = []
+        best.update(x=None, lap=np.inf)  # the rows may have changed (cut rounds)
         while True:
             res = minimize(fun, x_run, method="SLSQP", jac=lambda x: weights,
                            bounds=[(1e-3, None)] * nv + [(gap, 1.0 - gap)] * nt,
@@ -444,6 +466,18 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
     res, x_end, note = search(x0)
     v, feasible, settled = settle(x_end)
     msg, converged = str(res.message) + note + settled, bool(res.success)
+    for _ in range(CUT_ROUNDS):  # the path entered a ring or sphere between the rows' samples
+        try:
+            use(x_end)
+        except (PlannerError, ValueError):
+            break
+        if feasible or not ctx.course.in_collision(ctx.path(np.linspace(0.0, 1.0, 4001))).any():
+            break
+        clear["rows"] = clear["rows"].cut(ctx.path, ctx.course)
+        res, x_end, note = search(x_end)
+        v, feasible, settled = settle(x_end)
+        msg += f"; with {len(clear['rows'])} clearance rows: {res.message}{note}{settled}"
+        converged = bool(res.success)
     if feasible and not converged:
         res2, x_end2, note = search(np.r_[v, x_end[nv:]])
         v2, feasible2, settled = settle(x_end2)
