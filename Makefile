@@ -28,7 +28,8 @@ test: $(STAMP)
 OTHER_BLAS := OPENBLAS_CORETYPE=Sandybridge OPENBLAS_NUM_THREADS=2
 MACHINE_TESTS := tests/test_planner.py tests/test_direct.py tests/test_optimal.py \
 	tests/test_heading.py tests/test_wsa.py tests/test_references.py tests/test_envs.py \
-	tests/test_teacher.py tests/test_train.py tests/test_kernels.py tests/test_hostile.py
+	tests/test_teacher.py tests/test_train.py tests/test_kernels.py tests/test_hostile.py \
+	tests/test_path_sensitivity.py tests/test_clearance.py
 # (less the two longest direct-method solves, 5 min of CI, which the first pass runs)
 LONGEST := --deselect \
 	tests/test_direct.py::test_direct_optimised_heading_stays_in_the_cone_and_beats_bspline \

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from planners.errors import BudgetExceeded
+from planners.errors import BudgetExceeded, PlannerError
 from planners.feasibility import (
     Feasibility,
     Limits,
@@ -39,6 +39,8 @@ from quadrace_env.course import Course
 from quadrace_env.vehicle import Vehicle, load_vehicle
 
 __all__ = ["make_context"]
+
+MAX_CHECK_SAMPLES = 50_000_000  # the 1 kHz re-check of a lap up to about 14 h
 
 @dataclass(eq=False)
 class _Context:
@@ -281,6 +283,10 @@ def _sample_rows(ctx: _Context, basis: np.ndarray, values: np.ndarray,
 
 def _check(ctx: _Context, mapping: Mapping) -> tuple[Feasibility, np.ndarray]:
     """Feasibility at ``check_hz`` in time; returns it and the tau of violating samples."""
+    if not mapping.duration * ctx.options.check_hz <= MAX_CHECK_SAMPLES:
+        raise PlannerError(f"the stages ended at a {mapping.duration:.4g} s lap, too long to "
+                           f"re-check at {ctx.options.check_hz:g} Hz: an optimiser diverged; "
+                           "report the course and options", status="unconverged")
     t = np.arange(0.0, mapping.duration, 1.0 / ctx.options.check_hz)
     t = np.append(t, mapping.duration)
     tau = mapping.tau_at(t)

@@ -35,6 +35,7 @@ from dataclasses import replace
 import numpy as np
 from scipy.interpolate import BSpline
 
+from planners.clearance import GATE_MARGIN, OBSTACLE_MARGIN
 from planners.context import _check, _Context
 from planners.errors import require_casadi
 from planners.options import StageResult, _accept_tol
@@ -44,8 +45,6 @@ from planners.virtual import VirtualPath, _grams
 
 __all__ = ["optimise_path"]
 
-GATE_MARGIN = 0.05  # m kept inside each gate's inner radius
-OBSTACLE_MARGIN = 0.05  # m kept outside each sphere
 MIN_CROSSING_COS = 0.5  # the path's direction at a gate plane within 60 degrees of +b_h1
 TUBE_SAMPLES = 24  # samples of the tube through each gate's collision region
 DENSE_SAMPLES = 2001  # tau samples searched for points near a sphere

@@ -38,9 +38,23 @@ from planners.virtual import solve_path
 PATH_RESTARTS = 6
 PATH_RESTART_GAIN = 1e-6
 
+def _stretch(feasible, x: np.ndarray, most: float = 4.0) -> float:
+    """The smallest factor ``>= 1`` that makes ``x`` feasible (bisection, capped near ``most``)."""
+    lo = hi = 1.0
+    while hi < most and not feasible(x * hi):
+        lo, hi = hi, hi * 1.05
+    for _ in range(20):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if feasible(x * mid) else (mid, hi)
+    return hi
+
+
 #: the path stage's fallback iterate may miss a row by this much (N, or m/s, m/s^2): the values'
 #: restore that follows puts it back inside
 ITERATE_SLACK = 0.05
+#: the values stages keep each mapping value below this times the start's largest: a step far
+#: outside the thrust rows (1/lambda^2) once took SLSQP to a 1e11 s lap it called converged
+VALUE_CEILING = 10.0
 CUT_ROUNDS = 2  # path-stage runs again with the rows where its result entered a ring or sphere
 
 
@@ -181,6 +195,10 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
 
     x0 = values[free]
 
+    def feasible(x):
+        m_x, f_x = feas_of(x)
+        return m_x is not None and f_x.cost <= _accept_tol(opt)
+
     best = {"x": None, "lap": np.inf}  # the fastest iterate inside every row
 
     def record(xk, *_):
@@ -228,12 +246,12 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
         laps, runs, iterations, x_run = [], 0, 0, x0
         while True:
             res = minimize(fun, x_run, method="SLSQP", jac=lambda x: weights,
-                           bounds=[(1e-3, None)] * int(free.sum()),
+                           bounds=[(1e-3, VALUE_CEILING * float(x0.max()))] * int(free.sum()),
                            constraints=[{"type": "ineq", "fun": cons, "jac": cjac}],
                            options={"maxiter": opt.max_iter, "ftol": 1e-9}, callback=record)
             runs, iterations = runs + 1, iterations + res.nit
             laps.append(min(float(res.fun), best["lap"]))
-            if (res.status not in (4, 8) or runs > PATH_RESTARTS
+            if (res.status not in (4, 8, 9) or runs > PATH_RESTARTS
                     or (runs > 1 and laps[-2] - laps[-1] <= PATH_RESTART_GAIN * laps[-1])):
                 break
             m_r, f_r = feas_of(res.x)
@@ -268,19 +286,7 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
         # time, free values only, by the smallest factor that makes it feasible again
         m_x, f_x = feas_of(x)
         if m_x is not None and f_x.cost > _accept_tol(opt):
-            lo, hi = 1.0, 1.0
-            while hi < 4.0:
-                hi *= 1.05
-                m_h, f_h = feas_of(x * hi)
-                if m_h is not None and f_h.cost <= _accept_tol(opt):
-                    break
-            for _ in range(20):
-                mid = 0.5 * (lo + hi)
-                m_m, f_m = feas_of(x * mid)
-                if m_m is not None and f_m.cost <= _accept_tol(opt):
-                    hi = mid
-                else:
-                    lo = mid
+            hi = _stretch(feasible, x)
             x = x * hi
             msg += f" (stretched x{hi:.4f} to restore feasibility)"
     # accept the optimum unless it is worse than the start (violations within the solver's
@@ -289,6 +295,12 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
     m_0, f_0 = feas_of(x0)
     ok_c = m_c is not None and f_c.cost <= _accept_tol(opt)
     ok_0 = m_0 is not None and f_0.cost <= _accept_tol(opt)
+    if m_0 is not None and not ok_0 and not start_any:
+        # a start just outside the rows (stage 1 stops within 0.05 N): the optimum must beat
+        # it stretched to feasibility, not any feasible point (SLSQP once ended at a 1e11 s lap)
+        k = _stretch(feasible, x0)
+        if feasible(x0 * k):
+            m_0, ok_0 = ctx.mapping(kind, build(x0 * k)), True
     if ok_c and (start_any or not ok_0 or m_c.duration <= m_0.duration):
         final = build(x)
     else:
