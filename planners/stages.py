@@ -443,7 +443,10 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
             if (res.status != 8 or len(laps) > PATH_RESTARTS
                     or (len(laps) > 1 and laps[-2] - laps[-1] <= PATH_RESTART_GAIN * laps[-1])):
                 break
-            x_run = res.x
+            # from where it stopped, unless that is outside the rows (a line search can step
+            # past the waypoint parameters' order): then from its fastest nearly feasible iterate
+            inside = order_rows(res.x)[1] and cons(res.x).min() >= -ITERATE_SLACK
+            x_run = res.x if inside or best["x"] is None else best["x"]
         x_end, note = res.x, ""
         if best["x"] is not None and not (order_rows(x_end)[1]
                                           and cons(x_end).min() >= -ITERATE_SLACK):

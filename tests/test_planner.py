@@ -400,3 +400,13 @@ def test_a_values_stage_that_leaves_its_rows_restarts_and_keeps_a_feasible_itera
     assert ctx.feasibility(m).cost <= _accept_tol(opt)
     if "fastest feasible iterate" in s2.message or "kept the start" in s2.message:
         assert not s2.converged
+
+
+def test_an_absurd_lap_is_refused_by_the_recheck_not_allocated():
+    """A diverged optimiser's 1e12 s lap: a PlannerError, not a 1 kHz grid of 1e15 samples."""
+    from planners.context import _check
+    from planners.mapping import make_mapping
+
+    ctx = make_context(load_course("thesis-6.2"), PlanOptions(samples=60))
+    with pytest.raises(PlannerError, match="too long to re-check"):
+        _check(ctx, make_mapping("bspline", np.full(10, 1e12)))
