@@ -38,6 +38,15 @@ from planners.virtual import solve_path
 PATH_RESTARTS = 6
 PATH_RESTART_GAIN = 1e-6
 
+#: the path stage's fallback iterate may miss a row by this much (N, or m/s, m/s^2): the values'
+#: restore that follows puts it back inside
+ITERATE_SLACK = 0.05
+#: the values stages keep each mapping value below this times the start's largest: a step far
+#: outside the thrust rows (1/lambda^2) once took SLSQP to a 1e11 s lap it called converged
+VALUE_CEILING = 10.0
+CUT_ROUNDS = 2  # path-stage runs again with the rows where its result entered a ring or sphere
+
+
 def _stretch(feasible, x: np.ndarray, most: float = 4.0) -> float:
     """The smallest factor ``>= 1`` that makes ``x`` feasible (bisection, capped near ``most``)."""
     lo = hi = 1.0
@@ -47,15 +56,6 @@ def _stretch(feasible, x: np.ndarray, most: float = 4.0) -> float:
         mid = 0.5 * (lo + hi)
         lo, hi = (lo, mid) if feasible(x * mid) else (mid, hi)
     return hi
-
-
-#: the path stage's fallback iterate may miss a row by this much (N, or m/s, m/s^2): the values'
-#: restore that follows puts it back inside
-ITERATE_SLACK = 0.05
-#: the values stages keep each mapping value below this times the start's largest: a step far
-#: outside the thrust rows (1/lambda^2) once took SLSQP to a 1e11 s lap it called converged
-VALUE_CEILING = 10.0
-CUT_ROUNDS = 2  # path-stage runs again with the rows where its result entered a ring or sphere
 
 
 def _straight_and_free(ctx: _Context) -> bool:
@@ -407,9 +407,10 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
             at = slice(n_rows, n_rows + n_clear)
             jac[at, nv:] = rows.jacobian(ctx.path)
             s_clear = rows.samples(ctx.path)
+            p_clear = ctx.path(s_clear) if moving.any() else None
             for c in np.flatnonzero(moving):  # a boundary value moves the path too
                 d_path = _condition_path(ctx, int(c), (v[0], v[-1]))
-                jac[at, c] = rows.moves(ctx.path(s_clear), d_path(s_clear)[None])[0]
+                jac[at, c] = rows.moves(p_clear, d_path(s_clear)[None])[0]
         return jac
 
     weights = np.r_[ctx.basis(kind, nv, ctx.tau)[1], np.zeros(nt)]  # T = w @ values
