@@ -56,6 +56,7 @@ repro: $(STAMP)
 
 lint: $(STAMP)
 	$(PY) -m ruff check quadrace_env planners controllers train tests benchmarks studies
+	$(VENV)/bin/lint-imports
 
 clean:
 	rm -rf $(VENV) outputs .pytest_cache

@@ -10,9 +10,9 @@ import time
 import numpy as np
 
 from controllers.tracking import make_controller
-from planners.trajectory import TrajectoryPoint
 from quadrace_env.cli import ArgumentParser, positive_float
 from quadrace_env.dynamics import hover_state
+from quadrace_env.trajectory import TrajectoryPoint
 from quadrace_env.vehicle import load_vehicle
 
 

@@ -34,8 +34,14 @@ from pathlib import Path
 
 import numpy as np
 
+from controllers.evaluation import evaluate, json_value, plot_log
 from controllers.reproduce import OUTPUTS as REPRODUCE_OUTPUTS
+from controllers.reproduce import REFERENCE_COURSE
 from controllers.tracking import CONTROLLER_NAMES, make_controller
+
+# The CLI is the composition root: it has the reference planned (or read from the plan cache)
+# and hands it to the library (controllers.evaluation), which never imports the planners. These
+# are the only imports of planners in the package (import-linter's contract names them).
 from planners.cache import cached_plan
 from planners.errors import PlannerError
 from planners.planner import PlanOptions
@@ -49,105 +55,15 @@ from quadrace_env.cli import (
     report_errors,
 )
 from quadrace_env.course import Course, CourseError, load_course
-from quadrace_env.disturbances import DISTURBANCE_NAMES, MomentStep, make_disturbance
+from quadrace_env.disturbances import DISTURBANCE_NAMES, make_disturbance
 from quadrace_env.io import atomic_path, atomic_write_json
 from quadrace_env.simulate import simulate, tracking_metrics
 from quadrace_env.vehicle import LAYOUT_NAMES, load_vehicle
 
 
-def _json(v):
-    if isinstance(v, np.ndarray):
-        v = v.tolist()
-    if isinstance(v, float) and not np.isfinite(v):
-        return None
-    if isinstance(v, np.generic):
-        return _json(v.item())
-    return v
-
-
-def evaluate(course_name: str | Course, controller: str, disturbance: str, *, wind_speed: float = 5.0,
-             seed: int = 0, layout: str = "standard", heading: str = "fixed",
-             plan_thrust_limit: float | None = None, position_noise: float = 0.0,
-             latency: float = 0.0, sim_hz: float = 500.0, control_hz: float = 100.0,
-             rotational_observer: bool = False, moment_disturbance: tuple | None = None):
-    """Fly one case; returns ``(metrics dict, SimLog, reference)``.
-
-    ``moment_disturbance`` adds a body moment step (N m, from t = 1 s) to the disturbance, for
-    evaluating the rotational observer (``rotational_observer=True``, LESO only).
-    """
-    course = course_name if isinstance(course_name, Course) else load_course(course_name)
-    ref = cached_plan(course, PlanOptions(layout=layout, heading=heading,
-                                          thrust_max=plan_thrust_limit))
-    vehicle = load_vehicle(layout)
-    kw = {"rotational": True} if rotational_observer and controller == "leso" else {}
-    ctl = make_controller(controller, vehicle, **kw)
-    dist = make_disturbance(disturbance, wind_speed=wind_speed)
-    if moment_disturbance is not None:
-        dist = _WithMoment(dist, MomentStep(value=moment_disturbance, t0=1.0))
-    log = simulate(ref, ctl, vehicle=vehicle, disturbance=dist, rng=np.random.default_rng(seed),
-                   sim_hz=sim_hz, control_hz=control_hz, position_noise=position_noise,
-                   latency=latency, course=course)
-    m = tracking_metrics(log, course)
-    out = {k: _json(np.asarray(v).tolist() if np.ndim(v) else np.asarray(v).item())
-           for k, v in m.items()}
-    if controller == "se3" or controller == "se3i":
-        out["rms_estimate_error"] = None
-    out.update({"course": course.name, "controller": controller, "disturbance": disturbance,
-                "wind_speed": wind_speed if disturbance in ("wind", "dryden") else None,
-                "seed": seed, "layout": layout, "heading": heading,
-                "plan_thrust_limit": plan_thrust_limit, "lap_time_s": ref.duration,
-                "rotational_observer": bool(kw), "moment_disturbance": moment_disturbance,
-                "position_noise": position_noise, "latency": latency})
-    return out, log, ref
-
-
-class _WithMoment:
-    """A force disturbance plus a moment step."""
-
-    def __init__(self, force_part, moment_part):
-        self.f, self.m = force_part, moment_part
-
-    def reset(self, rng, batch_shape):
-        self.f.reset(rng, batch_shape)
-        self.m.reset(rng, batch_shape)
-
-    def force(self, t, state):
-        return self.f.force(t, state)
-
-    def moment(self, t, state):
-        return self.m.moment(t, state)
-
-
-def plot_log(log, path: Path, title: str) -> None:
-    """Position error per axis and total, disturbance and estimate."""
-    from planners.plotting import plot_state, pyplot
-
-    plt = pyplot()
-    fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
-    err = log.pos - log.ref_pos
-    plot_state(axes[0], "position_error", log.t, err, ["e1", "e2", "e3"], "m")
-    axes[0].set_title("position error per axis")
-    plot_state(axes[1], "tracking_error", log.t, 100 * np.linalg.norm(err, axis=-1)[:, None],
-               ["|e_x|"], "cm")
-    axes[1].set_title("position error magnitude")
-    for i in range(3):
-        axes[2].plot(log.t, log.force[:, i], label=f"D{i + 1}")
-        if np.isfinite(log.d_hat).any():
-            axes[2].plot(log.t, log.d_hat[:, i], "--", label=f"D{i + 1} estimate")
-    axes[2].set(xlabel="t [s]", ylabel="N", title="disturbance and estimate")
-    for ax in axes:
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.suptitle(title)
-    fig.tight_layout()
-    with atomic_path(path) as tmp:  # replaced whole or not at all
-        fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-
-
 def _demo(args: argparse.Namespace) -> int:
-    from planners.plotting import draw_course, pyplot
-    from planners.trajectory import load_trajectory
+    from quadrace_env.plotting import draw_course, pyplot
+    from quadrace_env.trajectory import load_trajectory
 
     course = load_course(args.course)
     # a --plan that is missing or unreadable is an error naming it (ValueError), never
@@ -224,8 +140,7 @@ def _check_evaluate_args(ap: argparse.ArgumentParser, args: argparse.Namespace) 
 
 def _courses(args: argparse.Namespace) -> list:
     """The courses ``evaluate`` flies: ``--course``, or the ``--course-seeds`` of ``random``."""
-    from planners.bank import parse_course_kwargs
-    from quadrace_env.envs.courses import evaluation_courses, make_random_course
+    from quadrace_env.procedural import evaluation_courses, make_random_course, parse_course_kwargs
 
     if args.course_kwargs is not None and args.course != "random":
         raise ValueError("--course-kwargs shapes procedural courses; give --course random with "
@@ -247,7 +162,7 @@ def _pooled(results: list[dict], args: argparse.Namespace) -> dict:
            "course_kwargs": json.loads(args.course_kwargs or "{}"), "course": "random"}
     for k in ("rms_pos_error", "max_pos_error", "max_vel_error", "saturation_fraction"):
         vals = [r[k] for r in results if r.get(k) is not None]
-        out[k] = _json(float(np.median(vals))) if vals else None
+        out[k] = json_value(float(np.median(vals))) if vals else None
     est = [r["rms_estimate_error"] for r in results if r.get("rms_estimate_error") is not None]
     out["rms_estimate_error"] = float(np.median(est)) if est else None
     out["gates_passed"] = [r["gates_passed"] for r in results]
@@ -298,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
         from controllers.reproduce import reproduce
 
         def run() -> int:
-            reproduce(args.out)  # prints what it saved
+            reproduce(cached_plan(REFERENCE_COURSE, PlanOptions()), args.out)  # prints its files
             return 0
 
         return report_errors("reproduce", run)
@@ -307,14 +222,16 @@ def main(argv: list[str] | None = None) -> int:
         courses = _courses(args)
         results = []
         for course in courses:
-            res, log, _ = evaluate(course, args.controller, args.disturbance,
-                                   wind_speed=args.wind_speed, seed=args.seed,
-                                   layout=args.layout, heading=args.heading,
-                                   plan_thrust_limit=args.plan_thrust_limit,
-                                   position_noise=args.position_noise, latency=args.latency,
-                                   rotational_observer=args.rotational_observer,
-                                   moment_disturbance=(tuple(args.moment_disturbance)
-                                                       if args.moment_disturbance else None))
+            c = course if isinstance(course, Course) else load_course(course)
+            ref = cached_plan(c, PlanOptions(layout=args.layout, heading=args.heading,
+                                             thrust_max=args.plan_thrust_limit))
+            res, log = evaluate(ref, c, args.controller, args.disturbance,
+                                wind_speed=args.wind_speed, seed=args.seed, layout=args.layout,
+                                position_noise=args.position_noise, latency=args.latency,
+                                rotational_observer=args.rotational_observer,
+                                moment_disturbance=(tuple(args.moment_disturbance)
+                                                    if args.moment_disturbance else None))
+            res.update({"heading": args.heading, "plan_thrust_limit": args.plan_thrust_limit})
             results.append(res)
     except (CourseError, PlannerError, ValueError) as exc:
         print(f"evaluate failed: {exc}", file=sys.stderr)

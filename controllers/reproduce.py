@@ -10,22 +10,27 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from controllers.evaluation import evaluate, plot_log
+from quadrace_env.course import load_course
 from quadrace_env.io import atomic_write_json
+from quadrace_env.trajectory import Trajectory
+
+#: the course of the thesis's controller evaluation
+REFERENCE_COURSE = "thesis-6.2"
 
 #: the files :func:`reproduce` writes in its output folder
 OUTPUTS = ("reproduce.json",) + tuple(f"{dist}_{ctl}.png" for dist in ("square", "sine", "wind")
                                       for ctl in ("se3", "leso"))
 
 
-def reproduce(out: Path) -> dict:
-    """Run and print the table; save JSON and figures under ``out``."""
-    from controllers.__main__ import evaluate, plot_log
-
+def reproduce(reference: Trajectory, out: Path) -> dict:
+    """Fly ``reference`` (thesis-6.2's); print the table, save JSON and figures under ``out``."""
+    course = load_course(REFERENCE_COURSE)
     rows = {}
     print(f"{'disturbance':<12}{'controller':<12}{'rms m':>9}{'max m':>9}{'est N':>9}{'sat':>7}")
     for dist in ("square", "sine", "wind"):
         for ctl in ("se3", "leso"):
-            res, log, _ = evaluate("thesis-6.2", ctl, dist, wind_speed=5.0, seed=0)
+            res, log = evaluate(reference, course, ctl, dist, wind_speed=5.0, seed=0)
             rows[f"{dist}|{ctl}"] = res
             est = res["rms_estimate_error"]
             print(f"{dist:<12}{ctl:<12}{res['rms_pos_error']:>9.4f}{res['max_pos_error']:>9.4f}"

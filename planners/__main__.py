@@ -4,7 +4,7 @@
 --heading fixed|velocity|optimised [--heading-tol-deg 15] [--method bspline|polynomial|heuristic|direct]
 [--max-speed V] [--max-accel A] [--time-budget S] [--quiet] --out traj.npz``
 
-writes the trajectory ``.npz`` (see :mod:`planners.trajectory`) atomically (an existing file
+writes the trajectory ``.npz`` (see :mod:`quadrace_env.trajectory`) atomically (an existing file
 is replaced whole, or kept when the write fails) and prints one JSON line: lap time, planning
 wall time, min/max rotor thrust, gates passed, stage times, whether every stage's solver
 converged, and the file written (``out``). While it runs, one progress line per stage goes to
@@ -132,7 +132,7 @@ def _optimal_command(args: argparse.Namespace) -> int:
         course = load_course(args.course)
         warm = None
         if args.warm_start:
-            from planners.trajectory import load_trajectory
+            from quadrace_env.trajectory import load_trajectory
 
             warm = load_trajectory(args.warm_start)
         res = solve_multistart(course, layout=args.layout, heading=args.heading,
@@ -174,9 +174,9 @@ def _optimal_command(args: argparse.Namespace) -> int:
 
 
 def _demo_command(args: argparse.Namespace) -> int:
-    from planners.plotting import plot_plan
     from planners.references import shipped_reference
     from quadrace_env.io import atomic_path
+    from quadrace_env.plotting import plot_plan
 
     course = load_course(args.course)
     traj = None if args.replan else shipped_reference(course, args.layout, "fixed")
@@ -237,7 +237,8 @@ def _references_command(args: argparse.Namespace) -> int:
 
 
 def _bank_command(args: argparse.Namespace) -> int:
-    from planners.bank import build_bank, parse_course_kwargs, parse_seed_range
+    from planners.bank import build_bank
+    from quadrace_env.procedural import parse_course_kwargs, parse_seed_range
 
     seeds = parse_seed_range(args.seeds)
     kwargs = parse_course_kwargs(args.course_kwargs)
@@ -257,11 +258,11 @@ def _bank_command(args: argparse.Namespace) -> int:
 
 
 def _animate_command(args: argparse.Namespace) -> int:
-    from planners.analyser import AnalyserError, _writer_for, animate, load_track
+    from planners.analyser import AnalyserError, animate, load_track, writer_for
     from quadrace_env.io import atomic_path
 
     try:
-        _writer_for(args.out)  # the suffix and encoder, named as given (not the temporary's)
+        writer_for(args.out)  # the suffix and encoder, named as given (not the temporary's)
         tracks = [load_track(p) for p in args.inputs]
         if args.time is not None:  # a snapshot outside the input was drawn at its end, silently
             span = float(tracks[0].t[-1] - tracks[0].t[0])

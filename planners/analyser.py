@@ -2,7 +2,7 @@
 
 Inputs (several overlay, e.g. reference and flown):
 
-* a planner ``.npz`` (:mod:`planners.trajectory`): position ... snap and heading; attitude and
+* a planner ``.npz`` (:mod:`quadrace_env.trajectory`): position ... snap and heading; attitude and
   rotor thrusts come from the inverse dynamics of the file's layout (8.4's "flexible inputs");
 * a position-only ``.npz`` (``t``, ``pos``, optional ``yaw``): the derivatives are taken from a
   quintic interpolating spline, then the inverse dynamics as above;
@@ -15,7 +15,7 @@ layout's arms (8.4), each arm in its rotor's colour as in the thrust plot, its b
 path trail; beside it the chosen state plots with a moving time cursor. The camera is static
 (whole course) or follows the vehicle. Output: GIF (Pillow, always available), MP4 (ffmpeg,
 with a clear message when it is missing) or a PNG snapshot at one instant. Drawing goes through
-:mod:`planners.plotting`, the one place that knows how to draw a gate, a vehicle and a state.
+:mod:`quadrace_env.plotting`, the one place that knows how to draw a gate, a vehicle and a state.
 """
 
 from __future__ import annotations
@@ -114,7 +114,7 @@ def load_track(path: str | Path, *, label: str | None = None) -> Track:
         return Track(label, log.t, log.pos, log.vel, acc, log.rot, log.thrusts, log.ref_pos,
                      log.meta.get("layout", "standard"), log.meta.get("course"), "flight")
     if "snap" in data.files:
-        from planners.trajectory import load_trajectory
+        from quadrace_env.trajectory import load_trajectory
 
         tr = load_trajectory(path)
         a = tr.arrays
@@ -136,7 +136,7 @@ def load_track(path: str | Path, *, label: str | None = None) -> Track:
                         "(rot, omega, thrusts) nor positions (t, pos)")
 
 
-def _writer_for(out: Path):
+def writer_for(out: Path):
     suffix = out.suffix.lower()
     if suffix == ".mp4" and shutil.which("ffmpeg") is None:
         raise AnalyserError("writing MP4 needs ffmpeg on the PATH (e.g. apt install ffmpeg); "
@@ -172,7 +172,7 @@ def animate(inputs: list[Track], out: str | Path, *, course: Course | str | None
     from PIL import Image
     from tqdm import tqdm
 
-    from planners.plotting import draw_course, draw_vehicle, plot_state, pyplot
+    from quadrace_env.plotting import draw_course, draw_vehicle, plot_state, pyplot
 
     if not inputs:
         raise AnalyserError("give at least one input")
@@ -184,7 +184,7 @@ def animate(inputs: list[Track], out: str | Path, *, course: Course | str | None
     if not (speed > 0 and fps > 0):
         raise AnalyserError("speed and fps must be > 0")
     out = Path(out)
-    kind = _writer_for(out)
+    kind = writer_for(out)
     if course is None:
         course = next((tr.course for tr in inputs if tr.course), None)
     if isinstance(course, str | Path):

@@ -18,80 +18,28 @@ which prints a line per seed and skips the seeds whose entry exists (so it resum
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 
 from planners.cache import cached_plan, entry_path
 from planners.planner import PlanOptions
-from quadrace_env.course import Course, random_course
+from quadrace_env.procedural import make_random_course
 
-__all__ = ["MAX_BANK_SEEDS", "bank_course", "bank_reference", "build_bank", "is_banked",
-           "parse_seed_range", "parse_course_kwargs"]
-
-#: most seeds one ``bank`` command plans (a thousand take hours already)
-MAX_BANK_SEEDS = 100_000
-
-
-def parse_seed_range(text: str, option: str = "--seeds") -> range:
-    """``"A-B"`` (inclusive, ``0 <= A <= B``) or ``"A"`` as a range of seeds.
-
-    Raises:
-        ValueError: naming ``option`` and the form it takes.
-    """
-    try:
-        a, _, b = str(text).partition("-")
-        lo, hi = int(a), int(b) if b else int(a)
-    except ValueError:
-        lo, hi = -1, -1
-    if not 0 <= lo <= hi:
-        raise ValueError(f"{option} {text!r}: give FIRST-LAST, integers with 0 <= FIRST <= LAST "
-                         "(e.g. 0-999)")
-    if hi - lo + 1 > MAX_BANK_SEEDS:
-        raise ValueError(f"{option} {text!r} names {hi - lo + 1} seeds; at most "
-                         f"{MAX_BANK_SEEDS} at once: give a shorter range")
-    return range(lo, hi + 1)
-
-
-def parse_course_kwargs(text: str | None, option: str = "--course-kwargs") -> dict:
-    """A JSON object given to ``option`` (``None``: ``{}``): course kwargs, plan options.
-
-    Raises:
-        ValueError: not JSON, not an object (naming ``option``).
-    """
-    if text is None:
-        return {}
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{option} {text!r} is not JSON ({exc.msg}); give an object such as "
-                         "'{\"gates\": 6, \"obstacles\": 1}'") from None
-    if not isinstance(value, dict):
-        raise ValueError(f"{option} {text!r} is not a JSON object; give one such as "
-                         "'{\"gates\": 6}'")
-    return value
-
-
-def bank_course(seed: int, course_kwargs: Mapping | None = None) -> Course:
-    """The course of ``seed``: ``random_course(seed, **course_kwargs)``."""
-    try:
-        return random_course(int(seed), **dict(course_kwargs or {}))
-    except TypeError as exc:  # an unknown kwarg
-        raise ValueError(f"course kwargs {dict(course_kwargs or {})}: {exc}") from None
+__all__ = ["bank_reference", "build_bank", "is_banked"]
 
 
 def is_banked(seed: int, *, course_kwargs: Mapping | None = None,
               options: PlanOptions | None = None, root: str | Path | None = None) -> bool:
     """Whether the bank holds ``seed``'s reference already (its cache entry exists)."""
-    path = entry_path(bank_course(seed, course_kwargs), options or PlanOptions(), root=root)
+    path = entry_path(make_random_course(seed, course_kwargs), options or PlanOptions(), root=root)
     return path.is_file()
 
 
 def bank_reference(seed: int, *, course_kwargs: Mapping | None = None,
                    options: PlanOptions | None = None, root: str | Path | None = None):
     """``seed``'s reference, from the bank or planned now and banked (a trajectory)."""
-    return cached_plan(bank_course(seed, course_kwargs), options or PlanOptions(), root=root)
+    return cached_plan(make_random_course(seed, course_kwargs), options or PlanOptions(), root=root)
 
 
 def build_bank(seeds: Iterable[int], *, course_kwargs: Mapping | None = None,

@@ -3,7 +3,7 @@
 Planning takes seconds; environments and evaluations need the same reference many times. A plan
 is keyed by the course's content, the planner options and the toolkit version, stored as the
 planner's ``.npz`` under ``$QUADRACE_CACHE`` (default ``~/.cache/quadrace/plans``), and loaded
-as a :class:`~planners.trajectory.SampledTrajectory`.
+as a :class:`~quadrace_env.trajectory.SampledTrajectory`.
 
 An entry is written atomically (a hidden temporary file renamed into place), so a plan killed
 at any moment leaves either no entry or a whole one, never a half-written file under the
@@ -27,9 +27,9 @@ import warnings
 from pathlib import Path
 
 from planners.planner import PlanOptions, plan
-from planners.trajectory import SampledTrajectory, load_trajectory
 from quadrace_env.course import Course, course_digest, course_key, load_course
 from quadrace_env.io import remove_stale_temporaries
+from quadrace_env.trajectory import SampledTrajectory, load_trajectory
 
 __all__ = ["cache_dir", "cached_plan", "course_digest", "entry_path"]
 
@@ -64,7 +64,7 @@ def cached_plan(course: str | Course, options: PlanOptions | None = None, *,
 
     A shipped course (unchanged) with the options of a shipped reference gets the reference that
     ships with the package (:mod:`planners.references`), the same on every machine; anything
-    else is planned here and cached as a :class:`~planners.trajectory.SampledTrajectory`.
+    else is planned here and cached as a :class:`~quadrace_env.trajectory.SampledTrajectory`.
     ``refresh`` re-plans (and skips the shipped reference); ``root`` caches in that folder
     instead of :func:`cache_dir`.
 

@@ -1,12 +1,12 @@
 """The staged planner's working state and its constraint rows (thesis 6.2).
 
-:class:`_Context` holds the course, the options, the waypoints, the virtual path and heading
+:class:`PlanContext` holds the course, the options, the waypoints, the virtual path and heading
 with their derivatives on the feasibility grid, and the time budget; it evaluates a mapping's
 feasibility there. The constraint rows (rotor thrusts, speed and acceleration bounds) and their
 exact Jacobian with respect to the mapping values (the per-sample CasADi Jacobian times the
 mapping's basis, which is linear in its values) live here too, next to the grid they are built
 on, exact also in the boundary values that scale eq. 6.9's path conditions (fixed heading).
-The waypoint-parameter stage's path columns (:func:`planners.stages._optimise_path`) take the
+The waypoint-parameter stage's path columns (:func:`planners.stages.optimise_waypoint_path`) take the
 path solve's exact derivative (:mod:`planners.path_sensitivity`).
 """
 
@@ -38,12 +38,12 @@ from planners.wsa import WaypointSet, check_obstacles, select_waypoints
 from quadrace_env.course import Course
 from quadrace_env.vehicle import Vehicle, load_vehicle
 
-__all__ = ["make_context"]
+__all__ = ["PlanContext", "check_plan", "make_context"]
 
 MAX_CHECK_SAMPLES = 50_000_000  # the 1 kHz re-check of a lap up to about 14 h
 
 @dataclass(eq=False)
-class _Context:
+class PlanContext:
     """The path, heading and their derivatives on the grid, rebuilt when boundary values move."""
 
     course: Course
@@ -85,6 +85,7 @@ class _Context:
         return self.cache[key]
 
     def conditions(self, lam0: float, lam1: float):
+        """The virtual start and finish conditions for boundary values ``lam0``, ``lam1``."""
         return (virtual_conditions(self.course.start.derivatives, lam0),
                 virtual_conditions(self.course.finish.derivatives, lam1))
 
@@ -173,7 +174,7 @@ def _limit_rows(thrusts: np.ndarray, vel: np.ndarray, acc: np.ndarray, lam: np.n
     return np.where(np.isfinite(out), out, -1e6)
 
 
-def _value_jacobian(ctx: _Context, kind: str, values: np.ndarray, cols: np.ndarray,
+def _value_jacobian(ctx: PlanContext, kind: str, values: np.ndarray, cols: np.ndarray,
                     tau: np.ndarray, ders: tuple[np.ndarray, np.ndarray], *,
                     moving: np.ndarray | None = None, boundary: tuple[float, float] | None = None,
                     d_paths: np.ndarray | None = None, d_headings: np.ndarray | None = None
@@ -235,7 +236,7 @@ def _value_jacobian(ctx: _Context, kind: str, values: np.ndarray, cols: np.ndarr
     return np.where(np.isfinite(jac), jac, 0.0)
 
 
-def _condition_path(ctx: _Context, col: int, boundary: tuple[float, float] | None = None
+def _condition_path(ctx: PlanContext, col: int, boundary: tuple[float, float] | None = None
                     ) -> VirtualPath:
     """d/d(boundary value) of the path: the solve through zero waypoints, conditions' derivative.
 
@@ -257,7 +258,7 @@ def _condition_path(ctx: _Context, col: int, boundary: tuple[float, float] | Non
                       kind=ctx.options.path_kind, check_condition=False)
 
 
-def _sample_rows(ctx: _Context, basis: np.ndarray, values: np.ndarray,
+def _sample_rows(ctx: PlanContext, basis: np.ndarray, values: np.ndarray,
                  ders: tuple[np.ndarray, np.ndarray], *, path: bool = False,
                  heading: bool = False
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
@@ -281,7 +282,7 @@ def _sample_rows(ctx: _Context, basis: np.ndarray, values: np.ndarray,
     return out, d_pl[:, :, 12:], d_pl, d_h
 
 
-def _check(ctx: _Context, mapping: Mapping) -> tuple[Feasibility, np.ndarray]:
+def check_plan(ctx: PlanContext, mapping: Mapping) -> tuple[Feasibility, np.ndarray]:
     """Feasibility at ``check_hz`` in time; returns it and the tau of violating samples."""
     if not mapping.duration * ctx.options.check_hz <= MAX_CHECK_SAMPLES:
         raise PlannerError(f"the stages ended at a {mapping.duration:.4g} s lap, too long to "
@@ -296,7 +297,7 @@ def _check(ctx: _Context, mapping: Mapping) -> tuple[Feasibility, np.ndarray]:
 
 
 def make_context(course: Course, options: PlanOptions, *, vehicle: Vehicle | None = None,
-                 waypoints: WaypointSet | None = None) -> _Context:
+                 waypoints: WaypointSet | None = None) -> PlanContext:
     """The planner's working state for ``course``.
 
     Vehicle, limits (with the optimisation margin), waypoints (the WSA's unless given) and the
@@ -313,7 +314,7 @@ def make_context(course: Course, options: PlanOptions, *, vehicle: Vehicle | Non
     depends = bool(np.any(np.nan_to_num(start) != 0) or np.any(np.nan_to_num(end) != 0))
     if waypoints is None:
         waypoints = select_waypoints(course, start=start, end=end, kind=options.path_kind)
-    return _Context(course, options, veh, limits, waypoints,
+    return PlanContext(course, options, veh, limits, waypoints,
                     np.linspace(0.0, 1.0, options.samples), depends_on_lambda=depends)
 
 

@@ -94,7 +94,7 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
         """
         if mode == "velocity":
             return [vel[0, :] ** 2 + vel[1, :] ** 2 - (floor * (1.0 + LIMIT_MARGIN)) ** 2]
-        fwd, side = _planar_split(ca.cos(psi[0, :]), ca.sin(psi[0, :]), vel[0, :], vel[1, :])
+        fwd, side = planar_split(ca.cos(psi[0, :]), ca.sin(psi[0, :]), vel[0, :], vel[1, :])
         tan = np.tan(cone["tol"]) * (1.0 - LIMIT_MARGIN)
         return [tan * fwd - side, tan * fwd + side, fwd - floor * (1.0 + LIMIT_MARGIN)]
 
@@ -292,7 +292,7 @@ def _mode(cone: dict | None) -> str:
     return "fixed" if cone is None else ("optimised" if cone["spline"] else "velocity")
 
 
-def _speed_floor(t: np.ndarray, min_planar_speed: float, speed_ramp: float) -> np.ndarray:
+def speed_floor(t: np.ndarray, min_planar_speed: float, speed_ramp: float) -> np.ndarray:
     """The planar-speed floor at lap times ``t``: ``v_min min(1, t / ramp)^5``, m/s."""
     return min_planar_speed * np.minimum(1.0, np.asarray(t, float) / speed_ramp) ** RAMP_POWER
 
@@ -301,9 +301,9 @@ def _floor(cone: dict, leg: int, s: np.ndarray, duration: float) -> np.ndarray:
     """The floor at normalised times ``s`` of ``leg`` (only leg 0 holds the ramp), m/s."""
     s = np.asarray(s, dtype=float)
     t = s * duration if leg == 0 else np.full(s.shape, np.inf)
-    return _speed_floor(t, cone["floor"], cone["ramp"])
+    return speed_floor(t, cone["floor"], cone["ramp"])
 
 
-def _planar_split(c, s, vx, vy):
+def planar_split(c, s, vx, vy):
     """``(fwd, side)``: the planar velocity along ``b1d = (c, s)`` and across (numpy/CasADi)."""
     return c * vx + s * vy, c * vy - s * vx

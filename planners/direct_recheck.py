@@ -13,7 +13,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from planners.direct_nlp import WALLS, _planar_split, _speed_floor
+from planners.direct_nlp import WALLS, planar_split, speed_floor
 from planners.errors import PlannerError
 from planners.feasibility import Feasibility, Limits
 from planners.spline_trajectory import SplineTrajectory
@@ -56,8 +56,8 @@ def heading_violation(traj, *, tol: float, min_planar_speed: float, speed_ramp: 
     where violated.
     """
     p = traj.evaluate(t)
-    fwd, side = _planar_split(np.cos(p.yaw), np.sin(p.yaw), p.vel[:, 0], p.vel[:, 1])
-    floor = _speed_floor(t, min_planar_speed, speed_ramp)
+    fwd, side = planar_split(np.cos(p.yaw), np.sin(p.yaw), p.vel[:, 0], p.vel[:, 1])
+    floor = speed_floor(t, min_planar_speed, speed_ramp)
     return np.maximum(np.abs(side) - np.tan(tol) * fwd, floor - fwd)
 
 

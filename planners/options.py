@@ -22,7 +22,7 @@ from planners.spline_trajectory import SplineTrajectory
 from planners.trajectory import MappedTrajectory
 from planners.wsa import WaypointSet
 
-__all__ = ["PlanOptions", "PlanResult", "StageResult"]
+__all__ = ["PlanOptions", "PlanResult", "StageResult", "accept_tol"]
 
 _FEAS_TOL = 1e-6  # N (or m/s, m/s^2): solver tolerance on the constraints
 _MARGIN = 5e-3  # N kept inside the thrust limits while optimising
@@ -290,7 +290,7 @@ class PlanResult:
         return all(st.converged for st in self.stages)
 
 
-def _accept_tol(opt: PlanOptions) -> float:
+def accept_tol(opt: PlanOptions) -> float:
     """Violation of the margin-tightened limits still inside the true limits."""
     return max(_FEAS_TOL, 0.9 * opt.margin)
 

@@ -36,12 +36,12 @@ import numpy as np
 from scipy.interpolate import BSpline
 
 from planners.clearance import GATE_MARGIN, OBSTACLE_MARGIN
-from planners.context import _check, _Context
+from planners.context import PlanContext, check_plan
 from planners.errors import require_casadi
-from planners.options import StageResult, _accept_tol
-from planners.stages import _optimise
+from planners.options import StageResult, accept_tol
+from planners.stages import optimise_values
 from planners.symbolic import SAMPLE_ROWS, sample_function, sparse_dm
-from planners.virtual import VirtualPath, _grams
+from planners.virtual import VirtualPath, gram_matrices
 
 __all__ = ["optimise_path"]
 
@@ -59,7 +59,7 @@ MU_INIT = 1e-2  # from a feasible start: 123 iterations on thesis-8.1, against 1
 SAMPLES = 200  # the problem's grid (the restore and the 1 kHz re-check use the finer ones)
 
 
-def _max_iter(ctx: _Context) -> int:
+def _max_iter(ctx: PlanContext) -> int:
     return IPOPT_ITER_FACTOR * ctx.options.max_iter
 
 
@@ -102,7 +102,7 @@ class _Problem:
     ``x = (values, free coefficients by axis)``; :func:`_ipopt` builds the NLP from it.
     """
 
-    def __init__(self, ctx: _Context, kind: str, values: np.ndarray, path: VirtualPath,
+    def __init__(self, ctx: PlanContext, kind: str, values: np.ndarray, path: VirtualPath,
                  is_gate: np.ndarray, cuts: dict | None = None):
         spl = path._splines[0]
         self.ctx, self.kind = ctx, kind
@@ -139,7 +139,7 @@ class _Problem:
             t = np.concatenate([dense[near]] + list((cuts or {}).get(("sphere", o), [])))
             if len(t):
                 self.spheres.append((sph, _rows(self.knots, self.k, t, 0)))
-        self.gram = _grams(self.knots, (4,))[0]
+        self.gram = gram_matrices(self.knots, (4,))[0]
         energy = float(np.einsum("ia,ij,ja->", self.c0, self.gram, self.c0)) or 1.0
         self.reg = REGULARISATION * float(self.weights @ values) / energy
         self.free = np.arange(1, self.nb - 1)  # the end coefficients are the end positions
@@ -167,7 +167,7 @@ class _Problem:
         return x[:self.nv], c
 
 
-def optimise_path(ctx: _Context, values: np.ndarray, kind: str
+def optimise_path(ctx: PlanContext, values: np.ndarray, kind: str
                   ) -> tuple[np.ndarray, StageResult]:
     """The joint problem (module docstring) from ``values`` and ``ctx.path``.
 
@@ -229,7 +229,7 @@ def optimise_path(ctx: _Context, values: np.ndarray, kind: str
         return result(values, f"{status} (rejected: kept the previous path)", False)
     msg = status
     path = replace(base_path, waypoints=spline(base_path.tau), _splines=(spline,),
-                   cost=float(np.einsum("ia,ij,ja->", coefs, _grams(prob.knots, (1,))[0],
+                   cost=float(np.einsum("ia,ij,ja->", coefs, gram_matrices(prob.knots, (1,))[0],
                                         coefs)))
     samples = path(dense)
     clear = not course.in_collision(samples).any()
@@ -245,15 +245,15 @@ def optimise_path(ctx: _Context, values: np.ndarray, kind: str
         # the re-check's violating samples (as the planner's cutting planes do), or reject it
         extra, feasible = np.zeros(0), False
         for attempt in range(RESTORE_ROUNDS + 1):
-            _, bad = _check(ctx, m)
-            grid_ok = ctx.feasibility(m).cost <= _accept_tol(opt)
+            _, bad = check_plan(ctx, m)
+            grid_ok = ctx.feasibility(m).cost <= accept_tol(opt)
             if grid_ok and bad.size == 0 and (attempt or opt.heading == "fixed"):
                 feasible = True
                 break
             if attempt == RESTORE_ROUNDS:
                 break
             extra = np.union1d(extra, bad)
-            trial, restore = _optimise(ctx, new_values, np.ones(prob.nv, dtype=bool), kind,
+            trial, restore = optimise_values(ctx, new_values, np.ones(prob.nv, dtype=bool), kind,
                                        "restore", start_any=True,
                                        tau_extra=extra if extra.size else None)
             solver += f"; restore {attempt + 1}: {restore.solver}"
@@ -266,7 +266,7 @@ def optimise_path(ctx: _Context, values: np.ndarray, kind: str
         if not feasible:  # the least uniform stretch (bisection) that passes both checks
             def passes_checks(scale):
                 mm = ctx.mapping(kind, np.where(hold, new_values, new_values * scale))
-                return ctx.feasibility(mm).cost <= _accept_tol(opt) and _check(ctx, mm)[1].size == 0
+                return ctx.feasibility(mm).cost <= accept_tol(opt) and check_plan(ctx, mm)[1].size == 0
 
             lo, hi = 1.0, MAX_STRETCH
             if passes_checks(hi):
@@ -278,7 +278,7 @@ def optimise_path(ctx: _Context, values: np.ndarray, kind: str
                 solver += f"; values x{hi:.4f} (the least uniform stretch that passes)"
             else:  # say what the stretched lap still violates, and where
                 mm = ctx.mapping(kind, np.where(hold, new_values, new_values * hi))
-                feas, bad = _check(ctx, mm)
+                feas, bad = check_plan(ctx, mm)
                 solver += (f"; stretched x{hi:g} still over at {bad.size} re-check samples "
                            f"(tau {bad.min():.3f}-{bad.max():.3f}, worst thrust "
                            f"{feas.thrust_violation.max():+.3g} N)" if bad.size else

@@ -1,6 +1,6 @@
 """How a virtual path moves with its waypoint parameters: exact ``d P^(r)(t) / d tau_j``.
 
-The waypoint-parameter path stage (:func:`planners.stages._optimise_path`) moves the interior
+The waypoint-parameter path stage (:func:`planners.stages.optimise_waypoint_path`) moves the interior
 ``tau_j`` with the grid ``t`` held; its constraint Jacobian needs the path's derivatives there
 differentiated in them. Both kinds of :func:`planners.virtual.solve_path` are linear solves whose
 matrices depend smoothly on ``tau``, so implicit differentiation gives the derivative exactly:

@@ -30,7 +30,7 @@ and, for the last two, the optimiser (``solver``):
   time derivatives in ``lambda`` times the mapping's basis (:func:`planners.context._value_jacobian`).
 
 Beyond the thesis, a last stage (``optimise_path``) optimises the mapping values and the path
-together: the waypoint parameters (:func:`planners.stages._optimise_path`, the default) or the
+together: the waypoint parameters (:func:`planners.stages.optimise_waypoint_path`, the default) or the
 path's B-spline coefficients (``path_variables="coefficients"``, :mod:`planners.path_nlp`,
 IPOPT with exact derivatives).
 """
@@ -42,7 +42,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from planners.context import _check, _Context, make_context
+from planners.context import PlanContext, check_plan, make_context
 from planners.direct import CONVERGED, refine_min_time
 from planners.errors import BudgetExceeded, PlannerError
 from planners.mapping import (
@@ -50,7 +50,7 @@ from planners.mapping import (
 )
 from planners.options import PlanOptions, PlanResult, StageResult, _Stages
 from planners.path_nlp import optimise_path
-from planners.stages import _heuristic, _optimise, _optimise_path, _stage1
+from planners.stages import boundary_stage, heuristic_stage, optimise_values, optimise_waypoint_path
 from planners.threads import single_threaded
 from planners.trajectory import MappedTrajectory
 from planners.wsa import path_collisions, select_waypoints
@@ -100,27 +100,27 @@ def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle
                            status="budget") from None
 
 
-def _plan_staged(ctx: _Context, t_start: float, stages: _Stages) -> PlanResult:
+def _plan_staged(ctx: PlanContext, t_start: float, stages: _Stages) -> PlanResult:
     """The thesis's stages (6.2): boundary values, interior, all, path, then the re-check."""
     opt, veh, course = ctx.options, ctx.vehicle, ctx.course
     kind = "polynomial" if opt.method in ("polynomial", "heuristic") else "bspline"
     for _attempt in range(3):
-        lam0, lam1, s1 = _stage1(ctx)
+        lam0, lam1, s1 = boundary_stage(ctx)
         stages.append(s1)
         values = boundary_mapping(lam0, lam1, kind=kind, grade=ctx.grade,
                                   n_values=opt.n_values).values.copy()
         free = np.ones(len(values), dtype=bool)
         free[[0, -1]] = False
         if opt.method == "heuristic":
-            values, s2 = _heuristic(ctx, values, "interior", first=True)
+            values, s2 = heuristic_stage(ctx, values, "interior", first=True)
         else:
-            values, s2 = _optimise(ctx, values, free, kind, "interior")
+            values, s2 = optimise_values(ctx, values, free, kind, "interior")
         stages.append(s2)
         if opt.stage3:
             if opt.method == "heuristic":
-                values, s3 = _heuristic(ctx, values, "all", first=False)
+                values, s3 = heuristic_stage(ctx, values, "all", first=False)
             else:
-                values, s3 = _optimise(ctx, values, np.ones(len(values), dtype=bool), kind, "all")
+                values, s3 = optimise_values(ctx, values, np.ones(len(values), dtype=bool), kind, "all")
             stages.append(s3)
         # the coefficients' stage ends converged (a second round would start at its optimum);
         # rejected, it leaves the path as it was and the waypoint-parameter rounds follow
@@ -129,14 +129,14 @@ def _plan_staged(ctx: _Context, t_start: float, stages: _Stages) -> PlanResult:
                   if opt.optimise_path and opt.method != "heuristic" else 0)
         for k in range(rounds):
             on_coefficients = exact and k == 0
-            values, s4 = (optimise_path if on_coefficients else _optimise_path)(ctx, values, kind)
+            values, s4 = (optimise_path if on_coefficients else optimise_waypoint_path)(ctx, values, kind)
             stages.append(s4)
             if "rejected" in s4.message:
                 if on_coefficients and time.perf_counter() < ctx.deadline:
                     continue  # the waypoint-parameter rounds, unless the budget is spent
                 break
             if opt.heading == "optimised":
-                values, s5 = _optimise(ctx, values, np.ones(len(values), dtype=bool), kind,
+                values, s5 = optimise_values(ctx, values, np.ones(len(values), dtype=bool), kind,
                                        "heading-refit")
                 stages.append(s5)
             if on_coefficients:
@@ -159,7 +159,7 @@ def _plan_staged(ctx: _Context, t_start: float, stages: _Stages) -> PlanResult:
     # 1 kHz re-check with cutting planes
     extra = np.zeros(0)
     for _ in range(4):
-        feas, bad = _check(ctx, mapping)
+        feas, bad = check_plan(ctx, mapping)
         if bad.size == 0:
             break
         extra = np.union1d(extra, bad)
@@ -167,10 +167,10 @@ def _plan_staged(ctx: _Context, t_start: float, stages: _Stages) -> PlanResult:
         if opt.method == "heuristic":
             values = values * 1.01
         else:
-            values, _ = _optimise(ctx, values, free, kind, "recheck", tau_extra=extra)
+            values, _ = optimise_values(ctx, values, free, kind, "recheck", tau_extra=extra)
         mapping = ctx.mapping(kind, values)
     else:
-        feas, bad = _check(ctx, mapping)
+        feas, bad = check_plan(ctx, mapping)
         scale, factor = 1.0, np.ones(len(values))
         # the path stage's path meets its boundary conditions at its boundary values (when
         # they scale the conditions, eq. 6.9): stretch the interior values only then
@@ -182,7 +182,7 @@ def _plan_staged(ctx: _Context, t_start: float, stages: _Stages) -> PlanResult:
                 factor[[0, -1]] = 1.0
             ctx.set_boundary(values[0] * factor[0], values[-1] * factor[-1])
             mapping = ctx.mapping(kind, values * factor)
-            feas, bad = _check(ctx, mapping)
+            feas, bad = check_plan(ctx, mapping)
         if bad.size:
             raise PlannerError("the 1 kHz feasibility re-check keeps failing", status="infeasible")
         values = values * factor
@@ -276,7 +276,7 @@ def _best_refinement(course: Course, start, opt: PlanOptions, kw: dict):
     return best, note
 
 
-def _plan_direct(ctx: _Context, t_start: float, given: PlanResult | None,
+def _plan_direct(ctx: PlanContext, t_start: float, given: PlanResult | None,
                  stages: _Stages) -> PlanResult:
     """A start trajectory, then :func:`planners.direct.refine_min_time`.
 
@@ -301,7 +301,7 @@ def _plan_direct(ctx: _Context, t_start: float, given: PlanResult | None,
         start, mapping = given.trajectory, given.mapping
         list.extend(stages, given.stages)
     elif opt.heading == "fixed":
-        lam0, lam1, s1 = _stage1(ctx)
+        lam0, lam1, s1 = boundary_stage(ctx)
         mapping = boundary_mapping(lam0, lam1, kind="bspline", grade=ctx.grade,
                                    n_values=opt.n_values)
         start = MappedTrajectory(path=ctx.path, heading=ctx.heading, mapping=mapping,

@@ -20,7 +20,7 @@ samples, so it is a few kB and evaluates to the plan itself:
   1 kHz re-check and the machine that planned it.
 
 Changing a shipped reference changes the env's task, so the folder's digest is pinned per env
-version (:data:`quadrace_env.envs.registration.TRACK_REFERENCE_DIGEST`); a new set is a new
+version (:data:`quadrace_env.registration.TRACK_REFERENCE_DIGEST`); a new set is a new
 version (``Track-v1``), as Gymnasium versions its envs.
 """
 
@@ -43,10 +43,11 @@ from scipy.interpolate import BSpline
 from planners.errors import PlannerError
 from planners.heading import HeadingProfile, fixed_heading
 from planners.mapping import Mapping
-from planners.trajectory import MappedTrajectory, Trajectory
+from planners.trajectory import MappedTrajectory
 from planners.virtual import VirtualPath
 from quadrace_env.course import Course, course_digest, load_course
 from quadrace_env.io import atomic_write_bytes, atomic_write_json, npz_meta, read_npz
+from quadrace_env.trajectory import Trajectory
 from quadrace_env.vehicle import LAYOUT_NAMES, Vehicle, load_vehicle
 
 __all__ = [

@@ -174,7 +174,7 @@ def reproduce(out: Path, quick: bool = False) -> dict:
 
 
 def _figures(result, out: Path) -> None:
-    from planners.plotting import plot_plan, pyplot
+    from quadrace_env.plotting import plot_plan, pyplot
 
     traj = result.trajectory
     s = traj.sample(1e-3)

@@ -14,8 +14,8 @@ import numpy as np
 
 from planners.feasibility import Feasibility, Limits, States, check_states
 from planners.heading import hold_angle, velocity_angle_rates
-from planners.trajectory import TrajectoryBase, TrajectoryPoint
 from quadrace_env.course import Course
+from quadrace_env.trajectory import TrajectoryBase, TrajectoryPoint
 from quadrace_env.vehicle import Vehicle
 
 __all__ = ["SplineTrajectory"]

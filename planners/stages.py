@@ -1,13 +1,15 @@
 """The thesis's planning stages (6.2): boundary values, mapping values, mapping and path together.
 
-:func:`_stage1` is the doubling-and-refinement search of Figure 6.2; :func:`_optimise` the
-interior and all-value stages (SLSQP with hard constraints and the exact constraint Jacobian,
-or the thesis's penalty cost); :func:`_optimise_path` the joint mapping-value and
-waypoint-parameter stage (beyond the thesis; the waypoint-parameter columns of its Jacobian
-differentiate the path solve, :mod:`planners.path_sensitivity`; the alternative that moves the
-path's coefficients instead is :mod:`planners.path_nlp`);
-:func:`_heuristic` the node-by-node reduction of 6.2.3.1. Each returns a
-:class:`~planners.options.StageResult` with its solver's convergence status.
+* :func:`boundary_stage`: the doubling-and-refinement search of Figure 6.2.
+* :func:`optimise_values`: the interior and all-value stages (SLSQP with hard constraints and
+  the exact constraint Jacobian, or the thesis's penalty cost).
+* :func:`optimise_waypoint_path`: the joint mapping-value and waypoint-parameter stage (beyond
+  the thesis; its waypoint-parameter columns differentiate the path solve,
+  :mod:`planners.path_sensitivity`; :mod:`planners.path_nlp` moves the path's coefficients
+  instead).
+* :func:`heuristic_stage`: the node-by-node reduction of 6.2.3.1.
+
+Each returns a :class:`~planners.options.StageResult` with its solver's convergence status.
 """
 
 from __future__ import annotations
@@ -19,9 +21,9 @@ from scipy.optimize import minimize
 
 from planners.clearance import Clearance
 from planners.context import (
+    PlanContext,
     _condition_path,
     _constraints,
-    _Context,
     _value_jacobian,
 )
 from planners.errors import PlannerError
@@ -29,9 +31,11 @@ from planners.mapping import (
     boundary_mapping,
     make_mapping,
 )
-from planners.options import StageResult, _accept_tol
+from planners.options import StageResult, accept_tol
 from planners.path_sensitivity import tau_derivatives, velocity_heading_derivatives
 from planners.virtual import solve_path
+
+__all__ = ["boundary_stage", "heuristic_stage", "optimise_values", "optimise_waypoint_path"]
 
 #: restarts of the waypoint-parameter stage's SLSQP after a failed line search, and the least
 #: relative shortening of the lap that earns another
@@ -58,7 +62,7 @@ def _stretch(feasible, x: np.ndarray, most: float = 4.0) -> float:
     return hi
 
 
-def _straight_and_free(ctx: _Context) -> bool:
+def _straight_and_free(ctx: PlanContext) -> bool:
     """Whether the path is a straight line at constant virtual speed with nothing to bound it.
 
     That is: no interior waypoint, a constant heading, no speed bound, and end conditions such a
@@ -84,7 +88,7 @@ def _unbounded(why: str) -> PlannerError:
         "[0, 0, 0] in [start]), a gate to pass or a speed bound", status="unbounded")
 
 
-def _stage1(ctx: _Context) -> tuple[float, float, StageResult]:
+def boundary_stage(ctx: PlanContext) -> tuple[float, float, StageResult]:
     """Boundary mapping values: doubling, then bisection on each half (Figure 6.2)."""
     t0 = time.perf_counter()
     opt = ctx.options
@@ -156,7 +160,7 @@ def _stage1(ctx: _Context) -> tuple[float, float, StageResult]:
     return lam[0], lam[1], res
 
 
-def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, name: str,
+def optimise_values(ctx: PlanContext, values: np.ndarray, free: np.ndarray, kind: str, name: str,
               tau_extra: np.ndarray | None = None, start_any: bool = False,
               history: list | None = None) -> tuple[np.ndarray, StageResult]:
     """Stage 2/3 optimisation of the mapping values marked ``free``.
@@ -197,7 +201,7 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
 
     def feasible(x):
         m_x, f_x = feas_of(x)
-        return m_x is not None and f_x.cost <= _accept_tol(opt)
+        return m_x is not None and f_x.cost <= accept_tol(opt)
 
     best = {"x": None, "lap": np.inf}  # the fastest iterate inside every row
 
@@ -206,7 +210,7 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
         if history is not None:
             history.append(ctx.mapping(kind, build(xk)).duration)
         m_k, f_k = feas_of(xk)
-        if m_k is not None and m_k.duration < best["lap"] and f_k.cost <= _accept_tol(opt):
+        if m_k is not None and m_k.duration < best["lap"] and f_k.cost <= accept_tol(opt):
             best.update(x=xk, lap=m_k.duration)
 
     if opt.solver == "slsqp":
@@ -263,7 +267,7 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
                   f"{opt.max_iter}")
         converged = bool(res.success)
         m_x, f_x = feas_of(x)
-        if best["x"] is not None and not (m_x is not None and f_x.cost <= _accept_tol(opt)):
+        if best["x"] is not None and not (m_x is not None and f_x.cost <= accept_tol(opt)):
             x, converged = best["x"], False  # not the point SLSQP converged to
             msg += f" (ended outside the constraints: its fastest feasible iterate, {best['lap']:.3f} s)"
     else:
@@ -285,7 +289,7 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
         # the penalty optimum may violate the limits slightly (5.3.2, 6.2.1): stretch it in
         # time, free values only, by the smallest factor that makes it feasible again
         m_x, f_x = feas_of(x)
-        if m_x is not None and f_x.cost > _accept_tol(opt):
+        if m_x is not None and f_x.cost > accept_tol(opt):
             hi = _stretch(feasible, x)
             x = x * hi
             msg += f" (stretched x{hi:.4f} to restore feasibility)"
@@ -293,8 +297,8 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
     # tolerance are covered by the optimisation margin and the final re-check)
     m_c, f_c = feas_of(x)
     m_0, f_0 = feas_of(x0)
-    ok_c = m_c is not None and f_c.cost <= _accept_tol(opt)
-    ok_0 = m_0 is not None and f_0.cost <= _accept_tol(opt)
+    ok_c = m_c is not None and f_c.cost <= accept_tol(opt)
+    ok_0 = m_0 is not None and f_0.cost <= accept_tol(opt)
     if m_0 is not None and not ok_0 and not start_any:
         # a start just outside the rows (stage 1 stops within 0.05 N): the optimum must beat
         # it stretched to feasibility, not any feasible point (SLSQP once ended at a 1e11 s lap)
@@ -315,7 +319,7 @@ def _optimise(ctx: _Context, values: np.ndarray, free: np.ndarray, kind: str, na
 
 
 
-def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
+def optimise_waypoint_path(ctx: PlanContext, values: np.ndarray, kind: str
                    ) -> tuple[np.ndarray, StageResult]:
     """Mapping values and interior waypoint parameters together, minimising T (SLSQP).
 
@@ -472,9 +476,9 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
             # SLSQP may stop marginally infeasible: restore feasibility on the new path with a
             # values-only solve, then compare lap times
             ctx.lam = (v[0], v[-1])
-            v, _ = _optimise(ctx, v, np.ones(nv, dtype=bool), kind, "restore", start_any=True)
+            v, _ = optimise_values(ctx, v, np.ones(nv, dtype=bool), kind, "restore", start_any=True)
             m = ctx.mapping(kind, v)
-            feasible = ctx.feasibility(m).cost <= _accept_tol(opt)
+            feasible = ctx.feasibility(m).cost <= accept_tol(opt)
             return v, feasible, f" [feasible={feasible} T={m.duration:.3f}]"
         except (PlannerError, ValueError) as exc:
             return None, False, f" [{exc}]"
@@ -516,7 +520,7 @@ def _optimise_path(ctx: _Context, values: np.ndarray, kind: str
                                + "exact Jacobian")
 
 
-def _heuristic(ctx: _Context, values: np.ndarray, name: str, first: bool
+def heuristic_stage(ctx: PlanContext, values: np.ndarray, name: str, first: bool
                ) -> tuple[np.ndarray, StageResult]:
     """6.2.3.1: reduce each node value as far as feasibility allows."""
     t0 = time.perf_counter()

@@ -436,7 +436,7 @@ def avoid_obstacles(x_des, obstacles, *, kind: str = "single", weights: dict | N
 class SRTrajectory:
     """Curves (or a concatenated RRT path) as a time-parametrised reference in NED.
 
-    Implements the :class:`planners.trajectory.Trajectory` protocol: ``evaluate(t)`` gives
+    Implements the :class:`quadrace_env.trajectory.Trajectory` protocol: ``evaluate(t)`` gives
     position ... snap of ``R_s x^s`` (eq. 2.1) and a fixed heading ``yaw`` (rad). A single curve
     is smooth; a concatenated path is only C^1 at the joins (the velocity is continuous, the
     acceleration jumps), which :meth:`continuity` measures and :meth:`check` turns into a clear
@@ -477,8 +477,8 @@ class SRTrajectory:
         return out
 
     def evaluate(self, t: np.ndarray):
-        """:class:`planners.trajectory.TrajectoryPoint` in NED at times ``t`` (s)."""
-        from planners.trajectory import TrajectoryPoint
+        """:class:`quadrace_env.trajectory.TrajectoryPoint` in NED at times ``t`` (s)."""
+        from quadrace_env.trajectory import TrajectoryPoint
 
         d = self._derivs(t, 4) @ R_S.T
         n = d.shape[1]

@@ -17,7 +17,7 @@ from scipy.optimize import minimize
 from planners.errors import PlannerError
 from planners.path_sensitivity import cost_gradient
 from planners.threads import single_threaded
-from planners.virtual import Basis, Kind, VirtualPath, _validate, solve_path
+from planners.virtual import Basis, Kind, VirtualPath, solve_path, validate_path
 
 __all__ = ["TauResult", "optimise_tau"]
 
@@ -79,7 +79,7 @@ def optimise_tau(
     if cold:
         tau0 = np.linspace(0.0, 1.0, w)
     tau0 = np.asarray(tau0, dtype=float)
-    _validate(tau0, wp)
+    validate_path(tau0, wp)
     evals = 0
 
     def full(x: np.ndarray) -> np.ndarray:

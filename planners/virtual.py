@@ -216,7 +216,7 @@ def _polynomial_cost(coefs: tuple, basis: str) -> float:
     return float(total)
 
 
-def _validate(tau: np.ndarray, waypoints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def validate_path(tau: np.ndarray, waypoints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     tau = np.asarray(tau, dtype=float)
     wp = np.asarray(waypoints, dtype=float)
     if wp.ndim != 2 or wp.shape[1] != 3 or len(wp) < 2:
@@ -261,7 +261,7 @@ def solve_path(
         PlannerError: the system is singular or worse conditioned than ``max_condition``.
         ValueError: malformed input (named).
     """
-    tau, wp = _validate(tau, waypoints)
+    tau, wp = validate_path(tau, waypoints)
     start = _check_conditions(start, "start")
     end = _check_conditions(end, "end")
     if basis not in _BASES:
@@ -352,7 +352,7 @@ def _spline_knots(tau: np.ndarray) -> np.ndarray:
     return np.concatenate([np.zeros(k + 1), inner, np.ones(k + 1)])
 
 
-def _grams(knots: np.ndarray, orders: tuple[int, ...]) -> list[np.ndarray]:
+def gram_matrices(knots: np.ndarray, orders: tuple[int, ...]) -> list[np.ndarray]:
     """Exact ``int_0^1 B_i^(r) B_j^(r)`` for each ``r`` in ``orders`` (cached per knot vector).
 
     Gauss-Legendre with ``k + 1`` nodes per knot interval is exact for the degree-2k products.
@@ -390,7 +390,7 @@ def velocity_weight(n_waypoints: int) -> float:
     (:mod:`planners.path_sensitivity` differentiates it) where a weight taken from the actual
     Gram matrices would follow their largest entry from one piece to another.
     """
-    h_snap, h_vel = _grams(_spline_knots(np.linspace(0.0, 1.0, n_waypoints)), (MAX_ORDER, 1))
+    h_snap, h_vel = gram_matrices(_spline_knots(np.linspace(0.0, 1.0, n_waypoints)), (MAX_ORDER, 1))
     return 1e-9 * float(np.abs(h_snap).max() / np.abs(h_vel).max())
 
 
@@ -400,7 +400,7 @@ def _solve_piecewise(wp, tau, start, end, max_condition, check) -> VirtualPath:
     n_basis = len(knots) - k - 1
     eye = np.eye(n_basis)
     basis = BSpline(knots, eye, k)
-    h_snap, h_vel = _grams(knots, (MAX_ORDER, 1))
+    h_snap, h_vel = gram_matrices(knots, (MAX_ORDER, 1))
     # a tiny velocity-energy term keeps the reduced Hessian definite where snap alone is flat
     h = (h_snap + velocity_weight(len(tau)) * h_vel) / np.abs(h_snap).max()
     pos_rows = basis(tau)

@@ -17,8 +17,8 @@ from quadrace_env.course import (
     load_course,
 )
 from quadrace_env.dynamics import DivergenceError, QuadState, hover_state, rollout, step
-from quadrace_env.envs.registration import register_envs
 from quadrace_env.flatness import FlatnessSingularityError, FlatOutput, inverse_dynamics
+from quadrace_env.registration import register_envs
 from quadrace_env.vehicle import LAYOUT_NAMES, Layout, Vehicle, load_layouts, load_vehicle
 
 __version__ = "0.1.0"

@@ -4,7 +4,7 @@ A flight log holds, at times ``t`` (``(K,)`` s): ``pos``, ``vel`` (``(K, 3)``, N
 ``rot`` (``(K, 3, 3)``, body FRD -> NED), ``omega`` (``(K, 3)`` rad/s, body), ``thrusts``
 (``(K, 4)`` N, the rotor commands) and optionally ``ref_pos`` (``(K, 3)``, the reference at the
 same instants), plus a JSON ``meta`` (``kind = "flight"``, course, layout, source). The planner's
-trajectory files (:mod:`planners.trajectory`) are the other input of the trajectory analyser;
+trajectory files (:mod:`quadrace_env.trajectory`) are the other input of the trajectory analyser;
 a flight log is told apart by its ``rot`` field. Files are written atomically.
 """
 

@@ -25,8 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
+from planners.context import make_context
 from planners.mapping import boundary_mapping
-from planners.planner import PlanOptions, _stage1, make_context
+from planners.planner import PlanOptions
+from planners.stages import boundary_stage
 from quadrace_env.cli import ArgumentParser, add_resume_options, at_least, output_file, report_errors
 from quadrace_env.course import load_course
 from quadrace_env.distributed import map_tasks
@@ -85,7 +87,7 @@ def main(argv=None, *, workers: int = 1, address: str | None = None) -> int:
         return make_context(course, opt, vehicle=base.vehicle, waypoints=base.waypoints)
 
     t0 = time.perf_counter()
-    l0, l1, stage = _stage1(context())
+    l0, l1, stage = boundary_stage(context())
     t_alg = time.perf_counter() - t0
     alg = {"lambda0": l0, "lambda1": l1, "lap_time_s": stage.lap_time, "wall_time_s": t_alg,
            "evaluations": stage.evaluations}
@@ -109,7 +111,7 @@ def main(argv=None, *, workers: int = 1, address: str | None = None) -> int:
     print(json.dumps({"course": args.course, "algorithm": alg, "exhaustive": best,
                       "thesis_algorithm": {"lambda0": 9.5, "lambda1": 39.75, "lap_time_s": 24.63},
                       "thesis_exhaustive": {"lambda0": 10, "lambda1": 37, "lap_time_s": 23.50}}))
-    from planners.plotting import pyplot
+    from quadrace_env.plotting import pyplot
 
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 5))

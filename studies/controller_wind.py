@@ -20,7 +20,8 @@ import argparse
 
 import numpy as np
 
-from controllers.__main__ import evaluate
+from controllers.evaluation import evaluate
+from planners.cache import cached_plan
 from quadrace_env.cli import ArgumentParser, add_run_folder, at_least, positive_float, report_errors
 from quadrace_env.course import load_course
 from quadrace_env.distributed import map_tasks
@@ -44,8 +45,9 @@ def summarise(rows):
 def fly(course: str, controller: str, dist: str, speed: float, seed: int, noise: float,
         lat: float) -> dict:
     """One flight's metrics (``evaluate``'s dict; the wind field seeded by ``seed``)."""
-    res, _, _ = evaluate(course, controller, dist, wind_speed=max(speed, 1e-3), seed=seed,
-                         position_noise=noise, latency=lat)
+    c = load_course(course)
+    res, _ = evaluate(cached_plan(c), c, controller, dist, wind_speed=max(speed, 1e-3),
+                      seed=seed, position_noise=noise, latency=lat)
     return res
 
 

@@ -130,7 +130,7 @@ def print_table(table, tols, knots, methods):
 
 
 def plot(table, tols, knots, methods, path: Path) -> None:
-    from planners.plotting import pyplot
+    from quadrace_env.plotting import pyplot
 
     plt = pyplot()
     fig, axes = plt.subplots(len(methods), 2, figsize=(11, 3.6 * len(methods)), squeeze=False)

@@ -21,10 +21,12 @@ from dataclasses import replace
 
 import numpy as np
 
+from planners.context import make_context
 from planners.errors import PlannerError
 from planners.mapping import boundary_mapping
-from planners.planner import PlanOptions, _optimise, _stage1, make_context
+from planners.planner import PlanOptions
 from planners.random_paths import random_planar_waypoints
+from planners.stages import boundary_stage, optimise_values
 from planners.tau import optimise_tau
 from planners.virtual import virtual_conditions
 from planners.wsa import centre_waypoints
@@ -59,18 +61,18 @@ def one(rng, counts, iters):
     ws = replace(ws0, positions=wp, kinds=("start",) + ("gate",) * (len(wp) - 2) + ("finish",),
                  gate_index=np.full(len(wp), -1), path=path)
     ctx = make_context(course, opt, waypoints=ws)
-    lam0, lam1, s1 = _stage1(ctx)
+    lam0, lam1, s1 = boundary_stage(ctx)
     out = {"stage1": s1.lap_time, "stage2": {}, "stage3": None}
     for n in counts:
         values = boundary_mapping(lam0, lam1, n_values=n).values.copy()
         free = np.ones(n, dtype=bool)
         free[[0, -1]] = False
         hist: list = []
-        v2, _ = _optimise(ctx, values, free, "bspline", "interior", history=hist)
+        v2, _ = optimise_values(ctx, values, free, "bspline", "interior", history=hist)
         out["stage2"][str(n)] = [s1.lap_time] + hist
         if n == 15:
             h3: list = []
-            _optimise(ctx, v2, np.ones(n, dtype=bool), "bspline", "all", history=h3)
+            optimise_values(ctx, v2, np.ones(n, dtype=bool), "bspline", "all", history=h3)
             out["stage3"] = [hist[-1] if hist else s1.lap_time] + h3
     return out
 
@@ -144,7 +146,7 @@ def main(argv=None, *, workers: int = 1, address: str | None = None) -> int:
     for it in range(0, args.iterations + 1, 10):
         print(f"{it:>5}" + "".join(f"{c[it]:>11.2f}" for c in curves.values()))
     atomic_write_json(args.out / "summary.json", {k: v.tolist() for k, v in curves.items()})
-    from planners.plotting import pyplot
+    from quadrace_env.plotting import pyplot
 
     plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(12, 4))

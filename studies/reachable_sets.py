@@ -76,7 +76,7 @@ def main(argv: list[str] | None = None) -> dict:
                          "final_max": end.max(0).round(3).tolist(),
                          "max_distance": float(np.linalg.norm(end, axis=1).max())}
         print(json.dumps({name: summary[name]}))
-    from planners.plotting import pyplot
+    from quadrace_env.plotting import pyplot
 
     plt = pyplot()
     fig = plt.figure(figsize=(12, 5))

@@ -104,7 +104,7 @@ def test_flight_logs_from_simulate_and_from_an_env_episode(tmp_path):
         duration = 1.0
 
         def evaluate(self, t):
-            from planners.trajectory import TrajectoryPoint
+            from quadrace_env.trajectory import TrajectoryPoint
 
             z = np.zeros((len(np.atleast_1d(t)), 3))
             y = np.zeros(len(np.atleast_1d(t)))

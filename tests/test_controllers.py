@@ -13,7 +13,6 @@ from controllers.tracking import (
     TrackingController,
     make_controller,
 )
-from planners.trajectory import TrajectoryPoint
 from quadrace_env.disturbances import (
     Disturbance,
     NoDisturbance,
@@ -25,6 +24,7 @@ from quadrace_env.disturbances import (
 )
 from quadrace_env.dynamics import hover_state
 from quadrace_env.simulate import simulate, tracking_metrics
+from quadrace_env.trajectory import TrajectoryPoint
 from quadrace_env.vehicle import load_vehicle
 from quadrace_env.wind import TurbulentWindField, drag_force, kaimal_spectrum
 

@@ -16,9 +16,9 @@ from planners.optimal import solve_time_optimal
 from planners.planner import PlanOptions, plan
 from planners.spline_trajectory import SplineTrajectory
 from planners.symbolic import thrust_function as _thrust_function
-from planners.trajectory import load_trajectory
 from quadrace_env.course import load_course
 from quadrace_env.flatness import inverse_dynamics
+from quadrace_env.trajectory import load_trajectory
 from quadrace_env.vehicle import load_vehicle
 
 

@@ -718,7 +718,7 @@ def _samples(n: int = 21) -> dict:
 
 
 def _plot_plan(out: Path) -> None:
-    from planners.plotting import plot_plan
+    from quadrace_env.plotting import plot_plan
 
     s = _samples()
     plot_plan(load_course("thesis-5.2-single-gate"), s["t"], s["pos"], s["thrusts"],
@@ -1159,7 +1159,7 @@ API_CASES = [
 
 
 def _load_trajectory(path):
-    from planners.trajectory import load_trajectory
+    from quadrace_env.trajectory import load_trajectory
 
     return load_trajectory(path)
 
@@ -1240,7 +1240,7 @@ def test_any_damage_to_an_npz_is_the_one_value_error(tmp_path, damage, frac):
 def test_plan_cache_replans_a_corrupt_entry(tmp_path, monkeypatch):
     """planners.cache promises to re-plan a corrupt entry; a stand-in planner counts the calls."""
     import planners.cache as cache
-    from planners.trajectory import SampledTrajectory
+    from quadrace_env.trajectory import SampledTrajectory
 
     monkeypatch.setenv("QUADRACE_CACHE", str(tmp_path / "cache"))
     calls = []
@@ -1944,7 +1944,7 @@ def test_only_stale_temporary_files_are_removed(tmp_path, name, file, age, remov
 def test_a_failing_cache_write_warns_and_uses_the_plan(files, tmp_path, monkeypatch):
     from planners.cache import cached_plan, entry_path
     from planners.planner import PlanOptions
-    from planners.trajectory import SampledTrajectory
+    from quadrace_env.trajectory import SampledTrajectory
 
     monkeypatch.setenv("QUADRACE_CACHE", str(tmp_path / "cache"))
     course, options = load_course(files["hop"]), PlanOptions(**FAST_PLAN)

@@ -1,6 +1,9 @@
-"""No import cycles inside a package, lazy (function-level) imports included."""
+"""The layering: import-linter's contracts (pyproject.toml) hold, and no import cycles inside a
+package, lazy (function-level) imports included."""
 
 import ast
+import os
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -56,3 +59,29 @@ def test_the_cycle_finder_finds_a_cycle():
 def test_no_import_cycle(package):
     cycle = find_cycle(import_graph(package))
     assert cycle is None, " -> ".join(cycle)
+
+
+def test_import_linter_contracts_are_kept(tmp_path):
+    """Imports point down (train, envs, planners | controllers, core) and the core imports
+    nothing above it; a broken contract prints the offending import chain."""
+    from importlinter.cli import lint_imports
+
+    cwd = os.getcwd()
+    try:
+        os.chdir(ROOT)  # the packages are found from the repository root
+        code = lint_imports(config_filename=str(ROOT / "pyproject.toml"),
+                            cache_dir=str(tmp_path), no_logo=True)
+    finally:
+        os.chdir(cwd)
+    assert code == 0, "an import-linter contract is broken (run: .venv/bin/lint-imports)"
+
+
+def test_the_core_contract_lists_every_core_module():
+    """A new core module is checked too: the forbidden contract names them all."""
+    config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]
+    (core,) = [c for c in config["contracts"] if c.get("id") == "core"]
+    found = {f"quadrace_env.{p.stem}" for p in (ROOT / "quadrace_env").glob("*.py")
+             if p.stem != "__init__"}
+    found |= {f"quadrace_env.{p.name}" for p in (ROOT / "quadrace_env").iterdir()
+              if (p / "__init__.py").exists() and p.name != "envs"}
+    assert set(core["source_modules"]) == found

@@ -9,10 +9,10 @@ import pytest
 from planners.direct import DirectResult
 from planners.errors import PlannerError
 from planners.planner import VELOCITY_YAW_STEPS, PlanOptions, make_context, plan
-from planners.trajectory import load_trajectory
 from planners.virtual import solve_path
 from quadrace_env.course import course_from_dict, load_course
 from quadrace_env.flatness import inverse_dynamics
+from quadrace_env.trajectory import load_trajectory
 from quadrace_env.vehicle import load_vehicle
 
 FAST = dict(n_values=8, samples=200, path_rounds=1, max_iter=60)
@@ -55,11 +55,11 @@ def test_exact_value_jacobian_and_casadi_samples_equal_numpy():
 
     from planners.context import _constraints, _sample_rows, _value_jacobian
     from planners.mapping import make_mapping
-    from planners.stages import _stage1
+    from planners.stages import boundary_stage
 
     ctx = make_context(load_course("thesis-6.2"), PlanOptions(samples=120, max_speed=9.0,
                                                               max_accel=14.0))
-    lam0, lam1, _ = _stage1(ctx)
+    lam0, lam1, _ = boundary_stage(ctx)
     rng = np.random.default_rng(0)
     values = np.linspace(lam0, lam1, 10) * rng.uniform(1.0, 1.3, 10)
     values[[0, -1]] = lam0, lam1
@@ -278,7 +278,7 @@ def test_every_planning_entry_point_runs_with_one_blas_thread(monkeypatch):
     from planners.wsa import centre_waypoints, select_waypoints, simple_waypoints
 
     seen = []
-    stage1 = planner_module._stage1
+    stage1 = planner_module.boundary_stage
     lib = _casadi_openblas()
 
     def spy(ctx):
@@ -287,7 +287,7 @@ def test_every_planning_entry_point_runs_with_one_blas_thread(monkeypatch):
         return stage1(ctx)
 
     lib.openblas_set_num_threads(2)
-    monkeypatch.setattr(planner_module, "_stage1", spy)
+    monkeypatch.setattr(planner_module, "boundary_stage", spy)
     plan(load_course("thesis-5.2-single-gate"), PlanOptions(**FAST))
     assert seen and all(s == {1} for s in seen)
     for fn in (plan, refine_min_time, optimise_heading, solve_time_optimal, solve_multistart,
@@ -384,29 +384,29 @@ def test_a_values_stage_that_leaves_its_rows_restarts_and_keeps_a_feasible_itera
     its 171 s start. Restarted from its fastest feasible iterate it goes on, and a point that is
     not SLSQP's own converged one is never reported as converged."""
     from planners.mapping import boundary_mapping
-    from planners.options import _accept_tol
-    from planners.stages import _optimise, _stage1
+    from planners.options import accept_tol
+    from planners.stages import boundary_stage, optimise_values
 
     opt = PlanOptions(heading="velocity")
     ctx = make_context(load_course("thesis-8.1"), opt)
-    lam0, lam1, s1 = _stage1(ctx)
+    lam0, lam1, s1 = boundary_stage(ctx)
     values = boundary_mapping(lam0, lam1, kind="bspline", grade=ctx.grade,
                               n_values=opt.n_values).values
     free = np.ones(len(values), dtype=bool)
     free[[0, -1]] = False
-    out, s2 = _optimise(ctx, values, free, "bspline", "interior")
+    out, s2 = optimise_values(ctx, values, free, "bspline", "interior")
     assert s2.lap_time < 0.6 * s1.lap_time
     m = ctx.mapping("bspline", out)
-    assert ctx.feasibility(m).cost <= _accept_tol(opt)
+    assert ctx.feasibility(m).cost <= accept_tol(opt)
     if "fastest feasible iterate" in s2.message or "kept the start" in s2.message:
         assert not s2.converged
 
 
 def test_an_absurd_lap_is_refused_by_the_recheck_not_allocated():
     """A diverged optimiser's 1e12 s lap: a PlannerError, not a 1 kHz grid of 1e15 samples."""
-    from planners.context import _check
+    from planners.context import check_plan
     from planners.mapping import make_mapping
 
     ctx = make_context(load_course("thesis-6.2"), PlanOptions(samples=60))
     with pytest.raises(PlannerError, match="too long to re-check"):
-        _check(ctx, make_mapping("bspline", np.full(10, 1e12)))
+        check_plan(ctx, make_mapping("bspline", np.full(10, 1e12)))

@@ -16,9 +16,10 @@ import pytest
 import planners.cache
 import quadrace_env  # noqa: F401  (registers the envs)
 from planners.__main__ import main as planners_main
-from planners.bank import build_bank, is_banked, parse_seed_range
+from planners.bank import build_bank, is_banked
 from planners.planner import PlanOptions
 from quadrace_env.course import random_course
+from quadrace_env.procedural import parse_seed_range
 
 FAST = dict(n_values=8, samples=200, path_rounds=1, max_iter=60)
 KW = {"gates": 4}
@@ -114,7 +115,7 @@ def test_bank_plans_once_and_resumes(cache, tmp_path, monkeypatch, capsys):
     (["--seeds", "x"], "FIRST-LAST"),
     (["--course-kwargs", "{gates"], "is not JSON"),
     (["--course-kwargs", "[4]"], "not a JSON object"),
-    (["--course-kwargs", '{"gate": 4}'], "course kwargs"),
+    (["--course-kwargs", '{"gate": 4}'], "unknown key(s) ['gate']"),
     (["--plan-options", '{"nope": 1}'], "--plan-options"),
     (["--plan-options", "[1]"], "--plan-options"),
 ])

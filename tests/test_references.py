@@ -24,7 +24,7 @@ from planners.references import (
 )
 from planners.reproduce import TABLE_8_2
 from quadrace_env.course import course_from_dict, load_course
-from quadrace_env.envs.registration import TRACK_REFERENCE_DIGEST
+from quadrace_env.registration import TRACK_REFERENCE_DIGEST
 from quadrace_env.vehicle import load_vehicle
 
 
@@ -32,7 +32,7 @@ def test_the_shipped_set_is_the_pinned_task_of_track_v0():
     # a changed reference is a changed task: register a new Track version for a new digest
     assert references_digest() == TRACK_REFERENCE_DIGEST["quadrace/Track-v0"], (
         "the shipped references changed; that is a new env version (Track-v1): register it "
-        "with the new digest in quadrace_env/envs/registration.py")
+        "with the new digest in quadrace_env/registration.py")
 
 
 @pytest.mark.parametrize("spec", REFERENCE_SET, ids=lambda r: r.name)

@@ -120,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
             fit(cfg, args.run_dir, resume=args.resume, overwrite=args.overwrite,
                 progress_bar=not args.no_progress)
             return 0
-        from planners.bank import parse_course_kwargs
+        from quadrace_env.procedural import parse_course_kwargs
         from train.evaluate import evaluate_run, parse_seeds
 
         kwargs = (None if args.course_kwargs is None

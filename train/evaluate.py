@@ -36,8 +36,8 @@ from pathlib import Path
 import numpy as np
 
 from quadrace_env.distributed import check_workers, map_tasks
-from quadrace_env.envs.courses import evaluation_courses
 from quadrace_env.io import atomic_write_bytes, atomic_write_json, check_output_dir
+from quadrace_env.procedural import evaluation_courses
 from train.episodes import SB3Policy, ZeroPolicy, run_episodes, summarise
 from train.fit import _algo_class, load_run, run_model_dir
 
@@ -184,7 +184,7 @@ def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | No
         seeds_per_task: seeds flown together in one task (one vector env); None: all of them.
         progress: show a progress bar over the tasks.
         course: the course flown (default: the run's): a shipped name, a TOML file or
-            ``"random"``. See :func:`quadrace_env.envs.courses.evaluation_courses`.
+            ``"random"``. See :func:`quadrace_env.procedural.evaluation_courses`.
         course_seeds: with ``course="random"``, ``"A-B"``: every episode seed is flown on each
             of those procedural courses, pooled per condition.
         course_kwargs: with ``course="random"``, the ``random_course`` kwargs (default the
@@ -278,7 +278,7 @@ def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | No
 
 
 def _boxplot(results: dict, path: Path) -> None:
-    from planners.plotting import pyplot
+    from quadrace_env.plotting import pyplot
 
     plt = pyplot()
     metrics = ("rms_pos_error", "max_pos_error", "gates_passed", "lap_time")

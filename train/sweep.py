@@ -595,7 +595,7 @@ def summary_markdown(summary: dict) -> str:
 
 def write_summary(summary: dict, out: Path) -> None:
     """``summary.json``, ``summary.md`` and ``summary.png`` (learning curves), each atomically."""
-    from planners.plotting import pyplot
+    from quadrace_env.plotting import pyplot
 
     atomic_write_json(out / "summary.json", summary)
     atomic_write_bytes(out / "summary.md", summary_markdown(summary).encode())

@@ -13,6 +13,6 @@ Both ids have a native batched ``vector_entry_point`` (one batched core, no per-
 loop); :mod:`quadrace_env.envs.sb3` adapts it to stable-baselines3's ``VecEnv``.
 """
 
-from quadrace_env.envs.registration import ENV_IDS, register_envs
+from quadrace_env.registration import ENV_IDS, register_envs
 
 __all__ = ["ENV_IDS", "register_envs"]

@@ -725,7 +725,7 @@ class _Common:
     def __init__(self, *, course, layout, disturbance, wind_speed, disturbance_kwargs,
                  control_hz, sim_hz, domain_randomization, render_mode, render_modes,
                  course_kwargs=None, course_seeds=None):
-        from quadrace_env.envs.courses import RANDOM, check_course_seeds, make_random_course
+        from quadrace_env.procedural import RANDOM, check_course_seeds, make_random_course
 
         self.random_course = isinstance(course, str) and course == RANDOM
         if not self.random_course and (course_kwargs is not None or course_seeds is not None):

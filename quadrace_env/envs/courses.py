@@ -28,49 +28,12 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from quadrace_env.course import Course, random_course
+from quadrace_env.course import Course
 from quadrace_env.envs.events import CourseMonitor
+from quadrace_env.procedural import make_random_course
 
-__all__ = ["RANDOM", "DEFAULT_COURSE_SEEDS", "CourseTable", "check_course_seeds", "course_table",
-           "evaluation_courses", "make_random_course", "draw_course_seeds"]
+__all__ = ["CourseTable", "course_table", "draw_course_seeds"]
 
-#: the ``course`` value that selects procedural courses
-RANDOM = "random"
-#: default ``course_seeds`` range (inclusive)
-DEFAULT_COURSE_SEEDS = (0, 999)
-_COURSE_KWARGS = ("gates", "obstacles", "hairpin_chance", "max_tilt_deg")
-
-
-def check_course_seeds(course_seeds) -> tuple[int, int]:
-    """``(lo, hi)``: an inclusive range of integer seeds ``0 <= lo <= hi``.
-
-    Raises:
-        ValueError: naming ``course_seeds`` and the form it takes.
-    """
-    if course_seeds is None:
-        return DEFAULT_COURSE_SEEDS
-    try:
-        lo, hi = course_seeds
-        ok = all(isinstance(v, int | np.integer) and not isinstance(v, bool) for v in (lo, hi))
-    except (TypeError, ValueError):
-        ok = False
-    if not ok or not 0 <= lo <= hi:
-        raise ValueError(f"course_seeds must be (lo, hi), integers with 0 <= lo <= hi (got "
-                         f"{course_seeds!r}); e.g. course_seeds=(0, 999)")
-    return int(lo), int(hi)
-
-
-def make_random_course(seed: int, course_kwargs: Mapping | None) -> Course:
-    """``random_course(seed, **course_kwargs)``; a bad kwarg raises naming ``course_kwargs``."""
-    kwargs = dict(course_kwargs or {})
-    unknown = sorted(set(kwargs) - set(_COURSE_KWARGS))
-    if unknown:
-        raise ValueError(f"course_kwargs: unknown key(s) {unknown}; allowed: "
-                         f"{', '.join(_COURSE_KWARGS)} (see quadrace_env.course.random_course)")
-    try:
-        return random_course(int(seed), **kwargs)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"course='random', course_kwargs={kwargs}: {exc}") from None
 
 
 def draw_course_seeds(idx: np.ndarray, rngs, options: dict | None,
@@ -183,37 +146,3 @@ class CourseTable:
         return passed, collision, outside
 
 
-def evaluation_courses(course: str | None, course_seeds: str | None,
-                       course_kwargs: Mapping | None = None) -> list[dict]:
-    """The env kwargs of each course an evaluation flies (``--course``, ``--course-seeds``).
-
-    ``course`` ``None``: ``[{}]`` (the run's or command's own course); a shipped name or a TOML
-    file: ``[{"course": course}]``; ``"random"``: one entry per seed of ``course_seeds``
-    (``"A-B"``, inclusive), each a ``course="random"`` pool of that seed alone
-    (``course_seeds=(s, s)``), so every episode on it flies that course.
-
-    Raises:
-        ValueError: a bad ``--course`` or ``--course-seeds`` (naming the option and the fix).
-    """
-    from planners.bank import parse_seed_range
-    from quadrace_env.course import CourseError, load_course
-
-    if course is None or course != RANDOM:
-        if course_seeds is not None:
-            raise ValueError(f"--course-seeds {course_seeds!r} picks procedural courses; give "
-                             "--course random with it (or drop --course-seeds)")
-        if course is None:
-            return [{}]
-        try:
-            load_course(course)
-        except (CourseError, FileNotFoundError) as exc:
-            raise ValueError(f"--course {course!r}: {exc}; give a shipped course name, a course "
-                             "TOML file or random") from None
-        return [{"course": course}]
-    if course_seeds is None:
-        raise ValueError("--course random needs --course-seeds FIRST-LAST (e.g. 5000-5019: "
-                         "the procedural course seeds to fly)")
-    seeds = parse_seed_range(course_seeds, option="--course-seeds")
-    make_random_course(seeds[0], course_kwargs)  # checks the kwargs before any episode
-    return [{"course": RANDOM, "course_seeds": (s, s), "course_kwargs": dict(course_kwargs or {})}
-            for s in seeds]

@@ -1,7 +1,7 @@
 """Rendering of the environments (matplotlib, imported lazily): a 3-D view and a state panel.
 
 The 3-D view shows the course's gates as hoops (inner and outer rims of the collision
-cylinders), the vehicle as its layout's arms with body axes (:func:`planners.plotting.draw_vehicle`),
+cylinders), the vehicle as its layout's arms with body axes (:func:`quadrace_env.plotting.draw_vehicle`),
 the reference trail (``Track-v0``) and the flown trail; the panel shows time, speed and the
 rotor thrusts as bars in the rotors' colours. ``rgb_array`` returns ``(H, W, 3)`` uint8 frames;
 ``human`` draws in a matplotlib window (on a machine without a display matplotlib falls back to
@@ -32,7 +32,7 @@ class EnvRenderer:
 
     def __init__(self, core, *, mode: str = "rgb_array", size: tuple[float, float] = (9.0, 5.0),
                  dpi: int = 80):
-        from planners.plotting import ROTOR_COLORS, draw_course
+        from quadrace_env.plotting import ROTOR_COLORS, draw_course
 
         self.plt = _pyplot(mode)
         self.core = core
@@ -69,7 +69,7 @@ class EnvRenderer:
 
     def draw(self):
         """Update the vehicle, trail and panel; an ``(H, W, 3)`` frame for ``rgb_array``."""
-        from planners.plotting import draw_vehicle
+        from quadrace_env.plotting import draw_vehicle
 
         st = self.core.render_state()
         for art in self.dynamic:

@@ -67,8 +67,8 @@ def load_reference(course, *, layout: str, heading: str, reference=None,
     from planners.cache import cached_plan
     from planners.planner import PlanOptions
     from planners.references import is_reference_file, load_reference_file
-    from planners.trajectory import load_trajectory
     from quadrace_env.course import Course, load_course
+    from quadrace_env.trajectory import load_trajectory
 
     c = course if isinstance(course, Course) else load_course(course)
     if reference is not None:

@@ -1,7 +1,8 @@
-"""Figures shared by the planners' CLIs and studies (matplotlib, imported lazily).
+"""Drawing of gates, courses, the vehicle and state panels (matplotlib, imported lazily).
 
-One place knows how to draw a gate, a course, a path and a thrust panel. NED data are drawn
-with altitude ``-x3`` up.
+The one place that knows how to draw them; the trajectory analyser, the envs' renderer, the
+controllers' and planners' CLIs, ``train`` and the studies all use it. NED data are drawn with
+altitude ``-x3`` up.
 """
 
 from __future__ import annotations

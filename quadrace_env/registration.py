@@ -1,4 +1,8 @@
-"""Registration of the environment ids with Gymnasium (called on ``import quadrace_env``)."""
+"""Registration of the environment ids with Gymnasium (called on ``import quadrace_env``).
+
+String entry points only: registering imports no environment module (they sit in
+:mod:`quadrace_env.envs`, above the planners and controllers), so the core stays below them.
+"""
 
 from __future__ import annotations
 
