@@ -1,6 +1,6 @@
 """Training throughput: env steps per second of stable-baselines3's PPO loop (rollout + update).
 
-Issue #33 asks for 200 k env steps per second of training; the environments alone run faster
+The goal is 200 k env steps per second of training; the environments alone run faster
 (``bench_envs.py``), so this says where the rest of the loop's time goes. For each env and
 batch size (number of envs) it builds the vector env exactly as ``python -m train fit`` does
 (``train.fit._make_venv``: the native vector env through ``quadrace_env.envs.sb3``'s adapter,
@@ -35,7 +35,7 @@ from quadrace_env import kernels
 from quadrace_env.cli import ArgumentParser, at_least, output_file
 from quadrace_env.io import atomic_write_json
 
-#: issue #33's goal for the PPO loop, env steps per second
+#: the goal for the PPO loop, env steps per second
 GOAL = 200_000
 TRACK_KW = {"course": "thesis-8.1", "base_controller": "leso", "disturbance": "wind",
             "wind_speed": 5.0}

@@ -1,5 +1,5 @@
 """QuadRace tracking controllers (thesis ch. 7): SE(3) and LESO-modified control.
 
-Depends only on :mod:`quadrace_env`'s core. Modules are added as their issues land; see
-``README.md`` for what is available in this version.
+Depends only on :mod:`quadrace_env`'s core (the CLI alone also has the planners plan a
+reference); :mod:`controllers.evaluation` flies a given reference.
 """

@@ -40,6 +40,7 @@ import numpy as np
 
 from quadrace_env.integrator import MAX_POSITION, MAX_RATE, MAX_SPEED, rk4_step
 from quadrace_env.rotations import cross, orthonormalize
+from quadrace_env.state import OMEGA, POS, ROT, ROTOR, STATE_SIZE, VEL
 from quadrace_env.vehicle import Vehicle
 
 __all__ = [
@@ -189,24 +190,24 @@ def derivative(
 
 
 def pack_state(state: QuadState) -> np.ndarray:
-    """``(N, 22)`` rows of position, velocity, ``R`` (row-major), rates, rotor thrusts."""
+    """``(N, STATE_SIZE)`` rows, the fields of :mod:`quadrace_env.state`."""
     batch = state.batch_shape
     n = int(np.prod(batch)) if batch else 1
-    y = np.empty((n, 22))
-    y[:, 0:3] = np.reshape(state.pos, (n, 3))
-    y[:, 3:6] = np.reshape(state.vel, (n, 3))
-    y[:, 6:15] = np.reshape(state.rot, (n, 9))
-    y[:, 15:18] = np.reshape(state.omega, (n, 3))
-    y[:, 18:22] = np.reshape(state.rotor, (n, 4))
+    y = np.empty((n, STATE_SIZE))
+    y[:, POS] = np.reshape(state.pos, (n, 3))
+    y[:, VEL] = np.reshape(state.vel, (n, 3))
+    y[:, ROT] = np.reshape(state.rot, (n, 9))
+    y[:, OMEGA] = np.reshape(state.omega, (n, 3))
+    y[:, ROTOR] = np.reshape(state.rotor, (n, 4))
     return y
 
 
 def unpack_state(y: np.ndarray, batch_shape: tuple[int, ...] | None = None) -> QuadState:
     """The :class:`QuadState` of packed rows ``y`` (views), reshaped to ``batch_shape``."""
     b = (y.shape[0],) if batch_shape is None else batch_shape
-    return QuadState(y[:, 0:3].reshape(b + (3,)), y[:, 3:6].reshape(b + (3,)),
-                     y[:, 6:15].reshape(b + (3, 3)), y[:, 15:18].reshape(b + (3,)),
-                     y[:, 18:22].reshape(b + (4,)))
+    return QuadState(y[:, POS].reshape(b + (3,)), y[:, VEL].reshape(b + (3,)),
+                     y[:, ROT].reshape(b + (3, 3)), y[:, OMEGA].reshape(b + (3,)),
+                     y[:, ROTOR].reshape(b + (4,)))
 
 
 def _check_dt(dt: float, vehicle: Vehicle) -> None:

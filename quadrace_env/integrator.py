@@ -15,8 +15,9 @@ command. After the step the attitude gets two Newton iterations of the polar dec
 ``tests/test_dynamics.py`` checks this kernel against an RK4 built from the numpy
 ``derivative`` (agreement to round-off), so the two forms cannot drift apart.
 
-Per-member state is packed into a row of 22 numbers: position (0-2), velocity (3-5), ``R``
-row-major (6-14), body rates (15-17), rotor thrusts (18-21).
+Per-member state is packed into a row of :data:`~quadrace_env.state.STATE_SIZE` numbers, its
+fields named in :mod:`quadrace_env.state` (position, velocity, ``R`` row-major, body rates,
+rotor thrusts).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ import numpy as np
 from numba import njit, prange
 
 from quadrace_env.kernels import BatchKernel
+from quadrace_env.state import OMEGA0, POS0, ROT0, ROTOR0, STATE_SIZE, VEL0
 from quadrace_env.wind import sample_point
 
 __all__ = ["rk4_step", "rk4_drag_steps", "WindDrag", "MAX_POSITION", "MAX_SPEED", "MAX_RATE"]
@@ -34,58 +36,58 @@ __all__ = ["rk4_step", "rk4_drag_steps", "WindDrag", "MAX_POSITION", "MAX_SPEED"
 #: divergence bounds: a state beyond them (or non-finite) counts as diverged (m, m/s, rad/s)
 MAX_POSITION, MAX_SPEED, MAX_RATE = 1e4, 1e3, 1e3
 
-_NY = 22
+_NY = STATE_SIZE
 
 
 @njit(cache=True, inline="always")
 def _deriv(y, cmd, frc, mom, inv_m, jm, jinv, alloc, tau, g, dy):  # pragma: no cover - compiled
     if tau > 0.0:
-        t0, t1, t2, t3 = y[18], y[19], y[20], y[21]
-        dy[18] = (cmd[0] - t0) / tau
-        dy[19] = (cmd[1] - t1) / tau
-        dy[20] = (cmd[2] - t2) / tau
-        dy[21] = (cmd[3] - t3) / tau
+        t0, t1, t2, t3 = y[ROTOR0], y[ROTOR0 + 1], y[ROTOR0 + 2], y[ROTOR0 + 3]
+        dy[ROTOR0] = (cmd[0] - t0) / tau
+        dy[ROTOR0 + 1] = (cmd[1] - t1) / tau
+        dy[ROTOR0 + 2] = (cmd[2] - t2) / tau
+        dy[ROTOR0 + 3] = (cmd[3] - t3) / tau
     else:
         t0, t1, t2, t3 = cmd[0], cmd[1], cmd[2], cmd[3]
-        dy[18] = 0.0
-        dy[19] = 0.0
-        dy[20] = 0.0
-        dy[21] = 0.0
+        dy[ROTOR0] = 0.0
+        dy[ROTOR0 + 1] = 0.0
+        dy[ROTOR0 + 2] = 0.0
+        dy[ROTOR0 + 3] = 0.0
     f = alloc[0, 0] * t0 + alloc[0, 1] * t1 + alloc[0, 2] * t2 + alloc[0, 3] * t3
     m0 = alloc[1, 0] * t0 + alloc[1, 1] * t1 + alloc[1, 2] * t2 + alloc[1, 3] * t3 + mom[0]
     m1 = alloc[2, 0] * t0 + alloc[2, 1] * t1 + alloc[2, 2] * t2 + alloc[2, 3] * t3 + mom[1]
     m2 = alloc[3, 0] * t0 + alloc[3, 1] * t1 + alloc[3, 2] * t2 + alloc[3, 3] * t3 + mom[2]
-    dy[0] = y[3]
-    dy[1] = y[4]
-    dy[2] = y[5]
+    dy[POS0] = y[VEL0]
+    dy[POS0 + 1] = y[VEL0 + 1]
+    dy[POS0 + 2] = y[VEL0 + 2]
     fm = f * inv_m
-    dy[3] = -fm * y[8] + frc[0] * inv_m
-    dy[4] = -fm * y[11] + frc[1] * inv_m
-    dy[5] = -fm * y[14] + g + frc[2] * inv_m
-    w0, w1, w2 = y[15], y[16], y[17]
+    dy[VEL0] = -fm * y[ROT0 + 2] + frc[0] * inv_m
+    dy[VEL0 + 1] = -fm * y[ROT0 + 5] + frc[1] * inv_m
+    dy[VEL0 + 2] = -fm * y[ROT0 + 8] + g + frc[2] * inv_m
+    w0, w1, w2 = y[OMEGA0], y[OMEGA0 + 1], y[OMEGA0 + 2]
     for i in range(3):
-        r0 = y[6 + 3 * i]
-        r1 = y[7 + 3 * i]
-        r2 = y[8 + 3 * i]
-        dy[6 + 3 * i] = r1 * w2 - r2 * w1
-        dy[7 + 3 * i] = r2 * w0 - r0 * w2
-        dy[8 + 3 * i] = r0 * w1 - r1 * w0
+        r0 = y[ROT0 + 3 * i]
+        r1 = y[ROT0 + 1 + 3 * i]
+        r2 = y[ROT0 + 2 + 3 * i]
+        dy[ROT0 + 3 * i] = r1 * w2 - r2 * w1
+        dy[ROT0 + 1 + 3 * i] = r2 * w0 - r0 * w2
+        dy[ROT0 + 2 + 3 * i] = r0 * w1 - r1 * w0
     j0 = jm[0, 0] * w0 + jm[0, 1] * w1 + jm[0, 2] * w2
     j1 = jm[1, 0] * w0 + jm[1, 1] * w1 + jm[1, 2] * w2
     j2 = jm[2, 0] * w0 + jm[2, 1] * w1 + jm[2, 2] * w2
     q0 = m0 - (w1 * j2 - w2 * j1)
     q1 = m1 - (w2 * j0 - w0 * j2)
     q2 = m2 - (w0 * j1 - w1 * j0)
-    dy[15] = jinv[0, 0] * q0 + jinv[0, 1] * q1 + jinv[0, 2] * q2
-    dy[16] = jinv[1, 0] * q0 + jinv[1, 1] * q1 + jinv[1, 2] * q2
-    dy[17] = jinv[2, 0] * q0 + jinv[2, 1] * q1 + jinv[2, 2] * q2
+    dy[OMEGA0] = jinv[0, 0] * q0 + jinv[0, 1] * q1 + jinv[0, 2] * q2
+    dy[OMEGA0 + 1] = jinv[1, 0] * q0 + jinv[1, 1] * q1 + jinv[1, 2] * q2
+    dy[OMEGA0 + 2] = jinv[2, 0] * q0 + jinv[2, 1] * q1 + jinv[2, 2] * q2
 
 
 @njit(cache=True, inline="always")
 def _project(y, rm, tmp):  # pragma: no cover - compiled
     for i in range(3):
         for j in range(3):
-            rm[i, j] = y[6 + 3 * i + j]
+            rm[i, j] = y[ROT0 + 3 * i + j]
     for _ in range(2):
         for i in range(3):  # tmp = 3 I - R^T R
             for j in range(3):
@@ -97,7 +99,7 @@ def _project(y, rm, tmp):  # pragma: no cover - compiled
                 rm[i, j] = 0.5 * (a0 * tmp[0, j] + a1 * tmp[1, j] + a2 * tmp[2, j])
     for i in range(3):
         for j in range(3):
-            y[6 + 3 * i + j] = rm[i, j]
+            y[ROT0 + 3 * i + j] = rm[i, j]
 
 
 @njit(cache=True, inline="always")
@@ -121,14 +123,15 @@ def _rk4_row(yb, cb, fb, mb, inv_m, dt, jm, jinv, alloc, tau, g, ob, k, z, rm, t
         ob[i] = yb[i] + (dt / 6.0) * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
     if tau <= 0.0:
         for i in range(4):
-            ob[18 + i] = cb[i]
+            ob[ROTOR0 + i] = cb[i]
     _project(ob, rm, tmp)
     ok = True
     for i in range(_NY):
         if not np.isfinite(ob[i]):
             ok = False
     for i in range(3):
-        if abs(ob[i]) > MAX_POSITION or abs(ob[3 + i]) > MAX_SPEED or abs(ob[15 + i]) > MAX_RATE:
+        if (abs(ob[POS0 + i]) > MAX_POSITION or abs(ob[VEL0 + i]) > MAX_SPEED
+                or abs(ob[OMEGA0 + i]) > MAX_RATE):
             ok = False
     return ok
 
@@ -309,12 +312,13 @@ def _drag_member(b, y, cmd, inv_m, dt, steps, t0, w, jm, jinv, alloc, tau, g, ou
         cur[i] = y[b, i]
     for j in range(steps):
         t = t0[b] + j * dt
-        sample_point(w.series, w.index[b], s * t + w.offset[b], cur[0], cur[1], cur[2], w.e_u,
-                     w.e_v, w.e_w, w.mean_speed, w.dt, w.n_t, w.g0, w.dg, w.n_g, turb)
+        sample_point(w.series, w.index[b], s * t + w.offset[b], cur[POS0], cur[POS0 + 1],
+                     cur[POS0 + 2], w.e_u, w.e_v, w.e_w, w.mean_speed, w.dt, w.n_t, w.g0, w.dg,
+                     w.n_g, turb)
         for c in range(3):
             wind = s * ((w.mean_speed + turb[0]) * w.e_u[c] + turb[1] * w.e_v[c]
                         + turb[2] * w.e_w[c])
-            rel = cur[3 + c] - wind
+            rel = cur[VEL0 + c] - wind
             frc[c] = w.coef * rel * abs(rel)
         if _rk4_row(cur, cb, frc, mom, im, dt, jm, jinv, alloc, tau, g, ob, k, z, rm, tmp):
             for i in range(_NY):

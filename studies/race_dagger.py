@@ -1,4 +1,4 @@
-"""Racing policy by imitation (DAgger) of the planner + LESO on ``quadrace/Race-v0`` (issue #7).
+"""Racing policy by imitation (DAgger) of the planner + LESO on ``quadrace/Race-v0``.
 
 An experiment, not part of the test suite: an MLP maps Race-v0 observations (37 numbers,
 relative to the next gates) to rotor-thrust actions. The teacher is the LESO controller

@@ -212,7 +212,7 @@ def direct_81():
 
 @pytest.mark.slow
 def test_direct_plan_within_15_percent_of_the_time_optimal_lap(direct_81, tmp_path):
-    """Beyond the thesis (issue goal): lap <= 1.15 x the full-model time-optimal lap."""
+    """Beyond the thesis: lap <= 1.15 x the full-model time-optimal lap."""
     course, res = direct_81
     thesis_fixed = plan(course, PlanOptions(method="bspline", n_values=12, stage3=False,
                                             optimise_path=False, max_iter=30)).lap_time

@@ -1,5 +1,4 @@
 """QuadRace training layer: RL policies (stable-baselines3) on the QuadRace environments.
 
 Sits at the edge of the dependency graph (imports the environments, never the reverse).
-Modules are added as their issues land; see ``README.md`` for what is available.
 """

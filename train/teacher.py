@@ -12,8 +12,8 @@ action space) that may read the raw observation and the env's batched core.
 scaled down to zero as the base controller's commanded collective ``f`` approaches the rotors'
 limit, and as the LESO's disturbance estimate grows (a minimum-time reference already uses the
 thrust up to the limit, and extra gain without headroom destabilises the loop in strong wind).
-It reads the raw (unnormalised) observation of ``TRACK_OBSERVATION``: errors at 0-2 and 3-5,
-the base command's collective at 18, the LESO estimate at 22-24.
+It reads the raw (unnormalised) observation of ``TRACK_OBSERVATION`` by name: the position and
+velocity errors, the base command's collective and the LESO estimate.
 :class:`PathTeacher` flies ``Race-v0`` (``action_mode="ctbr"``) along the planner's minimum-time
 path from the state alone (no clock): the nearest reference sample on the leg to the next gate,
 looked ``lookahead`` s ahead, tracked by Lee's SE(3) law (7.1) turned into a collective thrust and
@@ -27,6 +27,10 @@ import json
 
 import numpy as np
 from stable_baselines3.common.running_mean_std import RunningMeanStd
+
+from quadrace_env.envs.track import TRACK_OBSERVATION
+from quadrace_env.state import layout_slices
+from quadrace_env.vehicle import load_vehicle
 
 __all__ = ["HeadroomGainTeacher", "PathTeacher", "make_teacher", "distill", "TEACHERS",
            "DISTILL_KEYS", "AFTER_KEYS", "FrozenRunningMeanStd", "freeze_obs_stats"]
@@ -49,13 +53,16 @@ class HeadroomGainTeacher:
         width: ramp width of the schedule (same units).
         d_hi: LESO estimate ``|D_hat| / m`` (m/s^2) at which the extra gain is gone (inf: off).
         d_width: ramp width of that schedule, m/s^2.
-        mass: vehicle mass, kg.
+        mass: vehicle mass, kg (the env's nominal vehicle's: :func:`make_teacher` passes it).
         force_scale: the env's ``residual_scale`` for the force components, N.
     """
 
-    def __init__(self, *, kp: float = 8.0, kd: float = 3.0, f_hi: float = 1.05,
+    #: the observation fields read, by name
+    FIELDS = layout_slices(TRACK_OBSERVATION)
+
+    def __init__(self, *, mass: float, kp: float = 8.0, kd: float = 3.0, f_hi: float = 1.05,
                  width: float = 0.05, d_hi: float = np.inf, d_width: float = 1.0,
-                 mass: float = 4.34, force_scale: float = 4.0):
+                 force_scale: float = 4.0):
         if not (width > 0 and d_width > 0 and force_scale > 0 and mass > 0):
             raise ValueError("teacher width, d_width, mass and force_scale must be > 0")
         self.kp, self.kd, self.f_hi, self.width = kp, kd, f_hi, width
@@ -64,13 +71,16 @@ class HeadroomGainTeacher:
 
     def __call__(self, obs: np.ndarray, core=None) -> np.ndarray:
         """``(N, 4)`` normalised residual actions for raw observations ``(N, 29)``."""
-        s = np.clip((self.f_hi - obs[:, 18]) / self.width, 0.0, 1.0)
+        f = self.FIELDS
+        collective = obs[:, f["base_command"]][:, 0]  # in units of m g
+        s = np.clip((self.f_hi - collective) / self.width, 0.0, 1.0)
         if np.isfinite(self.d_hi):
-            d = np.linalg.norm(obs[:, 22:25], axis=1)
+            d = np.linalg.norm(obs[:, f["disturbance_estimate"]], axis=1)
             s = s * np.clip((self.d_hi - d) / self.d_width, 0.0, 1.0)
         s = s[:, None]
         a = np.zeros((obs.shape[0], 4), dtype=np.float32)
-        force = -s * self.mass * (self.kp * obs[:, 0:3] + self.kd * obs[:, 3:6])
+        force = -s * self.mass * (self.kp * obs[:, f["position_error"]]
+                                  + self.kd * obs[:, f["velocity_error"]])
         a[:, :3] = np.clip(force / self.force_scale, -1.0, 1.0)
         return a
 
@@ -188,7 +198,9 @@ def make_teacher(spec: dict, env_kwargs: dict, core=None):
     if env_kwargs.get("residual_mode") != "force":
         raise ValueError("the headroom_gain teacher needs env_kwargs residual_mode = 'force'")
     scale = env_kwargs.get("residual_scale", (4.0, 4.0, 4.0, 0.02))
-    return HeadroomGainTeacher(force_scale=float(scale[0]), **spec)
+    mass = (core.vehicle if core is not None
+            else load_vehicle(env_kwargs.get("layout", "standard"))).mass
+    return HeadroomGainTeacher(mass=mass, force_scale=float(scale[0]), **spec)
 
 
 def distill(model, venv, build_teacher, *, env_id: str, env_kwargs: dict, num_envs: int, seed: int,

@@ -16,8 +16,9 @@ So the physics exists once (:mod:`quadrace_env.integrator`, the kernel behind
 :func:`quadrace_env.dynamics.step`), and member ``i`` of a vector environment equals a single
 environment seeded ``seed + i``, step by step (``tests/test_envs.py``).
 
-:class:`BatchedSim` is the physical part of a core: packed states ``(N, 22)``, per-member mass
-and thrust limit (domain randomisation), per-member episode clocks and the disturbance, advanced
+:class:`BatchedSim` is the physical part of a core: packed states ``(N, STATE_SIZE)``
+(:mod:`quadrace_env.state`), per-member mass and thrust limit (domain randomisation),
+per-member episode clocks and the disturbance, advanced
 ``sim_hz / control_hz`` RK4 steps per control step with the disturbance re-evaluated at every
 step (as :func:`quadrace_env.simulate.simulate` does).
 
@@ -53,6 +54,7 @@ from quadrace_env.disturbances import BankedWind, NoDisturbance, Sinusoid, Squar
 from quadrace_env.dynamics import QuadState, pack_state, saturate, unpack_state
 from quadrace_env.integrator import MAX_POSITION, rk4_drag_steps, rk4_step
 from quadrace_env.simulate import substeps
+from quadrace_env.state import OMEGA, POS, ROT, ROTOR, STATE_SIZE, VEL
 from quadrace_env.vehicle import LAYOUT_NAMES, Vehicle, load_vehicle
 
 __all__ = [
@@ -94,9 +96,9 @@ MAX_CONTROL_HZ = 1e4
 #: most physics steps per control step (``sim_hz / control_hz``; default 5): with the rates
 #: above, the bound on one ``step``'s work, so that no pair of rates makes it run for hours
 MAX_SUBSTEPS = 1000
-#: names of the packed state's slices (:mod:`quadrace_env.integrator`), for error messages
-_STATE_FIELDS = (("position", 0, 3), ("velocity", 3, 6), ("attitude", 6, 15),
-                 ("body_rates", 15, 18), ("rotor_thrusts", 18, 22))
+#: names of the packed state's fields (:mod:`quadrace_env.state`), for error messages
+_STATE_FIELDS = (("position", POS), ("velocity", VEL), ("attitude", ROT),
+                 ("body_rates", OMEGA), ("rotor_thrusts", ROTOR))
 
 
 class ResetNeededError(gym.error.ResetNeeded, RuntimeError):
@@ -317,8 +319,8 @@ class BatchedSim:
         self.dt_sim = 1.0 / sim_hz
         self.dt_ctrl = 1.0 / control_hz
         self.randomization = randomization
-        self.y = np.zeros((num, 22))
-        self.y[:, 6] = self.y[:, 10] = self.y[:, 14] = 1.0
+        self.y = np.zeros((num, STATE_SIZE))
+        self.y[:, ROT] = np.eye(3).ravel()
         self.mass = np.full(num, vehicle.mass)
         self.thrust_max = np.full(num, vehicle.thrust_max)
         self.steps = np.zeros(num, dtype=np.int64)
@@ -546,7 +548,7 @@ def guarded_step(core: BatchedCore, actions: np.ndarray
     if not bad.any():  # a sum overflowed, no value is bad
         return obs, reward, terminated, truncated, info
     terms = info.get("reward_terms", {})
-    state_layout = [(n, b - a) for n, a, b in _STATE_FIELDS]
+    state_layout = [(n, sl.stop - sl.start) for n, sl in _STATE_FIELDS]
     errors = np.full(core.num, "", dtype=object)
     for i in np.flatnonzero(bad):  # the messages, for the bad members only
         causes = [fault[i]] if fault is not None and fault[i] else []

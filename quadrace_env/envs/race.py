@@ -27,6 +27,7 @@ from quadrace_env.envs.courses import course_table, draw_course_seeds
 from quadrace_env.envs.events import CourseMonitor
 from quadrace_env.kernels import BatchKernel
 from quadrace_env.rotations import euler_to_matrix, norm
+from quadrace_env.state import OMEGA, OMEGA0, POS, POS0, ROT, ROT0, VEL, VEL0
 
 __all__ = ["RaceCore", "RaceEnv", "RaceVectorEnv", "ACTION_MODES", "ACCELERATION_CLIPS",
            "MAX_REPLAY_RECORDS", "MAX_START_SPEED", "RACE_OBSERVATION"]
@@ -71,15 +72,17 @@ def _observe_member(b, y, gate, centres, rotations, prev_action, n_gates, out
     g = gate[b]
     rg = rotations[g]
     for i in range(3):  # R_g^T (x - c), R_g^T v
-        out[b, i] = (rg[0, i] * (y[b, 0] - centres[g, 0]) + rg[1, i] * (y[b, 1] - centres[g, 1])
-                     + rg[2, i] * (y[b, 2] - centres[g, 2]))
-        out[b, 3 + i] = rg[0, i] * y[b, 3] + rg[1, i] * y[b, 4] + rg[2, i] * y[b, 5]
-    for c in range(2):  # columns 0, 1 of R_g^T R (R row-major at y[6:15])
+        out[b, i] = (rg[0, i] * (y[b, POS0] - centres[g, 0])
+                     + rg[1, i] * (y[b, POS0 + 1] - centres[g, 1])
+                     + rg[2, i] * (y[b, POS0 + 2] - centres[g, 2]))
+        out[b, 3 + i] = (rg[0, i] * y[b, VEL0] + rg[1, i] * y[b, VEL0 + 1]
+                         + rg[2, i] * y[b, VEL0 + 2])
+    for c in range(2):  # columns 0, 1 of R_g^T R (R row-major: R[i, j] at ROT0 + 3 i + j)
         for i in range(3):
-            out[b, 6 + 3 * c + i] = (rg[0, i] * y[b, 6 + c] + rg[1, i] * y[b, 9 + c]
-                                     + rg[2, i] * y[b, 12 + c])
+            out[b, 6 + 3 * c + i] = (rg[0, i] * y[b, ROT0 + c] + rg[1, i] * y[b, ROT0 + 3 + c]
+                                     + rg[2, i] * y[b, ROT0 + 6 + c])
     for i in range(3):
-        out[b, 12 + i] = y[b, 15 + i]
+        out[b, 12 + i] = y[b, OMEGA0 + i]
     col = 15
     for k in (1, 2):
         gk = min(g + k, n_gates)
@@ -331,11 +334,11 @@ class RaceCore(BatchedCore):
             self.sim.y[i] = self.replay_states[g, slot]
             self.prev_action[i] = self.replay_actions[g, slot]
         self.gates.next_gate[idx] = first
-        self.prev_dist[idx] = self.potential(self.sim.y[idx, 0:3], first, idx)
+        self.prev_dist[idx] = self.potential(self.sim.y[idx, POS], first, idx)
         self.last_thrusts[idx] = self.vehicle.hover_thrust
         if mask[0]:
             self.trail.clear()
-            self.trail.append(self.sim.y[0, 0:3].copy())
+            self.trail.append(self.sim.y[0, POS].copy())
         info = {"gates_passed": self.next_gate.copy()}
         if self.table is not None:
             info["course_seed"] = self.course_seed.copy()
@@ -486,9 +489,9 @@ class RaceCore(BatchedCore):
             cmd = self._rate_loop(a)
         else:
             cmd = self._attitude_loop(a)
-        p0 = self.sim.y[:, 0:3].copy()
+        p0 = self.sim.y[:, POS].copy()
         diverged = self.sim.advance(cmd)
-        p1 = self.sim.y[:, 0:3]
+        p1 = self.sim.y[:, POS]
         g = self.next_gate.copy()
         passed, collision, out = self.gates.update(p0, p1)
         dist_old = self.potential(p1, g)
@@ -503,7 +506,7 @@ class RaceCore(BatchedCore):
         missed = self.gates.missed.copy()
         crash = (collision | out | diverged | (missed & self.miss_terminates)) & ~success
         w = self.weights
-        omega = self.sim.y[:, 15:18]
+        omega = self.sim.y[:, OMEGA]
         terms = {
             "progress": w["progress"] * (self.prev_dist - dist_old),
             "gate": w["gate"] * (passed.astype(float) + success),
@@ -576,7 +579,7 @@ class RaceCore(BatchedCore):
     def render_state(self) -> dict:
         """Member 0's pose, rotor thrusts, trail and target gate for :mod:`.render`."""
         y = self.sim.y[0]
-        return {"pos": y[0:3], "rot": y[6:15].reshape(3, 3), "vel": y[3:6],
+        return {"pos": y[POS], "rot": y[ROT].reshape(3, 3), "vel": y[VEL],
                 "thrusts": self.last_thrusts[0], "trail": np.array(self.trail),
                 "reference": None, "time": float(self.sim.time[0]),
                 "target_gate": int(self.next_gate[0])}

@@ -28,6 +28,7 @@ from quadrace_env.envs.courses import course_table, draw_course_seeds
 from quadrace_env.envs.events import CourseMonitor
 from quadrace_env.flatness import inverse_dynamics
 from quadrace_env.rotations import norm, vee
+from quadrace_env.state import OMEGA, POS, ROT, VEL
 
 __all__ = ["TrackCore", "TrackEnv", "TrackVectorEnv", "BASE_CONTROLLERS", "TRACK_OBSERVATION",
            "load_reference"]
@@ -356,7 +357,7 @@ class TrackCore(BatchedCore):
         self._cached_errors = None
         if mask[0]:
             self.trail.clear()
-            self.trail.append(self.sim.y[0, 0:3].copy())
+            self.trail.append(self.sim.y[0, POS].copy())
         info = {"gates_passed": self.gates.next_gate.copy()}
         if self.table is not None:
             info["course_seed"] = self.course_seed.copy()
@@ -385,7 +386,7 @@ class TrackCore(BatchedCore):
         self.last_thrusts = thrusts
         p0 = state.pos
         diverged = self.sim.advance(thrusts)
-        p1 = self.sim.y[:, 0:3]
+        p1 = self.sim.y[:, POS]
         passed, collision, out_box = self.gates.update(p0, p1)
         k1 = np.minimum(self.sim.steps, self.n_ref_m)
         e = self._errors(k1)
@@ -427,14 +428,14 @@ class TrackCore(BatchedCore):
     def _errors(self, k: np.ndarray, members: np.ndarray | None = None) -> dict:
         y = self.sim.y if members is None else self.sim.y[members]
         s = self.rslot if members is None else self.rslot[members]
-        rot = y[:, 6:15].reshape(-1, 3, 3)
+        rot = y[:, ROT].reshape(-1, 3, 3)
         rd = self.ref_rot[s, k]
         point = self._point_table[s, k]
         rt_rd = np.swapaxes(rot, 1, 2) @ rd
         e_rot = 0.5 * vee(np.swapaxes(rt_rd, 1, 2) - rt_rd)  # R_d^T R = (R^T R_d)^T
         w_d = np.einsum("nij,nj->ni", rt_rd, self.ref_omega[s, k])
-        return {"pos": y[:, 0:3] - point[:, 0:3], "vel": y[:, 3:6] - point[:, 3:6],
-                "rot": e_rot, "omega": y[:, 15:18] - w_d}
+        return {"pos": y[:, POS] - point[:, 0:3], "vel": y[:, VEL] - point[:, 3:6],
+                "rot": e_rot, "omega": y[:, OMEGA] - w_d}
 
     def observe(self) -> np.ndarray:
         """``(N, 29)`` float32 observations (layout in :data:`TRACK_OBSERVATION`)."""
@@ -464,10 +465,10 @@ class TrackCore(BatchedCore):
         """Member 0's pose, thrusts, trails and tracking error for :mod:`.render`."""
         y = self.sim.y[0]
         k = min(int(self.sim.steps[0]), self.n_ref)
-        return {"pos": y[0:3], "rot": y[6:15].reshape(3, 3), "vel": y[3:6],
+        return {"pos": y[POS], "rot": y[ROT].reshape(3, 3), "vel": y[VEL],
                 "thrusts": self.last_thrusts[0], "trail": np.array(self.trail),
                 "reference": self.path, "time": float(self.sim.time[0]),
-                "error": float(np.linalg.norm(y[0:3] - self.points.pos[k]))}
+                "error": float(np.linalg.norm(y[POS] - self.points.pos[k]))}
 
 
 class TrackEnv(BatchedEnv):
