@@ -311,8 +311,19 @@ class BankedWind(_Base):
                         float(g[1] - g[0]), len(g), -0.5 * d.rho * d.cd * d.area)
 
 
-def make_disturbance(name: str, *, wind_speed: float = 5.0, **kw) -> Disturbance:
-    """Disturbance by name: ``none``, ``square``, ``sine``, ``wind`` (field), ``dryden``, ``gust``."""
+def make_disturbance(name: str, *, wind_speed: float = 5.0, per_member: bool = False,
+                     speed_range: tuple[float, float] | None = None, **kw) -> Disturbance:
+    """Disturbance by name: ``none``, ``square``, ``sine``, ``wind``, ``dryden``, ``gust``.
+
+    The one registry of the toolkit (``controllers evaluate``, :func:`~quadrace_env.simulate.
+    simulate` and the environments). ``wind`` is drag in the turbulent field of 7.3.3: one
+    field for the batch (:class:`Wind`), or with ``per_member`` (vector environments, whose
+    members reset alone) a realisation per member from a shared bank (:class:`BankedWind`),
+    whose mean speed may be drawn from ``speed_range``.
+    """
+    if speed_range is not None and not (name == "wind" and per_member):
+        raise ValueError("speed_range (a randomised mean wind) needs disturbance 'wind' with "
+                         "per_member=True")
     if name == "none":
         return NoDisturbance()
     if name == "square":
@@ -320,6 +331,8 @@ def make_disturbance(name: str, *, wind_speed: float = 5.0, **kw) -> Disturbance
     if name == "sine":
         return Sinusoid(**kw)
     if name == "wind":
+        if per_member:
+            return BankedWind(wind_speed, speed_range=speed_range, **kw)
         return Wind(wind_speed, model="field", **kw)
     if name == "dryden":
         return Wind(wind_speed, model="dryden", **kw)

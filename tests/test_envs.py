@@ -135,13 +135,13 @@ def test_acceleration_mode_hovers_at_zero_and_follows_a_command():
     for _ in range(100):  # zero command = hover, heading 0 as at the start
         env.step(np.zeros(4, np.float32))
     assert np.abs(env.state.pos - env.core.course.start.position).max() < 1e-6
-    cmd = 1.0 / env.core.max_accel  # 1 m/s^2 along north
+    cmd = 1.0 / env.core.actions.max_accel  # 1 m/s^2 along north
     for _ in range(150):
         env.step(np.array([cmd, 0.0, 0.0, 0.0], np.float32))
     # v = a t after the attitude loop's lag (~0.1 s): 1.4-1.5 m/s after 1.5 s, no climb or fall
     assert 1.3 < env.state.vel[0] < 1.5
     assert abs(env.state.vel[2]) < 0.05 and abs(env.state.vel[1]) < 1e-6
-    assert env.core.weights["time"] == 0.0
+    assert env.core.reward.weights["time"] == 0.0
     env = gym.make("quadrace/Race-v0", action_mode="acceleration", control_hz=25.0,
                    time_weight=0.5).unwrapped
     env.reset(seed=0)
@@ -156,10 +156,10 @@ def test_feasible_acceleration_keeps_height_and_the_thrust_cap():
     core = env.core
     rng = np.random.default_rng(0)
     acc = rng.uniform(-1.0, 1.0, (1000, 3)) * 8.0
-    out = core.feasible_acceleration(acc)
+    out = core.actions.feasible(acc)
     m, g = core.vehicle.mass, core.vehicle.gravity
     force = m * (out - np.array([0.0, 0.0, g]))
-    cap = core.thrust_share * 4.0 * core.vehicle.thrust_max
+    cap = core.actions.thrust_share * 4.0 * core.vehicle.thrust_max
     assert np.linalg.norm(force, axis=1).max() <= cap * (1 + 1e-12)
     fz = np.clip(m * (acc[:, 2] - g), -cap, 0.0)
     np.testing.assert_allclose(force[:, 2], fz, rtol=0, atol=1e-9)  # vertical part kept
@@ -181,9 +181,9 @@ def test_direction_clip_shortens_commands_along_their_direction_to_the_cap():
     acc = rng.uniform(-1.0, 1.0, (1000, 3)) * 8.0
     acc[0] = 0.0
     acc[1] = [0.0, 0.0, 12.0]  # more than g down: the thrust may not pull
-    out = core.feasible_acceleration(acc)
+    out = core.actions.feasible(acc)
     m, g = core.vehicle.mass, core.vehicle.gravity
-    cap = core.thrust_share * 4.0 * core.vehicle.thrust_max
+    cap = core.actions.thrust_share * 4.0 * core.vehicle.thrust_max
     force = m * (out - np.array([0.0, 0.0, g]))
     norm = np.linalg.norm(force, axis=1)
     assert norm.max() <= cap * (1 + 1e-12) and force[:, 2].max() <= 1e-9
@@ -198,7 +198,7 @@ def test_direction_clip_shortens_commands_along_their_direction_to_the_cap():
     np.testing.assert_array_equal(out[0], 0.0)
     # a full climb with a sideways command keeps some of both (vertical first keeps none)
     both = np.array([[0.0, 6.0, -6.0]])
-    d = core.feasible_acceleration(both)[0]
+    d = core.actions.feasible(both)[0]
     assert d[1] > 0.5 and d[2] < -0.5 and d[1] == pytest.approx(-d[2])
     with pytest.raises(ValueError, match="acceleration_clip='up'.*'direction'"):
         gym.make("quadrace/Race-v0", acceleration_clip="up")
@@ -256,22 +256,22 @@ def test_replay_start_restarts_members_from_recorded_gate_passages():
         done = np.flatnonzero(term | trunc)
         for i in done:  # a restarted member is a stored passage of gate k - 1, or a fresh start
             k = info["gates_passed"][i]
-            match = [np.array_equal(core.sim.y[i], s) for s in core.replay_states[k - 1]] \
+            match = [np.array_equal(core.sim.y[i], s) for s in core.replay.states[k - 1]] \
                 if k >= 1 else [False]
             if any(match):
                 replays += 1
                 slot = int(np.flatnonzero(match)[0])
                 np.testing.assert_array_equal(obs[i, 33:37],
-                                              core.replay_actions[k - 1, slot].astype(np.float32))
+                                              core.replay.actions[k - 1, slot].astype(np.float32))
                 assert core.prev_dist[i] == pytest.approx(
                     core.potential(core.sim.y[i:i + 1, 0:3], np.array([k]))[0])
     assert replays > 0
-    count = core.replay_count
+    count = core.replay.count
     assert count.sum() > 0 and (count[count > 0] >= 1).all()
     filled = np.flatnonzero(count)
     for g in filled:  # every stored state is just past gate g: on its exit side, near its plane
         n = min(count[g], 4)
-        rel = core.replay_states[g, :n, 0:3] - core.centres[g]
+        rel = core.replay.states[g, :n, 0:3] - core.centres[g]
         along = rel @ core.rotations[g][:, 0]
         assert ((along >= 0.0) & (along < 1.0)).all()
     with pytest.raises(ValueError, match="replay_start must be a probability"):
@@ -386,7 +386,7 @@ def test_gate_pass_bonus_then_collision_terminates():
 def test_leaving_the_course_box_terminates():
     env = gym.make("quadrace/Race-v0", start_noise=0.0).unwrapped
     env.reset(seed=0)
-    _place(env, env.core.hi + 0.01, np.zeros(3))
+    _place(env, env.core.gates.hi + 0.01, np.zeros(3))
     _, _, terminated, _, info = env.step(np.zeros(4, np.float32))
     assert terminated and info["out_of_bounds"] and not info["success"]
 
@@ -563,9 +563,9 @@ def _same_info(a, b):
 
 @pytest.mark.parametrize("env_id", ["quadrace/Race-v0", "quadrace/Track-v0"])
 def test_column_wise_member_infos_equal_the_per_member_ones(env_id):
-    # the SB3 adapter builds every env's info a column at a time (base._members): the same
-    # dicts, masked keys left out, nested reward terms included, as _member per env
-    from quadrace_env.envs.base import _member, _members
+    # the SB3 adapter builds every env's info a column at a time (base.member_infos): the same
+    # dicts, masked keys left out, nested reward terms included, as member_info per env
+    from quadrace_env.envs.base import member_info, member_infos
 
     kw = dict(TRACK, disturbance="wind") if "Track" in env_id else {}
     env = gym.make_vec(env_id, num_envs=24, vectorization_mode="vector_entry_point",
@@ -575,9 +575,9 @@ def test_column_wise_member_infos_equal_the_per_member_ones(env_id):
     masked = 0
     for _ in range(12):
         _, _, _, _, info = env.step(rng.uniform(-1, 1, (24, 4)).astype(np.float32))
-        rows = _members(info, 24)
+        rows = member_infos(info, 24)
         for i in range(24):
-            _same_info(rows[i], _member(info, i))
+            _same_info(rows[i], member_info(info, i))
         masked += sum(len(r) < len(rows[0]) for r in rows) + ("_final_info" in info)
     assert masked  # masked-out keys occurred
 

@@ -55,7 +55,8 @@ from quadrace_env.course import (
     load_course,
 )
 from quadrace_env.envs.__main__ import main as envs_main
-from quadrace_env.envs.base import MAX_COURSE_EXTENT, EnvKwargError, ResetNeededError
+from quadrace_env.envs.base import ResetNeededError
+from quadrace_env.envs.kwargs import MAX_COURSE_EXTENT, EnvKwargError
 from quadrace_env.io import read_npz
 from studies.__main__ import main as studies_main
 from train.__main__ import main as train_main
@@ -1523,7 +1524,7 @@ def _bad_observation(column: int):
 
 def _infinite_weight(key: str):
     def inject(core, i, mp):
-        mp.setitem(core.weights, key, np.inf)
+        mp.setitem(core.reward.weights, key, np.inf)
     return inject
 
 

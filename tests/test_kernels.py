@@ -19,7 +19,7 @@ from numba.core.registry import CPUDispatcher
 import quadrace_env
 from quadrace_env import kernels
 from quadrace_env.course import load_course
-from quadrace_env.envs import events, race
+from quadrace_env.envs import events, observation
 from quadrace_env.envs.events import CHORD_STEP, CourseMonitor
 from quadrace_env.vehicle import load_vehicle
 from quadrace_env.wind import TurbulentWindField
@@ -164,7 +164,7 @@ def test_environment_calls_pick_by_batch_size(monkeypatch):
             picked.append((self.kernel.name, n, variant is self.kernel.parallel))
             return variant
 
-    for mod, attr in ((integrator, "_RK4"), (integrator, "_DRAG"), (race, "_OBSERVATION"),
+    for mod, attr in ((integrator, "_RK4"), (integrator, "_DRAG"), (observation, "_OBSERVATION"),
                       (events, "_EVENTS"), (wind, "_SAMPLE")):
         monkeypatch.setattr(mod, attr, Spy(getattr(mod, attr)))
     for n in (3, kernels.PARALLEL_THRESHOLD):

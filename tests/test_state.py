@@ -28,7 +28,7 @@ def test_the_fields_tile_the_packed_row_and_round_trip():
 
 
 def test_layout_slices_follow_the_sizes_in_order():
-    from quadrace_env.envs.track import TRACK_OBSERVATION
+    from quadrace_env.envs.observation import TRACK_OBSERVATION
 
     sl = layout_slices(TRACK_OBSERVATION)
     assert list(sl) == [n for n, _ in TRACK_OBSERVATION]

@@ -219,7 +219,7 @@ def check_kwargs(cfg: TrainConfig, *, source: str | None = None) -> None:
     creator = load_env_creator(entry) if isinstance(entry, str) else entry
     core = getattr(creator, "core_class", None)
     if core is not None:  # a QuadRace env: its kwargs are its core's
-        from quadrace_env.envs.base import core_kwargs
+        from quadrace_env.envs.kwargs import core_kwargs
 
         allowed = core_kwargs(core)
         _unknown(cfg.env_kwargs, allowed, f"{where}: [env_kwargs]", f"not a {cfg.env} kwarg")

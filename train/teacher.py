@@ -28,7 +28,7 @@ import json
 import numpy as np
 from stable_baselines3.common.running_mean_std import RunningMeanStd
 
-from quadrace_env.envs.track import TRACK_OBSERVATION
+from quadrace_env.envs.observation import TRACK_OBSERVATION
 from quadrace_env.state import layout_slices
 from quadrace_env.vehicle import load_vehicle
 
@@ -124,10 +124,11 @@ class PathTeacher:
         from controllers.se3 import SE3Gains
         from quadrace_env.envs.track import load_reference
 
-        if getattr(core, "action_mode", None) != "ctbr":
+        mode = getattr(getattr(core, "actions", None), "action_mode", None)  # a Race-v0 core's
+        if mode != "ctbr":
             raise ValueError("the planner_path teacher commands collective thrust and body "
                              "rates: set env_kwargs action_mode = 'ctbr' (got "
-                             f"{getattr(core, 'action_mode', None)!r})")
+                             f"{mode!r})")
         for name, v in (("kx", kx), ("kv", kv), ("k_att", k_att), ("window", window),
                         ("sample_dt", sample_dt), ("start_speed", start_speed)):
             if not (np.isfinite(v) and v > 0):
@@ -152,7 +153,7 @@ class PathTeacher:
         self.k_att, self.lookahead = k_att, lookahead
         self.start_lead, self.start_speed = start_lead, start_speed
         self.vehicle = core.vehicle
-        self.max_body_rate = core.max_body_rate
+        self.max_body_rate = core.actions.max_body_rate
 
     def target_times(self, pos: np.ndarray, vel: np.ndarray, next_gate: np.ndarray) -> np.ndarray:
         """``(N,)`` reference times: the nearest sample on each member's leg, plus the lookahead."""

@@ -61,7 +61,7 @@ def draw_course_seeds(idx: np.ndarray, rngs, options: dict | None,
 def course_table(common, num: int, margin: float) -> tuple[CourseTable | None, np.ndarray]:
     """A core's :class:`CourseTable` (``None`` for a fixed course) and its members' course seeds.
 
-    ``common`` is the cores' validated kwargs (:class:`quadrace_env.envs.base._Common`); with
+    ``common`` is the cores' validated kwargs (:class:`quadrace_env.envs.base.CommonKwargs`); with
     ``course="random"`` its course (that of the first seed) takes slot 0, and every member
     starts on it until its first reset; a fixed course's members have course seed ``-1``.
     """

@@ -1,121 +1,38 @@
-"""``quadrace/Race-v0``: fly a gate course from the start through every gate to the finish."""
+"""``quadrace/Race-v0``: fly a gate course from the start through every gate to the finish.
+
+The task's concerns each have a module: the observation (:mod:`.observation`), the reward
+(:mod:`.reward`), the starts (:mod:`.starts`), the action modes (:mod:`.actions`) and the gate
+curriculum (:mod:`.curriculum`); :class:`RaceCore` holds the batched episode and composes them.
+"""
 
 from __future__ import annotations
 
 from collections import deque
 from collections.abc import Sequence
+from functools import partial
 
 import numpy as np
 from gymnasium import spaces
-from numba import njit, prange
 
-from controllers.mixer import mix
-from controllers.se3 import Reference, se3_wrench
-from controllers.tracking import default_gains
 from quadrace_env.dynamics import QuadState
-from quadrace_env.envs.base import (
-    BatchedCore,
-    BatchedEnv,
-    BatchedVectorEnv,
-    _Common,
-    check_choice,
-    check_distance,
-    check_positive,
-    episode_steps,
-)
+from quadrace_env.envs.actions import RaceActions
+from quadrace_env.envs.base import BatchedCore, BatchedEnv, BatchedVectorEnv, CommonKwargs
 from quadrace_env.envs.courses import course_table, draw_course_seeds
+from quadrace_env.envs.curriculum import check_opening, widen_openings
 from quadrace_env.envs.events import CourseMonitor
-from quadrace_env.kernels import BatchKernel
-from quadrace_env.rotations import euler_to_matrix, norm
-from quadrace_env.state import OMEGA, OMEGA0, POS, POS0, ROT, ROT0, VEL, VEL0
-
-__all__ = ["RaceCore", "RaceEnv", "RaceVectorEnv", "ACTION_MODES", "ACCELERATION_CLIPS",
-           "MAX_REPLAY_RECORDS", "MAX_START_SPEED", "RACE_OBSERVATION"]
-
-ACTION_MODES = ("rotor_thrusts", "ctbr", "acceleration")
-#: top speed of a random start (``start_speed``), m/s: a tenth of the velocity observations
-#: bound, so that a start is inside the observation space
-MAX_START_SPEED = 100.0
-#: most replay-start records (``replay_capacity`` x gates; 256 x 5 by default): the buffers
-#: are allocated when the environment is built, 208 bytes a record
-MAX_REPLAY_RECORDS = 1_000_000
-#: how an acceleration command is made reachable (see RaceCore.feasible_acceleration)
-ACCELERATION_CLIPS = ("vertical_first", "direction")
-
-#: observation layout: (name, size); see the RaceEnv docstring for frames and units
-RACE_OBSERVATION = (
-    ("position_in_gate", 3),
-    ("velocity_in_gate", 3),
-    ("attitude_in_gate", 6),
-    ("body_rates", 3),
-    ("gate1_position", 3),
-    ("gate1_attitude", 6),
-    ("gate2_position", 3),
-    ("gate2_attitude", 6),
-    ("previous_action", 4),
+from quadrace_env.envs.kwargs import check_distance, episode_steps
+from quadrace_env.envs.observation import (
+    RACE_DIM,
+    RACE_OBSERVATION,
+    RACE_OBSERVATION_BOUND,
+    race_observation,
 )
-_OBS_DIM = sum(n for _, n in RACE_OBSERVATION)
-# bounds: positions within the divergence bound (1e4 m), speeds and rates (1e3), unit entries
-_OBS_BOUND = np.concatenate([np.full(3, 1e4), np.full(3, 1e3), np.ones(6), np.full(3, 1e3),
-                             np.full(3, 1e4), np.ones(6), np.full(3, 1e4), np.ones(6),
-                             np.ones(4)]).astype(np.float32)
+from quadrace_env.envs.reward import RaceReward
+from quadrace_env.envs.starts import RaceStarts, ReplayBuffer
+from quadrace_env.rotations import euler_to_matrix, norm
+from quadrace_env.state import OMEGA, POS, ROT, VEL
 
-
-@njit(cache=True, inline="always")
-def _observe_member(b, y, gate, centres, rotations, prev_action, n_gates, out
-                    ):  # pragma: no cover - compiled
-    """Fill row ``b`` of ``out`` (``(N, 37)``) as the RaceEnv docstring's table.
-
-    Compiled: in numpy, with its ``(N, 3, 3)`` gathers, the observation was most of a large
-    batch's step time.
-    """
-    g = gate[b]
-    rg = rotations[g]
-    for i in range(3):  # R_g^T (x - c), R_g^T v
-        out[b, i] = (rg[0, i] * (y[b, POS0] - centres[g, 0])
-                     + rg[1, i] * (y[b, POS0 + 1] - centres[g, 1])
-                     + rg[2, i] * (y[b, POS0 + 2] - centres[g, 2]))
-        out[b, 3 + i] = (rg[0, i] * y[b, VEL0] + rg[1, i] * y[b, VEL0 + 1]
-                         + rg[2, i] * y[b, VEL0 + 2])
-    for c in range(2):  # columns 0, 1 of R_g^T R (R row-major: R[i, j] at ROT0 + 3 i + j)
-        for i in range(3):
-            out[b, 6 + 3 * c + i] = (rg[0, i] * y[b, ROT0 + c] + rg[1, i] * y[b, ROT0 + 3 + c]
-                                     + rg[2, i] * y[b, ROT0 + 6 + c])
-    for i in range(3):
-        out[b, 12 + i] = y[b, OMEGA0 + i]
-    col = 15
-    for k in (1, 2):
-        gk = min(g + k, n_gates)
-        for i in range(3):
-            out[b, col + i] = (rg[0, i] * (centres[gk, 0] - centres[g, 0])
-                               + rg[1, i] * (centres[gk, 1] - centres[g, 1])
-                               + rg[2, i] * (centres[gk, 2] - centres[g, 2]))
-        rk = rotations[gk]
-        for c in range(2):
-            for i in range(3):
-                out[b, col + 3 + 3 * c + i] = (rg[0, i] * rk[0, c] + rg[1, i] * rk[1, c]
-                                               + rg[2, i] * rk[2, c])
-        col += 9
-    for i in range(4):
-        out[b, 33 + i] = prev_action[b, i]
-
-
-# serial and threaded variants, picked by batch size (quadrace_env.kernels)
-@njit(cache=True)
-def _race_observation_serial(y, gate, centres, rotations, prev_action, n_gates, out
-                             ):  # pragma: no cover - compiled
-    for b in range(y.shape[0]):
-        _observe_member(b, y, gate, centres, rotations, prev_action, n_gates, out)
-
-
-@njit(cache=True, parallel=True)
-def _race_observation_parallel(y, gate, centres, rotations, prev_action, n_gates, out
-                               ):  # pragma: no cover - compiled
-    for b in prange(y.shape[0]):
-        _observe_member(b, y, gate, centres, rotations, prev_action, n_gates, out)
-
-
-_OBSERVATION = BatchKernel("race.observe", _race_observation_serial, _race_observation_parallel)
+__all__ = ["RaceCore", "RaceEnv", "RaceVectorEnv"]
 
 
 class RaceCore(BatchedCore):
@@ -141,63 +58,29 @@ class RaceCore(BatchedCore):
                  miss_terminates: bool = False, replay_start: float = 0.0,
                  replay_capacity: int = 256,
                  render_mode: str | None = None, render_modes: Sequence[str] = ()):
-        common = _Common(course=course, layout=layout, disturbance=disturbance,
+        # the flat kwargs, translated once into the concerns' options
+        common = CommonKwargs(course=course, layout=layout, disturbance=disturbance,
                          wind_speed=wind_speed, disturbance_kwargs=disturbance_kwargs,
                          control_hz=control_hz, sim_hz=sim_hz,
                          domain_randomization=domain_randomization, render_mode=render_mode,
                          render_modes=render_modes, course_kwargs=course_kwargs,
                          course_seeds=course_seeds)
-        self.num = num
-        self.course = common.course
-        self.vehicle = common.vehicle
+        self.num, self.course, self.vehicle = num, common.course, common.vehicle
         self.control_hz = common.control_hz
-        self.action_mode = check_choice("action_mode", action_mode, ACTION_MODES)
+        self.actions = RaceActions(self.vehicle, action_mode, max_body_rate, rate_gain,
+                                   max_accel, thrust_share, acceleration_clip)
         self.max_steps = episode_steps(max_episode_steps, episode_seconds, self.control_hz)
-        self.weights = {k: float(v) for k, v in (("progress", progress_weight),
-                                                 ("gate", gate_weight), ("crash", crash_weight),
-                                                 ("rate", rate_weight), ("time", time_weight))}
-        for k, v in self.weights.items():
-            if not (np.isfinite(v) and v >= 0):
-                raise ValueError(f"{k}_weight must be a finite number >= 0 (got {v})")
-        self.finish_radius = check_positive("finish_radius", finish_radius)
-        self.start_noise = check_distance("start_noise", start_noise)
-        self.random_start = float(random_start)
-        if not (np.isfinite(self.random_start) and 0.0 <= self.random_start <= 1.0):
-            raise ValueError(f"random_start must be a probability in [0, 1] (got {random_start!r})")
-        self.replay_start = float(replay_start)
-        if not (np.isfinite(self.replay_start) and 0.0 <= self.replay_start <= 1.0
-                and self.random_start + self.replay_start <= 1.0):
-            raise ValueError("replay_start must be a probability in [0, 1] with random_start + "
-                             f"replay_start <= 1 (got replay_start={replay_start!r}, "
-                             f"random_start={random_start!r})")
-        if not (isinstance(replay_capacity, (int, np.integer)) and replay_capacity >= 1):
-            raise ValueError(f"replay_capacity must be an integer >= 1 (got {replay_capacity!r})")
-        if common.random_course and self.replay_start > 0:
-            raise ValueError("replay_start needs a fixed course (its records are per gate); "
-                             "with course='random' leave replay_start=0")
-        if int(replay_capacity) * len(self.course.gates) > MAX_REPLAY_RECORDS:
-            raise ValueError(f"replay_capacity={replay_capacity!r} records per gate x "
-                             f"{len(self.course.gates)} gates is above MAX_REPLAY_RECORDS = "
-                             f"{MAX_REPLAY_RECORDS} (quadrace_env.envs.race; each record is a "
-                             "state and an action); give a smaller replay_capacity")
-        self.start_speed = float(start_speed)
-        if not (np.isfinite(self.start_speed) and 0 <= self.start_speed <= MAX_START_SPEED):
-            raise ValueError(f"start_speed must be in [0, {MAX_START_SPEED:g}] m/s "
-                             f"(MAX_START_SPEED; got {start_speed!r})")
-        self.max_body_rate = check_positive("max_body_rate", max_body_rate)
-        self.rate_gain = check_positive("rate_gain", rate_gain)
-        self.max_accel = check_positive("max_accel", max_accel)
-        self.thrust_share = float(thrust_share)
-        if not (np.isfinite(self.thrust_share) and 0.0 < self.thrust_share <= 1.0):
-            raise ValueError(f"thrust_share must be in (0, 1] (got {thrust_share!r})")
-        self.acceleration_clip = check_choice("acceleration_clip", acceleration_clip,
-                                              ACCELERATION_CLIPS)
-        hover_share = self.vehicle.hover_thrust / self.vehicle.thrust_max
-        if self.acceleration_clip == "direction" and self.thrust_share <= hover_share:
-            raise ValueError(f"thrust_share={thrust_share!r} cannot hold hover (the vehicle "
-                             f"needs {hover_share:.3f} of its thrust); acceleration_clip="
-                             "'direction' scales commands about hover: raise thrust_share")
-        self.attitude_gains = default_gains()
+        self.reward = RaceReward.from_kwargs(
+            progress_weight=progress_weight, gate_weight=gate_weight, crash_weight=crash_weight,
+            rate_weight=rate_weight, time_weight=time_weight, finish_radius=finish_radius,
+            target_offset=target_offset, approach_distance=approach_distance,
+            approach_radius=approach_radius)
+        self.starts = RaceStarts(start_noise, random_start, start_speed, replay_start,
+                                 replay_capacity)
+        self.starts.check_course(len(self.course.gates), common.random_course)
+        if not isinstance(miss_terminates, (bool, np.bool_)):
+            raise ValueError(f"miss_terminates must be True or False (got {miss_terminates!r})")
+        self.miss_terminates = bool(miss_terminates)
         self.sim = common.make_sim(num)
         if not self.course.gates:
             raise ValueError(f"course {self.course.name!r} has no gates; Race-v0 needs at least one")
@@ -205,32 +88,22 @@ class RaceCore(BatchedCore):
         self.gates = CourseMonitor(self.course, num, margin=margin)
         self.n_gates = self.gates.n_gates
         self.centres, self.rotations = self.gates.centres, self.gates.rotations
-        self.lo, self.hi = self.gates.lo, self.gates.hi
         # course="random": every member on its own course (quadrace_env.envs.courses)
         self.table, self.course_seed = course_table(common, num, margin)
         self.course_seeds = common.course_seeds
         self.gates = self.gates if self.table is None else self.table
-        if not isinstance(miss_terminates, (bool, np.bool_)):
-            raise ValueError(f"miss_terminates must be True or False (got {miss_terminates!r})")
-        self.miss_terminates = bool(miss_terminates)
-        self.target_offset = check_distance("target_offset", target_offset, signed=True)
-        self.approach_distance = check_distance("approach_distance (0: no approach funnel)",
-                                                approach_distance)
-        self.approach_radius = check_positive("approach_radius", approach_radius)
         self.opening = None
         self._derive()
         self.prev_dist = np.zeros(num)
         self.prev_action = np.zeros((num, 4))
         self.last_thrusts = np.zeros((num, 4))
-        self.observation_space = spaces.Box(-_OBS_BOUND, _OBS_BOUND, dtype=np.float32)
+        self.observation_space = spaces.Box(-RACE_OBSERVATION_BOUND, RACE_OBSERVATION_BOUND,
+                                            dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (4,), np.float32)
         self.trail: deque = deque(maxlen=5000)
-        # replay starts: per gate, the packed states and previous actions of members just
-        # past it (ring buffers; filled only when replay_start > 0)
-        n_state = self.sim.y.shape[1]
-        self.replay_states = np.zeros((self.n_gates, int(replay_capacity), n_state))
-        self.replay_actions = np.zeros((self.n_gates, int(replay_capacity), 4))
-        self.replay_count = np.zeros(self.n_gates, dtype=np.int64)
+        # filled only when replay_start > 0
+        self.replay = ReplayBuffer(self.n_gates, self.starts.replay_capacity,
+                                   self.sim.y.shape[1])
 
     def _derive(self) -> None:
         """Progress targets, approach points and start poses of the course(s), computed once.
@@ -246,10 +119,11 @@ class RaceCore(BatchedCore):
         real = (gate_no < n[:, None]).reshape(centres.shape[:-1])  # gates, not the finish
         axis = rotations[..., :, 0]
         # progress targets: each gate's centre moved `offset` m along its passing direction
-        self.targets = centres + np.where(real[..., None], self.target_offset * axis, 0.0)
+        self.targets = centres + np.where(real[..., None], self.reward.target_offset * axis, 0.0)
         # approach points, approach_distance m before each gate centre (the finish: itself)
         self.approach_points = np.where(real[..., None],
-                                        centres - self.approach_distance * axis, self.targets)
+                                        centres - self.reward.approach_distance * axis,
+                                        self.targets)
         courses = [self.course] if self.table is None else self.table.courses
         starts = np.array([c.start.position for c in courses])
         d0 = centres.reshape(-1, *centres.shape[-2:])[:, 0] - starts
@@ -280,11 +154,9 @@ class RaceCore(BatchedCore):
     def reset(self, mask, rngs, options):
         """Members ``mask`` start at the course start, level, facing the first gate, at rest.
 
-        Draws per member (from ``rngs[i]``): the start offset (uniform in a cube of half-side
-        ``start_noise``); then, only when ``random_start > 0``, whether this episode starts
-        behind a random gate instead (see :class:`RaceEnv`'s Starting State); then the
-        disturbance and domain-randomisation draws. With ``course="random"`` the course seed
-        is drawn first (:mod:`quadrace_env.envs.courses`; ``options["course_seed"]`` picks it).
+        Per member (from ``rngs[i]``): with ``course="random"`` first the course seed
+        (:mod:`quadrace_env.envs.courses`; ``options["course_seed"]`` picks it), then the start
+        (:meth:`RaceStarts.draw`), then the disturbance and domain-randomisation draws.
         """
         idx = np.flatnonzero(mask)
         k = idx.size  # start states for the reset members only (row j: member idx[j])
@@ -293,35 +165,17 @@ class RaceCore(BatchedCore):
         start_pos = self._start(self.start_position, idx) * np.ones((k, 1))
         start_yaw = self._start(np.asarray(self.start_yaw), idx) * np.ones(k)
         n_gates = self._member_n_gates(idx) * np.ones(k, dtype=np.int64)
-        pos = np.zeros((k, 3))
-        vel = np.zeros((k, 3))
+        pos, vel = np.zeros((k, 3)), np.zeros((k, 3))
         yaw = start_yaw.copy()
         first = np.zeros(k, dtype=np.int64)
         replayed: list[tuple[int, int, int]] = []  # (member, gate passed, buffer slot)
         for j, i in enumerate(idx):
-            pos[j] = start_pos[j] + rngs[i].uniform(-1.0, 1.0, 3) * self.start_noise
-            if self.replay_start > 0 and self.replay_count.any():
-                u = rngs[i].random()
-                if u < self.replay_start:
-                    filled = np.flatnonzero(self.replay_count)
-                    g = int(filled[rngs[i].integers(filled.size)])
-                    slot = int(rngs[i].integers(min(self.replay_count[g],
-                                                    self.replay_states.shape[1])))
-                    replayed.append((i, g, slot))
-                    first[j] = g + 1
-                    continue
-                take_random = u < self.replay_start + self.random_start
-            else:
-                take_random = self.random_start > 0 and rngs[i].random() < self.random_start
-            if take_random:
-                gk = int(rngs[i].integers(1, n_gates[j] + 1))  # the gate (or finish) to fly to
-                centres = self._start(self.gates.centres, i)
-                axis = self._start(self.gates.rotations, i)[gk - 1][:, 0]  # of the gate passed
-                pos[j] += centres[gk - 1] + axis * rngs[i].uniform(0.6, 2.0) - start_pos[j]
-                vel[j] = axis * rngs[i].uniform(0.0, self.start_speed)
-                d = centres[gk] - pos[j]
-                yaw[j] = np.arctan2(d[1], d[0])
-                first[j] = gk
+            pos[j], vel[j], turn, first[j], record = self.starts.draw(
+                rngs[i], start_pos[j], int(n_gates[j]), partial(self._frames, i), self.replay)
+            if turn is not None:
+                yaw[j] = turn
+            if record is not None:
+                replayed.append((i, *record))
         rot = np.broadcast_to(self._start(self.start_rotation, idx), (k, 3, 3)).copy()
         turned = np.flatnonzero(yaw != start_yaw)  # random starts face their own gate
         if turned.size:
@@ -331,8 +185,8 @@ class RaceCore(BatchedCore):
         self.sim.reset(mask, rngs, QuadState(pos, vel, rot, np.zeros((k, 3)), hover))
         self.prev_action[idx] = 0.0
         for i, g, slot in replayed:
-            self.sim.y[i] = self.replay_states[g, slot]
-            self.prev_action[i] = self.replay_actions[g, slot]
+            self.sim.y[i] = self.replay.states[g, slot]
+            self.prev_action[i] = self.replay.actions[g, slot]
         self.gates.next_gate[idx] = first
         self.prev_dist[idx] = self.potential(self.sim.y[idx, POS], first, idx)
         self.last_thrusts[idx] = self.vehicle.hover_thrust
@@ -343,6 +197,10 @@ class RaceCore(BatchedCore):
         if self.table is not None:
             info["course_seed"] = self.course_seed.copy()
         return info
+
+    def _frames(self, member: int) -> tuple[np.ndarray, np.ndarray]:
+        """``member``'s gate centres and rotations (its course's)."""
+        return self._start(self.gates.centres, member), self._start(self.gates.rotations, member)
 
     def _start(self, arr: np.ndarray, members):
         """A per-course array for ``members``: itself (fixed course) or ``arr[slot[members]]``."""
@@ -362,133 +220,27 @@ class RaceCore(BatchedCore):
         self.course = self.table.courses[self.table.slot[0]]
 
     def potential(self, p: np.ndarray, gate: np.ndarray, members=slice(None)) -> np.ndarray:
-        """``(N,)`` distance to go, m: the progress reward is its decrease over a step.
-
-        Without an approach funnel (``approach_distance = 0``) the distance from ``p`` to the
-        gate's progress target. With one, the funnel is the cone on the gate's axis from the
-        approach point (``approach_distance`` m before the centre, radius ``approach_radius``)
-        to the opening; inside it the distance to the target, outside it the distance to the
-        approach point plus the approach point's distance to the target. The same function
-        of position is used before and after each step, so flying in and out of the funnel
-        earns nothing.
-        """
-        to_target = norm(p - self._at(self.targets, gate, members))
-        a = self.approach_distance
-        if a == 0.0:
-            return to_target
-        d = p - self._at(self.gates.centres, gate, members)
-        axis = self._at(self.gates.rotations, gate, members)[:, :, 0]
-        ax = np.einsum("ni,ni->n", d, axis)
-        lat = norm(d - ax[:, None] * axis)
-        inner = np.minimum(self._at(self.gates.inner, gate, members), self.approach_radius)
-        inside = ((ax >= -a) & (ax <= 0.0)
-                  & (lat <= inner + (self.approach_radius - inner) * (-ax / a)))
-        pre = self._at(self.approach_points, gate, members)
-        around = (norm(p - pre)
-                  + norm(pre - self._at(self.targets, gate, members)))
-        return np.where(inside | (gate == self._member_n_gates(members)), to_target, around)
+        """``(N,)`` distance to go, m (:meth:`RaceReward.potential` at each member's gate)."""
+        return self.reward.potential(
+            p, lambda arr: self._at(arr, gate, members), targets=self.targets,
+            approach_points=self.approach_points, centres=self.gates.centres,
+            rotations=self.gates.rotations, inner=self.gates.inner,
+            last=gate == self._member_n_gates(members))
 
     def set_opening(self, radius: float | None) -> None:
-        """A training curriculum: every gate's opening widened to at least ``radius`` m.
-
-        The pass test and the collision tube's inner wall use ``max(own, radius)`` (the tube
-        vanishes where that reaches the outer radius); ``None`` restores the course's gates.
-        """
-        if radius is not None:
-            r = float(radius)
-            if not (np.isfinite(r) and r > 0):
-                raise ValueError(f"opening radius must be a positive number of m (got "
-                                 f"{radius!r})")
-        self.opening = radius
+        """Every gate's opening widened to at least ``radius`` m (:mod:`.curriculum`)."""
+        self.opening = check_opening(radius)
         courses = [self.course] if self.table is None else self.table.courses
         monitors = [self.gates] if self.table is None else self.table.monitors
-        for course, mon in zip(courses, monitors, strict=True):
-            own = np.array([g.inner_radius for g in course.gates])
-            mon.inner[:-1] = own if radius is None else np.maximum(own, float(radius))
-        if self.table is not None:
-            for s, mon in enumerate(monitors):
-                self.table.inner[s, :mon.inner.size] = mon.inner
+        widen_openings(courses, monitors, radius, self.table)
 
-    def _rate_loop(self, actions: np.ndarray):
-        v = self.vehicle
-        collective = (actions[:, 0] + 1.0) * 2.0 * v.thrust_max
-        w_cmd = actions[:, 1:] * self.max_body_rate
-
-        def thrusts(state: QuadState) -> np.ndarray:
-            w = state.omega
-            jw = w @ v.inertia.T
-            moment = (self.rate_gain * (w_cmd - w)) @ v.inertia.T + np.cross(w, jw)
-            out, _ = mix(np.concatenate([collective[:, None], moment], axis=1), vehicle=v)
-            self.last_thrusts = out
-            return out
-
-        return thrusts
-
-    def _attitude_loop(self, actions: np.ndarray):
-        v = self.vehicle
-        acc = self.feasible_acceleration(actions[:, :3] * self.max_accel)
-        yaw = actions[:, 3] * np.pi
-        zeros = np.zeros_like(acc)
-
-        def thrusts(state: QuadState) -> np.ndarray:
-            # zero position/velocity error: Lee's law reduces to the acceleration command
-            ref = Reference(state.pos, state.vel, acc, yaw, zeros, zeros)
-            wrench, _ = se3_wrench(state, ref, vehicle=v, gains=self.attitude_gains)
-            out, _ = mix(wrench, vehicle=v)
-            self.last_thrusts = out
-            return out
-
-        return thrusts
-
-    def feasible_acceleration(self, acc: np.ndarray) -> np.ndarray:
-        """``acc`` (``(N, 3)``, NED) with its thrust ``m (a - g e3)`` inside ``thrust_share``.
-
-        ``F = thrust_share x`` the nominal vehicle's four-rotor limit (like the attitude loop,
-        it knows only the nominal model under domain randomisation). Both rules leave a
-        reachable command unchanged and never cost height a command did not ask to lose (the
-        vehicle hovers at 89 % of its thrust: a saturated tilt would fall):
-
-        * ``acceleration_clip="vertical_first"``: the vertical force is clipped to
-          ``[0, F]``, then the horizontal part scaled to fit ``|f| <= F``. A full climb
-          leaves no horizontal force at all.
-        * ``"direction"``: the command keeps its direction from hover and is shortened to the
-          boundary, ``a = s a_d`` with the largest ``s <= 1`` for which ``|m (s a_d - g e3)|
-          <= F`` (hover lies inside, so ``s`` is the positive root of a quadratic), and the
-          thrust may not pull down (``s a_z <= g``). Climb and horizontal command share what is
-          left in proportion, so every component of the command keeps a say.
-        """
-        m, g = self.vehicle.mass, self.vehicle.gravity
-        cap = self.thrust_share * 4.0 * self.vehicle.thrust_max
-        if self.acceleration_clip == "direction":
-            # |s a - g e3|^2 = (F/m)^2:  s^2 |a|^2 - 2 s g a_z + g^2 - (F/m)^2 = 0
-            aa = np.einsum("ni,ni->n", acc, acc)
-            b = g * acc[:, 2]
-            c = (cap / m) ** 2 - g ** 2  # > 0 (hover reachable), checked in __init__
-            root = (b + np.sqrt(b * b + aa * c)) / np.maximum(aa, 1e-300)
-            s = np.minimum(1.0, root)
-            pull = acc[:, 2] > g  # more than free fall asked: the thrust cannot pull down
-            s[pull] = np.minimum(s[pull], g / acc[pull, 2])
-            return acc * s[:, None]
-        fz = np.clip(m * (acc[:, 2] - g), -cap, 0.0)
-        fh = m * acc[:, :2]
-        room = np.sqrt(np.maximum(cap ** 2 - fz ** 2, 0.0))
-        planar = np.linalg.norm(fh, axis=-1)
-        scale = np.where(planar > room, room / np.maximum(planar, 1e-12), 1.0)
-        out = np.empty_like(acc)
-        out[:, :2] = fh * scale[:, None] / m
-        out[:, 2] = fz / m + g
-        return out
+    def _keep_thrusts(self, thrusts: np.ndarray) -> None:
+        self.last_thrusts = thrusts
 
     def step(self, actions):
         """Advance one control period for every member (see :class:`RaceEnv`)."""
         a = actions
-        if self.action_mode == "rotor_thrusts":
-            cmd = 0.5 * (a + 1.0) * self.vehicle.thrust_max
-            self.last_thrusts = np.minimum(cmd, self.sim.thrust_max[:, None])
-        elif self.action_mode == "ctbr":
-            cmd = self._rate_loop(a)
-        else:
-            cmd = self._attitude_loop(a)
+        cmd = self.actions.command(a, self.sim.thrust_max, self._keep_thrusts)
         p0 = self.sim.y[:, POS].copy()
         diverged = self.sim.advance(cmd)
         p1 = self.sim.y[:, POS]
@@ -502,24 +254,19 @@ class RaceCore(BatchedCore):
         n_gates = self._member_n_gates()
         finish = self._at(self.targets, n_gates)
         success = ((self.next_gate == n_gates)
-                   & (norm(p1 - finish) < self.finish_radius))
+                   & (norm(p1 - finish) < self.reward.finish_radius))
         missed = self.gates.missed.copy()
         crash = (collision | out | diverged | (missed & self.miss_terminates)) & ~success
-        w = self.weights
-        omega = self.sim.y[:, OMEGA]
-        terms = {
-            "progress": w["progress"] * (self.prev_dist - dist_old),
-            "gate": w["gate"] * (passed.astype(float) + success),
-            "crash": -w["crash"] * crash,
-            "rate": -w["rate"] * np.einsum("ni,ni->n", omega, omega),
-            "time": np.full(self.num, -w["time"] / self.control_hz),
-        }
+        terms = self.reward.terms(progress=self.prev_dist - dist_old, passed=passed,
+                                  success=success, crash=crash, omega=self.sim.y[:, OMEGA],
+                                  control_hz=self.control_hz)
         reward = sum(terms.values())
         self.prev_dist = dist_new
         self.prev_action = np.array(a, dtype=float)
         terminated = crash | success
-        if self.replay_start > 0:
-            self._record_passages(np.flatnonzero(passed & ~terminated), g)
+        if self.starts.replay_start > 0:
+            self.replay.record(np.flatnonzero(passed & ~terminated), g, self.sim.y,
+                               self.prev_action)
         truncated = (self.sim.steps >= self.max_steps) & ~terminated
         t = self.sim.time
         self.trail.append(p1[0].copy())
@@ -537,16 +284,6 @@ class RaceCore(BatchedCore):
         }
         return reward, terminated, truncated, info
 
-    def _record_passages(self, members: np.ndarray, gate: np.ndarray) -> None:
-        """Store ``members``' states (each just past its gate ``gate[i]``) for replay starts."""
-        cap = self.replay_states.shape[1]
-        for i in members:
-            g = int(gate[i])
-            slot = self.replay_count[g] % cap
-            self.replay_states[g, slot] = self.sim.y[i]
-            self.replay_actions[g, slot] = self.prev_action[i]
-            self.replay_count[g] += 1
-
     def observe(self) -> np.ndarray:
         """``(N, 37)`` float32 observations (layout in :data:`RACE_OBSERVATION`)."""
         return self._observe(self.sim.y, self.next_gate, self.prev_action)
@@ -558,21 +295,16 @@ class RaceCore(BatchedCore):
 
     def _observe(self, y: np.ndarray, gate: np.ndarray, prev_action: np.ndarray,
                  members=None) -> np.ndarray:
-        obs = np.empty((y.shape[0], _OBS_DIM), dtype=np.float32)
         if self.table is None:
-            _OBSERVATION.select(y.shape[0])(y, gate, self.centres, self.rotations, prev_action,
-                                            self.n_gates, obs)
-            return obs
+            return race_observation(y, gate, prev_action, self.centres, self.rotations,
+                                    self.n_gates)
+        obs = np.empty((y.shape[0], RACE_DIM), dtype=np.float32)
         slot = self.table.slot if members is None else self.table.slot[members]
         for s in np.unique(slot):  # one kernel call per course flown (members grouped)
             rows = np.flatnonzero(slot == s)
             mon = self.table.monitors[s]
-            part = np.empty((rows.size, _OBS_DIM), dtype=np.float32)
-            _OBSERVATION.select(rows.size)(np.ascontiguousarray(y[rows]), gate[rows],
-                                           mon.centres, mon.rotations,
-                                           np.ascontiguousarray(prev_action[rows]),
-                                           mon.n_gates, part)
-            obs[rows] = part
+            obs[rows] = race_observation(y[rows], gate[rows], prev_action[rows], mon.centres,
+                                         mon.rotations, mon.n_gates)
         return obs
 
     # --- what the renderer draws ----------------------------------------------------------
@@ -614,7 +346,7 @@ class RaceEnv(BatchedEnv):
       ``m (a_d - g e3)``, its attitude and the ``k_R``, ``k_Omega`` moment of
       :mod:`controllers.se3` with zero position and velocity error), mixed with the
       prioritised mixer. The command is first made reachable within ``thrust_share`` of the
-      four rotors' limit (:meth:`RaceCore.feasible_acceleration`): with
+      four rotors' limit (:meth:`~quadrace_env.envs.actions.RaceActions.feasible`): with
       ``acceleration_clip="vertical_first"`` its force ``m (a_d - g e3)`` keeps its vertical
       part and its horizontal part is shortened to fit; with ``"direction"`` the command is
       shortened along its own direction from hover.
@@ -677,7 +409,7 @@ class RaceEnv(BatchedEnv):
     state, observation or reward (or rotor command or disturbance), or an observation outside
     the observation space, also terminates, with ``info["error"]`` naming the cause; that
     step's observation is made finite and clipped into the space, and its reward is the sum of
-    the finite terms (:func:`~quadrace_env.envs.base.guarded_step`). After the
+    the finite terms (:func:`~quadrace_env.envs.guard.guarded_step`). After the
     episode ends, ``step`` raises :class:`~quadrace_env.envs.base.ResetNeededError` until
     ``reset`` (Gymnasium's convention; :class:`RaceVectorEnv` resets members itself).
 

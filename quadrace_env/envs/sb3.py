@@ -23,7 +23,7 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnv
 
-from quadrace_env.envs.base import BatchedVectorEnv, _member, _members
+from quadrace_env.envs.base import BatchedVectorEnv, member_info, member_infos
 
 __all__ = ["SB3VecEnv", "make_sb3_vec_env"]
 
@@ -50,7 +50,7 @@ class SB3VecEnv(VecEnv):
             for s in self._seeds]
         options = self._options[0] if self._options and self._options[0] else None
         obs, info = self.venv.reset(seed=seeds, options=options)
-        self.reset_infos = [_member(info, i) for i in range(self.num_envs)]
+        self.reset_infos = [member_info(info, i) for i in range(self.num_envs)]
         self._reset_seeds()
         self._reset_options()
         return obs
@@ -64,11 +64,11 @@ class SB3VecEnv(VecEnv):
         obs, reward, terminated, truncated, infos = self.venv.step(self._actions)
         dones = terminated | truncated
         final_info = infos.get("final_info")
-        out = _members({k: v for k, v in infos.items()
+        out = member_infos({k: v for k, v in infos.items()
                         if k not in _FINAL}, self.num_envs)
         for i in np.flatnonzero(dones):  # an ended episode's info is its last step's
             if final_info is not None:
-                out[i] = _member(final_info, i)
+                out[i] = member_info(final_info, i)
             out[i]["terminal_observation"] = infos["final_obs"][i]
         for d, t in zip(out, (truncated & ~terminated).tolist(), strict=True):
             d["TimeLimit.truncated"] = t

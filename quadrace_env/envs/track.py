@@ -13,24 +13,27 @@ from controllers.mixer import mix
 from controllers.se3 import Reference, reference_feedforward
 from controllers.tracking import make_controller
 from quadrace_env.dynamics import QuadState
-from quadrace_env.envs.base import (
-    MAX_COURSE_EXTENT,
-    BatchedCore,
-    BatchedEnv,
-    BatchedVectorEnv,
-    _Common,
-    check_choice,
-    check_distance,
-    check_positive,
-    episode_steps,
-)
+from quadrace_env.envs.base import BatchedCore, BatchedEnv, BatchedVectorEnv, CommonKwargs
 from quadrace_env.envs.courses import course_table, draw_course_seeds
 from quadrace_env.envs.events import CourseMonitor
+from quadrace_env.envs.kwargs import (
+    MAX_COURSE_EXTENT,
+    check_choice,
+    check_distance,
+    episode_steps,
+)
+from quadrace_env.envs.observation import (
+    TRACK_CLIP,
+    TRACK_OBSERVATION,
+    TRACK_OBSERVATION_BOUND,
+    assemble,
+)
+from quadrace_env.envs.reward import TrackReward
 from quadrace_env.flatness import inverse_dynamics
 from quadrace_env.rotations import norm, vee
 from quadrace_env.state import OMEGA, POS, ROT, VEL
 
-__all__ = ["TrackCore", "TrackEnv", "TrackVectorEnv", "BASE_CONTROLLERS", "TRACK_OBSERVATION",
+__all__ = ["TrackCore", "TrackEnv", "TrackVectorEnv", "BASE_CONTROLLERS",
            "load_reference"]
 
 BASE_CONTROLLERS = ("se3", "leso", "none")
@@ -39,19 +42,6 @@ RESIDUAL_MODES = ("wrench", "force")
 RESIDUAL_SCALES = {"wrench": (2.0, 0.1, 0.1, 0.02), "force": (4.0, 4.0, 4.0, 0.02)}
 HEADINGS = ("fixed", "velocity", "optimised")
 
-TRACK_OBSERVATION = (
-    ("position_error", 3),
-    ("velocity_error", 3),
-    ("attitude_error", 3),
-    ("rate_error", 3),
-    ("reference_acceleration", 3),
-    ("reference_body_rates", 3),
-    ("base_command", 4),
-    ("disturbance_estimate", 3),
-    ("previous_action", 4),
-)
-_OBS_DIM = sum(n for _, n in TRACK_OBSERVATION)
-_BIG = 1e6  # bound of the unbounded entries (the base command is clipped to it in the observation)
 
 
 def load_reference(course, *, layout: str, heading: str, reference=None,
@@ -115,7 +105,7 @@ def _check_reference(points, reference) -> None:
     reach = float(np.abs(points.pos).max())
     if reach > MAX_COURSE_EXTENT:
         raise ValueError(f"{what} reaches {reach:.4g} m from the origin, beyond "
-                         f"MAX_COURSE_EXTENT = {MAX_COURSE_EXTENT:g} m (quadrace_env.envs.base); "
+                         f"MAX_COURSE_EXTENT = {MAX_COURSE_EXTENT:g} m (quadrace_env.envs.kwargs); "
                          "give a reference planned for this course")
 
 
@@ -139,7 +129,7 @@ class TrackCore(BatchedCore):
                  max_position_error: float = 2.0, bounds_margin: float = 3.0,
                  start_noise: float = 0.0, render_mode: str | None = None,
                  render_modes: Sequence[str] = ()):
-        common = _Common(course=course, layout=layout, disturbance=disturbance,
+        common = CommonKwargs(course=course, layout=layout, disturbance=disturbance,
                          wind_speed=wind_speed, disturbance_kwargs=disturbance_kwargs,
                          control_hz=control_hz, sim_hz=sim_hz,
                          domain_randomization=domain_randomization, render_mode=render_mode,
@@ -182,14 +172,11 @@ class TrackCore(BatchedCore):
                                              self.control_hz))
         self.rslot = np.zeros(num, dtype=np.int64)
         self.n_ref_m = np.full(num, self.n_ref, dtype=np.int64)
-        self.weights = {k: float(val) for k, val in (
-            ("position", position_weight), ("velocity", velocity_weight),
-            ("attitude", attitude_weight), ("rate", rate_weight), ("effort", effort_weight),
-            ("crash", crash_weight))}
-        for k, val in self.weights.items():
-            if not (np.isfinite(val) and val >= 0):
-                raise ValueError(f"{k}_weight must be a finite number >= 0 (got {val})")
-        self.max_error = check_positive("max_position_error", max_position_error)
+        self.reward = TrackReward.from_kwargs(
+            position_weight=position_weight, velocity_weight=velocity_weight,
+            attitude_weight=attitude_weight, rate_weight=rate_weight,
+            effort_weight=effort_weight, crash_weight=crash_weight,
+            max_position_error=max_position_error)
         self.start_noise = check_distance("start_noise", start_noise)
         self.sim = common.make_sim(num)
         self.controller = None if self.base_name == "none" else make_controller(self.base_name, v)
@@ -207,10 +194,8 @@ class TrackCore(BatchedCore):
         self.d_hat = np.zeros((num, 3))
         self.prev_action = np.zeros((num, 4))
         self.last_thrusts = np.full((num, 4), v.hover_thrust)
-        bound = np.concatenate([np.full(3, 1e4), np.full(3, 2e3), np.ones(3), np.full(3, 2e3),
-                                np.full(6, 1e4), np.full(4, _BIG), np.full(3, _BIG),
-                                np.ones(4)]).astype(np.float32)
-        self.observation_space = spaces.Box(-bound, bound, dtype=np.float32)
+        self.observation_space = spaces.Box(-TRACK_OBSERVATION_BOUND, TRACK_OBSERVATION_BOUND,
+                                            dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (4,), np.float32)
         self.trail: deque = deque(maxlen=5000)
         self._cached_errors = None
@@ -392,18 +377,10 @@ class TrackCore(BatchedCore):
         e = self._errors(k1)
         self._cached_errors = e
         pos_err = norm(e["pos"])
-        lost = pos_err > self.max_error
+        lost = pos_err > self.reward.max_position_error
         finished = self.sim.steps >= self.n_ref_m
         crash = collision | out_box | diverged | lost
-        w = self.weights
-        terms = {
-            "position": -w["position"] * pos_err**2,
-            "velocity": -w["velocity"] * np.einsum("ni,ni->n", e["vel"], e["vel"]),
-            "attitude": -w["attitude"] * np.einsum("ni,ni->n", e["rot"], e["rot"]),
-            "rate": -w["rate"] * np.einsum("ni,ni->n", e["omega"], e["omega"]),
-            "effort": -w["effort"] * np.einsum("ni,ni->n", actions, actions),
-            "crash": -w["crash"] * crash,
-        }
+        terms = self.reward.terms(e, actions, crash)
         reward = sum(terms.values())
         self.prev_action = np.array(actions, dtype=float)
         terminated = crash | finished
@@ -452,14 +429,9 @@ class TrackCore(BatchedCore):
         s = self.rslot[rows]
         parts = (e["pos"], e["vel"], e["rot"], e["omega"], self._point_table[s, k, 6:9],
                  self.ref_omega[s, k],
-                 np.clip(self.base_wrench[rows] / self.wrench_scale, -_BIG, _BIG),
-                 np.clip(self.d_hat[rows], -_BIG, _BIG), self.prev_action[rows])
-        obs = np.empty((len(parts[0]), _OBS_DIM), dtype=np.float32)
-        start = 0
-        for (_, size), part in zip(TRACK_OBSERVATION, parts, strict=True):
-            obs[:, start:start + size] = part  # rounded to float32 as it is written
-            start += size
-        return obs
+                 np.clip(self.base_wrench[rows] / self.wrench_scale, -TRACK_CLIP, TRACK_CLIP),
+                 np.clip(self.d_hat[rows], -TRACK_CLIP, TRACK_CLIP), self.prev_action[rows])
+        return assemble(TRACK_OBSERVATION, parts)
 
     def render_state(self) -> dict:
         """Member 0's pose, thrusts, trails and tracking error for :mod:`.render`."""
@@ -536,7 +508,7 @@ class TrackEnv(BatchedEnv):
     command or disturbance), or an observation outside the observation space, also
     terminates, with ``info["error"]`` naming the cause; that step's observation is made
     finite and clipped into the space, and its reward is the sum of the finite terms
-    (:func:`~quadrace_env.envs.base.guarded_step`). After the episode ends, ``step`` raises
+    (:func:`~quadrace_env.envs.guard.guarded_step`). After the episode ends, ``step`` raises
     :class:`~quadrace_env.envs.base.ResetNeededError` until ``reset`` (Gymnasium's convention;
     :class:`TrackVectorEnv` resets members itself).
 
