@@ -5,8 +5,11 @@ The controller runs at ``control_hz`` and its rotor commands are held over the s
 state ``latency`` seconds ago plus Gaussian position/velocity noise from the generator passed
 in. Disturbance forces and moments are evaluated at every simulation step. A member that
 diverges (non-finite or runaway state) is marked crashed and frozen; one that enters a gate's
-collision region or a spherical obstacle is marked crashed too (and keeps flying, so the log
-stays rectangular).
+collision region or a spherical obstacle anywhere along a control step's chord, or leaves the
+course box, is marked crashed too (and keeps flying, so the log stays rectangular). That is the
+environments' crash rule, the same compiled pass (:class:`~quadrace_env.course_events.
+CourseMonitor`, collision samples every ``CHORD_STEP`` m, the box ``BOUNDS_MARGIN`` m around
+the course).
 
 Anything with ``evaluate(t) -> point`` (pos ... snap, yaw, yaw rate, yaw acc) and ``duration``
 is a reference; anything with ``reset(state)`` and ``command(state, point, dt, feedforward)``
@@ -22,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from quadrace_env.course import Course
+from quadrace_env.course_events import BOUNDS_MARGIN, CourseMonitor
 from quadrace_env.dynamics import QuadState, divergence_mask, step
 from quadrace_env.flatness import inverse_dynamics
 from quadrace_env.vehicle import Vehicle
@@ -134,6 +138,8 @@ def simulate(
     history = [s] * (delay + 1)
     crashed = np.zeros(batch_shape, dtype=bool)
     diverged = np.zeros(batch_shape, dtype=bool)
+    members = int(np.prod(batch_shape)) if batch_shape else 1
+    monitor = None if course is None else CourseMonitor(course, members, margin=BOUNDS_MARGIN)
     t_ctrl = np.arange(n_ctrl) * dt_ctrl
     points = reference.evaluate(t_ctrl)
     mids = reference.evaluate(t_ctrl + 0.5 * dt_ctrl)
@@ -152,6 +158,7 @@ def simulate(
         for key, val in (("pos", s.pos), ("vel", s.vel), ("rot", s.rot), ("omega", s.omega)):
             logs[key].append(np.array(val, copy=True))  # the state at t, beside ref(t)
         force_log = np.zeros(s.pos.shape)
+        p_start = np.reshape(s.pos, (members, 3))
         for j in range(n_sub):
             ts = t + j * dt_sim
             force = None if disturbance is None else disturbance.force(ts, s)
@@ -166,8 +173,9 @@ def simulate(
                                                                                   strict=True)))
             s = new
             history = history[1:] + [s]
-        if course is not None and (course.gates or course.obstacles):
-            crashed |= course.in_collision(s.pos)
+        if monitor is not None:
+            _, hit, outside = monitor.update(p_start, np.reshape(s.pos, (members, 3)))
+            crashed |= np.reshape(hit | outside, batch_shape)
         for key, val in (("thrusts", out.thrusts), ("saturated", out.saturated),
                          ("force", force_log)):
             logs[key].append(np.array(val, copy=True))

@@ -359,3 +359,47 @@ def test_elementwise_reductions_equal_numpys_to_the_bit():
                                                                           axis=-1))
     np.testing.assert_array_equal(_last_max(x), x.max(axis=-1))
     np.testing.assert_array_equal(_last_min(x), x.min(axis=-1))
+
+
+class _HoldHover:
+    """A controller that commands hover thrust whatever the state (a known answer)."""
+
+    def reset(self, state):
+        pass
+
+    def command(self, state, point, dt, feedforward=None):
+        from types import SimpleNamespace
+
+        n = np.shape(state.pos)[:-1]
+        return SimpleNamespace(thrusts=np.full(n + (4,), V.hover_thrust),
+                               saturated=np.zeros(n, dtype=bool), d_hat=None)
+
+
+def test_simulate_crashes_on_a_wall_crossed_between_control_instants():
+    """simulate() has the envs' crash rule: collision samples along each control step's chord.
+
+    A member flies at 40 m/s along a gate's axis through the middle of its ring wall; at
+    10 Hz control both control instants lie outside the wall (4 m apart), so a check at the
+    instants alone would pass it, and the other member, through the opening, is no crash.
+    """
+    from quadrace_env.course import load_course
+    from quadrace_env.course_events import CourseMonitor
+    from quadrace_env.dynamics import QuadState
+
+    course = load_course("thesis-5.2-single-gate")
+    g = course.gates[0]
+    axis, side = g.rotation[:, 0], g.rotation[:, 1]
+    wall = 0.5 * (g.inner_radius + g.outer_radius)
+    pos = np.stack([g.position - 2.0 * axis + wall * side, g.position - 2.0 * axis])
+    rot = np.broadcast_to(np.eye(3), (2, 3, 3)).copy()
+    start = QuadState(pos, np.tile(40.0 * axis, (2, 1)), rot, np.zeros((2, 3)),
+                      np.full((2, 4), V.hover_thrust))
+    log = simulate(Hover(), _HoldHover(), vehicle=V, batch_shape=(2,), state=start,
+                   control_hz=10.0, sim_hz=500.0, duration=0.1, course=course)
+    # the instants miss the wall (the end one: 2 m past the gate, within a few mm)
+    assert not course.in_collision(log.pos[0]).any()
+    assert not course.in_collision(pos + 4.0 * axis).any()
+    mon = CourseMonitor(course, 2, margin=3.0)
+    _, hit, _ = mon.update(pos, pos + 4.0 * axis)
+    assert hit.tolist() == [True, False]
+    assert log.crashed.tolist() == [True, False]

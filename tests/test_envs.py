@@ -414,7 +414,7 @@ def test_race_observation_matches_numpy_reference():
 
 def test_compiled_course_events_match_the_course_geometry():
     from quadrace_env.course import Sphere
-    from quadrace_env.envs.events import CourseMonitor
+    from quadrace_env.course_events import CourseMonitor
 
     course = quadrace_env.load_course("thesis-8.1")
     course = type(course)(course.name, course.start, course.finish, course.gates,
@@ -443,7 +443,7 @@ def test_compiled_course_events_match_the_course_geometry():
     np.testing.assert_array_equal(mon.missed, miss)
     assert miss.sum() > 50
     np.testing.assert_array_equal(mon.next_gate, gate + expect)
-    from quadrace_env.envs.events import CHORD_STEP
+    from quadrace_env.course_events import CHORD_STEP
 
     n_sub = np.maximum(1, np.ceil(np.linalg.norm(p1 - p0, axis=1) / CHORD_STEP)).astype(int)
     expect_hit = np.array([course.in_collision(p0[i] + np.outer(np.arange(1, n_sub[i] + 1)

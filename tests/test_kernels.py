@@ -17,10 +17,11 @@ import pytest
 from numba.core.registry import CPUDispatcher
 
 import quadrace_env
+from quadrace_env import course_events as events
 from quadrace_env import kernels
 from quadrace_env.course import load_course
-from quadrace_env.envs import events, observation
-from quadrace_env.envs.events import CHORD_STEP, CourseMonitor
+from quadrace_env.course_events import CHORD_STEP, CourseMonitor
+from quadrace_env.envs import observation
 from quadrace_env.vehicle import load_vehicle
 from quadrace_env.wind import TurbulentWindField
 

@@ -15,7 +15,7 @@ the last gate) or tracking errors (Track-v0), never a per-gate table, so a cours
 and one of :data:`~quadrace_env.course.MAX_GATES` share the spaces.
 
 :class:`CourseTable` holds every course met so far (a slot each, kept for reuse) as
-:class:`~quadrace_env.envs.events.CourseMonitor` arrays, plus those arrays padded to the
+:class:`~quadrace_env.course_events.CourseMonitor` arrays, plus those arrays padded to the
 longest course for the numpy gathers of the tasks (``(S, G + 1, ...)``, index ``[slot,
 gate]``). The compiled kernels run once per distinct course among the members (members
 grouped by slot), so a step costs about one kernel call per distinct course in the batch:
@@ -29,7 +29,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from quadrace_env.course import Course
-from quadrace_env.envs.events import CourseMonitor
+from quadrace_env.course_events import CourseMonitor
 from quadrace_env.procedural import make_random_course
 
 __all__ = ["CourseTable", "course_table", "draw_course_seeds"]

@@ -14,12 +14,12 @@ from functools import partial
 import numpy as np
 from gymnasium import spaces
 
+from quadrace_env.course_events import BOUNDS_MARGIN, CourseMonitor
 from quadrace_env.dynamics import QuadState
 from quadrace_env.envs.actions import RaceActions
 from quadrace_env.envs.base import BatchedCore, BatchedEnv, BatchedVectorEnv, CommonKwargs
 from quadrace_env.envs.courses import course_table, draw_course_seeds
 from quadrace_env.envs.curriculum import check_opening, widen_openings
-from quadrace_env.envs.events import CourseMonitor
 from quadrace_env.envs.kwargs import check_distance, episode_steps
 from quadrace_env.envs.observation import (
     RACE_DIM,
@@ -50,7 +50,7 @@ class RaceCore(BatchedCore):
                  crash_weight: float = 10.0, rate_weight: float = 1e-3, time_weight: float = 0.0,
                  finish_radius: float = 1.0,
                  start_noise: float = 0.1, random_start: float = 0.0,
-                 start_speed: float = 2.0, bounds_margin: float = 3.0,
+                 start_speed: float = 2.0, bounds_margin: float = BOUNDS_MARGIN,
                  max_body_rate: float = 8.0, rate_gain: float = 20.0, max_accel: float = 6.0,
                  thrust_share: float = 0.95, acceleration_clip: str = "vertical_first",
                  target_offset: float = 0.0,

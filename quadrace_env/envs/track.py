@@ -12,10 +12,10 @@ from gymnasium import spaces
 from controllers.mixer import mix
 from controllers.se3 import Reference, reference_feedforward
 from controllers.tracking import make_controller
+from quadrace_env.course_events import BOUNDS_MARGIN, CourseMonitor
 from quadrace_env.dynamics import QuadState
 from quadrace_env.envs.base import BatchedCore, BatchedEnv, BatchedVectorEnv, CommonKwargs
 from quadrace_env.envs.courses import course_table, draw_course_seeds
-from quadrace_env.envs.events import CourseMonitor
 from quadrace_env.envs.kwargs import (
     MAX_COURSE_EXTENT,
     check_choice,
@@ -126,7 +126,7 @@ class TrackCore(BatchedCore):
                  position_weight: float = 1.0, velocity_weight: float = 0.1,
                  attitude_weight: float = 0.1, rate_weight: float = 0.01,
                  effort_weight: float = 0.01, crash_weight: float = 10.0,
-                 max_position_error: float = 2.0, bounds_margin: float = 3.0,
+                 max_position_error: float = 2.0, bounds_margin: float = BOUNDS_MARGIN,
                  start_noise: float = 0.0, render_mode: str | None = None,
                  render_modes: Sequence[str] = ()):
         common = CommonKwargs(course=course, layout=layout, disturbance=disturbance,

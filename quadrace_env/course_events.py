@@ -24,10 +24,12 @@ from numba import njit, prange
 from quadrace_env.course import Course
 from quadrace_env.kernels import BatchKernel
 
-__all__ = ["CourseMonitor", "CHORD_STEP"]
+__all__ = ["CourseMonitor", "CHORD_STEP", "BOUNDS_MARGIN"]
 
 #: spacing (m) of the collision samples along each control step's chord
 CHORD_STEP = 0.05
+#: default margin (m) of the course box around the course's bounds (the envs' ``bounds_margin``)
+BOUNDS_MARGIN = 3.0
 
 
 @njit(cache=True, inline="always")
