@@ -38,10 +38,9 @@ class BudgetExceeded(Exception):
 
 def require_casadi():
     """Import CasADi (the ``direct`` method and the time-optimal solver) or name the extra."""
+    from quadrace_env.symbolic import require_casadi as core_require
+
     try:
-        import casadi
-    except ImportError as exc:
-        raise PlannerError(
-            "the time-optimal solver and method 'direct' need CasADi: pip install "
-            "'quadrace[optimal]' (or pip install casadi)", status="missing_dependency") from exc
-    return casadi
+        return core_require()
+    except ModuleNotFoundError as exc:
+        raise PlannerError(str(exc), status="missing_dependency") from exc
