@@ -3,7 +3,7 @@
 The goal is 200 k env steps per second of training; the environments alone run faster
 (``bench_envs.py``), so this says where the rest of the loop's time goes. For each env and
 batch size (number of envs) it builds the vector env exactly as ``python -m train fit`` does
-(``train.fit._make_venv``: the native vector env through ``quadrace_env.envs.sb3``'s adapter,
+(``train.fit.make_venv``: the native vector env through ``quadrace_env.envs.sb3``'s adapter,
 ``VecMonitor``, ``VecNormalize``), runs one warm-up PPO iteration, then times ``--iterations``
 more and splits the wall time by timing inside the loop (no profiler):
 
@@ -115,7 +115,7 @@ def measure(env: str, n: int, *, n_steps: int, batch_size: int, epochs: int,
     """One row: build env + PPO as ``train fit`` does, warm up, time ``iterations``."""
     from quadrace_env.envs.sb3 import SB3VecEnv
     from train.config import TrainConfig
-    from train.fit import _make_venv
+    from train.fit import make_venv
 
     TimedVecEnv, TimedPPO = _timed_classes()
     clock = Clock()
@@ -124,7 +124,7 @@ def measure(env: str, n: int, *, n_steps: int, batch_size: int, epochs: int,
                    "policy_kwargs": {"net_arch": list(net_arch)}}
     cfg = TrainConfig(env=f"quadrace/{env}", num_envs=n, seed=seed, env_kwargs=ENV_KW[env],
                       algo_kwargs=algo_kwargs, name="bench_ppo")
-    inner = _make_venv(cfg)
+    inner = make_venv(cfg)
     adapter = inner
     while not isinstance(adapter, SB3VecEnv):  # VecNormalize -> VecMonitor -> the adapter
         adapter = adapter.venv

@@ -43,7 +43,7 @@ from typing import Any
 from tqdm import tqdm
 
 __all__ = ["CLUSTER_EXTRA", "ADDRESS_TIMEOUT_S", "map_tasks", "check_workers",
-           "check_address", "require_ray"]
+           "check_address", "require_ray", "ray_runtime_env"]
 
 #: how to install Ray, named in the error raised without it
 CLUSTER_EXTRA = "pip install -e '.[cluster]'"
@@ -244,7 +244,7 @@ def _installed(folder: Path) -> bool:
     return any(folder.is_relative_to(r) for r in roots)
 
 
-def _runtime_env(fn: Callable[..., Any], address: str | None) -> dict:
+def ray_runtime_env(fn: Callable[..., Any], address: str | None) -> dict:
     """What the workers need to import ``fn``'s package and the toolkit's by name.
 
     ``fn``'s package counts only when it is local code (``studies``, ``tests``), not the
@@ -274,11 +274,11 @@ def _map_ray(fn, tasks, workers, address, max_retries, bar):
     if started:
         if address is None:
             ray.init(address="local", num_cpus=workers, include_dashboard=False,
-                     logging_level="WARNING", runtime_env=_runtime_env(fn, None))
+                     logging_level="WARNING", runtime_env=ray_runtime_env(fn, None))
         else:
             try:
                 ray.init(address=address, logging_level="WARNING",
-                         runtime_env=_runtime_env(fn, address))
+                         runtime_env=ray_runtime_env(fn, address))
             except ConnectionError as exc:  # `auto` with no cluster, say: name the option
                 raise ConnectionError(f"--address {address}: {exc} Start one with `ray start "
                                       "--head`, or leave --address out to start Ray on this "

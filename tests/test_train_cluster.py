@@ -31,14 +31,14 @@ def local_ray():
 @pytest.fixture(scope="module")
 def untrained_run(tmp_path_factory):
     """A run folder of the smoke config with an untrained policy and normaliser (no training)."""
-    from train.fit import _algo_class, _make_venv, _save_model_dir
+    from train.fit import _save_model_dir, algo_class, make_venv
 
     # one-second episodes in a bank of one wind field (the bank is most of an env's making)
     cfg = load_config("smoke").with_overrides(env_kwargs={"episode_seconds": 1.0,
                                                           "disturbance_kwargs": {"bank_size": 1}})
     run = tmp_path_factory.mktemp("runs") / "untrained"
-    venv = _make_venv(cfg)
-    model = _algo_class(cfg.algo)("MlpPolicy", venv, seed=0, device="cpu", **cfg.algo_kwargs)
+    venv = make_venv(cfg)
+    model = algo_class(cfg.algo)("MlpPolicy", venv, seed=0, device="cpu", **cfg.algo_kwargs)
     venv.reset()
     for _ in range(3):  # some normaliser statistics, so that they matter
         venv.step(venv.action_space.sample()[None].repeat(cfg.num_envs, 0))

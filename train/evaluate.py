@@ -39,7 +39,7 @@ from quadrace_env.distributed import check_workers, map_tasks
 from quadrace_env.io import atomic_write_bytes, atomic_write_json, check_output_dir
 from quadrace_env.procedural import evaluation_courses
 from train.episodes import SB3Policy, ZeroPolicy, run_episodes, summarise
-from train.fit import _algo_class, load_run, run_model_dir
+from train.fit import algo_class, load_run, run_model_dir
 
 __all__ = ["evaluate_run", "parse_seeds", "PolicyFiles", "TABLE_METRICS", "OUTPUTS"]
 
@@ -134,7 +134,7 @@ class PolicyFiles:
 
     def policy(self) -> SB3Policy:
         """The deterministic policy, observations normalised as in training (as :func:`load_run`)."""
-        model = _algo_class(self.algo).load(io.BytesIO(self.model_zip), device="cpu")
+        model = algo_class(self.algo).load(io.BytesIO(self.model_zip), device="cpu")
         vn = None
         if self.vecnormalize_pkl is not None:
             vn = pickle.loads(self.vecnormalize_pkl)  # noqa: S301 - the run's own normaliser

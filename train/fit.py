@@ -52,7 +52,8 @@ from train.config import ConfigError, TrainConfig, check_kwargs
 from train.episodes import SB3Policy, run_episodes, summarise
 
 __all__ = ["fit", "load_run", "run_model_dir", "RunError", "git_commit", "read_run_meta", "find_checkpoint",
-           "tidy_interrupted_writes", "RUN_SCHEMA", "RUN_SCHEMA_VERSION", "RUN_OUTPUTS"]
+           "tidy_interrupted_writes", "RUN_SCHEMA", "RUN_SCHEMA_VERSION", "RUN_OUTPUTS", "make_venv",
+           "algo_class"]
 
 #: ``meta.json``'s ``schema`` field, the marker of a run folder of ``train fit``. Schema 1 is
 #: ``{"schema", "schema_version": 1, "version", "git_commit", "command", "started", "history"}``:
@@ -83,13 +84,15 @@ def git_commit() -> str | None:
     return out.stdout.strip() or None
 
 
-def _algo_class(name: str):
+def algo_class(name: str):
+    """The stable-baselines3 class of a config's ``algo`` (``ppo``, ``sac``)."""
     from stable_baselines3 import PPO, SAC
 
     return {"ppo": PPO, "sac": SAC}[name]
 
 
-def _make_venv(cfg: TrainConfig):
+def make_venv(cfg: TrainConfig):
+    """The training vector env of ``cfg``: the native batched env, SB3's adapter, monitor, norm."""
     from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
     from quadrace_env.envs.sb3 import make_sb3_vec_env
@@ -447,7 +450,7 @@ def load_run(run_dir: str | Path, *, which: str = "best"):
 
     cfg, d = run_model_dir(run_dir, which=which)
     try:
-        model = _algo_class(cfg.algo).load(d / "model.zip", device="cpu")
+        model = algo_class(cfg.algo).load(d / "model.zip", device="cpu")
     except Exception as exc:  # noqa: BLE001 - SB3 raises many types for a bad zip
         raise RunError(f"{d / 'model.zip'} cannot be loaded ({type(exc).__name__}: {exc}); the "
                        "file is corrupt — retrain or resume from another checkpoint") from None
@@ -548,8 +551,8 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, overwrit
         d = find_checkpoint(run, needs_normaliser=cfg.normalize_obs or cfg.normalize_reward)
     elif not overwrite:
         _check_fresh(run)
-    venv = _make_venv(cfg)
-    algo = _algo_class(cfg.algo)
+    venv = make_venv(cfg)
+    algo = algo_class(cfg.algo)
     if resume:
         try:
             model = algo.load(d / "model.zip", env=venv, device="cpu")

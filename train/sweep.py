@@ -415,7 +415,7 @@ def _progress(metric: str, runs: list[str], timesteps: int):
 
 def _init_ray(ray, workers: int, address: str | None) -> bool:
     """Start Ray (embedded with ``workers`` CPUs, or joined to ``address``); True if started."""
-    from quadrace_env.distributed import _runtime_env
+    from quadrace_env.distributed import ray_runtime_env
 
     if ray.is_initialized():
         return False
@@ -424,9 +424,9 @@ def _init_ray(ray, workers: int, address: str | None) -> bool:
     quiet = {"logging_level": "WARNING", "log_to_driver": False}
     if address is None:
         ray.init(address="local", num_cpus=workers, include_dashboard=False,
-                 runtime_env=_runtime_env(train_trial, None), **quiet)
+                 runtime_env=ray_runtime_env(train_trial, None), **quiet)
     else:
-        ray.init(address=address, runtime_env=_runtime_env(train_trial, address), **quiet)
+        ray.init(address=address, runtime_env=ray_runtime_env(train_trial, address), **quiet)
     return True
 
 
