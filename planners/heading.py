@@ -41,7 +41,7 @@ from scipy.optimize import minimize
 
 from planners.errors import PlannerError
 from planners.threads import single_threaded
-from planners.virtual import MAX_ORDER, VirtualPath
+from planners.virtual import MAX_ORDER, VirtualPath, gauss_gram
 
 __all__ = [
     "HeadingProfile",
@@ -50,6 +50,9 @@ __all__ = [
     "velocity_angle",
     "hold_angle",
     "hold_index",
+    "planar_moving",
+    "planar_angle",
+    "planar_velocity_yaw",
     "velocity_samples",
     "motion_directions",
     "rest_orders",
@@ -60,6 +63,8 @@ __all__ = [
 ]
 
 _ORDER = 7  # B-spline order n = r + 3 with r = 4 (5.3.2)
+PATH_MOVING_REL = 1e-6  # a path direction vector under this fraction of the largest is the
+# solve's round-off, no direction (the "is it moving" threshold of :func:`velocity_samples`)
 
 
 @dataclass(frozen=True, eq=False)
@@ -99,16 +104,16 @@ def fixed_heading(yaw: float = 0.0) -> HeadingProfile:
     return HeadingProfile("fixed", None, float(yaw))
 
 
-def velocity_angle(path: VirtualPath, tau: np.ndarray, *, rel_eps: float = 1e-6) -> np.ndarray:
+def velocity_angle(path: VirtualPath, tau: np.ndarray, *, rel_eps: float = PATH_MOVING_REL
+                   ) -> np.ndarray:
     """Unwrapped planar velocity angle (eq. 5.17) on ``tau`` with the zero-velocity rule."""
-    u, moving = velocity_samples(path, tau, rel_eps=rel_eps)
-    return hold_angle(np.arctan2(u[..., 1], u[..., 0]), moving)
+    return planar_angle(*velocity_samples(path, tau, rel_eps=rel_eps))
 
 
 REST_WINDOW = 0.005  # tau this close to a rest end reads its direction from the Taylor series
 
 
-def velocity_samples(path: VirtualPath, tau: np.ndarray, *, rel_eps: float = 1e-6
+def velocity_samples(path: VirtualPath, tau: np.ndarray, *, rel_eps: float = PATH_MOVING_REL
                      ) -> tuple[np.ndarray, np.ndarray]:
     """``(directions, moving)``: a vector along the planar velocity at each ``tau``.
 
@@ -122,15 +127,14 @@ def velocity_samples(path: VirtualPath, tau: np.ndarray, *, rel_eps: float = 1e-
     """
     tau = np.asarray(tau, dtype=float)
     u = motion_directions(path, tau)
-    size = np.hypot(u[..., 0], u[..., 1])
     moving = np.zeros(tau.shape, bool)
     near = np.zeros(tau.shape, bool)
     for _, _, _, idx in _rest_windows(path, tau):
-        moving[idx] = size[idx] > rel_eps * max(float(size[idx].max()), 1e-300)
+        moving[idx] = planar_moving(u[idx], rel=rel_eps)
         near[idx] = True
     far = ~near
     if far.any():
-        moving[far] = size[far] > rel_eps * max(float(size[far].max()), 1e-300)
+        moving[far] = planar_moving(u[far], rel=rel_eps)
     return u, moving
 
 
@@ -178,6 +182,21 @@ def _rest_windows(path: VirtualPath, tau: np.ndarray):
     return out
 
 
+def planar_moving(vec: np.ndarray, *, rel: float = 0.0, floor: float = 0.0) -> np.ndarray:
+    """Where the planar part of ``(..., 2+)`` vectors is a direction, not round-off.
+
+    Its size above ``max(floor, rel * largest)``: zero vectors never (the rule of 5.3.1
+    then holds a neighbour's angle, :func:`hold_angle`).
+    """
+    size = np.hypot(vec[..., 0], vec[..., 1])
+    return size > max(floor, rel * float(np.max(size, initial=0.0)))
+
+
+def planar_angle(vec: np.ndarray, moving: np.ndarray) -> np.ndarray:
+    """Unwrapped planar angle ``atan2(v2, v1)`` (eq. 5.17), held where not ``moving``."""
+    return hold_angle(np.arctan2(vec[..., 1], vec[..., 0]), moving)
+
+
 def hold_angle(ang: np.ndarray, moving: np.ndarray) -> np.ndarray:
     """Unwrapped angle, each not-``moving`` sample held at a moving sample's angle.
 
@@ -214,6 +233,17 @@ def velocity_angle_rates(vel: np.ndarray, acc: np.ndarray, jerk: np.ndarray,
     return rate, accel
 
 
+def planar_velocity_yaw(vel: np.ndarray, acc: np.ndarray, jerk: np.ndarray, *,
+                        rel: float = 0.0, floor: float = 0.0):
+    """A lap's planar-velocity yaw from ``(N, 3)`` time samples: angle, rate, acceleration.
+
+    The angle as :func:`planar_angle`, moving as :func:`planar_moving` with ``rel`` and
+    ``floor``; its rates from :func:`velocity_angle_rates`.
+    """
+    moving = planar_moving(vel, rel=rel, floor=floor)
+    return (planar_angle(vel, moving), *velocity_angle_rates(vel, acc, jerk, moving))
+
+
 def velocity_heading(path: VirtualPath, *, samples: int = 2001) -> HeadingProfile:
     """Heading that follows the planar velocity exactly (``velocity`` mode)."""
     tau = np.linspace(0.0, 1.0, samples)
@@ -222,15 +252,8 @@ def velocity_heading(path: VirtualPath, *, samples: int = 2001) -> HeadingProfil
 
 
 def _gram2(knots: np.ndarray, k: int) -> np.ndarray:
-    """Exact ``int_0^1 B_i'' B_j''`` (Gauss-Legendre per interval, exact for the pieces)."""
-    n_basis = len(knots) - k - 1
-    nodes, weights = np.polynomial.legendre.leggauss(k)
-    breaks = np.unique(knots)
-    a, b = breaks[:-1, None], breaks[1:, None]
-    x = (0.5 * (b - a) * nodes + 0.5 * (a + b)).ravel()
-    w = (0.5 * (b - a) * weights).ravel()
-    d2 = BSpline(knots, np.eye(n_basis), k).derivative(2)(x)
-    return d2.T @ (w[:, None] * d2)
+    """Exact ``int_0^1 B_i'' B_j''`` of the degree-``k`` basis (its products: degree ``2k - 4``)."""
+    return gauss_gram(knots, k, BSpline(knots, np.eye(len(knots) - k - 1), k).derivative(2))
 
 
 def heading_acceleration_cost(spline: BSpline) -> float:

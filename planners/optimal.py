@@ -40,7 +40,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from planners.errors import PlannerError, require_casadi
-from planners.heading import hold_angle, velocity_angle_rates
+from planners.heading import planar_velocity_yaw
 from planners.threads import single_threaded
 from quadrace_env.course import Course
 from quadrace_env.dynamics import QuadState, step
@@ -50,6 +50,8 @@ from quadrace_env.vehicle import Vehicle, load_vehicle
 __all__ = ["OptimalResult", "solve_time_optimal", "solve_multistart", "require_casadi"]
 
 SPEED_RAMP = 1.0  # s: the velocity heading's least planar speed is ramped up over this time
+WARM_MOVING_FLOOR = 1e-3  # m/s: a slower warm-start sample holds its neighbour's heading (the
+# solve only starts from it)
 
 
 
@@ -146,11 +148,9 @@ def _heading_rows(q, v, tol_deg: float, min_fwd: float = 0.0) -> list:
     return [side <= t * fwd, -side <= t * fwd, fwd >= min_fwd]
 
 
-def _velocity_yaw(vel: np.ndarray, acc: np.ndarray, jerk: np.ndarray, *, eps: float = 1e-3):
-    """Planar-velocity angle (unwrapped, held across zero speed) and its two time derivatives."""
-    moving = vel[:, 0] ** 2 + vel[:, 1] ** 2 > eps**2
-    ang = hold_angle(np.arctan2(vel[:, 1], vel[:, 0]), moving)
-    return (ang, *velocity_angle_rates(vel, acc, jerk, moving))
+def _velocity_yaw(vel: np.ndarray, acc: np.ndarray, jerk: np.ndarray):
+    """The warm start's planar-velocity yaw and its two time derivatives."""
+    return planar_velocity_yaw(vel, acc, jerk, floor=WARM_MOVING_FLOOR)
 
 
 class _Stretched:

@@ -39,6 +39,7 @@ from planners.virtual import (
     _derivative_coefs,
     _map,
     _polynomial_system,
+    gauss_gram,
     velocity_weight,
 )
 
@@ -138,10 +139,8 @@ def _monomial_rows(u: np.ndarray, order: int) -> np.ndarray:
 
 def _piece_grams() -> tuple[np.ndarray, np.ndarray]:
     """``int_0^1 phi_k^(r) phi_l^(r) du`` for the monomials, ``r`` = 4 and 1 (exact)."""
-    nodes, weights = np.polynomial.legendre.leggauss(_DEG + 1)
-    u, w = 0.5 * (nodes + 1.0), 0.5 * weights
-    d4, d1 = _monomial_rows(u, 4), _monomial_rows(u, 1)
-    return d4.T @ (w[:, None] * d4), d1.T @ (w[:, None] * d1)
+    unit = np.array([0.0, 1.0])
+    return tuple(gauss_gram(unit, _DEG + 1, lambda u, r=r: _monomial_rows(u, r)) for r in (4, 1))
 
 
 class _Entries:

@@ -13,12 +13,17 @@ from functools import cached_property
 import numpy as np
 
 from planners.feasibility import Feasibility, Limits, States, check_states
-from planners.heading import hold_angle, velocity_angle_rates
+from planners.heading import planar_angle, planar_moving, velocity_angle_rates
 from quadrace_env.course import Course
 from quadrace_env.trajectory import TrajectoryBase, TrajectoryPoint
 from quadrace_env.vehicle import Vehicle
 
 __all__ = ["SplineTrajectory"]
+
+# "is it moving": a planar speed under MOVING_REL of the lap's largest (of at least
+# MOVING_FLOOR / MOVING_REL = 1 m/s) is evaluation round-off, as at a start at rest
+MOVING_REL = 1e-9
+MOVING_FLOOR = 1e-9  # m/s
 
 
 @dataclass(frozen=True, eq=False)
@@ -85,7 +90,7 @@ class SplineTrajectory(TrajectoryBase):
         Where the planar speed is 0: the held angle and no rates; elsewhere on the branch of
         the unwrapped lap reference.
         """
-        moving = _moving(vel[:, 0] ** 2 + vel[:, 1] ** 2)
+        moving = planar_moving(vel, rel=MOVING_REL, floor=MOVING_FLOOR)
         rate, accel = velocity_angle_rates(vel, acc, jerk, moving)
         ref_t, ref = self._yaw_reference
         near = np.interp(t, ref_t, ref)
@@ -98,8 +103,7 @@ class SplineTrajectory(TrajectoryBase):
         """The unwrapped velocity angle on a 1 kHz grid (held where the planar speed is 0)."""
         t = np.linspace(0.0, self.duration, int(self.duration * 1000) + 2)
         vel = replace(self, velocity_heading=False).evaluate(t).vel
-        moving = _moving(vel[:, 0] ** 2 + vel[:, 1] ** 2)
-        return t, hold_angle(np.arctan2(vel[:, 1], vel[:, 0]), moving)
+        return t, planar_angle(vel, planar_moving(vel, rel=MOVING_REL, floor=MOVING_FLOOR))
 
     def leg_at(self, t: np.ndarray) -> np.ndarray:
         """Index of the leg flown at each time ``t`` (s)."""
@@ -116,11 +120,3 @@ class SplineTrajectory(TrajectoryBase):
     def stretched(self, factor: float) -> SplineTrajectory:
         """The same path flown ``factor`` times slower."""
         return replace(self, durations=self.durations * factor, meta=dict(self.meta))
-
-
-def _moving(r2: np.ndarray) -> np.ndarray:
-    """Where a squared planar speed (m^2/s^2) is a direction, not round-off.
-
-    Speeds above ``1e-9`` of the largest (at least 1 m/s).
-    """
-    return r2 > 1e-18 * max(1.0, float(np.max(r2, initial=0.0)))

@@ -46,6 +46,7 @@ __all__ = [
     "MAX_ORDER",
     "VirtualPath",
     "free_conditions",
+    "gauss_gram",
     "solve_path",
     "virtual_conditions",
 ]
@@ -366,18 +367,24 @@ def gram_matrices(knots: np.ndarray, orders: tuple[int, ...]) -> list[np.ndarray
 def _grams_cached(key: bytes, orders: tuple[int, ...]) -> list[np.ndarray]:
     knots = np.frombuffer(key)
     k = _SPLINE_DEGREE
-    n_basis = len(knots) - k - 1
-    nodes, weights = np.polynomial.legendre.leggauss(k + 1)
+    basis = BSpline(knots, np.eye(len(knots) - k - 1), k)
+    return [gauss_gram(knots, k + 1, lambda x, r=r: basis(x, nu=r)) for r in orders]
+
+
+def gauss_gram(knots: np.ndarray, nodes: int, values) -> np.ndarray:
+    """``int f_i f_j`` over ``[knots[0], knots[-1]]`` of the columns of ``values(x)``.
+
+    Gauss-Legendre with ``nodes`` nodes on each knot interval: exact where the products are
+    polynomials of degree ``2 nodes - 1`` or less there (B-spline or monomial derivatives).
+    ``values`` maps ``(S,)`` points to ``(S, n)`` function values.
+    """
+    x_gl, w_gl = np.polynomial.legendre.leggauss(nodes)
     breaks = np.unique(knots)
     a, b = breaks[:-1, None], breaks[1:, None]
-    x = (0.5 * (b - a) * nodes + 0.5 * (a + b)).ravel()
-    w = (0.5 * (b - a) * weights).ravel()
-    basis = BSpline(knots, np.eye(n_basis), k)
-    out = []
-    for r in orders:
-        d = basis(x, nu=r)
-        out.append(d.T @ (w[:, None] * d))
-    return out
+    x = (0.5 * (b - a) * x_gl + 0.5 * (a + b)).ravel()
+    w = (0.5 * (b - a) * w_gl).ravel()
+    d = values(x)
+    return d.T @ (w[:, None] * d)
 
 
 @lru_cache(maxsize=64)
