@@ -45,6 +45,7 @@ from planners.threads import single_threaded
 from quadrace_env.course import Course
 from quadrace_env.dynamics import QuadState, step
 from quadrace_env.rotations import orthonormalize
+from quadrace_env.symbolic import dynamics_function, rk4_function
 from quadrace_env.vehicle import Vehicle, load_vehicle
 
 __all__ = ["OptimalResult", "solve_time_optimal", "solve_multistart", "require_casadi"]
@@ -314,31 +315,8 @@ def solve_time_optimal(
         quat0 = (Rotation.from_quat(quat0, scalar_first=True) * turn).as_quat(scalar_first=True)
     t_warm = time.perf_counter() - t_start
 
-    m, g = veh.mass, veh.gravity
-    jm = ca.DM(veh.inertia)
-    jinv = ca.DM(veh.inertia_inv)
-    alloc = ca.DM(veh.allocation)
-
-    x = ca.SX.sym("x", 13)
-    u = ca.SX.sym("u", 4)
-    v_, q_, w_ = x[3:6], x[6:10], x[10:13]
-    qn = q_ / ca.norm_2(q_)
-    qw, qx, qy, qz = qn[0], qn[1], qn[2], qn[3]
-    b3 = ca.vertcat(2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx), 1 - 2 * (qx * qx + qy * qy))
-    wrench = ca.mtimes(alloc, u)
-    acc = ca.vertcat(0, 0, g) - wrench[0] / m * b3
-    qdot = 0.5 * ca.vertcat(-qx * w_[0] - qy * w_[1] - qz * w_[2],
-                            qw * w_[0] + qy * w_[2] - qz * w_[1],
-                            qw * w_[1] - qx * w_[2] + qz * w_[0],
-                            qw * w_[2] + qx * w_[1] - qy * w_[0])
-    wdot = ca.mtimes(jinv, wrench[1:] - ca.cross(w_, ca.mtimes(jm, w_)))
-    f = ca.Function("f", [x, u], [ca.vertcat(v_, acc, qdot, wdot)])
-    h = ca.SX.sym("h")
-    k1 = f(x, u)
-    k2 = f(x + h / 2 * k1, u)
-    k3 = f(x + h / 2 * k2, u)
-    k4 = f(x + h * k3, u)
-    rk4 = ca.Function("rk4", [x, u, h], [x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
+    # the core's symbolic twin of the vehicle (quadrace_env.symbolic, tested against numpy)
+    rk4 = rk4_function(dynamics_function(veh))
 
     opti = ca.Opti()
     n_total = sum(seg_nodes)

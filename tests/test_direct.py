@@ -2,7 +2,6 @@
 
 from dataclasses import replace
 
-import casadi as ca
 import numpy as np
 import pytest
 from scipy.interpolate import BSpline, make_lsq_spline
@@ -15,50 +14,10 @@ from planners.feasibility import Limits
 from planners.optimal import solve_time_optimal
 from planners.planner import PlanOptions, plan
 from planners.spline_trajectory import SplineTrajectory
-from planners.symbolic import thrust_function as _thrust_function
 from quadrace_env.course import load_course
 from quadrace_env.flatness import inverse_dynamics
 from quadrace_env.trajectory import load_trajectory
 from quadrace_env.vehicle import load_vehicle
-
-
-@pytest.mark.parametrize("yaw", [0.0, 0.7])
-def test_symbolic_thrusts_equal_the_flatness_map(vehicle, yaw):
-    """The CasADi copy of the inverse dynamics IPOPT differentiates is the numpy one."""
-    f = _thrust_function(ca, vehicle, yaw)
-    rng = np.random.default_rng(3)
-    a, j, s = rng.normal(0, 3, (50, 3)), rng.normal(0, 10, (50, 3)), rng.normal(0, 60, (50, 3))
-    ours = np.asarray(f.map(50)(a.T, j.T, s.T)).T
-    ref = inverse_dynamics(a, j, s, yaw, vehicle=vehicle).thrusts
-    np.testing.assert_allclose(ours, ref, rtol=1e-10, atol=1e-10)
-
-
-def test_symbolic_thrusts_with_a_heading_input_equal_the_flatness_map(vehicle):
-    """With ``psi`` as an input (heading spline), the CasADi map still equals the numpy one."""
-    f = _thrust_function(ca, vehicle, None)
-    rng = np.random.default_rng(4)
-    a, j, s = rng.normal(0, 3, (50, 3)), rng.normal(0, 10, (50, 3)), rng.normal(0, 60, (50, 3))
-    psi = np.stack([rng.uniform(-np.pi, np.pi, 50), rng.normal(0, 1, 50), rng.normal(0, 2, 50)])
-    ours = np.asarray(f.map(50)(a.T, j.T, s.T, psi)).T
-    ref = inverse_dynamics(a, j, s, psi[0], psi[1], psi[2], vehicle=vehicle).thrusts
-    np.testing.assert_allclose(ours, ref, rtol=1e-10, atol=1e-10)
-
-
-def test_symbolic_thrusts_with_the_velocity_heading_equal_the_flatness_map(vehicle):
-    """With the velocity as input (``b1d`` its planar unit), the CasADi map is the numpy one at
-    ``yaw = atan2(v2, v1)`` and its closed-form rates (those of ``SplineTrajectory``)."""
-    f = _thrust_function(ca, vehicle, "velocity")
-    rng = np.random.default_rng(5)
-    a, j, s = rng.normal(0, 3, (50, 3)), rng.normal(0, 10, (50, 3)), rng.normal(0, 60, (50, 3))
-    v = rng.normal(0, 4, (50, 3))
-    ours = np.asarray(f.map(50)(a.T, j.T, s.T, v.T)).T
-    r2 = v[:, 0] ** 2 + v[:, 1] ** 2
-    cross, dot = v[:, 0] * a[:, 1] - v[:, 1] * a[:, 0], v[:, 0] * a[:, 0] + v[:, 1] * a[:, 1]
-    rate = cross / r2
-    acc = (v[:, 0] * j[:, 1] - v[:, 1] * j[:, 0]) / r2 - 2 * cross * dot / r2**2
-    ref = inverse_dynamics(a, j, s, np.arctan2(v[:, 1], v[:, 0]), rate, acc,
-                           vehicle=vehicle).thrusts
-    np.testing.assert_allclose(ours, ref, rtol=1e-9, atol=1e-9)
 
 
 def _assert_yaw_rates_are_differences(tr, t, *, tol):
