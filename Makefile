@@ -26,14 +26,24 @@ test: $(STAMP)
 # the planner, env and train tests again under another OpenBLAS kernel and thread count, which
 # stand in for another CPU: a test that rests on one machine's round-off fails here (CI runs it)
 OTHER_BLAS := OPENBLAS_CORETYPE=Sandybridge OPENBLAS_NUM_THREADS=2
-MACHINE_TESTS := tests/test_planner.py tests/test_direct.py tests/test_optimal.py \
-	tests/test_heading.py tests/test_wsa.py tests/test_references.py tests/test_envs.py \
-	tests/test_teacher.py tests/test_train.py tests/test_kernels.py tests/test_hostile.py \
-	tests/test_path_sensitivity.py tests/test_clearance.py
+MACHINE_TESTS := \
+	tests/unit/planners/test_planner.py \
+	tests/unit/planners/test_direct.py \
+	tests/unit/planners/test_optimal.py \
+	tests/unit/planners/test_heading.py \
+	tests/unit/planners/test_wsa.py \
+	tests/unit/planners/test_references.py \
+	tests/unit/quadrace_env/envs/test_envs.py \
+	tests/unit/train/test_teacher.py \
+	tests/unit/train/test_train.py \
+	tests/unit/quadrace_env/test_kernels.py \
+	tests/integration/test_hostile.py \
+	tests/unit/planners/test_path_sensitivity.py \
+	tests/unit/planners/test_clearance.py
 # (less the two longest direct-method solves, 5 min of CI, which the first pass runs)
 LONGEST := --deselect \
-	tests/test_direct.py::test_direct_optimised_heading_stays_in_the_cone_and_beats_bspline \
-	--deselect tests/test_direct.py::test_flying_start_gets_graded_knots_and_a_short_thrust_ramp
+	tests/unit/planners/test_direct.py::test_direct_optimised_heading_stays_in_the_cone_and_beats_bspline \
+	--deselect tests/unit/planners/test_direct.py::test_flying_start_gets_graded_knots_and_a_short_thrust_ramp
 test-other-blas: $(STAMP)
 	$(OTHER_BLAS) $(PY) -m pytest -q -p no:cacheprovider $(MACHINE_TESTS) $(LONGEST)
 

@@ -89,9 +89,9 @@ from planners.direct_recheck import (
 from planners.errors import BudgetExceeded, PlannerError, require_casadi
 from planners.feasibility import Feasibility, Limits
 from planners.spline_trajectory import SplineTrajectory
-from quadrace_env.symbolic import thrust_function
 from planners.threads import single_threaded
 from quadrace_env.course import Course
+from quadrace_env.symbolic import thrust_function
 from quadrace_env.vehicle import Vehicle
 
 __all__ = ["SplineTrajectory", "DirectResult", "refine_min_time", "heading_violation"]

@@ -28,7 +28,8 @@ a helix; every derivative of ``x`` is ``S_0 exp(t hat w) hat w^k nu_0``. ``g`` i
 ``gamma`` (eq. 3.39) and ``w / g`` holds its ``j_1, j_2``. This replaces eqs. 3.38-3.42 and
 3.67-3.68, whose scan has slips: ``j_1, j_2`` of eq. 3.39 lack a square root (they are the
 components of the unit vector ``w / g``), ``Omega_1 = mu_4`` in eq. 3.25 is a costate, not a
-control (3.7 has no roll control), and eq. 3.56's ``s`` is ``eta_1``. ``tests/test_subriemannian.py``
+control (3.7 has no roll control), and eq. 3.56's ``s`` is ``eta_1``.
+``tests/unit/planners/test_subriemannian.py``
 checks the closed form against :func:`extremal_flow`.
 
 **Parameters (the optimisation vectors of eqs. 3.77, 3.78).**

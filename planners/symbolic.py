@@ -5,7 +5,7 @@ The vehicle's own symbolic twin (its dynamics, the flatness map) is the core's,
 feasibility (:func:`planners.feasibility.evaluate`): virtual-domain path and heading
 derivatives and the mapping's ``lambda`` to rotor thrusts and time-domain derivatives, by the
 chain rule that the numpy side uses too (:func:`planners.mapping.chain_rule`);
-``tests/test_planner.py`` checks it against numpy.
+``tests/unit/planners/test_planner.py`` checks it against numpy.
 """
 
 from __future__ import annotations

@@ -11,9 +11,10 @@ for the segment ``p0 -> p1`` of every member, in one compiled pass:
   chord ``p0 -> p1`` (so a slow control rate cannot step over a gate wall) and at ``p1``;
 * ``p1`` outside the axis-aligned box ``[lo, hi]``.
 
-``tests/test_envs.py`` checks the compiled pass against those :class:`~quadrace_env.course.Course`
-methods on random segments (it is the large-batch form of the same geometry; in numpy the
-``(N, 3, 3)`` gathers and per-gate transforms were a third of a 16k-member step).
+``tests/unit/quadrace_env/envs/test_envs.py`` checks the compiled pass against those
+:class:`~quadrace_env.course.Course` methods on random segments (it is the large-batch form of
+the same geometry; in numpy the ``(N, 3, 3)`` gathers and per-gate transforms were a third of a
+16k-member step).
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ with ``[f, M] = L f_rotor``. With ``tau = 0`` the rotor thrust is the (already s
 command. After the step the attitude gets two Newton iterations of the polar decomposition,
 ``R <- R (3 I - R^T R) / 2`` (as :func:`quadrace_env.rotations.orthonormalize`).
 
-``tests/test_dynamics.py`` checks this kernel against an RK4 built from the numpy
+``tests/unit/quadrace_env/test_dynamics.py`` checks this kernel against an RK4 built from the numpy
 ``derivative`` (agreement to round-off), so the two forms cannot drift apart.
 
 Per-member state is packed into a row of :data:`~quadrace_env.state.STATE_SIZE` numbers, its
@@ -369,7 +369,8 @@ def rk4_drag_steps(y: np.ndarray, cmd: np.ndarray, inv_mass: np.ndarray, dt: flo
     """``steps`` RK4 steps of ``dt`` in banked wind, the drag re-sampled before each step.
 
     The same numbers as ``steps`` calls of :func:`rk4_step`, each with the force
-    ``BankedWind.force(t0 + j dt, state)`` (``tests/test_dynamics.py``), in one pass over the
+    ``BankedWind.force(t0 + j dt, state)``
+    (``tests/unit/quadrace_env/test_dynamics.py``), in one pass over the
     batch: each member's wind cells stay in cache across its steps. ``t0`` is ``(N,)``, the
     members' clocks at the first step; the other arguments are :func:`rk4_step`'s.
     """

@@ -3,11 +3,12 @@
 Every numba kernel that loops over batch members exists in two variants with one per-member
 body (an ``inline="always"`` function): a serial loop and a ``prange`` loop compiled with
 ``parallel=True``. They do the same arithmetic per member, so they return the same numbers
-(``tests/test_kernels.py``). A threaded call hands its members to numba's thread pool and waits
-for every thread; for a small batch that wait is the whole cost (a thread descheduled by another
-process stalls each call by milliseconds), so a batch smaller than :data:`PARALLEL_THRESHOLD`
-members runs serially. The variants have their own names because numba's on-disk cache is keyed
-by function name: one Python function compiled twice would share a cache entry.
+(``tests/unit/quadrace_env/test_kernels.py``). A threaded call hands its members to numba's
+thread pool and waits for every thread; for a small batch that wait is the whole cost (a thread
+descheduled by another process stalls each call by milliseconds), so a batch smaller than
+:data:`PARALLEL_THRESHOLD` members runs serially. The variants have their own names because
+numba's on-disk cache is keyed by function name: one Python function compiled twice would share
+a cache entry.
 
 Usage, in the module that defines the variants::
 

@@ -4,8 +4,8 @@
 (attitude as a unit quaternion ``(w, x, y, z)``, body to NED, so an optimiser's state stays
 small), :func:`rk4_function` one RK4 step of it; :func:`thrust_function` is the flatness map of
 :func:`quadrace_env.flatness.inverse_dynamics` for one sample. The planners' optimisers (direct,
-time-optimal, the path stages) are built on them; ``tests/test_symbolic.py`` checks each against
-its numpy twin. CasADi is imported only when one is built (:func:`require_casadi`).
+time-optimal, the path stages) are built on them; ``tests/unit/quadrace_env/test_symbolic.py``
+checks each against its numpy twin. CasADi is imported only when one is built (:func:`require_casadi`).
 """
 
 from __future__ import annotations

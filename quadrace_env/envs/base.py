@@ -14,7 +14,8 @@ all members at once — wrapped by one of two shells:
 
 So the physics exists once (:class:`~quadrace_env.envs.sim.BatchedSim`, on the kernels behind
 :func:`quadrace_env.dynamics.step`), and member ``i`` of a vector environment equals a single
-environment seeded ``seed + i``, step by step (``tests/test_envs.py``). The kwargs every
+environment seeded ``seed + i``, step by step
+(``tests/unit/quadrace_env/envs/test_envs.py``). The kwargs every
 environment takes are checked once (:class:`CommonKwargs`, :mod:`.kwargs`); hostile actions,
 states and observations stop in the shells (:mod:`.guard`). A single environment whose
 episode ended raises :class:`ResetNeededError` on ``step`` until it is reset (a vector

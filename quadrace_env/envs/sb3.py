@@ -5,8 +5,8 @@ SB3 cannot consume ``gymnasium.vector.VectorEnv`` directly: it wants ``reset() -
 observation of an ended episode in ``infos[i]["terminal_observation"]`` and
 ``infos[i]["TimeLimit.truncated"]``. :class:`SB3VecEnv` translates the same-step autoreset of
 :class:`~quadrace_env.envs.base.BatchedVectorEnv` into that contract without stepping anything
-twice; ``tests/test_envs.py`` checks it step by step against SB3's ``DummyVecEnv`` over the
-single environments.
+twice; ``tests/unit/quadrace_env/envs/test_envs.py`` checks it step by step against SB3's
+``DummyVecEnv`` over the single environments.
 
 This module imports stable-baselines3 (the training layer's dependency), so nothing in the
 environments imports it; use::

@@ -11,6 +11,7 @@ import json
 
 import pytest
 
+from tests.paths import ROOT
 from train.__main__ import main as train_main
 from train.config import load_config
 
@@ -179,10 +180,9 @@ def test_a_killed_sweep_resumes_without_rerunning_finished_trials(tmp_path, loca
     import subprocess
     import sys
     import time
-    from pathlib import Path
 
     spec, out = _spec(tmp_path), tmp_path / "sweep"
-    root = Path(__file__).resolve().parent.parent
+    root = ROOT
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(root),
                                                                     os.environ.get("PYTHONPATH")])))
     proc = subprocess.Popen([sys.executable, "-m", "train", "sweep", "--spec", str(spec), "--out",

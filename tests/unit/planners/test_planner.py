@@ -315,7 +315,7 @@ def test_a_spent_time_budget_names_the_stage():
 
 
 def test_plan_goes_round_a_sphere_and_refuses_one_over_a_gate():
-    from tests.test_wsa import _sphere_course, on_the_path
+    from tests.unit.planners.test_wsa import _sphere_course, on_the_path
 
     course = _sphere_course(on_the_path())
     r = plan(course, PlanOptions(**FAST))
@@ -343,7 +343,7 @@ def test_an_unbounded_lap_is_refused_not_planned_at_zero_seconds(thesis):
 def test_coefficient_path_stage_is_exact_converged_and_avoids_the_sphere():
     # the path stage on the path's B-spline coefficients (planners.path_nlp): IPOPT reports
     # convergence, the new path still avoids the sphere and passes both gates at 1 kHz
-    from tests.test_wsa import _sphere_course, on_the_path
+    from tests.unit.planners.test_wsa import _sphere_course, on_the_path
 
     course = _sphere_course(on_the_path())
     r = plan(course, PlanOptions(**dict(FAST, max_iter=200), path_variables="coefficients"))

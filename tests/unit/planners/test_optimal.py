@@ -172,7 +172,7 @@ def test_velocity_heading_arguments_are_checked():
 
 
 def test_time_optimal_lap_keeps_out_of_a_sphere():
-    from tests.test_wsa import _sphere_course, on_the_path
+    from tests.unit.planners.test_wsa import _sphere_course, on_the_path
 
     course = _sphere_course(on_the_path())
     warm = plan(course, PlanOptions(n_values=8, samples=200, path_rounds=1, max_iter=60))

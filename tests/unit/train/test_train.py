@@ -11,6 +11,7 @@ import pytest
 
 import train.fit as fit_module
 from planners.references import load_reference_file, shipped_reference_path
+from tests.paths import ROOT
 from train.__main__ import main as train_main
 from train.config import ConfigError, TrainConfig, load_config
 from train.episodes import SB3Policy, ZeroPolicy, run_episodes
@@ -175,9 +176,8 @@ def test_shipped_configs_load():
 
 
 def test_shipped_pretrained_residual_loads_and_its_table_is_complete():
-    from pathlib import Path
 
-    run = Path(__file__).resolve().parent.parent / "train" / "pretrained" / "track_residual"
+    run = ROOT / "train" / "pretrained" / "track_residual"
     cfg, model, vn = load_run(run)
     assert cfg.name == "track_residual" and vn is not None
     assert model.num_timesteps >= 100_000  # the best held-out checkpoint
@@ -227,9 +227,8 @@ def test_race_run_smoke_fit_and_evaluate_against_planner_plus_leso(tmp_path, mon
 
 
 def test_shipped_pretrained_racer_completes_thesis_8_1_and_its_table_meets_the_goal():
-    from pathlib import Path
 
-    run = Path(__file__).resolve().parent.parent / "train" / "pretrained" / "race_dagger"
+    run = ROOT / "train" / "pretrained" / "race_dagger"
     cfg, model, vn = load_run(run)
     assert cfg.name == "race_dagger" and cfg.env_kwargs["action_mode"] == "ctbr"
     payload = json.loads((run / "evaluation" / "evaluation.json").read_text())

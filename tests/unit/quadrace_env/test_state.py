@@ -1,14 +1,12 @@
 """The packed state's named fields: a round trip through pack/unpack, and no magic indices."""
 
 import re
-from pathlib import Path
 
 import numpy as np
 
 from quadrace_env.dynamics import QuadState, pack_state, unpack_state
 from quadrace_env.state import OMEGA, POS, ROT, ROTOR, STATE_SIZE, VEL, layout_slices
-
-ROOT = Path(__file__).resolve().parent.parent
+from tests.paths import ROOT
 
 
 def test_the_fields_tile_the_packed_row_and_round_trip():

@@ -4,11 +4,10 @@ package, lazy (function-level) imports included."""
 import ast
 import os
 import tomllib
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
+from tests.paths import ROOT
 
 
 def import_graph(package: str) -> dict[str, set[str]]:

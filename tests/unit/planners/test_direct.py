@@ -422,7 +422,7 @@ def test_velocity_heading_continues_in_the_yaw_inertia(monkeypatch, vehicle):
 
 
 def test_direct_goes_round_a_sphere_and_reports_ipopt_convergence():
-    from tests.test_wsa import _sphere_course, on_the_path
+    from tests.unit.planners.test_wsa import _sphere_course, on_the_path
 
     course = _sphere_course(on_the_path())
     r = plan(course, PlanOptions(method="direct"))

@@ -15,6 +15,7 @@ import pytest
 
 from quadrace_env.distributed import check_workers, map_tasks
 from studies.__main__ import main as studies_main
+from tests.paths import ROOT
 
 #: a heading_knots run small enough for a test (one tolerance, two knot counts, QP only)
 SMALL = ["--tols", "0.35", "--knots", "10", "15", "--methods", "qp"]
@@ -122,7 +123,7 @@ def test_a_bad_worker_count_is_refused(workers):
 
 
 def test_the_runner_knows_every_study_and_shows_a_serial_ones_reason_and_options(capsys):
-    studies = {p.stem for p in (Path(__file__).parents[1] / "studies").glob("*.py")} - {
+    studies = {p.stem for p in (ROOT / "studies").glob("*.py")} - {
         "__init__", "__main__"}
     from studies.__main__ import STUDIES
 

@@ -6,8 +6,8 @@ import pytest
 from planners.heading import velocity_heading
 from planners.path_sensitivity import cost_gradient, tau_derivatives, velocity_heading_derivatives
 from planners.virtual import solve_path
-from tests.test_virtual import END, START, WP
-from tests.test_virtual import TAU_THESIS as TAU
+from tests.unit.planners.test_virtual import END, START, WP
+from tests.unit.planners.test_virtual import TAU_THESIS as TAU
 
 GRID = np.linspace(0.0, 1.0, 97)  # breaks of the piecewise kind fall between and on samples
 

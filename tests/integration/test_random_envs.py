@@ -1,6 +1,6 @@
 """course="random" in Race-v0 and Track-v0, and the reference bank.
 
-Planning is kept tiny: 4-gate courses and the fast PlanOptions of tests/test_planner.py, in a
+Planning is kept tiny: 4-gate courses and the fast PlanOptions of tests/unit/planners/test_planner.py, in a
 plan cache of the test's own (``$QUADRACE_CACHE``).
 """
 

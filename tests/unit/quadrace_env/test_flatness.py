@@ -5,8 +5,7 @@ from quadrace_env.dynamics import QuadState, step
 from quadrace_env.flatness import FlatnessSingularityError, inverse_dynamics
 from quadrace_env.rotations import is_rotation
 from quadrace_env.vehicle import load_vehicle
-
-from .conftest import figure_eight
+from tests.conftest import figure_eight
 
 
 def test_hover(vehicle):

@@ -12,7 +12,7 @@ its rename (the run resumes, losing no complete checkpoint), a failing checkpoin
 clear error; the last complete checkpoint intact) and a plan killed before its cache entry's
 rename (no entry; the next call plans again). A Ray cluster address where nothing answers
 fails in seconds, before Ray's minutes of connection retries. Generated inputs (hypothesis) are in
-tests/test_hostile_properties.py.
+tests/integration/test_hostile_properties.py.
 
 No case plans a real trajectory except the 2 m gateless hop (under a second); the corrupt
 cache entries are tested with a stand-in planner. The training faults run a 128-step fit
@@ -59,12 +59,12 @@ from quadrace_env.envs.base import ResetNeededError
 from quadrace_env.envs.kwargs import MAX_COURSE_EXTENT, EnvKwargError
 from quadrace_env.io import read_npz
 from studies.__main__ import main as studies_main
+from tests.paths import ROOT
 from train.__main__ import main as train_main
 from train.config import CONFIG_DIR, ConfigError, check_kwargs, load_config
 from train.evaluate import parse_seeds
 from train.fit import RUN_SCHEMA, RunError, find_checkpoint, read_run_meta
 
-ROOT = Path(__file__).resolve().parent.parent
 RAW = ("Traceback", "BadZipFile:", "EOFError", "IsADirectoryError", "FileExistsError",
        "need at least one array", "object is not iterable", "unexpected keyword")
 
