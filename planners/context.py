@@ -315,6 +315,6 @@ def make_context(course: Course, options: PlanOptions, *, vehicle: Vehicle | Non
     if waypoints is None:
         waypoints = select_waypoints(course, start=start, end=end, kind=options.path_kind)
     return PlanContext(course, options, veh, limits, waypoints,
-                    np.linspace(0.0, 1.0, options.samples), depends_on_lambda=depends)
+                       np.linspace(0.0, 1.0, options.samples), depends_on_lambda=depends)
 
 

@@ -254,8 +254,8 @@ def optimise_path(ctx: PlanContext, values: np.ndarray, kind: str
                 break
             extra = np.union1d(extra, bad)
             trial, restore = optimise_values(ctx, new_values, np.ones(prob.nv, dtype=bool), kind,
-                                       "restore", start_any=True,
-                                       tau_extra=extra if extra.size else None)
+                                             "restore", start_any=True,
+                                             tau_extra=extra if extra.size else None)
             solver += f"; restore {attempt + 1}: {restore.solver}"
             converged &= restore.converged
             if not restore.converged:

@@ -137,7 +137,7 @@ def _plan_staged(ctx: PlanContext, t_start: float, stages: _Stages) -> PlanResul
                 break
             if opt.heading == "optimised":
                 values, s5 = optimise_values(ctx, values, np.ones(len(values), dtype=bool), kind,
-                                       "heading-refit")
+                                             "heading-refit")
                 stages.append(s5)
             if on_coefficients:
                 break

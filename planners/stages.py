@@ -161,8 +161,8 @@ def boundary_stage(ctx: PlanContext) -> tuple[float, float, StageResult]:
 
 
 def optimise_values(ctx: PlanContext, values: np.ndarray, free: np.ndarray, kind: str, name: str,
-              tau_extra: np.ndarray | None = None, start_any: bool = False,
-              history: list | None = None) -> tuple[np.ndarray, StageResult]:
+                    tau_extra: np.ndarray | None = None, start_any: bool = False,
+                    history: list | None = None) -> tuple[np.ndarray, StageResult]:
     """Stage 2/3 optimisation of the mapping values marked ``free``.
 
     The result replaces ``values`` only when it is feasible and (unless ``start_any``, for an
@@ -320,7 +320,7 @@ def optimise_values(ctx: PlanContext, values: np.ndarray, free: np.ndarray, kind
 
 
 def optimise_waypoint_path(ctx: PlanContext, values: np.ndarray, kind: str
-                   ) -> tuple[np.ndarray, StageResult]:
+                           ) -> tuple[np.ndarray, StageResult]:
     """Mapping values and interior waypoint parameters together, minimising T (SLSQP).
 
     The rows: the thrusts (and speed, acceleration bounds) on the grid, the parameters' order,
@@ -521,7 +521,7 @@ def optimise_waypoint_path(ctx: PlanContext, values: np.ndarray, kind: str
 
 
 def heuristic_stage(ctx: PlanContext, values: np.ndarray, name: str, first: bool
-               ) -> tuple[np.ndarray, StageResult]:
+                    ) -> tuple[np.ndarray, StageResult]:
     """6.2.3.1: reduce each node value as far as feasibility allows."""
     t0 = time.perf_counter()
     ctx.stage = name

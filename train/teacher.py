@@ -72,7 +72,7 @@ class HeadroomGainTeacher:
     def __call__(self, obs: np.ndarray, core=None) -> np.ndarray:
         """``(N, 4)`` normalised residual actions for raw observations ``(N, 29)``."""
         f = self.FIELDS
-        collective = obs[:, f["base_command"]][:, 0]  # in units of m g
+        collective = obs[:, f["base_command"].start]  # in units of m g
         s = np.clip((self.f_hi - collective) / self.width, 0.0, 1.0)
         if np.isfinite(self.d_hi):
             d = np.linalg.norm(obs[:, f["disturbance_estimate"]], axis=1)

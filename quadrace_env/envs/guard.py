@@ -11,22 +11,20 @@ or out-of-space observation leaves an environment and no such episode runs on. `
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-
 import numpy as np
 from numba import njit
 
-from quadrace_env.state import OMEGA, POS, ROT, ROTOR, VEL
+from quadrace_env.state import OMEGA, POS, ROT, ROTOR, VEL, layout_slices
 
 __all__ = ["finite_actions", "guarded_step", "start_observation"]
 
 #: names of the packed state's fields (:mod:`quadrace_env.state`), for error messages
-_STATE_FIELDS = (("position", POS), ("velocity", VEL), ("attitude", ROT),
-                 ("body_rates", OMEGA), ("rotor_thrusts", ROTOR))
+_STATE_FIELDS = {"position": POS, "velocity": VEL, "attitude": ROT, "body_rates": OMEGA,
+                 "rotor_thrusts": ROTOR}
 
 
 def finite_actions(actions: np.ndarray, shape: tuple[int, ...], *, batched: bool = False
-                    ) -> np.ndarray:
+                   ) -> np.ndarray:
     """``actions`` as floats, if real, finite, of ``shape`` and in [-1, 1].
 
     Raises:
@@ -60,14 +58,9 @@ def finite_actions(actions: np.ndarray, shape: tuple[int, ...], *, batched: bool
     return a
 
 
-def _names(layout: Sequence[tuple[str, int]], bad_columns: np.ndarray) -> list[str]:
-    """The names of ``layout``'s slices (``(name, size)`` in order) holding a bad column."""
-    out, start = [], 0
-    for name, size in layout:
-        if bad_columns[start:start + size].any():
-            out.append(name)
-        start += size
-    return out
+def _names(fields: dict[str, slice], bad_columns: np.ndarray) -> list[str]:
+    """The names of the ``fields`` (:func:`~quadrace_env.state.layout_slices`) with a bad column."""
+    return [name for name, sl in fields.items() if bad_columns[sl].any()]
 
 
 @njit(cache=True)
@@ -120,17 +113,17 @@ def guarded_step(core, actions: np.ndarray
     if not bad.any():  # a sum overflowed, no value is bad
         return obs, reward, terminated, truncated, info
     terms = info.get("reward_terms", {})
-    state_layout = [(n, sl.stop - sl.start) for n, sl in _STATE_FIELDS]
+    observed_fields = layout_slices(core.observation_layout)
     errors = np.full(core.num, "", dtype=object)
     for i in np.flatnonzero(bad):  # the messages, for the bad members only
         causes = [fault[i]] if fault is not None and fault[i] else []
-        state = _names(state_layout, bad_y[i])
+        state = _names(_STATE_FIELDS, bad_y[i])
         if state:
             causes.append(f"non-finite state ({', '.join(state)})")
-        observed = _names(core.observation_layout, bad_obs[i])
+        observed = _names(observed_fields, bad_obs[i])
         if observed:
             causes.append(f"non-finite observation ({', '.join(observed)})")
-        beyond = _names(core.observation_layout, outside[i])
+        beyond = _names(observed_fields, outside[i])
         if beyond:
             causes.append(f"observation outside the observation space ({', '.join(beyond)})")
         if bad_reward[i]:
@@ -151,7 +144,7 @@ def guarded_step(core, actions: np.ndarray
 
 
 def start_observation(core, mask: np.ndarray,
-                       obs: np.ndarray | None = None) -> np.ndarray:
+                      obs: np.ndarray | None = None) -> np.ndarray:
     """The observations after members ``mask`` were reset; a non-finite start raises.
 
     Without ``obs``: ``core.observe()``, the whole batch. With ``obs`` (the step's
@@ -175,14 +168,14 @@ def start_observation(core, mask: np.ndarray,
     if not fine:
         bad = ~np.isfinite(rows).all(axis=1)
         if bad.any():
-            fields = _names(core.observation_layout, (~np.isfinite(rows[bad])).any(axis=0))
+            fields = _names(layout_slices(core.observation_layout), (~np.isfinite(rows[bad])).any(axis=0))
             raise RuntimeError(f"the start observation of member(s) {idx[bad][:5].tolist()} is "
                                f"not finite ({', '.join(fields)}); the course or reference gives "
                                "no valid start state")
     outside = (rows < space.low) | (rows > space.high)
     if outside.any():
         bad = outside.any(axis=1)
-        fields = _names(core.observation_layout, outside.any(axis=0))
+        fields = _names(layout_slices(core.observation_layout), outside.any(axis=0))
         raise RuntimeError(f"the start observation of member(s) {idx[bad][:5].tolist()} is "
                            f"outside the observation space ({', '.join(fields)}); the course or "
                            "reference gives no valid start state")

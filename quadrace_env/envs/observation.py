@@ -14,7 +14,7 @@ import numpy as np
 from numba import njit, prange
 
 from quadrace_env.kernels import BatchKernel
-from quadrace_env.state import OMEGA0, POS0, ROT0, VEL0
+from quadrace_env.state import OMEGA0, POS0, ROT0, VEL0, layout_slices
 
 __all__ = ["RACE_OBSERVATION", "RACE_OBSERVATION_BOUND", "TRACK_OBSERVATION",
            "TRACK_OBSERVATION_BOUND", "TRACK_CLIP", "race_observation", "assemble"]
@@ -122,10 +122,8 @@ TRACK_OBSERVATION_BOUND = np.concatenate([
 
 def assemble(layout: tuple[tuple[str, int], ...], parts) -> np.ndarray:
     """``(N, dim)`` float32 observations: ``parts`` (one ``(N, size)`` array per field) in order."""
-    dim = sum(n for _, n in layout)
-    obs = np.empty((len(parts[0]), dim), dtype=np.float32)
-    start = 0
-    for (_, size), part in zip(layout, parts, strict=True):
-        obs[:, start:start + size] = part  # rounded to float32 as it is written
-        start += size
+    fields = layout_slices(layout)
+    obs = np.empty((len(parts[0]), sum(n for _, n in layout)), dtype=np.float32)
+    for sl, part in zip(fields.values(), parts, strict=True):
+        obs[:, sl] = part  # rounded to float32 as it is written
     return obs

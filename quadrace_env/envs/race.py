@@ -60,11 +60,11 @@ class RaceCore(BatchedCore):
                  render_mode: str | None = None, render_modes: Sequence[str] = ()):
         # the flat kwargs, translated once into the concerns' options
         common = CommonKwargs(course=course, layout=layout, disturbance=disturbance,
-                         wind_speed=wind_speed, disturbance_kwargs=disturbance_kwargs,
-                         control_hz=control_hz, sim_hz=sim_hz,
-                         domain_randomization=domain_randomization, render_mode=render_mode,
-                         render_modes=render_modes, course_kwargs=course_kwargs,
-                         course_seeds=course_seeds)
+                              wind_speed=wind_speed, disturbance_kwargs=disturbance_kwargs,
+                              control_hz=control_hz, sim_hz=sim_hz,
+                              domain_randomization=domain_randomization, render_mode=render_mode,
+                              render_modes=render_modes, course_kwargs=course_kwargs,
+                              course_seeds=course_seeds)
         self.num, self.course, self.vehicle = num, common.course, common.vehicle
         self.control_hz = common.control_hz
         self.actions = RaceActions(self.vehicle, action_mode, max_body_rate, rate_gain,

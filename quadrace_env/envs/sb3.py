@@ -65,7 +65,7 @@ class SB3VecEnv(VecEnv):
         dones = terminated | truncated
         final_info = infos.get("final_info")
         out = member_infos({k: v for k, v in infos.items()
-                        if k not in _FINAL}, self.num_envs)
+                            if k not in _FINAL}, self.num_envs)
         for i in np.flatnonzero(dones):  # an ended episode's info is its last step's
             if final_info is not None:
                 out[i] = member_info(final_info, i)

@@ -77,7 +77,7 @@ class BatchedSim:
         # type (a subclass may override ``force``): "steady" (still air: one kernel call),
         # "drag" (banked wind: one call that samples the wind before each step) or "loop"
         self._period = {NoDisturbance: "steady", BankedWind: "drag"}.get(type(disturbance),
-                                                                          "loop")
+                                                                         "loop")
         disturbance.reset(np.random.default_rng(0), (num,))
 
     @property

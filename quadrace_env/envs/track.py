@@ -130,11 +130,11 @@ class TrackCore(BatchedCore):
                  start_noise: float = 0.0, render_mode: str | None = None,
                  render_modes: Sequence[str] = ()):
         common = CommonKwargs(course=course, layout=layout, disturbance=disturbance,
-                         wind_speed=wind_speed, disturbance_kwargs=disturbance_kwargs,
-                         control_hz=control_hz, sim_hz=sim_hz,
-                         domain_randomization=domain_randomization, render_mode=render_mode,
-                         render_modes=render_modes, course_kwargs=course_kwargs,
-                         course_seeds=course_seeds)
+                              wind_speed=wind_speed, disturbance_kwargs=disturbance_kwargs,
+                              control_hz=control_hz, sim_hz=sim_hz,
+                              domain_randomization=domain_randomization, render_mode=render_mode,
+                              render_modes=render_modes, course_kwargs=course_kwargs,
+                              course_seeds=course_seeds)
         self.num = num
         self.course = common.course
         self.vehicle = v = common.vehicle
