@@ -62,6 +62,29 @@ def _stretch(feasible, x: np.ndarray, most: float = 4.0) -> float:
     return hi
 
 
+def _restarted_slsqp(fun, x0, weights, bounds, cons, cjac, record, max_iter: int, best: dict, *,
+                     restart_on: tuple[int, ...], inside, lap_of):
+    """SLSQP (linear cost ``weights @ x``), restarted while a restart shortens the lap.
+
+    After a run that ends with a status in ``restart_on`` (a failed line search on a stale
+    BFGS estimate, far from the optimum), another starts: from where it stopped when
+    ``inside(x)``, else from ``best["x"]``, the fastest nearly feasible iterate ``record``
+    keeps. Restarts end at another status, after :data:`PATH_RESTARTS`, or when ``lap_of(res)``
+    shortens by at most :data:`PATH_RESTART_GAIN`. Returns ``(res, runs, iterations)``.
+    """
+    laps, runs, iterations, x_run = [], 0, 0, x0
+    while True:
+        res = minimize(fun, x_run, method="SLSQP", jac=lambda x: weights, bounds=bounds,
+                       constraints=[{"type": "ineq", "fun": cons, "jac": cjac}],
+                       options={"maxiter": max_iter, "ftol": 1e-9}, callback=record)
+        runs, iterations = runs + 1, iterations + res.nit
+        laps.append(lap_of(res))
+        if (res.status not in restart_on or runs > PATH_RESTARTS
+                or (runs > 1 and laps[-2] - laps[-1] <= PATH_RESTART_GAIN * laps[-1])):
+            return res, runs, iterations
+        x_run = res.x if inside(res.x) or best["x"] is None else best["x"]
+
+
 def _straight_and_free(ctx: PlanContext) -> bool:
     """Whether the path is a straight line at constant virtual speed with nothing to bound it.
 
@@ -247,20 +270,14 @@ def optimise_values(ctx: PlanContext, values: np.ndarray, free: np.ndarray, kind
         # as in the path stage, a failed line search (8) or an incompatible linearisation (4)
         # far from the optimum is a stale BFGS estimate: restart where it stopped while that
         # shortens the lap
-        laps, runs, iterations, x_run = [], 0, 0, x0
-        while True:
-            res = minimize(fun, x_run, method="SLSQP", jac=lambda x: weights,
-                           bounds=[(1e-3, VALUE_CEILING * float(x0.max()))] * int(free.sum()),
-                           constraints=[{"type": "ineq", "fun": cons, "jac": cjac}],
-                           options={"maxiter": opt.max_iter, "ftol": 1e-9}, callback=record)
-            runs, iterations = runs + 1, iterations + res.nit
-            laps.append(min(float(res.fun), best["lap"]))
-            if (res.status not in (4, 8, 9) or runs > PATH_RESTARTS
-                    or (runs > 1 and laps[-2] - laps[-1] <= PATH_RESTART_GAIN * laps[-1])):
-                break
-            m_r, f_r = feas_of(res.x)
-            inside = m_r is not None and f_r.cost <= ITERATE_SLACK
-            x_run = res.x if inside or best["x"] is None else best["x"]
+        def inside(x):
+            m_r, f_r = feas_of(x)
+            return m_r is not None and f_r.cost <= ITERATE_SLACK
+
+        res, runs, iterations = _restarted_slsqp(
+            fun, x0, weights, [(1e-3, VALUE_CEILING * float(x0.max()))] * int(free.sum()),
+            cons, cjac, record, opt.max_iter, best, restart_on=(4, 8, 9), inside=inside,
+            lap_of=lambda r: min(float(r.fun), best["lap"]))
         x = res.x
         msg = str(res.message)
         solver = (f"SLSQP ftol 1e-9, {iterations} iterations in {runs} runs of at most "
@@ -435,23 +452,16 @@ def optimise_waypoint_path(ctx: PlanContext, values: np.ndarray, kind: str
 
     def search(x_run):
         """Restarted SLSQP from ``x_run``: its result and the point to settle (see above)."""
-        laps = []
         best.update(x=None, lap=np.inf)  # the rows may have changed (cut rounds)
-        while True:
-            res = minimize(fun, x_run, method="SLSQP", jac=lambda x: weights,
-                           bounds=[(1e-3, None)] * nv + [(gap, 1.0 - gap)] * nt,
-                           constraints=[{"type": "ineq", "fun": cons, "jac": cjac}],
-                           options={"maxiter": opt.max_iter, "ftol": 1e-9}, callback=record)
-            counts["iterations"] += res.nit
-            counts["runs"] += 1
-            laps.append(float(res.fun))
-            if (res.status != 8 or len(laps) > PATH_RESTARTS
-                    or (len(laps) > 1 and laps[-2] - laps[-1] <= PATH_RESTART_GAIN * laps[-1])):
-                break
-            # from where it stopped, unless that is outside the rows (a line search can step
-            # past the waypoint parameters' order): then from its fastest nearly feasible iterate
-            inside = order_rows(res.x)[1] and cons(res.x).min() >= -ITERATE_SLACK
-            x_run = res.x if inside or best["x"] is None else best["x"]
+        # a restart from outside the rows (a line search can step past the waypoint
+        # parameters' order) starts from the fastest nearly feasible iterate instead
+        res, runs, iterations = _restarted_slsqp(
+            fun, x_run, weights, [(1e-3, None)] * nv + [(gap, 1.0 - gap)] * nt, cons, cjac,
+            record, opt.max_iter, best, restart_on=(8,),
+            inside=lambda x: order_rows(x)[1] and cons(x).min() >= -ITERATE_SLACK,
+            lap_of=lambda r: float(r.fun))
+        counts["iterations"] += iterations
+        counts["runs"] += runs
         x_end, note = res.x, ""
         if best["x"] is not None and not (order_rows(x_end)[1]
                                           and cons(x_end).min() >= -ITERATE_SLACK):
