@@ -29,12 +29,12 @@ import numpy as np
 
 from quadrace_env.vehicle import Vehicle
 
-__all__ = ["mix", "MixPolicy"]
+__all__ = ["mix", "MixPolicy", "last_max", "last_min"]
 
 MixPolicy = Literal["prioritised", "clip"]
 
 
-def _last_max(x: np.ndarray) -> np.ndarray:
+def last_max(x: np.ndarray) -> np.ndarray:
     """``x.max(axis=-1)`` as elementwise maxima over the (four) rotors.
 
     The same numbers, without numpy's slow reduction over a short last axis.
@@ -42,8 +42,8 @@ def _last_max(x: np.ndarray) -> np.ndarray:
     return functools.reduce(np.maximum, [x[..., i] for i in range(x.shape[-1])])
 
 
-def _last_min(x: np.ndarray) -> np.ndarray:
-    """``x.min(axis=-1)``, as :func:`_last_max`."""
+def last_min(x: np.ndarray) -> np.ndarray:
+    """``x.min(axis=-1)``, as :func:`last_max`."""
     return functools.reduce(np.minimum, [x[..., i] for i in range(x.shape[-1])])
 
 
@@ -52,7 +52,7 @@ def _scale_into(base: np.ndarray, delta: np.ndarray, lo: float, hi: float) -> np
     with np.errstate(divide="ignore", invalid="ignore"):
         up = np.where(delta > 0, (hi - base) / delta, np.inf)
         down = np.where(delta < 0, (lo - base) / delta, np.inf)
-    s = _last_min(np.minimum(up, down))
+    s = last_min(np.minimum(up, down))
     return np.clip(s, 0.0, 1.0)
 
 
@@ -74,13 +74,13 @@ def mix(wrench: np.ndarray, *, vehicle: Vehicle, policy: MixPolicy = "prioritise
     unit = linv[:, 0]  # rotor thrust per newton of collective
     d_rp = w[..., 1:2] * linv[:, 1] + w[..., 2:3] * linv[:, 2]
     # roll/pitch spread that fits the thrust range around some collective
-    span = _last_max(d_rp) - _last_min(d_rp)
+    span = last_max(d_rp) - last_min(d_rp)
     alpha = np.clip(np.where(span > 0, (hi - lo) / np.maximum(span, 1e-300), 1.0), 0.0, 1.0)
     d_rp = alpha[..., None] * d_rp
     mid = f[..., None] * unit + d_rp
     # shift along the collective direction into the limits (unit > 0 for every quad layout)
-    over = _last_max((mid - hi) / unit)
-    under = _last_max((lo - mid) / unit)
+    over = last_max((mid - hi) / unit)
+    under = last_max((lo - mid) / unit)
     shift = np.where(over > 0, -over, np.where(under > 0, under, 0.0))
     mid = mid + shift[..., None] * unit
     f_out = f + shift

@@ -1,10 +1,12 @@
 """Closed-loop simulation: reference -> controller -> dynamics, batched over seeds.
 
 The controller runs at ``control_hz`` and its rotor commands are held over the simulation steps
-(``sim_hz``, RK4 from :mod:`quadrace_env.dynamics`). The controller sees a measurement: the
-state ``latency`` seconds ago plus Gaussian position/velocity noise from the generator passed
-in. Disturbance forces and moments are evaluated at every simulation step. A member that
-diverges (non-finite or runaway state) is marked crashed and frozen; one that enters a gate's
+(``sim_hz``), flown by the environments' simulator, :class:`~quadrace_env.batched_sim.BatchedSim`
+(the compiled RK4 kernels, the batch axes flattened to members). The controller sees a
+measurement: the state ``latency`` seconds ago plus Gaussian position/velocity noise from the
+generator passed in. Disturbance forces and moments are evaluated at every simulation step. A
+member that diverges (non-finite or runaway state, or a non-finite rotor command) is marked
+crashed and frozen; one that enters a gate's
 collision region or a spherical obstacle anywhere along a control step's chord, or leaves the
 course box, is marked crashed too (and keeps flying, so the log stays rectangular). That is the
 environments' crash rule, the same compiled pass (:class:`~quadrace_env.course_events.
@@ -20,17 +22,20 @@ over which the command is held).
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
+from quadrace_env.batched_sim import BatchedSim, substeps
 from quadrace_env.course import Course
 from quadrace_env.course_events import BOUNDS_MARGIN, CourseMonitor
-from quadrace_env.dynamics import QuadState, divergence_mask, step
+from quadrace_env.disturbances import NoDisturbance
+from quadrace_env.dynamics import QuadState
 from quadrace_env.flatness import inverse_dynamics
 from quadrace_env.vehicle import Vehicle
 
-__all__ = ["SimLog", "simulate", "tracking_metrics", "initial_state", "substeps"]
+__all__ = ["SimLog", "simulate", "tracking_metrics", "initial_state"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -77,15 +82,6 @@ class SimLog:
                         meta=dict(meta or {}, source="simulate"))
 
 
-def substeps(sim_hz: float, control_hz: float) -> int:
-    """Physics steps per control step; ``ValueError`` unless ``sim_hz`` is a multiple of it."""
-    n_sub = int(round(sim_hz / control_hz))
-    if n_sub < 1 or abs(n_sub * control_hz - sim_hz) > 1e-6 * sim_hz:
-        raise ValueError(f"sim_hz ({sim_hz}) must be an integer multiple of control_hz "
-                         f"({control_hz})")
-    return n_sub
-
-
 def initial_state(reference, *, vehicle: Vehicle, batch_shape: tuple[int, ...] = ()) -> QuadState:
     """The reference's state at ``t = 0`` (attitude and rates from the inverse dynamics)."""
     p = reference.evaluate(np.array([0.0]))
@@ -118,27 +114,38 @@ def simulate(
     course: Course | None = None,
     state: QuadState | None = None,
 ) -> SimLog:
-    """Fly ``reference`` with ``controller`` (see module docstring)."""
+    """Fly ``reference`` with ``controller`` on :class:`BatchedSim` (see module docstring)."""
     if sim_hz <= 0 or control_hz <= 0:
         raise ValueError("sim_hz and control_hz must be > 0")
-    n_sub = substeps(sim_hz, control_hz)
+    substeps(sim_hz, control_hz)
     if latency < 0 or position_noise < 0 or velocity_noise < 0:
         raise ValueError("latency and noise levels must be >= 0")
     if (position_noise or velocity_noise) and rng is None:
         raise ValueError("sensor noise needs an rng (np.random.Generator)")
-    dt_sim, dt_ctrl = 1.0 / sim_hz, 1.0 / control_hz
+    dt_ctrl = 1.0 / control_hz
     total = reference.duration if duration is None else duration
     n_ctrl = int(np.floor(total * control_hz + 1e-9))
     s = state if state is not None else initial_state(reference, vehicle=vehicle,
                                                       batch_shape=batch_shape)
+    members = int(np.prod(batch_shape)) if batch_shape else 1
     if disturbance is not None:
         disturbance.reset(rng if rng is not None else np.random.default_rng(0), batch_shape)
+    sim = BatchedSim(members, vehicle=vehicle, control_hz=control_hz, sim_hz=sim_hz,
+                     randomization={}, disturbance=NoDisturbance() if disturbance is None
+                     else _OneClock(disturbance, batch_shape))
+    # nothing is drawn at this reset (no randomisation; the disturbance was reset above)
+    sim.reset(np.ones(members, dtype=bool), [rng] * members, _flat(s, members))
     controller.reset(s)
-    delay = int(round(latency / dt_sim))
-    history = [s] * (delay + 1)
-    crashed = np.zeros(batch_shape, dtype=bool)
-    diverged = np.zeros(batch_shape, dtype=bool)
-    members = int(np.prod(batch_shape)) if batch_shape else 1
+    delay = int(round(latency * sim_hz))
+    history = deque([QuadState(*(np.array(a) for a in sim.state))] * (delay + 1),
+                    maxlen=delay + 1)
+
+    def record(flat: QuadState) -> np.ndarray:  # every physics step's state, for the latency
+        history.append(QuadState(*(np.array(a) for a in flat)))
+        return held
+
+    crashed = np.zeros(members, dtype=bool)
+    diverged = np.zeros(members, dtype=bool)
     monitor = None if course is None else CourseMonitor(course, members, margin=BOUNDS_MARGIN)
     t_ctrl = np.arange(n_ctrl) * dt_ctrl
     points = reference.evaluate(t_ctrl)
@@ -146,8 +153,7 @@ def simulate(
     logs = {k: [] for k in ("pos", "vel", "rot", "omega", "thrusts", "saturated", "d_hat",
                             "force")}
     for k in range(n_ctrl):
-        t = k * dt_ctrl
-        meas = history[0]
+        meas = _shaped(history[0], batch_shape)
         if position_noise or velocity_noise:
             meas = meas._replace(
                 pos=meas.pos + position_noise * rng.standard_normal(meas.pos.shape),
@@ -155,41 +161,72 @@ def simulate(
         point = type(points)(*(np.broadcast_to(a[k], batch_shape + a[k].shape) for a in points))
         mid = type(mids)(*(np.broadcast_to(a[k], batch_shape + a[k].shape) for a in mids))
         out = controller.command(meas, point, dt_ctrl, feedforward=mid)
-        for key, val in (("pos", s.pos), ("vel", s.vel), ("rot", s.rot), ("omega", s.omega)):
-            logs[key].append(np.array(val, copy=True))  # the state at t, beside ref(t)
-        force_log = np.zeros(s.pos.shape)
-        p_start = np.reshape(s.pos, (members, 3))
-        for j in range(n_sub):
-            ts = t + j * dt_sim
-            force = None if disturbance is None else disturbance.force(ts, s)
-            moment = None if disturbance is None else disturbance.moment(ts, s)
-            if j == 0 and force is not None:
-                force_log = force
-            new = step(s, out.thrusts, dt_sim, vehicle=vehicle, force=force, moment=moment)
-            bad = divergence_mask(new)
-            if np.any(bad):
-                diverged |= bad
-                new = QuadState(*(np.where(_expand(bad, a), b, a) for a, b in zip(new, s,
-                                                                                  strict=True)))
-            s = new
-            history = history[1:] + [s]
+        now = _shaped(sim.state, batch_shape)
+        for key in ("pos", "vel", "rot", "omega"):
+            logs[key].append(np.array(getattr(now, key)))  # the state at t, beside ref(t)
+        p_start = sim.state.pos.copy()
+        held = np.reshape(out.thrusts, (members, 4))
+        if delay:
+            history.pop()  # the period's first state comes back through record()
+            diverged |= sim.advance(record)
+        else:
+            diverged |= sim.advance(held)
+        history.append(QuadState(*(np.array(a) for a in sim.state)))
         if monitor is not None:
-            _, hit, outside = monitor.update(p_start, np.reshape(s.pos, (members, 3)))
-            crashed |= np.reshape(hit | outside, batch_shape)
+            _, hit, outside = monitor.update(p_start, sim.state.pos)
+            crashed |= hit | outside
+        force = sim.start_force  # set on every period: the disturbance is stepped, not fused
         for key, val in (("thrusts", out.thrusts), ("saturated", out.saturated),
-                         ("force", force_log)):
+                         ("force", np.reshape(force, batch_shape + (3,)))):
             logs[key].append(np.array(val, copy=True))
-        d_hat = out.d_hat if out.d_hat is not None else np.full(s.pos.shape, np.nan)
+        d_hat = out.d_hat if out.d_hat is not None else np.full(batch_shape + (3,), np.nan)
         logs["d_hat"].append(np.array(d_hat, copy=True))
     crashed |= diverged
     arr = {k: np.stack(v) if v else np.zeros((0,)) for k, v in logs.items()}
     return SimLog(t_ctrl, arr["pos"], arr["vel"], arr["rot"], arr["omega"], points.pos,
                   points.vel, arr["thrusts"], arr["saturated"], arr["d_hat"], arr["force"],
-                  crashed, diverged)
+                  crashed.reshape(batch_shape), diverged.reshape(batch_shape))
 
 
-def _expand(mask: np.ndarray, like: np.ndarray) -> np.ndarray:
-    return mask.reshape(mask.shape + (1,) * (like.ndim - mask.ndim))
+class _OneClock:
+    """``simulate``'s disturbance as :class:`BatchedSim` calls it: ``(N,)`` members, one clock.
+
+    The simulator passes per-member clocks (all equal here) and flat states; the disturbance
+    sees one time and ``batch_shape`` states, as it was reset. Resets are ``simulate``'s own.
+    """
+
+    def __init__(self, disturbance, batch_shape: tuple[int, ...]):
+        self.inner, self.batch_shape = disturbance, batch_shape
+
+    def reset(self, rng, batch_shape) -> None:  # noqa: D102 - reset by simulate
+        pass
+
+    def reset_members(self, mask, rngs) -> None:  # noqa: D102 - reset by simulate
+        pass
+
+    def force(self, t, state: QuadState) -> np.ndarray:  # noqa: D102 - the inner force
+        f = self.inner.force(float(np.ravel(t)[0]), _shaped(state, self.batch_shape))
+        return np.reshape(f, state.pos.shape)
+
+    def moment(self, t, state: QuadState) -> np.ndarray | None:  # noqa: D102 - the inner moment
+        m = self.inner.moment(float(np.ravel(t)[0]), _shaped(state, self.batch_shape))
+        return None if m is None else np.reshape(m, state.pos.shape)
+
+
+def _flat(state: QuadState, members: int) -> QuadState:
+    """``state`` with its batch axes flattened to ``(members,)``."""
+    return QuadState(*(np.reshape(a, (members,) + shape)
+                       for a, shape in zip(state, _FIELD_SHAPES, strict=True)))
+
+
+def _shaped(state: QuadState, batch_shape: tuple[int, ...]) -> QuadState:
+    """A flat ``(N,)`` state with its batch axes back to ``batch_shape``."""
+    return QuadState(*(np.reshape(a, batch_shape + shape)
+                       for a, shape in zip(state, _FIELD_SHAPES, strict=True)))
+
+
+#: the trailing shape of each QuadState field (pos, vel, rot, omega, rotor)
+_FIELD_SHAPES = ((3,), (3,), (3, 3), (3,), (4,))
 
 
 def tracking_metrics(log: SimLog, course: Course | None = None) -> dict:

@@ -12,7 +12,7 @@ all members at once — wrapped by one of two shells:
   observation is in ``infos["final_obs"]`` and its last info in ``infos["final_info"]``
   (masks ``_final_obs`` / ``_final_info``).
 
-So the physics exists once (:class:`~quadrace_env.envs.sim.BatchedSim`, on the kernels behind
+So the physics exists once (:class:`~quadrace_env.batched_sim.BatchedSim`, on the kernels behind
 :func:`quadrace_env.dynamics.step`), and member ``i`` of a vector environment equals a single
 environment seeded ``seed + i``, step by step
 (``tests/unit/quadrace_env/envs/test_envs.py``). The kwargs every
@@ -33,6 +33,7 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from quadrace_env.batched_sim import BatchedSim, substeps
 from quadrace_env.course import Course
 from quadrace_env.dynamics import QuadState
 from quadrace_env.envs.guard import finite_actions, guarded_step, start_observation
@@ -47,8 +48,7 @@ from quadrace_env.envs.kwargs import (
     check_range,
     load_env_course,
 )
-from quadrace_env.envs.sim import ENV_DISTURBANCES, BatchedSim, make_env_disturbance
-from quadrace_env.simulate import substeps
+from quadrace_env.envs.sim import ENV_DISTURBANCES, make_env_disturbance
 from quadrace_env.vehicle import LAYOUT_NAMES, load_vehicle
 
 __all__ = ["BatchedCore", "BatchedEnv", "BatchedVectorEnv", "CommonKwargs", "ResetNeededError",

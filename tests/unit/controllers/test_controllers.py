@@ -346,7 +346,7 @@ def test_flight_into_a_sphere_is_a_crash():
 def test_elementwise_reductions_equal_numpys_to_the_bit():
     # rotations.norm / dot and the mixer's rotor maxima replace numpy's slow reductions over a
     # short last axis in the controllers' hot path; they must give the same numbers
-    from controllers.mixer import _last_max, _last_min
+    from controllers.mixer import last_max, last_min
     from quadrace_env.rotations import dot, norm
 
     rng = np.random.default_rng(0)
@@ -357,8 +357,8 @@ def test_elementwise_reductions_equal_numpys_to_the_bit():
     np.testing.assert_array_equal(norm(a), np.linalg.norm(a, axis=-1))
     np.testing.assert_array_equal(dot(a.reshape(2, 2000, 3), b), np.sum(a.reshape(b.shape) * b,
                                                                           axis=-1))
-    np.testing.assert_array_equal(_last_max(x), x.max(axis=-1))
-    np.testing.assert_array_equal(_last_min(x), x.min(axis=-1))
+    np.testing.assert_array_equal(last_max(x), x.max(axis=-1))
+    np.testing.assert_array_equal(last_min(x), x.min(axis=-1))
 
 
 class _HoldHover:
@@ -403,3 +403,19 @@ def test_simulate_crashes_on_a_wall_crossed_between_control_instants():
     _, hit, _ = mon.update(pos, pos + 4.0 * axis)
     assert hit.tolist() == [True, False]
     assert log.crashed.tolist() == [True, False]
+
+
+def test_simulate_ends_only_the_member_whose_rotor_command_is_not_finite():
+    """simulate() flies the envs' simulator: a NaN command marks that member, the rest fly on."""
+    from types import SimpleNamespace
+
+    class NaNForFirst(_HoldHover):
+        def command(self, state, point, dt, feedforward=None):
+            out = super().command(state, point, dt, feedforward)
+            out.thrusts[0] = np.nan
+            return SimpleNamespace(thrusts=out.thrusts, saturated=out.saturated, d_hat=None)
+
+    log = simulate(Hover(), NaNForFirst(), vehicle=V, batch_shape=(2,), duration=0.2)
+    assert log.diverged.tolist() == [True, False] and log.crashed.tolist() == [True, False]
+    assert np.isfinite(log.pos).all()
+    assert np.allclose(log.pos[-1, 1], log.pos[0, 1], atol=1e-6)  # the other one hovers

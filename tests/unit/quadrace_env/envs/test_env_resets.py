@@ -62,8 +62,8 @@ def test_held_period_in_one_call_equals_the_stepped_loop(kind, n):
     # BatchedSim.advance integrates a held command in still air or banked wind in one kernel
     # call; the same command through the stepped loop (a callable, evaluated every physics
     # step) gives the same states to the bit. A subclass that adds a force keeps the loop.
+    from quadrace_env.batched_sim import BatchedSim
     from quadrace_env.disturbances import BankedWind, NoDisturbance
-    from quadrace_env.envs.sim import BatchedSim
     from quadrace_env.vehicle import load_vehicle
 
     class Gusty(BankedWind):
@@ -92,8 +92,8 @@ def test_held_period_in_one_call_equals_the_stepped_loop(kind, n):
 
 
 def test_non_finite_drag_is_named_on_the_one_call_path():
+    from quadrace_env.batched_sim import BatchedSim
     from quadrace_env.disturbances import BankedWind
-    from quadrace_env.envs.sim import BatchedSim
     from quadrace_env.vehicle import load_vehicle
     from quadrace_env.wind import DragParameters
 
