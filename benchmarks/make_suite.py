@@ -3,8 +3,8 @@
 Run: ``python benchmarks/make_suite.py [--seeds 0-23] [--refresh] [--only NAME ...]``.
 
 The suite is the shipped thesis courses plus courses from
-:func:`quadrace_env.course.random_course` (seed ``s`` with ``s % 3`` spherical obstacles), each
-written to ``suite/courses/random-SS.toml``. For every course the full-model time-optimal lap
+:func:`quadrace_env.random_course.random_course` (seed ``s`` with ``s % 3`` spherical obstacles),
+each written to ``suite/courses/random-SS.toml``. For every course the full-model time-optimal lap
 with free yaw (:func:`planners.optimal.solve_multistart`, the ceiling the planner is measured
 against) is solved once and stored in ``suite/limits.json`` with its status, starts and wall
 time. The file is rewritten atomically after every course (merged with what other runs wrote
@@ -23,7 +23,8 @@ import sys
 import time
 from pathlib import Path
 
-from quadrace_env.course import course_to_toml, load_course, random_course
+from quadrace_env.course import course_to_toml, load_course
+from quadrace_env.random_course import random_course
 
 SUITE = Path(__file__).resolve().parent / "suite"
 THESIS = ("thesis-8.1", "thesis-6.2")

@@ -16,7 +16,7 @@ for se3), ``saturation_fraction``, ``gates_passed``, ``crashed``, plus the lap t
 settings.
 
 ``--course random --course-seeds A-B [--course-kwargs JSON]`` flies each procedural course
-(:func:`quadrace_env.course.random_course`; its reference from the reference bank, the plan
+(:func:`quadrace_env.random_course.random_course`; its reference from the reference bank, the plan
 cache that ``python -m planners bank`` fills) and writes ``{"courses": [one result per seed],
 ...}`` with the medians over the courses of ``rms_pos_error`` and ``max_pos_error`` and the
 number crashed (``--log`` and ``--plot`` take one course: ``--course-seeds A-A``).

@@ -1,7 +1,7 @@
 """Procedural courses by seed: the one builder, seed ranges, kwargs and the courses to fly.
 
-:func:`make_random_course` is :func:`quadrace_env.course.random_course` with its kwargs checked;
-the environments (``course="random"``), the reference bank (``python -m planners bank``) and the
+:func:`make_random_course` is :func:`quadrace_env.random_course.random_course` with its kwargs
+checked; the environments (``course="random"``), the reference bank (``python -m planners bank``) and the
 evaluations (``--course random --course-seeds A-B``) all build their courses through it, so one
 seed and one set of kwargs give one course, and one cache key, everywhere.
 """
@@ -13,7 +13,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from quadrace_env.course import Course, CourseError, load_course, random_course
+from quadrace_env.course import Course, CourseError, load_course
+from quadrace_env.random_course import random_course
 
 __all__ = ["RANDOM", "DEFAULT_COURSE_SEEDS", "COURSE_KWARGS", "MAX_SEEDS", "check_course_seeds",
            "make_random_course", "parse_seed_range", "parse_course_kwargs", "evaluation_courses"]
@@ -22,7 +23,7 @@ __all__ = ["RANDOM", "DEFAULT_COURSE_SEEDS", "COURSE_KWARGS", "MAX_SEEDS", "chec
 RANDOM = "random"
 #: default ``course_seeds`` range (inclusive): the default bank of ``python -m planners bank``
 DEFAULT_COURSE_SEEDS = (0, 999)
-#: the kwargs of :func:`~quadrace_env.course.random_course` a course may be given
+#: the kwargs of :func:`~quadrace_env.random_course.random_course` a course may be given
 COURSE_KWARGS = ("gates", "obstacles", "hairpin_chance", "max_tilt_deg")
 #: most seeds one range may name (a thousand plans take hours already)
 MAX_SEEDS = 100_000
@@ -53,7 +54,8 @@ def make_random_course(seed: int, course_kwargs: Mapping | None) -> Course:
     unknown = sorted(set(kwargs) - set(COURSE_KWARGS))
     if unknown:
         raise ValueError(f"course_kwargs: unknown key(s) {unknown}; allowed: "
-                         f"{', '.join(COURSE_KWARGS)} (see quadrace_env.course.random_course)")
+                         f"{', '.join(COURSE_KWARGS)} (see "
+                         "quadrace_env.random_course.random_course)")
     try:
         return random_course(int(seed), **kwargs)
     except (TypeError, ValueError) as exc:

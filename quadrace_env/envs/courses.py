@@ -1,7 +1,7 @@
 """Procedural courses for the environments: ``course="random"``, one course per member.
 
 With ``course="random"`` each member flies a course of
-:func:`quadrace_env.course.random_course` (``course_kwargs``: ``gates``, ``obstacles``,
+:func:`quadrace_env.random_course.random_course` (``course_kwargs``: ``gates``, ``obstacles``,
 ``hairpin_chance``, ``max_tilt_deg``) whose seed it draws, at every reset, from its episode
 generator: the first draw of the episode is ``course_seed = lo + integers(hi - lo + 1)`` over
 the ``course_seeds`` range ``(lo, hi)`` (inclusive; default ``(0, 999)``, the default bank of

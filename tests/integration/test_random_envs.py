@@ -18,8 +18,8 @@ import quadrace_env  # noqa: F401  (registers the envs)
 from planners.__main__ import main as planners_main
 from planners.bank import build_bank, is_banked
 from planners.planner import PlanOptions
-from quadrace_env.course import random_course
 from quadrace_env.procedural import parse_seed_range
+from quadrace_env.random_course import random_course
 
 FAST = dict(n_values=8, samples=200, path_rounds=1, max_iter=60)
 KW = {"gates": 4}

@@ -1,4 +1,4 @@
-"""The seeded course generator of the planner suite (planner issue, item 3)."""
+"""The seeded course generator of the planner suite and the envs (quadrace_env.random_course)."""
 
 import tomllib
 
@@ -7,15 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from quadrace_env.course import (
-    ALTITUDE_BAND,
-    CLEARANCE,
-    MAX_SLOPE,
-    course_from_dict,
-    course_to_toml,
-    load_course,
-    random_course,
-)
+from quadrace_env.course import course_from_dict, course_to_toml, load_course
+from quadrace_env.random_course import ALTITUDE_BAND, CLEARANCE, MAX_SLOPE, random_course
 
 
 @settings(max_examples=40, deadline=None)
