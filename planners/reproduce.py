@@ -165,7 +165,7 @@ def reproduce(out: Path, quick: bool = False) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     best = results.get("8.2|standard|fixed")
     if best and best["ok"]:
-        _figures(best["_result"], out)
+        figures(best["_result"], out)
     clean = {k: {kk: vv for kk, vv in v.items() if not kk.startswith("_")}
              for k, v in results.items() if v is not None}
     atomic_write_json(out / "reproduce.json", clean)
@@ -173,7 +173,12 @@ def reproduce(out: Path, quick: bool = False) -> dict:
     return clean
 
 
-def _figures(result, out: Path) -> None:
+def figures(result, out: Path) -> None:
+    """Save ``thesis-8.1_plan.png`` and ``thesis-8.1_states.png`` of a plan in ``out``.
+
+    ``result`` is a planner result (``trajectory``, ``lap_time``, ``mapping``, ``waypoints``);
+    public so the pictures can be made (and their atomic saving tested) without planning.
+    """
     from quadrace_env.plotting import plot_plan, pyplot
 
     traj = result.trajectory

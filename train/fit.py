@@ -53,7 +53,7 @@ from train.episodes import SB3Policy, run_episodes, summarise
 
 __all__ = ["fit", "load_run", "run_model_dir", "RunError", "git_commit", "read_run_meta", "find_checkpoint",
            "tidy_interrupted_writes", "RUN_SCHEMA", "RUN_SCHEMA_VERSION", "RUN_OUTPUTS", "make_venv",
-           "algo_class"]
+           "algo_class", "save_model_dir"]
 
 #: ``meta.json``'s ``schema`` field, the marker of a run folder of ``train fit``. Schema 1 is
 #: ``{"schema", "schema_version": 1, "version", "git_commit", "command", "started", "history"}``:
@@ -111,14 +111,17 @@ def _vecnormalize(venv):
     return venv if isinstance(venv, VecNormalize) else None
 
 
-def _save_model_dir(target: Path, model, venv, state: dict) -> None:
+def save_model_dir(target: Path, model, venv, state: dict) -> None:
     """Write ``model.zip`` (+ normaliser, ``state.json``) into ``target`` atomically (rename).
 
     ``state.json`` lists the folder's other files, so a scan can tell a complete checkpoint.
     The files go into ``.<name>.tmp-<pid>``, which replaces ``target`` by two renames (the old
     folder to ``.<name>.old-<pid>``, then the new one into place); a kill between them leaves
     both, for :func:`tidy_interrupted_writes`. A failed write (``OSError``) removes the
-    temporary folder, puts the old one back, and re-raises: ``target`` is as it was.
+    temporary folder, puts the old one back, and re-raises: ``target`` is as it was. Public
+    because every model folder of a run (checkpoints, ``best``, ``final``) is written this way,
+    and a run folder made elsewhere (a test's untrained run) must look the same to
+    :func:`load_run`.
     """
     tmp = target.parent / f".{target.name}.tmp-{os.getpid()}"
     old = target.parent / f".{target.name}.old-{os.getpid()}"
@@ -165,7 +168,7 @@ def _writing(run: Path, path: Path) -> Iterator[None]:
 def tidy_interrupted_writes(run: str | Path) -> list[str]:
     """Clear what a killed run left half-done in ``run``; returns one line per fix.
 
-    ``.<name>.old-<pid>`` folders (a kill between :func:`_save_model_dir`'s two renames) are
+    ``.<name>.old-<pid>`` folders (a kill between :func:`save_model_dir`'s two renames) are
     renamed back when ``<name>`` is missing, else removed; ``.<name>.tmp-<pid>`` folders and
     ``.<name>.<random>.tmp<.suffix>`` files (writes killed before their rename; never read)
     are removed. Run folders are written by one ``fit`` at a time, so no live write is hit.
@@ -195,8 +198,8 @@ def _checkpoint(run: Path, model, venv, t0_wall: float, keep: int = 2) -> Path:
     name = f"step_{model.num_timesteps:09d}"
     with _writing(run, ck / name):
         ck.mkdir(parents=True, exist_ok=True)
-        _save_model_dir(ck / name, model, venv, {"num_timesteps": int(model.num_timesteps),
-                                                 "wall_s": time.perf_counter() - t0_wall})
+        save_model_dir(ck / name, model, venv, {"num_timesteps": int(model.num_timesteps),
+                                                "wall_s": time.perf_counter() - t0_wall})
     with _writing(run, ck / "latest.json"):
         atomic_write_json(ck / "latest.json", {"dir": name,
                                                "num_timesteps": int(model.num_timesteps)})
@@ -265,7 +268,7 @@ def _callbacks(cfg: TrainConfig, run: Path, venv, history: list, t_start: float,
             if row["episode_reward"] is not None and row["episode_reward"] > self.best:
                 self.best = row["episode_reward"]
                 with _writing(run, run / "best"):
-                    _save_model_dir(run / "best", self.model, venv, row)
+                    save_model_dir(run / "best", self.model, venv, row)
             _write_json(run, run / "metrics.json", {"learning_curve": history})
             if on_evaluation is not None:  # last: the run folder already holds the row
                 on_evaluation(row)
@@ -645,7 +648,7 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, overwrit
     _checkpoint(run, model, venv, t_start - wall_offset)
     cb.evaluate()
     with _writing(run, run / "final"):
-        _save_model_dir(run / "final", model, venv, {"num_timesteps": int(model.num_timesteps)})
+        save_model_dir(run / "final", model, venv, {"num_timesteps": int(model.num_timesteps)})
     result = {"learning_curve": history, "num_timesteps": int(model.num_timesteps),
               "train_wall_s": round(time.perf_counter() - t_start + wall_offset, 2),
               "final": history[-1] if history else None}

@@ -63,7 +63,7 @@ from quadrace_env.io import atomic_write_bytes, atomic_write_json, check_output_
 from train.config import ConfigError, TrainConfig, check_kwargs, load_config, read_toml
 
 __all__ = ["SweepSpec", "Trial", "SweepError", "load_spec", "run_sweep", "SWEEP_DIR",
-           "SWEEP_OUTPUTS", "SAMPLERS"]
+           "SWEEP_OUTPUTS", "SAMPLERS", "init_ray"]
 
 SWEEP_DIR = Path(__file__).resolve().parent.parent / "sweeps"
 #: what a sweep writes in its output folder (``sweep.json`` is its marker, written first)
@@ -413,8 +413,12 @@ def _progress(metric: str, runs: list[str], timesteps: int):
     return TrialBar()
 
 
-def _init_ray(ray, workers: int, address: str | None) -> bool:
-    """Start Ray (embedded with ``workers`` CPUs, or joined to ``address``); True if started."""
+def init_ray(ray, workers: int, address: str | None) -> bool:
+    """Start Ray (embedded with ``workers`` CPUs, or joined to ``address``); True if started.
+
+    Does nothing (False) when Ray is already running. Public so that callers sharing one Ray
+    (the tests, a notebook) start it the way sweeps do and shut it down only if they started it.
+    """
     from quadrace_env.distributed import ray_runtime_env
 
     if ray.is_initialized():
@@ -489,7 +493,7 @@ def run_sweep(spec: SweepSpec, out: str | Path, *, workers: int | None = None,
         scheduler = ASHAScheduler(time_attr="timesteps", metric=spec.metric, mode=spec.mode,
                                   max_t=spec.timesteps, **spec.asha)
     trainable = tune.with_resources(train_trial, {"cpu": 1})
-    started = _init_ray(ray, workers, address)
+    started = init_ray(ray, workers, address)
     try:
         storage = out / "tune"
         if resume and tune.Tuner.can_restore(str(storage / spec.name)):

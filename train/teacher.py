@@ -17,13 +17,19 @@ velocity errors, the base command's collective and the LESO estimate.
 :class:`PathTeacher` flies ``Race-v0`` (``action_mode="ctbr"``) along the planner's minimum-time
 path from the state alone (no clock): the nearest reference sample on the leg to the next gate,
 looked ``lookahead`` s ahead, tracked by Lee's SE(3) law (7.1) turned into a collective thrust and
-body-rate command. :func:`distill` fits a policy's mean action to a teacher, first on the states
-the teacher visits, then (``dagger_rounds``) on the states the policy itself visits.
+body-rate command. :class:`LesoPathTeacher` flies ``Race-v0`` (``action_mode="rotor_thrusts"``)
+along the same kind of path with the thesis's LESO controller: the reference sample a few control
+steps after the nearest one, tracked by SE(3) plus the disturbance observer, mixed into rotor
+thrusts. :func:`distill` fits a policy's mean action to a teacher, first on the states the
+teacher visits, then (``dagger_rounds``) on the states the policy itself visits; it is the one
+DAgger loop of the package (``train fit`` with a ``[teacher]`` table and
+``studies/race_dagger.py`` both run it).
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from stable_baselines3.common.running_mean_std import RunningMeanStd
@@ -32,13 +38,15 @@ from quadrace_env.envs.observation import TRACK_OBSERVATION
 from quadrace_env.state import layout_slices
 from quadrace_env.vehicle import load_vehicle
 
-__all__ = ["HeadroomGainTeacher", "PathTeacher", "make_teacher", "distill", "TEACHERS",
+__all__ = ["HeadroomGainTeacher", "PathTeacher", "LesoPathTeacher", "make_teacher", "distill",
+           "TEACHERS",
            "DISTILL_KEYS", "AFTER_KEYS", "FrozenRunningMeanStd", "freeze_obs_stats"]
 
 #: teacher kinds of a config's ``[teacher]`` table
-TEACHERS = ("headroom_gain", "planner_path")
+TEACHERS = ("headroom_gain", "planner_path", "planner_leso")
 #: keys of ``[teacher]`` that configure :func:`distill`, not the teacher
-DISTILL_KEYS = ("episodes", "epochs", "learning_rate", "noise", "dagger_rounds", "dagger_mix")
+DISTILL_KEYS = ("episodes", "epochs", "learning_rate", "noise", "dagger_rounds", "dagger_mix",
+                "batch_size", "max_samples")
 #: keys of ``[teacher]`` that configure the training after distillation (train.fit)
 AFTER_KEYS = ("freeze_obs_stats",)
 
@@ -180,11 +188,90 @@ class PathTeacher:
         return act
 
 
+class LesoPathTeacher:
+    """Fly the planned minimum-time path through ``Race-v0`` with the LESO controller.
+
+    The reference is the planner's trajectory of the env's course (``heading``, the env's
+    layout, ``plan_options``; as :class:`PathTeacher`'s), sampled every control period ``dt``
+    (``1 / control_hz``) and at the middle of each period. Per member, the sample nearest the
+    position is searched forward from the last one found (``search`` samples, so a path that
+    crosses itself is not confused); the sample ``look`` control steps after it is the target,
+    tracked by :class:`controllers.tracking.LESOController` (SE(3) plus the translational
+    extended state observer, thesis eqs. 7.24-7.28; the mid-period sample as feed-forward), whose
+    rotor thrusts ``f`` are the action ``2 f / f_max - 1`` (``action_mode="rotor_thrusts"``).
+    Without a clock the action is a function of the state (and of the observer's disturbance
+    estimate), so a policy observing the state can learn it.
+
+    The observer and the search index are per-member state, kept here and restarted when the
+    env restarts a member (``core.sim.steps == 0``: ``reset`` or an autoreset). Each call first
+    advances the observer over the control period just flown, with the thrusts the env applied
+    (``core.last_thrusts``: a perturbed or mixed action is what the observer sees), then restarts
+    the fresh members, then commands; calling it again without a step in between commands the
+    same again.
+
+    Args:
+        core: the ``RaceCore`` (course, layout, vehicle, control rate).
+        look: lookahead, control steps (>= 0).
+        search: how far ahead the nearest sample is searched each step, samples (>= 1).
+        heading: the planner's heading mode (``fixed``, ``velocity``, ``optimised``).
+        plan_options: further :class:`planners.planner.PlanOptions` fields.
+    """
+
+    def __init__(self, core, *, look: int = 3, search: int = 60, heading: str = "fixed",
+                 plan_options: dict | None = None):
+        from controllers.tracking import LESOController
+        from quadrace_env.envs.track import load_reference
+
+        mode = getattr(getattr(core, "actions", None), "action_mode", None)  # a Race-v0 core's
+        if mode != "rotor_thrusts":
+            raise ValueError("the planner_leso teacher commands rotor thrusts: set env_kwargs "
+                             f"action_mode = 'rotor_thrusts' (got {mode!r})")
+        for name, v, least in (("look", look, 0), ("search", search, 1)):
+            if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= least):
+                raise ValueError(f"teacher {name} must be an integer >= {least} (got {v!r})")
+        ref = load_reference(core.course, layout=core.vehicle.layout.name, heading=heading,
+                             plan_options=plan_options)
+        self.dt = 1.0 / core.control_hz
+        self.n_ref = int(np.floor(ref.duration / self.dt + 1e-9))
+        t = np.arange(self.n_ref + 1) * self.dt
+        self.points, self.mids = ref.evaluate(t), ref.evaluate(t + 0.5 * self.dt)
+        self.look, self.search = int(look), int(search)
+        self.vehicle = core.vehicle
+        self.ctrl = LESOController(core.vehicle)
+        self.k = np.zeros(core.num, dtype=np.int64)  # per member: the nearest sample's index
+        self._last = None  # (state, target) of the last command, for the observer's update
+        self._steps = None  # core.sim.steps at the last command
+
+    def __call__(self, obs: np.ndarray, core) -> np.ndarray:
+        """``(N, 4)`` rotor-thrust actions for the members of ``core`` (``obs`` is not needed)."""
+        from quadrace_env.dynamics import QuadState
+
+        # a copy: the observer's update after the step needs the state before it
+        s = QuadState(*(np.array(a, dtype=float) for a in core.sim.state))
+        steps = core.sim.steps
+        if self._last is not None and np.any(steps != self._steps):
+            self.ctrl.update(*self._last, core.last_thrusts, self.dt)
+        fresh = steps == 0
+        if fresh.any():
+            self.ctrl.reset(s, fresh)
+            self.k[fresh] = 0
+        near = np.minimum(self.k[:, None] + np.arange(self.search + 1), self.n_ref)
+        d = np.linalg.norm(self.points.pos[near] - s.pos[:, None, :], axis=-1)
+        self.k = near[np.arange(len(near)), np.argmin(d, axis=1)]
+        k = np.minimum(self.k + self.look, self.n_ref)
+        p = type(self.points)(*(a[k] for a in self.points))
+        m = type(self.mids)(*(a[k] for a in self.mids))
+        thrusts = self.ctrl.mix(self.ctrl.request(s, p, self.dt, feedforward=m).wrench).thrusts
+        self._last, self._steps = (s, p), steps.copy()
+        return np.clip(2.0 * thrusts / self.vehicle.thrust_max - 1.0, -1.0, 1.0).astype(np.float32)
+
+
 def make_teacher(spec: dict, env_kwargs: dict, core=None):
     """A teacher from a config's ``[teacher]`` table.
 
-    ``kind = "headroom_gain"`` (``Track-v0``, ``residual_mode = "force"``) or
-    ``"planner_path"`` (``Race-v0``, ``action_mode = "ctbr"``; needs the env's ``core``).
+    ``kind = "headroom_gain"`` (``Track-v0``, ``residual_mode = "force"``),
+    ``"planner_path"`` (``Race-v0``, ``action_mode = "ctbr"``) or ``"planner_leso"``
+    (``Race-v0``, ``action_mode = "rotor_thrusts"``); the last two need the env's ``core``.
     """
     spec = dict(spec)
     kind = spec.pop("kind", "headroom_gain")
@@ -192,10 +279,10 @@ def make_teacher(spec: dict, env_kwargs: dict, core=None):
         raise ValueError(f"teacher kind={kind!r} is not valid; allowed: {', '.join(TEACHERS)}")
     for k in DISTILL_KEYS + AFTER_KEYS:
         spec.pop(k, None)
-    if kind == "planner_path":
+    if kind in ("planner_path", "planner_leso"):
         if core is None:
-            raise ValueError("the planner_path teacher needs the env's core")
-        return PathTeacher(core, **spec)
+            raise ValueError(f"the {kind} teacher needs the env's core")
+        return (PathTeacher if kind == "planner_path" else LesoPathTeacher)(core, **spec)
     if env_kwargs.get("residual_mode") != "force":
         raise ValueError("the headroom_gain teacher needs env_kwargs residual_mode = 'force'")
     scale = env_kwargs.get("residual_scale", (4.0, 4.0, 4.0, 0.02))
@@ -205,9 +292,10 @@ def make_teacher(spec: dict, env_kwargs: dict, core=None):
 
 
 def distill(model, venv, build_teacher, *, env_id: str, env_kwargs: dict, num_envs: int, seed: int,
-            episodes: int = 2, epochs: int = 20, learning_rate: float = 1e-3,
+            episodes: int = 2, epochs: int | Sequence[int] = 20, learning_rate: float = 1e-3,
             noise: float = 0.05, dagger_rounds: int = 0, dagger_mix: float = 0.0,
-            progress: bool = True) -> dict:
+            batch_size: int = 1024, max_samples: int | None = None,
+            on_round: Callable[[int, dict], None] | None = None, progress: bool = True) -> dict:
     """Fit ``model``'s mean action to a teacher (behaviour cloning, then DAgger).
 
     ``build_teacher(core)`` makes the teacher for the env made here. States come from
@@ -217,11 +305,15 @@ def distill(model, venv, build_teacher, *, env_id: str, env_kwargs: dict, num_en
     ``dagger_rounds`` rounds (Ross et al. 2011), flown by the policy fitted so far (its mean
     action mixed with the teacher's, the teacher's share ``dagger_mix ** round``, perturbed the
     same way), every state labelled with the teacher's action and added to the data before the
-    policy is fitted again on all of it. The ``VecNormalize`` statistics of ``venv`` (if any)
-    are updated with the teacher's states so PPO starts from the same normalisation. Returns
-    ``{"samples", "final_mse", "rounds"}``, ``rounds`` listing per round who flew (and the
-    teacher's share), the sample count, the mean squared error of the last epoch and the
-    completion rate, crash rate and mean gates passed of the episodes that ended.
+    policy is fitted again on all of it (the newest ``max_samples`` states, if given), for
+    ``epochs`` passes in minibatches of ``batch_size`` (a sequence of epochs: round ``r`` takes
+    entry ``r``, later rounds the last one). The ``VecNormalize`` statistics of ``venv`` (if
+    any) are updated with the teacher's states so PPO starts from the same normalisation.
+    ``on_round(r, row)``, if given, is called after round ``r``'s fit with its row (below), e.g.
+    to evaluate and save the policy of every round. Returns ``{"samples", "final_mse",
+    "rounds"}``, ``rounds`` listing per round who flew (and the teacher's share), the sample
+    count, the mean squared error of the last epoch and the completion rate, crash rate and mean
+    gates passed of the episodes that ended.
     """
     import gymnasium as gym
     import torch
@@ -231,6 +323,15 @@ def distill(model, venv, build_teacher, *, env_id: str, env_kwargs: dict, num_en
         raise ValueError(f"teacher dagger_rounds must be an integer >= 0 (got {dagger_rounds!r})")
     if not (np.isfinite(dagger_mix) and 0.0 <= dagger_mix < 1.0):
         raise ValueError(f"teacher dagger_mix must be in [0, 1) (got {dagger_mix!r})")
+    per_round = list(epochs) if isinstance(epochs, (list, tuple)) else [epochs]
+    if not per_round or not all(isinstance(e, int) and e >= 0 for e in per_round):
+        raise ValueError("teacher epochs must be an integer >= 0 or a list of them "
+                         f"(got {epochs!r})")
+    for name, v in (("batch_size", batch_size), ("max_samples", max_samples)):
+        if name == "max_samples" and v is None:  # keep every state
+            continue
+        if not (isinstance(v, int) and v >= 1):
+            raise ValueError(f"teacher {name} must be an integer >= 1 (got {v!r})")
     rng = np.random.default_rng(seed + 10_000)
     env = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="vector_entry_point",
                        **env_kwargs)
@@ -272,22 +373,24 @@ def distill(model, venv, build_teacher, *, env_id: str, env_kwargs: dict, num_en
                 {"teacher_share": share, "episodes": ended, "completion_rate": done_s / total,
                  "crash_rate": done_c / total, "gates_passed_mean": gates / total})
 
+    keep = slice(-max_samples if max_samples is not None else None, None)  # the newest states
     raw, target, stats = fly(0, by_policy=False)
+    raw, target = raw[keep], target[keep]
     if isinstance(venv, VecNormalize):
         venv.obs_rms.update(raw)
     opt = torch.optim.Adam(policy.parameters(), lr=learning_rate)
     gen = torch.Generator().manual_seed(seed)
 
-    def fit_all() -> float:
+    def fit_all(round_: int) -> float:
         """Fit on all data so far; the mean squared error over the last epoch."""
         xt = torch.as_tensor(normalise(raw), dtype=torch.float32)
         yt = torch.as_tensor(target, dtype=torch.float32)
         total = 0.0
-        for _ in range(epochs):
+        for _ in range(per_round[min(round_, len(per_round) - 1)]):
             perm = torch.randperm(len(xt), generator=gen)
             total = 0.0
-            for i in range(0, len(xt), 1024):
-                idx = perm[i:i + 1024]
+            for i in range(0, len(xt), batch_size):
+                idx = perm[i:i + batch_size]
                 mean = policy.get_distribution(xt[idx]).distribution.mean
                 loss = torch.mean((mean - yt[idx]) ** 2)
                 opt.zero_grad()
@@ -296,17 +399,21 @@ def distill(model, venv, build_teacher, *, env_id: str, env_kwargs: dict, num_en
                 total += float(loss.detach()) * len(idx)
         return total / max(len(xt), 1)
 
-    rounds = [{"actor": "teacher", "samples": int(len(raw)), **stats, "mse": fit_all()}]
-    if progress:
-        print(json.dumps({"distill": rounds[-1]}), flush=True)
-    for r in range(1, dagger_rounds + 1):
-        more_x, more_y, stats = fly(r, by_policy=True)
-        raw = np.concatenate([raw, more_x])
-        target = np.concatenate([target, more_y])
-        rounds.append({"actor": "policy", "samples": int(len(raw)), **stats, "mse": fit_all()})
-        if progress:
-            print(json.dumps({"distill": rounds[-1]}), flush=True)
-    env.close()
+    rounds = []
+    try:
+        for r in range(dagger_rounds + 1):
+            if r > 0:
+                more_x, more_y, stats = fly(r, by_policy=True)
+                raw = np.concatenate([raw, more_x])[keep]
+                target = np.concatenate([target, more_y])[keep]
+            rounds.append({"actor": "policy" if r else "teacher", "samples": int(len(raw)),
+                           **stats, "mse": fit_all(r)})
+            if progress:
+                print(json.dumps({"distill": rounds[-1]}), flush=True)
+            if on_round is not None:
+                on_round(r, rounds[-1])
+    finally:
+        env.close()
     return {"samples": int(len(raw)), "final_mse": rounds[-1]["mse"], "rounds": rounds}
 
 

@@ -489,7 +489,7 @@ def test_a_resumed_checkpoint_clears_what_a_killed_write_left(tmp_path, capsys):
     stale.write_text('{"config": {}, "ru')
     os.utime(stale, (time.time() - 7200, time.time() - 7200))
     assert io_module.resume_checkpoint(ckpt, resume=True, keys=("runs",)) == {"config": {},
-                                                                             "runs": {}}
+                                                                              "runs": {}}
     assert sorted(tmp_path.iterdir()) == [ckpt]
     assert io_module.resume_checkpoint(ckpt, resume=False, overwrite=True) is None
     assert f"note: --overwrite: {ckpt} (an earlier run) is replaced" in capsys.readouterr().out
@@ -729,11 +729,11 @@ def _plot_plan(out: Path) -> None:
 def _reproduce_figures(out: Path) -> None:
     from types import SimpleNamespace
 
-    from planners.reproduce import _figures
+    from planners.reproduce import figures
 
     s = _samples()
     traj = SimpleNamespace(course=load_course("thesis-5.2-single-gate"), sample=lambda dt: s)
-    _figures(SimpleNamespace(trajectory=traj, lap_time=1.0, mapping=SimpleNamespace(
+    figures(SimpleNamespace(trajectory=traj, lap_time=1.0, mapping=SimpleNamespace(
         spline=lambda tau: 1.0 + tau), waypoints=SimpleNamespace(positions=s["pos"][::5])), out)
 
 
@@ -1280,7 +1280,7 @@ def test_a_course_without_gates_plans_instead_of_a_numpy_error():
     from planners.planner import PlanOptions, plan
 
     course = course_from_dict({"name": "hop", "start": {**START, "velocity": [0.0] * 3,
-                                                         "acceleration": [0.0] * 3},
+                                                        "acceleration": [0.0] * 3},
                                "finish": {**FINISH, "velocity": [0.0] * 3}})
     res = plan(course, PlanOptions(n_values=8, samples=200, path_rounds=1, max_iter=60))
     assert 0.5 < res.lap_time < 5.0  # a 2.2 m hop from rest to rest
@@ -1890,7 +1890,7 @@ def _counting_plans(monkeypatch) -> list:
 
 
 def test_a_killed_plan_leaves_no_cache_entry_and_the_next_call_replans(files, tmp_path,
-                                                                     monkeypatch):
+                                                                       monkeypatch):
     from planners.cache import cached_plan, entry_path
     from planners.planner import PlanOptions
 

@@ -1,4 +1,4 @@
-"""Teachers and distillation (train.teacher): the planner-path teacher and DAgger."""
+"""Teachers and distillation (train.teacher): the planner-path teachers and DAgger."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 
 import quadrace_env  # noqa: F401
 from planners.references import load_reference_file, shipped_reference_path
-from train.teacher import PathTeacher, distill, make_teacher
+from train.teacher import LesoPathTeacher, PathTeacher, distill, make_teacher
 
 RACE = {"course": "thesis-8.1", "action_mode": "ctbr", "control_hz": 50.0}
 
@@ -71,10 +71,40 @@ def test_teacher_errors_name_the_field():
         PathTeacher(ctbr.core, kx=-1.0)
     with pytest.raises(ValueError, match="lookahead must be >= 0"):
         PathTeacher(ctbr.core, lookahead=float("nan"))
-    with pytest.raises(ValueError, match="allowed: headroom_gain, planner_path"):
+    with pytest.raises(ValueError, match="allowed: headroom_gain, planner_path, planner_leso"):
         make_teacher({"kind": "oracle"}, RACE, ctbr.core)
-    with pytest.raises(ValueError, match="needs the env's core"):
+    with pytest.raises(ValueError, match="planner_path teacher needs the env's core"):
         make_teacher({"kind": "planner_path"}, RACE)
+    with pytest.raises(ValueError, match="action_mode = 'rotor_thrusts'"):
+        make_teacher({"kind": "planner_leso"}, RACE, ctbr.core)
+    thrusts = gym.make_vec("quadrace/Race-v0", num_envs=1, vectorization_mode="vector_entry_point",
+                           course="thesis-8.1")
+    with pytest.raises(ValueError, match="look must be an integer >= 0"):
+        LesoPathTeacher(thrusts.core, look=-1)
+    with pytest.raises(ValueError, match="search must be an integer >= 1"):
+        LesoPathTeacher(thrusts.core, search=0.5)
+
+
+def test_leso_teacher_flies_the_planned_path_and_restarts_with_its_members():
+    env = gym.make_vec("quadrace/Race-v0", num_envs=2, vectorization_mode="vector_entry_point",
+                       course="thesis-8.1", episode_seconds=20.0)
+    teacher = make_teacher({"kind": "planner_leso", "look": 3}, {}, env.core)
+    assert isinstance(teacher, LesoPathTeacher)
+    success, lap, gates = _fly(env, teacher, env.core.max_steps)
+    assert success.all() and (gates == 5).all()
+    # the lookahead runs ahead of the plan's clock: a little faster than its lap
+    plan = teacher.n_ref * teacher.dt
+    assert np.all(lap < plan) and np.all(lap > 0.8 * plan)
+    # no step in between: the same command (the observer advances only over a flown step)
+    obs, _ = env.reset(seed=[7, 8])
+    a = teacher(obs, env.core)
+    np.testing.assert_array_equal(teacher(obs, env.core), a)
+    # a reset member starts afresh: the command of a new teacher at the same start
+    for _ in range(20):
+        obs, *_ = env.step(teacher(obs, env.core))
+    obs, _ = env.reset(seed=[7, 8])
+    fresh = LesoPathTeacher(env.core)
+    np.testing.assert_array_equal(teacher(obs, env.core), fresh(obs, env.core))
 
 
 def _model(seed: int):
@@ -105,6 +135,35 @@ def test_dagger_rounds_add_policy_flown_states_labelled_by_the_teacher():
         np.testing.assert_array_equal(p.detach().numpy(), q.detach().numpy())
     with pytest.raises(ValueError, match="dagger_mix must be in"):
         distill(model, venv, PathTeacher, dagger_rounds=1, dagger_mix=1.0, **kw)
+
+
+def test_distill_keeps_the_newest_states_and_reports_every_round():
+    kw = dict(env_id="quadrace/Race-v0", env_kwargs=dict(RACE, episode_seconds=0.5),
+              num_envs=2, seed=3, episodes=1, noise=0.0, progress=False)
+    model, venv = _model(3)
+    seen = []
+
+    def weights():
+        return [q.detach().clone() for q in model.policy.parameters()]
+
+    def on_round(r: int, row: dict) -> None:  # after round r's fit: the policy of that round
+        seen.append((r, row, weights()))
+
+    before = weights()
+
+    out = distill(model, venv, PathTeacher, dagger_rounds=2, dagger_mix=0.5, epochs=[2, 0],
+                  batch_size=16, max_samples=80, on_round=on_round, **kw)
+    assert [r for r, *_ in seen] == [0, 1, 2] and [row for _, row, _ in seen] == out["rounds"]
+    assert [r["samples"] for r in out["rounds"]] == [50, 80, 80]  # 50 a round, the newest 80
+    # epochs [2, 0]: round 0 fits twice, the later rounds (the last entry) not at all
+    assert any((a != b).any() for a, b in zip(before, seen[0][2], strict=True))
+    for _, _, later in seen[1:]:
+        assert all((a == b).all() for a, b in zip(seen[0][2], later, strict=True))
+    for bad, match in (({"epochs": []}, "epochs must be an integer >= 0 or a list"),
+                       ({"epochs": 1.5}, "epochs must be"), ({"batch_size": 0}, "batch_size"),
+                       ({"max_samples": 0}, "max_samples must be an integer >= 1")):
+        with pytest.raises(ValueError, match=match):
+            distill(model, venv, PathTeacher, **bad, **kw)
 
 
 def test_headroom_teacher_distils_through_the_same_path():
@@ -149,3 +208,42 @@ def test_a_race_fit_distils_the_path_teacher_and_keeps_its_obs_statistics(tmp_pa
     with pytest.raises(RunError, match="freeze_obs_stats"):
         fit(cfg.with_overrides(teacher={"kind": "planner_path", "freeze_obs_stats": "yes"}),
             tmp_path / "bad", progress_bar=False)
+
+
+def test_the_race_dagger_study_runs_through_distill_and_writes_its_outputs(tmp_path, monkeypatch,
+                                                                           capsys):
+    """``studies/race_dagger.py`` is distill with the LESO teacher: two tiny iterations."""
+    import torch
+
+    import studies.race_dagger as study
+    from train.episodes import SB3Policy
+
+    calls = []
+
+    def spy(model, venv, build_teacher, **kw):
+        calls.append((model, venv, kw))
+        return distill(model, venv, build_teacher, **kw)
+
+    monkeypatch.setattr(study, "distill", spy)
+    monkeypatch.setitem(study.ENV_KWARGS, "episode_seconds", 0.3)  # 30 steps a member
+    out = tmp_path / "dagger"
+    study.main(["--iterations", "2", "--envs", "2", "--look", "2", "--out", str(out)])
+    (model, venv, kw), = calls
+    assert kw["dagger_rounds"] == 1 and kw["env_kwargs"]["action_mode"] == "rotor_thrusts"
+    rows = json.loads((out / "metrics.json").read_text())["rows"]
+    assert [r["iteration"] for r in rows] == [0, 1] and [r["samples"] for r in rows] == [60, 120]
+    assert [r["rollout"]["actor"] for r in rows] == ["teacher", "policy"]
+    assert [r["rollout"]["teacher_share"] for r in rows] == [1.0, 0.5]
+    printed = capsys.readouterr().out
+    assert printed.count('"iteration"') == 2 and f"saved {out / 'metrics.json'}" in printed
+    # policy.pt is the final policy: net(clip((obs - mu) / sd)) is the model's mean action
+    saved = torch.load(out / "policy.pt", weights_only=True)
+    net = torch.nn.Sequential(torch.nn.Linear(37, 256), torch.nn.Tanh(), torch.nn.Linear(256, 256),
+                              torch.nn.Tanh(), torch.nn.Linear(256, 4))
+    net.load_state_dict(saved["state_dict"])
+    obs = np.random.default_rng(0).normal(size=(5, 37)).astype(np.float32)
+    x = torch.clamp((torch.as_tensor(obs) - saved["mu"]) / saved["sd"], -saved["clip_obs"],
+                    saved["clip_obs"])
+    with torch.no_grad():
+        mine = np.clip(net(x).numpy(), -1.0, 1.0)
+    np.testing.assert_allclose(mine, SB3Policy(model, venv)(obs), atol=1e-5)

@@ -21,9 +21,9 @@ def local_ray():
     """One 2-CPU Ray on this machine for the module's Ray tests (a start costs ~10 s)."""
     ray = pytest.importorskip("ray")
     pytest.importorskip("ray.tune")
-    from train.sweep import _init_ray
+    from train.sweep import init_ray
 
-    started = _init_ray(ray, 2, None)
+    started = init_ray(ray, 2, None)
     yield ray
     if started:
         ray.shutdown()
@@ -32,7 +32,7 @@ def local_ray():
 @pytest.fixture(scope="module")
 def untrained_run(tmp_path_factory):
     """A run folder of the smoke config with an untrained policy and normaliser (no training)."""
-    from train.fit import _save_model_dir, algo_class, make_venv
+    from train.fit import algo_class, make_venv, save_model_dir
 
     # one-second episodes in a bank of one wind field (the bank is most of an env's making)
     cfg = load_config("smoke").with_overrides(env_kwargs={"episode_seconds": 1.0,
@@ -43,7 +43,7 @@ def untrained_run(tmp_path_factory):
     venv.reset()
     for _ in range(3):  # some normaliser statistics, so that they matter
         venv.step(venv.action_space.sample()[None].repeat(cfg.num_envs, 0))
-    _save_model_dir(run / "best", model, venv, {"num_timesteps": 0})
+    save_model_dir(run / "best", model, venv, {"num_timesteps": 0})
     venv.close()
     (run / "config.json").write_text(json.dumps(cfg.to_dict()))
     return run
@@ -57,7 +57,7 @@ def _evaluate(run, out, *extra: str) -> dict:
 
 
 def test_evaluate_writes_the_same_json_serially_and_on_two_ray_workers(untrained_run, local_ray,
-                                                                      tmp_path):
+                                                                       tmp_path):
     serial = _evaluate(untrained_run, tmp_path / "serial")
     ray = _evaluate(untrained_run, tmp_path / "ray", "--workers", "2")
     assert ray == serial
@@ -128,7 +128,7 @@ def test_random_search_draws_the_same_points_from_its_seed(tmp_path):
     (("{ grid = [1e-4, 1e-3] }", "{ uniform = [1e-4, 1e-3] }"),
      r"\[algo_kwargs\] learning_rate: 'uniform' is a random-search form .*search = 'random'"),
     (("{ grid = [1e-4, 1e-3] }", "{ grid = [] }"), r"learning_rate: grid = \[\] is not a "
-                                                     r"non-empty list; give the values"),
+                                                   r"non-empty list; give the values"),
     (("[fit]", "[fit]\nseed = 3"), r"\[fit\]: \['seed'\] cannot be set there; give only .*seeds"),
     (("n_epochs = 1", "n_epoch = 1"), r"\[algo_kwargs\]: unknown key\(s\) \['n_epoch'\]"),
     (("episode_seconds", "episode_secs"), r"\[env_kwargs\]: unknown key\(s\) \['episode_secs'\]"),
