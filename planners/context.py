@@ -38,7 +38,8 @@ from planners.wsa import WaypointSet, check_obstacles, select_waypoints
 from quadrace_env.course import Course
 from quadrace_env.vehicle import Vehicle, load_vehicle
 
-__all__ = ["PlanContext", "check_plan", "make_context"]
+__all__ = ["PlanContext", "check_plan", "condition_path", "constraint_rows", "make_context",
+           "sample_rows", "value_jacobian"]
 
 MAX_CHECK_SAMPLES = 50_000_000  # the 1 kHz re-check of a lap up to about 14 h
 
@@ -148,7 +149,7 @@ def _heading(path: VirtualPath, options: PlanOptions) -> HeadingProfile:
                             clamp_start=True, clamp_end=False).profile
 
 
-def _constraints(feas: Feasibility, mapping: Mapping, limits: Limits) -> np.ndarray:
+def constraint_rows(feas: Feasibility, mapping: Mapping, limits: Limits) -> np.ndarray:
     """Inequality vector ``g >= 0``: rotor thrusts, speed/acceleration, lambda > 0."""
     st = feas.states
     return _limit_rows(feas.thrusts, st.x[1], st.x[2], mapping.spline(st.tau), st.tau, limits)
@@ -156,7 +157,7 @@ def _constraints(feas: Feasibility, mapping: Mapping, limits: Limits) -> np.ndar
 
 def _limit_rows(thrusts: np.ndarray, vel: np.ndarray, acc: np.ndarray, lam: np.ndarray,
                 tau: np.ndarray, limits: Limits) -> np.ndarray:
-    """``(..., rows)`` rows of :func:`_constraints`; non-finite rows read as violated (-1e6).
+    """``(..., rows)`` rows of :func:`constraint_rows`; non-finite rows read as violated (-1e6).
 
     From ``(..., N, 4)`` thrusts, ``(..., N, 3)`` velocity and acceleration and ``(..., N)``
     lambda. The speed/acceleration rows are the samples inside ``limits.interval``, so every member of
@@ -174,10 +175,10 @@ def _limit_rows(thrusts: np.ndarray, vel: np.ndarray, acc: np.ndarray, lam: np.n
     return np.where(np.isfinite(out), out, -1e6)
 
 
-def _value_jacobian(ctx: PlanContext, kind: str, values: np.ndarray, cols: np.ndarray,
-                    tau: np.ndarray, ders: tuple[np.ndarray, np.ndarray], *,
-                    moving: np.ndarray | None = None, boundary: tuple[float, float] | None = None,
-                    d_paths: np.ndarray | None = None, d_headings: np.ndarray | None = None
+def value_jacobian(ctx: PlanContext, kind: str, values: np.ndarray, cols: np.ndarray,
+                   tau: np.ndarray, ders: tuple[np.ndarray, np.ndarray], *,
+                   moving: np.ndarray | None = None, boundary: tuple[float, float] | None = None,
+                   d_paths: np.ndarray | None = None, d_headings: np.ndarray | None = None
                     ) -> np.ndarray:
     """``(rows, len(cols) [+ C])``: the exact Jacobian of the rows in the mapping values ``cols``.
 
@@ -200,15 +201,15 @@ def _value_jacobian(ctx: PlanContext, kind: str, values: np.ndarray, cols: np.nd
     moved = np.flatnonzero(np.zeros(len(cols), bool) if moving is None else moving)
     follows = ctx.options.heading == "velocity"
     # (16, N), (16, N, 4), and (16, N, 16) in the path's derivatives too where a column needs it
-    out, d_lam, d_pl, d_h = _sample_rows(ctx, basis, values, ders,
-                                         path=moved.size > 0 or d_paths is not None,
-                                         heading=follows and (moved.size > 0
-                                                              or d_headings is not None))
+    out, d_lam, d_pl, d_h = sample_rows(ctx, basis, values, ders,
+                                        path=moved.size > 0 or d_paths is not None,
+                                        heading=follows and (moved.size > 0
+                                                             or d_headings is not None))
     d = np.einsum("knr,rnc->knc", d_lam, basis[:, :, cols])  # (16, N, C)
     n = len(tau)
     d_pos = None if d_pl is None else d_pl[:, :, :12].reshape(16, n, 4, 3)
     for c in moved:
-        d_path = _condition_path(ctx, int(cols[c]), boundary)
+        d_path = condition_path(ctx, int(cols[c]), boundary)
         d[:, :, c] += np.einsum("knra,rna->kn", d_pos, d_path.derivatives(tau, 4)[1:5])
         if follows:
             d_head = velocity_heading_derivatives(
@@ -236,7 +237,7 @@ def _value_jacobian(ctx: PlanContext, kind: str, values: np.ndarray, cols: np.nd
     return np.where(np.isfinite(jac), jac, 0.0)
 
 
-def _condition_path(ctx: PlanContext, col: int, boundary: tuple[float, float] | None = None
+def condition_path(ctx: PlanContext, col: int, boundary: tuple[float, float] | None = None
                     ) -> VirtualPath:
     """d/d(boundary value) of the path: the solve through zero waypoints, conditions' derivative.
 
@@ -258,10 +259,10 @@ def _condition_path(ctx: PlanContext, col: int, boundary: tuple[float, float] | 
                       kind=ctx.options.path_kind, check_condition=False)
 
 
-def _sample_rows(ctx: PlanContext, basis: np.ndarray, values: np.ndarray,
-                 ders: tuple[np.ndarray, np.ndarray], *, path: bool = False,
-                 heading: bool = False
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
+def sample_rows(ctx: PlanContext, basis: np.ndarray, values: np.ndarray,
+                ders: tuple[np.ndarray, np.ndarray], *, path: bool = False,
+                heading: bool = False
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
     """:func:`planners.symbolic.sample_function` and its Jacobian in ``lambda`` on the grid.
 
     With ``path`` also the Jacobian in the path's derivatives and ``lambda`` (about 3x the

@@ -30,7 +30,7 @@ the run pushes it out (through the nearer face or past the outer rim; into the o
 the tube being passed). The cuts are NLP parameters, so no re-solve rebuilds the problem
 until a leg has used ``SLOTS`` of them. A violation the last round leaves (with no collision)
 is cleared by flying the same path re-timed by the least factor that passes
-(:func:`~planners.direct_recheck._settle`, at most 2 %). The result passes the 1 kHz re-check
+(:func:`~planners.direct_recheck.settle`, at most 2 %). The result passes the 1 kHz re-check
 (rotor limits, gates in order, no collision) or :class:`~planners.errors.PlannerError` says what failed.
 
 Heading: fixed (``b1d`` at a constant yaw), or ``heading="optimised"``: a per-leg clamped
@@ -52,7 +52,7 @@ velocity may turn at most ``TURN_STEP`` between neighbours of that grid: otherwi
 passes the velocity through zero between samples, which turns the heading for nothing at the
 samples and by a near-singular yaw acceleration between them. A start at rest with no
 acceleration, jerk or snap pins leg 0's first control points (see
-:func:`~planners.direct_nlp._build`), so the lap leaves along a fixed direction; the yaw there
+:func:`~planners.direct_nlp.build_nlp`), so the lap leaves along a fixed direction; the yaw there
 is that direction. Needs CasADi (``pip install 'quadrace[optimal]'``).
 """
 
@@ -68,23 +68,23 @@ from planners.direct_nlp import (
     DEGREE,
     SLOTS,
     WALLS,
-    _basis,
-    _build,
-    _cone,
-    _floor,
-    _legs,
-    _mode,
-    _piecewise,
-    _pinned_fit,
+    basis_matrix,
+    build_nlp,
+    heading_cone,
+    heading_mode,
+    leg_bounds,
+    leg_floor,
+    piecewise_trajectory,
+    pinned_fit,
 )
 from planners.direct_recheck import (
-    _cut,
-    _recheck,
-    _settle,
-    _verify,
-    _wall_cuts,
-    _worst,
     heading_violation,
+    recheck,
+    sample_cuts,
+    settle,
+    verify,
+    wall_cuts,
+    worst_violations,
 )
 from planners.errors import BudgetExceeded, PlannerError, require_casadi
 from planners.feasibility import Feasibility, Limits
@@ -189,16 +189,16 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
     if not (isinstance(start_knots, (int, np.integer)) and start_knots >= 0):
         raise ValueError(f"start_knots must be an integer >= 0 (got {start_knots!r})")
     v_start = course.start.conditions()[1]
-    cone = _cone(heading, heading_tol, min_planar_speed, speed_ramp,
-                 rest=bool(np.all(np.isfinite(v_start)) and not np.any(v_start)))
-    mode = _mode(cone)
+    cone = heading_cone(heading, heading_tol, min_planar_speed, speed_ramp,
+                        rest=bool(np.all(np.isfinite(v_start)) and not np.any(v_start)))
+    mode = heading_mode(cone)
     if max_iter is None:
         max_iter = 3000 if mode == "velocity" else 500
     t_start = time.perf_counter()
     t0 = float(start.duration)
     tt = np.linspace(0.0, t0, max(4000, int(t0 * 400)))
     pos0 = start.evaluate(tt).pos
-    bounds = _legs(course, start, tt, pos0)
+    bounds = leg_bounds(course, start, tt, pos0)
     legs = []
     # a flying start with a fixed acceleration (jerk, snap) must ramp the thrust from there:
     # knots graded towards t = 0 let that ramp be short instead of one knot interval long.
@@ -216,8 +216,8 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
         knots = np.concatenate([np.zeros(DEGREE + 1), inner[1:-1], np.ones(DEGREE + 1)])
         ts = np.linspace(ta, tb, max(200, 20 * n_int))
         pt = start.evaluate(ts)
-        if i == 0 and pin:  # the pinned start (see direct_nlp._build)
-            fit = _pinned_fit(knots, (ts - ta) / (tb - ta), pt.pos, np.asarray(cond[0], float))
+        if i == 0 and pin:  # the pinned start (see direct_nlp.build_nlp)
+            fit = pinned_fit(knots, (ts - ta) / (tb - ta), pt.pos, np.asarray(cond[0], float))
         else:
             fit = make_lsq_spline((ts - ta) / (tb - ta), pt.pos, knots, k=DEGREE)
         samples = np.linspace(0.0, 1.0, n_int * samples_per_knot + 1)
@@ -245,9 +245,9 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
                 leg["cuts"] = []
                 leg.setdefault("walls", [])
             t_b = time.perf_counter()
-            built = _build(ca, course, vehicle, legs, thr_fn, thrust_margin, gate_margin,
-                           min_gate_speed, max_speed, max_accel, max_iter, cone, pin,
-                           None if deadline is None else deadline - time.perf_counter())
+            built = build_nlp(ca, course, vehicle, legs, thr_fn, thrust_margin, gate_margin,
+                              min_gate_speed, max_speed, max_accel, max_iter, cone, pin,
+                              None if deadline is None else deadline - time.perf_counter())
             t_build += time.perf_counter() - t_b
             warm = {}
         solver, lbx, ubx, lbg, ubg, unpack, slot_rows, wall_rows = built
@@ -256,9 +256,9 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
         for i, (leg, rows, wrows) in enumerate(zip(legs, slot_rows, wall_rows, strict=True)):
             used = len(leg["cuts"])
             s_slot = np.r_[leg["cuts"], np.full(SLOTS - used, 0.5)]
-            p += [_basis(leg["knots"], s_slot, r).ravel() for r in (0, 1, 2, 3, 4)]
+            p += [basis_matrix(leg["knots"], s_slot, r).ravel() for r in (0, 1, 2, 3, 4)]
             if cone is not None:
-                p.append(_floor(cone, i, s_slot, leg["T"]))
+                p.append(leg_floor(cone, i, s_slot, leg["T"]))
             off = rows.reshape(-1, SLOTS)[:, used:].ravel()  # unused slots: unconstrained
             lbg[off], ubg[off] = -np.inf, np.inf
             walls = leg["walls"]
@@ -266,7 +266,7 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
             w_n = np.vstack([np.reshape([w[1] for w in walls], (-1, 3)),
                              np.zeros((WALLS - len(walls), 3))])
             w_d = np.r_[[w[2] for w in walls], np.zeros(WALLS - len(walls))]
-            p += [_basis(leg["knots"], w_s, 0).ravel(), w_n.ravel(), w_d]
+            p += [basis_matrix(leg["knots"], w_s, 0).ravel(), w_n.ravel(), w_d]
             lbg[wrows[len(walls):]], ubg[wrows[len(walls):]] = -np.inf, np.inf
         t1 = time.perf_counter()
         if deadline is not None and t1 >= deadline:
@@ -283,23 +283,23 @@ def refine_min_time(course: Course, start, *, vehicle: Vehicle, yaw: float = 0.0
                                "max_iter", status="unconverged")
         x0 = np.asarray(sol["x"]).ravel()
         warm = {"lam_x0": sol["lam_x"], "lam_g0": sol["lam_g"]}
-        traj = _piecewise(legs, unpack(x0), vehicle, yaw, course,
-                          velocity_heading=mode == "velocity")
+        traj = piecewise_trajectory(legs, unpack(x0), vehicle, yaw, course,
+                                    velocity_heading=mode == "velocity")
         for leg, dur in zip(legs, traj.durations, strict=True):
             leg["T"] = float(dur)
-        check = _recheck(traj, course, limits, check_hz, cone)
-        added = _cut(traj, legs, check) + _wall_cuts(traj, legs, course, check, gate_margin)
+        check = recheck(traj, course, limits, check_hz, cone)
+        added = sample_cuts(traj, legs, check) + wall_cuts(traj, legs, course, check, gate_margin)
         if verbose:
             print(f"direct round {_round}: builds so far {t_build:.2f} s, IPOPT "
                   f"{st.get('iter_count')} iterations {time.perf_counter() - t1:.2f} s, {status}, "
                   f"lap {traj.duration:.3f} s, {added} re-check samples added "
-                  f"({_worst(traj, check, cone)})")
+                  f"({worst_violations(traj, check, cone)})")
         if not added:
             break
     if np.any(check.violation > 0) and not check.hits.any():
-        traj, check, factor = _settle(traj, course, limits, check_hz, cone, check)
+        traj, check, factor = settle(traj, course, limits, check_hz, cone, check)
         if factor != 1.0:
             status += f", re-timed {factor:.7g}x to clear the re-check"
-    _verify(course, check)
+    verify(course, check)
     return DirectResult(traj, status, iters, _round + 1, time.perf_counter() - t_start, t_solve,
                         check.feasibility)

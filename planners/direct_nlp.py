@@ -1,7 +1,7 @@
 """The direct method's NLP: legs, knots, start fits and the IPOPT transcription.
 
 The unknowns are every leg's B-spline control points (and, for ``heading="optimised"``, a
-heading spline's) and its rate ``u_i = 1 / T_i``; :func:`_build` writes the rotor-thrust,
+heading spline's) and its rate ``u_i = 1 / T_i``; :func:`build_nlp` writes the rotor-thrust,
 speed, acceleration, heading-cone and gate rows over them (see :mod:`planners.direct`).
 Re-check samples and collision cuts enter as parameters in ``SLOTS`` and ``WALLS`` slots per
 leg, so adding them needs no rebuild.
@@ -37,14 +37,14 @@ TURN_STEP = float(np.deg2rad(20.0))  # velocity heading: the most the planar vel
 HESSIAN = {"fixed": "limited-memory", "optimised": "exact", "velocity": "exact"}
 
 
-def _basis(knots: np.ndarray, s: np.ndarray, order: int) -> np.ndarray:
+def basis_matrix(knots: np.ndarray, s: np.ndarray, order: int) -> np.ndarray:
     """``(len(s), n)`` values of the ``order``-th derivative of every basis function."""
     n = len(knots) - DEGREE - 1
     spl = BSpline(knots, np.eye(n), DEGREE, extrapolate=False)
     return np.nan_to_num(spl.derivative(order)(s) if order else spl(s))
 
 
-def _legs(course: Course, start, tt: np.ndarray, pos: np.ndarray) -> np.ndarray:
+def leg_bounds(course: Course, start, tt: np.ndarray, pos: np.ndarray) -> np.ndarray:
     """Leg boundaries: 0, the start trajectory's gate-plane crossing times, its duration."""
     res = course.passages(pos)
     if res.count < len(course.gates):
@@ -59,10 +59,10 @@ def _legs(course: Course, start, tt: np.ndarray, pos: np.ndarray) -> np.ndarray:
 
 
 
-def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrust_margin: float,
-           gate_margin: float, min_gate_speed: float, max_speed: float | None,
-           max_accel: float | None, max_iter: int, cone: dict | None, pin: bool = False,
-           wall_time: float | None = None):
+def build_nlp(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrust_margin: float,
+              gate_margin: float, min_gate_speed: float, max_speed: float | None,
+              max_accel: float | None, max_iter: int, cone: dict | None, pin: bool = False,
+              wall_time: float | None = None):
     """The NLP over every leg's control points and rate ``u_i = 1 / T_i``.
 
     Besides each leg's fixed samples it has ``SLOTS`` more per leg whose basis rows are
@@ -77,7 +77,7 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
     """
     cs, hs, us, g, lb, ub, params, slot_rows, wall_rows = [], [], [], [], [], [], [], [], []
     n_rows = [0]
-    mode = _mode(cone)
+    mode = heading_mode(cone)
 
     def add(expr, lo, hi):
         g.append(ca.densify(ca.vec(expr)))  # a structural zero row must stay a row
@@ -103,7 +103,7 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
         c, u = ca.SX.sym(f"c{i}", n, 3), ca.SX.sym(f"u{i}")
         cs.append(c)
         us.append(u)
-        bases = [sparse_dm(_basis(leg["knots"], leg["s"], r)) for r in range(5)]
+        bases = [sparse_dm(basis_matrix(leg["knots"], leg["s"], r)) for r in range(5)]
         vel, acc, jerk, snap = ((bases[r] @ c).T * u**r for r in (1, 2, 3, 4))
         extra = []
         if mode == "optimised":
@@ -119,12 +119,12 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
         if max_accel is not None:
             add(ca.sum1(acc**2), 0.0, (max_accel * (1 - LIMIT_MARGIN)) ** 2)
         if cone is not None:
-            for row in heading_rows(vel, extra[0], _floor(cone, i, leg["s"], leg["T0"])[None, :]):
+            for row in heading_rows(vel, extra[0], leg_floor(cone, i, leg["s"], leg["T0"])[None, :]):
                 add(row, 0.0, np.inf)
         if mode == "velocity":  # the floor between the thrust samples
             dense = np.linspace(0.0, 1.0, (len(leg["knots"]) - 2 * DEGREE - 1) * FLOOR_SAMPLES + 1)
-            v_d = (sparse_dm(_basis(leg["knots"], dense, 1)) @ c).T * u
-            add(heading_rows(v_d, None, _floor(cone, i, dense, leg["T0"])[None, :])[0], 0.0,
+            v_d = (sparse_dm(basis_matrix(leg["knots"], dense, 1)) @ c).T * u
+            add(heading_rows(v_d, None, leg_floor(cone, i, dense, leg["T0"])[None, :])[0], 0.0,
                 np.inf)
             # consecutive planar velocities less than TURN_STEP apart, so the velocity cannot
             # pass through zero between them (a reversal turns the heading for free)
@@ -165,7 +165,7 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
         wall_rows.append(np.arange(first, n_rows[0]))
 
     def deriv(i: int, s: float, r: int, of=cs):
-        return (ca.DM(_basis(legs[i]["knots"], np.array([s]), r)) @ of[i]).T * us[i] ** r
+        return (ca.DM(basis_matrix(legs[i]["knots"], np.array([s]), r)) @ of[i]).T * us[i] ** r
 
     for r, val in enumerate(np.asarray(course.start.conditions(), float)[:5]):  # x, v, a, j, s
         keep = np.flatnonzero(np.isfinite(val) & (not pin))
@@ -237,13 +237,13 @@ def _build(ca, course: Course, vehicle: Vehicle, legs: list[dict], thr_fn, thrus
             wall_rows)
 
 
-def _pinned_fit(knots: np.ndarray, s: np.ndarray, pos: np.ndarray, x0: np.ndarray) -> BSpline:
+def pinned_fit(knots: np.ndarray, s: np.ndarray, pos: np.ndarray, x0: np.ndarray) -> BSpline:
     """Least-squares B-spline through ``pos`` at ``s``, its first ``DEGREE`` control points ``x0``.
 
     It leaves ``x0`` at rest, with no acceleration, jerk or snap, along the fixed direction
     ``C_DEGREE - x0`` (``x0 + c s^5`` on the first knot interval).
     """
-    b = _basis(knots, s, 0)
+    b = basis_matrix(knots, s, 0)
     ctrl = np.empty((b.shape[1], 3))
     ctrl[:DEGREE] = x0
     ctrl[DEGREE:] = np.linalg.lstsq(b[:, DEGREE:], pos - b[:, :DEGREE].sum(1)[:, None] * x0,
@@ -251,8 +251,13 @@ def _pinned_fit(knots: np.ndarray, s: np.ndarray, pos: np.ndarray, x0: np.ndarra
     return BSpline(knots, ctrl, DEGREE)
 
 
-def _piecewise(legs: list[dict], parts, vehicle: Vehicle, yaw: float, course: Course,
-               velocity_heading: bool = False) -> SplineTrajectory:
+def piecewise_trajectory(legs: list[dict], parts, vehicle: Vehicle, yaw: float, course: Course,
+                         velocity_heading: bool = False) -> SplineTrajectory:
+    """The legs' solved control points, heading splines and durations as one trajectory.
+
+    ``parts`` is :func:`build_nlp`'s unpacked solution, ``(ctrl, heading ctrl or None, T_i)``
+    per leg; each round's re-check flies it.
+    """
     splines = tuple(BSpline(leg["knots"], ctrl, DEGREE)
                     for leg, (ctrl, _, _) in zip(legs, parts, strict=True))
     headings = None
@@ -263,7 +268,7 @@ def _piecewise(legs: list[dict], parts, vehicle: Vehicle, yaw: float, course: Co
                             course, headings=headings, velocity_heading=velocity_heading)
 
 
-def _cone(heading: str, tol: float, min_speed: float, ramp: float, *, rest: bool
+def heading_cone(heading: str, tol: float, min_speed: float, ramp: float, *, rest: bool
           ) -> dict | None:
     """The heading cone's constants (None for a fixed heading), arguments checked.
 
@@ -287,7 +292,7 @@ def _cone(heading: str, tol: float, min_speed: float, ramp: float, *, rest: bool
             "ramp": float(ramp), "rest": rest, "spline": heading == "optimised"}
 
 
-def _mode(cone: dict | None) -> str:
+def heading_mode(cone: dict | None) -> str:
     """The heading mode a cone stands for: ``fixed``, ``optimised`` or ``velocity``."""
     return "fixed" if cone is None else ("optimised" if cone["spline"] else "velocity")
 
@@ -297,7 +302,7 @@ def speed_floor(t: np.ndarray, min_planar_speed: float, speed_ramp: float) -> np
     return min_planar_speed * np.minimum(1.0, np.asarray(t, float) / speed_ramp) ** RAMP_POWER
 
 
-def _floor(cone: dict, leg: int, s: np.ndarray, duration: float) -> np.ndarray:
+def leg_floor(cone: dict, leg: int, s: np.ndarray, duration: float) -> np.ndarray:
     """The floor at normalised times ``s`` of ``leg`` (only leg 0 holds the ramp), m/s."""
     s = np.asarray(s, dtype=float)
     t = s * duration if leg == 0 else np.full(s.shape, np.inf)

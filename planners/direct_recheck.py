@@ -2,8 +2,8 @@
 
 Each round's trajectory is re-checked at ``check_hz`` (numpy inverse dynamics, limits,
 heading cone and floor, collisions); the worst instant of every violating run becomes a new
-sample (:func:`_cut`) and every colliding run a half-space cut (:func:`_wall_cuts`).
-:func:`_settle` re-times a lap the cuts left slightly infeasible and :func:`_verify` says what
+sample (:func:`sample_cuts`) and every colliding run a half-space cut (:func:`wall_cuts`).
+:func:`settle` re-times a lap the cuts left slightly infeasible and :func:`verify` says what
 still fails.
 """
 
@@ -16,17 +16,21 @@ import numpy as np
 from planners.direct_nlp import WALLS, planar_split, speed_floor
 from planners.errors import PlannerError
 from planners.feasibility import Feasibility, Limits
+from planners.retime import doubling_offsets, stretch_until
 from planners.spline_trajectory import SplineTrajectory
 from quadrace_env.course import Course
 
-__all__ = ["heading_violation"]
+__all__ = ["Recheck", "heading_violation", "recheck", "sample_cuts", "settle", "verify",
+           "wall_cuts", "worst_violations"]
 
 NEAR_JOINT = 0.2  # s: a collision this close to a leg's own gate passage is the tube's wall
 HEADING_CHECK_TOL = 1e-6  # m/s: the re-check's tolerance on the heading cone and floor
 SETTLE_STRETCH = 1.02  # the most a lap is re-timed to clear a re-check violation the cuts left
+#: :func:`settle`'s factors: 1 -+ 1e-6 2^k, the faster first, up to SETTLE_STRETCH either way
+SETTLE_RETIMING = doubling_offsets(1e-6, SETTLE_STRETCH - 1.0)
 
 
-class _Recheck(NamedTuple):
+class Recheck(NamedTuple):
     """One independent re-check of a round's trajectory at ``check_hz``.
 
     Computed once per round and shared by the thrust cuts, the collision cuts and the final
@@ -40,10 +44,12 @@ class _Recheck(NamedTuple):
 
     @property
     def t(self) -> np.ndarray:
+        """``(N,)`` the re-check's times, s."""
         return self.feasibility.states.t
 
     @property
     def pos(self) -> np.ndarray:
+        """``(N, 3)`` the positions at those times, m (NED)."""
         return self.feasibility.states.x[0]
 
 
@@ -61,8 +67,13 @@ def heading_violation(traj, *, tol: float, min_planar_speed: float, speed_ramp: 
     return np.maximum(np.abs(side) - np.tan(tol) * fwd, floor - fwd)
 
 
-def _recheck(traj: SplineTrajectory, course: Course, limits: Limits, check_hz: float,
-             cone: dict | None = None) -> _Recheck:
+def recheck(traj: SplineTrajectory, course: Course, limits: Limits, check_hz: float,
+            cone: dict | None = None) -> Recheck:
+    """``traj`` re-checked at ``check_hz``: limits, heading cone and floor, collisions.
+
+    Independent of the NLP's samples (numpy inverse dynamics); a singular instant reads as
+    violated (inf), so the cuts and :func:`verify` see it.
+    """
     f = traj.feasibility(limits=limits, check_hz=check_hz)
     pos = f.states.x[0]
     hits = np.concatenate([course.gate_collisions(pos), course.obstacle_collisions(pos)], axis=1)
@@ -72,10 +83,10 @@ def _recheck(traj: SplineTrajectory, course: Course, limits: Limits, check_hz: f
                                       speed_ramp=cone["ramp"], t=f.states.t)
                     - HEADING_CHECK_TOL)
     viol = np.maximum.reduce(viol)
-    return _Recheck(f, np.where(np.isnan(viol), np.inf, viol), hits)  # singular: infeasible
+    return Recheck(f, np.where(np.isnan(viol), np.inf, viol), hits)  # singular: infeasible
 
 
-def _worst(traj: SplineTrajectory, check: _Recheck, cone: dict | None) -> str:
+def worst_violations(traj: SplineTrajectory, check: Recheck, cone: dict | None) -> str:
     """The re-check's worst violations, for the verbose log: what the cuts are repairing."""
     viol = np.nan_to_num(check.feasibility.thrust_violation, nan=np.inf)
     k = int(np.argmax(viol))
@@ -95,7 +106,7 @@ def _runs(bad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             np.flatnonzero(bad & ~np.r_[bad[1:], False]))
 
 
-def _cut(traj: SplineTrajectory, legs: list[dict], check: _Recheck) -> int:
+def sample_cuts(traj: SplineTrajectory, legs: list[dict], check: Recheck) -> int:
     """Add the worst re-check violation of each violating run as a sample; how many."""
     t, viol = check.t, check.violation
     bad = viol > 0
@@ -110,8 +121,8 @@ def _cut(traj: SplineTrajectory, legs: list[dict], check: _Recheck) -> int:
     return len(starts)
 
 
-def _wall_cuts(traj: SplineTrajectory, legs: list[dict], course: Course, check: _Recheck,
-               margin: float) -> int:
+def wall_cuts(traj: SplineTrajectory, legs: list[dict], course: Course, check: Recheck,
+              margin: float) -> int:
     """Half-space cuts ``n . x >= d`` that push the deepest point of each colliding run out.
 
     For a gate's ring: out through the nearer of its faces or its outer rim, or, within
@@ -166,7 +177,7 @@ def _wall_cuts(traj: SplineTrajectory, legs: list[dict], course: Course, check: 
     return len(starts)
 
 
-def _verify(course: Course, check: _Recheck) -> None:
+def verify(course: Course, check: Recheck) -> None:
     """Raise unless the last re-check is within every limit, in gate order, collision free."""
     t, viol = check.t, check.violation
     if np.any(viol > 0):
@@ -185,8 +196,8 @@ def _verify(course: Course, check: _Recheck) -> None:
                            "'bspline'", status="collision")
 
 
-def _settle(traj: SplineTrajectory, course: Course, limits: Limits, check_hz: float,
-            cone: dict | None, check: _Recheck) -> tuple[SplineTrajectory, _Recheck, float]:
+def settle(traj: SplineTrajectory, course: Course, limits: Limits, check_hz: float,
+           cone: dict | None, check: Recheck) -> tuple[SplineTrajectory, Recheck, float]:
     """The same path re-timed by the least factor ``1 -+ 1e-6 * 2^k`` that passes the re-check.
 
     Used when the cuts left a violation and no collision; of each pair the faster is tried
@@ -196,12 +207,15 @@ def _settle(traj: SplineTrajectory, course: Course, limits: Limits, check_hz: fl
     instant is such a point no factor may pass. Returns ``(traj, check, 1.0)`` unchanged when
     none passes (the caller's check then raises).
     """
-    delta = 1e-6
-    while delta <= SETTLE_STRETCH - 1.0:
-        for factor in (1.0 - delta, 1.0 + delta):
-            timed = traj.stretched(factor)
-            again = _recheck(timed, course, limits, check_hz, cone)
-            if not np.any(again.violation > 0):
-                return timed, again, factor
-        delta *= 2.0
-    return traj, check, 1.0
+    timed, again = traj, check
+
+    def passes(factor: float) -> bool:
+        nonlocal timed, again
+        timed = traj.stretched(factor)
+        again = recheck(timed, course, limits, check_hz, cone)
+        return not np.any(again.violation > 0)
+
+    found = stretch_until(passes, SETTLE_RETIMING)
+    if not found.passed:
+        return traj, check, 1.0
+    return timed, again, found.factor  # no bisection: the last trial is the answer

@@ -48,7 +48,8 @@ from quadrace_env.rotations import orthonormalize
 from quadrace_env.symbolic import dynamics_function, rk4_function
 from quadrace_env.vehicle import Vehicle, load_vehicle
 
-__all__ = ["OptimalResult", "solve_time_optimal", "solve_multistart", "require_casadi"]
+__all__ = ["OptimalResult", "solve_time_optimal", "solve_multistart", "require_casadi",
+           "warm_start_yaw"]
 
 SPEED_RAMP = 1.0  # s: the velocity heading's least planar speed is ramped up over this time
 WARM_MOVING_FLOOR = 1e-3  # m/s: a slower warm-start sample holds its neighbour's heading (the
@@ -149,8 +150,11 @@ def _heading_rows(q, v, tol_deg: float, min_fwd: float = 0.0) -> list:
     return [side <= t * fwd, -side <= t * fwd, fwd >= min_fwd]
 
 
-def _velocity_yaw(vel: np.ndarray, acc: np.ndarray, jerk: np.ndarray):
-    """The warm start's planar-velocity yaw and its two time derivatives."""
+def warm_start_yaw(vel: np.ndarray, acc: np.ndarray, jerk: np.ndarray):
+    """The warm start's planar-velocity yaw and its two time derivatives, ``(N,)`` each.
+
+    A sample slower than ``WARM_MOVING_FLOOR`` holds its neighbour's heading (only a start).
+    """
     return planar_velocity_yaw(vel, acc, jerk, floor=WARM_MOVING_FLOOR)
 
 
@@ -181,7 +185,7 @@ def _warm_from_trajectory(traj, course: Course, vehicle: Vehicle, seg_nodes: lis
 
     def yaw_of(p):
         if heading == "velocity":
-            return _velocity_yaw(p.vel, p.acc, p.jerk)
+            return warm_start_yaw(p.vel, p.acc, p.jerk)
         return p.yaw, p.yaw_rate, p.yaw_acc
 
     t_dense = np.linspace(0.0, traj.duration, int(traj.duration * 2000) + 2)
@@ -514,7 +518,7 @@ def _point_mass(course, veh, pos0, vel0, seg_t0, seg_nodes, margin, ca) -> float
 
 @single_threaded
 def solve_multistart(course: Course, *, initial_yaws_deg: tuple[float, ...] = (0.0, 90.0, 180.0,
-                                                                             270.0),
+                                                                               270.0),
                      warm_start=None, layout: str = "standard", **kw) -> OptimalResult:
     """:func:`solve_time_optimal` from several initial headings; the fastest verified lap wins.
 

@@ -22,7 +22,7 @@ from planners.spline_trajectory import SplineTrajectory
 from planners.trajectory import MappedTrajectory
 from planners.wsa import WaypointSet
 
-__all__ = ["PlanOptions", "PlanResult", "StageResult", "accept_tol"]
+__all__ = ["PlanOptions", "PlanResult", "StageLog", "StageResult", "accept_tol"]
 
 _FEAS_TOL = 1e-6  # N (or m/s, m/s^2): solver tolerance on the constraints
 _MARGIN = 5e-3  # N kept inside the thrust limits while optimising
@@ -243,7 +243,7 @@ class StageResult:
                 f"{self.evaluations} evaluations, {how} ({self.solver}): {self.message[:160]}")
 
 
-class _Stages(list):
+class StageLog(list):
     """The stage list of a plan; every append is reported to ``progress`` (a line each)."""
 
     def __init__(self, progress: Callable[[str], None] | None, items=()):
@@ -251,6 +251,7 @@ class _Stages(list):
         self.progress = progress
 
     def append(self, stage: StageResult) -> None:
+        """Add ``stage`` and report its line to ``progress``."""
         super().append(stage)
         if self.progress is not None:
             self.progress(stage.line())

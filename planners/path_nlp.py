@@ -104,7 +104,7 @@ class _Problem:
 
     def __init__(self, ctx: PlanContext, kind: str, values: np.ndarray, path: VirtualPath,
                  is_gate: np.ndarray, cuts: dict | None = None):
-        spl = path._splines[0]
+        spl = path.splines[0]
         self.ctx, self.kind = ctx, kind
         self.knots, self.k, self.c0 = spl.t, spl.k, np.array(spl.c, float)
         self.nv, self.nb = len(values), len(self.c0)
@@ -223,12 +223,12 @@ def optimise_path(ctx: PlanContext, values: np.ndarray, kind: str
             cuts.setdefault(key, []).append(dense[near])
     ctx.evaluations += iters
     solver += f", {iters} iterations ({_max_iter(ctx)} per solve)" + (f", {cut} cutting-plane rounds"
-                                                          if cut else "")
+                                                                      if cut else "")
     if not converged:
         ctx.set_path(base_path, heading=base_heading)
         return result(values, f"{status} (rejected: kept the previous path)", False)
     msg = status
-    path = replace(base_path, waypoints=spline(base_path.tau), _splines=(spline,),
+    path = replace(base_path, waypoints=spline(base_path.tau), splines=(spline,),
                    cost=float(np.einsum("ia,ij,ja->", coefs, gram_matrices(prob.knots, (1,))[0],
                                         coefs)))
     samples = path(dense)

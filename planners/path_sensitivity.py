@@ -30,23 +30,23 @@ from scipy.sparse.linalg import splu
 
 from planners.heading import hold_index, motion_directions, velocity_samples
 from planners.virtual import (
-    _BASES,
-    _KNOTS_PER_SEGMENT,
-    _SPLINE_DEGREE,
+    BASES,
+    KNOTS_PER_SEGMENT,
     MAX_ORDER,
+    SPLINE_DEGREE,
     VirtualPath,
-    _condition_rows,
-    _derivative_coefs,
-    _map,
-    _polynomial_system,
+    basis_coordinate,
+    condition_rows,
+    derivative_coefs,
     gauss_gram,
+    polynomial_system,
     velocity_weight,
 )
 
 __all__ = ["cost_gradient", "tau_derivatives", "velocity_heading_derivatives"]
 
-_DEG = _SPLINE_DEGREE
-_PIECES = _KNOTS_PER_SEGMENT + 1  # pieces per segment between two waypoints
+_DEG = SPLINE_DEGREE
+_PIECES = KNOTS_PER_SEGMENT + 1  # pieces per segment between two waypoints
 
 
 def tau_derivatives(path: VirtualPath, t: np.ndarray, max_order: int = MAX_ORDER) -> np.ndarray:
@@ -98,7 +98,7 @@ def cost_gradient(path: VirtualPath) -> np.ndarray:
     has degree at most 13 in a piece, 2 (deg - 1) for the polynomial kind).
     """
     if path.kind == "piecewise":
-        breaks = np.unique(path._splines[0].t)
+        breaks = np.unique(path.splines[0].t)
         n_nodes = _DEG + 1
     else:
         breaks = np.array([0.0, 1.0])
@@ -113,15 +113,15 @@ def cost_gradient(path: VirtualPath) -> np.ndarray:
 
 def _polynomial(path: VirtualPath, t: np.ndarray, max_order: int) -> np.ndarray:
     tau, nt = path.tau, len(path.tau) - 2
-    ops = _BASES[path.basis]
-    x = _map(t, path.basis)
+    ops = BASES[path.basis]
+    x = basis_coordinate(t, path.basis)
     slope = path(tau[1:-1], 1)  # (nt, 3): P'(tau_j)
     out = np.zeros((nt, max_order + 1) + t.shape + (3,))
     for a in range(3):
-        m, _ = _polynomial_system(path.waypoints, tau, path.start, path.end, path.basis, a)
+        m, _ = polynomial_system(path.waypoints, tau, path.start, path.end, path.basis, a)
         cols = np.linalg.solve(m, np.eye(len(m))[:, 1:len(tau) - 1])  # M^{-1} e_j
         for j in range(nt):
-            ders = _derivative_coefs(-slope[j, a] * cols[:, j], path.basis, max_order)
+            ders = derivative_coefs(-slope[j, a] * cols[:, j], path.basis, max_order)
             for r in range(max_order + 1):
                 out[j, r, ..., a] = ops.val(x, ders[r])
     return out
@@ -185,7 +185,7 @@ def _kkt(n_seg: int, scale: float, weight: float, pattern: tuple) -> tuple[_Entr
 
     Variables ``8`` per piece, then one multiplier per row: the waypoints (each at its
     segment's first piece), C^6 at every break, the end conditions of ``pattern`` (``(tau,
-    order)`` pairs, in :func:`planners.virtual._condition_rows`'s order). Objective
+    order)`` pairs, in :func:`planners.virtual.condition_rows`'s order). Objective
     ``scale^7 (E_snap + weight E_vel)``; derivative rows times ``scale^r`` (constants, for the
     conditioning). Returns the entries and, per end condition, its row and order (cached:
     none of it depends on ``tau``).
@@ -253,7 +253,7 @@ def _piecewise(path: VirtualPath, t: np.ndarray, max_order: int) -> np.ndarray:
     out = np.zeros((nt, max_order + 1) + t.shape + (3,))
     systems: dict = {}
     for a in range(3):
-        extra = _condition_rows(tau, path.start, path.end, a)
+        extra = condition_rows(tau, path.start, path.end, a)
         pattern = tuple((tt, o) for tt, o, _ in extra)
         if pattern not in systems:
             ent, rhs_rows = _kkt(n_seg, scale, weight, pattern)

@@ -27,7 +27,7 @@ and, for the last two, the optimiser (``solver``):
 * ``"slsqp"`` (default) — minimise ``T`` subject to every rotor thrust (and speed/acceleration
   bound) on the grid as a hard inequality constraint. ``T`` is linear in the mapping values and
   so is ``lambda``: the rows' Jacobian is exact, the per-sample CasADi Jacobian of thrusts and
-  time derivatives in ``lambda`` times the mapping's basis (:func:`planners.context._value_jacobian`).
+  time derivatives in ``lambda`` times the mapping's basis (:func:`planners.context.value_jacobian`).
 
 Beyond the thesis, a last stage (``optimise_path``) optimises the mapping values and the path
 together: the waypoint parameters (:func:`planners.stages.optimise_waypoint_path`, the default) or the
@@ -45,11 +45,11 @@ import numpy as np
 from planners.context import PlanContext, check_plan, make_context
 from planners.direct import CONVERGED, refine_min_time
 from planners.errors import BudgetExceeded, PlannerError
-from planners.mapping import (
-    boundary_mapping,
-)
-from planners.options import PlanOptions, PlanResult, StageResult, _Stages
+from planners.feasibility import Feasibility
+from planners.mapping import Mapping, boundary_mapping
+from planners.options import PlanOptions, PlanResult, StageLog, StageResult
 from planners.path_nlp import optimise_path
+from planners.retime import geometric_steps, stretch_until
 from planners.stages import boundary_stage, heuristic_stage, optimise_values, optimise_waypoint_path
 from planners.threads import single_threaded
 from planners.trajectory import MappedTrajectory
@@ -57,7 +57,13 @@ from planners.wsa import path_collisions, select_waypoints
 from quadrace_env.course import Course
 from quadrace_env.vehicle import Vehicle
 
-__all__ = ["PlanOptions", "PlanResult", "StageResult", "make_context", "plan"]
+__all__ = ["PlanOptions", "PlanResult", "StageResult", "make_context", "plan", "refine_direct",
+           "yaw_inertia_scaled"]
+
+#: the 1 kHz re-check's last resort after its cutting planes: every mapping value (the interior
+#: ones where the path holds its ends) times 1.005, 1.005^2, ... up to 1.5 until it passes
+RECHECK_RETIMING = geometric_steps(1.005, 1.5)
+
 
 @single_threaded
 def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle | None = None,
@@ -89,7 +95,7 @@ def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle
     try:
         ctx = make_context(course, opt, vehicle=vehicle)
         ctx.deadline = t_start + opt.time_budget
-        stages = _Stages(progress)
+        stages = StageLog(progress)
         if opt.method == "direct":
             return _plan_direct(ctx, t_start, start, stages)
         return _plan_staged(ctx, t_start, stages)
@@ -100,7 +106,7 @@ def plan(course: Course, options: PlanOptions | None = None, *, vehicle: Vehicle
                            status="budget") from None
 
 
-def _plan_staged(ctx: PlanContext, t_start: float, stages: _Stages) -> PlanResult:
+def _plan_staged(ctx: PlanContext, t_start: float, stages: StageLog) -> PlanResult:
     """The thesis's stages (6.2): boundary values, interior, all, path, then the re-check."""
     opt, veh, course = ctx.options, ctx.vehicle, ctx.course
     kind = "polynomial" if opt.method in ("polynomial", "heuristic") else "bspline"
@@ -171,21 +177,8 @@ def _plan_staged(ctx: PlanContext, t_start: float, stages: _Stages) -> PlanResul
         mapping = ctx.mapping(kind, values)
     else:
         feas, bad = check_plan(ctx, mapping)
-        scale, factor = 1.0, np.ones(len(values))
-        # the path stage's path meets its boundary conditions at its boundary values (when
-        # they scale the conditions, eq. 6.9): stretch the interior values only then
-        hold = ctx.path_owns_ends and ctx.depends_on_lambda
-        while bad.size and scale < 1.5:
-            scale *= 1.005
-            factor = np.full(len(values), scale)
-            if hold:
-                factor[[0, -1]] = 1.0
-            ctx.set_boundary(values[0] * factor[0], values[-1] * factor[-1])
-            mapping = ctx.mapping(kind, values * factor)
-            feas, bad = check_plan(ctx, mapping)
         if bad.size:
-            raise PlannerError("the 1 kHz feasibility re-check keeps failing", status="infeasible")
-        values = values * factor
+            values, mapping, feas = _retimed(ctx, kind, values)
     pos = feas.states.x[0]  # the same 1 kHz samples: gates in order, no gate ring or sphere
     hits = np.flatnonzero(course.obstacle_collisions(pos).any(axis=0))
     if hits.size or course.gate_collisions(pos).any() or (
@@ -198,6 +191,32 @@ def _plan_staged(ctx: PlanContext, t_start: float, stages: _Stages) -> PlanResul
     return PlanResult(traj, final_ws, mapping, stages, opt, time.perf_counter() - t_start, feas)
 
 
+def _retimed(ctx: PlanContext, kind: str, values: np.ndarray
+             ) -> tuple[np.ndarray, Mapping, Feasibility]:
+    """The re-check's last resort: the mapping values stretched until the lap passes at 1 kHz.
+
+    By :data:`RECHECK_RETIMING`. The path stage's path meets its boundary conditions at its
+    boundary values (when they scale the conditions, eq. 6.9): only the interior values are
+    stretched then. Returns the values, their mapping and its re-check.
+    """
+    hold = ctx.path_owns_ends and ctx.depends_on_lambda
+    last = {}
+
+    def passes(scale: float) -> bool:
+        factor = np.full(len(values), scale)
+        if hold:
+            factor[[0, -1]] = 1.0
+        ctx.set_boundary(values[0] * factor[0], values[-1] * factor[-1])
+        mapping = ctx.mapping(kind, values * factor)
+        feas, bad = check_plan(ctx, mapping)
+        last.update(values=values * factor, mapping=mapping, feas=feas)
+        return not bad.size
+
+    if not stretch_until(passes, RECHECK_RETIMING).passed:
+        raise PlannerError("the 1 kHz feasibility re-check keeps failing", status="infeasible")
+    return last["values"], last["mapping"], last["feas"]  # no bisection: the last trial's
+
+
 VELOCITY_FIRST_ITER = 1500  # velocity/direct: IPOPT iterations before the slower start
 VELOCITY_RETRY_STRETCH = 1.3
 #: velocity/direct: the yaw-inertia continuation, ``J_33`` scaled by each factor in turn, each
@@ -205,7 +224,7 @@ VELOCITY_RETRY_STRETCH = 1.3
 VELOCITY_YAW_STEPS = (0.1, 0.3, 0.45, 0.6, 0.75, 0.8, 0.85, 0.9, 0.95, 1.0)
 
 
-def _yaw_inertia_scaled(vehicle: Vehicle, scale: float) -> Vehicle:
+def yaw_inertia_scaled(vehicle: Vehicle, scale: float) -> Vehicle:
     """``vehicle`` with ``J_33`` times ``scale`` (``D J D``, ``D = diag(1, 1, sqrt(scale))``).
 
     The other principal moments stay; a product of inertia with the third axis scales by
@@ -230,13 +249,17 @@ def _refine_once(course: Course, start, kw: dict, intervals: int):
         return res, f", from its start flown {VELOCITY_RETRY_STRETCH}x slower ({exc})"
 
 
-def _refine(course: Course, start, opt: PlanOptions, kw: dict, intervals: int):
-    """One refinement; the velocity heading's yaw-inertia continuation (see _plan_direct)."""
+def refine_direct(course: Course, start, opt: PlanOptions, kw: dict, intervals: int):
+    """One direct refinement of ``start`` with ``intervals`` knot intervals, ``kw`` its arguments.
+
+    The velocity heading's is the yaw-inertia continuation (see :func:`_plan_direct`): one solve
+    per ``VELOCITY_YAW_STEPS`` factor, each from the last. Returns the result and a note.
+    """
     if opt.heading != "velocity":
         return refine_min_time(course, start, intervals=intervals, **kw), ""
     note, done = "", []
     for scale in VELOCITY_YAW_STEPS:
-        step = dict(kw, vehicle=_yaw_inertia_scaled(kw["vehicle"], scale))
+        step = dict(kw, vehicle=yaw_inertia_scaled(kw["vehicle"], scale))
         try:
             res, how = _refine_once(course, start, step, intervals)
         except PlannerError as exc:
@@ -261,7 +284,7 @@ def _best_refinement(course: Course, start, opt: PlanOptions, kw: dict):
     laps = []
     for n in opt.intervals:
         try:
-            res, how = _refine(course, start, opt, kw, n)
+            res, how = refine_direct(course, start, opt, kw, n)
         except PlannerError as exc:
             first_error = first_error or exc
             laps.append(f"{n}: failed")
@@ -277,7 +300,7 @@ def _best_refinement(course: Course, start, opt: PlanOptions, kw: dict):
 
 
 def _plan_direct(ctx: PlanContext, t_start: float, given: PlanResult | None,
-                 stages: _Stages) -> PlanResult:
+                 stages: StageLog) -> PlanResult:
     """A start trajectory, then :func:`planners.direct.refine_min_time`.
 
     Fixed heading: the stage-1 trajectory (boundary mapping values). Optimised heading: the

@@ -108,7 +108,7 @@ class ReferenceSpec:
 #: re-planned with 11.5 N rotors so the teacher's feedback keeps headroom)
 REFERENCE_SET: tuple[ReferenceSpec, ...] = tuple(
     [ReferenceSpec(c, lay, "fixed") for c in ("thesis-8.1", "thesis-6.2", "thesis-5.2-three-gates",
-                                             "thesis-5.2-single-gate") for lay in LAYOUT_NAMES]
+                                              "thesis-5.2-single-gate") for lay in LAYOUT_NAMES]
     + [ReferenceSpec("thesis-8.1", lay, h) for h in ("optimised", "velocity")
        for lay in LAYOUT_NAMES]
     + [ReferenceSpec("thesis-8.1", "standard", "fixed", (("thrust_max", 11.5),), "rotor11.5")]
@@ -175,7 +175,7 @@ def save_reference(traj: Trajectory, path: str | Path, *, meta: dict | None = No
                       map_kind=np.array(traj.mapping.kind),
                       heading_mode=np.array(traj.heading.mode),
                       heading_value=np.array(float(traj.heading.value)))
-        arrays.update(_spline_arrays("path", traj.path._splines[0]))
+        arrays.update(_spline_arrays("path", traj.path.splines[0]))
         arrays.update(_spline_arrays("map", traj.mapping.spline))
         if traj.heading.spline is not None:
             arrays.update(_spline_arrays("heading", traj.heading.spline))
@@ -390,7 +390,7 @@ def make_references(out: str | Path, *, only: tuple[str, ...] = (), refresh: boo
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} is a file; give a folder")
     todo = [r for r in REFERENCE_SET if not only or any(fnmatch.fnmatchcase(r.name, o)
-                                                         for o in only)]
+                                                        for o in only)]
     if not todo:
         raise ValueError(f"--only {list(only)} matches no reference; names (shell patterns) are "
                          f"course-layout-heading[-tag], e.g. {REFERENCE_SET[0].name} or "

@@ -22,9 +22,9 @@ from scipy.optimize import minimize
 from planners.clearance import Clearance
 from planners.context import (
     PlanContext,
-    _condition_path,
-    _constraints,
-    _value_jacobian,
+    condition_path,
+    constraint_rows,
+    value_jacobian,
 )
 from planners.errors import PlannerError
 from planners.mapping import (
@@ -33,6 +33,7 @@ from planners.mapping import (
 )
 from planners.options import StageResult, accept_tol
 from planners.path_sensitivity import tau_derivatives, velocity_heading_derivatives
+from planners.retime import bracket, stretch_until
 from planners.virtual import solve_path
 
 __all__ = ["boundary_stage", "heuristic_stage", "optimise_values", "optimise_waypoint_path"]
@@ -49,17 +50,14 @@ ITERATE_SLACK = 0.05
 #: outside the thrust rows (1/lambda^2) once took SLSQP to a 1e11 s lap it called converged
 VALUE_CEILING = 10.0
 CUT_ROUNDS = 2  # path-stage runs again with the rows where its result entered a ring or sphere
+#: the values' re-timing (the penalty optimum, a start just outside the rows): x1.05 steps below
+#: 4 until one is feasible, then 20 bisections
+STRETCH = bracket(1.05, 4.0, bisections=20)
 
 
-def _stretch(feasible, x: np.ndarray, most: float = 4.0) -> float:
-    """The smallest factor ``>= 1`` that makes ``x`` feasible (bisection, capped near ``most``)."""
-    lo = hi = 1.0
-    while hi < most and not feasible(x * hi):
-        lo, hi = hi, hi * 1.05
-    for _ in range(20):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (lo, mid) if feasible(x * mid) else (mid, hi)
-    return hi
+def _stretch(feasible, x: np.ndarray) -> float:
+    """The smallest factor ``>= 1`` that makes ``x`` feasible (:data:`STRETCH`, capped near 4)."""
+    return stretch_until(lambda k: feasible(x * k), STRETCH).factor
 
 
 def _restarted_slsqp(fun, x0, weights, bounds, cons, cjac, record, max_iter: int, best: dict, *,
@@ -245,13 +243,13 @@ def optimise_values(ctx: PlanContext, values: np.ndarray, free: np.ndarray, kind
             m, feas = feas_of(x)
             if m is None:  # invalid point: every row violated (same length as a valid one)
                 return -np.ones(n_rows)
-            return _constraints(feas, m, ctx.limits)
+            return constraint_rows(feas, m, ctx.limits)
 
         m_start, f_start = feas_of(x0)
         if m_start is None:
             raise PlannerError("the mapping values to optimise are not positive",
                                status="infeasible")
-        n_rows = len(_constraints(f_start, m_start, ctx.limits))
+        n_rows = len(constraint_rows(f_start, m_start, ctx.limits))
         idx = np.flatnonzero(free)
         # columns that move the boundary values also move the path (and a velocity heading)
         moving = moves_boundary & ((idx == 0) | (idx == len(values) - 1))
@@ -264,7 +262,7 @@ def optimise_values(ctx: PlanContext, values: np.ndarray, free: np.ndarray, kind
                 ctx.set_boundary(v[0], v[-1], reoptimise=False)  # x's path
             ders = ctx.ders if tau_extra is None else (ctx.path.derivatives(tau, 4),
                                                        ctx.heading.derivatives(tau, 2))
-            return _value_jacobian(ctx, kind, v, idx, tau, ders, moving=moving)
+            return value_jacobian(ctx, kind, v, idx, tau, ders, moving=moving)
 
         weights = ctx.basis(kind, len(values), ctx.tau)[1][free]  # T = w @ values
         # as in the path stage, a failed line search (8) or an incompatible linearisation (4)
@@ -294,7 +292,7 @@ def optimise_values(ctx: PlanContext, values: np.ndarray, free: np.ndarray, kind
                 return 1e12
             jf = feas.cost
             return opt.j_time * m.duration + opt.j_feasibility * (jf**2 if np.isfinite(jf)
-                                                                   else 1e10)
+                                                                  else 1e10)
 
         res = minimize(jm, x0, method="Powell", bounds=[(1e-3, None)] * int(free.sum()),
                        options={"maxiter": opt.max_iter, "maxfev": 20 * opt.max_iter,
@@ -385,12 +383,12 @@ def optimise_waypoint_path(ctx: PlanContext, values: np.ndarray, kind: str
         except (PlannerError, ValueError):
             return invalid
         m = ctx.mapping(kind, v)
-        return np.concatenate([_constraints(ctx.feasibility(m), m, ctx.limits),
+        return np.concatenate([constraint_rows(ctx.feasibility(m), m, ctx.limits),
                                clear["rows"].rows(ctx.path), order])
 
     x0 = np.concatenate([values, tau0[1:-1]])
     m0 = ctx.mapping(kind, values)
-    n_rows = len(_constraints(ctx.feasibility(m0), m0, ctx.limits))
+    n_rows = len(constraint_rows(ctx.feasibility(m0), m0, ctx.limits))
     # the gates' rings and the spheres, on the side the starting path keeps (cut rounds add more)
     clear = {"rows": Clearance.around(base_path, ctx.course)}
     if nt == 0 and not ctx.depends_on_lambda:  # no gate and fixed boundary values
@@ -421,16 +419,16 @@ def optimise_waypoint_path(ctx: PlanContext, values: np.ndarray, kind: str
         d_paths = tau_derivatives(ctx.path, ctx.tau)[:, 1:5]
         d_headings = (velocity_heading_derivatives(ctx.path, ctx.tau)
                       if opt.heading == "velocity" else None)
-        jac[:n_rows] = _value_jacobian(ctx, kind, v, np.arange(nv), ctx.tau, ctx.ders,
-                                       moving=moving, boundary=(v[0], v[-1]), d_paths=d_paths,
-                                       d_headings=d_headings)
+        jac[:n_rows] = value_jacobian(ctx, kind, v, np.arange(nv), ctx.tau, ctx.ders,
+                                      moving=moving, boundary=(v[0], v[-1]), d_paths=d_paths,
+                                      d_headings=d_headings)
         if n_clear:
             at = slice(n_rows, n_rows + n_clear)
             jac[at, nv:] = rows.jacobian(ctx.path)
             s_clear = rows.samples(ctx.path)
             p_clear = ctx.path(s_clear) if moving.any() else None
             for c in np.flatnonzero(moving):  # a boundary value moves the path too
-                d_path = _condition_path(ctx, int(c), (v[0], v[-1]))
+                d_path = condition_path(ctx, int(c), (v[0], v[-1]))
                 jac[at, c] = rows.moves(p_clear, d_path(s_clear)[None])[0]
         return jac
 

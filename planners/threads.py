@@ -25,7 +25,7 @@ from functools import cache
 from pathlib import Path
 from typing import ParamSpec, TypeVar
 
-__all__ = ["single_thread_blas", "single_threaded"]
+__all__ = ["casadi_openblas", "single_thread_blas", "single_threaded"]
 
 # the name its dependants ask the loader for (its SONAME) first, so that they share this copy
 _CASADI_OPENBLAS = ("libcasadi-tp-openblas.so.0", "libcasadi-tp-openblas.so",
@@ -40,8 +40,11 @@ R = TypeVar("R")
 
 
 @cache
-def _casadi_openblas():
-    """CasADi's bundled OpenBLAS (a ctypes handle), or None where CasADi or it is absent."""
+def casadi_openblas():
+    """CasADi's bundled OpenBLAS (a ctypes handle), or None where CasADi or it is absent.
+
+    Threadpoolctl does not know this copy: :func:`single_thread_blas` sets its thread count here.
+    """
     spec = importlib.util.find_spec("casadi")
     if spec is None or not spec.submodule_search_locations:
         return None
@@ -72,7 +75,7 @@ def single_thread_blas():
         if _depth == 0:
             from threadpoolctl import threadpool_limits
 
-            lib = _casadi_openblas()
+            lib = casadi_openblas()
             before = lib.openblas_get_num_threads() if lib is not None else None
             if lib is not None:
                 lib.openblas_set_num_threads(1)

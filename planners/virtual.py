@@ -43,10 +43,18 @@ from planners.errors import PlannerError
 from planners.threads import single_threaded
 
 __all__ = [
+    "BASES",
+    "KNOTS_PER_SEGMENT",
     "MAX_ORDER",
+    "SPLINE_DEGREE",
+    "BasisOps",
     "VirtualPath",
+    "basis_coordinate",
+    "condition_rows",
+    "derivative_coefs",
     "free_conditions",
     "gauss_gram",
+    "polynomial_system",
     "solve_path",
     "virtual_conditions",
 ]
@@ -57,7 +65,7 @@ Basis = Literal["chebyshev", "legendre", "monomial"]
 
 
 @dataclass(frozen=True)
-class _BasisOps:
+class BasisOps:
     """numpy.polynomial routines of one basis, on x = 2 tau - 1 (tau itself for monomials)."""
 
     vander: object
@@ -70,16 +78,17 @@ class _BasisOps:
     lo: float  # x at tau = 0
 
 
-_BASES = {
-    "chebyshev": _BasisOps(cheb.chebvander, cheb.chebder, cheb.chebmul, cheb.chebint, cheb.chebval,
-                           cheb.cheb2poly, 2.0, -1.0),
-    "legendre": _BasisOps(leg.legvander, leg.legder, leg.legmul, leg.legint, leg.legval,
-                          leg.leg2poly, 2.0, -1.0),
-    "monomial": _BasisOps(mono.polyvander, mono.polyder, mono.polymul, mono.polyint, mono.polyval,
-                          np.asarray, 1.0, 0.0),
+#: each basis's :class:`BasisOps`, by name (the ``basis`` argument of :func:`solve_path`)
+BASES = {
+    "chebyshev": BasisOps(cheb.chebvander, cheb.chebder, cheb.chebmul, cheb.chebint, cheb.chebval,
+                          cheb.cheb2poly, 2.0, -1.0),
+    "legendre": BasisOps(leg.legvander, leg.legder, leg.legmul, leg.legint, leg.legval,
+                         leg.leg2poly, 2.0, -1.0),
+    "monomial": BasisOps(mono.polyvander, mono.polyder, mono.polymul, mono.polyint, mono.polyval,
+                         np.asarray, 1.0, 0.0),
 }
-_SPLINE_DEGREE = 7
-_KNOTS_PER_SEGMENT = 2
+SPLINE_DEGREE = 7  # the piecewise kind's B-spline degree (C^6 at its knots)
+KNOTS_PER_SEGMENT = 2  # the piecewise kind's knots inside each segment between waypoints
 
 
 def free_conditions() -> np.ndarray:
@@ -114,6 +123,8 @@ class VirtualPath:
         basis: polynomial basis used to solve (polynomial kind).
         condition_numbers: ``(3,)`` 2-norm condition number of each axis' system.
         cost: ``J`` of eq. 5.4 (exact).
+        splines: the piecewise kind's one vector-valued B-spline (a 1-tuple; empty for the
+            polynomial kind).
     """
 
     kind: str
@@ -125,13 +136,13 @@ class VirtualPath:
     condition_numbers: np.ndarray
     cost: float
     _coefs: tuple = field(repr=False)
-    _splines: tuple = field(repr=False, default=())
+    splines: tuple = field(repr=False, default=())
 
     @property
     def degrees(self) -> tuple[int, ...]:
         """Polynomial degree per axis (polynomial kind) or the spline degree."""
         if self.kind == "piecewise":
-            return (_SPLINE_DEGREE,) * 3
+            return (SPLINE_DEGREE,) * 3
         return tuple(len(c[0]) - 1 for c in self._coefs)
 
     @property
@@ -139,7 +150,7 @@ class VirtualPath:
         """Lengths in tau of the first and the last polynomial piece."""
         if self.kind == "polynomial":
             return 1.0, 1.0
-        pieces = _KNOTS_PER_SEGMENT + 1
+        pieces = KNOTS_PER_SEGMENT + 1
         return (float(self.tau[1] - self.tau[0]) / pieces,
                 float(self.tau[-1] - self.tau[-2]) / pieces)
 
@@ -148,15 +159,15 @@ class VirtualPath:
         t = np.asarray(tau, dtype=float)
         out = np.empty((max_order + 1,) + t.shape + (3,))
         if self.kind == "piecewise":
-            spl = self._splines[0]  # one vector-valued BSpline, coefficients (n, 3)
+            spl = self.splines[0]  # one vector-valued BSpline, coefficients (n, 3)
             for r in range(max_order + 1):
                 out[r] = spl(t, nu=r) if r <= spl.k else 0.0
             return out
-        ops = _BASES[self.basis]
-        x = _map(t, self.basis)
+        ops = BASES[self.basis]
+        x = basis_coordinate(t, self.basis)
         for a, ders in enumerate(self._coefs):
             if max_order >= len(ders):  # beyond the stored orders (a rest end's Taylor series)
-                ders = _derivative_coefs(ders[0], self.basis, max_order)
+                ders = derivative_coefs(ders[0], self.basis, max_order)
             for r in range(max_order + 1):
                 out[r, ..., a] = ops.val(x, ders[r])
         return out
@@ -169,7 +180,7 @@ class VirtualPath:
         """Per axis, the coefficients ``p_a,n`` of eq. 5.2 (ascending powers of tau)."""
         if self.kind != "polynomial":
             raise ValueError("monomial coefficients exist only for the polynomial kind")
-        ops = _BASES[self.basis]
+        ops = BASES[self.basis]
         if self.basis == "monomial":
             return [np.array(ders[0]) for ders in self._coefs]
         return [_compose_affine(ops.to_power(ders[0])) for ders in self._coefs]
@@ -192,13 +203,21 @@ def _compose_affine(px: np.ndarray) -> np.ndarray:
     return out
 
 
-def _map(tau: np.ndarray, basis: str) -> np.ndarray:
-    ops = _BASES[basis]
+def basis_coordinate(tau: np.ndarray, basis: str) -> np.ndarray:
+    """``tau`` in ``basis``'s own coordinate (``x = 2 tau - 1``, or ``tau`` for monomials).
+
+    Where the basis's polynomials are evaluated; :mod:`planners.path_sensitivity` uses it too.
+    """
+    ops = BASES[basis]
     return ops.lo + ops.scale * tau
 
 
-def _derivative_coefs(c: np.ndarray, basis: str, max_order: int) -> tuple[np.ndarray, ...]:
-    ops = _BASES[basis]
+def derivative_coefs(c: np.ndarray, basis: str, max_order: int) -> tuple[np.ndarray, ...]:
+    """Coefficients in ``basis`` of ``P, P', ..., P^(max_order)`` (in tau) from ``P``'s ``c``.
+
+    Stored with a path so its derivatives are evaluated without differentiating again.
+    """
+    ops = BASES[basis]
     out = [np.asarray(c, dtype=float)]
     for _ in range(max_order):
         prev = out[-1]
@@ -208,7 +227,7 @@ def _derivative_coefs(c: np.ndarray, basis: str, max_order: int) -> tuple[np.nda
 
 def _polynomial_cost(coefs: tuple, basis: str) -> float:
     """Exact ``sum_a int_0^1 P_a'(tau)^2 dtau`` by polynomial algebra (eq. 5.4)."""
-    ops = _BASES[basis]
+    ops = BASES[basis]
     total = 0.0
     for ders in coefs:
         sq = ops.integ(ops.mul(ders[1], ders[1]))
@@ -265,8 +284,8 @@ def solve_path(
     tau, wp = validate_path(tau, waypoints)
     start = _check_conditions(start, "start")
     end = _check_conditions(end, "end")
-    if basis not in _BASES:
-        raise ValueError(f"basis must be one of {sorted(_BASES)} (got {basis!r})")
+    if basis not in BASES:
+        raise ValueError(f"basis must be one of {sorted(BASES)} (got {basis!r})")
     if kind == "polynomial":
         return _solve_polynomial(wp, tau, start, end, basis, max_condition, check_condition)
     if kind == "piecewise":
@@ -274,7 +293,7 @@ def solve_path(
     raise ValueError(f"kind must be 'polynomial' or 'piecewise' (got {kind!r})")
 
 
-def _condition_rows(tau: np.ndarray, start: np.ndarray, end: np.ndarray, axis: int):
+def condition_rows(tau: np.ndarray, start: np.ndarray, end: np.ndarray, axis: int):
     """(tau, order, value) triples for one axis: positions, then boundary derivatives."""
     rows = []
     for r in range(MAX_ORDER):
@@ -289,9 +308,9 @@ def _condition_rows(tau: np.ndarray, start: np.ndarray, end: np.ndarray, axis: i
 @lru_cache(maxsize=512)
 def _boundary_row(basis: str, deg: int, order: int, t: float) -> np.ndarray:
     """``d^order/dtau^order`` of every basis function of degree <= ``deg`` at ``t`` (cached)."""
-    ops = _BASES[basis]
+    ops = BASES[basis]
     eye = np.eye(deg + 1)
-    row = ops.vander(_map(np.array([t]), basis), deg)[0]
+    row = ops.vander(basis_coordinate(np.array([t]), basis), deg)[0]
     dmat = np.zeros((deg + 1, deg + 1))
     for j in range(order, deg + 1):
         dc = ops.der(eye[j], order) * ops.scale**order
@@ -301,13 +320,13 @@ def _boundary_row(basis: str, deg: int, order: int, t: float) -> np.ndarray:
     return out
 
 
-def _polynomial_system(wp, tau, start, end, basis, axis: int) -> tuple[np.ndarray, np.ndarray]:
+def polynomial_system(wp, tau, start, end, basis, axis: int) -> tuple[np.ndarray, np.ndarray]:
     """``M_a`` and ``c_a`` of eq. 5.3 for one axis: the waypoints' rows first, then the ends'."""
-    extra = _condition_rows(tau, start, end, axis)
+    extra = condition_rows(tau, start, end, axis)
     n = len(tau) + len(extra)
     deg = n - 1
     m = np.empty((n, deg + 1))
-    m[: len(tau)] = _BASES[basis].vander(_map(tau, basis), deg)
+    m[: len(tau)] = BASES[basis].vander(basis_coordinate(tau, basis), deg)
     rhs = np.empty(n)
     rhs[: len(tau)] = wp[:, axis]
     for k, (t, order, value) in enumerate(extra):
@@ -319,7 +338,7 @@ def _polynomial_system(wp, tau, start, end, basis, axis: int) -> tuple[np.ndarra
 def _solve_polynomial(wp, tau, start, end, basis, max_condition, check) -> VirtualPath:
     coefs, conds = [], []
     for a in range(3):
-        m, rhs = _polynomial_system(wp, tau, start, end, basis, a)
+        m, rhs = polynomial_system(wp, tau, start, end, basis, a)
         n = len(rhs)
         cond = float(np.linalg.cond(m)) if check else float("nan")
         if check and (not np.isfinite(cond) or cond > max_condition):
@@ -334,7 +353,7 @@ def _solve_polynomial(wp, tau, start, end, basis, max_condition, check) -> Virtu
         except np.linalg.LinAlgError as exc:
             raise PlannerError(f"axis {a + 1}: singular polynomial system ({exc})",
                                status="ill_conditioned") from exc
-        coefs.append(_derivative_coefs(c, basis, MAX_ORDER))
+        coefs.append(derivative_coefs(c, basis, MAX_ORDER))
         conds.append(cond)
     cost = _polynomial_cost(tuple(coefs), basis)
     return VirtualPath(
@@ -346,10 +365,10 @@ def _solve_polynomial(wp, tau, start, end, basis, max_condition, check) -> Virtu
 def _spline_knots(tau: np.ndarray) -> np.ndarray:
     inner = []
     for a, b in zip(tau[:-1], tau[1:], strict=True):
-        inner.extend(a + (b - a) * np.arange(1, _KNOTS_PER_SEGMENT + 1) / (_KNOTS_PER_SEGMENT + 1))
+        inner.extend(a + (b - a) * np.arange(1, KNOTS_PER_SEGMENT + 1) / (KNOTS_PER_SEGMENT + 1))
         inner.append(b)
     inner = np.array(inner[:-1])
-    k = _SPLINE_DEGREE
+    k = SPLINE_DEGREE
     return np.concatenate([np.zeros(k + 1), inner, np.ones(k + 1)])
 
 
@@ -366,7 +385,7 @@ def gram_matrices(knots: np.ndarray, orders: tuple[int, ...]) -> list[np.ndarray
 @lru_cache(maxsize=64)
 def _grams_cached(key: bytes, orders: tuple[int, ...]) -> list[np.ndarray]:
     knots = np.frombuffer(key)
-    k = _SPLINE_DEGREE
+    k = SPLINE_DEGREE
     basis = BSpline(knots, np.eye(len(knots) - k - 1), k)
     return [gauss_gram(knots, k + 1, lambda x, r=r: basis(x, nu=r)) for r in orders]
 
@@ -402,7 +421,7 @@ def velocity_weight(n_waypoints: int) -> float:
 
 
 def _solve_piecewise(wp, tau, start, end, max_condition, check) -> VirtualPath:
-    k = _SPLINE_DEGREE
+    k = SPLINE_DEGREE
     knots = _spline_knots(tau)
     n_basis = len(knots) - k - 1
     eye = np.eye(n_basis)
@@ -416,7 +435,7 @@ def _solve_piecewise(wp, tau, start, end, max_condition, check) -> VirtualPath:
     coefs, conds, cost = [], [], 0.0
     systems: dict = {}  # axes with the same condition rows share the matrix and null space
     for a in range(3):
-        extra = _condition_rows(tau, start, end, a)
+        extra = condition_rows(tau, start, end, a)
         pattern = tuple((t, o) for t, o, _ in extra)
         rhs = np.concatenate([wp[:, a], [v for _, _, v in extra]])
         if pattern not in systems:
@@ -452,7 +471,7 @@ def _solve_piecewise(wp, tau, start, end, max_condition, check) -> VirtualPath:
     return VirtualPath(
         kind="piecewise", tau=tau, waypoints=wp, start=start, end=end, basis="bspline",
         condition_numbers=np.array(conds), cost=cost, _coefs=(),
-        _splines=(BSpline(knots, np.stack(coefs, axis=-1), k),),
+        splines=(BSpline(knots, np.stack(coefs, axis=-1), k),),
     )
 
 

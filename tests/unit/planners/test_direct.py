@@ -7,8 +7,8 @@ import pytest
 from scipy.interpolate import BSpline, make_lsq_spline
 
 from planners.direct import refine_min_time
-from planners.direct_nlp import DEGREE, _pinned_fit
-from planners.direct_recheck import _recheck, _settle, heading_violation
+from planners.direct_nlp import DEGREE, pinned_fit
+from planners.direct_recheck import heading_violation, recheck, settle
 from planners.errors import PlannerError
 from planners.feasibility import Limits
 from planners.optimal import solve_time_optimal
@@ -65,7 +65,7 @@ def test_pinned_fit_leaves_a_rest_start_along_one_direction():
     ctrl = np.random.default_rng(1).normal(0.0, 2.0, (len(knots) - DEGREE - 1, 3))
     ctrl[:DEGREE] = x0
     pos = BSpline(knots, ctrl, DEGREE)(s)  # a path that rests at s = 0
-    fit = _pinned_fit(knots, s, pos, x0)
+    fit = pinned_fit(knots, s, pos, x0)
     np.testing.assert_array_equal(fit.c[:DEGREE], np.broadcast_to(x0, (DEGREE, 3)))
     np.testing.assert_allclose(fit(s), pos, atol=1e-9)  # the path is in the spline space
     for r in range(1, 5):
@@ -76,7 +76,7 @@ def test_pinned_fit_leaves_a_rest_start_along_one_direction():
     np.testing.assert_allclose(ang, np.arctan2(*(fit.c[DEGREE] - x0)[[1, 0]]), atol=1e-9)
     noisy = pos + np.random.default_rng(0).normal(0.0, 1e-3, pos.shape)
     plain = make_lsq_spline(s, noisy, knots, k=DEGREE)
-    pinned = _pinned_fit(knots, s, noisy, x0)
+    pinned = pinned_fit(knots, s, noisy, x0)
     assert np.abs(plain.c[:DEGREE] - x0).max() > 1e-5  # a plain fit would not rest exactly
     assert np.abs(pinned(s) - noisy).max() < 5e-3
 
@@ -296,7 +296,7 @@ def test_speed_and_acceleration_bounds_build_and_report(direct_81):
 
 
 def test_a_violation_left_by_the_cuts_is_cleared_by_the_least_re_timing():
-    """_settle flies the same path 1 -+ 1e-6 * 2^k times as long, the first that passes the
+    """settle flies the same path 1 -+ 1e-6 * 2^k times as long, the first that passes the
     re-check (the h-shape optimised plan once ended 5.4e-5 N over), and gives up past 2 %.
 
     On a rest-to-rest line 20 m above thesis-8.1's gates (no collision) the thrust peak falls
@@ -307,11 +307,11 @@ def test_a_violation_left_by_the_cuts_is_cleared_by_the_least_re_timing():
     a, b = np.array([0.0, 0.0, -20.0]), np.array([10.0, 0.0, -20.0])
     line = np.array([a, a, a, b, b, b])  # at rest at both ends to the acceleration
     tr = SplineTrajectory((BSpline(knots, line, DEGREE),), np.array([5.0]), veh, course=course)
-    top = float(_recheck(tr, course, Limits.for_vehicle(veh), 1000.0).feasibility.thrusts.max())
+    top = float(recheck(tr, course, Limits.for_vehicle(veh), 1000.0).feasibility.thrusts.max())
     tight = Limits.for_vehicle(replace(veh, thrust_max=top - 2e-5))
-    before = _recheck(tr, course, tight, 1000.0)
+    before = recheck(tr, course, tight, 1000.0)
     assert before.violation.max() > 0 and not before.hits.any()
-    timed, check, factor = _settle(tr, course, tight, 1000.0, None, before)
+    timed, check, factor = settle(tr, course, tight, 1000.0, None, before)
     assert 1.0 < factor <= 1.02
     assert not np.any(check.violation > 0)
     assert float(check.feasibility.thrusts.max()) <= top - 2e-5
@@ -321,10 +321,10 @@ def test_a_violation_left_by_the_cuts_is_cleared_by_the_least_re_timing():
     delta = factor - 1.0
     if delta > 1.5e-6:  # the step before, both ways, still violates: the least re-timing
         for f in (1.0 - delta / 2, 1.0 + delta / 2):
-            assert _recheck(tr.stretched(f), course, tight, 1000.0).violation.max() > 0
+            assert recheck(tr.stretched(f), course, tight, 1000.0).violation.max() > 0
     hopeless = Limits.for_vehicle(replace(veh, thrust_max=top - 1.0))  # under hover: no timing
-    check = _recheck(tr, course, hopeless, 1000.0)
-    same, again, factor = _settle(tr, course, hopeless, 1000.0, None, check)
+    check = recheck(tr, course, hopeless, 1000.0)
+    same, again, factor = settle(tr, course, hopeless, 1000.0, None, check)
     assert factor == 1.0 and same is tr and again is check
 
 
@@ -333,9 +333,9 @@ def test_single_thread_blas_limits_both_blas_libraries_and_restores_them():
     run one thread inside, nested too, and get their own counts back after."""
     from threadpoolctl import threadpool_info
 
-    from planners.threads import _casadi_openblas, single_thread_blas
+    from planners.threads import casadi_openblas, single_thread_blas
 
-    lib = _casadi_openblas()
+    lib = casadi_openblas()
     assert lib is not None  # the dev extra installs CasADi, which bundles it
     lib.openblas_set_num_threads(2)
     casadi_before = lib.openblas_get_num_threads()  # 2, or fewer on a one-core machine
@@ -352,18 +352,18 @@ def test_single_thread_blas_limits_both_blas_libraries_and_restores_them():
 
 
 def test_yaw_inertia_scaling_keeps_the_other_moments_and_stays_positive_definite(vehicle):
-    """``_yaw_inertia_scaled``: ``J_33`` times the factor, ``J_11``/``J_22`` kept, a product of
+    """``yaw_inertia_scaled``: ``J_33`` times the factor, ``J_11``/``J_22`` kept, a product of
     inertia with the third axis times its square root; factor 1 is the vehicle itself."""
-    from planners.planner import _yaw_inertia_scaled
+    from planners.planner import yaw_inertia_scaled
 
-    assert _yaw_inertia_scaled(vehicle, 1.0) is vehicle
-    light = _yaw_inertia_scaled(vehicle, 0.3)
+    assert yaw_inertia_scaled(vehicle, 1.0) is vehicle
+    light = yaw_inertia_scaled(vehicle, 0.3)
     np.testing.assert_allclose(np.diag(light.inertia),
                                np.diag(vehicle.inertia) * [1.0, 1.0, 0.3], rtol=1e-15)
     np.testing.assert_allclose(light.inertia_inv @ light.inertia, np.eye(3), atol=1e-12)
     tilted = replace(vehicle, inertia=np.array([[0.08, 0.0, 0.01], [0.0, 0.09, 0.0],
                                                 [0.01, 0.0, 0.14]]))
-    scaled = _yaw_inertia_scaled(tilted, 0.25).inertia
+    scaled = yaw_inertia_scaled(tilted, 0.25).inertia
     assert scaled[2, 2] == pytest.approx(0.035) and scaled[0, 2] == pytest.approx(0.005)
     assert scaled[0, 0] == 0.08 and np.all(np.linalg.eigvalsh(scaled) > 0)
 
@@ -397,7 +397,7 @@ def test_velocity_heading_continues_in_the_yaw_inertia(monkeypatch, vehicle):
     opt = PlanOptions(method="direct", heading="velocity")
     fail: dict = {}
     first = _Leg(20.0)
-    res, note = pp._refine(None, first, opt, kw, 56)
+    res, note = pp.refine_direct(None, first, opt, kw, 56)
     steps = pp.VELOCITY_YAW_STEPS
     assert steps[-1] == 1.0 and list(steps) == sorted(steps)
     np.testing.assert_allclose([c[1] for c in calls], np.multiply(steps, vehicle.inertia[2, 2]))
@@ -411,20 +411,20 @@ def test_velocity_heading_continues_in_the_yaw_inertia(monkeypatch, vehicle):
     # step 2 unconverged: its retry (call 3) is from step 2's start flown slower
     calls.clear()
     fail = {2: "unconverged"}
-    res, note = pp._refine(None, first, opt, kw, 56)
+    res, note = pp.refine_direct(None, first, opt, kw, 56)
     assert calls[2][0].slow == pp.VELOCITY_RETRY_STRETCH and calls[2][2] == "continue"
     assert calls[2][1] == calls[1][1] == pytest.approx(steps[1] * vehicle.inertia[2, 2])
     assert f"J_33 x {steps[1]:g}, from its start flown" in note
     calls.clear()
     fail = {3: "infeasible"}
     with pytest.raises(PlannerError, match=f"continuation at J_33 x {steps[2]:g}: stopped"):
-        pp._refine(None, first, opt, kw, 56)
+        pp.refine_direct(None, first, opt, kw, 56)
 
 
 def test_direct_goes_round_a_sphere_and_reports_ipopt_convergence():
-    from tests.unit.planners.test_wsa import _sphere_course, on_the_path
+    from tests.unit.planners.courses import on_the_path, sphere_course
 
-    course = _sphere_course(on_the_path())
+    course = sphere_course(on_the_path())
     r = plan(course, PlanOptions(method="direct"))
     p = r.trajectory.evaluate(np.arange(0.0, r.lap_time, 1e-3)).pos
     assert not course.in_collision(p).any() and course.passages(p).count == 2

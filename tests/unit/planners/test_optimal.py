@@ -142,19 +142,19 @@ def test_velocity_heading_bound(solved, tol_deg):
 def test_velocity_yaw_closed_form():
     """Warm-start heading: a circle flown at 2 rad/s has psi = 2 t + pi/2, psi' = 2, psi'' = 0;
     a straight line from rest keeps the first moving sample's direction."""
-    from planners.optimal import _velocity_yaw
+    from planners.optimal import warm_start_yaw
 
     t = np.linspace(0.0, 1.0, 11)
     w = 2.0
     vel = np.stack([-w * np.sin(w * t), w * np.cos(w * t), 0 * t], axis=1)
     acc = np.stack([-w**2 * np.cos(w * t), -w**2 * np.sin(w * t), 0 * t], axis=1)
     jerk = np.stack([w**3 * np.sin(w * t), -w**3 * np.cos(w * t), 0 * t], axis=1)
-    yaw, rate, yacc = _velocity_yaw(vel, acc, jerk)
+    yaw, rate, yacc = warm_start_yaw(vel, acc, jerk)
     np.testing.assert_allclose(yaw, w * t + np.pi / 2, atol=1e-12)
     np.testing.assert_allclose(rate, w, atol=1e-12)
     np.testing.assert_allclose(yacc, 0.0, atol=1e-12)
     line = np.outer(t**2, [1.0, -1.0, 0.0])
-    yaw, rate, _ = _velocity_yaw(line, line, line)
+    yaw, rate, _ = warm_start_yaw(line, line, line)
     np.testing.assert_allclose(yaw, -np.pi / 4, atol=1e-12)
     np.testing.assert_allclose(rate, 0.0, atol=1e-12)
 
@@ -172,9 +172,9 @@ def test_velocity_heading_arguments_are_checked():
 
 
 def test_time_optimal_lap_keeps_out_of_a_sphere():
-    from tests.unit.planners.test_wsa import _sphere_course, on_the_path
+    from tests.unit.planners.courses import on_the_path, sphere_course
 
-    course = _sphere_course(on_the_path())
+    course = sphere_course(on_the_path())
     warm = plan(course, PlanOptions(n_values=8, samples=200, path_rounds=1, max_iter=60))
     r = solve_time_optimal(course, warm_start=warm.trajectory, nodes_per_segment=8, refine=0)
     assert np.isfinite(r.lap_time), r.status

@@ -53,7 +53,7 @@ def test_exact_value_jacobian_and_casadi_samples_equal_numpy():
     # the exact Jacobian of the rows in the mapping values equals scipy's central differences
     from scipy.optimize._numdiff import approx_derivative
 
-    from planners.context import _constraints, _sample_rows, _value_jacobian
+    from planners.context import constraint_rows, sample_rows, value_jacobian
     from planners.mapping import make_mapping
     from planners.stages import boundary_stage
 
@@ -66,15 +66,15 @@ def test_exact_value_jacobian_and_casadi_samples_equal_numpy():
 
     def rows(v):
         m = make_mapping("bspline", v)
-        return _constraints(ctx.feasibility(m), m, ctx.limits)
+        return constraint_rows(ctx.feasibility(m), m, ctx.limits)
 
     feas = ctx.feasibility(make_mapping("bspline", values))
-    out = _sample_rows(ctx, ctx.basis("bspline", 10, ctx.tau)[0], values, ctx.ders)[0]
+    out = sample_rows(ctx, ctx.basis("bspline", 10, ctx.tau)[0], values, ctx.ders)[0]
     np.testing.assert_allclose(out[:4].T, feas.thrusts, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(out[4:16].reshape(4, 3, -1).transpose(0, 2, 1),
                                feas.states.x[1:], rtol=1e-9, atol=1e-9)
     cols = np.arange(1, 9)
-    jac = _value_jacobian(ctx, "bspline", values, cols, ctx.tau, ctx.ders)
+    jac = value_jacobian(ctx, "bspline", values, cols, ctx.tau, ctx.ders)
     ref = approx_derivative(lambda x: rows(np.r_[values[0], x, values[-1]]), values[cols],
                             method="3-point", abs_step=float(np.finfo(float).eps ** (1 / 3)))
     scale = np.abs(ref).max()
@@ -91,8 +91,8 @@ def test_exact_value_jacobian_and_casadi_samples_equal_numpy():
     ref = approx_derivative(lambda x: rows_moved(np.r_[x[0], values[1:9], x[1]]), values[ends],
                             method="3-point", abs_step=1e-5)
     rows_moved(values)
-    jac = _value_jacobian(ctx, "bspline", values, ends, ctx.tau, ctx.ders,
-                          moving=np.array([True, True]))
+    jac = value_jacobian(ctx, "bspline", values, ends, ctx.tau, ctx.ders,
+                         moving=np.array([True, True]))
     np.testing.assert_allclose(jac, ref, atol=1e-6 * np.abs(ref).max())
 
 
@@ -274,12 +274,12 @@ def test_every_planning_entry_point_runs_with_one_blas_thread(monkeypatch):
     from planners.heading import optimise_heading
     from planners.optimal import solve_multistart, solve_time_optimal
     from planners.tau import optimise_tau
-    from planners.threads import _casadi_openblas
+    from planners.threads import casadi_openblas
     from planners.wsa import centre_waypoints, select_waypoints, simple_waypoints
 
     seen = []
     stage1 = planner_module.boundary_stage
-    lib = _casadi_openblas()
+    lib = casadi_openblas()
 
     def spy(ctx):
         seen.append({i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
@@ -315,14 +315,14 @@ def test_a_spent_time_budget_names_the_stage():
 
 
 def test_plan_goes_round_a_sphere_and_refuses_one_over_a_gate():
-    from tests.unit.planners.test_wsa import _sphere_course, on_the_path
+    from tests.unit.planners.courses import on_the_path, sphere_course
 
-    course = _sphere_course(on_the_path())
+    course = sphere_course(on_the_path())
     r = plan(course, PlanOptions(**FAST))
     p = r.trajectory.evaluate(np.arange(0.0, r.lap_time, 1e-3))
     assert not course.in_collision(p.pos).any() and course.passages(p.pos).count == 2
     with pytest.raises(PlannerError, match="obstacle 0 .* covers gate 1") as info:
-        plan(_sphere_course([14.0, 0.3, -2.0]), PlanOptions(**FAST))
+        plan(sphere_course([14.0, 0.3, -2.0]), PlanOptions(**FAST))
     assert info.value.status == "obstacle"
 
 
@@ -343,9 +343,9 @@ def test_an_unbounded_lap_is_refused_not_planned_at_zero_seconds(thesis):
 def test_coefficient_path_stage_is_exact_converged_and_avoids_the_sphere():
     # the path stage on the path's B-spline coefficients (planners.path_nlp): IPOPT reports
     # convergence, the new path still avoids the sphere and passes both gates at 1 kHz
-    from tests.unit.planners.test_wsa import _sphere_course, on_the_path
+    from tests.unit.planners.courses import on_the_path, sphere_course
 
-    course = _sphere_course(on_the_path())
+    course = sphere_course(on_the_path())
     r = plan(course, PlanOptions(**dict(FAST, max_iter=200), path_variables="coefficients"))
     (stage,) = [s for s in r.stages if s.name == "path"]
     assert stage.solver.startswith("IPOPT") and stage.converged, stage.line()

@@ -4,8 +4,7 @@ import pytest
 from planners.errors import PlannerError
 from planners.wsa import centre_waypoints, select_waypoints, simple_waypoints
 from quadrace_env.course import load_course
-
-DENSE = np.linspace(0.0, 1.0, 20001)
+from tests.unit.planners.courses import DENSE, on_the_path, sphere_course
 
 
 def check_free_and_passed(course, ws):
@@ -54,23 +53,8 @@ def test_wsa_limit_names_the_gate():
     assert info.value.status == "wsa_limit" and info.value.gate == 0
 
 
-def _sphere_course(centre, radius=0.6):
-    from quadrace_env.course import Boundary, Course, Gate, Sphere
-
-    rest = np.zeros((4, 3))
-    gates = (Gate(np.array([5.0, 0.0, -2.0])), Gate(np.array([14.0, 0.0, -2.0])))
-    return Course("sphere", Boundary(np.zeros(3), rest), Boundary(np.array([18.0, 0.0, -2.0])),
-                  gates=gates, obstacles=(Sphere(np.asarray(centre, float), radius),))
-
-
-def on_the_path(kind="piecewise"):
-    """A point of the WSA's path between the two gates when no sphere is in the way."""
-    pts = select_waypoints(_sphere_course([9.5, 30.0, -2.0]), kind=kind).path(DENSE)
-    return pts[np.argmin(np.abs(pts[:, 0] - 9.5))] + [0.0, 0.1, 0.0]
-
-
 def test_wsa_goes_round_a_sphere_on_the_line_between_gates():
-    course = _sphere_course(on_the_path())
+    course = sphere_course(on_the_path())
     assert not centre_waypoints(course, kind="piecewise").collision_free  # the path hits it
     ws = select_waypoints(course, kind="piecewise")
     assert ws.collision_free and "obstacle" in ws.kinds
@@ -80,9 +64,9 @@ def test_wsa_goes_round_a_sphere_on_the_line_between_gates():
 
 
 @pytest.mark.parametrize("centre, what", [([5.0, 0.2, -2.0], "gate 0's opening"),
-                                           ([0.1, 0.0, 0.0], "the start"),
-                                           ([18.0, 0.0, -2.3], "the finish")])
+                                          ([0.1, 0.0, 0.0], "the start"),
+                                          ([18.0, 0.0, -2.3], "the finish")])
 def test_an_unavoidable_sphere_is_named(centre, what):
     with pytest.raises(PlannerError, match=f"obstacle 0 .* covers {what}") as info:
-        select_waypoints(_sphere_course(centre))
+        select_waypoints(sphere_course(centre))
     assert info.value.status == "obstacle"
