@@ -1,8 +1,8 @@
 """A reference bank: the minimum-time plan of each procedural course seed, planned once.
 
 Track-v0 with ``course="random"`` flies, for each member, the reference of the course
-:func:`quadrace_env.random_course.random_course` makes from that member's course seed. Each reference
-is planned once by :func:`planners.planner.plan` and kept by the plan cache
+:func:`quadrace_env.random_course.random_course` makes from that member's course seed. Each
+reference is planned once by :func:`planners.planner.plan` and kept by the plan cache
 (:func:`planners.cache.cached_plan`: an atomic write, keyed by the course's content, the plan
 options and the toolkit version), so every member, environment and process that meets the seed
 shares the file. The bank's folder is the plan cache (``$QUADRACE_CACHE``) unless ``root``
