@@ -35,6 +35,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field, replace
+from typing import NamedTuple
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -234,27 +235,301 @@ def _warm_from_trajectory(traj, course: Course, vehicle: Vehicle, seg_nodes: lis
         thr_mid
 
 
+class _Guess(NamedTuple):
+    """The warm start sampled on the shooting grid: the point IPOPT starts from.
+
+    Attributes:
+        seg_t: ``(S,)`` segment durations, s.
+        pos: ``(K, 3)`` node positions; vel ``(K, 3)``; quat ``(K, 4)``; omega ``(K, 3)``.
+        thrusts: ``(K - 1, 4)`` rotor thrusts on the node intervals, N.
+    """
+
+    seg_t: np.ndarray
+    pos: np.ndarray
+    vel: np.ndarray
+    quat: np.ndarray
+    omega: np.ndarray
+    thrusts: np.ndarray
+
+
+class _Nlp(NamedTuple):
+    """The full-model NLP: the ``Opti`` problem and its decision variables.
+
+    Attributes:
+        opti: the CasADi ``Opti`` problem.
+        xs: ``(13, K)`` node states ``[p, v, q, Omega]``.
+        us: ``(4, K - 1)`` rotor thrusts, piecewise constant on the node intervals.
+        ts: ``(S,)`` segment durations; their sum, the lap time, is the objective.
+    """
+
+    opti: object
+    xs: object
+    us: object
+    ts: object
+
+
+def _checked_warm_stretch(heading: str, heading_tol_deg: float, min_planar_speed: float,
+                          warm_stretch: float | None) -> float:
+    """Validate the heading arguments and return ``warm_stretch`` with its default resolved.
+
+    Raises:
+        ValueError: naming the argument that is out of range.
+    """
+    if heading not in ("free", "fixed", "velocity"):
+        raise ValueError(f"heading must be 'free', 'fixed' or 'velocity' (got {heading!r})")
+    if not 0.0 <= heading_tol_deg < 90.0:
+        raise ValueError(f"heading_tol_deg must be in [0, 90) (got {heading_tol_deg})")
+    if not (np.isfinite(min_planar_speed) and min_planar_speed >= 0.0):
+        raise ValueError(f"min_planar_speed must be >= 0 m/s (got {min_planar_speed})")
+    if warm_stretch is None:
+        warm_stretch = 1.6 if heading == "velocity" else 1.0
+    if not warm_stretch >= 1.0:
+        raise ValueError(f"warm_stretch must be >= 1 (got {warm_stretch})")
+    return warm_stretch
+
+
+def _planned_warm_start(course: Course, veh: Vehicle):
+    """The default warm start: the toolkit planner's trajectory for ``veh``'s layout."""
+    from planners.planner import PlanOptions, plan
+
+    return plan(course, PlanOptions(layout=veh.layout.name)).trajectory
+
+
+def _grid(course: Course, nodes_per_segment: int, tube_nodes: int) -> list[int]:
+    """Shooting intervals per segment: ``tube_nodes`` inside a gate tube, else the gap's."""
+    return [tube_nodes if kind in ("plane", "exit") else nodes_per_segment
+            for kind, _ in _segments(course)]
+
+
+def _warm_guess(traj, course: Course, veh: Vehicle, seg_nodes: list[int], *, heading: str,
+                stretch: float, initial_yaw_deg: float) -> _Guess:
+    """Sample the warm start on the grid, its attitudes turned by ``initial_yaw_deg``.
+
+    The turn is about each attitude's own ``b3``, so the thrust direction (and with it the
+    warm start's path) is kept; :func:`solve_multistart` uses it to try several headings.
+    """
+    guess = _Guess(*_warm_from_trajectory(traj, course, veh, seg_nodes, heading=heading,
+                                          stretch=stretch))
+    if initial_yaw_deg:
+        turn = Rotation.from_euler("z", initial_yaw_deg, degrees=True)
+        quat = (Rotation.from_quat(guess.quat, scalar_first=True) * turn).as_quat(
+            scalar_first=True)
+        guess = guess._replace(quat=quat)
+    return guess
+
+
+def _new_nlp(ca, veh: Vehicle, seg_nodes: list[int]) -> _Nlp:
+    """The decision variables, the lap-time objective and the simple bounds.
+
+    Each segment lasts at least 0.02 s (a zero duration would collapse its nodes); every
+    rotor thrust lies in ``[thrust_min, thrust_max]``.
+    """
+    opti = ca.Opti()
+    n_total = sum(seg_nodes)
+    xs = opti.variable(13, n_total + 1)
+    us = opti.variable(4, n_total)
+    ts = opti.variable(len(seg_nodes))
+    opti.minimize(ca.sum1(ts))
+    opti.subject_to(ts >= 0.02)
+    opti.subject_to(opti.bounded(veh.thrust_min, ca.vec(us), veh.thrust_max))
+    return _Nlp(opti, xs, us, ts)
+
+
+def _node_gate_rows(ca, opti, course: Course, kind: str, gi: int, j: int, n: int, xs, k: int,
+                    margin: float, approach_nodes: int) -> None:
+    """Gate rows at node ``k``, the ``j``-th of ``n`` in the segment ending at ``kind``, ``gi``.
+
+    Inside a tube the node keeps within ``inner_radius - margin`` of the axis. Approach: the
+    last nodes before a gate's entry face stay in front of it, and the first nodes after the
+    previous gate's exit face stay behind that one, so no chord between nodes can cut through
+    a tube wall near the gate. A segment's first node (``j = 0``) is the previous one's end,
+    held there already.
+    """
+    if j == 0:
+        return
+    if kind in ("plane", "exit"):
+        gate = course.gates[gi]
+        loc = _local(ca, gate, xs[0:3, k])
+        opti.subject_to(loc[1] ** 2 + loc[2] ** 2 <= (gate.inner_radius - margin) ** 2)
+        return
+    if kind == "entry" and j >= n - approach_nodes:
+        gate = course.gates[gi]
+        loc = _local(ca, gate, xs[0:3, k])
+        opti.subject_to(loc[0] <= -0.5 * gate.length - margin)
+    prev = gi - 1 if kind == "entry" else len(course.gates) - 1
+    if prev >= 0 and j <= approach_nodes:
+        gate = course.gates[prev]
+        loc = _local(ca, gate, xs[0:3, k])
+        opti.subject_to(loc[0] >= 0.5 * gate.length + margin)
+
+
+def _shooting_and_gate_rows(ca, nlp: _Nlp, rk4, course: Course, seg_nodes: list[int],
+                            margin: float, approach_nodes: int) -> None:
+    """Dynamics (two RK4 sub-steps per interval) and the gate rows, node by node.
+
+    Each segment's end node lies exactly on its gate's entry face, plane or exit face and
+    within ``inner_radius - margin`` of the axis (the finish segment's end is held by
+    :func:`_boundary_rows`).
+    """
+    opti, xs, us, ts = nlp
+    k = 0
+    for si, ((kind, gi), n) in enumerate(zip(_segments(course), seg_nodes, strict=True)):
+        dt = ts[si] / n
+        for j in range(n):
+            mid = rk4(xs[:, k], us[:, k], dt / 2)
+            opti.subject_to(xs[:, k + 1] == rk4(mid, us[:, k], dt / 2))
+            _node_gate_rows(ca, opti, course, kind, gi, j, n, xs, k, margin, approach_nodes)
+            k += 1
+        if kind != "finish":
+            gate = course.gates[gi]
+            loc = _local(ca, gate, xs[0:3, k])
+            target = _face(kind, gate)
+            opti.subject_to(loc[0] == target)
+            opti.subject_to(loc[1] ** 2 + loc[2] ** 2 <= (gate.inner_radius - margin) ** 2)
+
+
+def _boundary_rows(ca, nlp: _Nlp, course: Course, heading: str) -> None:
+    """Start and finish rows.
+
+    Start: the course's position and velocity (an unset velocity is 0), level attitude (the
+    identity for the fixed heading, else yaw free on the unit sphere), zero body rates.
+    Finish: the course's position and each finite component of its velocity.
+    """
+    opti, xs, _, _ = nlp
+    n_total = xs.shape[1] - 1
+    opti.subject_to(xs[0:3, 0] == ca.DM(course.start.position))
+    v_start = np.nan_to_num(course.start.velocity, nan=0.0)
+    opti.subject_to(xs[3:6, 0] == ca.DM(v_start))
+    if heading == "fixed":
+        opti.subject_to(xs[6:10, 0] == ca.DM([1.0, 0.0, 0.0, 0.0]))
+    else:  # level at the start, yaw free
+        opti.subject_to(xs[7:9, 0] == 0)
+        opti.subject_to(ca.sumsqr(xs[6:10, 0]) == 1)
+    opti.subject_to(xs[10:13, 0] == 0)
+    opti.subject_to(xs[0:3, n_total] == ca.DM(course.finish.position))
+    fin_v = course.finish.velocity
+    for a in range(3):
+        if np.isfinite(fin_v[a]):
+            opti.subject_to(xs[3 + a, n_total] == fin_v[a])
+
+
+def _heading_policy_rows(ca, nlp: _Nlp, heading: str, seg_nodes: list[int],
+                         heading_tol_deg: float, min_planar_speed: float) -> None:
+    """The heading policy's rows at every node (none for the free heading).
+
+    Velocity: within ``heading_tol_deg`` of the planar velocity (:func:`_heading_rows`), with
+    the planar speed along the heading kept above ``min_planar_speed``, ramped up over the
+    first ``SPEED_RAMP`` s. Fixed: ``b2 . e1 = 0``.
+    """
+    opti, xs, _, ts = nlp
+    n_total = xs.shape[1] - 1
+    if heading == "velocity":
+        for kk in range(1, n_total + 1):
+            # at v_h = 0 the velocity's direction is undefined and the cone rows would let the
+            # vehicle stop and turn on the spot, which the thesis's heading (eq. 5.17,
+            # continuous in time) cannot do: hence the speed floor
+            lo = min_planar_speed
+            if kk < seg_nodes[0]:  # t_k = ts[0] kk / n_0 inside the first segment
+                lo = lo * ca.fmin(1.0, ts[0] * kk / seg_nodes[0] / SPEED_RAMP)
+            for row in _heading_rows(xs[6:10, kk], xs[3:6, kk], heading_tol_deg, lo):
+                opti.subject_to(row)
+    if heading == "fixed":
+        for kk in range(n_total + 1):
+            qk = xs[6:10, kk]
+            # b2 . e1 = R[0, 1] = 2 (x y - w z) = 0
+            opti.subject_to(2 * (qk[1] * qk[2] - qk[0] * qk[3]) == 0)
+
+
+def _keep_out_rows(ca, nlp: _Nlp, course: Course, margin: float, ground: float | None,
+                   max_rate: float | None) -> None:
+    """Keep-out rows: obstacles, then the optional ground plane and body-rate bound.
+
+    Every node between start and finish stays outside each spherical obstacle (2.1.6) by the
+    margin; the ground plane is ``x3 <= ground`` (NED).
+    """
+    opti, xs, _, _ = nlp
+    n_total = xs.shape[1] - 1
+    for sph in course.obstacles:
+        keep = (sph.radius + margin) ** 2
+        for kk in range(1, n_total):
+            opti.subject_to(ca.sumsqr(xs[0:3, kk] - ca.DM(sph.centre)) >= keep)
+    if ground is not None:
+        opti.subject_to(xs[2, :] <= ground)
+    if max_rate is not None:
+        opti.subject_to(opti.bounded(-max_rate, ca.vec(xs[10:13, :]), max_rate))
+
+
+def _build_nlp(ca, course: Course, veh: Vehicle, seg_nodes: list[int], *, heading: str,
+               margin: float, approach_nodes: int, ground: float | None,
+               max_rate: float | None, heading_tol_deg: float,
+               min_planar_speed: float) -> _Nlp:
+    """The full-model NLP of the module docstring, without initial values.
+
+    The rows are added in a fixed order (IPOPT's iterates depend on it, so a reordering
+    changes the last digits of the lap time).
+    """
+    # the core's symbolic twin of the vehicle (quadrace_env.symbolic, tested against numpy)
+    rk4 = rk4_function(dynamics_function(veh))
+    nlp = _new_nlp(ca, veh, seg_nodes)
+    _shooting_and_gate_rows(ca, nlp, rk4, course, seg_nodes, margin, approach_nodes)
+    _boundary_rows(ca, nlp, course, heading)
+    _heading_policy_rows(ca, nlp, heading, seg_nodes, heading_tol_deg, min_planar_speed)
+    _keep_out_rows(ca, nlp, course, margin, ground, max_rate)
+    return nlp
+
+
+def _start_solver(nlp: _Nlp, guess: _Guess, max_iter: int, verbose: bool) -> None:
+    """Set the warm start as IPOPT's initial point, and IPOPT's options."""
+    opti, xs, us, ts = nlp
+    opti.set_initial(xs, np.vstack([guess.pos.T, guess.vel.T, guess.quat.T, guess.omega.T]))
+    opti.set_initial(us, guess.thrusts.T)
+    opti.set_initial(ts, guess.seg_t)
+    opti.solver("ipopt", {"print_time": False},
+                {"max_iter": max_iter, "print_level": 5 if verbose else 0, "tol": 1e-6,
+                 "acceptable_tol": 1e-4, "mu_strategy": "adaptive"})
+
+
+def _read_solution(sol, nlp: _Nlp, seg_nodes: list[int]):
+    """Read the solution back as arrays.
+
+    Returns:
+        Segment durations ``(S,)``, node times ``(K,)``, states ``(13, K)`` and thrusts
+        ``(4, K - 1)``.
+    """
+    xv = np.asarray(sol.value(nlp.xs))
+    uv = np.asarray(sol.value(nlp.us))
+    tv = np.asarray(sol.value(nlp.ts)).ravel()
+    times = [np.zeros(1)]
+    acc_t = 0.0
+    for tseg, n in zip(tv, seg_nodes, strict=True):
+        times.append(acc_t + tseg * np.arange(1, n + 1) / n)
+        acc_t += tseg
+    return tv, np.concatenate(times), xv, uv
+
+
+def _failed_result(ca, stats: dict, course: Course, veh: Vehicle, guess: _Guess,
+                   seg_nodes: list[int], margin: float, t_start: float, t_warm: float,
+                   t_solve0: float) -> OptimalResult:
+    """The result of a failed solve: IPOPT's return status, NaN lap, empty arrays.
+
+    The point-mass bound is still solved and reported (its time counts in ``solve_time``).
+    """
+    pm_time = _point_mass(course, veh, guess.pos, guess.vel, guess.seg_t, seg_nodes, margin, ca)
+    return OptimalResult(str(stats.get("return_status", "failed")), np.nan, pm_time,
+                         np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4)),
+                         np.zeros((0, 3)), np.zeros((0, 4)), int(stats.get("iter_count", 0)),
+                         time.perf_counter() - t_start, t_warm,
+                         time.perf_counter() - t_solve0)
+
+
 @single_threaded
 def solve_time_optimal(
-    course: Course,
-    *,
-    layout: str = "standard",
-    heading: str = "free",
-    warm_start=None,
-    nodes_per_segment: int = 20,
-    tube_nodes: int = 2,
-    margin: float = 0.05,
-    approach_nodes: int = 3,
-    ground: float | None = None,
-    max_rate: float | None = None,
-    check_hz: float = 1000.0,
-    max_iter: int = 1500,
-    vehicle: Vehicle | None = None,
-    verbose: bool = False,
-    refine: int = 2,
-    initial_yaw_deg: float = 0.0,
-    heading_tol_deg: float = 0.0,
-    warm_stretch: float | None = None,
+    course: Course, *, layout: str = "standard", heading: str = "free", warm_start=None,
+    nodes_per_segment: int = 20, tube_nodes: int = 2, margin: float = 0.05,
+    approach_nodes: int = 3, ground: float | None = None, max_rate: float | None = None,
+    check_hz: float = 1000.0, max_iter: int = 1500, vehicle: Vehicle | None = None,
+    verbose: bool = False, refine: int = 2, initial_yaw_deg: float = 0.0,
+    heading_tol_deg: float = 0.0, warm_stretch: float | None = None,
     min_planar_speed: float = 1.0,
 ) -> OptimalResult:
     """Solve the full-model time-optimal lap from one warm start (see module docstring).
@@ -292,148 +567,28 @@ def solve_time_optimal(
             start is), else 1.
     """
     ca = require_casadi()
-    if heading not in ("free", "fixed", "velocity"):
-        raise ValueError(f"heading must be 'free', 'fixed' or 'velocity' (got {heading!r})")
-    if not 0.0 <= heading_tol_deg < 90.0:
-        raise ValueError(f"heading_tol_deg must be in [0, 90) (got {heading_tol_deg})")
-    if not (np.isfinite(min_planar_speed) and min_planar_speed >= 0.0):
-        raise ValueError(f"min_planar_speed must be >= 0 m/s (got {min_planar_speed})")
-    if warm_stretch is None:
-        warm_stretch = 1.6 if heading == "velocity" else 1.0
-    if not warm_stretch >= 1.0:
-        raise ValueError(f"warm_stretch must be >= 1 (got {warm_stretch})")
+    warm_stretch = _checked_warm_stretch(heading, heading_tol_deg, min_planar_speed, warm_stretch)
     t_start = time.perf_counter()
     veh = vehicle or load_vehicle(layout)
-    segs = _segments(course)
-    seg_nodes = []
-    for kind, _ in segs:
-        seg_nodes.append(tube_nodes if kind in ("plane", "exit") else nodes_per_segment)
+    seg_nodes = _grid(course, nodes_per_segment, tube_nodes)
     if warm_start is None:
-        from planners.planner import PlanOptions, plan
-
-        warm_start = plan(course, PlanOptions(layout=veh.layout.name)).trajectory
-    seg_t0, pos0, vel0, quat0, om0, thr0 = _warm_from_trajectory(
-        warm_start, course, veh, seg_nodes, heading=heading, stretch=warm_stretch)
-    if initial_yaw_deg:  # turn every warm-start attitude about its own b3
-        turn = Rotation.from_euler("z", initial_yaw_deg, degrees=True)
-        quat0 = (Rotation.from_quat(quat0, scalar_first=True) * turn).as_quat(scalar_first=True)
+        warm_start = _planned_warm_start(course, veh)
+    guess = _warm_guess(warm_start, course, veh, seg_nodes, heading=heading,
+                        stretch=warm_stretch, initial_yaw_deg=initial_yaw_deg)
     t_warm = time.perf_counter() - t_start
-
-    # the core's symbolic twin of the vehicle (quadrace_env.symbolic, tested against numpy)
-    rk4 = rk4_function(dynamics_function(veh))
-
-    opti = ca.Opti()
-    n_total = sum(seg_nodes)
-    xs = opti.variable(13, n_total + 1)
-    us = opti.variable(4, n_total)
-    ts = opti.variable(len(segs))
-    opti.minimize(ca.sum1(ts))
-    opti.subject_to(ts >= 0.02)
-    opti.subject_to(opti.bounded(veh.thrust_min, ca.vec(us), veh.thrust_max))
-    k = 0
-    r_in = {gi: gate.inner_radius - margin for gi, gate in enumerate(course.gates)}
-    for si, ((kind, gi), n) in enumerate(zip(segs, seg_nodes, strict=True)):
-        dt = ts[si] / n
-        for j in range(n):
-            xk = xs[:, k]
-            # two RK4 sub-steps per interval
-            mid = rk4(xk, us[:, k], dt / 2)
-            opti.subject_to(xs[:, k + 1] == rk4(mid, us[:, k], dt / 2))
-            if kind in ("plane", "exit") and j > 0:
-                gate = course.gates[gi]
-                loc = _local(ca, gate, xs[0:3, k])
-                opti.subject_to(loc[1] ** 2 + loc[2] ** 2 <= r_in[gi] ** 2)
-            if kind in ("entry", "finish") and j > 0:
-                # approach: the last nodes before a gate's entry face stay in front of it, and
-                # the first nodes after the previous gate's exit face stay behind that one, so
-                # no chord between nodes can cut through a tube wall near the gate
-                if kind == "entry" and j >= n - approach_nodes:
-                    gate = course.gates[gi]
-                    loc = _local(ca, gate, xs[0:3, k])
-                    opti.subject_to(loc[0] <= -0.5 * gate.length - margin)
-                prev = gi - 1 if kind == "entry" else len(course.gates) - 1
-                if prev >= 0 and j <= approach_nodes:
-                    gate = course.gates[prev]
-                    loc = _local(ca, gate, xs[0:3, k])
-                    opti.subject_to(loc[0] >= 0.5 * gate.length + margin)
-            k += 1
-        if kind != "finish":
-            gate = course.gates[gi]
-            loc = _local(ca, gate, xs[0:3, k])
-            target = _face(kind, gate)
-            opti.subject_to(loc[0] == target)
-            opti.subject_to(loc[1] ** 2 + loc[2] ** 2 <= r_in[gi] ** 2)
-    opti.subject_to(xs[0:3, 0] == ca.DM(course.start.position))
-    v_start = np.nan_to_num(course.start.velocity, nan=0.0)
-    opti.subject_to(xs[3:6, 0] == ca.DM(v_start))
-    if heading == "fixed":
-        opti.subject_to(xs[6:10, 0] == ca.DM([1.0, 0.0, 0.0, 0.0]))
-    else:  # level at the start, yaw free
-        opti.subject_to(xs[7:9, 0] == 0)
-        opti.subject_to(ca.sumsqr(xs[6:10, 0]) == 1)
-    opti.subject_to(xs[10:13, 0] == 0)
-    opti.subject_to(xs[0:3, n_total] == ca.DM(course.finish.position))
-    fin_v = course.finish.velocity
-    for a in range(3):
-        if np.isfinite(fin_v[a]):
-            opti.subject_to(xs[3 + a, n_total] == fin_v[a])
-    if heading == "velocity":
-        for kk in range(1, n_total + 1):
-            # the planar speed along the heading stays >= min_planar_speed (ramped up over the
-            # first SPEED_RAMP seconds from the start): at v_h = 0 the velocity's direction is
-            # undefined and the rows below would let the vehicle stop and turn on the spot,
-            # which the thesis's heading (eq. 5.17, continuous in time) cannot do
-            lo = min_planar_speed
-            if kk < seg_nodes[0]:  # t_k = ts[0] kk / n_0 inside the first segment
-                lo = lo * ca.fmin(1.0, ts[0] * kk / seg_nodes[0] / SPEED_RAMP)
-            for row in _heading_rows(xs[6:10, kk], xs[3:6, kk], heading_tol_deg, lo):
-                opti.subject_to(row)
-    if heading == "fixed":
-        for kk in range(n_total + 1):
-            qk = xs[6:10, kk]
-            # b2 . e1 = R[0, 1] = 2 (x y - w z) = 0
-            opti.subject_to(2 * (qk[1] * qk[2] - qk[0] * qk[3]) == 0)
-    for sph in course.obstacles:  # every node outside each sphere (2.1.6), by the margin
-        keep = (sph.radius + margin) ** 2
-        for kk in range(1, n_total):
-            opti.subject_to(ca.sumsqr(xs[0:3, kk] - ca.DM(sph.centre)) >= keep)
-    if ground is not None:
-        opti.subject_to(xs[2, :] <= ground)
-    if max_rate is not None:
-        opti.subject_to(opti.bounded(-max_rate, ca.vec(xs[10:13, :]), max_rate))
-    opti.set_initial(xs, np.vstack([pos0.T, vel0.T, quat0.T, om0.T]))
-    opti.set_initial(us, thr0.T)
-    opti.set_initial(ts, seg_t0)
-    opti.solver("ipopt", {"print_time": False},
-                {"max_iter": max_iter, "print_level": 5 if verbose else 0, "tol": 1e-6,
-                 "acceptable_tol": 1e-4, "mu_strategy": "adaptive"})
+    nlp = _build_nlp(ca, course, veh, seg_nodes, heading=heading, margin=margin,
+                     approach_nodes=approach_nodes, ground=ground, max_rate=max_rate,
+                     heading_tol_deg=heading_tol_deg, min_planar_speed=min_planar_speed)
+    _start_solver(nlp, guess, max_iter, verbose)
     t_solve0 = time.perf_counter()
     try:
-        sol = opti.solve()
-        status = "solved"
-        stats = sol.stats()
-        get = sol.value
+        sol = nlp.opti.solve()
     except RuntimeError:
-        stats = opti.stats()
-        return OptimalResult(str(stats.get("return_status", "failed")), np.nan,
-                             _point_mass(course, veh, pos0, vel0, seg_t0, seg_nodes, margin, ca),
-                             np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 4)),
-                             np.zeros((0, 3)), np.zeros((0, 4)), int(stats.get("iter_count", 0)),
-                             time.perf_counter() - t_start, t_warm,
-                             time.perf_counter() - t_solve0)
+        return _failed_result(ca, nlp.opti.stats(), course, veh, guess, seg_nodes, margin,
+                              t_start, t_warm, t_solve0)
     t_solve = time.perf_counter() - t_solve0
-    xv = np.asarray(get(xs))
-    uv = np.asarray(get(us))
-    tv = np.asarray(get(ts)).ravel()
-    times = [np.zeros(1)]
-    acc_t = 0.0
-    for tseg, n in zip(tv, seg_nodes, strict=True):
-        times.append(acc_t + tseg * np.arange(1, n + 1) / n)
-        acc_t += tseg
-    t_nodes = np.concatenate(times)
-    quat = xv[6:10].T / np.linalg.norm(xv[6:10].T, axis=1, keepdims=True)
+    tv, t_nodes, xv, uv = _read_solution(sol, nlp, seg_nodes)
     check = _verify(course, veh, t_nodes, xv, uv.T, check_hz)
-    status = "verified" if check["ok"] else "unverified"
     if not check["ok"] and refine > 0:
         finer = solve_time_optimal(
             course, layout=layout, heading=heading, warm_start=warm_start,
@@ -444,10 +599,12 @@ def solve_time_optimal(
             heading_tol_deg=heading_tol_deg, warm_stretch=warm_stretch,
             min_planar_speed=min_planar_speed)
         return replace(finer, wall_time=time.perf_counter() - t_start)
-    pm_time = _point_mass(course, veh, pos0, vel0, seg_t0, seg_nodes, margin, ca)
-    return OptimalResult(status, float(tv.sum()), pm_time, t_nodes, xv[0:3].T, xv[3:6].T, quat,
-                         xv[10:13].T, uv.T, int(stats.get("iter_count", 0)),
-                         time.perf_counter() - t_start, t_warm, t_solve, check)
+    pm_time = _point_mass(course, veh, guess.pos, guess.vel, guess.seg_t, seg_nodes, margin, ca)
+    quat = xv[6:10].T / np.linalg.norm(xv[6:10].T, axis=1, keepdims=True)
+    return OptimalResult("verified" if check["ok"] else "unverified", float(tv.sum()), pm_time,
+                         t_nodes, xv[0:3].T, xv[3:6].T, quat, xv[10:13].T, uv.T,
+                         int(sol.stats().get("iter_count", 0)), time.perf_counter() - t_start,
+                         t_warm, t_solve, check)
 
 
 def _verify(course: Course, veh: Vehicle, t_nodes, xv, thrusts, check_hz: float) -> dict:
@@ -526,9 +683,7 @@ def solve_multistart(course: Course, *, initial_yaws_deg: tuple[float, ...] = (0
     """
     veh = kw.pop("vehicle", None) or load_vehicle(layout)
     if warm_start is None:
-        from planners.planner import PlanOptions, plan
-
-        warm_start = plan(course, PlanOptions(layout=veh.layout.name)).trajectory
+        warm_start = _planned_warm_start(course, veh)
     t0 = time.perf_counter()
     results, starts = [], []
     for yaw in initial_yaws_deg:
