@@ -1,4 +1,4 @@
-"""Training throughput: env steps per second of stable-baselines3's PPO loop (rollout + update).
+"""Training throughput: env steps per second of a PPO loop (rollout + update), SB3's or the lean one.
 
 The goal is 200 k env steps per second of training; the environments alone run faster
 (``bench_envs.py``), so this says where the rest of the loop's time goes. For each env and
@@ -15,12 +15,16 @@ more and splits the wall time by timing inside the loop (no profiler):
 * ``update``: PPO's ``train()`` (``n_epochs`` passes of minibatch gradient steps);
 * ``other``: the rest (rollout buffer, tensor conversions, the loop's per-member Python).
 
+``--loop lean`` times :class:`train.lean_ppo.LeanPPO` instead: the same algorithm on the native
+batched env's arrays (no adapter, no wrappers; its own observation and reward normalisation,
+counted in ``policy``), split by its own clock into ``env``, ``policy``, ``update`` and ``other``.
+
 The policy is the freshly initialised one (Gaussian actions with unit standard deviation,
 clipped), so members crash and reset as early in training. Usage::
 
-    python benchmarks/bench_ppo.py [--sizes 1024 4096 16384] [--envs Race-v0 Track-v0]
-        [--iterations 2] [--warmup 1] [--n-steps 128] [--batch-size 8192] [--epochs 5]
-        [--net-arch 128 128] [--threads N] [--seed 0] [--json F]
+    python benchmarks/bench_ppo.py [--loop sb3|lean] [--sizes 1024 4096 16384]
+        [--envs Race-v0 Track-v0] [--iterations 2] [--warmup 1] [--n-steps 128]
+        [--batch-size 8192] [--epochs 5] [--net-arch 128 128] [--threads N] [--seed 0] [--json F]
 """
 
 from __future__ import annotations
@@ -174,12 +178,51 @@ def measure(env: str, n: int, *, n_steps: int, batch_size: int, epochs: int,
     }
 
 
+def measure_lean(env: str, n: int, *, n_steps: int, batch_size: int, epochs: int,
+                 net_arch: list[int], iterations: int, warmup: int, seed: int) -> dict:
+    """One row of the lean loop: the native vector env and :class:`train.lean_ppo.LeanPPO`."""
+    import gymnasium as gym
+
+    from train.lean_ppo import LeanPPO, LeanPPOConfig
+
+    venv = gym.make_vec(f"quadrace/{env}", num_envs=n, vectorization_mode="vector_entry_point",
+                        **ENV_KW[env])
+    per_iteration = n * n_steps
+    batch = min(batch_size, per_iteration)
+    learner = LeanPPO(venv, LeanPPOConfig(n_steps=n_steps, epochs=epochs, minibatch=batch,
+                                          net_arch=tuple(net_arch)), seed=seed)
+    try:
+        if warmup:
+            learner.learn(warmup * per_iteration)
+        learner.clock.spent.clear()
+        t0 = time.perf_counter()
+        learner.learn(iterations * per_iteration)
+        wall = time.perf_counter() - t0
+    finally:
+        venv.close()
+    s = learner.clock.spent
+    steps = iterations * per_iteration
+    spent = {k: s.get(k, 0.0) for k in ("env", "policy", "update")}
+    spent["other"] = wall - sum(spent.values())
+    return {
+        "env": env, "envs": n, "steps_per_iteration": per_iteration, "batch_size": batch,
+        "iterations": iterations, "steps": steps, "wall_s": wall,
+        "steps_per_s": steps / wall, "of_goal": steps / wall / GOAL,
+        "shares": {k: v / wall for k, v in spent.items()},
+        "env_layers": {"native": spent["env"] / wall, "adapter": 0.0, "wrappers": 0.0},
+        "env_only_steps_per_s": steps / spent["env"] if spent["env"] else None,
+        "seconds": spent, "load_average_after": os.getloadavg()[0],
+    }
+
+
 def _fmt(v: float | None) -> str:
     return "-" if v is None else f"{v:,.0f}"
 
 
 def main(argv: list[str] | None = None) -> dict:
     parser = ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--loop", choices=["sb3", "lean"], default="sb3",
+                        help="stable-baselines3's PPO (as train fit) or train.lean_ppo.LeanPPO")
     parser.add_argument("--sizes", type=at_least(1), nargs="+", default=[1024, 4096, 16384],
                         help="numbers of envs (the batch of each env step)")
     parser.add_argument("--envs", nargs="+", default=["Race-v0", "Track-v0"],
@@ -216,23 +259,28 @@ def main(argv: list[str] | None = None) -> dict:
     settings = {"n_steps": args.n_steps, "batch_size": args.batch_size, "n_epochs": args.epochs,
                 "net_arch": {"pi": args.net_arch, "vf": args.net_arch}, "device": "cpu",
                 "iterations": args.iterations, "warmup": args.warmup, "seed": args.seed,
-                "normalize": "VecNormalize obs + reward (as the train configs)",
+                "loop": args.loop,
+                "normalize": "VecNormalize obs + reward (as the train configs)"
+                if args.loop == "sb3" else "LeanPPO's own obs + reward normalisation",
                 "env_kwargs": {e: ENV_KW[e] for e in args.envs}}
     print(f"machine: {machine['cpus']} CPUs ({machine['cpus_usable']} usable), load average "
           f"{' '.join(f'{x:.2f}' for x in load_start)} at the start; torch "
           f"{torch.__version__}, {machine['torch_threads']} threads "
           f"({machine['torch_interop_threads']} inter-op); numba {kernels.THREADING}, "
           f"{machine['numba_threads']} threads", flush=True)
-    print(f"settings: n_steps {args.n_steps}, batch_size {args.batch_size} (capped at envs x "
-          f"n_steps), n_epochs {args.epochs}, net arch pi {args.net_arch} vf {args.net_arch}, "
+    print(f"settings: loop {args.loop}, n_steps {args.n_steps}, batch_size {args.batch_size} "
+          f"(capped at envs x n_steps), n_epochs {args.epochs}, net arch pi {args.net_arch} vf "
+          f"{args.net_arch}, "
           f"{args.warmup} warm-up + {args.iterations} timed iterations, seed {args.seed}, "
-          "VecMonitor + VecNormalize(obs, reward)", flush=True)
+          + ("VecMonitor + VecNormalize(obs, reward)" if args.loop == "sb3"
+             else "the native env, LeanPPO's own normalisation"), flush=True)
     rows = []
     try:
         for env in args.envs:
             for n in args.sizes:
                 print(f"{env} {n} envs ...", flush=True)
-                rows.append(measure(env, n, n_steps=args.n_steps, batch_size=args.batch_size,
+                run = measure if args.loop == "sb3" else measure_lean
+                rows.append(run(env, n, n_steps=args.n_steps, batch_size=args.batch_size,
                                     epochs=args.epochs, net_arch=args.net_arch,
                                     iterations=args.iterations, warmup=args.warmup,
                                     seed=args.seed))

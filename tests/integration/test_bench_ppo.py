@@ -17,11 +17,13 @@ def bench():
     return module
 
 
-def test_a_tiny_run_splits_its_wall_time_into_shares(bench, tmp_path):
+@pytest.mark.parametrize("loop", ["sb3", "lean"])
+def test_a_tiny_run_splits_its_wall_time_into_shares(bench, tmp_path, loop):
     import torch
 
     threads = torch.get_num_threads()
-    out = bench.main(["--sizes", "8", "--n-steps", "8", "--iterations", "1", "--envs", "Race-v0",
+    out = bench.main(["--loop", loop, "--sizes", "8", "--n-steps", "8", "--iterations", "1",
+                      "--envs", "Race-v0",
                       "--batch-size", "32", "--epochs", "1", "--net-arch", "16",
                       "--threads", "1", "--json", str(tmp_path / "ppo.json")])
     assert torch.get_num_threads() == threads  # the process's setting is put back

@@ -1,0 +1,360 @@
+"""A lean PPO loop on the native batched vector env: thousands of envs, arrays end to end.
+
+At 1024-16384 envs on two cores, stable-baselines3's PPO is held back by its loop, not by the
+env: one info dict per env and step through its ``VecEnv`` adapter, and a generic update
+(``docs/results.md``, PPO loop throughput). This loop is the same algorithm (clipped PPO,
+Schulman et al. 2017; GAE(lambda); a Gaussian policy with a state-independent log std, actions
+clipped to the env's box; observations and rewards normalised as SB3's ``VecNormalize`` does,
+with SB3's ``RunningMeanStd``), but it reads the native env's batched arrays: rewards,
+``terminated``, ``truncated`` and the same-step autoreset's ``final_obs`` (a truncated member's
+value is bootstrapped from its last observation). Every random draw comes from the seed.
+
+    learner = LeanPPO(gym.make_vec("quadrace/Race-v0", num_envs=4096), LeanPPOConfig(), seed=0)
+    history = learner.learn(total_steps=10_000_000)
+
+:attr:`LeanPPO.clock` splits the wall time into ``env``, ``policy`` (rollout forward passes),
+``update`` and the rest (``benchmarks/bench_ppo.py --loop lean``).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+from stable_baselines3.common.running_mean_std import RunningMeanStd
+from torch import nn
+
+__all__ = ["LeanPPOConfig", "LeanPPO", "ActorCritic", "PhaseClock", "gae"]
+
+
+@dataclass(frozen=True)
+class LeanPPOConfig:
+    """Hyper-parameters.
+
+    ``n_steps`` steps of every member per rollout; ``epochs`` passes over the rollout per
+    update, in minibatches of ``minibatch`` samples (the last one may be smaller); ``net_arch``
+    hidden layers of each of the two networks (tanh). The rollout, epoch and minibatch
+    defaults are for thousands of envs (a 4096-env rollout of 32 steps is 131,072 samples, 32
+    gradient steps per epoch); the rest are SB3's PPO defaults.
+    """
+
+    n_steps: int = 32
+    epochs: int = 1
+    minibatch: int = 4096
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    net_arch: tuple[int, ...] = (64, 64)
+    log_std_init: float = 0.0
+    normalize_obs: bool = True
+    normalize_reward: bool = True
+    clip_obs: float = 10.0
+    clip_reward: float = 10.0
+
+    def __post_init__(self):
+        for name in ("n_steps", "epochs", "minibatch"):
+            v = getattr(self, name)
+            least = 2 if name == "minibatch" else 1  # a one-sample batch has no advantage std
+            if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < least:
+                raise ValueError(f"LeanPPOConfig.{name} must be an integer >= {least} "
+                                 f"(got {v!r})")
+        for name in ("gamma", "gae_lambda"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"LeanPPOConfig.{name} must be in [0, 1] "
+                                 f"(got {getattr(self, name)!r})")
+        if not (self.learning_rate > 0 and self.clip_range > 0):
+            raise ValueError("LeanPPOConfig.learning_rate and clip_range must be > 0")
+        if not self.net_arch or any(int(h) < 1 for h in self.net_arch):
+            raise ValueError(f"LeanPPOConfig.net_arch must list hidden sizes >= 1 "
+                             f"(got {self.net_arch!r})")
+
+
+def gae(rewards: np.ndarray, values: np.ndarray, next_values: np.ndarray,
+        terminated: np.ndarray, done: np.ndarray, *, gamma: float, lam: float
+        ) -> tuple[np.ndarray, np.ndarray]:
+    """Generalised advantage estimates and returns, ``(T, N)`` arrays.
+
+    ``next_values[t]`` is the value of the state after step ``t`` (for a member whose episode
+    ended there, of its last observation); ``terminated`` zeroes that bootstrap, ``done``
+    (terminated or truncated) stops the recursion at the episode's end:
+    ``delta_t = r_t + gamma (1 - term_t) V'_t - V_t``,
+    ``A_t = delta_t + gamma lam (1 - done_t) A_{t+1}``; returns ``A + V``.
+    """
+    delta = rewards + gamma * (1.0 - terminated) * next_values - values
+    adv = np.zeros_like(delta)
+    carry = np.zeros(delta.shape[1:], dtype=delta.dtype)
+    for t in range(delta.shape[0] - 1, -1, -1):
+        carry = delta[t] + gamma * lam * (1.0 - done[t]) * carry
+        adv[t] = carry
+    return adv, adv + values
+
+
+def _mlp(sizes: list[int], out_gain: float) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        lin = nn.Linear(sizes[i], sizes[i + 1])
+        last = i == len(sizes) - 2
+        nn.init.orthogonal_(lin.weight, out_gain if last else np.sqrt(2.0))
+        nn.init.zeros_(lin.bias)
+        layers += [lin] if last else [lin, nn.Tanh()]
+    return nn.Sequential(*layers)
+
+
+class ActorCritic(nn.Module):
+    """Separate tanh MLPs for the action mean and the value; a learnt log std per action."""
+
+    def __init__(self, obs_dim: int, act_dim: int, net_arch: tuple[int, ...],
+                 log_std_init: float):
+        super().__init__()
+        hidden = [int(h) for h in net_arch]
+        self.pi = _mlp([obs_dim, *hidden, act_dim], 0.01)
+        self.vf = _mlp([obs_dim, *hidden, 1], 1.0)
+        self.log_std = nn.Parameter(torch.full((act_dim,), float(log_std_init)))
+
+    def value(self, obs: torch.Tensor) -> torch.Tensor:
+        """``(B,)`` state values."""
+        return self.vf(obs)[:, 0]
+
+    def dist(self, obs: torch.Tensor) -> torch.distributions.Normal:
+        """The Gaussian over actions (before the env's clipping)."""
+        return torch.distributions.Normal(self.pi(obs), self.log_std.exp())
+
+
+@dataclass
+class PhaseClock:
+    """Wall time per phase of the loop, seconds (``env``, ``policy``, ``update``, ``other``)."""
+
+    spent: dict[str, float] = field(default_factory=dict)
+
+    def add(self, key: str, t0: float) -> float:
+        """Add the time since ``t0`` to ``key``; return now (the next phase's start)."""
+        now = time.perf_counter()
+        self.spent[key] = self.spent.get(key, 0.0) + now - t0
+        return now
+
+
+class LeanPPO:
+    """Clipped PPO on a native batched ``VectorEnv`` (module docstring).
+
+    Args:
+        env: a ``gymnasium.vector.VectorEnv`` with same-step autoreset and ``final_obs`` in its
+            infos (the QuadRace vector envs), Box observations and actions.
+        config: :class:`LeanPPOConfig`.
+        seed: seeds the env's reset, torch's generator for the weights and the action noise,
+            and the minibatch shuffles.
+    """
+
+    def __init__(self, env, config: LeanPPOConfig | None = None, *, seed: int = 0):
+        self.env, self.config, self.seed = env, config or LeanPPOConfig(), int(seed)
+        cfg = self.config
+        self.num_envs = int(env.num_envs)
+        obs_dim = int(np.prod(env.single_observation_space.shape))
+        act_space = env.single_action_space
+        self.act_low = torch.as_tensor(act_space.low, dtype=torch.float32)
+        self.act_high = torch.as_tensor(act_space.high, dtype=torch.float32)
+        self.gen = torch.Generator().manual_seed(self.seed)
+        self.rng = np.random.default_rng(self.seed)
+        with torch.random.fork_rng():  # the weights from the seed, not from the global RNG
+            torch.manual_seed(self.seed)
+            self.net = ActorCritic(obs_dim, int(np.prod(act_space.shape)), cfg.net_arch,
+                                   cfg.log_std_init)
+        self.opt = torch.optim.Adam(self.net.parameters(), lr=cfg.learning_rate, eps=1e-5)
+        self.obs_rms = RunningMeanStd(shape=(obs_dim,))
+        self.ret_rms = RunningMeanStd(shape=())
+        self.returns = np.zeros(self.num_envs)
+        self.episode_returns = np.zeros(self.num_envs)
+        self.clock = PhaseClock()
+        self.steps = 0
+        self._obs: np.ndarray | None = None  # the members' observations now (raw)
+        self._x: torch.Tensor | None = None  # and normalised, as counted into obs_rms
+
+    def normalise(self, obs: np.ndarray, *, update: bool = False) -> torch.Tensor:
+        """Observations as the networks see them (running mean/std, clipped)."""
+        obs = np.asarray(obs, dtype=np.float64)
+        obs = obs.reshape(1 if obs.ndim == 1 else obs.shape[0], -1)
+        if not self.config.normalize_obs:
+            return torch.as_tensor(obs, dtype=torch.float32)
+        if update:
+            self.obs_rms.update(obs)
+        z = (obs - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + 1e-8)
+        c = self.config.clip_obs
+        return torch.as_tensor(np.clip(z, -c, c), dtype=torch.float32)
+
+    def _scale_rewards(self, reward: np.ndarray, done: np.ndarray) -> np.ndarray:
+        """Rewards over the running std of the discounted return (as ``VecNormalize``)."""
+        if not self.config.normalize_reward:
+            return reward
+        self.returns = self.returns * self.config.gamma + reward
+        self.ret_rms.update(self.returns)
+        self.returns[done] = 0.0
+        c = self.config.clip_reward
+        return np.clip(reward / np.sqrt(self.ret_rms.var + 1e-8), -c, c)
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, *, deterministic: bool = True) -> np.ndarray:
+        """Actions for raw ``(B, ...)`` observations, clipped to the env's box.
+
+        The mean, or a sample drawn from the learner's seeded generator.
+        """
+        d = self.net.dist(self.normalise(obs))
+        a = d.mean if deterministic else d.mean + d.stddev * torch.randn(d.mean.shape,
+                                                                         generator=self.gen)
+        return torch.clamp(a, self.act_low, self.act_high).numpy()
+
+    def rollout(self) -> dict:
+        """``n_steps`` steps of every member; the batch for :meth:`update` and episode stats."""
+        cfg, n = self.config, self.num_envs
+        if self._obs is None:
+            self._obs, _ = self.env.reset(seed=self.seed)
+            self._x = self.normalise(self._obs, update=True)
+        shape = (cfg.n_steps, n)
+        obs_b, act_b, logp_b = [], [], []
+        val_b, next_b = np.zeros(shape), np.zeros(shape)
+        rew_b, term_b, done_b = np.zeros(shape), np.zeros(shape), np.zeros(shape)
+        finished: list[float] = []
+        t = time.perf_counter()
+        x = self._x
+        for k in range(cfg.n_steps):
+            with torch.no_grad():
+                d = self.net.dist(x)
+                a = d.mean + d.stddev * torch.randn(d.mean.shape, generator=self.gen)
+                logp_b.append(d.log_prob(a).sum(-1))
+                val_b[k] = self.net.value(x).numpy()
+            obs_b.append(x)
+            act_b.append(a)
+            t = self.clock.add("policy", t)
+            obs, reward, terminated, truncated, info = self.env.step(
+                torch.clamp(a, self.act_low, self.act_high).numpy())
+            t = self.clock.add("env", t)
+            done = terminated | truncated
+            reward = np.asarray(reward, dtype=np.float64)
+            self.episode_returns += reward
+            finished += self.episode_returns[done].tolist()
+            self.episode_returns[done] = 0.0
+            rew_b[k] = self._scale_rewards(reward, done)
+            term_b[k], done_b[k] = terminated, done
+            x = self.normalise(obs, update=True)
+            with torch.no_grad():
+                nxt = self.net.value(x).numpy()
+                trunc = truncated & ~terminated
+                if trunc.any():  # the time limit: bootstrap from the member's last observation
+                    nxt = nxt.copy()
+                    nxt[trunc] = self.net.value(self.normalise(info["final_obs"][trunc])).numpy()
+            next_b[k] = nxt
+            t = self.clock.add("policy", t)
+            self._obs, self._x = obs, x
+        self.steps += cfg.n_steps * n
+        adv, ret = gae(rew_b, val_b, next_b, term_b, done_b, gamma=cfg.gamma,
+                       lam=cfg.gae_lambda)
+        self.clock.add("other", t)
+        return {"obs": torch.cat(obs_b), "actions": torch.cat(act_b),
+                "logp": torch.cat(logp_b), "advantages": torch.as_tensor(adv.ravel(),
+                                                                         dtype=torch.float32),
+                "returns": torch.as_tensor(ret.ravel(), dtype=torch.float32),
+                "episode_returns": finished}
+
+    def update(self, batch: dict) -> dict:
+        """``epochs`` passes of clipped-PPO minibatch steps over ``batch``; the mean losses."""
+        cfg = self.config
+        t = time.perf_counter()
+        size = batch["obs"].shape[0]
+        mb = min(cfg.minibatch, size)
+        stats = {"policy_loss": [], "value_loss": [], "entropy": [], "clip_fraction": [],
+                 "approx_kl": []}
+        for _ in range(cfg.epochs):
+            order = torch.as_tensor(self.rng.permutation(size))
+            for start in range(0, size, mb):
+                idx = order[start:start + mb]
+                if idx.numel() < 2:  # a last minibatch of one sample has no advantage std
+                    continue
+                obs, act = batch["obs"][idx], batch["actions"][idx]
+                adv = batch["advantages"][idx]
+                adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+                d = self.net.dist(obs)
+                logp = d.log_prob(act).sum(-1)
+                ratio = torch.exp(logp - batch["logp"][idx])
+                pg = -torch.min(adv * ratio, adv * torch.clamp(ratio, 1 - cfg.clip_range,
+                                                               1 + cfg.clip_range)).mean()
+                v_loss = ((self.net.value(obs) - batch["returns"][idx]) ** 2).mean()
+                entropy = d.entropy().sum(-1).mean()
+                loss = pg + cfg.vf_coef * v_loss - cfg.ent_coef * entropy
+                self.opt.zero_grad(set_to_none=True)
+                loss.backward()
+                nn.utils.clip_grad_norm_(self.net.parameters(), cfg.max_grad_norm)
+                self.opt.step()
+                with torch.no_grad():
+                    log_ratio = logp - batch["logp"][idx]
+                    stats["approx_kl"].append(float(((ratio - 1) - log_ratio).mean()))
+                    stats["clip_fraction"].append(
+                        float(((ratio - 1).abs() > cfg.clip_range).float().mean()))
+                stats["policy_loss"].append(pg.item())
+                stats["value_loss"].append(v_loss.item())
+                stats["entropy"].append(entropy.item())
+        self.clock.add("update", t)
+        return {k: float(np.mean(v)) for k, v in stats.items()}
+
+    def learn(self, total_steps: int,
+              on_iteration: Callable[[LeanPPO, dict], None] | None = None) -> list[dict]:
+        """Rollouts and updates until ``total_steps`` env steps; one history row per iteration.
+
+        ``on_iteration(learner, row)`` runs after each update (progress, checkpoints,
+        evaluation).
+        """
+        if isinstance(total_steps, bool) or not isinstance(total_steps, int) or total_steps < 1:
+            raise ValueError(f"total_steps must be an integer >= 1 (got {total_steps!r})")
+        history = []
+        t0 = time.perf_counter()
+        target = self.steps + total_steps
+        while self.steps < target:
+            batch = self.rollout()
+            ended = batch["episode_returns"]
+            row = {"steps": self.steps, "episodes": len(ended),
+                   "episode_return": float(np.mean(ended)) if ended else None,
+                   **self.update(batch),
+                   "wall_s": time.perf_counter() - t0}
+            history.append(row)
+            if on_iteration is not None:
+                on_iteration(self, row)
+        return history
+
+    def state(self) -> dict:
+        """What a later :meth:`load_state` needs to go on (``torch.save``-able).
+
+        Weights, optimiser, normalisers, generators and counters; it loads with
+        ``torch.load(..., weights_only=True)``. The env's own state is not in it: a resumed
+        learner starts its next rollout from a fresh reset of the env seeded ``seed + steps``.
+        """
+        def rms(r: RunningMeanStd) -> dict:
+            return {"mean": torch.as_tensor(r.mean), "var": torch.as_tensor(r.var),
+                    "count": float(r.count)}
+
+        return {"net": self.net.state_dict(), "opt": self.opt.state_dict(),
+                "obs_rms": rms(self.obs_rms), "ret_rms": rms(self.ret_rms),
+                "returns": torch.as_tensor(self.returns), "gen": self.gen.get_state(),
+                "rng": self.rng.bit_generator.state, "steps": self.steps,
+                "config": asdict(self.config)}
+
+    def load_state(self, state: dict) -> None:
+        """Go on from :meth:`state` (same config; the env is reset at the next rollout)."""
+        if state["config"] != asdict(self.config):
+            raise ValueError("load_state: the saved LeanPPOConfig differs from this learner's; "
+                             "make the learner with the saved config")
+        self.net.load_state_dict(state["net"])
+        self.opt.load_state_dict(state["opt"])
+        for r, saved in ((self.obs_rms, state["obs_rms"]), (self.ret_rms, state["ret_rms"])):
+            r.mean, r.var = saved["mean"].numpy().copy(), saved["var"].numpy().copy()
+            r.count = saved["count"]
+        self.gen.set_state(state["gen"])
+        self.rng.bit_generator.state = state["rng"]
+        self.steps = int(state["steps"])
+        self.returns = state["returns"].numpy().copy()
+        self.episode_returns = np.zeros(self.num_envs)
+        self._obs, _ = self.env.reset(seed=self.seed + self.steps)
+        self._x = self.normalise(self._obs, update=True)
