@@ -5,8 +5,9 @@ The controller runs at ``control_hz`` and its rotor commands are held over the s
 (the compiled RK4 kernels, the batch axes flattened to members). The controller sees a
 measurement: the state ``latency`` seconds ago plus Gaussian position/velocity noise from the
 generator passed in. Disturbance forces and moments are evaluated at every simulation step. A
-member that diverges (non-finite or runaway state, or a non-finite rotor command) is marked
-crashed and frozen; one that enters a gate's
+member whose state diverges (non-finite or runaway) keeps its last finite state for that step,
+and one whose rotor command is not finite holds hover thrust for that period; both are marked
+diverged and crashed. One that enters a gate's
 collision region or a spherical obstacle anywhere along a control step's chord, or leaves the
 course box, is marked crashed too (and keeps flying, so the log stays rectangular). That is the
 environments' crash rule, the same compiled pass (:class:`~quadrace_env.course_events.
@@ -117,7 +118,7 @@ def simulate(
     """Fly ``reference`` with ``controller`` on :class:`BatchedSim` (see module docstring)."""
     if sim_hz <= 0 or control_hz <= 0:
         raise ValueError("sim_hz and control_hz must be > 0")
-    substeps(sim_hz, control_hz)
+    substeps(sim_hz, control_hz)  # before the reference is evaluated
     if latency < 0 or position_noise < 0 or velocity_noise < 0:
         raise ValueError("latency and noise levels must be >= 0")
     if (position_noise or velocity_noise) and rng is None:
@@ -128,6 +129,9 @@ def simulate(
     s = state if state is not None else initial_state(reference, vehicle=vehicle,
                                                       batch_shape=batch_shape)
     members = int(np.prod(batch_shape)) if batch_shape else 1
+    if state is not None and state.batch_shape != tuple(batch_shape):
+        raise ValueError(f"state has batch shape {state.batch_shape} but batch_shape is "
+                         f"{tuple(batch_shape)}; pass batch_shape=state.batch_shape")
     if disturbance is not None:
         disturbance.reset(rng if rng is not None else np.random.default_rng(0), batch_shape)
     sim = BatchedSim(members, vehicle=vehicle, control_hz=control_hz, sim_hz=sim_hz,
@@ -165,7 +169,7 @@ def simulate(
         for key in ("pos", "vel", "rot", "omega"):
             logs[key].append(np.array(getattr(now, key)))  # the state at t, beside ref(t)
         p_start = sim.state.pos.copy()
-        held = np.reshape(out.thrusts, (members, 4))
+        held = np.reshape(np.broadcast_to(out.thrusts, batch_shape + (4,)), (members, 4))
         if delay:
             history.pop()  # the period's first state comes back through record()
             diverged |= sim.advance(record)
@@ -198,17 +202,19 @@ class _OneClock:
     def __init__(self, disturbance, batch_shape: tuple[int, ...]):
         self.inner, self.batch_shape = disturbance, batch_shape
 
-    def reset(self, rng, batch_shape) -> None:  # noqa: D102 - reset by simulate
-        pass
+    def reset(self, rng, batch_shape) -> None:
+        """Nothing: ``simulate`` resets the disturbance itself, with its own rng."""
 
-    def reset_members(self, mask, rngs) -> None:  # noqa: D102 - reset by simulate
-        pass
+    def reset_members(self, mask, rngs) -> None:
+        """Nothing: the members share one episode."""
 
-    def force(self, t, state: QuadState) -> np.ndarray:  # noqa: D102 - the inner force
+    def force(self, t, state: QuadState) -> np.ndarray:
+        """The inner disturbance's force at the members' (common) time, flat."""
         f = self.inner.force(float(np.ravel(t)[0]), _shaped(state, self.batch_shape))
         return np.reshape(f, state.pos.shape)
 
-    def moment(self, t, state: QuadState) -> np.ndarray | None:  # noqa: D102 - the inner moment
+    def moment(self, t, state: QuadState) -> np.ndarray | None:
+        """The inner disturbance's moment (or None), flat."""
         m = self.inner.moment(float(np.ravel(t)[0]), _shaped(state, self.batch_shape))
         return None if m is None else np.reshape(m, state.pos.shape)
 

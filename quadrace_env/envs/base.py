@@ -36,6 +36,7 @@ from gymnasium.vector.utils import batch_space
 from quadrace_env.batched_sim import BatchedSim, substeps
 from quadrace_env.course import Course
 from quadrace_env.dynamics import QuadState
+from quadrace_env.envs.disturbance import ENV_DISTURBANCES, make_env_disturbance
 from quadrace_env.envs.guard import finite_actions, guarded_step, start_observation
 from quadrace_env.envs.kwargs import (
     MAX_CONTROL_HZ,
@@ -48,7 +49,6 @@ from quadrace_env.envs.kwargs import (
     check_range,
     load_env_course,
 )
-from quadrace_env.envs.sim import ENV_DISTURBANCES, make_env_disturbance
 from quadrace_env.vehicle import LAYOUT_NAMES, load_vehicle
 
 __all__ = ["BatchedCore", "BatchedEnv", "BatchedVectorEnv", "CommonKwargs", "ResetNeededError",
