@@ -179,7 +179,7 @@ def value_jacobian(ctx: PlanContext, kind: str, values: np.ndarray, cols: np.nda
                    tau: np.ndarray, ders: tuple[np.ndarray, np.ndarray], *,
                    moving: np.ndarray | None = None, boundary: tuple[float, float] | None = None,
                    d_paths: np.ndarray | None = None, d_headings: np.ndarray | None = None
-                    ) -> np.ndarray:
+                   ) -> np.ndarray:
     """``(rows, len(cols) [+ C])``: the exact Jacobian of the rows in the mapping values ``cols``.
 
     ``lambda``'s derivatives are linear in the values (the basis), so a column is the
@@ -238,7 +238,7 @@ def value_jacobian(ctx: PlanContext, kind: str, values: np.ndarray, cols: np.nda
 
 
 def condition_path(ctx: PlanContext, col: int, boundary: tuple[float, float] | None = None
-                    ) -> VirtualPath:
+                   ) -> VirtualPath:
     """d/d(boundary value) of the path: the solve through zero waypoints, conditions' derivative.
 
     The solve is linear in its conditions. ``col`` 0 is ``lambda(0)``, else ``lambda(1)``; the

@@ -269,7 +269,7 @@ def piecewise_trajectory(legs: list[dict], parts, vehicle: Vehicle, yaw: float, 
 
 
 def heading_cone(heading: str, tol: float, min_speed: float, ramp: float, *, rest: bool
-          ) -> dict | None:
+                 ) -> dict | None:
     """The heading cone's constants (None for a fixed heading), arguments checked.
 
     ``rest``: the course starts at rest, so the heading starts with no yaw rate. ``spline``:

@@ -252,8 +252,11 @@ def _refine_once(course: Course, start, kw: dict, intervals: int):
 def refine_direct(course: Course, start, opt: PlanOptions, kw: dict, intervals: int):
     """One direct refinement of ``start`` with ``intervals`` knot intervals, ``kw`` its arguments.
 
-    The velocity heading's is the yaw-inertia continuation (see :func:`_plan_direct`): one solve
-    per ``VELOCITY_YAW_STEPS`` factor, each from the last. Returns the result and a note.
+    Fixed and optimised heading: a single :func:`planners.direct.refine_min_time` solve.
+    Velocity heading: a continuation in the yaw inertia, one solve per ``VELOCITY_YAW_STEPS``
+    factor of ``J_33``, each started from the last, since started at the vehicle itself the
+    solver finds a much slower lap or none; only the last solve (the vehicle itself) is the
+    plan. Returns ``(result, note)``, the note saying how each step went (for the stage log).
     """
     if opt.heading != "velocity":
         return refine_min_time(course, start, intervals=intervals, **kw), ""

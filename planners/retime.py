@@ -84,9 +84,12 @@ def doubling_offsets(first: float, most: float) -> Schedule:
     """``1 - d, 1 + d`` for ``d = first, 2 first, 4 first, ...`` while ``d <= most``.
 
     The faster factor of each pair is tried first: the least change to the lap either way.
+    ``first`` and ``most`` must be > 0 and ``most`` finite (else the doubling never ends).
     """
     if not first > 0.0:
         raise ValueError(f"first must be > 0 (got {first!r})")
+    if not 0.0 < most < float("inf"):
+        raise ValueError(f"most must be finite and > 0 (got {most!r})")
     trials, delta = [], first
     while delta <= most:
         trials += [1.0 - delta, 1.0 + delta]

@@ -4,16 +4,23 @@ An experiment, not part of the test suite: an MLP (256 x 256, tanh) maps Race-v0
 (37 numbers, relative to the next gates) to rotor-thrust actions. The teacher is
 :class:`train.teacher.LesoPathTeacher`: the LESO controller following the planned minimum-time
 reference of the course, made time-free for the student: it tracks the reference point
-``--look`` control steps ahead of the path point nearest to the vehicle (searched forward from
-the last one), so its action is a function of the state rather than of the clock. The loop is
+``--look`` control steps ahead of the path point nearest to the vehicle (searched on the leg
+to the next gate at a start, then forward from the last one), so its action is a function of
+the state rather than of the clock. The loop is
 :func:`train.teacher.distill`, the one ``train fit`` runs for a ``[teacher]`` table: iteration 0
 rolls the teacher out; every later iteration rolls the student out (its action mixed with the
 teacher's, the teacher's share ``0.5^i``), labels the visited states with the teacher and
 retrains on the aggregate (the most recent ``--max-samples``). Each iteration is evaluated on its
-own seeds through :func:`train.episodes.run_episodes`: completion rate, gates passed, lap time
-(planner + LESO: 14.96 s).
+own seeds through :func:`train.episodes.run_episodes`: completion rate, gates passed, lap time.
+
+Since it runs on :func:`~train.teacher.distill`, its DAgger differs from the earlier version of
+this study, whose numbers therefore do not reproduce: the rollout action is a blend
+``share * teacher + (1 - share) * student`` for every member, not a per-member Bernoulli choice
+of who flies; the observations are normalised with ``VecNormalize`` statistics gathered in
+round 0 (the teacher's states) only; and one Adam optimiser is kept across all rounds.
 
     python studies/race_dagger.py [--iterations 20] [--look 3] [--envs 32] [--seed 0]
+        [--course thesis-8.1] [--max-samples 600000]
         [--out outputs/studies/race_dagger] [--overwrite]
 
 Writes ``metrics.json`` (one row per iteration: the fit, the rollout it was fitted after, the

@@ -30,8 +30,12 @@ A config names the environment, the algorithm, its hyperparameters and the envir
 
     [teacher]                     # optional: behaviour-clone a teacher before RL (train.teacher)
     kind = "headroom_gain"        # headroom_gain (Track-v0) | planner_path (Race-v0, ctbr)
+                                  # | planner_leso (Race-v0, rotor_thrusts)
     episodes = 2                  # rounds of num_envs episodes per data round
-    epochs = 20
+    epochs = 20                   # passes per fit; or a list, entry r for round r (the last
+                                  # entry for later rounds), e.g. [30, 10]
+    batch_size = 1024             # minibatch of the fit
+    max_samples = 600_000         # optional: fit on the newest states only (default: all)
     dagger_rounds = 0             # then rounds flown by the policy, labelled by the teacher
     dagger_mix = 0.0              # teacher's share of the action in DAgger round r: mix ** r
 

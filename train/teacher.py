@@ -20,7 +20,8 @@ looked ``lookahead`` s ahead, tracked by Lee's SE(3) law (7.1) turned into a col
 body-rate command. :class:`LesoPathTeacher` flies ``Race-v0`` (``action_mode="rotor_thrusts"``)
 along the same kind of path with the thesis's LESO controller: the reference sample a few control
 steps after the nearest one, tracked by SE(3) plus the disturbance observer, mixed into rotor
-thrusts. :func:`distill` fits a policy's mean action to a teacher, first on the states the
+thrusts. Both follow one planned path, so both need a fixed course (not ``course="random"``).
+:func:`distill` fits a policy's mean action to a teacher, first on the states the
 teacher visits, then (``dagger_rounds``) on the states the policy itself visits; it is the one
 DAgger loop of the package (``train fit`` with a ``[teacher]`` table and
 ``studies/race_dagger.py`` both run it).
@@ -39,8 +40,7 @@ from quadrace_env.state import layout_slices
 from quadrace_env.vehicle import load_vehicle
 
 __all__ = ["HeadroomGainTeacher", "PathTeacher", "LesoPathTeacher", "make_teacher", "distill",
-           "TEACHERS",
-           "DISTILL_KEYS", "AFTER_KEYS", "FrozenRunningMeanStd", "freeze_obs_stats"]
+           "TEACHERS", "DISTILL_KEYS", "AFTER_KEYS", "FrozenRunningMeanStd", "freeze_obs_stats"]
 
 #: teacher kinds of a config's ``[teacher]`` table
 TEACHERS = ("headroom_gain", "planner_path", "planner_leso")
@@ -93,6 +93,55 @@ class HeadroomGainTeacher:
         return a
 
 
+def _course_reference(core, kind: str, heading: str, plan_options: dict | None):
+    """The planner's reference of ``core``'s (fixed) course, its gate times checked.
+
+    A path teacher has one reference, so it needs one course: with ``course="random"`` every
+    member flies its own, and no single path is right for them.
+    """
+    from quadrace_env.envs.track import load_reference
+
+    if getattr(core, "table", None) is not None:  # a Race-v0 core's course="random" table
+        raise ValueError(f"the {kind} teacher follows one planned path, but course='random' "
+                         "gives every member its own course; set env_kwargs course to a fixed "
+                         "course (a shipped name or a TOML file)")
+    ref = load_reference(core.course, layout=core.vehicle.layout.name, heading=heading,
+                         plan_options=plan_options)
+    gates = ref.gate_times
+    if gates.size != core.n_gates:
+        raise ValueError(f"the reference of {core.course.name!r} records {gates.size} gate "
+                         f"times for {core.n_gates} gates; re-plan the course")
+    return ref
+
+
+class _LegSearch:
+    """Nearest reference sample to a position, looked for on the leg to the next gate only.
+
+    The leg to next gate ``k`` runs from gate ``k - 1``'s passage time (the start for
+    ``k = 0``) to gate ``k``'s (the end of the lap for the finish), ``window`` s either side,
+    so a path that crosses itself is not confused.
+
+    Args:
+        t: ``(S,)`` sample times, s.
+        pos: ``(S, 3)`` sample positions, m.
+        gate_times: ``(G,)`` the reference's gate passage times, s.
+        window: s.
+    """
+
+    def __init__(self, t: np.ndarray, pos: np.ndarray, gate_times: np.ndarray, window: float):
+        self.t, self.pos = t, pos
+        edges = np.concatenate([[-np.inf], gate_times, [np.inf]])
+        self.lo = edges[:-1] - window  # (G + 1,) per next gate
+        self.hi = edges[1:] + window
+
+    def nearest(self, pos: np.ndarray, next_gate: np.ndarray) -> np.ndarray:
+        """``(N,)`` sample indices for positions ``(N, 3)`` and next gates ``(N,)``."""
+        d = np.linalg.norm(pos[:, None, :] - self.pos[None], axis=-1)
+        inside = ((self.t[None] >= self.lo[next_gate][:, None])
+                  & (self.t[None] <= self.hi[next_gate][:, None]))
+        return np.argmin(np.where(inside, d, np.inf), axis=1)
+
+
 class PathTeacher:
     """Fly the planned minimum-time path through ``Race-v0`` from the state alone.
 
@@ -111,7 +160,8 @@ class PathTeacher:
     target runs ahead of the nearest point).
 
     Args:
-        core: the ``RaceCore`` (course, layout, vehicle, action scaling).
+        core: the ``RaceCore`` (course, layout, vehicle, action scaling); a fixed course
+            (``course="random"`` raises ``ValueError``: one reference, one course).
         heading: the planner's heading mode (``fixed``, ``velocity``, ``optimised``).
         plan_options: further :class:`planners.planner.PlanOptions` fields, e.g.
             ``thrust_max`` below the rotors' limit, so the path leaves the feedback headroom.
@@ -130,7 +180,6 @@ class PathTeacher:
                  k_att: float = 6.0, lookahead: float = 0.05, start_lead: float = 0.6,
                  start_speed: float = 1.0, window: float = 0.5, sample_dt: float = 0.01):
         from controllers.se3 import SE3Gains
-        from quadrace_env.envs.track import load_reference
 
         mode = getattr(getattr(core, "actions", None), "action_mode", None)  # a Race-v0 core's
         if mode != "ctbr":
@@ -144,19 +193,9 @@ class PathTeacher:
         for name, v in (("lookahead", lookahead), ("start_lead", start_lead)):
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"teacher {name} must be >= 0 s (got {v!r})")
-        self.ref = load_reference(core.course, layout=core.vehicle.layout.name, heading=heading,
-                                  plan_options=plan_options)
-        gates = self.ref.gate_times
-        if gates.size != core.n_gates:
-            raise ValueError(f"the reference of {core.course.name!r} records {gates.size} gate "
-                             f"times for {core.n_gates} gates; re-plan the course")
-        self.t = np.arange(0.0, self.ref.duration, sample_dt)
-        self.samples = self.ref.evaluate(self.t).pos
-        # search window per next gate k: from gate k-1's passage (the start for k = 0) to
-        # gate k's (the end of the lap for the finish)
-        edges = np.concatenate([[-np.inf], gates, [np.inf]])
-        self.lo = edges[:-1] - window
-        self.hi = edges[1:] + window
+        self.ref = _course_reference(core, "planner_path", heading, plan_options)
+        t = np.arange(0.0, self.ref.duration, sample_dt)
+        self.leg = _LegSearch(t, self.ref.evaluate(t).pos, self.ref.gate_times, window)
         self.gains = SE3Gains(kx_per_kg=kx, kv_per_kg=kv)  # Lee's force law; kR, kOmega unused
         self.k_att, self.lookahead = k_att, lookahead
         self.start_lead, self.start_speed = start_lead, start_speed
@@ -165,13 +204,10 @@ class PathTeacher:
 
     def target_times(self, pos: np.ndarray, vel: np.ndarray, next_gate: np.ndarray) -> np.ndarray:
         """``(N,)`` reference times: the nearest sample on each member's leg, plus the lookahead."""
-        d = np.linalg.norm(pos[:, None, :] - self.samples[None], axis=-1)
-        inside = ((self.t[None] >= self.lo[next_gate][:, None])
-                  & (self.t[None] <= self.hi[next_gate][:, None]))
-        j = np.argmin(np.where(inside, d, np.inf), axis=1)
+        j = self.leg.nearest(pos, next_gate)
         slow = np.clip(1.0 - np.linalg.norm(vel, axis=-1) / self.start_speed, 0.0, 1.0)
         lead = self.lookahead + self.start_lead * slow
-        return np.minimum(self.t[j] + lead, self.ref.duration)
+        return np.minimum(self.leg.t[j] + lead, self.ref.duration)
 
     def __call__(self, obs: np.ndarray, core) -> np.ndarray:
         """``(N, 4)`` ctbr actions for the members of ``core`` (``obs`` is not needed)."""
@@ -194,11 +230,14 @@ class LesoPathTeacher:
     The reference is the planner's trajectory of the env's course (``heading``, the env's
     layout, ``plan_options``; as :class:`PathTeacher`'s), sampled every control period ``dt``
     (``1 / control_hz``) and at the middle of each period. Per member, the sample nearest the
-    position is searched forward from the last one found (``search`` samples, so a path that
-    crosses itself is not confused); the sample ``look`` control steps after it is the target,
-    tracked by :class:`controllers.tracking.LESOController` (SE(3) plus the translational
-    extended state observer, thesis eqs. 7.24-7.28; the mid-period sample as feed-forward), whose
-    rotor thrusts ``f`` are the action ``2 f / f_max - 1`` (``action_mode="rotor_thrusts"``).
+    position is searched, when the member (re)starts, on the whole leg to its next gate (as
+    :class:`PathTeacher` searches, ``window`` s either side), so a start mid-course
+    (``random_start``, ``replay_start``) finds its own part of the path; after that, forward
+    from the last one found (``search`` samples, so a path that crosses itself is not
+    confused). The sample ``look`` control steps after it is the target, tracked by
+    :class:`controllers.tracking.LESOController` (SE(3) plus the translational extended state
+    observer, thesis eqs. 7.24-7.28; the mid-period sample as feed-forward), whose rotor thrusts
+    ``f`` are the action ``2 f / f_max - 1`` (``action_mode="rotor_thrusts"``).
     Without a clock the action is a function of the state (and of the observer's disturbance
     estimate), so a policy observing the state can learn it.
 
@@ -210,31 +249,34 @@ class LesoPathTeacher:
     same again.
 
     Args:
-        core: the ``RaceCore`` (course, layout, vehicle, control rate).
+        core: the ``RaceCore`` (course, layout, vehicle, control rate); a fixed course
+            (``course="random"`` raises ``ValueError``: one reference, one course).
         look: lookahead, control steps (>= 0).
         search: how far ahead the nearest sample is searched each step, samples (>= 1).
         heading: the planner's heading mode (``fixed``, ``velocity``, ``optimised``).
         plan_options: further :class:`planners.planner.PlanOptions` fields.
+        window: margin of the leg searched at a (re)start, s (> 0).
     """
 
     def __init__(self, core, *, look: int = 3, search: int = 60, heading: str = "fixed",
-                 plan_options: dict | None = None):
+                 plan_options: dict | None = None, window: float = 0.5):
         from controllers.tracking import LESOController
-        from quadrace_env.envs.track import load_reference
 
         mode = getattr(getattr(core, "actions", None), "action_mode", None)  # a Race-v0 core's
         if mode != "rotor_thrusts":
             raise ValueError("the planner_leso teacher commands rotor thrusts: set env_kwargs "
                              f"action_mode = 'rotor_thrusts' (got {mode!r})")
         for name, v, least in (("look", look, 0), ("search", search, 1)):
-            if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= least):
+            if not (_is_count(v) and v >= least):
                 raise ValueError(f"teacher {name} must be an integer >= {least} (got {v!r})")
-        ref = load_reference(core.course, layout=core.vehicle.layout.name, heading=heading,
-                             plan_options=plan_options)
+        if not (np.isfinite(window) and window > 0):
+            raise ValueError(f"teacher window must be a positive number (got {window!r})")
+        ref = _course_reference(core, "planner_leso", heading, plan_options)
         self.dt = 1.0 / core.control_hz
         self.n_ref = int(np.floor(ref.duration / self.dt + 1e-9))
         t = np.arange(self.n_ref + 1) * self.dt
         self.points, self.mids = ref.evaluate(t), ref.evaluate(t + 0.5 * self.dt)
+        self.leg = _LegSearch(t, self.points.pos, ref.gate_times, window)
         self.look, self.search = int(look), int(search)
         self.vehicle = core.vehicle
         self.ctrl = LESOController(core.vehicle)
@@ -254,7 +296,7 @@ class LesoPathTeacher:
         fresh = steps == 0
         if fresh.any():
             self.ctrl.reset(s, fresh)
-            self.k[fresh] = 0
+            self.k[fresh] = self.leg.nearest(s.pos[fresh], np.asarray(core.next_gate)[fresh])
         near = np.minimum(self.k[:, None] + np.arange(self.search + 1), self.n_ref)
         d = np.linalg.norm(self.points.pos[near] - s.pos[:, None, :], axis=-1)
         self.k = near[np.arange(len(near)), np.argmin(d, axis=1)]
@@ -291,6 +333,11 @@ def make_teacher(spec: dict, env_kwargs: dict, core=None):
     return HeadroomGainTeacher(mass=mass, force_scale=float(scale[0]), **spec)
 
 
+def _is_count(v) -> bool:
+    """Whether ``v`` is an integer (Python's or numpy's), not a bool."""
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
 def distill(model, venv, build_teacher, *, env_id: str, env_kwargs: dict, num_envs: int, seed: int,
             episodes: int = 2, epochs: int | Sequence[int] = 20, learning_rate: float = 1e-3,
             noise: float = 0.05, dagger_rounds: int = 0, dagger_mix: float = 0.0,
@@ -312,25 +359,25 @@ def distill(model, venv, build_teacher, *, env_id: str, env_kwargs: dict, num_en
     ``on_round(r, row)``, if given, is called after round ``r``'s fit with its row (below), e.g.
     to evaluate and save the policy of every round. Returns ``{"samples", "final_mse",
     "rounds"}``, ``rounds`` listing per round who flew (and the teacher's share), the sample
-    count, the mean squared error of the last epoch and the completion rate, crash rate and mean
-    gates passed of the episodes that ended.
+    count, the mean squared error of the last epoch (NaN for a round of 0 epochs) and the
+    completion rate, crash rate and mean gates passed of the episodes that ended.
     """
     import gymnasium as gym
     import torch
     from stable_baselines3.common.vec_env import VecNormalize
 
-    if not (isinstance(dagger_rounds, int) and dagger_rounds >= 0):
+    if not (_is_count(dagger_rounds) and dagger_rounds >= 0):
         raise ValueError(f"teacher dagger_rounds must be an integer >= 0 (got {dagger_rounds!r})")
     if not (np.isfinite(dagger_mix) and 0.0 <= dagger_mix < 1.0):
         raise ValueError(f"teacher dagger_mix must be in [0, 1) (got {dagger_mix!r})")
     per_round = list(epochs) if isinstance(epochs, (list, tuple)) else [epochs]
-    if not per_round or not all(isinstance(e, int) and e >= 0 for e in per_round):
+    if not per_round or not all(_is_count(e) and e >= 0 for e in per_round):
         raise ValueError("teacher epochs must be an integer >= 0 or a list of them "
                          f"(got {epochs!r})")
     for name, v in (("batch_size", batch_size), ("max_samples", max_samples)):
         if name == "max_samples" and v is None:  # keep every state
             continue
-        if not (isinstance(v, int) and v >= 1):
+        if not (_is_count(v) and v >= 1):
             raise ValueError(f"teacher {name} must be an integer >= 1 (got {v!r})")
     rng = np.random.default_rng(seed + 10_000)
     env = gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="vector_entry_point",
@@ -382,11 +429,14 @@ def distill(model, venv, build_teacher, *, env_id: str, env_kwargs: dict, num_en
     gen = torch.Generator().manual_seed(seed)
 
     def fit_all(round_: int) -> float:
-        """Fit on all data so far; the mean squared error over the last epoch."""
+        """Fit on all data so far; the mean squared error over the last epoch (NaN: none)."""
         xt = torch.as_tensor(normalise(raw), dtype=torch.float32)
         yt = torch.as_tensor(target, dtype=torch.float32)
+        n_epochs = int(per_round[min(round_, len(per_round) - 1)])
+        if n_epochs == 0:  # no fit, no error to report
+            return float("nan")
         total = 0.0
-        for _ in range(per_round[min(round_, len(per_round) - 1)]):
+        for _ in range(n_epochs):
             perm = torch.randperm(len(xt), generator=gen)
             total = 0.0
             for i in range(0, len(xt), batch_size):

@@ -88,3 +88,7 @@ def test_schedules_are_the_running_products_and_check_their_arguments():
                 lambda: geometric_steps(1.1, float("inf"))):
         with pytest.raises(ValueError):
             bad()
+    # an unbounded or empty range of offsets: the doubling would never end, or try nothing
+    for most in (float("inf"), float("nan"), 0.0, -0.1):
+        with pytest.raises(ValueError, match="most must be finite and > 0"):
+            doubling_offsets(1e-6, most)

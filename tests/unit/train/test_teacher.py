@@ -107,6 +107,34 @@ def test_leso_teacher_flies_the_planned_path_and_restarts_with_its_members():
     np.testing.assert_array_equal(teacher(obs, env.core), fresh(obs, env.core))
 
 
+def test_leso_teacher_finds_a_mid_course_start_on_its_leg_of_the_path():
+    """A member started behind a later gate tracks its own part of the path, not the start."""
+    env = gym.make_vec("quadrace/Race-v0", num_envs=4, vectorization_mode="vector_entry_point",
+                       course="thesis-8.1", random_start=1.0)
+    teacher = LesoPathTeacher(env.core)
+    obs, _ = env.reset(seed=[0, 1, 2, 3])
+    teacher(obs, env.core)
+    pos, gate = env.core.sim.state.pos, env.core.next_gate
+    assert (gate > 0).all()  # every member starts mid-course
+    # the nearest sample lies on the leg to the member's next gate, close to the member
+    t = teacher.leg.t[teacher.k]
+    assert np.all((t >= teacher.leg.lo[gate]) & (t <= teacher.leg.hi[gate]))
+    near = np.linalg.norm(teacher.points.pos[teacher.k] - pos, axis=1)
+    from_start = np.linalg.norm(teacher.points.pos[:teacher.search + 1][None] - pos[:, None],
+                                axis=-1).min(axis=1)  # the old search, from sample 0
+    assert np.all(near < 1.5) and np.all(near < 0.25 * from_start)
+
+
+def test_path_teachers_refuse_a_random_course():
+    for kind, mode in (("planner_path", "ctbr"), ("planner_leso", "rotor_thrusts")):
+        env = gym.make_vec("quadrace/Race-v0", num_envs=2,
+                           vectorization_mode="vector_entry_point", course="random",
+                           action_mode=mode)
+        with pytest.raises(ValueError, match=f"the {kind} teacher follows one planned path, "
+                                             "but course='random'"):
+            make_teacher({"kind": kind}, {}, env.core)
+
+
 def _model(seed: int):
     from stable_baselines3 import PPO
 
@@ -151,16 +179,22 @@ def test_distill_keeps_the_newest_states_and_reports_every_round():
 
     before = weights()
 
-    out = distill(model, venv, PathTeacher, dagger_rounds=2, dagger_mix=0.5, epochs=[2, 0],
-                  batch_size=16, max_samples=80, on_round=on_round, **kw)
+    out = distill(model, venv, PathTeacher, dagger_rounds=2, dagger_mix=0.5,
+                  epochs=[np.int64(2), 0], batch_size=np.int64(16), max_samples=80,
+                  on_round=on_round, **kw)  # numpy integers are integers
     assert [r for r, *_ in seen] == [0, 1, 2] and [row for _, row, _ in seen] == out["rounds"]
     assert [r["samples"] for r in out["rounds"]] == [50, 80, 80]  # 50 a round, the newest 80
+    # a round of 0 epochs fits nothing: no error to report
+    mse = [r["mse"] for r in out["rounds"]]
+    assert np.isfinite(mse[0]) and np.isnan(mse[1:]).all() and np.isnan(out["final_mse"])
     # epochs [2, 0]: round 0 fits twice, the later rounds (the last entry) not at all
     assert any((a != b).any() for a, b in zip(before, seen[0][2], strict=True))
     for _, _, later in seen[1:]:
         assert all((a == b).all() for a, b in zip(seen[0][2], later, strict=True))
     for bad, match in (({"epochs": []}, "epochs must be an integer >= 0 or a list"),
-                       ({"epochs": 1.5}, "epochs must be"), ({"batch_size": 0}, "batch_size"),
+                       ({"epochs": 1.5}, "epochs must be"), ({"epochs": True}, "epochs must be"),
+                       ({"epochs": [2, False]}, "epochs must be"), ({"batch_size": 0}, "batch_size"),
+                       ({"batch_size": True}, "batch_size"), ({"dagger_rounds": True}, "dagger_rounds"),
                        ({"max_samples": 0}, "max_samples must be an integer >= 1")):
         with pytest.raises(ValueError, match=match):
             distill(model, venv, PathTeacher, **bad, **kw)
