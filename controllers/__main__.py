@@ -39,12 +39,8 @@ from controllers.reproduce import OUTPUTS as REPRODUCE_OUTPUTS
 from controllers.reproduce import REFERENCE_COURSE
 from controllers.tracking import CONTROLLER_NAMES, make_controller
 
-# The CLI is the composition root: it has the reference planned (or read from the plan cache)
-# and hands it to the library (controllers.evaluation), which never imports the planners. These
-# are the only imports of planners in the package (import-linter's contract names them).
-from planners.cache import cached_plan
-from planners.errors import PlannerError
-from planners.planner import PlanOptions
+# The reference comes through the core's named entry point (quadrace_env.registration:
+# planned_reference, the planners' plan cache), so the controllers import no planner module.
 from quadrace_env.cli import (
     ArgumentParser,
     at_least,
@@ -57,6 +53,7 @@ from quadrace_env.cli import (
 from quadrace_env.course import Course, CourseError, load_course
 from quadrace_env.disturbances import DISTURBANCE_NAMES, make_disturbance
 from quadrace_env.io import atomic_path, atomic_write_json
+from quadrace_env.registration import planned_reference
 from quadrace_env.simulate import simulate, tracking_metrics
 from quadrace_env.vehicle import LAYOUT_NAMES, load_vehicle
 
@@ -69,7 +66,7 @@ def _demo(args: argparse.Namespace) -> int:
     # a --plan that is missing or unreadable is an error naming it (ValueError), never
     # silently replaced by the cached plan
     if args.plan is None:
-        ref = cached_plan(course, PlanOptions())
+        ref = planned_reference(course)
     else:
         try:
             ref = load_trajectory(args.plan)
@@ -213,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
         from controllers.reproduce import reproduce
 
         def run() -> int:
-            reproduce(cached_plan(REFERENCE_COURSE, PlanOptions()), args.out)  # prints its files
+            reproduce(planned_reference(REFERENCE_COURSE), args.out)  # prints its files
             return 0
 
         return report_errors("reproduce", run)
@@ -223,8 +220,8 @@ def main(argv: list[str] | None = None) -> int:
         results = []
         for course in courses:
             c = course if isinstance(course, Course) else load_course(course)
-            ref = cached_plan(c, PlanOptions(layout=args.layout, heading=args.heading,
-                                             thrust_max=args.plan_thrust_limit))
+            ref = planned_reference(c, layout=args.layout, heading=args.heading,
+                                    thrust_max=args.plan_thrust_limit)
             res, log = evaluate(ref, c, args.controller, args.disturbance,
                                 wind_speed=args.wind_speed, seed=args.seed, layout=args.layout,
                                 position_noise=args.position_noise, latency=args.latency,
@@ -233,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
                                                     if args.moment_disturbance else None))
             res.update({"heading": args.heading, "plan_thrust_limit": args.plan_thrust_limit})
             results.append(res)
-    except (CourseError, PlannerError, ValueError) as exc:
+    except (CourseError, ValueError) as exc:  # a failed plan is a ValueError naming its cause
         print(f"evaluate failed: {exc}", file=sys.stderr)
         return 1
     if args.course == "random":

@@ -31,7 +31,7 @@ from quadrace_env.course import Course, course_digest, course_key, load_course
 from quadrace_env.io import remove_stale_temporaries
 from quadrace_env.trajectory import SampledTrajectory, load_trajectory
 
-__all__ = ["cache_dir", "cached_plan", "course_digest", "entry_path"]
+__all__ = ["cache_dir", "cached_plan", "course_digest", "entry_path", "plan_reference"]
 
 
 def cache_dir() -> Path:
@@ -102,3 +102,13 @@ def cached_plan(course: str | Course, options: PlanOptions | None = None, *,
         arrays = result.trajectory.sample(1e-3)  # what the entry would hold
         return SampledTrajectory(arrays["t"], arrays, {**meta, "lap_time": result.lap_time})
     return load_trajectory(path)
+
+
+def plan_reference(course: str | Course, *, layout: str = "standard", heading: str = "fixed",
+                   thrust_max: float | None = None):
+    """:func:`cached_plan` with the default options but these three.
+
+    What a tracking evaluation needs; :data:`quadrace_env.registration.REFERENCE_PLANNER` names it.
+    """
+    return cached_plan(course, PlanOptions(layout=layout, heading=heading,
+                                           thrust_max=thrust_max))

@@ -5,6 +5,7 @@ import ast
 import os
 import tomllib
 
+import numpy as np
 import pytest
 
 from tests.paths import ROOT
@@ -84,3 +85,16 @@ def test_the_core_contract_lists_every_core_module():
     found |= {f"quadrace_env.{p.name}" for p in (ROOT / "quadrace_env").iterdir()
               if (p / "__init__.py").exists() and p.name != "envs"}
     assert set(core["source_modules"]) == found
+
+
+def test_the_reference_planner_is_reached_by_its_named_entry_point():
+    """controllers evaluate's reference comes through the core's string entry point, not an import."""
+    from planners.cache import cached_plan
+    from planners.planner import PlanOptions
+    from quadrace_env.registration import planned_reference
+
+    got = planned_reference("thesis-8.1")  # the shipped reference: no planning here
+    want = cached_plan("thesis-8.1", PlanOptions())
+    assert got.duration == want.duration
+    np.testing.assert_array_equal(got.evaluate(np.linspace(0, got.duration, 7)).pos,
+                                  want.evaluate(np.linspace(0, want.duration, 7)).pos)
