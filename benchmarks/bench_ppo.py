@@ -156,14 +156,8 @@ def measure(env: str, n: int, *, n_steps: int, batch_size: int, epochs: int,
         venv.close()
     s = clock.spent
     steps = iterations * per_iteration
-    spent = {"env": s.get("env", 0.0), "policy": s.get("policy", 0.0),
-             "update": s.get("update", 0.0)}
-    spent["other"] = wall - sum(spent.values())
     return {
-        "env": env, "envs": n, "steps_per_iteration": per_iteration, "batch_size": batch,
-        "iterations": iterations, "steps": steps, "wall_s": wall,
-        "steps_per_s": steps / wall, "of_goal": steps / wall / GOAL,
-        "shares": {k: v / wall for k, v in spent.items()},
+        **_row(env, n, per_iteration, batch, iterations, wall, s),
         # the env's time by layer: the batched core, the adapter's Python around it, and
         # VecMonitor + VecNormalize around that
         "env_layers": {"native": s.get("native", 0.0) / wall,
@@ -200,19 +194,23 @@ def measure_lean(env: str, n: int, *, n_steps: int, batch_size: int, epochs: int
         wall = time.perf_counter() - t0
     finally:
         venv.close()
-    s = learner.clock.spent
+    row = _row(env, n, per_iteration, batch, iterations, wall, learner.clock.spent)
+    env_s = row["shares"]["env"] * wall
+    return {**row, "env_layers": {"native": row["shares"]["env"], "adapter": 0.0, "wrappers": 0.0},
+            "env_only_steps_per_s": row["steps"] / env_s if env_s else None,
+            "seconds": dict(learner.clock.spent), "load_average_after": os.getloadavg()[0]}
+
+
+def _row(env: str, n: int, per_iteration: int, batch: int, iterations: int, wall: float,
+         spent: dict) -> dict:
+    """The fields every row has: sizes, steps per second, the shares of the wall time."""
     steps = iterations * per_iteration
-    spent = {k: s.get(k, 0.0) for k in ("env", "policy", "update")}
-    spent["other"] = wall - sum(spent.values())
-    return {
-        "env": env, "envs": n, "steps_per_iteration": per_iteration, "batch_size": batch,
-        "iterations": iterations, "steps": steps, "wall_s": wall,
-        "steps_per_s": steps / wall, "of_goal": steps / wall / GOAL,
-        "shares": {k: v / wall for k, v in spent.items()},
-        "env_layers": {"native": spent["env"] / wall, "adapter": 0.0, "wrappers": 0.0},
-        "env_only_steps_per_s": steps / spent["env"] if spent["env"] else None,
-        "seconds": spent, "load_average_after": os.getloadavg()[0],
-    }
+    parts = {k: spent.get(k, 0.0) for k in ("env", "policy", "update")}
+    parts["other"] = wall - sum(parts.values())
+    return {"env": env, "envs": n, "steps_per_iteration": per_iteration, "batch_size": batch,
+            "iterations": iterations, "steps": steps, "wall_s": wall,
+            "steps_per_s": steps / wall, "of_goal": steps / wall / GOAL,
+            "shares": {k: v / wall for k, v in parts.items()}}
 
 
 def _fmt(v: float | None) -> str:

@@ -13,7 +13,7 @@ import numpy as np
 
 from controllers.tracking import make_controller
 from quadrace_env.course import Course
-from quadrace_env.disturbances import MomentStep, make_disturbance
+from quadrace_env.disturbances import MomentStep, WithMoment, make_disturbance
 from quadrace_env.io import atomic_path
 from quadrace_env.simulate import SimLog, simulate, tracking_metrics
 from quadrace_env.trajectory import Trajectory
@@ -51,7 +51,7 @@ def evaluate(reference: Trajectory, course: Course, controller: str, disturbance
     ctl = make_controller(controller, vehicle, **kw)
     dist = make_disturbance(disturbance, wind_speed=wind_speed)
     if moment_disturbance is not None:
-        dist = _WithMoment(dist, MomentStep(value=moment_disturbance, t0=1.0))
+        dist = WithMoment(dist, MomentStep(value=moment_disturbance, t0=1.0))
     log = simulate(ref, ctl, vehicle=vehicle, disturbance=dist, rng=np.random.default_rng(seed),
                    sim_hz=sim_hz, control_hz=control_hz, position_noise=position_noise,
                    latency=latency, course=course)
@@ -66,23 +66,6 @@ def evaluate(reference: Trajectory, course: Course, controller: str, disturbance
                 "rotational_observer": bool(kw), "moment_disturbance": moment_disturbance,
                 "position_noise": position_noise, "latency": latency})
     return out, log
-
-
-class _WithMoment:
-    """A force disturbance plus a moment step."""
-
-    def __init__(self, force_part, moment_part):
-        self.f, self.m = force_part, moment_part
-
-    def reset(self, rng, batch_shape):
-        self.f.reset(rng, batch_shape)
-        self.m.reset(rng, batch_shape)
-
-    def force(self, t, state):
-        return self.f.force(t, state)
-
-    def moment(self, t, state):
-        return self.m.moment(t, state)
 
 
 def plot_log(log, path: Path, title: str) -> None:

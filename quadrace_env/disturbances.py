@@ -39,6 +39,7 @@ from quadrace_env.wind import (
 )
 
 __all__ = [
+    "WithMoment",
     "Disturbance",
     "NoDisturbance",
     "SquareWave",
@@ -309,6 +310,26 @@ class BankedWind(_Base):
                         np.ascontiguousarray(self.offset, dtype=float), f.e_u, f.e_v, f.e_w,
                         float(f.mean_speed), float(f.dt), int(f.n_t), float(g[0]),
                         float(g[1] - g[0]), len(g), -0.5 * d.rho * d.cd * d.area)
+
+
+class WithMoment:
+    """The force of one disturbance and the body moment of another, acting together."""
+
+    def __init__(self, force_part, moment_part):
+        self.f, self.m = force_part, moment_part
+
+    def reset(self, rng: np.random.Generator, batch_shape: tuple[int, ...]) -> None:
+        """Both parts, the force's draws first."""
+        self.f.reset(rng, batch_shape)
+        self.m.reset(rng, batch_shape)
+
+    def force(self, t: float, state: QuadState) -> np.ndarray:
+        """The force part's force."""
+        return self.f.force(t, state)
+
+    def moment(self, t: float, state: QuadState) -> np.ndarray | None:
+        """The moment part's moment."""
+        return self.m.moment(t, state)
 
 
 def make_disturbance(name: str, *, wind_speed: float = 5.0, per_member: bool = False,

@@ -5,7 +5,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from quadrace_env.disturbances import MomentStep, SquareWave
+from quadrace_env.disturbances import MomentStep, SquareWave, WithMoment
 from quadrace_env.dynamics import reference_step
 from quadrace_env.simulate import initial_state, simulate
 from quadrace_env.trajectory import TrajectoryPoint
@@ -45,21 +45,9 @@ class Vertical:
                                saturated=np.zeros(shape, dtype=bool), d_hat=None)
 
 
-class Both:
+def _both():
     """A square-wave force and a body-moment step at once."""
-
-    def __init__(self):
-        self.f, self.m = SquareWave(), MomentStep(t0=0.3)
-
-    def reset(self, rng, batch_shape):
-        self.f.reset(rng, batch_shape)
-        self.m.reset(rng, batch_shape)
-
-    def force(self, t, state):
-        return self.f.force(t, state)
-
-    def moment(self, t, state):
-        return self.m.moment(t, state)
+    return WithMoment(SquareWave(), MomentStep(t0=0.3))
 
 
 def _reference_loop(reference, controller, disturbance, rng, batch_shape, *, latency,
@@ -93,10 +81,10 @@ def _reference_loop(reference, controller, disturbance, rng, batch_shape, *, lat
 @pytest.mark.parametrize("batch_shape", [(), (2, 3)])
 def test_simulate_is_the_plain_closed_loop(latency, batch_shape):
     kw = dict(latency=latency, noise=0.01)
-    log = simulate(Climb(), Vertical(), vehicle=V, disturbance=Both(),
+    log = simulate(Climb(), Vertical(), vehicle=V, disturbance=_both(),
                    rng=np.random.default_rng(7), batch_shape=batch_shape, latency=latency,
                    position_noise=0.01, velocity_noise=0.01)
-    ref = _reference_loop(Climb(), Vertical(), Both(), np.random.default_rng(7), batch_shape, **kw)
+    ref = _reference_loop(Climb(), Vertical(), _both(), np.random.default_rng(7), batch_shape, **kw)
     assert log.pos.shape == ref.shape
     np.testing.assert_allclose(log.pos, ref, rtol=0, atol=1e-9)
     assert np.abs(ref[-1, ..., 2] + 0.5).max() < 0.2  # it climbed: the check has teeth
