@@ -25,7 +25,7 @@ import sys
 from pathlib import Path
 
 from quadrace_env.cli import ArgumentParser, at_least, os_error_message, output_dir, output_dir_for
-from train.config import ConfigError, check_kwargs, load_config
+from train.config import ALGOS, ConfigError, check_kwargs, load_config
 from train.evaluate import OUTPUTS as EVALUATION_OUTPUTS
 from train.fit import RunError
 
@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     f = sub.add_parser("fit", help="train a policy (SB3) on a QuadRace environment")
     f.add_argument("--config", required=True, help="train/configs/NAME.toml name or a TOML file")
     f.add_argument("--env", default=None, help="environment id (default: the config's)")
-    f.add_argument("--algo", default=None, choices=["ppo", "sac"])
+    f.add_argument("--algo", default=None, choices=list(ALGOS))
     f.add_argument("--timesteps", type=at_least(1), default=None)
     f.add_argument("--seed", type=at_least(0), default=None)
     f.add_argument("--num-envs", type=at_least(1), default=None)

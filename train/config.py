@@ -3,7 +3,7 @@
 A config names the environment, the algorithm, its hyperparameters and the environment kwargs::
 
     env = "quadrace/Track-v0"
-    algo = "ppo"                  # ppo | sac
+    algo = "ppo"                  # ppo | sac | lean_ppo (PPO on the lean loop, train.lean_ppo)
     timesteps = 2_000_000
     seed = 0
     num_envs = 32
@@ -51,9 +51,25 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-__all__ = ["TrainConfig", "ConfigError", "load_config", "check_kwargs", "ALGOS", "CONFIG_DIR"]
+__all__ = ["TrainConfig", "ConfigError", "load_config", "check_kwargs", "ALGOS", "CONFIG_DIR",
+           "algo_class"]
 
-ALGOS = ("ppo", "sac")
+ALGOS = ("ppo", "sac", "lean_ppo")
+
+
+def algo_class(name: str):
+    """The stable-baselines3 class of a config's ``algo``.
+
+    ``PPO``, ``SAC``, or for ``lean_ppo`` :class:`train.lean_ppo.LeanPPOModel` (SB3's PPO
+    trained by the lean loop).
+    """
+    from stable_baselines3 import PPO, SAC
+
+    if name == "lean_ppo":
+        from train.lean_ppo import LeanPPOModel
+
+        return LeanPPOModel
+    return {"ppo": PPO, "sac": SAC}[name]
 CONFIG_DIR = Path(__file__).parent / "configs"
 #: the algorithm's constructor arguments that :func:`train.fit.fit` sets itself
 FIT_SETS = ("policy", "env", "seed", "device", "tensorboard_log", "verbose", "_init_setup_model")
@@ -229,9 +245,7 @@ def check_kwargs(cfg: TrainConfig, *, source: str | None = None) -> None:
         _unknown(cfg.env_kwargs, allowed, f"{where}: [env_kwargs]", f"not a {cfg.env} kwarg")
         _unknown(cfg.eval_env_kwargs, allowed, f"{where}: [eval_env_kwargs]",
                  f"not a {cfg.env} kwarg")
-    from stable_baselines3 import PPO, SAC
-
-    algo = {"ppo": PPO, "sac": SAC}[cfg.algo]
+    algo = algo_class(cfg.algo)
     params = inspect.signature(algo.__init__).parameters
     allowed = [k for k in params if k not in FIT_SETS + ("self",)]
     _unknown(cfg.algo_kwargs, allowed, f"{where}: [algo_kwargs]",

@@ -38,8 +38,9 @@ import numpy as np
 from quadrace_env.distributed import check_workers, map_tasks
 from quadrace_env.io import atomic_write_bytes, atomic_write_json, check_output_dir
 from quadrace_env.procedural import evaluation_courses
+from train.config import algo_class
 from train.episodes import SB3Policy, ZeroPolicy, run_episodes, summarise
-from train.fit import algo_class, load_run, run_model_dir
+from train.fit import load_run, run_model_dir
 
 __all__ = ["evaluate_run", "parse_seeds", "PolicyFiles", "TABLE_METRICS", "OUTPUTS"]
 

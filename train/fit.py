@@ -48,12 +48,12 @@ from pathlib import Path
 import numpy as np
 
 from quadrace_env.io import atomic_write_json, check_output_dir, read_json
-from train.config import ConfigError, TrainConfig, check_kwargs
+from train.config import ConfigError, TrainConfig, algo_class, check_kwargs
 from train.episodes import SB3Policy, run_episodes, summarise
 
 __all__ = ["fit", "load_run", "run_model_dir", "RunError", "git_commit", "read_run_meta", "find_checkpoint",
            "tidy_interrupted_writes", "RUN_SCHEMA", "RUN_SCHEMA_VERSION", "RUN_OUTPUTS", "make_venv",
-           "algo_class", "save_model_dir"]
+           "save_model_dir"]
 
 #: ``meta.json``'s ``schema`` field, the marker of a run folder of ``train fit``. Schema 1 is
 #: ``{"schema", "schema_version": 1, "version", "git_commit", "command", "started", "history"}``:
@@ -82,13 +82,6 @@ def git_commit() -> str | None:
     except (OSError, subprocess.SubprocessError):
         return None
     return out.stdout.strip() or None
-
-
-def algo_class(name: str):
-    """The stable-baselines3 class of a config's ``algo`` (``ppo``, ``sac``)."""
-    from stable_baselines3 import PPO, SAC
-
-    return {"ppo": PPO, "sac": SAC}[name]
 
 
 def make_venv(cfg: TrainConfig):

@@ -3,11 +3,13 @@
 At 1024-16384 envs on two cores, stable-baselines3's PPO is held back by its loop, not by the
 env: one info dict per env and step through its ``VecEnv`` adapter, and a generic update
 (``docs/results.md``, PPO loop throughput). This loop is the same algorithm (clipped PPO,
-Schulman et al. 2017; GAE(lambda); a Gaussian policy with a state-independent log std, actions
+Schulman et al. 2017; GAE(lambda); SB3's ``ActorCriticPolicy`` and its optimiser, actions
 clipped to the env's box; observations and rewards normalised as SB3's ``VecNormalize`` does,
 with SB3's ``RunningMeanStd``), but it reads the native env's batched arrays: rewards,
 ``terminated``, ``truncated`` and the same-step autoreset's ``final_obs`` (a truncated member's
 value is bootstrapped from its last observation). Every random draw comes from the seed.
+:class:`LeanPPOModel` is SB3's ``PPO`` trained by this loop: ``algo = "lean_ppo"`` in a
+``train fit`` config, with ``PPO``'s run folder, checkpoints and evaluation.
 
     learner = LeanPPO(gym.make_vec("quadrace/Race-v0", num_envs=4096), LeanPPOConfig(), seed=0)
     history = learner.learn(total_steps=10_000_000)
@@ -18,16 +20,20 @@ value is bootstrapped from its last observation). Every random draw comes from t
 
 from __future__ import annotations
 
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.running_mean_std import RunningMeanStd
+from stable_baselines3.common.vec_env import VecNormalize
 from torch import nn
 
-__all__ = ["LeanPPOConfig", "LeanPPO", "ActorCritic", "PhaseClock", "gae"]
+__all__ = ["LeanPPOConfig", "LeanPPO", "LeanPPOModel", "PhaseClock", "gae"]
 
 
 @dataclass(frozen=True)
@@ -96,37 +102,6 @@ def gae(rewards: np.ndarray, values: np.ndarray, next_values: np.ndarray,
     return adv, adv + values
 
 
-def _mlp(sizes: list[int], out_gain: float) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for i in range(len(sizes) - 1):
-        lin = nn.Linear(sizes[i], sizes[i + 1])
-        last = i == len(sizes) - 2
-        nn.init.orthogonal_(lin.weight, out_gain if last else np.sqrt(2.0))
-        nn.init.zeros_(lin.bias)
-        layers += [lin] if last else [lin, nn.Tanh()]
-    return nn.Sequential(*layers)
-
-
-class ActorCritic(nn.Module):
-    """Separate tanh MLPs for the action mean and the value; a learnt log std per action."""
-
-    def __init__(self, obs_dim: int, act_dim: int, net_arch: tuple[int, ...],
-                 log_std_init: float):
-        super().__init__()
-        hidden = [int(h) for h in net_arch]
-        self.pi = _mlp([obs_dim, *hidden, act_dim], 0.01)
-        self.vf = _mlp([obs_dim, *hidden, 1], 1.0)
-        self.log_std = nn.Parameter(torch.full((act_dim,), float(log_std_init)))
-
-    def value(self, obs: torch.Tensor) -> torch.Tensor:
-        """``(B,)`` state values."""
-        return self.vf(obs)[:, 0]
-
-    def dist(self, obs: torch.Tensor) -> torch.distributions.Normal:
-        """The Gaussian over actions (before the env's clipping)."""
-        return torch.distributions.Normal(self.pi(obs), self.log_std.exp())
-
-
 @dataclass
 class PhaseClock:
     """Wall time per phase of the loop, seconds (``env``, ``policy``, ``update``, ``other``)."""
@@ -149,9 +124,13 @@ class LeanPPO:
         config: :class:`LeanPPOConfig`.
         seed: seeds the env's reset, torch's generator for the weights and the action noise,
             and the minibatch shuffles.
+        policy: an SB3 ``ActorCriticPolicy`` to train (its optimiser too); by default a new
+            ``MlpPolicy`` of ``config.net_arch`` (separate tanh networks for the action mean
+            and the value, a learnt log std per action), its weights drawn from ``seed``.
     """
 
-    def __init__(self, env, config: LeanPPOConfig | None = None, *, seed: int = 0):
+    def __init__(self, env, config: LeanPPOConfig | None = None, *, seed: int = 0,
+                 policy: ActorCriticPolicy | None = None):
         self.env, self.config, self.seed = env, config or LeanPPOConfig(), int(seed)
         cfg = self.config
         self.num_envs = int(env.num_envs)
@@ -161,11 +140,17 @@ class LeanPPO:
         self.act_high = torch.as_tensor(act_space.high, dtype=torch.float32)
         self.gen = torch.Generator().manual_seed(self.seed)
         self.rng = np.random.default_rng(self.seed)
-        with torch.random.fork_rng():  # the weights from the seed, not from the global RNG
-            torch.manual_seed(self.seed)
-            self.net = ActorCritic(obs_dim, int(np.prod(act_space.shape)), cfg.net_arch,
-                                   cfg.log_std_init)
-        self.opt = torch.optim.Adam(self.net.parameters(), lr=cfg.learning_rate, eps=1e-5)
+        if policy is None:
+            with torch.random.fork_rng():  # the weights from the seed, not the global RNG
+                torch.manual_seed(self.seed)
+                policy = ActorCriticPolicy(env.single_observation_space, act_space,
+                                           lambda _: cfg.learning_rate,
+                                           net_arch=[int(h) for h in cfg.net_arch],
+                                           log_std_init=cfg.log_std_init)
+        self.policy = policy
+        self.opt = policy.optimizer
+        for group in self.opt.param_groups:
+            group["lr"] = cfg.learning_rate
         self.obs_rms = RunningMeanStd(shape=(obs_dim,))
         self.ret_rms = RunningMeanStd(shape=())
         self.returns = np.zeros(self.num_envs)
@@ -197,13 +182,21 @@ class LeanPPO:
         c = self.config.clip_reward
         return np.clip(reward / np.sqrt(self.ret_rms.var + 1e-8), -c, c)
 
+    def dist(self, x: torch.Tensor) -> torch.distributions.Normal:
+        """The policy's Gaussian over actions (before the env's clipping) at normalised ``x``."""
+        return self.policy.get_distribution(x).distribution
+
+    def value(self, x: torch.Tensor) -> torch.Tensor:
+        """``(B,)`` state values at normalised observations ``x``."""
+        return self.policy.predict_values(x)[:, 0]
+
     @torch.no_grad()
     def act(self, obs: np.ndarray, *, deterministic: bool = True) -> np.ndarray:
         """Actions for raw ``(B, ...)`` observations, clipped to the env's box.
 
         The mean, or a sample drawn from the learner's seeded generator.
         """
-        d = self.net.dist(self.normalise(obs))
+        d = self.dist(self.normalise(obs))
         a = d.mean if deterministic else d.mean + d.stddev * torch.randn(d.mean.shape,
                                                                          generator=self.gen)
         return torch.clamp(a, self.act_low, self.act_high).numpy()
@@ -223,10 +216,10 @@ class LeanPPO:
         x = self._x
         for k in range(cfg.n_steps):
             with torch.no_grad():
-                d = self.net.dist(x)
+                d = self.dist(x)
                 a = d.mean + d.stddev * torch.randn(d.mean.shape, generator=self.gen)
                 logp_b.append(d.log_prob(a).sum(-1))
-                val_b[k] = self.net.value(x).numpy()
+                val_b[k] = self.value(x).numpy()
             obs_b.append(x)
             act_b.append(a)
             t = self.clock.add("policy", t)
@@ -242,11 +235,11 @@ class LeanPPO:
             term_b[k], done_b[k] = terminated, done
             x = self.normalise(obs, update=True)
             with torch.no_grad():
-                nxt = self.net.value(x).numpy()
+                nxt = self.value(x).numpy()
                 trunc = truncated & ~terminated
                 if trunc.any():  # the time limit: bootstrap from the member's last observation
                     nxt = nxt.copy()
-                    nxt[trunc] = self.net.value(self.normalise(info["final_obs"][trunc])).numpy()
+                    nxt[trunc] = self.value(self.normalise(info["final_obs"][trunc])).numpy()
             next_b[k] = nxt
             t = self.clock.add("policy", t)
             self._obs, self._x = obs, x
@@ -277,17 +270,17 @@ class LeanPPO:
                 obs, act = batch["obs"][idx], batch["actions"][idx]
                 adv = batch["advantages"][idx]
                 adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-                d = self.net.dist(obs)
+                d = self.dist(obs)
                 logp = d.log_prob(act).sum(-1)
                 ratio = torch.exp(logp - batch["logp"][idx])
                 pg = -torch.min(adv * ratio, adv * torch.clamp(ratio, 1 - cfg.clip_range,
                                                                1 + cfg.clip_range)).mean()
-                v_loss = ((self.net.value(obs) - batch["returns"][idx]) ** 2).mean()
+                v_loss = ((self.value(obs) - batch["returns"][idx]) ** 2).mean()
                 entropy = d.entropy().sum(-1).mean()
                 loss = pg + cfg.vf_coef * v_loss - cfg.ent_coef * entropy
                 self.opt.zero_grad(set_to_none=True)
                 loss.backward()
-                nn.utils.clip_grad_norm_(self.net.parameters(), cfg.max_grad_norm)
+                nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.max_grad_norm)
                 self.opt.step()
                 with torch.no_grad():
                     log_ratio = logp - batch["logp"][idx]
@@ -335,7 +328,7 @@ class LeanPPO:
             return {"mean": torch.as_tensor(r.mean), "var": torch.as_tensor(r.var),
                     "count": float(r.count)}
 
-        return {"net": self.net.state_dict(), "opt": self.opt.state_dict(),
+        return {"policy": self.policy.state_dict(), "opt": self.opt.state_dict(),
                 "obs_rms": rms(self.obs_rms), "ret_rms": rms(self.ret_rms),
                 "returns": torch.as_tensor(self.returns), "gen": self.gen.get_state(),
                 "rng": self.rng.bit_generator.state, "steps": self.steps,
@@ -346,7 +339,7 @@ class LeanPPO:
         if state["config"] != asdict(self.config):
             raise ValueError("load_state: the saved LeanPPOConfig differs from this learner's; "
                              "make the learner with the saved config")
-        self.net.load_state_dict(state["net"])
+        self.policy.load_state_dict(state["policy"])
         self.opt.load_state_dict(state["opt"])
         for r, saved in ((self.obs_rms, state["obs_rms"]), (self.ret_rms, state["ret_rms"])):
             r.mean, r.var = saved["mean"].numpy().copy(), saved["var"].numpy().copy()
@@ -358,3 +351,77 @@ class LeanPPO:
         self.episode_returns = np.zeros(self.num_envs)
         self._obs, _ = self.env.reset(seed=self.seed + self.steps)
         self._x = self.normalise(self._obs, update=True)
+
+
+class LeanPPOModel(PPO):
+    """SB3's ``PPO`` whose :meth:`learn` runs :class:`LeanPPO` (``algo = "lean_ppo"``).
+
+    Built, saved, loaded, evaluated and given callbacks as ``PPO`` is, with its hyper-parameters
+    (``n_steps``, ``batch_size``, ``n_epochs``, ``learning_rate``, ``gamma``, ``gae_lambda``,
+    ``clip_range``, ``ent_coef``, ``vf_coef``, ``max_grad_norm``, ``policy_kwargs``; constant
+    schedules), so ``train fit``'s run folder, checkpoints, held-out evaluations and
+    ``train evaluate`` are the same; but the rollouts step the native batched env under its SB3
+    adapter, and its ``VecNormalize`` statistics are the ones the loop updates. No TensorBoard
+    log; a progress line per million steps with ``progress_bar``.
+    """
+
+    def learn(self, total_timesteps: int, callback=None, log_interval: int = 1,
+              tb_log_name: str = "LeanPPO", reset_num_timesteps: bool = True,
+              progress_bar: bool = False):
+        """Train for ``total_timesteps`` more env steps (see the class docstring)."""
+        learner = self._lean()
+        if reset_num_timesteps:
+            self.num_timesteps = 0
+        learner.steps = self.num_timesteps
+        if callback is not None:
+            callback.init_callback(self)
+        t0, shown = time.perf_counter(), self.num_timesteps // 1_000_000
+
+        def on_iteration(lean: LeanPPO, row: dict) -> None:
+            nonlocal shown
+            self.num_timesteps = lean.steps
+            if progress_bar and lean.steps // 1_000_000 > shown:
+                shown = lean.steps // 1_000_000
+                rate = (lean.steps - start) / (time.perf_counter() - t0)
+                print(f"lean_ppo: {lean.steps:,} steps, {rate:,.0f} steps/s, train episode "
+                      f"return {row['episode_return']}", file=sys.stderr, flush=True)
+            if callback is not None and not callback.on_step():
+                raise _Stop
+
+        start = self.num_timesteps
+        try:
+            learner.learn(int(total_timesteps), on_iteration)
+        except _Stop:  # a callback asked to stop
+            pass
+        return self
+
+    def _lean(self) -> LeanPPO:
+        """The loop over this model's policy and env, made on the first :meth:`learn`."""
+        if getattr(self, "_lean_loop", None) is not None:
+            return self._lean_loop
+        vecnorm, inner = None, self.env
+        while hasattr(inner, "venv"):  # VecNormalize -> VecMonitor -> the adapter -> native
+            if isinstance(inner, VecNormalize):
+                vecnorm = inner
+            inner = inner.venv
+        cfg = LeanPPOConfig(
+            n_steps=self.n_steps, epochs=self.n_epochs, minibatch=self.batch_size,
+            learning_rate=float(self.lr_schedule(1.0)), gamma=self.gamma,
+            gae_lambda=self.gae_lambda, clip_range=float(self.clip_range(1.0)),
+            ent_coef=self.ent_coef, vf_coef=self.vf_coef, max_grad_norm=self.max_grad_norm,
+            normalize_obs=bool(vecnorm is not None and vecnorm.norm_obs),
+            normalize_reward=bool(vecnorm is not None and vecnorm.norm_reward),
+            clip_obs=10.0 if vecnorm is None else float(vecnorm.clip_obs),
+            clip_reward=10.0 if vecnorm is None else float(vecnorm.clip_reward))
+        learner = LeanPPO(inner, cfg, seed=self.seed or 0, policy=self.policy)
+        if vecnorm is not None:  # one set of statistics: the loop's are what gets saved
+            learner.obs_rms, learner.ret_rms = vecnorm.obs_rms, vecnorm.ret_rms
+        self._lean_loop = learner
+        return learner
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "_lean_loop"]
+
+
+class _Stop(Exception):
+    """A callback's ``on_step`` returned False."""

@@ -69,7 +69,7 @@ def test_a_seed_is_one_run_and_the_global_rng_is_left_alone():
     for seed in (0, 0, 1):
         learner = _learner(seed)
         history = [{k: v for k, v in row.items() if k != "wall_s"} for row in learner.learn(512)]
-        runs.append((torch.cat([p.detach().ravel() for p in learner.net.parameters()]),
+        runs.append((torch.cat([p.detach().ravel() for p in learner.policy.parameters()]),
                      history))
         learner.env.close()
     assert torch.equal(torch.rand(1), before)  # the weights and noise use their own generator
@@ -138,7 +138,7 @@ def test_a_time_limit_bootstraps_from_the_last_observation():
     learner = _toy(True, learning_rate=1e-2, gamma=0.5, gae_lambda=1.0)
     learner.learn(64 * 4 * 150)
     with torch.no_grad():
-        values = learner.net.value(torch.tensor([[0.0], [1.0]])).numpy()
+        values = learner.value(torch.tensor([[0.0], [1.0]])).numpy()
     np.testing.assert_allclose(values, [1.0, 2.0], atol=0.15)
 
 
@@ -149,11 +149,37 @@ def test_state_round_trips_and_loads_with_weights_only(tmp_path):
     b = _toy(False, learning_rate=3e-2, gamma=0.0)
     b.load_state(torch.load(tmp_path / "s.pt", weights_only=True))
     assert b.steps == a.steps
-    for x, y in zip(a.net.parameters(), b.net.parameters(), strict=True):
+    for x, y in zip(a.policy.parameters(), b.policy.parameters(), strict=True):
         assert torch.equal(x, y)
     a.learn(64 * 4)
     b.learn(64 * 4)  # the same generators and optimiser: the same next update
-    for x, y in zip(a.net.parameters(), b.net.parameters(), strict=True):
+    for x, y in zip(a.policy.parameters(), b.policy.parameters(), strict=True):
         assert torch.equal(x, y)
     with pytest.raises(ValueError, match="config"):
         _toy(False, gamma=0.3).load_state(a.state())
+
+
+def test_train_fit_runs_the_lean_loop_into_an_sb3_run_folder(tmp_path):
+    """algo = "lean_ppo": fit's folder, checkpoints, evaluations, resume and load_run as PPO's."""
+    from train.config import load_config
+    from train.episodes import SB3Policy, run_episodes
+    from train.fit import fit, load_run
+    from train.lean_ppo import LeanPPOModel
+
+    cfg = load_config("smoke").with_overrides(algo="lean_ppo", timesteps=2048,
+                                              algo_kwargs={"n_steps": 128, "batch_size": 128})
+    run = tmp_path / "lean"
+    first = fit(cfg.with_overrides(timesteps=1024), run, progress_bar=False)
+    assert first["num_timesteps"] == 1024
+    for name in ("final/model.zip", "final/vecnormalize.pkl", "best/model.zip",
+                 "checkpoints/latest.json", "metrics.json"):
+        assert (run / name).is_file(), name
+    result = fit(cfg, run, resume=True, progress_bar=False)
+    assert result["num_timesteps"] == 2048
+    # each fit: an evaluation at the interval, one at its end
+    assert [r["timesteps"] for r in result["learning_curve"]] == [1024, 1024, 2048, 2048]
+    loaded_cfg, model, vn = load_run(run, which="final")
+    assert isinstance(model, LeanPPOModel) and loaded_cfg.algo == "lean_ppo"
+    assert vn is not None and vn.obs_rms.count > 2048  # the loop's statistics were saved
+    out = run_episodes(SB3Policy(model, vn), cfg.env, dict(cfg.env_kwargs), [1000])
+    assert np.isfinite(out["rms_pos_error"]).all()

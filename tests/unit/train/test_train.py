@@ -170,9 +170,14 @@ def test_curriculum_schedule_and_validation(tmp_path):
 
 
 def test_shipped_configs_load():
-    for name in ("smoke", "track_residual", "race_ppo", "race_dagger"):
+    from train.config import CONFIG_DIR, check_kwargs
+
+    names = sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))
+    assert {"smoke", "track_residual", "race_ppo", "race_dagger", "race_lean_ppo"} <= set(names)
+    for name in names:
         cfg = load_config(name)
         assert cfg.env in ("quadrace/Track-v0", "quadrace/Race-v0")
+        check_kwargs(cfg)  # env, algorithm and teacher kwargs all known
 
 
 def test_shipped_pretrained_residual_loads_and_its_table_is_complete():
