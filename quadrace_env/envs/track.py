@@ -199,7 +199,7 @@ class TrackCore(BatchedCore):
         self.action_space = spaces.Box(-1.0, 1.0, (4,), np.float32)
         self.trail: deque = deque(maxlen=5000)
         self._cached_errors = None
-        self._refresh()
+        self.refresh()
 
     def _add_reference(self, ref, reference_arg=None) -> int:
         """Tabulate ``ref`` at the control instants in a new slot; returns the slot.
@@ -246,7 +246,8 @@ class TrackCore(BatchedCore):
 
         self._point_table, self._mid_table = stack("point"), stack("mid")
         self.ref_rot, self.ref_omega, self.ref_thrust = stack("rot"), stack("omega"), stack("thrust")
-        self._n_ref = np.array([sl["n_ref"] for sl in self._slots], dtype=np.int64)
+        #: control steps of each reference loaded (one per course met), ``(R,)``
+        self.reference_steps = np.array([sl["n_ref"] for sl in self._slots], dtype=np.int64)
         if len(self._slots) == 1:
             self._show(0)
         return len(self._slots) - 1
@@ -284,11 +285,11 @@ class TrackCore(BatchedCore):
             self.table.slot[i] = s
         self.course_seed[idx] = seeds
         self.rslot[idx] = self.table.slot[idx]
-        self.n_ref_m[idx] = self._n_ref[self.rslot[idx]]
+        self.n_ref_m[idx] = self.reference_steps[self.rslot[idx]]
         self.course = self.table.courses[self.table.slot[0]]
         self._show(int(self.rslot[0]))
 
-    def _refresh(self) -> None:
+    def refresh(self) -> None:
         """Base command and estimate at the members' current instant (for the observation)."""
         k = np.minimum(self.sim.steps, self.n_ref_m)
         if self.controller is not None:
@@ -299,7 +300,7 @@ class TrackCore(BatchedCore):
                           else np.asarray(req.d_hat) / self.vehicle.mass)
 
     def _refresh_started(self, idx: np.ndarray) -> None:
-        """:meth:`_refresh` for members ``idx`` just reset, computing their rows only.
+        """:meth:`refresh` for members ``idx`` just reset, computing their rows only.
 
         A reset member's controller state is a fresh start at its measured state (the
         observers' ``reset``), so its base command is that of a fresh controller started at
@@ -336,7 +337,7 @@ class TrackCore(BatchedCore):
         self.prev_action[idx] = 0.0
         self.last_thrusts[idx] = self.ref_thrust[s, 0]
         if k == self.num:
-            self._refresh()
+            self.refresh()
         else:
             self._refresh_started(idx)
         self._cached_errors = None
@@ -386,7 +387,7 @@ class TrackCore(BatchedCore):
         terminated = crash | finished
         max_steps = self.n_ref_m if self._ref_steps else self.max_steps
         truncated = (self.sim.steps >= max_steps) & ~terminated
-        self._refresh()
+        self.refresh()
         self.trail.append(p1[0].copy())
         info = {
             "reward_terms": terms,

@@ -72,7 +72,7 @@ def test_track_random_courses_fly_banked_references(cache, monkeypatch):
     obs, info = venv.reset(seed=0, options={"course_seed": [0, 1]})
     assert obs.shape == (2, 29)
     core = venv.unwrapped.core
-    assert list(info["course_seed"]) == [0, 1] and core._n_ref.size == 2
+    assert list(info["course_seed"]) == [0, 1] and core.reference_steps.size == 2
     options = PlanOptions(**FAST)
     assert all(is_banked(s, course_kwargs=KW, options=options) for s in (0, 1))
 
@@ -83,7 +83,7 @@ def test_track_random_courses_fly_banked_references(cache, monkeypatch):
     env = gym.make("quadrace/Track-v0", **kwargs)  # both courses from the bank, none planned
     _, info = env.reset(seed=3, options={"course_seed": 1})
     ended = False
-    for _ in range(int(core._n_ref.max()) + 2):  # zero residual: LESO flies the lap
+    for _ in range(int(core.reference_steps.max()) + 2):  # zero residual: LESO flies the lap
         _, _, terminated, truncated, info = env.step(np.zeros(4, np.float32))
         if terminated or truncated:
             ended = True

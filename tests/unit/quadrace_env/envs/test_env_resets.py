@@ -35,7 +35,7 @@ def test_partial_reset_rows_equal_the_whole_batch(env_id, kwargs):
     rows = core.observe_members(idx)
     if env_id == "quadrace/Track-v0":
         wrench, d_hat = core.base_wrench.copy(), core.d_hat.copy()
-        core._refresh()  # the whole batch's base command, as before the reset-only refresh
+        core.refresh()  # the whole batch's base command, as before the reset-only refresh
         np.testing.assert_array_equal(wrench, core.base_wrench)
         np.testing.assert_array_equal(d_hat, core.d_hat)
     np.testing.assert_array_equal(rows, core.observe()[idx])
@@ -88,7 +88,7 @@ def test_held_period_in_one_call_equals_the_stepped_loop(kind, n):
         b = stepped.advance(lambda s: cmd)
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(held.y, stepped.y)
-    assert held._period == {"none": "steady", "wind": "drag", "wind-subclass": "loop"}[kind]
+    assert held.period_kernel == {"none": "steady", "wind": "drag", "wind-subclass": "loop"}[kind]
 
 
 def test_non_finite_drag_is_named_on_the_one_call_path():
