@@ -39,7 +39,9 @@ MACHINE_TESTS := \
 	tests/unit/quadrace_env/test_kernels.py \
 	tests/integration/test_hostile.py \
 	tests/unit/planners/test_path_sensitivity.py \
-	tests/unit/planners/test_clearance.py
+	tests/unit/planners/test_clearance.py \
+	tests/unit/quadrace_env/test_simulate.py \
+	tests/unit/train/test_lean_ppo.py
 # (less the two longest direct-method solves, 5 min of CI, which the first pass runs)
 LONGEST := --deselect \
 	tests/unit/planners/test_direct.py::test_direct_optimised_heading_stays_in_the_cone_and_beats_bspline \
