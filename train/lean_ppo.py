@@ -405,11 +405,7 @@ class LeanPPOModel(PPO):
                 vecnorm = inner
             inner = inner.venv
         cfg = LeanPPOConfig(
-            n_steps=self.n_steps, epochs=self.n_epochs, minibatch=self.batch_size,
-            learning_rate=float(self.lr_schedule(1.0)), gamma=self.gamma,
-            gae_lambda=self.gae_lambda, clip_range=float(self.clip_range(1.0)),
-            ent_coef=self.ent_coef, vf_coef=self.vf_coef, max_grad_norm=self.max_grad_norm,
-            normalize_obs=bool(vecnorm is not None and vecnorm.norm_obs),
+            **self._hyper(), normalize_obs=bool(vecnorm is not None and vecnorm.norm_obs),
             normalize_reward=bool(vecnorm is not None and vecnorm.norm_reward),
             clip_obs=10.0 if vecnorm is None else float(vecnorm.clip_obs),
             clip_reward=10.0 if vecnorm is None else float(vecnorm.clip_reward))
@@ -418,6 +414,18 @@ class LeanPPOModel(PPO):
             learner.obs_rms, learner.ret_rms = vecnorm.obs_rms, vecnorm.ret_rms
         self._lean_loop = learner
         return learner
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        LeanPPOConfig(**self._hyper())  # a bad value fails here, as PPO's own checks do
+
+    def _hyper(self) -> dict:
+        """The loop's hyper-parameters from PPO's (constant schedules read at the start)."""
+        return {"n_steps": self.n_steps, "epochs": self.n_epochs, "minibatch": self.batch_size,
+                "learning_rate": float(self.lr_schedule(1.0)), "gamma": self.gamma,
+                "gae_lambda": self.gae_lambda, "clip_range": float(self.clip_range(1.0)),
+                "ent_coef": self.ent_coef, "vf_coef": self.vf_coef,
+                "max_grad_norm": self.max_grad_norm}
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_lean_loop"]

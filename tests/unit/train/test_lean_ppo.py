@@ -183,3 +183,13 @@ def test_train_fit_runs_the_lean_loop_into_an_sb3_run_folder(tmp_path):
     assert vn is not None and vn.obs_rms.count > 2048  # the loop's statistics were saved
     out = run_episodes(SB3Policy(model, vn), cfg.env, dict(cfg.env_kwargs), [1000])
     assert np.isfinite(out["rms_pos_error"]).all()
+
+
+def test_a_bad_lean_value_is_refused_before_the_run_folder_is_made(tmp_path):
+    from train.config import ConfigError, load_config
+    from train.fit import fit
+
+    cfg = load_config("smoke").with_overrides(algo="lean_ppo", algo_kwargs={"n_epochs": 0})
+    with pytest.raises(ConfigError, match="epochs"):
+        fit(cfg, tmp_path / "run", progress_bar=False)
+    assert not (tmp_path / "run").exists()
