@@ -29,7 +29,7 @@ from pathlib import Path
 from planners.planner import PlanOptions, plan
 from quadrace_env.course import Course, course_digest, course_key, load_course
 from quadrace_env.io import remove_stale_temporaries
-from quadrace_env.trajectory import SampledTrajectory, load_trajectory
+from quadrace_env.trajectory import SampledTrajectory, Trajectory, load_trajectory
 
 __all__ = ["cache_dir", "cached_plan", "course_digest", "entry_path", "plan_reference"]
 
@@ -105,10 +105,11 @@ def cached_plan(course: str | Course, options: PlanOptions | None = None, *,
 
 
 def plan_reference(course: str | Course, *, layout: str = "standard", heading: str = "fixed",
-                   thrust_max: float | None = None):
+                   thrust_max: float | None = None) -> Trajectory:
     """:func:`cached_plan` with the default options but these three.
 
-    What a tracking evaluation needs; :data:`quadrace_env.registration.REFERENCE_PLANNER` names it.
+    What a tracking evaluation needs: this package's entry in the core's extension point
+    :data:`quadrace_env.registration.REFERENCE_PLANNERS` (``pyproject.toml``).
     """
     return cached_plan(course, PlanOptions(layout=layout, heading=heading,
                                            thrust_max=thrust_max))

@@ -64,12 +64,19 @@ class BatchedSim:
         #: after :meth:`advance`: the ``(N, 3)`` disturbance force at the period's start, or
         #: None where the fused banked-wind call sampled it inside the kernel
         self.start_force: np.ndarray | None = None
-        #: how a held command's period is integrated, fixed by the disturbance's exact type (a
-        #: subclass may override ``force``): "steady" (still air: one kernel call), "drag"
-        #: (banked wind: one call that samples the wind before each step) or "loop"
-        self.period_kernel = {NoDisturbance: "steady",
-                              BankedWind: "drag"}.get(type(disturbance), "loop")
+        self._kernel = {NoDisturbance: "steady", BankedWind: "drag"}.get(type(disturbance),
+                                                                         "loop")
         disturbance.reset(np.random.default_rng(0), (num,))
+
+    @property
+    def period_kernel(self) -> str:
+        """How a held command's period is integrated, fixed by the disturbance's exact type.
+
+        ``"steady"`` (still air: one kernel call), ``"drag"`` (banked wind: one call that
+        samples the wind before each step) or ``"loop"`` (a step at a time; also a subclass,
+        which may override ``force``).
+        """
+        return self._kernel
 
     @property
     def state(self) -> QuadState:
@@ -120,7 +127,7 @@ class BatchedSim:
         self.start_force = None
         held = None if callable(thrusts) else self._command(thrusts, hi, diverged)
         t0 = self.time
-        if held is not None and self.period_kernel == "drag":  # banked wind: one call
+        if held is not None and self._kernel == "drag":  # banked wind: one call
             self.y, bad = rk4_drag_steps(
                 self.y, held, inv_m, self.dt_sim, t0, self.disturbance.integrator_drag(),
                 steps=self.n_sub, inertia=v.inertia, inertia_inv=v.inertia_inv,
@@ -130,7 +137,7 @@ class BatchedSim:
                 self._blame(bad, (("disturbance force", self.disturbance.force(t0, self.state)),))
             self.steps += 1
             return diverged | bad
-        fused = held is not None and self.period_kernel == "steady"
+        fused = held is not None and self._kernel == "steady"
         for j in range(1 if fused else self.n_sub):
             s = self.state
             t = t0 + j * self.dt_sim

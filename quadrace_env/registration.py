@@ -1,23 +1,27 @@
-"""Entry points by name: the environment ids, and the planner that makes a course's reference.
+"""Extension points: the environment ids, and the planner that makes a course's reference.
 
-String entry points only, as Gymnasium's registry: registering imports no environment module
-(they sit in :mod:`quadrace_env.envs`, above the planners and controllers), and
-:func:`planned_reference` imports the planner only when called, so the core, and the
-controllers that fly a reference, import nothing above them.
+The env ids are string entry points, as Gymnasium's registry takes them: registering imports
+no environment module (they sit in :mod:`quadrace_env.envs`, above the core). A course's
+reference comes from whichever package registers a function in the package entry-point group
+:data:`REFERENCE_PLANNERS` (``pyproject.toml``: the planners' plan cache): the core declares
+the extension point and the provider registers itself as package metadata, so the core and the
+controllers that fly a reference import no planner (dependency inversion, as pytest's plugins).
 """
 
 from __future__ import annotations
 
-import importlib
+from importlib import metadata
 
 from gymnasium.envs.registration import register, registry
 
-__all__ = ["ENV_IDS", "REFERENCE_PLANNER", "TRACK_REFERENCE_DIGEST", "planned_reference",
+from quadrace_env.course import Course
+
+__all__ = ["ENV_IDS", "REFERENCE_PLANNERS", "TRACK_REFERENCE_DIGEST", "planned_reference",
            "register_envs"]
 
-#: ``module:function`` that plans (or reads from the plan cache) a course's reference:
+#: the entry-point group of reference planners:
 #: ``function(course, *, layout, heading, thrust_max) -> Trajectory``
-REFERENCE_PLANNER = "planners.cache:plan_reference"
+REFERENCE_PLANNERS = "quadrace.reference_planners"
 
 #: id -> (entry point, vector entry point)
 ENV_IDS = {
@@ -34,18 +38,30 @@ TRACK_REFERENCE_DIGEST = {
 }
 
 
-def planned_reference(course, *, layout: str = "standard", heading: str = "fixed",
-                      thrust_max: float | None = None):
-    """The minimum-time reference of ``course`` (a name, file or Course), planned once.
+def planned_reference(course: str | Course, *, layout: str = "standard",
+                      heading: str = "fixed", thrust_max: float | None = None):
+    """The minimum-time reference (a ``Trajectory``) of ``course``, a name, file or Course.
 
-    Through :data:`REFERENCE_PLANNER` (the plan cache of :mod:`planners`: a shipped course and
-    options get the shipped reference). A failed plan raises the planner's error, a
-    ``ValueError`` naming the gate, constraint or stage.
+    From the planner registered under :data:`REFERENCE_PLANNERS` (the first by name; the
+    planners' plan cache: a shipped course and options get the shipped reference).
+
+    Raises:
+        ValueError: no planner is registered or it cannot be imported (the message says what
+            to install), or the plan failed (the planner's error, naming the gate, constraint
+            or stage).
     """
-    module, name = REFERENCE_PLANNER.split(":")
-    return getattr(importlib.import_module(module), name)(course, layout=layout,
-                                                           heading=heading,
-                                                           thrust_max=thrust_max)
+    found = sorted(metadata.entry_points(group=REFERENCE_PLANNERS), key=lambda e: e.name)
+    if not found:
+        raise ValueError(f"no reference planner is installed (entry-point group "
+                         f"{REFERENCE_PLANNERS!r}); install the toolkit with its planners "
+                         "(pip install -e .), or fly a trajectory file you planned elsewhere")
+    try:
+        plan = found[0].load()
+    except (ImportError, AttributeError) as exc:
+        raise ValueError(f"the reference planner {found[0].value!r} cannot be loaded "
+                         f"({type(exc).__name__}: {exc}); reinstall the toolkit "
+                         "(pip install -e .)") from None
+    return plan(course, layout=layout, heading=heading, thrust_max=thrust_max)
 
 
 def register_envs() -> None:

@@ -57,7 +57,7 @@ __all__ = ["TrainConfig", "ConfigError", "load_config", "check_kwargs", "ALGOS",
 ALGOS = ("ppo", "sac", "lean_ppo")
 
 
-def algo_class(name: str):
+def algo_class(name: str) -> type:
     """The stable-baselines3 class of a config's ``algo``.
 
     ``PPO``, ``SAC``, or for ``lean_ppo`` :class:`train.lean_ppo.LeanPPOModel` (SB3's PPO
@@ -69,7 +69,11 @@ def algo_class(name: str):
         from train.lean_ppo import LeanPPOModel
 
         return LeanPPOModel
+    if name not in ("ppo", "sac"):
+        raise ValueError(f"algo={name!r} is not valid; allowed: {', '.join(ALGOS)}")
     return {"ppo": PPO, "sac": SAC}[name]
+
+
 CONFIG_DIR = Path(__file__).parent / "configs"
 #: the algorithm's constructor arguments that :func:`train.fit.fit` sets itself
 FIT_SETS = ("policy", "env", "seed", "device", "tensorboard_log", "verbose", "_init_setup_model")

@@ -20,7 +20,6 @@ value is bootstrapped from its last observation). Every random draw comes from t
 
 from __future__ import annotations
 
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -131,6 +130,7 @@ class LeanPPO:
 
     def __init__(self, env, config: LeanPPOConfig | None = None, *, seed: int = 0,
                  policy: ActorCriticPolicy | None = None):
+        _check_env(env)
         self.env, self.config, self.seed = env, config or LeanPPOConfig(), int(seed)
         cfg = self.config
         self.num_envs = int(env.num_envs)
@@ -151,8 +151,9 @@ class LeanPPO:
         self.opt = policy.optimizer
         for group in self.opt.param_groups:
             group["lr"] = cfg.learning_rate
-        self.obs_rms = RunningMeanStd(shape=(obs_dim,))
-        self.ret_rms = RunningMeanStd(shape=())
+        #: where the running statistics live (an SB3 ``VecNormalize`` under ``train fit``:
+        #: read on every use, so a replaced or frozen normaliser is the one updated and saved)
+        self.stats = _OwnStats(obs_dim)
         self.returns = np.zeros(self.num_envs)
         self.episode_returns = np.zeros(self.num_envs)
         self.clock = PhaseClock()
@@ -166,9 +167,10 @@ class LeanPPO:
         obs = obs.reshape(1 if obs.ndim == 1 else obs.shape[0], -1)
         if not self.config.normalize_obs:
             return torch.as_tensor(obs, dtype=torch.float32)
-        if update:
-            self.obs_rms.update(obs)
-        z = (obs - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + 1e-8)
+        rms = self.stats.obs_rms
+        if update and self.stats.training:
+            rms.update(obs)
+        z = (obs - rms.mean) / np.sqrt(rms.var + self.stats.epsilon)
         c = self.config.clip_obs
         return torch.as_tensor(np.clip(z, -c, c), dtype=torch.float32)
 
@@ -177,10 +179,12 @@ class LeanPPO:
         if not self.config.normalize_reward:
             return reward
         self.returns = self.returns * self.config.gamma + reward
-        self.ret_rms.update(self.returns)
+        rms = self.stats.ret_rms
+        if self.stats.training:
+            rms.update(self.returns)
         self.returns[done] = 0.0
         c = self.config.clip_reward
-        return np.clip(reward / np.sqrt(self.ret_rms.var + 1e-8), -c, c)
+        return np.clip(reward / np.sqrt(rms.var + self.stats.epsilon), -c, c)
 
     def dist(self, x: torch.Tensor) -> torch.distributions.Normal:
         """The policy's Gaussian over actions (before the env's clipping) at normalised ``x``."""
@@ -201,8 +205,12 @@ class LeanPPO:
                                                                          generator=self.gen)
         return torch.clamp(a, self.act_low, self.act_high).numpy()
 
-    def rollout(self) -> dict:
-        """``n_steps`` steps of every member; the batch for :meth:`update` and episode stats."""
+    def rollout(self, on_step: Callable[[LeanPPO], bool] | None = None) -> dict:
+        """``n_steps`` steps of every member; the batch for :meth:`update` and episode stats.
+
+        ``on_step(learner)`` runs after each env step (:attr:`steps` counted up by the
+        members); False ends the rollout there: ``None`` is returned, nothing is trained.
+        """
         cfg, n = self.config, self.num_envs
         if self._obs is None:
             self._obs, _ = self.env.reset(seed=self.seed)
@@ -243,7 +251,10 @@ class LeanPPO:
             next_b[k] = nxt
             t = self.clock.add("policy", t)
             self._obs, self._x = obs, x
-        self.steps += cfg.n_steps * n
+            self.steps += n
+            if on_step is not None and not on_step(self):
+                return None
+            t = time.perf_counter()
         adv, ret = gae(rew_b, val_b, next_b, term_b, done_b, gamma=cfg.gamma,
                        lam=cfg.gae_lambda)
         self.clock.add("other", t)
@@ -294,11 +305,12 @@ class LeanPPO:
         return {k: float(np.mean(v)) for k, v in stats.items()}
 
     def learn(self, total_steps: int,
-              on_iteration: Callable[[LeanPPO, dict], None] | None = None) -> list[dict]:
+              on_iteration: Callable[[LeanPPO, dict], None] | None = None,
+              on_step: Callable[[LeanPPO], bool] | None = None) -> list[dict]:
         """Rollouts and updates until ``total_steps`` env steps; one history row per iteration.
 
-        ``on_iteration(learner, row)`` runs after each update (progress, checkpoints,
-        evaluation).
+        ``on_iteration(learner, row)`` runs after each update (progress, logs); ``on_step`` as
+        in :meth:`rollout` (a False stops the training).
         """
         if isinstance(total_steps, bool) or not isinstance(total_steps, int) or total_steps < 1:
             raise ValueError(f"total_steps must be an integer >= 1 (got {total_steps!r})")
@@ -306,7 +318,9 @@ class LeanPPO:
         t0 = time.perf_counter()
         target = self.steps + total_steps
         while self.steps < target:
-            batch = self.rollout()
+            batch = self.rollout(on_step)
+            if batch is None:
+                break
             ended = batch["episode_returns"]
             row = {"steps": self.steps, "episodes": len(ended),
                    "episode_return": float(np.mean(ended)) if ended else None,
@@ -329,7 +343,7 @@ class LeanPPO:
                     "count": float(r.count)}
 
         return {"policy": self.policy.state_dict(), "opt": self.opt.state_dict(),
-                "obs_rms": rms(self.obs_rms), "ret_rms": rms(self.ret_rms),
+                "obs_rms": rms(self.stats.obs_rms), "ret_rms": rms(self.stats.ret_rms),
                 "returns": torch.as_tensor(self.returns), "gen": self.gen.get_state(),
                 "rng": self.rng.bit_generator.state, "steps": self.steps,
                 "config": asdict(self.config)}
@@ -341,7 +355,8 @@ class LeanPPO:
                              "make the learner with the saved config")
         self.policy.load_state_dict(state["policy"])
         self.opt.load_state_dict(state["opt"])
-        for r, saved in ((self.obs_rms, state["obs_rms"]), (self.ret_rms, state["ret_rms"])):
+        for r, saved in ((self.stats.obs_rms, state["obs_rms"]),
+                         (self.stats.ret_rms, state["ret_rms"])):
             r.mean, r.var = saved["mean"].numpy().copy(), saved["var"].numpy().copy()
             r.count = saved["count"]
         self.gen.set_state(state["gen"])
@@ -352,47 +367,149 @@ class LeanPPO:
         self._obs, _ = self.env.reset(seed=self.seed + self.steps)
         self._x = self.normalise(self._obs, update=True)
 
+    def reseed(self, seed: int) -> None:
+        """Draw on from ``seed``: generators, minibatch order, the env's next reset.
+
+        A resumed run seeded ``seed + steps`` does not replay its first segment's randomness.
+        """
+        self.gen.manual_seed(int(seed))
+        self.rng = np.random.default_rng(int(seed))
+        self.seed = int(seed)
+        self._obs = None
+
+
+def _check_env(env) -> None:
+    """``ValueError`` unless ``env`` is a vector env with same-step autoreset and Box spaces."""
+    import gymnasium as gym
+
+    if not isinstance(env, gym.vector.VectorEnv):
+        raise ValueError(f"LeanPPO needs a gymnasium.vector.VectorEnv (got {type(env).__name__});"
+                         " make one with gym.make_vec(..., vectorization_mode="
+                         "'vector_entry_point')")
+    mode = env.metadata.get("autoreset_mode")
+    if mode != gym.vector.AutoresetMode.SAME_STEP:
+        raise ValueError(f"LeanPPO needs same-step autoreset (the last observation in "
+                         f"infos['final_obs']); {type(env).__name__} has autoreset_mode={mode!r}")
+    for name in ("single_observation_space", "single_action_space"):
+        if not isinstance(getattr(env, name), gym.spaces.Box):
+            raise ValueError(f"LeanPPO needs Box spaces; {name} is "
+                             f"{type(getattr(env, name)).__name__}")
+
+
+class _OwnStats:
+    """The loop's own running statistics (no ``VecNormalize``)."""
+
+    training, epsilon = True, 1e-8
+
+    def __init__(self, obs_dim: int):
+        self.obs_rms = RunningMeanStd(shape=(obs_dim,))
+        self.ret_rms = RunningMeanStd(shape=())
+
+
+class _VecNormStats:
+    """A ``VecNormalize``'s statistics, ``training`` flag and epsilon, read on every use."""
+
+    def __init__(self, vecnorm: VecNormalize):
+        self.vecnorm = vecnorm
+
+    @property
+    def obs_rms(self) -> RunningMeanStd:
+        return self.vecnorm.obs_rms
+
+    @property
+    def ret_rms(self) -> RunningMeanStd:
+        return self.vecnorm.ret_rms
+
+    @property
+    def training(self) -> bool:
+        return bool(self.vecnorm.training)
+
+    @property
+    def epsilon(self) -> float:
+        return float(self.vecnorm.epsilon)
+
 
 class LeanPPOModel(PPO):
     """SB3's ``PPO`` whose :meth:`learn` runs :class:`LeanPPO` (``algo = "lean_ppo"``).
 
-    Built, saved, loaded, evaluated and given callbacks as ``PPO`` is, with its hyper-parameters
-    (``n_steps``, ``batch_size``, ``n_epochs``, ``learning_rate``, ``gamma``, ``gae_lambda``,
-    ``clip_range``, ``ent_coef``, ``vf_coef``, ``max_grad_norm``, ``policy_kwargs``; constant
-    schedules), so ``train fit``'s run folder, checkpoints, held-out evaluations and
-    ``train evaluate`` are the same; but the rollouts step the native batched env under its SB3
-    adapter, and its ``VecNormalize`` statistics are the ones the loop updates. No TensorBoard
-    log; a progress line per million steps with ``progress_bar``.
+    Built, saved, loaded and evaluated as ``PPO`` is, so ``train fit``'s run folder,
+    checkpoints, held-out evaluations and ``train evaluate`` are the same. The rollouts step
+    the native batched env under its SB3 adapter (found through the wrappers), with its
+    ``VecNormalize`` statistics. Callbacks run as in ``PPO.learn``: ``on_step`` after every env
+    step of the batch (``num_timesteps`` counted up by the envs), the rollout and training
+    hooks, the logger (the update's losses as ``train/*``, TensorBoard and the progress bar
+    where asked). Of PPO's kwargs it supports ``n_steps``, ``batch_size``, ``n_epochs``,
+    ``gamma``, ``gae_lambda``, ``ent_coef``, ``vf_coef``, ``max_grad_norm``, ``policy_kwargs``
+    and constant ``learning_rate`` and ``clip_range``; the others must keep their defaults
+    (:data:`UNSUPPORTED`), and ``seed`` must be given.
     """
+
+    #: PPO kwargs the lean loop does not implement, and the default each must keep
+    UNSUPPORTED = {"use_sde": False, "clip_range_vf": None, "target_kl": None,
+                   "normalize_advantage": True, "sde_sample_freq": -1}
+    #: the loop's field names as PPO's kwargs, for error messages
+    _PPO_NAMES = {"epochs": "n_epochs", "minibatch": "batch_size"}
+
+    def _setup_model(self) -> None:
+        for name, default in self.UNSUPPORTED.items():
+            if getattr(self, name) != default:
+                raise ValueError(f"lean_ppo does not implement {name}={getattr(self, name)!r}; "
+                                 f"leave it at {default!r} or use algo='ppo'")
+        for name in ("learning_rate", "clip_range"):  # a loaded model holds constant schedules
+            v = getattr(self, name)
+            if callable(v) and len({float(v(f)) for f in (0.0, 0.5, 1.0)}) > 1:
+                raise ValueError(f"lean_ppo takes a constant {name} (got a schedule that "
+                                 "changes); give a number or use algo='ppo'")
+        if self.seed is None:
+            raise ValueError("lean_ppo needs a seed (every draw comes from it); pass seed=")
+        super()._setup_model()
+        try:
+            LeanPPOConfig(**self._hyper())  # a bad value fails here, as PPO's own checks do
+        except ValueError as exc:
+            msg = str(exc)
+            for field_name, ppo_name in self._PPO_NAMES.items():
+                msg = msg.replace(f"LeanPPOConfig.{field_name} ", f"{ppo_name} ")
+            raise ValueError(msg.replace("LeanPPOConfig.", "")) from None
+
+    def _hyper(self) -> dict:
+        """The loop's hyper-parameters from PPO's."""
+        return {"n_steps": self.n_steps, "epochs": self.n_epochs, "minibatch": self.batch_size,
+                "learning_rate": float(self.lr_schedule(1.0)), "gamma": self.gamma,
+                "gae_lambda": self.gae_lambda, "clip_range": float(self.clip_range(1.0)),
+                "ent_coef": self.ent_coef, "vf_coef": self.vf_coef,
+                "max_grad_norm": self.max_grad_norm}
+
+    def set_env(self, env, force_reset: bool = True) -> None:
+        """As ``PPO.set_env``; the loop is made afresh on the new env at the next learn."""
+        super().set_env(env, force_reset=force_reset)
+        self._lean_loop = None
 
     def learn(self, total_timesteps: int, callback=None, log_interval: int = 1,
               tb_log_name: str = "LeanPPO", reset_num_timesteps: bool = True,
               progress_bar: bool = False):
-        """Train for ``total_timesteps`` more env steps (see the class docstring)."""
+        """Train for ``total_timesteps`` env steps (more, without ``reset_num_timesteps``)."""
+        total, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps,
+                                            tb_log_name, progress_bar)
         learner = self._lean()
-        if reset_num_timesteps:
-            self.num_timesteps = 0
         learner.steps = self.num_timesteps
-        if callback is not None:
-            callback.init_callback(self)
-        t0, shown = time.perf_counter(), self.num_timesteps // 1_000_000
+        callback.on_training_start(locals(), globals())
+        self.policy.set_training_mode(True)
+
+        def on_step(lean: LeanPPO) -> bool:
+            self.num_timesteps = lean.steps
+            return bool(callback.on_step())
 
         def on_iteration(lean: LeanPPO, row: dict) -> None:
-            nonlocal shown
-            self.num_timesteps = lean.steps
-            if progress_bar and lean.steps // 1_000_000 > shown:
-                shown = lean.steps // 1_000_000
-                rate = (lean.steps - start) / (time.perf_counter() - t0)
-                print(f"lean_ppo: {lean.steps:,} steps, {rate:,.0f} steps/s, train episode "
-                      f"return {row['episode_return']}", file=sys.stderr, flush=True)
-            if callback is not None and not callback.on_step():
-                raise _Stop
+            self._n_updates += self.n_epochs
+            for key in ("policy_loss", "value_loss", "entropy", "clip_fraction", "approx_kl"):
+                self.logger.record(f"train/{key}", row[key])
+            if row["episode_return"] is not None:
+                self.logger.record("rollout/ep_rew_mean", row["episode_return"])
+            self.logger.record("train/n_updates", self._n_updates)
+            self.logger.dump(step=self.num_timesteps)
 
-        start = self.num_timesteps
-        try:
-            learner.learn(int(total_timesteps), on_iteration)
-        except _Stop:  # a callback asked to stop
-            pass
+        learner.learn(max(0, total - self.num_timesteps), on_iteration, on_step)
+        callback.on_training_end()
         return self
 
     def _lean(self) -> LeanPPO:
@@ -409,23 +526,13 @@ class LeanPPOModel(PPO):
             normalize_reward=bool(vecnorm is not None and vecnorm.norm_reward),
             clip_obs=10.0 if vecnorm is None else float(vecnorm.clip_obs),
             clip_reward=10.0 if vecnorm is None else float(vecnorm.clip_reward))
-        learner = LeanPPO(inner, cfg, seed=self.seed or 0, policy=self.policy)
-        if vecnorm is not None:  # one set of statistics: the loop's are what gets saved
-            learner.obs_rms, learner.ret_rms = vecnorm.obs_rms, vecnorm.ret_rms
+        learner = LeanPPO(inner, cfg, seed=self.seed, policy=self.policy)
+        if vecnorm is not None:
+            learner.stats = _VecNormStats(vecnorm)
+        if self.num_timesteps:  # a resumed run draws on, not again from its start
+            learner.reseed(self.seed + self.num_timesteps)
         self._lean_loop = learner
         return learner
-
-    def _setup_model(self) -> None:
-        super()._setup_model()
-        LeanPPOConfig(**self._hyper())  # a bad value fails here, as PPO's own checks do
-
-    def _hyper(self) -> dict:
-        """The loop's hyper-parameters from PPO's (constant schedules read at the start)."""
-        return {"n_steps": self.n_steps, "epochs": self.n_epochs, "minibatch": self.batch_size,
-                "learning_rate": float(self.lr_schedule(1.0)), "gamma": self.gamma,
-                "gae_lambda": self.gae_lambda, "clip_range": float(self.clip_range(1.0)),
-                "ent_coef": self.ent_coef, "vf_coef": self.vf_coef,
-                "max_grad_norm": self.max_grad_norm}
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "_lean_loop"]

@@ -88,7 +88,7 @@ def test_the_core_contract_lists_every_core_module():
 
 
 def test_the_reference_planner_is_reached_by_its_named_entry_point():
-    """controllers evaluate's reference comes through the core's string entry point, not an import."""
+    """controllers evaluate's reference comes through the core's extension point, not an import."""
     from planners.cache import cached_plan
     from planners.planner import PlanOptions
     from quadrace_env.registration import planned_reference
@@ -98,3 +98,17 @@ def test_the_reference_planner_is_reached_by_its_named_entry_point():
     assert got.duration == want.duration
     np.testing.assert_array_equal(got.evaluate(np.linspace(0, got.duration, 7)).pos,
                                   want.evaluate(np.linspace(0, want.duration, 7)).pos)
+
+
+def test_no_registered_planner_is_a_clear_error(monkeypatch):
+    from importlib import metadata
+
+    from quadrace_env import registration
+
+    monkeypatch.setattr(metadata, "entry_points", lambda group: [])
+    with pytest.raises(ValueError, match="no reference planner is installed"):
+        registration.planned_reference("thesis-8.1")
+    broken = metadata.EntryPoint("broken", "planners.nowhere:plan", registration.REFERENCE_PLANNERS)
+    monkeypatch.setattr(metadata, "entry_points", lambda group: [broken])
+    with pytest.raises(ValueError, match="cannot be loaded"):
+        registration.planned_reference("thesis-8.1")

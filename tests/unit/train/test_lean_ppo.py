@@ -92,6 +92,8 @@ class _OneStep(gym.vector.VectorEnv):
     or with ``truncate`` a time limit: half the members start at observation 0 (reward 0),
     half at 1 (reward 1), and every episode is cut off with the last observation 1."""
 
+    metadata = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
+
     def __init__(self, num_envs: int, *, truncate: bool):
         self.num_envs, self.truncate = num_envs, truncate
         self.single_observation_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
@@ -193,3 +195,40 @@ def test_a_bad_lean_value_is_refused_before_the_run_folder_is_made(tmp_path):
     with pytest.raises(ConfigError, match="epochs"):
         fit(cfg, tmp_path / "run", progress_bar=False)
     assert not (tmp_path / "run").exists()
+
+
+def test_the_model_keeps_sb3s_callback_contract_and_refuses_what_it_does_not_implement():
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from quadrace_env.envs.sb3 import make_sb3_vec_env
+    from train.lean_ppo import LeanPPOModel
+
+    class StopAt(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.started = self.ended = False
+
+        def _on_training_start(self):
+            self.started = True
+
+        def _on_training_end(self):
+            self.ended = True
+
+        def _on_step(self):
+            return self.num_timesteps < 40  # 4 envs: the 10th env step stops it
+
+    venv = make_sb3_vec_env("quadrace/Race-v0", num_envs=4, seed=0, episode_seconds=0.5)
+    model = LeanPPOModel("MlpPolicy", venv, n_steps=16, batch_size=32, seed=0, device="cpu",
+                         policy_kwargs={"net_arch": [8]})
+    cb = StopAt()
+    model.learn(1000, callback=[cb])
+    assert cb.started and cb.ended and cb.n_calls == 10 and model.num_timesteps == 40
+    for bad, name in (({"use_sde": True}, "use_sde"), ({"target_kl": 0.01}, "target_kl"),
+                      ({"learning_rate": lambda f: 1e-3 * f}, "learning_rate"),
+                      ({"n_epochs": 0}, "n_epochs"), ({"seed": None}, "seed")):
+        kw = {"n_steps": 16, "batch_size": 32, "seed": 0, **bad}
+        with pytest.raises(ValueError, match=name):
+            LeanPPOModel("MlpPolicy", venv, device="cpu", **kw)
+    venv.close()
+    with pytest.raises(ValueError, match="same-step autoreset"):
+        LeanPPO(gym.make_vec("CartPole-v1", num_envs=2, vectorization_mode="sync"))
