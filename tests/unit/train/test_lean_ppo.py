@@ -232,3 +232,50 @@ def test_the_model_keeps_sb3s_callback_contract_and_refuses_what_it_does_not_imp
     venv.close()
     with pytest.raises(ValueError, match="same-step autoreset"):
         LeanPPO(gym.make_vec("CartPole-v1", num_envs=2, vectorization_mode="sync"))
+
+
+def test_an_update_is_sb3_ppos_update():
+    """One epoch, one minibatch of the same samples: the same weights as PPO.train() gives."""
+    import copy
+
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import configure
+
+    from quadrace_env.envs.sb3 import make_sb3_vec_env
+
+    n_env, n_steps = 4, 8
+    venv = make_sb3_vec_env("quadrace/Race-v0", num_envs=n_env, seed=0)
+    model = PPO("MlpPolicy", venv, n_steps=n_steps, batch_size=n_env * n_steps, n_epochs=1,
+                seed=0, device="cpu", ent_coef=0.01, policy_kwargs={"net_arch": [16]})
+    model.set_logger(configure(None, []))
+    twin = copy.deepcopy(model.policy)  # the same weights and optimiser, for the lean loop
+    before = [p.detach().clone() for p in model.policy.parameters()]
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(n_steps, n_env, venv.observation_space.shape[0])).astype(np.float32)
+    act = rng.uniform(-1, 1, (n_steps, n_env, 4)).astype(np.float32)
+    adv = rng.normal(size=(n_steps, n_env)).astype(np.float32)
+    ret = rng.normal(size=(n_steps, n_env)).astype(np.float32)
+    with torch.no_grad():
+        logp = torch.stack([model.policy.get_distribution(torch.as_tensor(o)).log_prob(
+            torch.as_tensor(a)) for o, a in zip(obs, act, strict=True)])
+    buf = model.rollout_buffer
+    buf.reset()
+    for k in range(n_steps):
+        buf.add(obs[k], act[k], np.zeros(n_env), np.zeros(n_env), torch.zeros(n_env), logp[k])
+    buf.advantages[:], buf.returns[:] = adv, ret
+    model.train()
+    lean = LeanPPO(gym.make_vec("quadrace/Race-v0", num_envs=n_env,
+                                vectorization_mode="vector_entry_point"),
+                   LeanPPOConfig(n_steps=n_steps, minibatch=n_env * n_steps, epochs=1,
+                                 ent_coef=0.01), seed=0, policy=twin)
+    flat = {"obs": torch.as_tensor(obs.reshape(-1, obs.shape[-1])),
+            "actions": torch.as_tensor(act.reshape(-1, 4)), "logp": logp.reshape(-1),
+            "advantages": torch.as_tensor(adv.ravel()), "returns": torch.as_tensor(ret.ravel())}
+    lean.update(flat)
+    for a, b in zip(model.policy.parameters(), twin.parameters(), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    # the two compared are updated policies, not two initial ones
+    assert any(not torch.equal(a, b) for a, b in zip(model.policy.parameters(), before,
+                                                     strict=True))
+    venv.close()
+    lean.env.close()
