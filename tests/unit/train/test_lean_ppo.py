@@ -248,6 +248,8 @@ def test_an_update_is_sb3_ppos_update():
     model = PPO("MlpPolicy", venv, n_steps=n_steps, batch_size=n_env * n_steps, n_epochs=1,
                 seed=0, device="cpu", ent_coef=0.01, policy_kwargs={"net_arch": [16]})
     model.set_logger(configure(None, []))
+    # plain SGD, so every term of the loss shows in the step (Adam's first step is its sign)
+    model.policy.optimizer = torch.optim.SGD(model.policy.parameters(), lr=model.learning_rate)
     twin = copy.deepcopy(model.policy)  # the same weights and optimiser, for the lean loop
     before = [p.detach().clone() for p in model.policy.parameters()]
     rng = np.random.default_rng(0)
