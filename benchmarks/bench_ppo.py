@@ -303,10 +303,17 @@ def main(argv: list[str] | None = None) -> dict:
                                                       sh["other"]))
               + f"{_fmt(r['env_only_steps_per_s']):>12s}{r['of_goal']:9.3f}"
               f"{r['load_average_after']:6.2f}")
-    print("env: VecEnv step_wait + reset = native (the batched env's step and reset) + adapter "
-          "(SB3VecEnv's per-member info dicts around it) + wrapper (VecMonitor, VecNormalize); "
-          "policy: forward + predict_values in the rollout; update: PPO train(); env-only/s: the "
-          "steps over the env's time alone; load: 1-min load average after the row")
+    if args.loop == "sb3":
+        print("env: VecEnv step_wait + reset = native (the batched env's step and reset) + "
+              "adapter (SB3VecEnv's per-member info dicts around it) + wrapper (VecMonitor, "
+              "VecNormalize); policy: forward + predict_values in the rollout; update: PPO "
+              "train(); env-only/s: the steps over the env's time alone; load: 1-min load "
+              "average after the row")
+    else:
+        print("env: the native batched env's step and reset (no adapter, no wrappers); policy: "
+              "the rollout's forward passes, sampling and the observation and reward "
+              "normalisation; update: LeanPPO.update; other: GAE and the batch; env-only/s: the "
+              "steps over the env's time alone; load: 1-min load average after the row")
     for r in rows:
         short = GOAL / r["steps_per_s"]
         print(f"goal {GOAL:.0f} steps/s: {r['env']} at {r['envs']} envs reaches "

@@ -10,18 +10,21 @@ controllers that fly a reference import no planner (dependency inversion, as pyt
 
 from __future__ import annotations
 
+import warnings
 from importlib import metadata
 
 from gymnasium.envs.registration import register, registry
 
 from quadrace_env.course import Course
 
-__all__ = ["ENV_IDS", "REFERENCE_PLANNERS", "TRACK_REFERENCE_DIGEST", "planned_reference",
-           "register_envs"]
+__all__ = ["ENV_IDS", "OWN_PLANNER", "REFERENCE_PLANNERS", "TRACK_REFERENCE_DIGEST",
+           "planned_reference", "register_envs"]
 
 #: the entry-point group of reference planners:
 #: ``function(course, *, layout, heading, thrust_max) -> Trajectory``
 REFERENCE_PLANNERS = "quadrace.reference_planners"
+#: the toolkit's own entry in that group (preferred over any other package's)
+OWN_PLANNER = "planners.cache:plan_reference"
 
 #: id -> (entry point, vector entry point)
 ENV_IDS = {
@@ -42,8 +45,10 @@ def planned_reference(course: str | Course, *, layout: str = "standard",
                       heading: str = "fixed", thrust_max: float | None = None):
     """The minimum-time reference (a ``Trajectory``) of ``course``, a name, file or Course.
 
-    From the planner registered under :data:`REFERENCE_PLANNERS` (the first by name; the
-    planners' plan cache: a shipped course and options get the shipped reference).
+    From the planner registered under :data:`REFERENCE_PLANNERS`: the toolkit's own
+    (:data:`OWN_PLANNER`, the planners' plan cache: a shipped course and options get the
+    shipped reference) unless it is not installed; another package's is used only then, with
+    a warning that names it.
 
     Raises:
         ValueError: no planner is registered or it cannot be imported (the message says what
@@ -55,13 +60,25 @@ def planned_reference(course: str | Course, *, layout: str = "standard",
         raise ValueError(f"no reference planner is installed (entry-point group "
                          f"{REFERENCE_PLANNERS!r}); install the toolkit with its planners "
                          "(pip install -e .), or fly a trajectory file you planned elsewhere")
+    own = [e for e in found if e.value == OWN_PLANNER]
+    entry = own[0] if own else found[0]
+    if not own:
+        warnings.warn(f"the toolkit's planner ({OWN_PLANNER}) is not registered; planning "
+                      f"with {entry.name!r} = {entry.value!r} from "
+                      f"{_distribution(entry)}", stacklevel=2)
     try:
-        plan = found[0].load()
+        plan = entry.load()
     except (ImportError, AttributeError) as exc:
-        raise ValueError(f"the reference planner {found[0].value!r} cannot be loaded "
-                         f"({type(exc).__name__}: {exc}); reinstall the toolkit "
-                         "(pip install -e .)") from None
+        raise ValueError(f"the reference planner {entry.name!r} = {entry.value!r} (from "
+                         f"{_distribution(entry)}) cannot be loaded ({type(exc).__name__}: "
+                         f"{exc}); reinstall or remove that package") from None
     return plan(course, layout=layout, heading=heading, thrust_max=thrust_max)
+
+
+def _distribution(entry: metadata.EntryPoint) -> str:
+    """The name of the package that registered ``entry`` (or "an unknown package")."""
+    dist = getattr(entry, "dist", None)
+    return f"package {dist.name!r}" if dist is not None else "an unknown package"
 
 
 def register_envs() -> None:

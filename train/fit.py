@@ -464,6 +464,11 @@ def load_run(run_dir: str | Path, *, which: str = "best"):
     return cfg, model, vn
 
 
+#: the config fields a resume must keep: the saved model, normaliser and env are made of them
+RESUME_FIXED = ("seed", "num_envs", "normalize_obs", "normalize_reward", "env_kwargs",
+                "algo_kwargs", "teacher")
+
+
 def _check_fresh(run: Path) -> None:
     """Refuse a fresh start in a non-empty folder (``RunError`` saying what it holds)."""
     if not run.is_dir() or not any(run.iterdir()):
@@ -541,6 +546,12 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, overwrit
             stored = stored if isinstance(stored, dict) else {}
             raise RunError(f"{run}: was trained with env={stored.get('env')!r}, "
                            f"algo={stored.get('algo')!r}; resume with the same config")
+        now = json.loads(json.dumps(cfg.to_dict()))
+        for key in RESUME_FIXED:  # what the saved model and env already are (timesteps may grow)
+            if stored.get(key) != now.get(key):
+                raise RunError(f"{run}: was trained with {key}={stored.get(key)!r}, not "
+                               f"{now.get(key)!r}; resume with the run's own values (its "
+                               "config.json), or pass --overwrite to start afresh with these")
         with _writing(run, run):  # what a killed write left: put back or removed, then scan
             for line in tidy_interrupted_writes(run):
                 print(line, file=sys.stderr)

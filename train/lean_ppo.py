@@ -70,12 +70,22 @@ class LeanPPOConfig:
             if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < least:
                 raise ValueError(f"LeanPPOConfig.{name} must be an integer >= {least} "
                                  f"(got {v!r})")
+        for name in ("learning_rate", "gamma", "gae_lambda", "clip_range", "ent_coef",
+                     "vf_coef", "max_grad_norm", "log_std_init", "clip_obs", "clip_reward"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float | np.number) \
+                    or not np.isfinite(v):
+                raise ValueError(f"LeanPPOConfig.{name} must be a finite number (got {v!r})")
         for name in ("gamma", "gae_lambda"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"LeanPPOConfig.{name} must be in [0, 1] "
                                  f"(got {getattr(self, name)!r})")
-        if not (self.learning_rate > 0 and self.clip_range > 0):
-            raise ValueError("LeanPPOConfig.learning_rate and clip_range must be > 0")
+        for name in ("learning_rate", "clip_range", "max_grad_norm", "clip_obs", "clip_reward"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"LeanPPOConfig.{name} must be > 0 (got {getattr(self, name)!r})")
+        for name in ("ent_coef", "vf_coef"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"LeanPPOConfig.{name} must be >= 0 (got {getattr(self, name)!r})")
         if not self.net_arch or any(int(h) < 1 for h in self.net_arch):
             raise ValueError(f"LeanPPOConfig.net_arch must list hidden sizes >= 1 "
                              f"(got {self.net_arch!r})")
@@ -205,11 +215,12 @@ class LeanPPO:
                                                                          generator=self.gen)
         return torch.clamp(a, self.act_low, self.act_high).numpy()
 
-    def rollout(self, on_step: Callable[[LeanPPO], bool] | None = None) -> dict:
+    def rollout(self, on_step: Callable[[LeanPPO, dict], bool] | None = None) -> dict:
         """``n_steps`` steps of every member; the batch for :meth:`update` and episode stats.
 
-        ``on_step(learner)`` runs after each env step (:attr:`steps` counted up by the
-        members); False ends the rollout there: ``None`` is returned, nothing is trained.
+        ``on_step(learner, step)`` runs after each env step (:attr:`steps` counted up by the
+        members; ``step``: ``new_obs``, ``rewards``, ``dones``, ``infos``, as SB3's callbacks'
+        locals); False ends the rollout there: ``None`` is returned, nothing is trained.
         """
         cfg, n = self.config, self.num_envs
         if self._obs is None:
@@ -252,7 +263,8 @@ class LeanPPO:
             t = self.clock.add("policy", t)
             self._obs, self._x = obs, x
             self.steps += n
-            if on_step is not None and not on_step(self):
+            if on_step is not None and not on_step(self, {"new_obs": obs, "rewards": reward,
+                                                          "dones": done, "infos": info}):
                 return None
             t = time.perf_counter()
         adv, ret = gae(rew_b, val_b, next_b, term_b, done_b, gamma=cfg.gamma,
@@ -306,11 +318,13 @@ class LeanPPO:
 
     def learn(self, total_steps: int,
               on_iteration: Callable[[LeanPPO, dict], None] | None = None,
-              on_step: Callable[[LeanPPO], bool] | None = None) -> list[dict]:
+              on_step: Callable[[LeanPPO, dict], bool] | None = None,
+              on_rollout: Callable[[str], None] | None = None) -> list[dict]:
         """Rollouts and updates until ``total_steps`` env steps; one history row per iteration.
 
         ``on_iteration(learner, row)`` runs after each update (progress, logs); ``on_step`` as
-        in :meth:`rollout` (a False stops the training).
+        in :meth:`rollout` (a False stops the training); ``on_rollout("start" | "end")``
+        around each rollout.
         """
         if isinstance(total_steps, bool) or not isinstance(total_steps, int) or total_steps < 1:
             raise ValueError(f"total_steps must be an integer >= 1 (got {total_steps!r})")
@@ -318,9 +332,13 @@ class LeanPPO:
         t0 = time.perf_counter()
         target = self.steps + total_steps
         while self.steps < target:
+            if on_rollout is not None:
+                on_rollout("start")
             batch = self.rollout(on_step)
             if batch is None:
                 break
+            if on_rollout is not None:
+                on_rollout("end")
             ended = batch["episode_returns"]
             row = {"steps": self.steps, "episodes": len(ended),
                    "episode_return": float(np.mean(ended)) if ended else None,
@@ -438,7 +456,8 @@ class LeanPPOModel(PPO):
     ``VecNormalize`` statistics. Callbacks run as in ``PPO.learn``: ``on_step`` after every env
     step of the batch (``num_timesteps`` counted up by the envs), the rollout and training
     hooks, the logger (the update's losses as ``train/*``, TensorBoard and the progress bar
-    where asked). Of PPO's kwargs it supports ``n_steps``, ``batch_size``, ``n_epochs``,
+    where asked; the steps' ``new_obs``, ``rewards``, ``dones`` and ``infos`` as the callbacks'
+    locals, but no ``ep_info_buffer``). Of PPO's kwargs it supports ``n_steps``, ``batch_size``, ``n_epochs``,
     ``gamma``, ``gae_lambda``, ``ent_coef``, ``vf_coef``, ``max_grad_norm``, ``policy_kwargs``
     and constant ``learning_rate`` and ``clip_range``; the others must keep their defaults
     (:data:`UNSUPPORTED`), and ``seed`` must be given.
@@ -495,9 +514,16 @@ class LeanPPOModel(PPO):
         callback.on_training_start(locals(), globals())
         self.policy.set_training_mode(True)
 
-        def on_step(lean: LeanPPO) -> bool:
+        def on_step(lean: LeanPPO, step: dict) -> bool:
             self.num_timesteps = lean.steps
+            callback.update_locals(step)
             return bool(callback.on_step())
+
+        def on_rollout(when: str) -> None:
+            if when == "start":
+                callback.on_rollout_start()
+            else:
+                callback.on_rollout_end()
 
         def on_iteration(lean: LeanPPO, row: dict) -> None:
             self._n_updates += self.n_epochs
@@ -508,7 +534,7 @@ class LeanPPOModel(PPO):
             self.logger.record("train/n_updates", self._n_updates)
             self.logger.dump(step=self.num_timesteps)
 
-        learner.learn(max(0, total - self.num_timesteps), on_iteration, on_step)
+        learner.learn(max(0, total - self.num_timesteps), on_iteration, on_step, on_rollout)
         callback.on_training_end()
         return self
 

@@ -108,7 +108,14 @@ def test_no_registered_planner_is_a_clear_error(monkeypatch):
     monkeypatch.setattr(metadata, "entry_points", lambda group: [])
     with pytest.raises(ValueError, match="no reference planner is installed"):
         registration.planned_reference("thesis-8.1")
-    broken = metadata.EntryPoint("broken", "planners.nowhere:plan", registration.REFERENCE_PLANNERS)
+    group = registration.REFERENCE_PLANNERS
+    broken = metadata.EntryPoint("broken", "planners.nowhere:plan", group)
     monkeypatch.setattr(metadata, "entry_points", lambda group: [broken])
-    with pytest.raises(ValueError, match="cannot be loaded"):
+    with pytest.warns(UserWarning, match="not registered"), \
+            pytest.raises(ValueError, match="'broken'.*cannot be loaded"):
         registration.planned_reference("thesis-8.1")
+    # another package's planner, first by name, does not displace the toolkit's own
+    own = metadata.EntryPoint("planners", registration.OWN_PLANNER, group)
+    other = metadata.EntryPoint("aaa", "planners.nowhere:plan", group)
+    monkeypatch.setattr(metadata, "entry_points", lambda group: [other, own])
+    assert registration.planned_reference("thesis-8.1").duration > 0

@@ -281,3 +281,27 @@ def test_an_update_is_sb3_ppos_update():
                                                      strict=True))
     venv.close()
     lean.env.close()
+
+
+@pytest.mark.parametrize("bad", [{"ent_coef": "auto"}, {"vf_coef": "0.5"},
+                                 {"max_grad_norm": -1.0}, {"clip_range": float("inf")}])
+def test_a_lean_value_of_the_wrong_kind_is_refused_by_name(bad):
+    (name,) = bad
+    with pytest.raises(ValueError, match=name):
+        LeanPPOConfig(**bad)
+
+
+def test_a_resume_with_other_hyper_parameters_is_refused(tmp_path):
+    from train.config import load_config
+    from train.fit import RunError, fit
+
+    cfg = load_config("smoke").with_overrides(algo="lean_ppo", timesteps=1024,
+                                              algo_kwargs={"n_steps": 128, "batch_size": 128})
+    run = tmp_path / "run"
+    fit(cfg, run, progress_bar=False)
+    before = (run / "config.json").read_text()
+    for changed in ({"algo_kwargs": {"learning_rate": 1e-2}}, {"seed": 7}):
+        with pytest.raises(RunError, match=next(iter(changed))):
+            fit(cfg.with_overrides(timesteps=2048, **changed), run, resume=True,
+                progress_bar=False)
+    assert (run / "config.json").read_text() == before  # the run's record is kept
