@@ -195,7 +195,7 @@ def measure_lean(env: str, n: int, *, n_steps: int, batch_size: int, epochs: int
     finally:
         venv.close()
     row = _row(env, n, per_iteration, batch, iterations, wall, learner.clock.spent)
-    env_s = row["shares"]["env"] * wall
+    env_s = learner.clock.spent.get("env", 0.0)
     return {**row, "env_layers": {"native": row["shares"]["env"], "adapter": 0.0, "wrappers": 0.0},
             "env_only_steps_per_s": row["steps"] / env_s if env_s else None,
             "seconds": dict(learner.clock.spent), "load_average_after": os.getloadavg()[0]}

@@ -233,12 +233,14 @@ class LeanPPO:
         finished: list[float] = []
         t = time.perf_counter()
         x = self._x
+        with torch.no_grad():
+            v = self.value(x).numpy()  # then each step's from the last one's next values
         for k in range(cfg.n_steps):
             with torch.no_grad():
                 d = self.dist(x)
                 a = d.mean + d.stddev * torch.randn(d.mean.shape, generator=self.gen)
                 logp_b.append(d.log_prob(a).sum(-1))
-                val_b[k] = self.value(x).numpy()
+            val_b[k] = v
             obs_b.append(x)
             act_b.append(a)
             t = self.clock.add("policy", t)
@@ -254,10 +256,11 @@ class LeanPPO:
             term_b[k], done_b[k] = terminated, done
             x = self.normalise(obs, update=True)
             with torch.no_grad():
-                nxt = self.value(x).numpy()
+                v = self.value(x).numpy()  # the next step's values, computed once
+                nxt = v
                 trunc = truncated & ~terminated
                 if trunc.any():  # the time limit: bootstrap from the member's last observation
-                    nxt = nxt.copy()
+                    nxt = v.copy()
                     nxt[trunc] = self.value(self.normalise(info["final_obs"][trunc])).numpy()
             next_b[k] = nxt
             t = self.clock.add("policy", t)
