@@ -13,6 +13,9 @@ outputs there first (shipped ``train/pretrained/*`` folders included).
 the episodes on N Ray workers (``--workers 1``, the default: serially
 here, without Ray; the same numbers either way).
 
+``python -m train curve --run-dir runs/NAME [--out FILE.png]``: the run's learning curve
+(:mod:`train.curve`; ``fit`` draws it at the end of training).
+
 ``python -m train sweep --spec sweeps/NAME.toml [--out DIR] [--workers N] [--address ...]
 [--resume] [--dry-run]``: a grid or random search of ``fit`` on Ray Tune (:mod:`train.sweep`).
 """
@@ -24,7 +27,14 @@ import json
 import sys
 from pathlib import Path
 
-from quadrace_env.cli import ArgumentParser, at_least, os_error_message, output_dir, output_dir_for
+from quadrace_env.cli import (
+    ArgumentParser,
+    at_least,
+    os_error_message,
+    output_dir,
+    output_dir_for,
+    output_file,
+)
 from train.config import ALGOS, ConfigError, check_kwargs, load_config
 from train.evaluate import OUTPUTS as EVALUATION_OUTPUTS
 from train.fit import RunError
@@ -90,8 +100,17 @@ def main(argv: list[str] | None = None) -> int:
     w.add_argument("--resume", action="store_true",
                    help="continue the sweep in --out: finished trials are not run again")
     w.add_argument("--dry-run", action="store_true", help="list the trials and stop")
+    c = sub.add_parser("curve", help="draw a run's learning curve (RUN/learning_curve.png)")
+    c.add_argument("--run-dir", required=True)
+    c.add_argument("--out", type=output_file(".png file"), default=None,
+                   help="the PNG to write (default RUN_DIR/learning_curve.png)")
     args = ap.parse_args(argv)
     try:
+        if args.command == "curve":
+            from train.curve import plot_learning_curve
+
+            print(f"saved {plot_learning_curve(args.run_dir, args.out)}")
+            return 0
         if args.command == "sweep":
             from train.sweep import load_spec, run_sweep, trial_table
 

@@ -46,6 +46,7 @@ Unknown keys and bad values raise :class:`ConfigError` naming the file and the f
 
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -77,6 +78,8 @@ def algo_class(name: str) -> type:
 CONFIG_DIR = Path(__file__).parent / "configs"
 #: the algorithm's constructor arguments that :func:`train.fit.fit` sets itself
 FIT_SETS = ("policy", "env", "seed", "device", "tensorboard_log", "verbose", "_init_setup_model")
+#: PPO arguments that must be plain numbers (SAC's ent_coef may be "auto")
+PPO_NUMBERS = ("ent_coef", "vf_coef", "max_grad_norm", "gamma", "gae_lambda")
 
 
 class ConfigError(ValueError):
@@ -254,3 +257,9 @@ def check_kwargs(cfg: TrainConfig, *, source: str | None = None) -> None:
     allowed = [k for k in params if k not in FIT_SETS + ("self",)]
     _unknown(cfg.algo_kwargs, allowed, f"{where}: [algo_kwargs]",
              f"not an argument of SB3's {algo.__name__}, or one that fit sets itself")
+    if cfg.algo == "ppo":  # SB3's PPO takes these unchecked and fails in its first update
+        for key in PPO_NUMBERS:
+            v = cfg.algo_kwargs.get(key, 0.0)
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise ConfigError(f"{where}: [algo_kwargs] {key} must be a finite number for "
+                                  f"PPO (got {v!r})")

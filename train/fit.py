@@ -9,6 +9,7 @@ A run folder (never inside the package) holds::
     best/              best model on the held-out seeds (+ its vecnormalize.pkl)
     final/             the model at the end of training
     metrics.json       learning curve (env steps, wall time, held-out metrics) and final numbers
+    learning_curve.png the learning curve drawn (:mod:`train.curve`), at the end of training
     distill.json       with a [teacher]: the distillation's rounds (samples, fit error, laps)
     tb/                TensorBoard logs
 
@@ -64,7 +65,7 @@ RUN_SCHEMA = "quadrace-train-run"
 RUN_SCHEMA_VERSION = 1
 #: what ``fit`` writes in a run folder: what ``--overwrite`` removes before a fresh start
 RUN_OUTPUTS = ("checkpoints", "best", "final", "tb", "metrics.json", "distill.json",
-               "config.json", "meta.json")
+               "learning_curve.png", "config.json", "meta.json")
 #: the keys of the ``meta.json`` that fit wrote before ``schema`` (the shipped pretrained runs)
 _LEGACY_META = {"version", "git_commit", "command", "started", "resumed"}
 _PRETRAINED = Path(__file__).resolve().parent / "pretrained"
@@ -657,6 +658,11 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, overwrit
               "train_wall_s": round(time.perf_counter() - t_start + wall_offset, 2),
               "final": history[-1] if history else None}
     _write_json(run, run / "metrics.json", result)
+    if history:
+        from train.curve import CURVE_FILE, plot_learning_curve
+
+        with _writing(run, run / CURVE_FILE):
+            plot_learning_curve(run)
     print(json.dumps({"run_dir": str(run), "num_timesteps": result["num_timesteps"],
                       "train_wall_s": result["train_wall_s"], "final": result["final"]}))
     venv.close()

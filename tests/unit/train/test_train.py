@@ -31,8 +31,9 @@ def smoke_run(tmp_path_factory):
 
 
 def test_fit_writes_a_complete_run_folder(smoke_run):
-    for name in ("config.json", "meta.json", "metrics.json", "final/model.zip",
-                 "final/vecnormalize.pkl", "best/model.zip", "checkpoints/latest.json"):
+    for name in ("config.json", "meta.json", "metrics.json", "learning_curve.png",
+                 "final/model.zip", "final/vecnormalize.pkl", "best/model.zip",
+                 "checkpoints/latest.json"):
         assert (smoke_run / name).is_file(), name
     meta = json.loads((smoke_run / "meta.json").read_text())
     assert meta["version"] and "git_commit" in meta
