@@ -645,6 +645,12 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, overwrit
         cb.init_callback(model)
         cb.evaluate()  # the distilled policy before any RL step, or the one a kill skipped
     remaining = cfg.timesteps - int(model.num_timesteps)
+    rollout = getattr(model, "n_steps", 0) * cfg.num_envs  # on-policy: whole rollouts only
+    if remaining > 0 and rollout and remaining % rollout:
+        end = int(model.num_timesteps) + -(-remaining // rollout) * rollout
+        print(f"note: {cfg.algo} collects whole rollouts of n_steps x num_envs = {rollout} env "
+              f"steps, so training runs to {end} steps (timesteps = {cfg.timesteps})",
+              file=sys.stderr)
     if remaining > 0:
         model.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=False,
                     progress_bar=progress_bar, tb_log_name="run")

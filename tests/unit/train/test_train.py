@@ -331,3 +331,11 @@ def test_overwrite_starts_afresh_and_keeps_files_that_are_not_fits(smoke_run, tm
         assert not (run / name).exists(), name
     meta = json.loads((run / "meta.json").read_text())
     assert [h["resumed_from_step"] for h in meta["history"]] == [None]
+
+
+def test_fit_says_when_whole_rollouts_run_past_timesteps(tmp_path, capsys):
+    result = fit(_smoke(timesteps=1500, eval_every=4096, checkpoint_every=4096), tmp_path / "r",
+                 progress_bar=False)
+    assert result["num_timesteps"] == 2048  # two rollouts of 256 x 4
+    assert ("collects whole rollouts of n_steps x num_envs = 1024 env steps, so training runs "
+            "to 2048 steps (timesteps = 1500)") in capsys.readouterr().err
