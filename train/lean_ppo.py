@@ -460,10 +460,11 @@ class LeanPPOModel(PPO):
     step of the batch (``num_timesteps`` counted up by the envs), the rollout and training
     hooks, the logger (the update's losses as ``train/*``, TensorBoard and the progress bar
     where asked; the steps' ``new_obs``, ``rewards``, ``dones`` and ``infos`` as the callbacks'
-    locals, but no ``ep_info_buffer``). Of PPO's kwargs it supports ``n_steps``, ``batch_size``, ``n_epochs``,
-    ``gamma``, ``gae_lambda``, ``ent_coef``, ``vf_coef``, ``max_grad_norm``, ``policy_kwargs``
-    and constant ``learning_rate`` and ``clip_range``; the others must keep their defaults
-    (:data:`UNSUPPORTED`), and ``seed`` must be given.
+    locals, but no ``ep_info_buffer`` and no ``rollout_buffer``). Of PPO's kwargs it supports
+    ``n_steps``, ``batch_size``, ``n_epochs``, ``gamma``, ``gae_lambda``, ``ent_coef``,
+    ``vf_coef``, ``max_grad_norm``, ``policy_kwargs`` and constant ``learning_rate`` and
+    ``clip_range``; the others must keep their defaults (:data:`UNSUPPORTED`), and ``seed``
+    must be given.
     """
 
     #: PPO kwargs the lean loop does not implement, and the default each must keep
@@ -485,6 +486,7 @@ class LeanPPOModel(PPO):
         if self.seed is None:
             raise ValueError("lean_ppo needs a seed (every draw comes from it); pass seed=")
         super()._setup_model()
+        self.rollout_buffer = None  # the loop keeps its own arrays: free SB3's (never saved)
         try:
             LeanPPOConfig(**self._hyper())  # a bad value fails here, as PPO's own checks do
         except ValueError as exc:
