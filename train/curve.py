@@ -2,10 +2,11 @@
 
 ``fit`` records a held-out evaluation every ``eval_every`` env steps in ``metrics.json``'s
 ``learning_curve``; :func:`plot_learning_curve` draws the episode return and the task's own
-measures against env steps (the wall-clock minutes on the top axis): for ``Race-v0`` the share
-of completed laps, the gates passed and the lap time, for ``Track-v0`` the rms and max position
-error and the crash rate. A shipped policy's README shows it. Run by ``train fit`` at the end
-of training, and by ``python -m train curve --run-dir RUN`` for a run stopped early.
+measures against env steps (the wall-clock minutes on the top axis): for a racing run the share
+of completed laps, the gates passed and the lap time, for a tracking run (one whose evaluations
+have position errors) the rms and max position error and the crash rate. A shipped policy's
+README shows it. Run by ``train fit`` at the end of training, and by ``python -m train curve
+--run-dir RUN`` for a run stopped early.
 """
 
 from __future__ import annotations
@@ -20,15 +21,20 @@ __all__ = ["CURVE_FILE", "PANELS", "plot_learning_curve"]
 
 CURVE_FILE = "learning_curve.png"
 
-#: the panels: (title, [(metrics.json key, label, scale)]) -- drawn when some row has the key
-PANELS = (
-    ("held-out episode return", [("episode_reward", "return", 1.0)]),
-    ("laps", [("completion_rate", "completed laps (share)", 1.0),
-              ("crash_rate", "crashes (share)", 1.0)]),
-    ("gates passed", [("gates_passed_mean", "mean gates passed", 1.0)]),
-    ("lap time, s", [("lap_time", "median lap, s", 1.0)]),
-    ("position error, cm", [("rms_pos_error", "rms", 100.0), ("max_pos_error", "max", 100.0)]),
-)
+_RETURN = ("held-out episode return", [("episode_reward", "return", 1.0)])
+#: the panels of a racing run and of a tracking run (one with position errors):
+#: (title, [(metrics.json key, label, scale)]), each curve drawn where its values are numbers
+PANELS = {
+    "race": (_RETURN,
+             ("laps", [("completion_rate", "completed laps (share)", 1.0),
+                       ("crash_rate", "crashes (share)", 1.0)]),
+             ("gates passed", [("gates_passed_mean", "mean gates passed", 1.0)]),
+             ("lap time, s", [("lap_time", "median lap, s", 1.0)])),
+    "track": (_RETURN,
+              ("position error, cm", [("rms_pos_error", "rms", 100.0),
+                                      ("max_pos_error", "max", 100.0)]),
+              ("crashes", [("crash_rate", "crashes (share)", 1.0)])),
+}
 
 
 def _curve_rows(run: Path) -> list[dict]:
@@ -66,8 +72,9 @@ def plot_learning_curve(run_dir: str | Path, out: str | Path | None = None, *,
 
     run = Path(run_dir)
     rows = _curve_rows(run)
+    kind = "track" if _values(rows, "rms_pos_error", 1.0)[0].size else "race"
     panels = [(name, [(k, lab, s) for k, lab, s in keys if _values(rows, k, s)[0].size])
-              for name, keys in PANELS]
+              for name, keys in PANELS[kind]]
     panels = [(name, keys) for name, keys in panels if keys]
     plt = pyplot()
     fig, axes = plt.subplots(len(panels), 1, figsize=(7, 2.1 * len(panels) + 0.6), sharex=True,
@@ -86,9 +93,13 @@ def plot_learning_curve(run_dir: str | Path, out: str | Path | None = None, *,
     top = axes[0, 0]
     ok = np.isfinite(wall)
     if ok.sum() >= 2 and np.all(np.diff(steps[ok]) > 0):
+        from matplotlib.ticker import MaxNLocator
+
         sec = top.secondary_xaxis(
             "top", functions=(lambda s: np.interp(s * 1e6, steps[ok], wall[ok] / 60.0),
                               lambda m: np.interp(m * 60.0, wall[ok], steps[ok]) / 1e6))
+        lo, hi = wall[ok].min() / 60.0, wall[ok].max() / 60.0
+        sec.set_xticks([t for t in MaxNLocator(5).tick_values(lo, hi) if lo <= t <= hi])
         sec.set_xlabel("training wall clock, min (this run's machine)", fontsize=8)
     fig.suptitle(title or f"{run.name}: held-out evaluations", fontsize=10)
     fig.tight_layout()

@@ -51,7 +51,8 @@ def test_track_curve_draws_position_error(tmp_path, monkeypatch):
     assert (tmp_path / "x.png").is_file() and not (tmp_path / CURVE_FILE).exists()
     labels = dict(drawn)
     assert labels["rms"] == pytest.approx([1.2, 1.1])  # in cm
-    assert {k for k, _ in drawn} <= {lab for _, keys in PANELS for _, lab, _ in keys}
+    assert [k for k, _ in drawn] == ["return", "rms", "max", "crashes (share)"]
+    assert {k for k, _ in drawn} <= {lab for _, keys in PANELS["track"] for _, lab, _ in keys}
 
 
 @pytest.mark.parametrize("content, message", [
