@@ -237,7 +237,7 @@ class BankedWind(_Base):
     Args:
         mean_speed: nominal mean wind speed, m/s (> 0); the bank is drawn at this speed.
         speed_range: ``(lo, hi)`` m/s to draw each member's mean speed uniformly from (domain
-            randomisation), or None for ``mean_speed``.
+            randomisation; ``lo`` may be 0, still air), or None for ``mean_speed``.
         bank_size: realisations in the bank.
         bank_seed: seed of the bank (part of the disturbance's definition, like a map: the
             same seed gives the same fields in every process).
@@ -256,8 +256,9 @@ class BankedWind(_Base):
             raise ValueError(f"mean wind speed must be > 0 m/s (got {mean_speed})")
         if speed_range is not None:
             lo, hi = (float(v) for v in speed_range)
-            if not 0 < lo <= hi:
-                raise ValueError(f"wind speed_range must be 0 < lo <= hi m/s (got {speed_range})")
+            if not (0 <= lo <= hi and hi > 0):  # lo = 0: some members fly in still air
+                raise ValueError("wind speed_range must be 0 <= lo <= hi, hi > 0 m/s (got "
+                                 f"{speed_range})")
             speed_range = (lo, hi)
         self.mean_speed = float(mean_speed)
         self.speed_range = speed_range

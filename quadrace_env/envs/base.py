@@ -196,7 +196,8 @@ class CommonKwargs:
         rnd = dict(domain_randomization or {})
         for key in rnd:
             check_choice("domain_randomization key", key, RANDOMIZABLE)
-        self.randomization = {k: check_range(f"domain_randomization[{k!r}]", v)
+        self.randomization = {k: check_range(f"domain_randomization[{k!r}]", v,
+                                             zero_low=k == "wind_speed")
                               for k, v in rnd.items()}
         self.wind_speed = check_positive("wind_speed", wind_speed)
         if "wind_speed" in self.randomization and disturbance != "wind":

@@ -166,14 +166,19 @@ def check_distance(kwarg: str, value: Any, *, positive: bool = False,
     return v
 
 
-def check_range(kwarg: str, value: Any) -> tuple[float, float]:
-    """``(low, high)``: two finite numbers ``0 < low <= high``, else a ``ValueError``."""
+def check_range(kwarg: str, value: Any, *, zero_low: bool = False) -> tuple[float, float]:
+    """``(low, high)``: two finite numbers ``0 < low <= high``, else a ``ValueError``.
+
+    ``zero_low``: ``low`` may be 0 (a wind speed range reaching still air; ``high`` > 0).
+    """
     try:
         lo, hi = (float(v) for v in value)
     except (TypeError, ValueError):
         raise ValueError(f"{kwarg} must be a (low, high) pair of numbers (got {value!r})") from None
-    if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo <= hi):
-        raise ValueError(f"{kwarg} must satisfy 0 < low <= high (got {value!r})")
+    ok = (0 <= lo <= hi and hi > 0) if zero_low else 0 < lo <= hi
+    if not (np.isfinite(lo) and np.isfinite(hi) and ok):
+        rule = "0 <= low <= high, high > 0" if zero_low else "0 < low <= high"
+        raise ValueError(f"{kwarg} must satisfy {rule} (got {value!r})")
     return lo, hi
 
 

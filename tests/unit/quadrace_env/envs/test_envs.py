@@ -659,3 +659,24 @@ def test_human_render_mode_runs_headless():
         env.step(np.zeros(4, np.float32))
     assert env.render() is None
     env.close()
+
+
+def test_wind_speed_range_may_start_in_still_air():
+    wind = BankedWind(5.0, speed_range=(0.0, 8.0), bank_size=2)
+    wind.reset(np.random.default_rng(0), (64,))
+    assert wind.scale.min() >= 0.0 and wind.scale.max() <= 1.6
+    wind.scale[0] = 0.0  # a member drawn at 0 m/s flies in still air
+    v = wind.wind_velocity(3.0, np.zeros((64, 3)))
+    assert np.all(v[0] == 0.0) and np.any(v[1:] != 0.0)
+    for bad in ((0.0, 0.0), (-1.0, 8.0)):
+        with pytest.raises(ValueError, match=r"speed_range must be 0 <= lo <= hi, hi > 0"):
+            BankedWind(5.0, speed_range=bad)
+    env = gym.make_vec("quadrace/Track-v0", num_envs=2, disturbance="wind",
+                       domain_randomization={"wind_speed": (0.0, 8.0)})
+    env.reset(seed=0)
+    env.close()
+    with pytest.raises(ValueError, match=r"\['mass'\] must satisfy 0 < low <= high"):
+        gym.make_vec("quadrace/Track-v0", num_envs=2, domain_randomization={"mass": (0.0, 1.0)})
+    with pytest.raises(ValueError, match=r"\['wind_speed'\] must satisfy 0 <= low <= high, high"):
+        gym.make_vec("quadrace/Track-v0", num_envs=2, disturbance="wind",
+                     domain_randomization={"wind_speed": (0.0, 0.0)})
