@@ -27,6 +27,9 @@ A config names the environment, the algorithm, its hyperparameters and the envir
     opening_from = 1.0            # narrowed linearly to opening_to m (0: the gates' own) by
     opening_to = 0.35             # env step until_step, then the gates' own
     until_step = 7_000_000
+    funnel_at_step = 30_000_000   # optional, all three: from this env step on, the approach
+    funnel_distance = 8.0         # funnel (Race-v0's approach_distance, approach_radius) is
+    funnel_radius = 3.0           # this long, with this mouth
 
     [teacher]                     # optional: behaviour-clone a teacher before RL (train.teacher)
     kind = "headroom_gain"        # headroom_gain (Track-v0) | planner_path (Race-v0, ctbr)
@@ -78,6 +81,19 @@ def algo_class(name: str) -> type:
 CONFIG_DIR = Path(__file__).parent / "configs"
 #: the algorithm's constructor arguments that :func:`train.fit.fit` sets itself
 FIT_SETS = ("policy", "env", "seed", "device", "tensorboard_log", "verbose", "_init_setup_model")
+#: the curriculum's optional approach-funnel step: from env step funnel_at_step on, Race-v0's
+#: approach funnel is funnel_distance m long with a funnel_radius m mouth
+FUNNEL_KEYS = ("funnel_at_step", "funnel_distance", "funnel_radius")
+
+
+def _real(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _count(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 1
+
+
 #: PPO arguments that must be plain numbers (SAC's ent_coef may be "auto")
 PPO_NUMBERS = ("ent_coef", "vf_coef", "max_grad_norm", "gamma", "gae_lambda")
 
@@ -116,13 +132,20 @@ class TrainConfig:
                 raise ConfigError(f"{key} must be an integer >= 1 (got {v!r})")
         if self.curriculum:
             keys = {"opening_from", "opening_to", "until_step"}
-            if set(self.curriculum) != keys:
-                raise ConfigError(f"curriculum needs exactly {sorted(keys)} (got "
-                                  f"{sorted(self.curriculum)})")
+            given = set(self.curriculum)
+            if not (given == keys or given == keys | set(FUNNEL_KEYS)):
+                raise ConfigError(f"curriculum needs exactly {sorted(keys)}, optionally with "
+                                  f"all of {list(FUNNEL_KEYS)} (got {sorted(given)})")
             a, b, n = (self.curriculum[k] for k in ("opening_from", "opening_to", "until_step"))
-            if not (a > 0 and b >= 0 and isinstance(n, int) and n >= 1):
+            if not (_real(a) and _real(b) and a > 0 and b >= 0 and _count(n)):
                 raise ConfigError("curriculum: opening_from > 0 m, opening_to >= 0 m and "
                                   f"until_step an integer >= 1 (got {dict(self.curriculum)})")
+            if FUNNEL_KEYS[0] in given:
+                at, d, r = (self.curriculum[k] for k in FUNNEL_KEYS)
+                if not (_count(at) and _real(d) and _real(r) and d >= 0 and r > 0):
+                    raise ConfigError("curriculum: funnel_at_step an integer >= 1, "
+                                      "funnel_distance >= 0 m and funnel_radius > 0 m (got "
+                                      f"{dict(self.curriculum)})")
         lo, hi = self.eval_seeds
         if not (isinstance(lo, int) and isinstance(hi, int) and hi > lo):
             raise ConfigError(f"eval_seeds must be [first, end) with end > first (got "
@@ -135,6 +158,16 @@ class TrainConfig:
         c = self.curriculum
         frac = step / c["until_step"]
         return c["opening_from"] + (c["opening_to"] - c["opening_from"]) * frac
+
+    def funnel(self, step: int) -> tuple[float, float] | None:
+        """The curriculum's approach funnel ``(distance, radius)``, m, at env step ``step``.
+
+        ``None`` before ``funnel_at_step`` or without the funnel keys: the env kwargs' funnel.
+        """
+        c = self.curriculum
+        if not c or FUNNEL_KEYS[0] not in c or step < c["funnel_at_step"]:
+            return None
+        return float(c["funnel_distance"]), float(c["funnel_radius"])
 
     @property
     def evaluation_kwargs(self) -> dict:

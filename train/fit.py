@@ -227,6 +227,7 @@ def _callbacks(cfg: TrainConfig, run: Path, venv, history: list, t_start: float,
             self.next_ev = (start_steps // cfg.eval_every + 1) * cfg.eval_every
             self.best = best  # the best held-out reward so far (best/ holds its model)
             self.opening: float | None = -1.0  # the curriculum's radius in the envs (-1: unset)
+            self.funnel: tuple[float, float] | None = None  # the curriculum's funnel, once set
 
         def _on_step(self) -> bool:
             n = self.model.num_timesteps
@@ -236,6 +237,10 @@ def _callbacks(cfg: TrainConfig, run: Path, venv, history: list, t_start: float,
                 if r != self.opening:
                     venv.env_method("set_opening", r)
                     self.opening = r
+                funnel = cfg.funnel(n)
+                if funnel is not None and funnel != self.funnel:
+                    venv.env_method("set_funnel", *funnel)
+                    self.funnel = funnel
             if n >= self.next_ck:
                 _checkpoint(run, self.model, venv, t_start - wall_offset)
                 self.next_ck += cfg.checkpoint_every

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Sequence
+from dataclasses import replace
 from functools import partial
 
 import numpy as np
@@ -20,7 +21,7 @@ from quadrace_env.envs.actions import RaceActions
 from quadrace_env.envs.base import BatchedCore, BatchedEnv, BatchedVectorEnv, CommonKwargs
 from quadrace_env.envs.courses import course_table, draw_course_seeds
 from quadrace_env.envs.curriculum import check_opening, widen_openings
-from quadrace_env.envs.kwargs import check_distance, episode_steps
+from quadrace_env.envs.kwargs import check_distance, check_positive, episode_steps
 from quadrace_env.envs.observation import (
     RACE_DIM,
     RACE_OBSERVATION,
@@ -227,6 +228,21 @@ class RaceCore(BatchedCore):
             rotations=self.gates.rotations, inner=self.gates.inner,
             last=gate == self._member_n_gates(members))
 
+    def set_funnel(self, distance: float, radius: float) -> None:
+        """The approach funnel made ``distance`` m long (0: off) with a ``radius`` m mouth.
+
+        A curriculum step (``train``'s ``[curriculum]`` ``funnel_*`` keys): the approach points
+        are derived again and every member's distance to go measured again, so the change
+        itself earns no progress reward.
+        """
+        self.reward = replace(
+            self.reward,
+            approach_distance=check_distance("approach_distance (0: no approach funnel)",
+                                             distance),
+            approach_radius=check_positive("approach_radius", radius))
+        self._derive()
+        self.prev_dist = self.potential(self.sim.y[:, POS], self.next_gate)
+
     def set_opening(self, radius: float | None) -> None:
         """Every gate's opening widened to at least ``radius`` m (:mod:`.curriculum`)."""
         self.opening = check_opening(radius)
@@ -320,6 +336,11 @@ class RaceCore(BatchedCore):
 def _set_opening(self, radius: float | None) -> None:
     """Widen every gate's opening to at least ``radius`` m (see :meth:`RaceCore.set_opening`)."""
     self.core.set_opening(radius)
+
+
+def _set_funnel(self, distance: float, radius: float) -> None:
+    """Set the approach funnel's length and mouth, m (see :meth:`RaceCore.set_funnel`)."""
+    self.core.set_funnel(distance, radius)
 
 
 class RaceEnv(BatchedEnv):
@@ -460,6 +481,7 @@ class RaceEnv(BatchedEnv):
     core_class = RaceCore
 
     set_opening = _set_opening
+    set_funnel = _set_funnel
 
 
 class RaceVectorEnv(BatchedVectorEnv):
@@ -481,3 +503,4 @@ class RaceVectorEnv(BatchedVectorEnv):
     core_class = RaceCore
 
     set_opening = _set_opening
+    set_funnel = _set_funnel

@@ -168,6 +168,21 @@ def test_curriculum_schedule_and_validation(tmp_path):
                    'opening_to = 0.35\nuntil_step = 10\n')
     with pytest.raises(ConfigError, match="opening_from > 0"):
         load_config(bad)
+    assert cfg.funnel(10**9) is None  # no funnel step: the env kwargs' funnel throughout
+    opening = 'env = "quadrace/Race-v0"\n[curriculum]\nopening_from = 1.0\nopening_to = 0.3\n'
+    bad.write_text(opening + "until_step = 10\nfunnel_at_step = 5\n")
+    with pytest.raises(ConfigError, match="optionally with all of"):
+        load_config(bad)
+    for at, d, r in (("0", "8.0", "3.0"), ("5", "-1.0", "3.0"), ("5", "8.0", "0.0"),
+                     ("5.5", "8.0", "3.0"), ("5", "true", "3.0")):
+        bad.write_text(opening + f"until_step = 10\nfunnel_at_step = {at}\n"
+                       f"funnel_distance = {d}\nfunnel_radius = {r}\n")
+        with pytest.raises(ConfigError, match="funnel_at_step an integer >= 1"):
+            load_config(bad)
+    bad.write_text(opening + "until_step = 10\nfunnel_at_step = 5\nfunnel_distance = 8\n"
+                   "funnel_radius = 3.0\n")
+    staged = load_config(bad)
+    assert [staged.funnel(n) for n in (0, 4, 5, 10**9)] == [None, None, (8.0, 3.0), (8.0, 3.0)]
 
 
 def test_shipped_configs_load():
@@ -212,6 +227,8 @@ def test_race_run_smoke_fit_and_evaluate_against_planner_plus_leso(tmp_path, mon
         original(core, radius)
 
     monkeypatch.setattr(RaceCore, "set_opening", record)
+    funnels = []
+    monkeypatch.setattr(RaceCore, "set_funnel", lambda core, d, r: funnels.append((d, r)))
     cfg = load_config("race_ppo").with_overrides(
         timesteps=1024, num_envs=4, checkpoint_every=1024, eval_every=1024, eval_seeds=(900, 902),
         curriculum={"opening_from": 1.0, "opening_to": 0.35, "until_step": 2048},
@@ -224,6 +241,7 @@ def test_race_run_smoke_fit_and_evaluate_against_planner_plus_leso(tmp_path, mon
     assert radii[0] == pytest.approx(1.0) and all(n == 4 for n, _ in calls)
     assert np.all(np.diff(radii) < 0) and radii[-1] == pytest.approx(1.0 - 0.65 * 1024 / 2048,
                                                                    abs=0.006)
+    assert funnels == []  # no funnel step in the curriculum
     payload = evaluate_run(tmp_path / "race", seeds=[1000], out=tmp_path / "e", plot=False)
     assert payload["leso"]["completion_rate"] == 1.0  # the planned lap, flown by LESO
     # LESO flies the shipped reference's lap (to a few control steps)
@@ -339,3 +357,25 @@ def test_fit_says_when_whole_rollouts_run_past_timesteps(tmp_path, capsys):
     assert result["num_timesteps"] == 2048  # two rollouts of 256 x 4
     assert ("collects whole rollouts of n_steps x num_envs = 1024 env steps, so training runs "
             "to 2048 steps (timesteps = 1500)") in capsys.readouterr().err
+
+
+def test_the_curriculum_funnel_step_reaches_the_training_envs_once(tmp_path, monkeypatch):
+    from quadrace_env.envs.race import RaceCore
+
+    calls = []
+    original = RaceCore.set_funnel
+
+    def record(core, distance, radius):
+        calls.append((core.num, distance, radius, core.reward.approach_distance))
+        original(core, distance, radius)
+
+    monkeypatch.setattr(RaceCore, "set_funnel", record)
+    cfg = load_config("race_ppo").with_overrides(
+        timesteps=2048, num_envs=4, checkpoint_every=2048, eval_every=2048, eval_seeds=(900, 901),
+        curriculum={"opening_from": 1.0, "opening_to": 0.35, "until_step": 2048,
+                    "funnel_at_step": 1024, "funnel_distance": 8.0, "funnel_radius": 3.0},
+        env_kwargs={"episode_seconds": 2.0},
+        algo_kwargs={"n_steps": 128, "batch_size": 256, "n_epochs": 1,
+                     "policy_kwargs": {"net_arch": [16]}})
+    fit(cfg, tmp_path / "race", progress_bar=False)
+    assert calls == [(4, 8.0, 3.0, cfg.env_kwargs["approach_distance"])]  # once, when due

@@ -680,3 +680,28 @@ def test_wind_speed_range_may_start_in_still_air():
     with pytest.raises(ValueError, match=r"\['wind_speed'\] must satisfy 0 <= low <= high, high"):
         gym.make_vec("quadrace/Track-v0", num_envs=2, disturbance="wind",
                      domain_randomization={"wind_speed": (0.0, 0.0)})
+
+
+def test_set_funnel_equals_an_env_made_with_that_funnel():
+    kw = {"num_envs": 3, "action_mode": "acceleration", "random_start": 0.5}
+    short = gym.make_vec("quadrace/Race-v0", approach_distance=3.0, approach_radius=1.5, **kw)
+    long = gym.make_vec("quadrace/Race-v0", approach_distance=8.0, approach_radius=3.0, **kw)
+    short.reset(seed=4)
+    long.reset(seed=4)
+    rng = np.random.default_rng(0)
+    for _ in range(5):  # fly a little first: the change re-measures the distance to go
+        a = rng.uniform(-1, 1, (3, 4)).astype(np.float32)
+        short.step(a)
+        long.step(a)
+    short.set_funnel(8.0, 3.0)
+    assert np.array_equal(short.core.approach_points, long.core.approach_points)
+    assert np.array_equal(short.core.prev_dist, long.core.prev_dist)
+    for _ in range(20):
+        a = rng.uniform(-1, 1, (3, 4)).astype(np.float32)
+        _, r_short, *_ = short.step(a)
+        _, r_long, *_ = long.step(a)
+        assert np.array_equal(r_short, r_long)
+    with pytest.raises(ValueError, match="approach_radius"):
+        short.set_funnel(8.0, 0.0)
+    short.close()
+    long.close()
