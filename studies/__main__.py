@@ -36,6 +36,8 @@ STUDIES = {
                               "the curves would change"),
     "ch5_examples": (False, "serial: four short, different examples"),
     "race_dagger": (False, "serial: each DAgger iteration trains on the data of the ones before"),
+    "residual_headroom": (False, "serial: a minute of flights (LESO and five PD-teacher "
+                                 "settings on two courses)"),
     "yaw_authority": (False, "serial: eight plans of thesis-8.1 (heading x J_33 scale), each "
                              "resumable; not yet split over workers"),
 }

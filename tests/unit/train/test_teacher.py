@@ -281,3 +281,20 @@ def test_the_race_dagger_study_runs_through_distill_and_writes_its_outputs(tmp_p
     with torch.no_grad():
         mine = np.clip(net(x).numpy(), -1.0, 1.0)
     np.testing.assert_allclose(mine, SB3Policy(model, venv)(obs), atol=1e-5)
+
+
+def test_the_residual_headroom_study_measures_shares_and_ratios(tmp_path, capsys):
+    import studies.residual_headroom as study
+
+    row = study.course_row("thesis-8.1", {"course": "thesis-8.1"}, 5.0, 2)
+    for key in ("collective_at_least_1.0", "collective_at_least_1.08"):
+        assert 0.0 <= row[key] <= 1.0
+    assert row["collective_at_least_1.08"] <= row["collective_at_least_1.0"]
+    assert len(row["teachers"]) == len(study.TEACHERS)
+    shipped = row["teachers"][0]
+    assert shipped["rms_m"] < row["leso_rms_m"]  # the shipped teacher helps on its own course
+    assert shipped["vs_leso"] == pytest.approx(shipped["rms_m"] / row["leso_rms_m"])
+    assert "x LESO" in capsys.readouterr().out
+    assert study.main(["--course-seeds", "5-1", "--out", str(tmp_path / "h.json")]) == 1
+    assert "--course-seeds '5-1': give FIRST-LAST" in capsys.readouterr().err
+    assert not (tmp_path / "h.json").exists()

@@ -216,6 +216,28 @@ def test_shipped_pretrained_residual_loads_and_its_table_is_complete():
         assert row["rms_pos_error"] <= 1.05 * payload["leso"]["conditions"][cond]["rms_pos_error"]
 
 
+def test_shipped_generalist_residual_flies_an_unseen_course_as_its_table_says(tmp_path):
+    run = ROOT / "train" / "pretrained" / "track_residual_generalist"
+    cfg, model, vn = load_run(run)
+    assert cfg.env_kwargs["course"] == "random" and vn is not None
+    tables = {c: json.loads((run / "evaluation" / c / "evaluation.json").read_text())
+              for c in ("thesis-8.1", "thesis-6.2", "random-1000-1019")}
+    for course, payload in tables.items():
+        n = 120 if course.startswith("random") else 60  # (20 courses x 2 | 20) seeds x 3 winds
+        for name in ("se3", "leso", "policy"):
+            assert len(payload[name]["rms_pos_error_episodes"]) == n, (course, name)
+        for cond, row in payload["policy"]["conditions"].items():  # the crash goal, per cell
+            assert row["crash_rate"] <= payload["leso"]["conditions"][cond]["crash_rate"]
+    assert tables["random-1000-1019"]["meta"]["course_seeds"] == "1000-1019"
+    # flown again here: thesis-6.2 (never trained on), seed 1000, 3 m/s
+    again = evaluate_run(run, seeds=[1000], disturbance="wind", wind_speeds=[3.0],
+                         course="thesis-6.2", out=tmp_path / "e", plot=False, progress=False)
+    shipped = tables["thesis-6.2"]["policy"]["conditions"]["wind_3"]["rms_pos_error_episodes"][0]
+    assert again["policy"]["crash_rate"] == 0.0
+    assert again["policy"]["rms_pos_error"] == pytest.approx(shipped, rel=0.05)
+    assert again["policy"]["rms_pos_error"] < again["leso"]["rms_pos_error"]
+
+
 def test_race_run_smoke_fit_and_evaluate_against_planner_plus_leso(tmp_path, monkeypatch):
     from quadrace_env.envs.race import RaceCore
 
