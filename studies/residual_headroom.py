@@ -10,7 +10,7 @@ above 1.0 and 1.08 m g, and each teacher's median rms position error against LES
 why a teacher-distilled residual that helps on thesis-8.1 stays near LESO on the procedural
 courses (issue 33's generalist residual; ``docs/results.md``, "Generalist residual").
 
-    python studies/residual_headroom.py [--wind 5] [--episodes 10] [--course-seeds 1000-1004]
+    python studies/residual_headroom.py [--wind 5] [--episodes 10] [--seed 2000] [--course-seeds 0-9]
         [--out outputs/studies/residual_headroom.json] [--resume | --overwrite]
 
 The procedural courses' references come from the reference bank (planned on first use). Each
@@ -49,10 +49,18 @@ FIELDS = layout_slices(TRACK_OBSERVATION)
 
 
 def fly(course_kwargs: dict, wind: float, episodes: int, teacher=None, seed: int = 1000):
-    """``(per-episode rms position error m, every live step's base collective in m g)``."""
+    """``(per-episode rms position error m, every live step's base collective in m g)``.
+
+    With ``course="random"``, episode ``i`` flies course seed ``lo + i mod (hi - lo + 1)`` of
+    ``course_kwargs["course_seeds"] = (lo, hi)``, so every course of the range is flown.
+    """
     env = gym.make_vec("quadrace/Track-v0", num_envs=episodes, wind_speed=wind, **RESIDUAL,
                        **course_kwargs)
-    obs, _ = env.reset(seed=seed)
+    options = None
+    if course_kwargs.get("course") == "random":
+        lo, hi = course_kwargs["course_seeds"]
+        options = {"course_seed": lo + np.arange(episodes) % (hi - lo + 1)}
+    obs, _ = env.reset(seed=seed, options=options)
     done = np.zeros(episodes, bool)
     err2, steps, collective = np.zeros(episodes), np.zeros(episodes), []
     while not done.all():
@@ -67,9 +75,13 @@ def fly(course_kwargs: dict, wind: float, episodes: int, teacher=None, seed: int
     return np.sqrt(err2 / np.maximum(steps, 1)), np.concatenate(collective)
 
 
-def course_row(name: str, course_kwargs: dict, wind: float, episodes: int) -> dict:
-    """One course: LESO's rms and headroom, then each teacher setting's rms."""
-    rms, c = fly(course_kwargs, wind, episodes)
+def course_row(name: str, course_kwargs: dict, wind: float, episodes: int,
+               seed: int = 2000) -> dict:
+    """One course: LESO's rms and headroom, then each teacher setting's rms.
+
+    The episodes are seeded ``seed, seed + 1, ...``.
+    """
+    rms, c = fly(course_kwargs, wind, episodes, seed=seed)
     row = {"course": name, "leso_rms_m": float(np.median(rms)),
            "collective_at_least_1.0": float(np.mean(c >= 1.0)),
            "collective_at_least_1.08": float(np.mean(c >= 1.08)), "teachers": []}
@@ -79,7 +91,7 @@ def course_row(name: str, course_kwargs: dict, wind: float, episodes: int) -> di
     for kp, kd, f_hi in TEACHERS:
         teacher = make_teacher({"kind": "headroom_gain", "kp": kp, "kd": kd, "f_hi": f_hi,
                                 "width": 0.08}, RESIDUAL)
-        r = float(np.median(fly(course_kwargs, wind, episodes, teacher)[0]))
+        r = float(np.median(fly(course_kwargs, wind, episodes, teacher, seed)[0]))
         row["teachers"].append({"kp": kp, "kd": kd, "f_hi": f_hi, "rms_m": r,
                                 "vs_leso": r / row["leso_rms_m"]})
         print(f"  teacher kp {kp:g} kd {kd:g} f_hi {f_hi:g}: median rms {100 * r:.3f} cm "
@@ -92,14 +104,19 @@ def run(args) -> int:
     seeds = parse_seed_range(args.course_seeds, "--course-seeds")
     data = resume_checkpoint(args.out, resume=args.resume, overwrite=args.overwrite,
                              keys=("rows",)) or {}
-    data.update(wind=args.wind, episodes=args.episodes)
+    settings = {"wind": args.wind, "episodes": args.episodes, "seed": args.seed,
+                "course_seeds": [seeds[0], seeds[-1]]}
+    if data and data.get("settings") != settings:
+        raise ValueError(f"{args.out} was run with {data.get('settings')}, not {settings}: "
+                         "resume with those options, or --overwrite to start afresh there")
+    data["settings"] = settings
     rows = data.setdefault("rows", [])
     done = {r.get("course") for r in rows if isinstance(r, dict)}
     for name, kw in (("thesis-8.1", {"course": "thesis-8.1"}),
                      (f"course seeds {seeds[0]}-{seeds[-1]}",
                       {"course": "random", "course_seeds": (seeds[0], seeds[-1])})):
         if name not in done:
-            rows.append(course_row(name, kw, args.wind, args.episodes))
+            rows.append(course_row(name, kw, args.wind, args.episodes, args.seed))
             atomic_write_json(args.out, data)
     print(f"saved {args.out}")
     return 0
@@ -109,8 +126,11 @@ def main(argv: list[str] | None = None) -> int:
     ap = ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--wind", type=positive_float, default=5.0, help="mean wind speed, m/s")
     ap.add_argument("--episodes", type=at_least(1), default=10, help="episodes per setting")
-    ap.add_argument("--course-seeds", default="1000-1004",
-                    help="procedural course seeds FIRST-LAST, one course per episode seed")
+    ap.add_argument("--seed", type=at_least(0), default=2000,
+                    help="first episode seed (default 2000: validation seeds, never the test "
+                         "seeds 1000-1019 of the shipped evaluations)")
+    ap.add_argument("--course-seeds", default="0-9",
+                    help="procedural course seeds FIRST-LAST, flown in turn by the episodes")
     ap.add_argument("--out", type=output_file(".json file"),
                     default=Path("outputs/studies/residual_headroom.json"),
                     help="the results, rewritten after every course")

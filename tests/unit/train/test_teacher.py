@@ -298,3 +298,15 @@ def test_the_residual_headroom_study_measures_shares_and_ratios(tmp_path, capsys
     assert study.main(["--course-seeds", "5-1", "--out", str(tmp_path / "h.json")]) == 1
     assert "--course-seeds '5-1': give FIRST-LAST" in capsys.readouterr().err
     assert not (tmp_path / "h.json").exists()
+
+
+def test_the_residual_headroom_study_refuses_to_resume_other_settings(tmp_path, capsys):
+    import json
+
+    import studies.residual_headroom as study
+
+    out = tmp_path / "h.json"
+    out.write_text(json.dumps({"settings": {"wind": 5.0, "episodes": 10, "seed": 2000,
+                                            "course_seeds": [0, 9]}, "rows": []}))
+    assert study.main(["--wind", "3", "--resume", "--out", str(out)]) == 1
+    assert "resume with those options, or --overwrite" in capsys.readouterr().err
