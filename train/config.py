@@ -27,9 +27,10 @@ A config names the environment, the algorithm, its hyperparameters and the envir
     opening_from = 1.0            # narrowed linearly to opening_to m (0: the gates' own) by
     opening_to = 0.35             # env step until_step, then the gates' own
     until_step = 7_000_000
-    funnel_at_step = 30_000_000   # optional, all three: from this env step on, the approach
-    funnel_distance = 8.0         # funnel (Race-v0's approach_distance, approach_radius) is
-    funnel_radius = 3.0           # this long, with this mouth
+    funnel_at_step = 30_000_000   # optional, all three (with the opening keys): from this env
+    funnel_distance = 8.0         # step on, the approach funnel (Race-v0's approach_distance,
+    funnel_radius = 3.0           # approach_radius) is this long, with this mouth; held-out
+                                  # evaluations keep [env_kwargs]' funnel
 
     [teacher]                     # optional: behaviour-clone a teacher before RL (train.teacher)
     kind = "headroom_gain"        # headroom_gain (Track-v0) | planner_path (Race-v0, ctbr)
@@ -142,10 +143,12 @@ class TrainConfig:
                                   f"until_step an integer >= 1 (got {dict(self.curriculum)})")
             if FUNNEL_KEYS[0] in given:
                 at, d, r = (self.curriculum[k] for k in FUNNEL_KEYS)
-                if not (_count(at) and _real(d) and _real(r) and d >= 0 and r > 0):
-                    raise ConfigError("curriculum: funnel_at_step an integer >= 1, "
-                                      "funnel_distance >= 0 m and funnel_radius > 0 m (got "
-                                      f"{dict(self.curriculum)})")
+                for key, ok, rule in (("funnel_at_step", _count(at), "an integer >= 1"),
+                                      ("funnel_distance", _real(d) and d >= 0, ">= 0 m"),
+                                      ("funnel_radius", _real(r) and r > 0, "> 0 m")):
+                    if not ok:
+                        raise ConfigError(f"curriculum: {key} must be {rule} (got "
+                                          f"{self.curriculum[key]!r})")
         lo, hi = self.eval_seeds
         if not (isinstance(lo, int) and isinstance(hi, int) and hi > lo):
             raise ConfigError(f"eval_seeds must be [first, end) with end > first (got "
@@ -259,7 +262,8 @@ def check_kwargs(cfg: TrainConfig, *, source: str | None = None) -> None:
         ConfigError: an unregistered env id, or an unknown key of ``[env_kwargs]``,
             ``[eval_env_kwargs]`` (the environment's kwargs) or ``[algo_kwargs]`` (the SB3
             algorithm's constructor arguments, less those :func:`train.fit.fit` sets); the
-            message names the table, the key and the allowed ones.
+            message names the table, the key and the allowed ones. Also a PPO argument of
+            :data:`PPO_NUMBERS` that is not a finite number (``ppo``, ``lean_ppo``).
     """
     import inspect
 
@@ -290,9 +294,10 @@ def check_kwargs(cfg: TrainConfig, *, source: str | None = None) -> None:
     allowed = [k for k in params if k not in FIT_SETS + ("self",)]
     _unknown(cfg.algo_kwargs, allowed, f"{where}: [algo_kwargs]",
              f"not an argument of SB3's {algo.__name__}, or one that fit sets itself")
-    if cfg.algo == "ppo":  # SB3's PPO takes these unchecked and fails in its first update
+    if cfg.algo in ("ppo", "lean_ppo"):  # SB3's PPO takes these unchecked, then fails late
         for key in PPO_NUMBERS:
             v = cfg.algo_kwargs.get(key, 0.0)
-            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            if not _real(v):
                 raise ConfigError(f"{where}: [algo_kwargs] {key} must be a finite number for "
-                                  f"PPO (got {v!r})")
+                                  f"{cfg.algo} (got {v!r}; a string such as 'auto' is SAC's "
+                                  "ent_coef only): give a number, e.g. ent_coef = 0.0")

@@ -44,7 +44,8 @@ def _curve_rows(run: Path) -> list[dict]:
         raise ValueError(f"{run}: no readable metrics.json ({exc}); train it with python -m "
                          "train fit first") from None
     rows = data.get("learning_curve") if isinstance(data, dict) else None
-    rows = [r for r in rows if isinstance(r, dict)] if isinstance(rows, list) else []
+    rows = ([r for r in rows if isinstance(r, dict) and isinstance(r.get("timesteps"), int)]
+            if isinstance(rows, list) else [])
     if not rows:
         raise ValueError(f"{run}/metrics.json holds no held-out evaluation yet (its "
                          "learning_curve is empty); wait for the run's first evaluation")

@@ -656,6 +656,10 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, overwrit
         print(f"note: {cfg.algo} collects whole rollouts of n_steps x num_envs = {rollout} env "
               f"steps, so training runs to {end} steps (timesteps = {cfg.timesteps})",
               file=sys.stderr)
+    at = (cfg.curriculum or {}).get("funnel_at_step")
+    if at is not None and at >= cfg.timesteps:
+        print(f"note: the curriculum's funnel_at_step = {at} is not reached by timesteps = "
+              f"{cfg.timesteps}: the funnel stays [env_kwargs]'", file=sys.stderr)
     if remaining > 0:
         model.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=False,
                     progress_bar=progress_bar, tb_log_name="run")
@@ -669,11 +673,14 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, overwrit
               "train_wall_s": round(time.perf_counter() - t_start + wall_offset, 2),
               "final": history[-1] if history else None}
     _write_json(run, run / "metrics.json", result)
-    if history:
-        from train.curve import CURVE_FILE, plot_learning_curve
+    if history:  # the picture is a convenience: a failure to draw it is a warning
+        from train.curve import plot_learning_curve
 
-        with _writing(run, run / CURVE_FILE):
+        try:
             plot_learning_curve(run)
+        except (OSError, ValueError) as exc:
+            print(f"warning: no learning_curve.png ({exc}); the run is complete: draw it with "
+                  f"python -m train curve --run-dir {run}", file=sys.stderr)
     print(json.dumps({"run_dir": str(run), "num_timesteps": result["num_timesteps"],
                       "train_wall_s": result["train_wall_s"], "final": result["final"]}))
     venv.close()

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import replace
 from functools import partial
 
 import numpy as np
@@ -21,7 +20,7 @@ from quadrace_env.envs.actions import RaceActions
 from quadrace_env.envs.base import BatchedCore, BatchedEnv, BatchedVectorEnv, CommonKwargs
 from quadrace_env.envs.courses import course_table, draw_course_seeds
 from quadrace_env.envs.curriculum import check_opening, widen_openings
-from quadrace_env.envs.kwargs import check_distance, check_positive, episode_steps
+from quadrace_env.envs.kwargs import check_distance, episode_steps
 from quadrace_env.envs.observation import (
     RACE_DIM,
     RACE_OBSERVATION,
@@ -235,11 +234,7 @@ class RaceCore(BatchedCore):
         are derived again and every member's distance to go measured again, so the change
         itself earns no progress reward.
         """
-        self.reward = replace(
-            self.reward,
-            approach_distance=check_distance("approach_distance (0: no approach funnel)",
-                                             distance),
-            approach_radius=check_positive("approach_radius", radius))
+        self.reward = self.reward.with_funnel(distance, radius)
         self._derive()
         self.prev_dist = self.potential(self.sim.y[:, POS], self.next_gate)
 

@@ -10,7 +10,7 @@ tracking errors and the residual action, and a crash penalty. The weights are th
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -26,6 +26,10 @@ def _weights(**named: float) -> dict[str, float]:
         if not (np.isfinite(v) and v >= 0):
             raise ValueError(f"{k}_weight must be a finite number >= 0 (got {v})")
     return out
+
+
+def _check_funnel_distance(distance: float) -> float:
+    return check_distance("approach_distance (0: no approach funnel)", distance)
 
 
 def _dot(a: np.ndarray) -> np.ndarray:
@@ -58,9 +62,16 @@ class RaceReward:
                             rate=rate_weight, time=time_weight),
                    check_positive("finish_radius", finish_radius),
                    check_distance("target_offset", target_offset, signed=True),
-                   check_distance("approach_distance (0: no approach funnel)",
-                                  approach_distance),
+                   _check_funnel_distance(approach_distance),
                    check_positive("approach_radius", approach_radius))
+
+    def with_funnel(self, approach_distance: float, approach_radius: float) -> RaceReward:
+        """A copy whose approach funnel is ``approach_distance`` m long (0: off).
+
+        Its mouth is ``approach_radius`` m; both are checked as the env kwargs are.
+        """
+        return replace(self, approach_distance=_check_funnel_distance(approach_distance),
+                       approach_radius=check_positive("approach_radius", approach_radius))
 
     def potential(self, p: np.ndarray, at: Callable[[np.ndarray], np.ndarray], *,
                   targets: np.ndarray, approach_points: np.ndarray, centres: np.ndarray,

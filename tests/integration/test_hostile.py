@@ -1145,7 +1145,7 @@ API_CASES = [
      r"algo_typo: \[algo_kwargs\]: unknown key\(s\) \['n_step'\] \(not an argument of SB3's PPO"),
     ("train-ppo-string-ent-coef", lambda f: check_kwargs(load_config("smoke").with_overrides(
         algo_kwargs={"ent_coef": "auto"})), ConfigError,
-     r"\[algo_kwargs\] ent_coef must be a finite number for PPO \(got 'auto'\)"),
+     r"\[algo_kwargs\] ent_coef must be a finite number for ppo \(got 'auto'; .*give a number"),
     ("train-eval-env-typo", lambda f: check_kwargs(load_config("smoke").with_overrides(
         eval_env_kwargs={"wind_sped": 3.0})), ConfigError,
      r"\[eval_env_kwargs\]: unknown key\(s\) \['wind_sped'\]"),

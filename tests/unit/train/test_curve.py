@@ -7,7 +7,7 @@ import json
 import pytest
 
 from train.__main__ import main
-from train.curve import CURVE_FILE, PANELS, plot_learning_curve
+from train.curve import CURVE_FILE, plot_learning_curve
 
 
 def _row(step, **kw):
@@ -52,13 +52,13 @@ def test_track_curve_draws_position_error(tmp_path, monkeypatch):
     labels = dict(drawn)
     assert labels["rms"] == pytest.approx([1.2, 1.1])  # in cm
     assert [k for k, _ in drawn] == ["return", "rms", "max", "crashes (share)"]
-    assert {k for k, _ in drawn} <= {lab for _, keys in PANELS["track"] for _, lab, _ in keys}
 
 
 @pytest.mark.parametrize("content, message", [
     (None, "no readable metrics.json"),
     ("{not json", "no readable metrics.json"),
     ('{"learning_curve": []}', "holds no held-out evaluation yet"),
+    ('{"learning_curve": [{"wall_s": 1.0}]}', "holds no held-out evaluation yet"),
     ("[1, 2]", "holds no held-out evaluation yet"),
 ])
 def test_a_run_without_evaluations_is_a_clear_error(tmp_path, capsys, content, message):

@@ -173,11 +173,14 @@ def test_curriculum_schedule_and_validation(tmp_path):
     bad.write_text(opening + "until_step = 10\nfunnel_at_step = 5\n")
     with pytest.raises(ConfigError, match="optionally with all of"):
         load_config(bad)
-    for at, d, r in (("0", "8.0", "3.0"), ("5", "-1.0", "3.0"), ("5", "8.0", "0.0"),
-                     ("5.5", "8.0", "3.0"), ("5", "true", "3.0")):
+    for at, d, r, key in (("0", "8.0", "3.0", "funnel_at_step"),
+                          ("5", "-1.0", "3.0", "funnel_distance"),
+                          ("5", "8.0", "0.0", "funnel_radius"),
+                          ("5.5", "8.0", "3.0", "funnel_at_step"),
+                          ("5", "true", "3.0", "funnel_distance")):
         bad.write_text(opening + f"until_step = 10\nfunnel_at_step = {at}\n"
                        f"funnel_distance = {d}\nfunnel_radius = {r}\n")
-        with pytest.raises(ConfigError, match="funnel_at_step an integer >= 1"):
+        with pytest.raises(ConfigError, match=f"curriculum: {key} must be"):
             load_config(bad)
     bad.write_text(opening + "until_step = 10\nfunnel_at_step = 5\nfunnel_distance = 8\n"
                    "funnel_radius = 3.0\n")
@@ -234,6 +237,7 @@ def test_shipped_generalist_residual_flies_an_unseen_course_as_its_table_says(tm
                          course="thesis-6.2", out=tmp_path / "e", plot=False, progress=False)
     shipped = tables["thesis-6.2"]["policy"]["conditions"]["wind_3"]["rms_pos_error_episodes"][0]
     assert again["policy"]["crash_rate"] == 0.0
+    # the same episode: equal on this machine; 5 % leaves room for another CPU's BLAS kernel
     assert again["policy"]["rms_pos_error"] == pytest.approx(shipped, rel=0.05)
     assert again["policy"]["rms_pos_error"] < again["leso"]["rms_pos_error"]
 

@@ -671,9 +671,11 @@ def test_wind_speed_range_may_start_in_still_air():
     for bad in ((0.0, 0.0), (-1.0, 8.0)):
         with pytest.raises(ValueError, match=r"speed_range must be 0 <= lo <= hi, hi > 0"):
             BankedWind(5.0, speed_range=bad)
-    env = gym.make_vec("quadrace/Track-v0", num_envs=2, disturbance="wind",
+    env = gym.make_vec("quadrace/Track-v0", num_envs=32, disturbance="wind",
                        domain_randomization={"wind_speed": (0.0, 8.0)})
     env.reset(seed=0)
+    speeds = env.core.sim.disturbance.scale * env.core.sim.disturbance.mean_speed
+    assert speeds.min() < 1.0 and speeds.max() > 7.0 and np.all((speeds >= 0) & (speeds <= 8))
     env.close()
     with pytest.raises(ValueError, match=r"\['mass'\] must satisfy 0 < low <= high"):
         gym.make_vec("quadrace/Track-v0", num_envs=2, domain_randomization={"mass": (0.0, 1.0)})
@@ -682,8 +684,10 @@ def test_wind_speed_range_may_start_in_still_air():
                      domain_randomization={"wind_speed": (0.0, 0.0)})
 
 
-def test_set_funnel_equals_an_env_made_with_that_funnel():
-    kw = {"num_envs": 3, "action_mode": "acceleration", "random_start": 0.5}
+@pytest.mark.parametrize("course", [{}, {"course": "random", "course_seeds": (0, 40)}],
+                         ids=["thesis-8.1", "random"])
+def test_set_funnel_equals_an_env_made_with_that_funnel(course):
+    kw = {"num_envs": 3, "action_mode": "acceleration", "random_start": 0.5, **course}
     short = gym.make_vec("quadrace/Race-v0", approach_distance=3.0, approach_radius=1.5, **kw)
     long = gym.make_vec("quadrace/Race-v0", approach_distance=8.0, approach_radius=3.0, **kw)
     short.reset(seed=4)
@@ -696,7 +700,7 @@ def test_set_funnel_equals_an_env_made_with_that_funnel():
     short.set_funnel(8.0, 3.0)
     assert np.array_equal(short.core.approach_points, long.core.approach_points)
     assert np.array_equal(short.core.prev_dist, long.core.prev_dist)
-    for _ in range(20):
+    for _ in range(200):  # with resets (and, on random courses, new courses) on the way
         a = rng.uniform(-1, 1, (3, 4)).astype(np.float32)
         _, r_short, *_ = short.step(a)
         _, r_long, *_ = long.step(a)
