@@ -296,6 +296,22 @@ def test_shipped_pretrained_racer_completes_thesis_8_1_and_its_table_meets_the_g
     np.testing.assert_allclose(out["lap_time"], expected, atol=0.05)
 
 
+def test_shipped_reward_only_racer_completes_its_laps_without_a_teacher():
+    run = ROOT / "train" / "pretrained" / "race_lean_ppo"
+    cfg, model, vn = load_run(run)
+    assert cfg.algo == "lean_ppo" and not cfg.teacher  # from reward alone
+    assert cfg.curriculum["funnel_at_step"] == 30_000_000
+    payload = json.loads((run / "evaluation" / "evaluation.json").read_text())
+    assert payload["meta"]["seeds"] == list(range(1000, 1020))
+    assert payload["policy"]["completion_rate"] >= 0.95  # the issue's share of laps
+    assert payload["policy"]["lap_time"] <= 1.2 * payload["leso"]["lap_time"]
+    out = run_episodes(SB3Policy(model, vn), cfg.env, cfg.evaluation_kwargs, [1000, 1001])
+    assert np.all(out["success"] == 1.0) and np.all(out["gates_passed"] == 5)
+    # the same laps, to a control step or two (another CPU's float kernels)
+    np.testing.assert_allclose(out["lap_time"], payload["policy"]["lap_time_episodes"][:2],
+                               atol=0.09)
+
+
 class _Killed(Exception):
     """Stands in for a SIGKILL at a chosen point of a run."""
 
