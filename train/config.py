@@ -87,12 +87,18 @@ FIT_SETS = ("policy", "env", "seed", "device", "tensorboard_log", "verbose", "_i
 FUNNEL_KEYS = ("funnel_at_step", "funnel_distance", "funnel_radius")
 
 
-def _real(v: Any) -> bool:
+def is_int(v: Any) -> bool:
+    """Whether ``v`` is a TOML integer (a Python ``int``, not a bool)."""
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def is_number(v: Any) -> bool:
+    """Whether ``v`` is a finite TOML number (``int`` or ``float``, not a bool)."""
     return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def _count(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool) and v >= 1
+    return is_int(v) and v >= 1
 
 
 #: PPO arguments that must be plain numbers (SAC's ent_coef may be "auto")
@@ -129,7 +135,7 @@ class TrainConfig:
             raise ConfigError(f"algo={self.algo!r} is not valid; allowed: {', '.join(ALGOS)}")
         for key in ("timesteps", "num_envs", "checkpoint_every", "eval_every"):
             v = getattr(self, key)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            if not _count(v):
                 raise ConfigError(f"{key} must be an integer >= 1 (got {v!r})")
         if self.curriculum:
             keys = {"opening_from", "opening_to", "until_step"}
@@ -138,14 +144,14 @@ class TrainConfig:
                 raise ConfigError(f"curriculum needs exactly {sorted(keys)}, optionally with "
                                   f"all of {list(FUNNEL_KEYS)} (got {sorted(given)})")
             a, b, n = (self.curriculum[k] for k in ("opening_from", "opening_to", "until_step"))
-            if not (_real(a) and _real(b) and a > 0 and b >= 0 and _count(n)):
+            if not (is_number(a) and is_number(b) and a > 0 and b >= 0 and _count(n)):
                 raise ConfigError("curriculum: opening_from > 0 m, opening_to >= 0 m and "
                                   f"until_step an integer >= 1 (got {dict(self.curriculum)})")
             if FUNNEL_KEYS[0] in given:
                 at, d, r = (self.curriculum[k] for k in FUNNEL_KEYS)
                 for key, ok, rule in (("funnel_at_step", _count(at), "an integer >= 1"),
-                                      ("funnel_distance", _real(d) and d >= 0, ">= 0 m"),
-                                      ("funnel_radius", _real(r) and r > 0, "> 0 m")):
+                                      ("funnel_distance", is_number(d) and d >= 0, ">= 0 m"),
+                                      ("funnel_radius", is_number(r) and r > 0, "> 0 m")):
                     if not ok:
                         raise ConfigError(f"curriculum: {key} must be {rule} (got "
                                           f"{self.curriculum[key]!r})")
@@ -297,7 +303,7 @@ def check_kwargs(cfg: TrainConfig, *, source: str | None = None) -> None:
     if cfg.algo in ("ppo", "lean_ppo"):  # SB3's PPO takes these unchecked, then fails late
         for key in PPO_NUMBERS:
             v = cfg.algo_kwargs.get(key, 0.0)
-            if not _real(v):
+            if not is_number(v):
                 raise ConfigError(f"{where}: [algo_kwargs] {key} must be a finite number for "
                                   f"{cfg.algo} (got {v!r}; a string such as 'auto' is SAC's "
                                   "ent_coef only): give a number, e.g. ent_coef = 0.0")

@@ -16,8 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from quadrace_env.io import read_json, save_figure
+from train.config import is_int, is_number
 
-__all__ = ["CURVE_FILE", "PANELS", "plot_learning_curve"]
+__all__ = ["CURVE_FILE", "PANELS", "plot_learning_curve", "read_learning_curve"]
 
 CURVE_FILE = "learning_curve.png"
 
@@ -37,25 +38,25 @@ PANELS = {
 }
 
 
-def _curve_rows(run: Path) -> list[dict]:
+def read_learning_curve(run: str | Path) -> list[dict]:
+    """The held-out evaluations in ``run``'s ``metrics.json`` (rows with their env step).
+
+    Raises:
+        ValueError: ``metrics.json`` is missing or unreadable (the message names it).
+    """
+    run = Path(run)
     try:
         data = read_json(run / "metrics.json")
     except (ValueError, OSError) as exc:
         raise ValueError(f"{run}: no readable metrics.json ({exc}); train it with python -m "
                          "train fit first") from None
     rows = data.get("learning_curve") if isinstance(data, dict) else None
-    rows = ([r for r in rows if isinstance(r, dict) and isinstance(r.get("timesteps"), int)]
+    return ([r for r in rows if isinstance(r, dict) and is_int(r.get("timesteps"))]
             if isinstance(rows, list) else [])
-    if not rows:
-        raise ValueError(f"{run}/metrics.json holds no held-out evaluation yet (its "
-                         "learning_curve is empty); wait for the run's first evaluation")
-    return rows
 
 
 def _values(rows: list[dict], key: str, scale: float) -> tuple[np.ndarray, np.ndarray]:
-    pts = [(r["timesteps"], r[key] * scale) for r in rows
-           if isinstance(r.get(key), int | float) and not isinstance(r.get(key), bool)
-           and np.isfinite(r[key])]
+    pts = [(r["timesteps"], r[key] * scale) for r in rows if is_number(r.get(key))]
     if not pts:
         return np.empty(0), np.empty(0)
     x, y = zip(*pts, strict=True)
@@ -72,7 +73,10 @@ def plot_learning_curve(run_dir: str | Path, out: str | Path | None = None, *,
     from quadrace_env.plotting import pyplot
 
     run = Path(run_dir)
-    rows = _curve_rows(run)
+    rows = read_learning_curve(run)
+    if not rows:
+        raise ValueError(f"{run}/metrics.json holds no held-out evaluation yet (its "
+                         "learning_curve is empty); wait for the run's first evaluation")
     kind = "track" if _values(rows, "rms_pos_error", 1.0)[0].size else "race"
     panels = [(name, [(k, lab, s) for k, lab, s in keys if _values(rows, k, s)[0].size])
               for name, keys in PANELS[kind]]

@@ -50,7 +50,6 @@ from __future__ import annotations
 
 import io
 import itertools
-import math
 import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -60,7 +59,8 @@ from typing import Any
 import numpy as np
 
 from quadrace_env.io import atomic_write_bytes, atomic_write_json, check_output_dir, read_json
-from train.config import ConfigError, TrainConfig, check_kwargs, load_config, read_toml
+from train.config import ConfigError, TrainConfig, check_kwargs, is_int, is_number, load_config, read_toml
+from train.curve import read_learning_curve
 
 __all__ = ["SweepSpec", "Trial", "SweepError", "load_spec", "run_sweep", "SWEEP_DIR",
            "SWEEP_OUTPUTS", "SAMPLERS", "init_ray"]
@@ -130,14 +130,6 @@ def _fail(source: str, field: str, problem: str, fix: str) -> SweepError:
     return SweepError(f"{source}: {field}: {problem}; {fix}")
 
 
-def _int(v) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _number(v) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-
-
 def _dimension(source: str, field: str, value, search: str):
     """``(sampler, args)`` of a searched value, or None for a fixed one."""
     if not (isinstance(value, dict) and len(value) == 1 and next(iter(value)) in SAMPLERS):
@@ -158,14 +150,14 @@ def _dimension(source: str, field: str, value, search: str):
             raise _fail(source, field, f"{kind} = {args!r} is not a non-empty list",
                         f"give the values to try, e.g. {{ {kind} = [1e-4, 3e-4] }}")
         return kind, list(args)
-    if not (isinstance(args, list) and len(args) == 2 and all(map(_number, args))
+    if not (isinstance(args, list) and len(args) == 2 and all(map(is_number, args))
             and args[0] <= args[1]):
         raise _fail(source, field, f"{kind} = {args!r} is not [lo, hi] with lo <= hi",
                     f"give two finite numbers, e.g. {{ {kind} = [0.9, 0.99] }}")
     if kind == "loguniform" and args[0] <= 0:
         raise _fail(source, field, f"loguniform = {args!r} needs lo > 0",
                     "give a positive range, e.g. { loguniform = [1e-5, 1e-3] }")
-    if kind == "randint" and not all(map(_int, args)):
+    if kind == "randint" and not all(map(is_int, args)):
         raise _fail(source, field, f"randint = {args!r} needs integers",
                     "give whole numbers, e.g. { randint = [64, 256] }")
     return kind, [float(a) if kind != "randint" else a for a in args]
@@ -226,15 +218,15 @@ def load_spec(path: str | Path) -> SweepSpec:
         raise _fail(source, "samples / search_seed", "they are for search = 'random'",
                     "remove them (a grid runs every combination), or set search = 'random'")
     samples = data.get("samples")
-    if search == "random" and not (_int(samples) and samples >= 1):
+    if search == "random" and not (is_int(samples) and samples >= 1):
         raise _fail(source, "samples", f"{samples!r} is not an integer >= 1",
                     "random search needs the number of points to draw, e.g. samples = 8")
     search_seed = data.get("search_seed", 0)
-    if not (_int(search_seed) and search_seed >= 0):
+    if not (is_int(search_seed) and search_seed >= 0):
         raise _fail(source, "search_seed", f"{search_seed!r} is not an integer >= 0",
                     "give e.g. search_seed = 0")
     seeds = data.get("seeds", [base.seed])
-    if not (isinstance(seeds, list) and seeds and all(_int(s) and s >= 0 for s in seeds)
+    if not (isinstance(seeds, list) and seeds and all(is_int(s) and s >= 0 for s in seeds)
             and len(set(seeds)) == len(seeds)):
         raise _fail(source, "seeds", f"{seeds!r} is not a list of distinct integers >= 0",
                     "give the training seeds, e.g. seeds = [0, 1]")
@@ -247,7 +239,7 @@ def load_spec(path: str | Path) -> SweepSpec:
     if mode not in ("max", "min"):
         raise _fail(source, "mode", f"{mode!r} is not a mode", "give 'max' or 'min'")
     workers = data.get("workers", 1)
-    if not (_int(workers) and workers >= 1):
+    if not (is_int(workers) and workers >= 1):
         raise _fail(source, "workers", f"{workers!r} is not an integer >= 1",
                     "give how many trials run at once, e.g. workers = 2")
     fixed = _table(data, "fit", source)
@@ -302,12 +294,12 @@ def load_spec(path: str | Path) -> SweepSpec:
         asha.setdefault("grace_period", cfg.eval_every)
         asha.setdefault("reduction_factor", 2)
         g = asha["grace_period"]
-        if not (_int(g) and 1 <= g <= cfg.timesteps):
+        if not (is_int(g) and 1 <= g <= cfg.timesteps):
             raise _fail(source, "[asha] grace_period", f"{g!r} is not an integer in "
                         f"[1, timesteps = {cfg.timesteps}]", "give the env steps a trial runs "
                         f"before it can be stopped, e.g. grace_period = {cfg.eval_every}")
         r = asha["reduction_factor"]
-        if not (_number(r) and r > 1):
+        if not (is_number(r) and r > 1):
             raise _fail(source, "[asha] reduction_factor", f"{r!r} is not a number > 1",
                         "give e.g. reduction_factor = 2 (keep the best half at each rung)")
     return SweepSpec(p.stem, source, search, metric, mode, workers, tuple(trials), asha)
@@ -523,12 +515,11 @@ def run_sweep(spec: SweepSpec, out: str | Path, *, workers: int | None = None,
 # --- the summary ---------------------------------------------------------------------------------
 
 def _curve(run: Path) -> list[dict]:
+    """A trial's learning curve (:func:`train.curve.read_learning_curve`; none: empty)."""
     try:
-        data = read_json(run / "metrics.json")
-    except (ValueError, OSError):
+        return read_learning_curve(run)
+    except ValueError:  # not trained (yet)
         return []
-    curve = data.get("learning_curve", []) if isinstance(data, dict) else []
-    return [r for r in curve if isinstance(r, dict)] if isinstance(curve, list) else []
 
 
 def summarise_sweep(spec: SweepSpec, out: Path, errors: dict | None = None) -> dict:
@@ -544,7 +535,7 @@ def summarise_sweep(spec: SweepSpec, out: Path, errors: dict | None = None) -> d
     for t in spec.trials:
         run = out / "trials" / t.name
         curve = _curve(run)
-        values = [r.get(spec.metric) for r in curve if _number(r.get(spec.metric))]
+        values = [r.get(spec.metric) for r in curve if is_number(r.get(spec.metric))]
         status = ("finished" if _complete(run, t.config.timesteps) else
                   "error" if t.name in errors else "stopped" if curve else "not run")
         pick = max if spec.mode == "max" else min
@@ -610,7 +601,7 @@ def write_summary(summary: dict, out: Path) -> None:
     seeds = sorted({r["seed"] for r in summary["trials"]})
     for r in summary["trials"]:
         curve = [(row["timesteps"], row.get(summary["metric"])) for row in
-                 _curve(Path(r["run_dir"])) if _number(row.get(summary["metric"]))]
+                 _curve(Path(r["run_dir"])) if is_number(row.get(summary["metric"]))]
         if curve:
             x, y = zip(*curve, strict=True)
             ax.plot(x, y, styles[seeds.index(r["seed"]) % len(styles)],
