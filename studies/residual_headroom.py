@@ -22,7 +22,6 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 
 import quadrace_env  # noqa: F401  (registers the ids)
@@ -37,6 +36,7 @@ from quadrace_env.cli import (
 from quadrace_env.envs.observation import TRACK_OBSERVATION, layout_slices
 from quadrace_env.io import atomic_write_json, resume_checkpoint
 from quadrace_env.procedural import parse_seed_range
+from train.episodes import ZeroPolicy, run_episodes
 from train.teacher import make_teacher
 
 #: the residual env's settings (track_residual.toml's)
@@ -48,31 +48,31 @@ TEACHERS = ((10.0, 4.0, 1.0), (10.0, 4.0, 1.05), (10.0, 4.0, 1.2), (20.0, 8.0, 1
 FIELDS = layout_slices(TRACK_OBSERVATION)
 
 
-def fly(course_kwargs: dict, wind: float, episodes: int, teacher=None, seed: int = 1000):
-    """``(per-episode rms position error m, every live step's base collective in m g)``.
+class _Recorded(ZeroPolicy):
+    """LESO alone (zero residual), keeping every step's base collective (m g)."""
+
+    def __init__(self):
+        self.collective: list[np.ndarray] = []
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        self.collective.append(obs[:, FIELDS["base_command"].start].copy())
+        return super().__call__(obs)
+
+
+def fly(course_kwargs: dict, wind: float, episodes: int, policy, seed: int) -> np.ndarray:
+    """Per-episode rms position error, m (:func:`train.episodes.run_episodes`).
 
     With ``course="random"``, episode ``i`` flies course seed ``lo + i mod (hi - lo + 1)`` of
     ``course_kwargs["course_seeds"] = (lo, hi)``, so every course of the range is flown.
     """
-    env = gym.make_vec("quadrace/Track-v0", num_envs=episodes, wind_speed=wind, **RESIDUAL,
-                       **course_kwargs)
     options = None
     if course_kwargs.get("course") == "random":
         lo, hi = course_kwargs["course_seeds"]
         options = {"course_seed": lo + np.arange(episodes) % (hi - lo + 1)}
-    obs, _ = env.reset(seed=seed, options=options)
-    done = np.zeros(episodes, bool)
-    err2, steps, collective = np.zeros(episodes), np.zeros(episodes), []
-    while not done.all():
-        live = ~done
-        collective.append(obs[live, FIELDS["base_command"].start])
-        err2[live] += np.sum(obs[live][:, FIELDS["position_error"]] ** 2, axis=1)
-        steps[live] += 1
-        act = np.zeros((episodes, 4), np.float32) if teacher is None else teacher(obs)
-        obs, _, term, trunc, _ = env.step(act)
-        done |= term | trunc
-    env.close()
-    return np.sqrt(err2 / np.maximum(steps, 1)), np.concatenate(collective)
+    out = run_episodes(policy, "quadrace/Track-v0", {**RESIDUAL, "wind_speed": wind,
+                                                     **course_kwargs},
+                       range(seed, seed + episodes), options=options)
+    return out["rms_pos_error"]
 
 
 def course_row(name: str, course_kwargs: dict, wind: float, episodes: int,
@@ -81,7 +81,9 @@ def course_row(name: str, course_kwargs: dict, wind: float, episodes: int,
 
     The episodes are seeded ``seed, seed + 1, ...``.
     """
-    rms, c = fly(course_kwargs, wind, episodes, seed=seed)
+    leso = _Recorded()
+    rms = fly(course_kwargs, wind, episodes, leso, seed)
+    c = np.concatenate(leso.collective)  # every member's step until the last episode ends
     row = {"course": name, "leso_rms_m": float(np.median(rms)),
            "collective_at_least_1.0": float(np.mean(c >= 1.0)),
            "collective_at_least_1.08": float(np.mean(c >= 1.08)), "teachers": []}
@@ -91,7 +93,7 @@ def course_row(name: str, course_kwargs: dict, wind: float, episodes: int,
     for kp, kd, f_hi in TEACHERS:
         teacher = make_teacher({"kind": "headroom_gain", "kp": kp, "kd": kd, "f_hi": f_hi,
                                 "width": 0.08}, RESIDUAL)
-        r = float(np.median(fly(course_kwargs, wind, episodes, teacher, seed)[0]))
+        r = float(np.median(fly(course_kwargs, wind, episodes, teacher, seed)))
         row["teachers"].append({"kp": kp, "kd": kd, "f_hi": f_hi, "rms_m": r,
                                 "vs_leso": r / row["leso_rms_m"]})
         print(f"  teacher kp {kp:g} kd {kd:g} f_hi {f_hi:g}: median rms {100 * r:.3f} cm "

@@ -53,13 +53,16 @@ class SB3Policy:
 
 
 def run_episodes(policy: Callable[[np.ndarray], np.ndarray], env_id: str, env_kwargs: dict,
-                 seeds: Sequence[int]) -> dict[str, np.ndarray]:
-    """One episode per seed (member ``i`` seeded ``seeds[i]``); ``{metric: (len(seeds),)}``."""
+                 seeds: Sequence[int], *, options: dict | None = None) -> dict[str, np.ndarray]:
+    """One episode per seed (member ``i`` seeded ``seeds[i]``); ``{metric: (len(seeds),)}``.
+
+    ``options``: the first reset's options (e.g. ``{"course_seed": [...]}``, one per seed).
+    """
     seeds = [int(s) for s in seeds]
     n = len(seeds)
     venv = gym.make_vec(env_id, num_envs=n, vectorization_mode="vector_entry_point",
                         **env_kwargs)
-    obs, _ = venv.reset(seed=seeds)
+    obs, _ = venv.reset(seed=seeds, options=options)
     active = np.ones(n, dtype=bool)
     sq_err = np.zeros(n)
     max_err = np.zeros(n)
