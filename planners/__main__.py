@@ -48,7 +48,7 @@ from quadrace_env.cli import (
     report_errors,
 )
 from quadrace_env.course import CourseError, load_course
-from quadrace_env.vehicle import LAYOUT_NAMES
+from quadrace_env.vehicle import LAYOUT_NAMES, load_vehicle
 
 
 def _heading_tol_rad(args: argparse.Namespace) -> float:
@@ -122,6 +122,21 @@ def _plan_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def _vehicle_with_share(layout: str, share: float):
+    """The layout's vehicle with each rotor limited to ``share`` of its ``thrust_max``.
+
+    ``ValueError`` (naming ``--thrust-share``) when that cannot hold hover.
+    """
+    vehicle = load_vehicle(layout)
+    if share == 1.0:
+        return vehicle
+    if share <= vehicle.hover_fraction:
+        raise ValueError(f"--thrust-share {share} cannot hold hover: the vehicle hovers at "
+                         f"{vehicle.hover_fraction:.4f} of its rotor limit; give a share above "
+                         "that, up to 1")
+    return vehicle.replace(thrust_max=share * vehicle.thrust_max)
+
+
 def _optimal_command(args: argparse.Namespace) -> int:
     import io
 
@@ -135,8 +150,9 @@ def _optimal_command(args: argparse.Namespace) -> int:
             from quadrace_env.trajectory import load_trajectory
 
             warm = load_trajectory(args.warm_start)
+        vehicle = _vehicle_with_share(args.layout, args.thrust_share)
         res = solve_multistart(course, layout=args.layout, heading=args.heading,
-                               warm_start=warm, nodes_per_segment=args.nodes,
+                               vehicle=vehicle, warm_start=warm, nodes_per_segment=args.nodes,
                                ground=args.ground, max_rate=args.max_rate,
                                heading_tol_deg=args.heading_tol_deg,
                                warm_stretch=args.warm_stretch,
@@ -161,7 +177,8 @@ def _optimal_command(args: argparse.Namespace) -> int:
     np.savez_compressed(buf, t=res.t, pos=res.pos, vel=res.vel, thrusts=thr, quat=res.quat,
                         R=res.rotation, omega=res.omega,
                         meta=np.array(json.dumps({"course": course.name, "layout": args.layout,
-                                                  "heading": args.heading, **line})))
+                                                  "heading": args.heading,
+                                                  "thrust_share": args.thrust_share, **line})))
     try:
         atomic_write_bytes(args.out, buf.getvalue())
     except OSError as exc:
@@ -300,6 +317,14 @@ def finite_float(text: str) -> float:
     return value
 
 
+def share_of_one(text: str) -> float:
+    """An option's type: a number in ``(0, 1]``."""
+    value = finite_float(text)
+    if not 0.0 < value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be a number in (0, 1] (got {text})")
+    return value
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
     ap = ArgumentParser(prog="python -m planners", description=__doc__,
@@ -350,6 +375,9 @@ def main(argv: list[str] | None = None) -> int:
     o.add_argument("--warm-start", default=None, help="planner .npz (default: plan one)")
     o.add_argument("--ground", type=finite_float, default=None, help="x3 <= ground (NED), m")
     o.add_argument("--max-rate", type=positive_float, default=None, help="body-rate bound, rad/s")
+    o.add_argument("--thrust-share", type=share_of_one, default=1.0,
+                   help="each rotor limited to this share of its thrust_max, in (0, 1]: the "
+                        "limit under Race-v0's thrust_share (default 1, the full rotor)")
     o.add_argument("--starts", type=finite_float, nargs="+", default=None,
                    help="initial headings (deg) of the multi-start; the best verified wins "
                         "(default 0 90 180 270; 0 for the velocity heading)")

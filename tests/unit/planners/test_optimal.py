@@ -107,6 +107,21 @@ def test_body_rate_bound_is_respected(solved):
     assert res.lap_time >= free.lap_time - 1e-3  # a tighter problem is not faster
 
 
+def test_thrust_share_limits_every_rotor(solved):
+    """`planners optimal --thrust-share`'s vehicle: rotors within the share, a lap no faster."""
+    from planners.__main__ import _vehicle_with_share
+
+    course, warm, full = solved
+    veh = _vehicle_with_share("standard", 0.95)
+    assert veh.thrust_max == pytest.approx(0.95 * 12.0)
+    assert _vehicle_with_share("standard", 1.0).thrust_max == 12.0
+    res = solve_time_optimal(course, warm_start=warm.trajectory, nodes_per_segment=15,
+                             vehicle=veh)
+    assert res.status == "verified"
+    assert res.thrusts.max() <= 0.95 * 12.0 + 1e-6
+    assert res.lap_time >= full.lap_time - 1e-3
+
+
 def _heading_vs_velocity(res):
     """Per node: the planar speed and the signed angle of the heading off the planar velocity."""
     b2 = res.rotation[:, :, 1]
