@@ -11,9 +11,12 @@ why a teacher-distilled residual that helps on thesis-8.1 stays near LESO on the
 courses (issue 33's generalist residual; ``docs/results.md``, "Generalist residual").
 
     python studies/residual_headroom.py [--wind 5] [--episodes 10] [--seed 2000] [--course-seeds 0-9]
-        [--out outputs/studies/residual_headroom.json] [--resume | --overwrite]
+        [--plan-thrust-max N] [--out outputs/studies/residual_headroom.json] [--resume | --overwrite]
 
-The procedural courses' references come from the reference bank (planned on first use). Each
+``--plan-thrust-max N`` flies references planned with each rotor limited to N (Track-v0's
+``plan_options = {thrust_max = N}``; the vehicle keeps its 12 N), which leaves the base
+controller headroom. The procedural courses' references come from the reference bank (planned on
+first use; ``python -m planners bank --plan-options '{"thrust_max": N}'`` pre-plans them). Each
 course's row is written to the JSON as it finishes (atomically); ``--resume`` skips those there.
 """
 
@@ -108,6 +111,10 @@ def run(args) -> int:
                              keys=("rows",)) or {}
     settings = {"wind": args.wind, "episodes": args.episodes, "seed": args.seed,
                 "course_seeds": [seeds[0], seeds[-1]]}
+    planned = {}
+    if args.plan_thrust_max is not None:
+        settings["plan_thrust_max"] = args.plan_thrust_max
+        planned = {"plan_options": {"thrust_max": args.plan_thrust_max}}
     if data and data.get("settings") != settings:
         raise ValueError(f"{args.out} was run with {data.get('settings')}, not {settings}: "
                          "resume with those options, or --overwrite to start afresh there")
@@ -118,7 +125,8 @@ def run(args) -> int:
                      (f"course seeds {seeds[0]}-{seeds[-1]}",
                       {"course": "random", "course_seeds": (seeds[0], seeds[-1])})):
         if name not in done:
-            rows.append(course_row(name, kw, args.wind, args.episodes, args.seed))
+            rows.append(course_row(name, {**kw, **planned}, args.wind, args.episodes,
+                                   args.seed))
             atomic_write_json(args.out, data)
     print(f"saved {args.out}")
     return 0
@@ -133,6 +141,9 @@ def main(argv: list[str] | None = None) -> int:
                          "seeds 1000-1019 of the shipped evaluations)")
     ap.add_argument("--course-seeds", default="0-9",
                     help="procedural course seeds FIRST-LAST, flown in turn by the episodes")
+    ap.add_argument("--plan-thrust-max", type=positive_float, default=None,
+                    help="fly references planned with each rotor limited to this, N (default: "
+                         "the envs' references, planned at the vehicle's 12 N)")
     ap.add_argument("--out", type=output_file(".json file"),
                     default=Path("outputs/studies/residual_headroom.json"),
                     help="the results, rewritten after every course")

@@ -310,3 +310,6 @@ def test_the_residual_headroom_study_refuses_to_resume_other_settings(tmp_path, 
                                             "course_seeds": [0, 9]}, "rows": []}))
     assert study.main(["--wind", "3", "--resume", "--out", str(out)]) == 1
     assert "resume with those options, or --overwrite" in capsys.readouterr().err
+    # references planned with headroom are other settings too
+    assert study.main(["--plan-thrust-max", "11.4", "--resume", "--out", str(out)]) == 1
+    assert "'plan_thrust_max': 11.4}: resume with those options" in capsys.readouterr().err
