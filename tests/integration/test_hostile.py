@@ -1464,7 +1464,7 @@ def _snapshot(folder: Path) -> dict:
 
 
 @pytest.mark.parametrize("name", ["track_residual", "race_dagger", "track_residual_generalist",
-                                  "race_lean_ppo"])
+                                  "track_residual_generalist_headroom", "race_lean_ppo"])
 def test_fit_never_touches_a_shipped_pretrained_run(name, capsys):
     """The README's retrain command used to replace the shipped model; now it needs --overwrite."""
     run = ROOT / "train" / "pretrained" / name

@@ -219,18 +219,26 @@ def test_shipped_pretrained_residual_loads_and_its_table_is_complete():
         assert row["rms_pos_error"] <= 1.05 * payload["leso"]["conditions"][cond]["rms_pos_error"]
 
 
-def test_shipped_generalist_residual_flies_an_unseen_course_as_its_table_says(tmp_path):
-    run = ROOT / "train" / "pretrained" / "track_residual_generalist"
+@pytest.mark.parametrize("name", ["track_residual_generalist",
+                                  "track_residual_generalist_headroom"])
+def test_shipped_generalist_residual_flies_an_unseen_course_as_its_table_says(tmp_path, name):
+    run = ROOT / "train" / "pretrained" / name
     cfg, model, vn = load_run(run)
     assert cfg.env_kwargs["course"] == "random" and vn is not None
+    headroom = name.endswith("headroom")
+    assert cfg.env_kwargs.get("plan_options") == ({"thrust_max": 11.4} if headroom else None)
     tables = {c: json.loads((run / "evaluation" / c / "evaluation.json").read_text())
               for c in ("thesis-8.1", "thesis-6.2", "random-1000-1019")}
     for course, payload in tables.items():
         n = 120 if course.startswith("random") else 60  # (20 courses x 2 | 20) seeds x 3 winds
-        for name in ("se3", "leso", "policy"):
-            assert len(payload[name]["rms_pos_error_episodes"]) == n, (course, name)
+        for ctrl in ("se3", "leso", "policy"):
+            assert len(payload[ctrl]["rms_pos_error_episodes"]) == n, (course, ctrl)
         for cond, row in payload["policy"]["conditions"].items():  # the crash goal, per cell
-            assert row["crash_rate"] <= payload["leso"]["conditions"][cond]["crash_rate"]
+            leso = payload["leso"]["conditions"][cond]
+            assert row["crash_rate"] <= leso["crash_rate"]
+            if headroom:  # issue 33's rms goals: 0.5x LESO at 3 and 5 m/s, 0.7x at 8 m/s
+                goal = 0.7 if cond == "wind_8" else 0.5
+                assert row["rms_pos_error"] <= goal * leso["rms_pos_error"], (course, cond)
     assert tables["random-1000-1019"]["meta"]["course_seeds"] == "1000-1019"
     # flown again here: thesis-6.2 (never trained on), seed 1000, 3 m/s
     again = evaluate_run(run, seeds=[1000], disturbance="wind", wind_speeds=[3.0],
