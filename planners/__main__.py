@@ -122,21 +122,6 @@ def _plan_command(args: argparse.Namespace) -> int:
     return 0
 
 
-def _vehicle_with_share(layout: str, share: float):
-    """The layout's vehicle with each rotor limited to ``share`` of its ``thrust_max``.
-
-    ``ValueError`` (naming ``--thrust-share``) when that cannot hold hover.
-    """
-    vehicle = load_vehicle(layout)
-    if share == 1.0:
-        return vehicle
-    if share <= vehicle.hover_fraction:
-        raise ValueError(f"--thrust-share {share} cannot hold hover: the vehicle hovers at "
-                         f"{vehicle.hover_fraction:.4f} of its rotor limit; give a share above "
-                         "that, up to 1")
-    return vehicle.replace(thrust_max=share * vehicle.thrust_max)
-
-
 def _optimal_command(args: argparse.Namespace) -> int:
     import io
 
@@ -150,7 +135,9 @@ def _optimal_command(args: argparse.Namespace) -> int:
             from quadrace_env.trajectory import load_trajectory
 
             warm = load_trajectory(args.warm_start)
-        vehicle = _vehicle_with_share(args.layout, args.thrust_share)
+        vehicle = load_vehicle(args.layout)
+        if args.thrust_limit is not None:
+            vehicle = vehicle.with_rotor_limit(args.thrust_limit, "--thrust-limit")
         res = solve_multistart(course, layout=args.layout, heading=args.heading,
                                vehicle=vehicle, warm_start=warm, nodes_per_segment=args.nodes,
                                ground=args.ground, max_rate=args.max_rate,
@@ -178,7 +165,7 @@ def _optimal_command(args: argparse.Namespace) -> int:
                         R=res.rotation, omega=res.omega,
                         meta=np.array(json.dumps({"course": course.name, "layout": args.layout,
                                                   "heading": args.heading,
-                                                  "thrust_share": args.thrust_share, **line})))
+                                                  "thrust_limit": args.thrust_limit, **line})))
     try:
         atomic_write_bytes(args.out, buf.getvalue())
     except OSError as exc:
@@ -317,14 +304,6 @@ def finite_float(text: str) -> float:
     return value
 
 
-def share_of_one(text: str) -> float:
-    """An option's type: a number in ``(0, 1]``."""
-    value = finite_float(text)
-    if not 0.0 < value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must be a number in (0, 1] (got {text})")
-    return value
-
-
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
     ap = ArgumentParser(prog="python -m planners", description=__doc__,
@@ -375,9 +354,10 @@ def main(argv: list[str] | None = None) -> int:
     o.add_argument("--warm-start", default=None, help="planner .npz (default: plan one)")
     o.add_argument("--ground", type=finite_float, default=None, help="x3 <= ground (NED), m")
     o.add_argument("--max-rate", type=positive_float, default=None, help="body-rate bound, rad/s")
-    o.add_argument("--thrust-share", type=share_of_one, default=1.0,
-                   help="each rotor limited to this share of its thrust_max, in (0, 1]: the "
-                        "limit under Race-v0's thrust_share (default 1, the full rotor)")
+    o.add_argument("--thrust-limit", type=positive_float, default=None,
+                   help="each rotor limited to this, N (default the vehicle's). Race-v0's "
+                        "thrust_share caps the collective alone: its point-mass lap is this "
+                        "run's point_mass_lap_time_s with limit = share x thrust_max")
     o.add_argument("--starts", type=finite_float, nargs="+", default=None,
                    help="initial headings (deg) of the multi-start; the best verified wins "
                         "(default 0 90 180 270; 0 for the velocity heading)")

@@ -196,6 +196,19 @@ class Vehicle:
         init.update(changes)
         return Vehicle(**init)
 
+    def with_rotor_limit(self, limit: float, what: str = "rotor limit") -> Vehicle:
+        """A copy whose rotors give at most ``limit`` N: a planning cap below the real rotors.
+
+        ``ValueError`` naming ``what`` (an option, a field) unless ``hover_thrust < limit <=
+        thrust_max``: at or below hover the vehicle cannot hold its height.
+        """
+        limit = float(limit)
+        if not (math.isfinite(limit) and self.hover_thrust < limit <= self.thrust_max):
+            raise ValueError(f"{what} {limit:g} N: give a rotor limit above the hover thrust "
+                             f"{self.hover_thrust:.3f} N and at most the vehicle's "
+                             f"{self.thrust_max:g} N")
+        return self.replace(thrust_max=limit)
+
     def wrench(self, thrusts: np.ndarray) -> np.ndarray:
         """``[f, M1, M2, M3]`` (``(..., 4)``) from rotor thrusts ``(..., 4)``."""
         return np.asarray(thrusts, dtype=float) @ self.allocation.T

@@ -11,11 +11,11 @@ why a teacher-distilled residual that helps on thesis-8.1 stays near LESO on the
 courses (issue 33's generalist residual; ``docs/results.md``, "Generalist residual").
 
     python studies/residual_headroom.py [--wind 5] [--episodes 10] [--seed 2000] [--course-seeds 0-9]
-        [--plan-thrust-max N] [--out outputs/studies/residual_headroom.json] [--resume | --overwrite]
+        [--plan-thrust-limit N] [--out outputs/studies/residual_headroom.json] [--resume | --overwrite]
 
-``--plan-thrust-max N`` flies references planned with each rotor limited to N (Track-v0's
-``plan_options = {thrust_max = N}``; the vehicle keeps its 12 N), which leaves the base
-controller headroom. The procedural courses' references come from the reference bank (planned on
+``--plan-thrust-limit N`` flies references planned with each rotor limited to N (Track-v0's
+``plan_options = {thrust_max = N}``; the vehicle flies with its full rotors), which leaves the
+base controller headroom. The procedural courses' references come from the reference bank (planned on
 first use; ``python -m planners bank --plan-options '{"thrust_max": N}'`` pre-plans them). Each
 course's row is written to the JSON as it finishes (atomically); ``--resume`` skips those there.
 """
@@ -39,6 +39,7 @@ from quadrace_env.cli import (
 from quadrace_env.envs.observation import TRACK_OBSERVATION, layout_slices
 from quadrace_env.io import atomic_write_json, resume_checkpoint
 from quadrace_env.procedural import parse_seed_range
+from quadrace_env.vehicle import load_vehicle
 from train.episodes import ZeroPolicy, run_episodes
 from train.teacher import make_teacher
 
@@ -107,14 +108,16 @@ def course_row(name: str, course_kwargs: dict, wind: float, episodes: int,
 def run(args) -> int:
     """The study for parsed ``args`` (see :func:`main`)."""
     seeds = parse_seed_range(args.course_seeds, "--course-seeds")
+    if args.plan_thrust_limit is not None:  # named before any file is read or anything flies
+        load_vehicle().with_rotor_limit(args.plan_thrust_limit, "--plan-thrust-limit")
     data = resume_checkpoint(args.out, resume=args.resume, overwrite=args.overwrite,
                              keys=("rows",)) or {}
     settings = {"wind": args.wind, "episodes": args.episodes, "seed": args.seed,
                 "course_seeds": [seeds[0], seeds[-1]]}
     planned = {}
-    if args.plan_thrust_max is not None:
-        settings["plan_thrust_max"] = args.plan_thrust_max
-        planned = {"plan_options": {"thrust_max": args.plan_thrust_max}}
+    if args.plan_thrust_limit is not None:
+        settings["plan_thrust_limit"] = args.plan_thrust_limit
+        planned = {"plan_options": {"thrust_max": args.plan_thrust_limit}}
     if data and data.get("settings") != settings:
         raise ValueError(f"{args.out} was run with {data.get('settings')}, not {settings}: "
                          "resume with those options, or --overwrite to start afresh there")
@@ -141,9 +144,9 @@ def main(argv: list[str] | None = None) -> int:
                          "seeds 1000-1019 of the shipped evaluations)")
     ap.add_argument("--course-seeds", default="0-9",
                     help="procedural course seeds FIRST-LAST, flown in turn by the episodes")
-    ap.add_argument("--plan-thrust-max", type=positive_float, default=None,
+    ap.add_argument("--plan-thrust-limit", type=positive_float, default=None,
                     help="fly references planned with each rotor limited to this, N (default: "
-                         "the envs' references, planned at the vehicle's 12 N)")
+                         "the envs' references, planned at the vehicle's rotor limit)")
     ap.add_argument("--out", type=output_file(".json file"),
                     default=Path("outputs/studies/residual_headroom.json"),
                     help="the results, rewritten after every course")

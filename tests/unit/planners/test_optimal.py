@@ -107,19 +107,26 @@ def test_body_rate_bound_is_respected(solved):
     assert res.lap_time >= free.lap_time - 1e-3  # a tighter problem is not faster
 
 
-def test_thrust_share_limits_every_rotor(solved):
-    """`planners optimal --thrust-share`'s vehicle: rotors within the share, a lap no faster."""
-    from planners.__main__ import _vehicle_with_share
-
+def test_a_rotor_limit_binds_and_slows_the_lap(solved):
+    """`planners optimal --thrust-limit`'s vehicle: rotors within the limit, a slower lap."""
     course, warm, full = solved
-    veh = _vehicle_with_share("standard", 0.95)
-    assert veh.thrust_max == pytest.approx(0.95 * 12.0)
-    assert _vehicle_with_share("standard", 1.0).thrust_max == 12.0
+    limit = 11.4
+    assert full.thrusts.max() > limit  # the free lap uses more: the limit must bind
+    veh = load_vehicle("standard").with_rotor_limit(limit, "--thrust-limit")
     res = solve_time_optimal(course, warm_start=warm.trajectory, nodes_per_segment=15,
                              vehicle=veh)
     assert res.status == "verified"
-    assert res.thrusts.max() <= 0.95 * 12.0 + 1e-6
-    assert res.lap_time >= full.lap_time - 1e-3
+    assert res.thrusts.max() <= limit + 1e-6
+    assert res.lap_time > full.lap_time
+    assert res.point_mass_lap_time > full.point_mass_lap_time  # the collective cap is lower too
+
+
+@pytest.mark.parametrize("limit", [10.0, 12.5, float("nan")])
+def test_a_rotor_limit_outside_hover_and_the_rotor_is_refused(limit):
+    veh = load_vehicle("standard")
+    with pytest.raises(ValueError, match=r"--thrust-limit .* N: give a rotor limit above the "
+                                         r"hover thrust 10.644 N and at most the vehicle's 12 N"):
+        veh.with_rotor_limit(limit, "--thrust-limit")
 
 
 def _heading_vs_velocity(res):

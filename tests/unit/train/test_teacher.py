@@ -311,5 +311,22 @@ def test_the_residual_headroom_study_refuses_to_resume_other_settings(tmp_path, 
     assert study.main(["--wind", "3", "--resume", "--out", str(out)]) == 1
     assert "resume with those options, or --overwrite" in capsys.readouterr().err
     # references planned with headroom are other settings too
-    assert study.main(["--plan-thrust-max", "11.4", "--resume", "--out", str(out)]) == 1
-    assert "'plan_thrust_max': 11.4}: resume with those options" in capsys.readouterr().err
+    assert study.main(["--plan-thrust-limit", "11.4", "--resume", "--out", str(out)]) == 1
+    assert "'plan_thrust_limit': 11.4}: resume with those options" in capsys.readouterr().err
+
+
+def test_the_residual_headroom_study_plans_with_the_rotor_limit_it_is_given(tmp_path, capsys,
+                                                                            monkeypatch):
+    import studies.residual_headroom as study
+
+    flown = []
+    monkeypatch.setattr(study, "course_row", lambda name, kw, *a: flown.append(kw) or {
+        "course": name})
+    out = tmp_path / "h.json"
+    assert study.main(["--plan-thrust-limit", "11.4", "--out", str(out)]) == 0
+    assert [kw["plan_options"] for kw in flown] == [{"thrust_max": 11.4}] * 2
+    assert [kw["course"] for kw in flown] == ["thesis-8.1", "random"]
+    # a limit the vehicle cannot hover with is named before anything flies
+    assert study.main(["--plan-thrust-limit", "10", "--overwrite", "--out", str(out)]) == 1
+    assert "--plan-thrust-limit 10 N: give a rotor limit above the hover thrust" in \
+        capsys.readouterr().err
