@@ -41,18 +41,17 @@ class Limits:
 
     @classmethod
     def for_vehicle(cls, vehicle: Vehicle, **kw) -> Limits:
-        """Limits from the vehicle's thrust range plus keyword extras."""
+        """Limits from the vehicle's thrust range plus keyword extras.
+
+        ``thrust_max``: a planning cap below the rotors' (:meth:`Vehicle.with_rotor_limit`).
+        """
         thrust_max = kw.pop("thrust_max", None)
-        if thrust_max is not None and not (vehicle.thrust_min < thrust_max <= vehicle.thrust_max):
-            raise ValueError(
-                f"thrust_max must be in ({vehicle.thrust_min}, {vehicle.thrust_max}] N (got "
-                f"{thrust_max})"
-            )
+        if thrust_max is not None:
+            vehicle = vehicle.with_rotor_limit(thrust_max, "thrust_max")
         for key in ("max_speed", "max_accel"):
             if kw.get(key) is not None and not kw[key] > 0:
                 raise ValueError(f"{key} must be > 0 (got {kw[key]})")
-        return cls(vehicle.thrust_min, vehicle.thrust_max if thrust_max is None else thrust_max,
-                   **kw)
+        return cls(vehicle.thrust_min, vehicle.thrust_max, **kw)
 
 
 @dataclass(frozen=True, eq=False)

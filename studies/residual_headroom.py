@@ -108,16 +108,15 @@ def course_row(name: str, course_kwargs: dict, wind: float, episodes: int,
 def run(args) -> int:
     """The study for parsed ``args`` (see :func:`main`)."""
     seeds = parse_seed_range(args.course_seeds, "--course-seeds")
-    if args.plan_thrust_limit is not None:  # named before any file is read or anything flies
-        load_vehicle().with_rotor_limit(args.plan_thrust_limit, "--plan-thrust-limit")
-    data = resume_checkpoint(args.out, resume=args.resume, overwrite=args.overwrite,
-                             keys=("rows",)) or {}
     settings = {"wind": args.wind, "episodes": args.episodes, "seed": args.seed,
                 "course_seeds": [seeds[0], seeds[-1]]}
     planned = {}
-    if args.plan_thrust_limit is not None:
+    if args.plan_thrust_limit is not None:  # named before any file is read or anything flies
+        load_vehicle().with_rotor_limit(args.plan_thrust_limit, "--plan-thrust-limit")
         settings["plan_thrust_limit"] = args.plan_thrust_limit
         planned = {"plan_options": {"thrust_max": args.plan_thrust_limit}}
+    data = resume_checkpoint(args.out, resume=args.resume, overwrite=args.overwrite,
+                             keys=("rows",)) or {}
     if data and data.get("settings") != settings:
         raise ValueError(f"{args.out} was run with {data.get('settings')}, not {settings}: "
                          "resume with those options, or --overwrite to start afresh there")

@@ -355,6 +355,10 @@ CLI_CASES = [
                                                             "thesis-8.1", "--thrust-limit",
                                                             "13", "--out", "{tmp}/o.npz"],
      r"--thrust-limit 13 N: give a rotor limit above the hover thrust 10.644 N and at most"),
+    ("plan-thrust-limit-below-hover", planners_main, ["plan", "--course", "thesis-8.1",
+                                                     "--thrust-limit", "10", "--out",
+                                                     "{tmp}/p.npz"],
+     r"thrust_max 10 N: give a rotor limit above the hover thrust"),  # was stage 1's failure
     ("optimal-thrust-limit-below-hover", planners_main, ["optimal", "--course", "thesis-8.1",
                                                         "--thrust-limit", "10", "--out",
                                                         "{tmp}/o.npz"],
