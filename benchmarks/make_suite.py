@@ -2,6 +2,11 @@
 
 Run: ``python benchmarks/make_suite.py [--seeds 0-23] [--refresh] [--only NAME ...]``.
 
+The racers' held-out set (the generalist racer of docs/results.md is scored against these
+limits) is another folder of the same form, without spheres (the race observation does not see
+them) and without the thesis courses: ``python benchmarks/make_suite.py --seeds 1000-1019
+--obstacles 0 --no-thesis --starts 0 --dir benchmarks/suite/race``.
+
 The suite is the shipped thesis courses plus courses from
 :func:`quadrace_env.random_course.random_course` (seed ``s`` with ``s % 3`` spherical obstacles),
 each written to ``suite/courses/random-SS.toml``. For every course the full-model time-optimal lap
@@ -23,7 +28,7 @@ import sys
 import time
 from pathlib import Path
 
-from quadrace_env.course import course_to_toml, load_course
+from quadrace_env.course import MAX_OBSTACLES, course_to_toml, load_course
 from quadrace_env.random_course import random_course
 
 SUITE = Path(__file__).resolve().parent / "suite"
@@ -40,9 +45,9 @@ def seed_range(text: str) -> list[int]:
     return out
 
 
-def course_file(name: str) -> str:
+def course_file(name: str, suite: Path = SUITE) -> str:
     """A suite entry's course: a shipped name, or the TOML under ``suite/courses``."""
-    return name if name in THESIS else str(SUITE / "courses" / f"{name}.toml")
+    return name if name in THESIS else str(suite / "courses" / f"{name}.toml")
 
 
 def write_atomic(path: Path, text: str) -> None:
@@ -61,36 +66,51 @@ def store_entry(store: Path, name: str, entry: dict) -> dict:
     return limits
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0], allow_abbrev=False)
     ap.add_argument("--seeds", type=seed_range, default=seed_range("0-23"))
     ap.add_argument("--only", nargs="+", default=None, help="suite names to (re)solve")
     ap.add_argument("--refresh", action="store_true", help="solve stored limits again")
-    ap.add_argument("--store", type=Path, default=SUITE / "limits.json", help="limits JSON")
-    args = ap.parse_args()
+    ap.add_argument("--obstacles", type=int, default=None,
+                    help="spheres on every course (default: seed %% 3)")
+    ap.add_argument("--thesis", action=argparse.BooleanOptionalAction, default=True,
+                    help="include the thesis courses (default: yes)")
+    ap.add_argument("--starts", type=float, nargs="+", default=list(STARTS),
+                    help="initial headings of the multi-start, deg (default 0 180)")
+    ap.add_argument("--dir", type=Path, default=SUITE,
+                    help="suite folder: courses/ and limits.json (default benchmarks/suite)")
+    ap.add_argument("--store", type=Path, default=None,
+                    help="limits JSON (default DIR/limits.json)")
+    args = ap.parse_args(argv)
     from planners.optimal import solve_multistart
 
-    (SUITE / "courses").mkdir(parents=True, exist_ok=True)
-    names = list(THESIS)
+    if args.obstacles is not None and not 0 <= args.obstacles <= MAX_OBSTACLES:
+        ap.error(f"--obstacles must be in 0-{MAX_OBSTACLES} (got {args.obstacles})")
+    store = args.store or args.dir / "limits.json"
+    (args.dir / "courses").mkdir(parents=True, exist_ok=True)
+    names = list(THESIS) if args.thesis else []
     for seed in args.seeds:
         name = f"random-{seed:02d}"
-        path = SUITE / "courses" / f"{name}.toml"
-        course = random_course(seed, obstacles=seed % 3)
+        path = args.dir / "courses" / f"{name}.toml"
+        try:
+            course = random_course(seed, obstacles=seed % 3 if args.obstacles is None
+                                   else args.obstacles)
+        except ValueError as exc:
+            ap.error(str(exc))
         text = course_to_toml(course).replace(f'"random-{seed}"', f'"{name}"', 1)
         if not path.exists() or path.read_text() != text:
             write_atomic(path, text)
         names.append(name)
-    store = args.store
     limits = json.loads(store.read_text()) if store.exists() else {}
     todo = [n for n in names if (args.only is None or n in args.only)
             and (args.refresh or n not in limits)]
     for i, name in enumerate(todo, 1):
-        course = load_course(course_file(name))
+        course = load_course(course_file(name, args.dir))
         t0 = time.perf_counter()
         print(f"[{i}/{len(todo)}] {name}: {len(course.gates)} gates, {len(course.obstacles)} "
               "obstacles ...", file=sys.stderr, flush=True)
         try:
-            res = solve_multistart(course, initial_yaws_deg=STARTS)
+            res = solve_multistart(course, initial_yaws_deg=tuple(args.starts))
             entry = {"limit_s": float(res.lap_time), "status": res.status,
                      "starts": res.check.get("starts", []), "iterations": res.iterations}
         except Exception as exc:  # noqa: BLE001 - stored as the entry's status, never dropped

@@ -88,6 +88,12 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--course-kwargs", default=None,
                    help="with --course random: JSON object of random_course kwargs (default: "
                         "the run's course_kwargs)")
+    e.add_argument("--limits", default=None,
+                   help="a planner suite's limits.json (benchmarks/make_suite.py): each lap is "
+                        "also divided by its course's time-optimal limit")
+    e.add_argument("--within", type=float, default=1.3,
+                   help="with --limits: report the share of episodes with a lap at most this "
+                        "times the limit (default 1.3)")
     w = sub.add_parser("sweep", help="a grid or random search of fit on Ray Tune")
     w.add_argument("--spec", required=True, help="sweeps/NAME.toml, or a shipped sweep's NAME")
     w.add_argument("--out", type=output_dir, default=None,
@@ -148,7 +154,8 @@ def main(argv: list[str] | None = None) -> int:
                      disturbance=args.disturbance, wind_speeds=args.wind_speed, out=args.out,
                      which=args.model, workers=args.workers, address=args.address,
                      seeds_per_task=args.seeds_per_task, progress=not args.no_progress,
-                     course=args.course, course_seeds=args.course_seeds, course_kwargs=kwargs)
+                     course=args.course, course_seeds=args.course_seeds, course_kwargs=kwargs,
+                     limits=args.limits, within=args.within)
         return 0
     except (ConfigError, RunError, ValueError, ImportError, json.JSONDecodeError) as exc:
         print(f"{args.command} failed: {exc}", file=sys.stderr)

@@ -10,8 +10,12 @@ disturbance condition:
 
 and reports per controller the medians (and interquartile ranges) of the rms and max position
 error, gates passed, crash rate and, for racing, lap time and completion rate, with the
-per-episode values. It prints a table and writes ``evaluation.json``, ``evaluation.csv`` and a
-box plot per metric ``evaluation.png`` into ``--out`` (default ``RUN_DIR/evaluation``).
+per-episode values. With ``limits`` (a planner-suite ``limits.json``, see
+``benchmarks/make_suite.py``) each lap is also divided by its course's time-optimal limit
+(``lap_ratio``), and ``within_share`` is the share of episodes with a lap at most ``within``
+times the limit (a crash or a missed gate counts as outside). It prints a table and writes
+``evaluation.json``, ``evaluation.csv`` and a box plot per metric ``evaluation.png`` into
+``--out`` (default ``RUN_DIR/evaluation``).
 
 The episodes are independent tasks of :func:`quadrace_env.distributed.map_tasks`: one per
 condition, controller and group of ``seeds_per_task`` seeds (default: all seeds in one group,
@@ -35,14 +39,16 @@ from pathlib import Path
 
 import numpy as np
 
+from quadrace_env.course import load_course
 from quadrace_env.distributed import check_workers, map_tasks
 from quadrace_env.io import atomic_write_bytes, atomic_write_json, check_output_dir
-from quadrace_env.procedural import evaluation_courses
+from quadrace_env.procedural import RANDOM, evaluation_courses, make_random_course
 from train.config import algo_class
 from train.episodes import SB3Policy, ZeroPolicy, run_episodes, summarise
 from train.fit import load_run, run_model_dir
 
-__all__ = ["evaluate_run", "parse_seeds", "PolicyFiles", "TABLE_METRICS", "OUTPUTS"]
+__all__ = ["evaluate_run", "parse_seeds", "read_limits", "course_limits", "PolicyFiles",
+           "TABLE_METRICS", "OUTPUTS"]
 
 #: the files :func:`evaluate_run` writes in its output folder (each replaced atomically)
 OUTPUTS = ("evaluation.json", "evaluation.csv", "evaluation.png")
@@ -112,6 +118,72 @@ def _with_course(kw: dict, course_kw: dict) -> dict:
     return dict(out, **course_kw)
 
 
+def read_limits(path: str | Path) -> dict[str, dict]:
+    """Course name -> its entry (``limit_s``, ``gates``, ``obstacles``, ``status``).
+
+    From a planner-suite ``limits.json``; entries without a finite limit are left out.
+
+    Suite names ``random-07`` and a procedural course's ``random-7`` are the same course.
+
+    Raises:
+        ValueError: the file cannot be read or is not the suite's form.
+    """
+    import json
+
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"--limits {str(path)!r} cannot be read as JSON ({exc}); give a "
+                         "planner suite's limits.json (benchmarks/make_suite.py)") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"--limits {str(path)!r} is not a JSON object of course entries")
+    out = {}
+    for name, entry in data.items():
+        lap = entry.get("limit_s") if isinstance(entry, dict) else None
+        if isinstance(lap, int | float) and np.isfinite(lap) and lap > 0:
+            out[_course_key(name)] = entry
+    return out
+
+
+def _course_key(name: str) -> str:
+    head, sep, tail = name.rpartition("-")
+    return f"{head}-{int(tail)}" if sep and head == "random" and tail.isdigit() else name
+
+
+def course_limits(limits: str | Path, courses: list[dict], run_kwargs: dict) -> list[float]:
+    """The time-optimal lap of each evaluation course (``evaluation_courses``' entries).
+
+    Raises:
+        ValueError: a course without a limit in the file, or whose gate and sphere counts
+            differ from the course the limit was solved for (other ``course_kwargs``).
+    """
+    table = read_limits(limits)
+    out = []
+    for course_kw in courses:
+        kw = course_kw or run_kwargs
+        course = kw.get("course", "thesis-8.1")
+        if course == RANDOM:
+            seeds = kw.get("course_seeds")
+            if seeds is None or seeds[0] != seeds[1]:
+                raise ValueError("--limits needs one course per group: give --course NAME|FILE, "
+                                 "or --course random with --course-seeds FIRST-LAST")
+            flown = make_random_course(int(seeds[0]), kw.get("course_kwargs"))
+        else:
+            flown = load_course(course)  # evaluation_courses has checked it loads
+        entry = table.get(_course_key(flown.name))
+        if entry is None:
+            raise ValueError(f"--limits {str(limits)!r} has no limit for {flown.name}; solve it "
+                             "first (benchmarks/make_suite.py) or fly other courses")
+        counts = (len(flown.gates), len(flown.obstacles))
+        if (entry.get("gates"), entry.get("obstacles")) != counts:
+            raise ValueError(f"--limits {str(limits)!r}: its {flown.name} has "
+                             f"{entry.get('gates')} gates and {entry.get('obstacles')} spheres, "
+                             f"the one flown {counts[0]} and {counts[1]}; give the course_kwargs "
+                             "the limits were solved with")
+        out.append(float(entry["limit_s"]))
+    return out
+
+
 @dataclass(frozen=True)
 class PolicyFiles:
     """A run's model as bytes: what an evaluation sends to its workers (see the module docstring).
@@ -168,7 +240,8 @@ def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | No
                  which: str = "best", plot: bool = True, workers: int = 1,
                  address: str | None = None, seeds_per_task: int | None = None,
                  progress: bool = True, course: str | None = None,
-                 course_seeds: str | None = None, course_kwargs: dict | None = None) -> dict:
+                 course_seeds: str | None = None, course_kwargs: dict | None = None,
+                 limits: str | Path | None = None, within: float = 1.3) -> dict:
     """Evaluate a run against the SE(3) and LESO baselines (see the module docstring).
 
     Args:
@@ -190,11 +263,16 @@ def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | No
             of those procedural courses, pooled per condition.
         course_kwargs: with ``course="random"``, the ``random_course`` kwargs (default the
             run's ``course_kwargs``).
+        limits: a planner-suite ``limits.json``: adds ``lap_ratio`` (lap / the course's limit)
+            and ``within_share`` (laps at most ``within`` times their limit, of all episodes).
+        within: the factor of ``within_share``.
 
     Raises:
-        ValueError: no seeds, a bad ``workers``, ``address`` or ``seeds_per_task``, or ``out``
-            (default ``RUN_DIR/evaluation``) cannot take the outputs (a file, unwritable, one
-            of :data:`OUTPUTS` a folder): checked before any episode is flown.
+        ValueError: no seeds, a course without a limit in ``limits`` (or whose gates and
+            spheres differ from the limit's course), a bad ``workers``, ``address`` or
+            ``seeds_per_task``, or ``out`` (default ``RUN_DIR/evaluation``) cannot take the
+            outputs (a file, unwritable, one of :data:`OUTPUTS` a folder): checked before any
+            episode is flown.
         ImportError: Ray is needed but not installed (the message names the ``cluster`` extra).
     """
     if not seeds:
@@ -209,11 +287,17 @@ def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | No
         course_kwargs = cfg.env_kwargs.get("course_kwargs")
     courses = evaluation_courses(course, course_seeds, course_kwargs)
     race = cfg.env.startswith("quadrace/Race")
+    laps = None
+    if limits is not None:
+        if not (isinstance(within, int | float) and np.isfinite(within) and within >= 1):
+            raise ValueError(f"--within must be a number >= 1 (got {within!r})")
+        laps = course_limits(limits, courses, cfg.env_kwargs)
     conditions = wind_speeds or [cfg.env_kwargs.get("wind_speed")]
     size = seeds_per_task or len(seeds)
     # each course (its env kwargs) times each group of seeds, pooled per condition
     groups = [(c, list(seeds[i:i + size])) for c in courses
               for i in range(0, len(seeds), size)]
+    group_course = [k for k in range(len(courses)) for _ in range(0, len(seeds), size)]
     tasks: dict = {}
     for speed in conditions:
         kw = dict(cfg.evaluation_kwargs)
@@ -239,7 +323,16 @@ def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | No
         rows = results.setdefault(key, {})
         if name not in rows:
             parts = [done[key, name, g] for g in range(len(groups))]
-            rows[name] = summarise({m: np.concatenate([p[m] for p in parts]) for m in parts[0]})
+            per_episode = {m: np.concatenate([p[m] for p in parts]) for m in parts[0]}
+            if laps is not None:
+                per_episode["lap_ratio"] = np.concatenate([
+                    np.asarray(p["lap_time"], dtype=float) / laps[group_course[g]]
+                    for g, p in enumerate(parts)])
+            rows[name] = summarise(per_episode)
+            if laps is not None:
+                ratio = np.asarray(per_episode["lap_ratio"], dtype=float)
+                ok = np.isfinite(ratio) & (ratio <= within)
+                rows[name]["within_share"] = float(ok.mean())
     if len(results) == 1:
         payload = dict(next(iter(results.values())))
     else:
@@ -256,16 +349,19 @@ def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | No
                        "disturbance": disturbance or cfg.env_kwargs.get("disturbance"),
                        "wind_speeds": conditions, "model": which, "seeds_per_task": size,
                        "course": course or cfg.env_kwargs.get("course"),
-                       "course_seeds": course_seeds}
+                       "course_seeds": course_seeds,
+                       **({"limits": str(limits), "within": within, "course_limits_s": laps}
+                          if laps is not None else {})}
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "evaluation.json", payload)
     buf = io.StringIO()
     w = csv.writer(buf)
-    w.writerow(["condition", "controller"] + [m for m in TABLE_METRICS])
-    lines = [f"{'condition':12s}{'controller':12s}" + "".join(f"{m:>18s}" for m in TABLE_METRICS)]
+    metrics = TABLE_METRICS + (("lap_ratio", "within_share") if laps is not None else ())
+    w.writerow(["condition", "controller"] + list(metrics))
+    lines = [f"{'condition':12s}{'controller':12s}" + "".join(f"{m:>18s}" for m in metrics)]
     for cond, rows in results.items():
         for name, r in rows.items():
-            vals = [r.get(m, float("nan")) for m in TABLE_METRICS]
+            vals = [r.get(m, float("nan")) for m in metrics]
             w.writerow([cond, name] + vals)
             lines.append(f"{cond:12s}{name:12s}" + "".join(f"{v:18.4g}" for v in vals))
     atomic_write_bytes(out / "evaluation.csv", buf.getvalue().encode())

@@ -473,6 +473,10 @@ CLI_CASES = [
     # 11. the benchmarks' scripts
     ("bench-controllers-seconds-inf", lambda a: _bench("bench_controllers").main(a),
      ["--seconds", "inf"], r"--seconds: must be a finite number > 0 \(got inf\)"),  # hung
+    ("make-suite-obstacles-negative", lambda a: _bench("make_suite").main(a),
+     ["--obstacles", "-1", "--dir", "{dir}/suite"], "--obstacles must be in 0-"),
+    ("make-suite-obstacles-too-many", lambda a: _bench("make_suite").main(a),
+     ["--seeds", "1", "--obstacles", "900", "--dir", "{dir}/suite"], "ask for fewer gates"),
     ("bench-dynamics-batch-zero", lambda a: _bench("bench_dynamics").main(a), ["--batches", "0"],
      r"--batches: must be an integer >= 1 \(got 0\)"),
     ("bench-dynamics-seconds-nan", lambda a: _bench("bench_dynamics").main(a),

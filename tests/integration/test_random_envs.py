@@ -171,3 +171,46 @@ def test_train_evaluate_course_options_are_checked(capsys):
     assert "--course random needs --course-seeds" in capsys.readouterr().err
     assert train_main([*run, "--course", "nope"]) == 1
     assert "--course 'nope'" in capsys.readouterr().err
+
+
+def test_train_evaluate_divides_each_lap_by_its_limit(tmp_path):
+    """--limits: lap_ratio is each lap over its course's stored limit; within_share counts them."""
+    from train.evaluate import evaluate_run, read_limits
+
+    limits = tmp_path / "limits.json"
+    suite = read_limits("benchmarks/suite/limits.json")
+    limits.write_text(json.dumps({"thesis-8.1": suite["thesis-8.1"]}))
+    res = evaluate_run("train/pretrained/race_dagger", seeds=[1000, 1001], out=tmp_path / "ev",
+                       plot=False, progress=False, course="thesis-8.1", limits=limits,
+                       within=1.5)
+    limit = suite["thesis-8.1"]["limit_s"]
+    assert res["meta"]["course_limits_s"] == [limit]
+    for name in ("leso", "policy"):
+        laps = np.array(res[name]["lap_time_episodes"], dtype=float)
+        ratios = np.array(res[name]["lap_ratio_episodes"], dtype=float)
+        np.testing.assert_allclose(ratios, laps / limit)
+        assert res[name]["within_share"] == np.mean(np.nan_to_num(ratios, nan=np.inf) <= 1.5)
+    assert np.all(np.array(res["leso"]["lap_ratio_episodes"], dtype=float) > 1.0)
+
+
+@pytest.mark.parametrize("entry, args, match", [
+    (None, ["--course", "thesis-6.2"], "has no limit for thesis-6.2"),
+    ({"limit_s": 9.0, "gates": 4, "obstacles": 0},
+     ["--course", "random", "--course-seeds", "3-3", "--course-kwargs",
+      '{"gates": 4, "obstacles": 1}'], "0 spheres, the one flown 4 and 1"),
+    ("not json", ["--course", "thesis-8.1"], "cannot be read as JSON"),
+])
+def test_train_evaluate_bad_limits_fail_before_flying(entry, args, match, tmp_path, capsys):
+    from train.__main__ import main as train_main
+
+    limits = tmp_path / "limits.json"
+    limits.write_text("{" if entry == "not json" else json.dumps(
+        {"thesis-8.1": {"limit_s": 10.3, "gates": 5, "obstacles": 0},
+         **({"random-03": entry} if entry else {})}))
+    run = ["evaluate", "--run-dir", "train/pretrained/race_dagger", "--episodes", "1",
+           "--out", str(tmp_path / "ev"), "--limits", str(limits), *args]
+    assert train_main(run) == 1
+    assert match in capsys.readouterr().err
+    assert not (tmp_path / "ev").exists()
+    assert train_main([*run[:-len(args)], "--course", "thesis-8.1", "--within", "0.9"]) == 1
+    assert "--within must be a number >= 1" in capsys.readouterr().err
