@@ -12,6 +12,9 @@ A config names the environment, the algorithm, its hyperparameters and the envir
     checkpoint_every = 100_000    # env steps between atomic checkpoints
     eval_every = 100_000          # env steps between held-out evaluations
     eval_seeds = [1000, 1008]     # held-out episode seeds: range(1000, 1008)
+    init_from = "train/pretrained/race_lean_ppo"  # optional: start from that run's best
+                                  # model (weights, log std, observation and return
+                                  # statistics; a new optimiser), e.g. a course curriculum
 
     [env_kwargs]                  # passed to gym.make_vec(env, ...)
     course = "thesis-8.1"
@@ -128,6 +131,7 @@ class TrainConfig:
     algo_kwargs: dict = field(default_factory=dict)
     teacher: dict = field(default_factory=dict)
     curriculum: dict = field(default_factory=dict)
+    init_from: str | None = None
     name: str = "experiment"
 
     def __post_init__(self) -> None:
@@ -155,6 +159,13 @@ class TrainConfig:
                     if not ok:
                         raise ConfigError(f"curriculum: {key} must be {rule} (got "
                                           f"{self.curriculum[key]!r})")
+        if self.init_from is not None:
+            if not isinstance(self.init_from, str) or not self.init_from.strip():
+                raise ConfigError(f"init_from must be a run folder's path (got "
+                                  f"{self.init_from!r})")
+            if self.teacher:
+                raise ConfigError("init_from and [teacher] both give the starting policy; "
+                                  "keep one")
         lo, hi = self.eval_seeds
         if not (isinstance(lo, int) and isinstance(hi, int) and hi > lo):
             raise ConfigError(f"eval_seeds must be [first, end) with end > first (got "

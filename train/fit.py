@@ -446,6 +446,52 @@ def run_model_dir(run_dir: str | Path, *, which: str = "best") -> tuple[TrainCon
     return cfg, d
 
 
+def init_from_run(model, venv, cfg: TrainConfig) -> None:
+    """Start ``model`` from ``cfg.init_from``'s best model (see :mod:`train.config`).
+
+    The weights (log std included) and, where both normalise, the observation and return
+    statistics; the optimiser is new. A relative path is looked up in the working folder, then
+    in the repository (so ``train/pretrained/NAME`` works from anywhere).
+
+    Raises:
+        RunError: no such run, another algorithm family, other spaces or network sizes, or
+            only one of the two normalising.
+    """
+    import copy
+
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    src = Path(cfg.init_from)
+    if not src.is_absolute() and not src.exists():
+        src = Path(__file__).resolve().parents[1] / src
+    what = f"init_from {cfg.init_from!r}"
+    if not (src / "config.json").is_file():
+        raise RunError(f"{what}: no run folder there (no config.json); give a train fit run "
+                       "folder, e.g. train/pretrained/race_lean_ppo")
+    src_cfg, src_model, src_vn = load_run(src)
+    if {src_cfg.algo, cfg.algo} - {"ppo", "lean_ppo"} and src_cfg.algo != cfg.algo:
+        raise RunError(f"{what} is a {src_cfg.algo} run; this one is {cfg.algo}")
+    for space in ("observation_space", "action_space"):
+        a, b = getattr(src_model, space), getattr(model, space)
+        if a.shape != b.shape:
+            raise RunError(f"{what}: its {space} has shape {a.shape}, this env's {b.shape}; "
+                           "start from a run of the same env settings (action_mode, ...)")
+    try:
+        model.policy.load_state_dict(src_model.policy.state_dict())
+    except RuntimeError:
+        raise RunError(f"{what}: its network differs from [algo_kwargs] policy_kwargs; give "
+                       f"the same net_arch as its config.json") from None
+    mine = venv if isinstance(venv, VecNormalize) else None
+    if ((mine is None) != (src_vn is None) or (src_cfg.normalize_obs, src_cfg.normalize_reward)
+            != (cfg.normalize_obs, cfg.normalize_reward)):
+        raise RunError(f"{what}: it normalises (obs, reward) = "
+                       f"{(src_cfg.normalize_obs, src_cfg.normalize_reward)}, this config "
+                       f"{(cfg.normalize_obs, cfg.normalize_reward)}; give the same")
+    if mine is not None:
+        mine.obs_rms = copy.deepcopy(src_vn.obs_rms)
+        mine.ret_rms = copy.deepcopy(src_vn.ret_rms)
+
+
 def load_run(run_dir: str | Path, *, which: str = "best"):
     """``(config, model, vecnormalize or None)`` of a run (``best``, ``final`` or ``latest``)."""
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
@@ -620,6 +666,12 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, overwrit
             venv.close()
             raise RunError(f"teacher freeze_obs_stats={freeze!r}: give true (with "
                            "normalize_obs = true) or false")
+        if cfg.init_from is not None:
+            try:
+                init_from_run(model, venv, cfg)
+            except RunError:
+                venv.close()
+                raise
         with _writing(run, run):
             if overwrite and run.is_dir():
                 _remove_outputs(run)

@@ -79,6 +79,42 @@ def test_zero_residual_policy_evaluates_exactly_like_leso(smoke_run, tmp_path):
                                   payload["leso"]["rms_pos_error_episodes"])
 
 
+def test_init_from_starts_from_the_runs_best_model(smoke_run, tmp_path):
+    """init_from: the weights and normaliser statistics of the run's best model; bad ones fail
+    before a run folder is made."""
+    from train.config import algo_class
+    from train.fit import init_from_run, make_venv
+
+    cfg = _smoke(init_from=str(smoke_run), seed=7)
+    venv = make_venv(cfg)
+    model = algo_class(cfg.algo)("MlpPolicy", venv, seed=7, device="cpu", **cfg.algo_kwargs)
+    _, src, vn = load_run(smoke_run)
+    assert not np.array_equal(model.policy.state_dict()["log_std"].numpy(),
+                              src.policy.state_dict()["log_std"].numpy() + 1.0)
+    init_from_run(model, venv, cfg)
+    mine = model.policy.state_dict()
+    for k, v in src.policy.state_dict().items():
+        assert np.array_equal(mine[k].numpy(), v.numpy()), k
+    np.testing.assert_array_equal(venv.obs_rms.mean, vn.obs_rms.mean)
+    np.testing.assert_array_equal(venv.ret_rms.var, vn.ret_rms.var)
+    venv.close()
+    fit(_smoke(init_from=str(smoke_run), timesteps=1024), tmp_path / "b", progress_bar=False)
+    assert json.loads((tmp_path / "b" / "config.json").read_text())["init_from"] == str(smoke_run)
+    for kw, match in (({"init_from": str(tmp_path / "nope")}, "no run folder there"),
+                      ({"init_from": str(smoke_run),
+                        "algo_kwargs": {"policy_kwargs": {"net_arch": [16, 16]}}},
+                       "its network differs"),
+                      ({"init_from": str(smoke_run), "normalize_reward": False},
+                       r"normalises \(obs, reward\)")):
+        with pytest.raises(RunError, match=match):
+            fit(_smoke(**kw), tmp_path / "c", progress_bar=False)
+        assert not (tmp_path / "c").exists()
+    with pytest.raises(ConfigError, match="keep one"):
+        _smoke(init_from=str(smoke_run), teacher={"kind": "headroom_gain"})
+    with pytest.raises(ConfigError, match="init_from must be"):
+        _smoke(init_from="  ")
+
+
 def test_same_seed_twice_gives_identical_runs(tmp_path):
     cfg = _smoke(timesteps=1024)
     a = fit(cfg, tmp_path / "a", progress_bar=False)
