@@ -38,6 +38,9 @@ MACHINE_TESTS := \
 	tests/unit/train/test_train.py \
 	tests/unit/quadrace_env/test_kernels.py \
 	tests/integration/test_hostile.py \
+	tests/integration/test_hostile_library.py \
+	tests/integration/test_hostile_runs.py \
+	tests/integration/test_hostile_envs.py \
 	tests/unit/planners/test_path_sensitivity.py \
 	tests/unit/planners/test_clearance.py \
 	tests/unit/quadrace_env/test_simulate.py \

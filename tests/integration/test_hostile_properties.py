@@ -4,8 +4,8 @@ Each generated input must end in a valid result or a clear error — a ``CourseE
 ``ValueError`` or ``TypeError`` whose message names the field, kwarg or argument at fault —
 never another exception type, a non-finite observation or reward, or a hang (each example runs
 under a deadline, :func:`_deadline`). The strategies mix valid values with the hostile ones of
-tests/integration/test_hostile.py (wrong types, NaN, infinities, 1e300, negative counts, unknown keys,
-truncated or garbled TOML), so the valid paths are exercised as well as the errors.
+tests/integration/test_hostile_library.py (wrong types, NaN, infinities, 1e300, negative counts,
+unknown keys, truncated or garbled TOML), so the valid paths are exercised as well as the errors.
 
 Kept fast: few examples, derandomised (the same examples on every run, no example database),
 no planning (Track-v0 only on shipped courses whose references ship).
