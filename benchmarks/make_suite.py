@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import fcntl
 import json
+import math
 import os
 import sys
 import time
@@ -86,21 +87,26 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.obstacles is not None and not 0 <= args.obstacles <= MAX_OBSTACLES:
         ap.error(f"--obstacles must be in 0-{MAX_OBSTACLES} (got {args.obstacles})")
+    if not all(math.isfinite(s) for s in args.starts):
+        ap.error(f"--starts must be finite headings in degrees (got {args.starts})")
+    if args.dir.exists() and not args.dir.is_dir():
+        ap.error(f"--dir {str(args.dir)!r} is a file; give a folder")
     store = args.store or args.dir / "limits.json"
-    (args.dir / "courses").mkdir(parents=True, exist_ok=True)
-    names = list(THESIS) if args.thesis else []
+    texts = {}  # every course drawn before anything is written
     for seed in args.seeds:
         name = f"random-{seed:02d}"
-        path = args.dir / "courses" / f"{name}.toml"
         try:
             course = random_course(seed, obstacles=seed % 3 if args.obstacles is None
                                    else args.obstacles)
         except ValueError as exc:
             ap.error(str(exc))
-        text = course_to_toml(course).replace(f'"random-{seed}"', f'"{name}"', 1)
+        texts[name] = course_to_toml(course).replace(f'"random-{seed}"', f'"{name}"', 1)
+    (args.dir / "courses").mkdir(parents=True, exist_ok=True)
+    for name, text in texts.items():
+        path = args.dir / "courses" / f"{name}.toml"
         if not path.exists() or path.read_text() != text:
             write_atomic(path, text)
-        names.append(name)
+    names = (list(THESIS) if args.thesis else []) + list(texts)
     limits = json.loads(store.read_text()) if store.exists() else {}
     todo = [n for n in names if (args.only is None or n in args.only)
             and (args.refresh or n not in limits)]

@@ -91,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     e.add_argument("--limits", default=None,
                    help="a planner suite's limits.json (benchmarks/make_suite.py): each lap is "
                         "also divided by its course's time-optimal limit")
-    e.add_argument("--within", type=float, default=1.3,
+    e.add_argument("--within", type=float, default=None,
                    help="with --limits: report the share of episodes with a lap at most this "
                         "times the limit (default 1.3)")
     w = sub.add_parser("sweep", help="a grid or random search of fit on Ray Tune")

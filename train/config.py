@@ -12,9 +12,10 @@ A config names the environment, the algorithm, its hyperparameters and the envir
     checkpoint_every = 100_000    # env steps between atomic checkpoints
     eval_every = 100_000          # env steps between held-out evaluations
     eval_seeds = [1000, 1008]     # held-out episode seeds: range(1000, 1008)
-    init_from = "train/pretrained/race_lean_ppo"  # optional: start from that run's best
-                                  # model (weights, log std, observation and return
-                                  # statistics; a new optimiser), e.g. a course curriculum
+    init_from = "runs/earlier"    # optional, not with [teacher]: start from that run's best
+                                  # model (weights, log std, normaliser statistics; a new
+                                  # optimiser); same env, algorithm family, action mode and
+                                  # network (train.fit.check_init_from), e.g. a course curriculum
 
     [env_kwargs]                  # passed to gym.make_vec(env, ...)
     course = "thesis-8.1"

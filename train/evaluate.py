@@ -32,15 +32,18 @@ from __future__ import annotations
 
 import csv
 import io
+import json
+import math
 import pickle
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 from pathlib import Path
 
 import numpy as np
 
-from quadrace_env.course import load_course
+from quadrace_env.course import CourseError, course_to_toml, load_course
 from quadrace_env.distributed import check_workers, map_tasks
+from quadrace_env.envs.courses import DEFAULT_COURSE
 from quadrace_env.io import atomic_write_bytes, atomic_write_json, check_output_dir
 from quadrace_env.procedural import RANDOM, evaluation_courses, make_random_course
 from train.config import algo_class
@@ -118,30 +121,41 @@ def _with_course(kw: dict, course_kw: dict) -> dict:
     return dict(out, **course_kw)
 
 
-def read_limits(path: str | Path) -> dict[str, dict]:
-    """Course name -> its entry (``limit_s``, ``gates``, ``obstacles``, ``status``).
+def read_limits(path: str | Path) -> dict[str, tuple[str, dict]]:
+    """Course key -> (its name in the file, its entry) of a planner suite's ``limits.json``.
 
-    From a planner-suite ``limits.json``; entries without a finite limit are left out.
-
-    Suite names ``random-07`` and a procedural course's ``random-7`` are the same course.
+    Suite names ``random-07`` and a procedural course's ``random-7`` are the same key. An
+    entry's ``limit_s`` is a float, or None where its solve failed (``status`` says why).
 
     Raises:
-        ValueError: the file cannot be read or is not the suite's form.
+        ValueError: the file cannot be read, is not the suite's form, names one course twice or
+            holds a limit that is not a finite number > 0.
     """
-    import json
-
+    where = f"--limits {str(path)!r}"
     try:
         data = json.loads(Path(path).read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ValueError(f"--limits {str(path)!r} cannot be read as JSON ({exc}); give a "
-                         "planner suite's limits.json (benchmarks/make_suite.py)") from None
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise ValueError(f"{where} cannot be read as JSON ({exc}); give a planner suite's "
+                         "limits.json (benchmarks/make_suite.py)") from None
     if not isinstance(data, dict):
-        raise ValueError(f"--limits {str(path)!r} is not a JSON object of course entries")
-    out = {}
+        raise ValueError(f"{where} is not a JSON object of course entries")
+    out: dict[str, tuple[str, dict]] = {}
     for name, entry in data.items():
         lap = entry.get("limit_s") if isinstance(entry, dict) else None
-        if isinstance(lap, int | float) and np.isfinite(lap) and lap > 0:
-            out[_course_key(name)] = entry
+        if lap is not None:
+            try:
+                ok = not isinstance(lap, bool) and math.isfinite(float(lap)) and float(lap) > 0
+            except (TypeError, ValueError, OverflowError):
+                ok = False
+            if not ok:
+                raise ValueError(f"{where}: {name}'s limit_s must be a finite number > 0 "
+                                 f"(got {str(lap)[:40]!r}); solve it again with "
+                                 f"benchmarks/make_suite.py --refresh --only {name}")
+        key = _course_key(name)
+        if key in out:
+            raise ValueError(f"{where} names one course twice ({out[key][0]} and {name}); keep "
+                             "one")
+        out[key] = (name, entry if isinstance(entry, dict) else {})
     return out
 
 
@@ -150,18 +164,28 @@ def _course_key(name: str) -> str:
     return f"{head}-{int(tail)}" if sep and head == "random" and tail.isdigit() else name
 
 
-def course_limits(limits: str | Path, courses: list[dict], run_kwargs: dict) -> list[float]:
-    """The time-optimal lap of each evaluation course (``evaluation_courses``' entries).
+def _geometry(course) -> str:
+    """A course's TOML without its name and description: what its limit depends on."""
+    return course_to_toml(replace(course, name="", description=""))
+
+
+def course_limits(limits: str | Path, courses: list[dict], run_kwargs: dict) -> list[dict]:
+    """Each evaluation course's limit entry (``evaluation_courses``' entries, in order).
+
+    The course flown must be the one the limit was solved for: a shipped course by its name,
+    a suite course by its file ``courses/NAME.toml`` beside ``limits``, compared gate by gate
+    (so other ``course_kwargs``, or a file that reuses a name, are refused).
 
     Raises:
-        ValueError: a course without a limit in the file, or whose gate and sphere counts
-            differ from the course the limit was solved for (other ``course_kwargs``).
+        ValueError: a course without a limit (or whose solve failed) in the file, or not the
+            course its limit was solved for.
     """
+    where = f"--limits {str(limits)!r}"
     table = read_limits(limits)
     out = []
     for course_kw in courses:
         kw = course_kw or run_kwargs
-        course = kw.get("course", "thesis-8.1")
+        course = kw.get("course", DEFAULT_COURSE)
         if course == RANDOM:
             seeds = kw.get("course_seeds")
             if seeds is None or seeds[0] != seeds[1]:
@@ -170,17 +194,25 @@ def course_limits(limits: str | Path, courses: list[dict], run_kwargs: dict) -> 
             flown = make_random_course(int(seeds[0]), kw.get("course_kwargs"))
         else:
             flown = load_course(course)  # evaluation_courses has checked it loads
-        entry = table.get(_course_key(flown.name))
+        name, entry = table.get(_course_key(flown.name), (None, None))
         if entry is None:
-            raise ValueError(f"--limits {str(limits)!r} has no limit for {flown.name}; solve it "
-                             "first (benchmarks/make_suite.py) or fly other courses")
-        counts = (len(flown.gates), len(flown.obstacles))
-        if (entry.get("gates"), entry.get("obstacles")) != counts:
-            raise ValueError(f"--limits {str(limits)!r}: its {flown.name} has "
-                             f"{entry.get('gates')} gates and {entry.get('obstacles')} spheres, "
-                             f"the one flown {counts[0]} and {counts[1]}; give the course_kwargs "
-                             "the limits were solved with")
-        out.append(float(entry["limit_s"]))
+            raise ValueError(f"{where} has no limit for {flown.name}; solve it first "
+                             "(benchmarks/make_suite.py) or fly other courses")
+        if entry.get("limit_s") is None:
+            raise ValueError(f"{where}: {name}'s solve failed ({entry.get('status')}); solve "
+                             f"it again with benchmarks/make_suite.py --refresh --only {name}")
+        solved = Path(limits).parent / "courses" / f"{name}.toml"
+        try:
+            ref = load_course(str(solved)) if solved.is_file() else load_course(name)
+        except (CourseError, FileNotFoundError):
+            raise ValueError(f"{where}: no course to check {name}'s limit against ({solved} is "
+                             "missing and it is no shipped course)") from None
+        if _geometry(ref) != _geometry(flown):
+            raise ValueError(f"{where}: the {flown.name} flown is not the course its limit was "
+                             f"solved for ({solved if solved.is_file() else name}); give the "
+                             "--course-kwargs the limits were solved with, or another course")
+        out.append({"course": flown.name, "limit_s": float(entry["limit_s"]),
+                    "status": entry.get("status")})
     return out
 
 
@@ -241,7 +273,7 @@ def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | No
                  address: str | None = None, seeds_per_task: int | None = None,
                  progress: bool = True, course: str | None = None,
                  course_seeds: str | None = None, course_kwargs: dict | None = None,
-                 limits: str | Path | None = None, within: float = 1.3) -> dict:
+                 limits: str | Path | None = None, within: float | None = None) -> dict:
     """Evaluate a run against the SE(3) and LESO baselines (see the module docstring).
 
     Args:
@@ -265,7 +297,7 @@ def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | No
             run's ``course_kwargs``).
         limits: a planner-suite ``limits.json``: adds ``lap_ratio`` (lap / the course's limit)
             and ``within_share`` (laps at most ``within`` times their limit, of all episodes).
-        within: the factor of ``within_share``.
+        within: the factor of ``within_share`` (default 1.3; only with ``limits``).
 
     Raises:
         ValueError: no seeds, a course without a limit in ``limits`` (or whose gates and
@@ -287,11 +319,15 @@ def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | No
         course_kwargs = cfg.env_kwargs.get("course_kwargs")
     courses = evaluation_courses(course, course_seeds, course_kwargs)
     race = cfg.env.startswith("quadrace/Race")
-    laps = None
+    laps = limit_entries = None
+    if within is not None and limits is None:
+        raise ValueError("--within needs --limits (the limits it compares each lap with)")
     if limits is not None:
+        within = 1.3 if within is None else within
         if not (isinstance(within, int | float) and np.isfinite(within) and within >= 1):
             raise ValueError(f"--within must be a number >= 1 (got {within!r})")
-        laps = course_limits(limits, courses, cfg.env_kwargs)
+        limit_entries = course_limits(limits, courses, cfg.evaluation_kwargs)
+        laps = [e["limit_s"] for e in limit_entries]
     conditions = wind_speeds or [cfg.env_kwargs.get("wind_speed")]
     size = seeds_per_task or len(seeds)
     # each course (its env kwargs) times each group of seeds, pooled per condition
@@ -350,7 +386,7 @@ def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | No
                        "wind_speeds": conditions, "model": which, "seeds_per_task": size,
                        "course": course or cfg.env_kwargs.get("course"),
                        "course_seeds": course_seeds,
-                       **({"limits": str(limits), "within": within, "course_limits_s": laps}
+                       **({"limits": str(limits), "within": within, "course_limits": limit_entries}
                           if laps is not None else {})}
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "evaluation.json", payload)

@@ -446,21 +446,21 @@ def run_model_dir(run_dir: str | Path, *, which: str = "best") -> tuple[TrainCon
     return cfg, d
 
 
-def init_from_run(model, venv, cfg: TrainConfig) -> None:
-    """Start ``model`` from ``cfg.init_from``'s best model (see :mod:`train.config`).
+#: env kwargs that give the observations and actions their meaning: ``init_from`` needs them equal
+SPACE_KWARGS = ("action_mode", "control_hz", "layout", "base_controller", "residual_mode",
+                "residual_scale")
 
-    The weights (log std included) and, where both normalise, the observation and return
-    statistics; the optimiser is new. A relative path is looked up in the working folder, then
-    in the repository (so ``train/pretrained/NAME`` works from anywhere).
+
+def check_init_from(cfg: TrainConfig) -> tuple[Path, TrainConfig]:
+    """``cfg.init_from``'s run folder and config, checked against ``cfg`` (no model loaded).
+
+    A relative path is looked up in the working folder, then in the repository (so
+    ``train/pretrained/NAME`` works from anywhere).
 
     Raises:
-        RunError: no such run, another algorithm family, other spaces or network sizes, or
-            only one of the two normalising.
+        RunError: no run there, or another env id, algorithm family or :data:`SPACE_KWARGS`
+            value than ``cfg``'s.
     """
-    import copy
-
-    from stable_baselines3.common.vec_env import VecNormalize
-
     src = Path(cfg.init_from)
     if not src.is_absolute() and not src.exists():
         src = Path(__file__).resolve().parents[1] / src
@@ -468,9 +468,36 @@ def init_from_run(model, venv, cfg: TrainConfig) -> None:
     if not (src / "config.json").is_file():
         raise RunError(f"{what}: no run folder there (no config.json); give a train fit run "
                        "folder, e.g. train/pretrained/race_lean_ppo")
-    src_cfg, src_model, src_vn = load_run(src)
+    src_cfg, _ = run_model_dir(src)
     if {src_cfg.algo, cfg.algo} - {"ppo", "lean_ppo"} and src_cfg.algo != cfg.algo:
         raise RunError(f"{what} is a {src_cfg.algo} run; this one is {cfg.algo}")
+    if src_cfg.env != cfg.env:
+        raise RunError(f"{what} is a {src_cfg.env} run; this one is {cfg.env}")
+    for key in SPACE_KWARGS:  # what the observations and actions mean, beyond their shapes
+        if src_cfg.env_kwargs.get(key) != cfg.env_kwargs.get(key):
+            raise RunError(f"{what} ran with {key}={src_cfg.env_kwargs.get(key)!r}, this config "
+                           f"has {cfg.env_kwargs.get(key)!r}; give the same")
+    return src, src_cfg
+
+
+def init_from_run(model, venv, cfg: TrainConfig) -> None:
+    """Start ``model`` from ``cfg.init_from``'s best model (see :mod:`train.config`).
+
+    The weights (log std included) and, where both normalise, the observation and return
+    statistics as plain running statistics that go on updating (a frozen source's too), with
+    the source's sample count, so they move as slowly as they would have in the source run;
+    the optimiser is new.
+
+    Raises:
+        RunError: as :func:`check_init_from`, or another space shape, network size or
+            normalisation.
+    """
+    from stable_baselines3.common.running_mean_std import RunningMeanStd
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    src, src_cfg = check_init_from(cfg)
+    what = f"init_from {cfg.init_from!r}"
+    _, src_model, src_vn = load_run(src)
     for space in ("observation_space", "action_space"):
         a, b = getattr(src_model, space), getattr(model, space)
         if a.shape != b.shape:
@@ -487,9 +514,13 @@ def init_from_run(model, venv, cfg: TrainConfig) -> None:
         raise RunError(f"{what}: it normalises (obs, reward) = "
                        f"{(src_cfg.normalize_obs, src_cfg.normalize_reward)}, this config "
                        f"{(cfg.normalize_obs, cfg.normalize_reward)}; give the same")
-    if mine is not None:
-        mine.obs_rms = copy.deepcopy(src_vn.obs_rms)
-        mine.ret_rms = copy.deepcopy(src_vn.ret_rms)
+    if mine is not None:  # plain statistics that go on updating (a frozen source's too)
+        for name in ("obs_rms", "ret_rms"):
+            theirs = getattr(src_vn, name)
+            ours = RunningMeanStd(shape=np.shape(getattr(mine, name).mean))
+            ours.mean, ours.var = np.array(theirs.mean, copy=True), np.array(theirs.var, copy=True)
+            ours.count = float(theirs.count)
+            setattr(mine, name, ours)
 
 
 def load_run(run_dir: str | Path, *, which: str = "best"):
@@ -669,7 +700,7 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, overwrit
         if cfg.init_from is not None:
             try:
                 init_from_run(model, venv, cfg)
-            except RunError:
+            except BaseException:
                 venv.close()
                 raise
         with _writing(run, run):

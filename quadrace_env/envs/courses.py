@@ -32,7 +32,10 @@ from quadrace_env.course import Course
 from quadrace_env.course_events import CourseMonitor
 from quadrace_env.procedural import make_random_course
 
-__all__ = ["CourseTable", "course_table", "draw_course_seeds"]
+__all__ = ["DEFAULT_COURSE", "CourseTable", "course_table", "draw_course_seeds"]
+
+#: the course both tasks fly when none is given (thesis Table 8.1)
+DEFAULT_COURSE = "thesis-8.1"
 
 
 

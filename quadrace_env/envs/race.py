@@ -18,7 +18,7 @@ from quadrace_env.course_events import BOUNDS_MARGIN, CourseMonitor
 from quadrace_env.dynamics import QuadState
 from quadrace_env.envs.actions import RaceActions
 from quadrace_env.envs.base import BatchedCore, BatchedEnv, BatchedVectorEnv, CommonKwargs
-from quadrace_env.envs.courses import course_table, draw_course_seeds
+from quadrace_env.envs.courses import DEFAULT_COURSE, course_table, draw_course_seeds
 from quadrace_env.envs.curriculum import check_opening, widen_openings
 from quadrace_env.envs.kwargs import check_distance, episode_steps
 from quadrace_env.envs.observation import (
@@ -40,7 +40,7 @@ class RaceCore(BatchedCore):
 
     observation_layout = RACE_OBSERVATION
 
-    def __init__(self, num: int, *, course="thesis-8.1", course_kwargs: dict | None = None,
+    def __init__(self, num: int, *, course=DEFAULT_COURSE, course_kwargs: dict | None = None,
                  course_seeds=None, layout: str = "standard",
                  action_mode: str = "rotor_thrusts", disturbance: str = "none",
                  wind_speed: float = 5.0, disturbance_kwargs: dict | None = None,

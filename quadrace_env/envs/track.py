@@ -15,7 +15,7 @@ from controllers.tracking import make_controller
 from quadrace_env.course_events import BOUNDS_MARGIN, CourseMonitor
 from quadrace_env.dynamics import QuadState
 from quadrace_env.envs.base import BatchedCore, BatchedEnv, BatchedVectorEnv, CommonKwargs
-from quadrace_env.envs.courses import course_table, draw_course_seeds
+from quadrace_env.envs.courses import DEFAULT_COURSE, course_table, draw_course_seeds
 from quadrace_env.envs.kwargs import (
     MAX_COURSE_EXTENT,
     check_choice,
@@ -114,7 +114,7 @@ class TrackCore(BatchedCore):
 
     observation_layout = TRACK_OBSERVATION
 
-    def __init__(self, num: int, *, course="thesis-8.1", course_kwargs: dict | None = None,
+    def __init__(self, num: int, *, course=DEFAULT_COURSE, course_kwargs: dict | None = None,
                  course_seeds=None, layout: str = "standard",
                  heading: str = "fixed", reference=None, plan_options: dict | None = None,
                  base_controller: str = "leso", residual_mode: str = "wrench",

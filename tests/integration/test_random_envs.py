@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 
 import gymnasium as gym
 import numpy as np
@@ -18,6 +19,7 @@ import quadrace_env  # noqa: F401  (registers the envs)
 from planners.__main__ import main as planners_main
 from planners.bank import build_bank, is_banked
 from planners.planner import PlanOptions
+from quadrace_env.course import course_to_toml
 from quadrace_env.procedural import parse_seed_range
 from quadrace_env.random_course import random_course
 
@@ -173,44 +175,88 @@ def test_train_evaluate_course_options_are_checked(capsys):
     assert "--course 'nope'" in capsys.readouterr().err
 
 
-def test_train_evaluate_divides_each_lap_by_its_limit(tmp_path):
-    """--limits: lap_ratio is each lap over its course's stored limit; within_share counts them."""
-    from train.evaluate import evaluate_run, read_limits
+def test_train_evaluate_divides_each_lap_by_its_own_courses_limit(tmp_path, monkeypatch):
+    """--limits: every episode's lap over the limit of the course it flew (2 courses of other
+    limits, seeds in uneven groups); within_share counts the laps within the factor."""
+    import train.evaluate as ev
 
-    limits = tmp_path / "limits.json"
-    suite = read_limits("benchmarks/suite/limits.json")
-    limits.write_text(json.dumps({"thesis-8.1": suite["thesis-8.1"]}))
-    res = evaluate_run("train/pretrained/race_dagger", seeds=[1000, 1001], out=tmp_path / "ev",
-                       plot=False, progress=False, course="thesis-8.1", limits=limits,
-                       within=1.5)
-    limit = suite["thesis-8.1"]["limit_s"]
-    assert res["meta"]["course_limits_s"] == [limit]
-    for name in ("leso", "policy"):
-        laps = np.array(res[name]["lap_time_episodes"], dtype=float)
-        ratios = np.array(res[name]["lap_ratio_episodes"], dtype=float)
-        np.testing.assert_allclose(ratios, laps / limit)
-        assert res[name]["within_share"] == np.mean(np.nan_to_num(ratios, nan=np.inf) <= 1.5)
-    assert np.all(np.array(res["leso"]["lap_ratio_episodes"], dtype=float) > 1.0)
+    def fake_fly(files, use_policy, env_id, kw, seeds):  # lap = 10 x course seed + episode seed
+        lap = np.array([10.0 * kw["course_seeds"][0] + s for s in seeds])
+        if use_policy:
+            lap[np.array(seeds) == 3] = np.nan  # a lap the policy did not finish
+        n = len(seeds)
+        return {"rms_pos_error": np.zeros(n), "max_pos_error": np.zeros(n),
+                "gates_passed": np.ones(n), "crashed": np.zeros(n), "success": np.ones(n),
+                "lap_time": lap, "episode_reward": np.zeros(n)}
+
+    monkeypatch.setattr(ev, "fly", fake_fly)
+    folder = tmp_path / "suite"
+    (folder / "courses").mkdir(parents=True)
+    entries = {}
+    for seed, limit in ((1, 8.0), (2, 20.0)):
+        course = random_course(seed, **KW)
+        (folder / "courses" / f"random-{seed:02d}.toml").write_text(course_to_toml(course))
+        entries[f"random-{seed:02d}"] = {"limit_s": limit, "status": "verified"}
+    (folder / "limits.json").write_text(json.dumps(entries))
+    res = ev.evaluate_run("train/pretrained/race_dagger", seeds=[1, 2, 3], out=tmp_path / "ev",
+                          plot=False, progress=False, course="random", course_seeds="1-2",
+                          course_kwargs=KW, seeds_per_task=2, limits=folder / "limits.json",
+                          within=1.6)
+    # course 1 (limit 8): laps 11, 12, 13; course 2 (limit 20): laps 21, 22, 23
+    expect = [11 / 8, 12 / 8, 13 / 8, 21 / 20, 22 / 20, 23 / 20]
+    np.testing.assert_allclose(res["leso"]["lap_ratio_episodes"], expect)
+    assert res["leso"]["within_share"] == pytest.approx(5 / 6)  # 13 / 8 = 1.625 > 1.6
+    assert res["policy"]["lap_ratio_episodes"][2] is None  # no lap: outside, not dropped
+    assert res["policy"]["within_share"] == pytest.approx(4 / 6)
+    assert [e["course"] for e in res["meta"]["course_limits"]] == ["random-1", "random-2"]
 
 
-@pytest.mark.parametrize("entry, args, match", [
-    (None, ["--course", "thesis-6.2"], "has no limit for thesis-6.2"),
-    ({"limit_s": 9.0, "gates": 4, "obstacles": 0},
-     ["--course", "random", "--course-seeds", "3-3", "--course-kwargs",
-      '{"gates": 4, "obstacles": 1}'], "0 spheres, the one flown 4 and 1"),
-    ("not json", ["--course", "thesis-8.1"], "cannot be read as JSON"),
+def test_train_evaluate_limits_on_a_shipped_course(tmp_path):
+    """The real flight: the planner + LESO lap of thesis-8.1 is slower than its limit."""
+    from train.evaluate import evaluate_run
+
+    res = evaluate_run("train/pretrained/race_dagger", seeds=[1000], out=tmp_path / "ev",
+                       plot=False, progress=False, course="thesis-8.1",
+                       limits="benchmarks/suite/limits.json")
+    limit = res["meta"]["course_limits"][0]["limit_s"]
+    assert 9.0 < limit < res["leso"]["lap_time"]  # the 10.3 s limit, the 14.9 s reference
+    assert res["leso"]["lap_ratio"] == pytest.approx(res["leso"]["lap_time"] / limit)
+
+
+@pytest.mark.parametrize("entry, courses_file, args, match", [
+    (None, True, ["--course", "thesis-6.2"], "has no limit for thesis-6.2"),
+    ({"limit_s": 9.0}, True, ["--course", "random", "--course-seeds", "3-3", "--course-kwargs",
+                              '{"gates": 4, "obstacles": 1}'], "is not the course its limit"),
+    ({"limit_s": 9.0}, True, ["--course", "random", "--course-seeds", "3-3", "--course-kwargs",
+                              '{"gates": 4, "hairpin_chance": 1.0}'], "is not the course its"),
+    ({"limit_s": 9.0}, False, ["--course", "random", "--course-seeds", "3-3", "--course-kwargs",
+                               '{"gates": 4}'], "no course to check random-03"),
+    ({"limit_s": None, "status": "failed: boom"}, True,
+     ["--course", "random", "--course-seeds", "3-3", "--course-kwargs", '{"gates": 4}'],
+     r"solve failed \(failed: boom\).*--refresh --only random-03"),
+    ({"limit_s": True}, True, ["--course", "thesis-8.1"], "limit_s must be a finite number"),
+    ({"limit_s": 10 ** 400}, True, ["--course", "thesis-8.1"], "limit_s must be a finite"),
+    ("not json", True, ["--course", "thesis-8.1"], "cannot be read as JSON"),
 ])
-def test_train_evaluate_bad_limits_fail_before_flying(entry, args, match, tmp_path, capsys):
+def test_train_evaluate_bad_limits_fail_before_flying(entry, courses_file, args, match,
+                                                      tmp_path, capsys):
     from train.__main__ import main as train_main
 
     limits = tmp_path / "limits.json"
+    if courses_file:
+        (tmp_path / "courses").mkdir()
+        (tmp_path / "courses" / "random-03.toml").write_text(
+            course_to_toml(random_course(3, gates=4)))
     limits.write_text("{" if entry == "not json" else json.dumps(
-        {"thesis-8.1": {"limit_s": 10.3, "gates": 5, "obstacles": 0},
-         **({"random-03": entry} if entry else {})}))
+        {"thesis-8.1": {"limit_s": 10.3}, **({"random-03": entry} if entry else {})}))
     run = ["evaluate", "--run-dir", "train/pretrained/race_dagger", "--episodes", "1",
-           "--out", str(tmp_path / "ev"), "--limits", str(limits), *args]
-    assert train_main(run) == 1
-    assert match in capsys.readouterr().err
+           "--out", str(tmp_path / "ev")]
+    assert train_main([*run, "--limits", str(limits), *args]) == 1
+    assert re.search(match, capsys.readouterr().err)
     assert not (tmp_path / "ev").exists()
-    assert train_main([*run[:-len(args)], "--course", "thesis-8.1", "--within", "0.9"]) == 1
-    assert "--within must be a number >= 1" in capsys.readouterr().err
+    assert train_main([*run, "--within", "1.2"]) == 1
+    assert "--within needs --limits" in capsys.readouterr().err
+    if entry is None:
+        assert train_main([*run, "--limits", str(limits), "--course", "thesis-8.1",
+                           "--within", "0.9"]) == 1
+        assert "--within must be a number >= 1" in capsys.readouterr().err

@@ -16,7 +16,7 @@ from train.__main__ import main as train_main
 from train.config import ConfigError, TrainConfig, load_config
 from train.episodes import SB3Policy, ZeroPolicy, run_episodes
 from train.evaluate import evaluate_run, parse_seeds
-from train.fit import RUN_SCHEMA, RunError, fit, load_run
+from train.fit import RUN_SCHEMA, RunError, check_init_from, fit, load_run
 
 
 def _smoke(**kw) -> TrainConfig:
@@ -89,8 +89,9 @@ def test_init_from_starts_from_the_runs_best_model(smoke_run, tmp_path):
     venv = make_venv(cfg)
     model = algo_class(cfg.algo)("MlpPolicy", venv, seed=7, device="cpu", **cfg.algo_kwargs)
     _, src, vn = load_run(smoke_run)
-    assert not np.array_equal(model.policy.state_dict()["log_std"].numpy(),
-                              src.policy.state_dict()["log_std"].numpy() + 1.0)
+    assert not all(np.array_equal(model.policy.state_dict()[k].numpy(), v.numpy())
+                   for k, v in src.policy.state_dict().items())  # seed 7 drew other weights
+    assert not np.array_equal(venv.obs_rms.mean, vn.obs_rms.mean)
     init_from_run(model, venv, cfg)
     mine = model.policy.state_dict()
     for k, v in src.policy.state_dict().items():
@@ -108,6 +109,16 @@ def test_init_from_starts_from_the_runs_best_model(smoke_run, tmp_path):
                        r"normalises \(obs, reward\)")):
         with pytest.raises(RunError, match=match):
             fit(_smoke(**kw), tmp_path / "c", progress_bar=False)
+        assert not (tmp_path / "c").exists()
+    other = tmp_path / "other"  # the run with other settings in its config.json
+    shutil.copytree(smoke_run, other)
+    stored = json.loads((other / "config.json").read_text())
+    for change, match in (({"env_kwargs": {**stored["env_kwargs"], "control_hz": 50.0}},
+                           "ran with control_hz=50.0, this config has None"),
+                          ({"algo": "sac"}, "is a sac run; this one is ppo")):
+        (other / "config.json").write_text(json.dumps({**stored, **change}))
+        with pytest.raises(RunError, match=match):
+            fit(_smoke(init_from=str(other)), tmp_path / "c", progress_bar=False)
         assert not (tmp_path / "c").exists()
     with pytest.raises(ConfigError, match="keep one"):
         _smoke(init_from=str(smoke_run), teacher={"kind": "headroom_gain"})
@@ -233,6 +244,9 @@ def test_shipped_configs_load():
         cfg = load_config(name)
         assert cfg.env in ("quadrace/Track-v0", "quadrace/Race-v0")
         check_kwargs(cfg)  # env, algorithm and teacher kwargs all known
+        if cfg.init_from is not None:  # a shipped run of the same env, algorithm and spaces
+            src, _ = check_init_from(cfg)
+            assert src.resolve().is_relative_to((ROOT / "train" / "pretrained").resolve())
 
 
 def test_shipped_pretrained_residual_loads_and_its_table_is_complete():
