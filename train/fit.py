@@ -729,9 +729,9 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, overwrit
                     on_evaluation)
     for row in history if on_evaluation is not None else ():  # the rows kept on a resume
         on_evaluation(row)
-    if (cfg.teacher and not resume) or eval_due:
+    if ((cfg.teacher or cfg.init_from) and not resume) or eval_due:
         cb.init_callback(model)
-        cb.evaluate()  # the distilled policy before any RL step, or the one a kill skipped
+        cb.evaluate()  # the distilled or initial policy before any RL step, or a skipped one
     remaining = cfg.timesteps - int(model.num_timesteps)
     rollout = getattr(model, "n_steps", 0) * cfg.num_envs  # on-policy: whole rollouts only
     if remaining > 0 and rollout and remaining % rollout:

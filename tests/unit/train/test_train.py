@@ -99,8 +99,10 @@ def test_init_from_starts_from_the_runs_best_model(smoke_run, tmp_path):
     np.testing.assert_array_equal(venv.obs_rms.mean, vn.obs_rms.mean)
     np.testing.assert_array_equal(venv.ret_rms.var, vn.ret_rms.var)
     venv.close()
-    fit(_smoke(init_from=str(smoke_run), timesteps=1024), tmp_path / "b", progress_bar=False)
+    out = fit(_smoke(init_from=str(smoke_run), timesteps=1024), tmp_path / "b",
+              progress_bar=False)
     assert json.loads((tmp_path / "b" / "config.json").read_text())["init_from"] == str(smoke_run)
+    assert out["learning_curve"][0]["timesteps"] == 0  # the initial policy, held out first
     for kw, match in (({"init_from": str(tmp_path / "nope")}, "no run folder there"),
                       ({"init_from": str(smoke_run),
                         "algo_kwargs": {"policy_kwargs": {"net_arch": [16, 16]}}},
