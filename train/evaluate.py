@@ -46,7 +46,7 @@ from quadrace_env.distributed import check_workers, map_tasks
 from quadrace_env.envs.courses import DEFAULT_COURSE
 from quadrace_env.io import atomic_write_bytes, atomic_write_json, check_output_dir
 from quadrace_env.procedural import RANDOM, evaluation_courses, make_random_course
-from train.config import algo_class
+from train.config import algo_class, is_number
 from train.episodes import SB3Policy, ZeroPolicy, run_episodes, summarise
 from train.fit import load_run, run_model_dir
 
@@ -319,21 +319,19 @@ def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | No
         course_kwargs = cfg.env_kwargs.get("course_kwargs")
     courses = evaluation_courses(course, course_seeds, course_kwargs)
     race = cfg.env.startswith("quadrace/Race")
-    laps = limit_entries = None
+    limit_entries = None
     if within is not None and limits is None:
         raise ValueError("--within needs --limits (the limits it compares each lap with)")
     if limits is not None:
         within = 1.3 if within is None else within
-        if not (isinstance(within, int | float) and np.isfinite(within) and within >= 1):
+        if not (is_number(within) and within >= 1):
             raise ValueError(f"--within must be a number >= 1 (got {within!r})")
         limit_entries = course_limits(limits, courses, cfg.evaluation_kwargs)
-        laps = [e["limit_s"] for e in limit_entries]
     conditions = wind_speeds or [cfg.env_kwargs.get("wind_speed")]
     size = seeds_per_task or len(seeds)
     # each course (its env kwargs) times each group of seeds, pooled per condition
-    groups = [(c, list(seeds[i:i + size])) for c in courses
+    groups = [(k, c, list(seeds[i:i + size])) for k, c in enumerate(courses)
               for i in range(0, len(seeds), size)]
-    group_course = [k for k in range(len(courses)) for _ in range(0, len(seeds), size)]
     tasks: dict = {}
     for speed in conditions:
         kw = dict(cfg.evaluation_kwargs)
@@ -343,7 +341,7 @@ def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | No
             kw["wind_speed"] = float(speed)
         kw.pop("domain_randomization", None)  # evaluate at the stated condition
         key = "default" if speed is None else f"wind_{float(speed):g}"
-        for g, (course_kw, group) in enumerate(groups):
+        for g, (_, course_kw, group) in enumerate(groups):
             ckw = _with_course(kw, course_kw)
             base_kw = _baseline_kwargs(ckw, race)
             for name in ("se3", "leso"):  # a zero action: the base alone in either residual mode
@@ -360,12 +358,12 @@ def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | No
         if name not in rows:
             parts = [done[key, name, g] for g in range(len(groups))]
             per_episode = {m: np.concatenate([p[m] for p in parts]) for m in parts[0]}
-            if laps is not None:
+            if limit_entries is not None:
                 per_episode["lap_ratio"] = np.concatenate([
-                    np.asarray(p["lap_time"], dtype=float) / laps[group_course[g]]
-                    for g, p in enumerate(parts)])
+                    np.asarray(p["lap_time"], dtype=float) / limit_entries[k]["limit_s"]
+                    for p, (k, _, _) in zip(parts, groups, strict=True)])
             rows[name] = summarise(per_episode)
-            if laps is not None:
+            if limit_entries is not None:
                 ratio = np.asarray(per_episode["lap_ratio"], dtype=float)
                 ok = np.isfinite(ratio) & (ratio <= within)
                 rows[name]["within_share"] = float(ok.mean())
@@ -387,12 +385,13 @@ def evaluate_run(run_dir: str | Path, *, seeds: list[int], disturbance: str | No
                        "course": course or cfg.env_kwargs.get("course"),
                        "course_seeds": course_seeds,
                        **({"limits": str(limits), "within": within, "course_limits": limit_entries}
-                          if laps is not None else {})}
+                          if limit_entries is not None else {})}
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "evaluation.json", payload)
     buf = io.StringIO()
     w = csv.writer(buf)
-    metrics = TABLE_METRICS + (("lap_ratio", "within_share") if laps is not None else ())
+    metrics = TABLE_METRICS + (("lap_ratio", "within_share") if limit_entries is not None
+                               else ())
     w.writerow(["condition", "controller"] + list(metrics))
     lines = [f"{'condition':12s}{'controller':12s}" + "".join(f"{m:>18s}" for m in metrics)]
     for cond, rows in results.items():

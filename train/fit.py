@@ -480,13 +480,16 @@ def check_init_from(cfg: TrainConfig) -> tuple[Path, TrainConfig]:
     return src, src_cfg
 
 
-def init_from_run(model, venv, cfg: TrainConfig) -> None:
+def init_from_run(model, venv, cfg: TrainConfig,
+                  source: tuple[Path, TrainConfig] | None = None) -> None:
     """Start ``model`` from ``cfg.init_from``'s best model (see :mod:`train.config`).
 
     The weights (log std included) and, where both normalise, the observation and return
     statistics as plain running statistics that go on updating (a frozen source's too), with
     the source's sample count, so they move as slowly as they would have in the source run;
     the optimiser is new.
+
+    ``source``: :func:`check_init_from`'s result where the caller has it already.
 
     Raises:
         RunError: as :func:`check_init_from`, or another space shape, network size or
@@ -495,7 +498,7 @@ def init_from_run(model, venv, cfg: TrainConfig) -> None:
     from stable_baselines3.common.running_mean_std import RunningMeanStd
     from stable_baselines3.common.vec_env import VecNormalize
 
-    src, src_cfg = check_init_from(cfg)
+    src, src_cfg = source or check_init_from(cfg)
     what = f"init_from {cfg.init_from!r}"
     _, src_model, src_vn = load_run(src)
     for space in ("observation_space", "action_space"):
@@ -641,6 +644,8 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, overwrit
         d = find_checkpoint(run, needs_normaliser=cfg.normalize_obs or cfg.normalize_reward)
     elif not overwrite:
         _check_fresh(run)
+    # the source run's config, checked before any environment is made
+    source = check_init_from(cfg) if cfg.init_from is not None and not resume else None
     venv = make_venv(cfg)
     algo = algo_class(cfg.algo)
     if resume:
@@ -699,7 +704,7 @@ def fit(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, overwrit
                            "normalize_obs = true) or false")
         if cfg.init_from is not None:
             try:
-                init_from_run(model, venv, cfg)
+                init_from_run(model, venv, cfg, source)
             except BaseException:
                 venv.close()
                 raise
